@@ -1,0 +1,27 @@
+# Two commands do all set-up: `make train` and `make test` both bootstrap .venv.
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: train test venv bench clean
+
+$(STAMP): pyproject.toml
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip==25.3
+	$(BIN)/pip install -q -e ".[sim,metaworld,test]"
+	touch $(STAMP)
+
+venv: $(STAMP)
+
+train: $(STAMP)
+	$(BIN)/python -m foda_jax.train
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -x
+
+bench: $(STAMP)
+	$(BIN)/python -m experiments.bench --quick
+
+clean:
+	rm -rf $(VENV)

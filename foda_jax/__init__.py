@@ -1,0 +1,1 @@
+"""foda_jax: Foresight Distribution Adjustment for off-policy RL, in JAX."""

@@ -1,0 +1,57 @@
+"""Static pieces of a run built from a Config: env spec, modules, optimisers.
+
+``build(cfg)`` is called once, outside jit; the returned :class:`Agent` is
+closed over by the jitted functions of :mod:`foda_jax.train`.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple, Optional
+
+import optax
+
+from foda_jax import envs, networks, sac
+from foda_jax.config import Config
+from foda_jax.envs.base import EnvSpec
+
+
+class Agent(NamedTuple):
+    """Everything static a run needs: env, network modules, optimisers, losses."""
+
+    cfg: Config
+    spec: EnvSpec
+    actor: networks.Actor
+    critic: networks.Critic
+    disc: Optional[networks.PairNet]
+    value: Optional[networks.StateNet]
+    errnet: Optional[networks.PairNet]
+    actor_tx: optax.GradientTransformation
+    critic_tx: optax.GradientTransformation
+    losses: sac.SACLosses
+
+
+def env_kwargs(cfg: Config) -> dict:
+    """Family-specific keyword arguments for ``envs.make``."""
+    from foda_jax.envs import sim_names
+
+    return {"backend": cfg.brax_backend} if cfg.env in sim_names.BRAX else {}
+
+
+def build(cfg: Config, spec: Optional[EnvSpec] = None) -> Agent:
+    """Validate ``cfg`` and build the static agent (env spec made if not given)."""
+    cfg.validate()
+    spec = spec if spec is not None else envs.make(cfg.env, **env_kwargs(cfg))
+    learners = cfg.active_learners
+    actor = networks.Actor(cfg.hidden, spec.act_dim)
+    critic = networks.Critic(cfg.hidden)
+    return Agent(
+        cfg=cfg,
+        spec=spec,
+        actor=actor,
+        critic=critic,
+        disc=networks.PairNet(cfg.hidden) if "disc" in learners else None,
+        value=networks.StateNet(cfg.hidden) if "value" in learners else None,
+        errnet=networks.PairNet(cfg.hidden, nonneg=True) if "errnet" in learners else None,
+        actor_tx=optax.adam(cfg.actor_lr),
+        critic_tx=optax.adam(cfg.critic_lr),
+        losses=sac.make_losses(actor, critic, spec.act_dim),
+    )

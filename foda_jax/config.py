@@ -1,0 +1,154 @@
+"""Configuration: a frozen static ``Config`` and a traced ``Hyper`` pytree.
+
+Static fields fix shapes and code paths (one compile per value); ``Hyper``
+holds scalars that may differ between runs of ONE compiled program, so a
+sweep over them (eta0, T, or the method coefficients) is a ``jax.vmap``.
+
+A method is a point in ``Hyper``: the critic weight is
+
+    w = omega^{omega_on} * f_foda(inv_eta0) * tau^{remert_on} * e^{remern_on}
+
+with ``inv_eta0 = 1/eta0`` (0 switches FoDA off, i.e. eta0 = inf). Methods
+that differ only in these coefficients share one program (``experiments``).
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Tuple
+
+import jax.numpy as jnp
+from flax import struct
+
+METHODS = ("sac", "lfiw", "foda", "remert", "remern", "per")
+FODA_NORMS = ("paper", "code")
+# Which auxiliary learners each method needs (static: decides what is built).
+LEARNERS = {
+    "sac": frozenset(),
+    "lfiw": frozenset({"disc"}),
+    "foda": frozenset({"disc", "value"}),
+    "remert": frozenset({"disc", "remert"}),
+    "remern": frozenset({"disc", "errnet"}),
+    "per": frozenset({"per"}),
+}
+
+
+class ConfigError(ValueError):
+    """A bad configuration value; the CLI prints it on one line, exit 2."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """Static configuration of a run (hashable; never mutated).
+
+    Sizes: ``buffer_size`` transitions in the ring buffer, ``fast_size`` the
+    LFIW fast window (most recent insertions), ``batch_size`` N per update.
+    ``total_steps`` counts environment steps summed over ``num_envs``.
+    ``learners`` is the set of auxiliary learners compiled in (the union over
+    every method that will share the program); ``None`` = those of ``method``.
+    """
+
+    env: str = "pendulum"
+    method: str = "sac"
+    total_steps: int = 20_000
+    num_envs: int = 1
+    updates_per_step: float = 1.0  # gradient updates per env step (per env)
+    warmup_steps: int = 1_000  # uniform random actions before learning
+    batch_size: int = 128
+    buffer_size: int = 100_000
+    fast_size: int = 1_000
+    hidden: Tuple[int, ...] = (128, 128)
+    gamma: float = 0.99
+    tau: float = 0.005
+    actor_lr: float = 3e-4
+    critic_lr: float = 3e-4
+    foda_norm: str = "paper"
+    learners: frozenset | None = None
+    # chunking of the jitted scan for the host driver
+    chunk_steps: int = 1_000
+    eval_episodes: int = 5
+    brax_backend: str = "mjx"
+
+    @property
+    def active_learners(self) -> frozenset:
+        """Auxiliary learners compiled into this program."""
+        return self.learners if self.learners is not None else LEARNERS[self.method]
+
+    @property
+    def updates_per_iter(self) -> int:
+        """Gradient updates per scan iteration (one iteration = num_envs env steps)."""
+        return max(0, int(round(self.updates_per_step * self.num_envs)))
+
+    def validate(self) -> "Config":
+        """Raise ConfigError with one line naming the first bad field."""
+        if self.method not in METHODS:
+            raise ConfigError(f"unknown method {self.method!r}; valid: {', '.join(METHODS)}")
+        if self.foda_norm not in FODA_NORMS:
+            raise ConfigError(f"foda_norm must be one of {FODA_NORMS}, got {self.foda_norm!r}")
+        for f in ("total_steps", "num_envs", "batch_size", "buffer_size", "fast_size", "chunk_steps"):
+            if getattr(self, f) <= 0:
+                raise ConfigError(f"{f} must be positive, got {getattr(self, f)}")
+        if not self.hidden or min(self.hidden) <= 0:
+            raise ConfigError(f"hidden sizes must be positive, got {self.hidden}")
+        if self.batch_size > self.buffer_size:
+            raise ConfigError(f"batch_size {self.batch_size} exceeds buffer_size {self.buffer_size}")
+        if self.fast_size > self.buffer_size:
+            raise ConfigError(f"fast_size {self.fast_size} exceeds buffer_size {self.buffer_size}")
+        if self.buffer_size % self.num_envs:
+            raise ConfigError(f"buffer_size {self.buffer_size} must be a multiple of num_envs {self.num_envs}")
+        if self.updates_per_step < 0:
+            raise ConfigError(f"updates_per_step must be >= 0, got {self.updates_per_step}")
+        if not 0.0 < self.gamma < 1.0 or not 0.0 < self.tau <= 1.0:
+            raise ConfigError("gamma must be in (0,1) and tau in (0,1]")
+        if self.warmup_steps < 0:
+            raise ConfigError(f"warmup_steps must be >= 0, got {self.warmup_steps}")
+        return self
+
+
+@struct.dataclass
+class Hyper:
+    """Traced per-run scalars (float32); vmap over a stacked Hyper sweeps them."""
+
+    omega_on: jnp.ndarray = 0.0  # 1: multiply w by the LFIW omega
+    inv_eta0: jnp.ndarray = 0.0  # 1/eta0 of FoDA; 0: FoDA off (eta0 = inf)
+    lfiw_temp: jnp.ndarray = 5.0  # LFIW temperature T
+    remert_on: jnp.ndarray = 0.0
+    remert_k: jnp.ndarray = 3.0
+    remert_b: jnp.ndarray = -0.3
+    remert_lo: jnp.ndarray = 0.6
+    remert_hi: jnp.ndarray = 1.5
+    remern_on: jnp.ndarray = 0.0
+    per_alpha: jnp.ndarray = 0.6  # PER priority exponent
+    per_beta: jnp.ndarray = 0.4  # PER importance-correction exponent
+
+
+def default_eta0(norm: str) -> float:
+    """SPEC defaults: eta0 = 10 for the paper's normalisation, 7.5 for the code's."""
+    return 10.0 if norm == "paper" else 7.5
+
+
+def hyper_for(method: str, eta0: float | None = None, lfiw_temp: float = 5.0,
+              foda_norm: str = "paper", **extra) -> Hyper:
+    """The Hyper point that makes the shared weight formula equal ``method``."""
+    if method not in METHODS:
+        raise ConfigError(f"unknown method {method!r}; valid: {', '.join(METHODS)}")
+    eta0 = default_eta0(foda_norm) if eta0 is None else eta0
+    if method == "foda" and not eta0 > 0:
+        raise ConfigError(f"eta0 must be positive, got {eta0}")
+    if not lfiw_temp > 0:
+        raise ConfigError(f"lfiw temperature T must be positive, got {lfiw_temp}")
+    h = Hyper(
+        omega_on=float(method in ("lfiw", "foda", "remert", "remern")),
+        inv_eta0=(1.0 / eta0) if method == "foda" else 0.0,
+        lfiw_temp=float(lfiw_temp),
+        remert_on=float(method == "remert"),
+        remern_on=float(method == "remern"),
+    )
+    h = h.replace(**{k: float(v) for k, v in extra.items()})
+    return jax_floats(h)
+
+
+def jax_floats(h: Hyper) -> Hyper:
+    """Cast every Hyper field to a float32 array (keeps traced dtypes stable)."""
+    import jax
+
+    return jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float32), h)

@@ -1,0 +1,100 @@
+"""Flax modules: actor, critic ensemble, value net, discriminator, error net.
+
+All are MLPs over flat float32 inputs. The twin critics are ONE module whose
+parameters carry a leading ensemble axis (``nn.vmap``), not two copies.
+"""
+from __future__ import annotations
+
+from typing import Sequence, Tuple
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+
+
+class MLP(nn.Module):
+    """ReLU MLP: [..., in] -> [..., out]."""
+
+    hidden: Sequence[int]
+    out: int
+
+    @nn.compact
+    def __call__(self, x):
+        for h in self.hidden:
+            x = nn.relu(nn.Dense(h)(x))
+        return nn.Dense(self.out)(x)
+
+
+class Actor(nn.Module):
+    """Tanh-Gaussian policy head: obs [..., obs] -> (mean, log_std) [..., act]."""
+
+    hidden: Sequence[int]
+    act_dim: int
+
+    @nn.compact
+    def __call__(self, obs) -> Tuple[jax.Array, jax.Array]:
+        out = MLP(self.hidden, 2 * self.act_dim)(obs)
+        mean, log_std = jnp.split(out, 2, axis=-1)
+        return mean, jnp.clip(log_std, LOG_STD_MIN, LOG_STD_MAX)
+
+
+class QNet(nn.Module):
+    """One critic: (obs, act) -> Q [...]."""
+
+    hidden: Sequence[int]
+
+    @nn.compact
+    def __call__(self, obs, act):
+        return MLP(self.hidden, 1)(jnp.concatenate([obs, act], -1))[..., 0]
+
+
+class Critic(nn.Module):
+    """Ensemble of ``n`` critics: (obs, act) -> Q [n, ...], params axis 0 = member."""
+
+    hidden: Sequence[int]
+    n: int = 2
+
+    @nn.compact
+    def __call__(self, obs, act):
+        ens = nn.vmap(
+            QNet, variable_axes={"params": 0}, split_rngs={"params": True},
+            in_axes=None, out_axes=0, axis_size=self.n,
+        )
+        return ens(self.hidden)(obs, act)
+
+
+class StateNet(nn.Module):
+    """Scalar function of the state, V(s) -> [...] (FoDA's value net)."""
+
+    hidden: Sequence[int]
+
+    @nn.compact
+    def __call__(self, obs):
+        return MLP(self.hidden, 1)(obs)[..., 0]
+
+
+class PairNet(nn.Module):
+    """Scalar function of (s, a) -> [...]: LFIW discriminator logit, error net."""
+
+    hidden: Sequence[int]
+    nonneg: bool = False
+
+    @nn.compact
+    def __call__(self, obs, act):
+        y = MLP(self.hidden, 1)(jnp.concatenate([obs, act], -1))[..., 0]
+        return nn.softplus(y) if self.nonneg else y
+
+
+def sample_action(mean, log_std, key):
+    """Reparameterised tanh-Gaussian sample and its log-prob.
+
+    mean, log_std: [..., act]. Returns (action in (-1,1) [..., act], log_pi [...]),
+    with the tanh change of variables log(1 - tanh(u)^2) in its stable form.
+    """
+    std = jnp.exp(log_std)
+    u = mean + std * jax.random.normal(key, mean.shape, mean.dtype)
+    logp_u = -0.5 * (((u - mean) / std) ** 2 + 2 * log_std + jnp.log(2 * jnp.pi))
+    log_det = 2.0 * (jnp.log(2.0) - u - nn.softplus(-2.0 * u))
+    return jnp.tanh(u), jnp.sum(logp_u - log_det, axis=-1)

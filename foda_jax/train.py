@@ -1,0 +1,330 @@
+"""The jitted trainer: one ``update`` step (act, insert, learn) under ``lax.scan``.
+
+* ``make_update(cfg)`` -> (init, update): ``init(key, hyper) -> TrainState``
+  and ``update(state) -> (state, metrics)``, both pure (jit them, vmap them).
+* ``make_train(cfg)`` -> ``train(key, hyper) -> (state, metrics)``: the whole
+  run as one scan; ``jax.jit(jax.vmap(train))(keys, hypers)`` runs many seeds
+  (and hyperparameters / methods) in one program.
+* ``learn`` is the gradient step alone, shared with host-stepped families.
+
+``python -m foda_jax.train`` runs the CLI (:mod:`foda_jax.cli`).
+"""
+from __future__ import annotations
+
+from typing import Any, Callable, Dict, Optional, Tuple
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from foda_jax import replay, sac
+from foda_jax import weighting as W
+from foda_jax.agent import Agent, build
+from foda_jax.config import Config, Hyper
+from foda_jax.envs import wrapper
+from foda_jax.envs.wrapper import EnvState, Transition
+
+Array = jax.Array
+# Bits of TrainState.nonfinite, in this order (the driver names them).
+LOSS_NAMES = ("critic_loss", "actor_loss", "alpha_loss", "weights", "disc_loss", "v_loss", "err_loss")
+
+
+@struct.dataclass
+class TrainState:
+    """All state of one run. Optional learners are None when not compiled in."""
+
+    actor: sac.Learner
+    critic: sac.Learner
+    log_alpha: sac.Learner
+    disc: Optional[sac.Learner]
+    value: Optional[sac.Learner]
+    errnet: Optional[sac.Learner]
+    remern_temp: Array  # float32 [] running mean of the error net's output
+    replay: replay.ReplayState
+    env: Optional[EnvState]
+    key: Array
+    step: Array  # int32 [] scan iterations done (env steps per env)
+    nonfinite: Array  # int32 [] bitmask over LOSS_NAMES, sticky
+    hyper: Hyper
+
+
+def init_state(ag: Agent, key: Array, hyper: Hyper) -> TrainState:
+    """Fresh TrainState: networks, optimisers, empty buffer, reset envs."""
+    cfg, spec = ag.cfg, ag.spec
+    keys = jax.random.split(key, 7)
+    obs = jnp.zeros((1, spec.obs_dim), jnp.float32)
+    act = jnp.zeros((1, spec.act_dim), jnp.float32)
+    ctx, atx = ag.critic_tx, ag.actor_tx
+    opt = lambda p, tx, tgt: sac.make_learner(p, tx, tgt)  # noqa: E731
+    maybe = lambda net, k, *x, tgt: None if net is None else opt(net.init(k, *x), ctx, tgt)  # noqa: E731
+    env_state = None if spec.family == "host" else wrapper.batch_reset(spec, keys[5], cfg.num_envs)
+    return TrainState(
+        actor=opt(ag.actor.init(keys[0], obs), atx, False),
+        critic=opt(ag.critic.init(keys[1], obs, act), ctx, True),
+        log_alpha=opt(jnp.zeros((), jnp.float32), atx, False),
+        disc=maybe(ag.disc, keys[2], obs, act, tgt=False),
+        value=maybe(ag.value, keys[3], obs, tgt=True),
+        errnet=maybe(ag.errnet, keys[4], obs, act, tgt=True),
+        remern_temp=jnp.asarray(10.0, jnp.float32),
+        replay=replay.init(example_transition(spec), cfg.buffer_size),
+        env=env_state,
+        key=keys[6],
+        step=jnp.zeros((), jnp.int32),
+        nonfinite=jnp.zeros((), jnp.int32),
+        hyper=hyper,
+    )
+
+
+def example_transition(spec) -> Transition:
+    """A zero transition with the stored dtypes and shapes (one env)."""
+    o = jnp.zeros((spec.obs_dim,), jnp.float32)
+    z, b, i = jnp.zeros((), jnp.float32), jnp.zeros((), jnp.bool_), jnp.zeros((), jnp.int32)
+    return Transition(o, jnp.zeros((spec.act_dim,), jnp.float32), z, o, b, b, i, z, o)
+
+
+def act(ag: Agent, actor_params, obs: Array, key: Array, explore: Array) -> Array:
+    """Actions [E, act] for obs [E, obs]: uniform if ``explore``, else pi's sample."""
+    k1, k2 = jax.random.split(key)
+    a, _ = ag.losses.policy(actor_params, obs, k1)
+    rand = jax.random.uniform(k2, a.shape, jnp.float32, -1.0, 1.0)
+    return jnp.where(explore, rand, a)
+
+
+def insert(ag: Agent, rs: replay.ReplayState, trans: Transition) -> replay.ReplayState:
+    """Add one batch of transitions; record finished episodes if ReMERT needs h."""
+    rs = replay.add(rs, trans)
+    if "remert" in ag.cfg.active_learners:
+        rs = replay.close_episodes(rs, trans, ag.spec.episode_length)
+    return rs
+
+
+def _sample(ag: Agent, st: TrainState, key: Array):
+    """Slow-batch indices (uniform, or prioritized for PER) and fast-batch indices."""
+    cfg = ag.cfg
+    k1, k2 = jax.random.split(key)
+    if "per" in cfg.active_learners:
+        idx = replay.sample_prioritized(st.replay, k1, cfg.batch_size, st.hyper.per_alpha)
+    else:
+        idx = replay.sample(st.replay, k1, cfg.batch_size)
+    fast = replay.sample_recent(st.replay, k2, cfg.batch_size, cfg.fast_size)
+    return idx, fast
+
+
+def compute_weights(ag: Agent, st: TrainState, batch: Transition, idx: Array,
+                    running_t: Array, key: Array) -> Tuple[Array, Dict[str, Array]]:
+    """The critic weights w [N] for this batch and their diagnostics.
+
+    Each factor is computed only if its learner is compiled in, and applied
+    only where its Hyper coefficient switches it on (see foda_jax.weighting).
+    """
+    cfg, h = ag.cfg, st.hyper
+    L = cfg.active_learners
+    w = jnp.ones((cfg.batch_size,), jnp.float32)
+    m: Dict[str, Array] = {}
+    if "disc" in L:
+        om = W.omega(ag.disc.apply(st.disc.params, batch.obs, batch.action), h.lfiw_temp)
+        w = w * W.select(h.omega_on, om)
+    if "value" in L:
+        v = lambda o: ag.value.apply(st.value.params, o)  # noqa: E731
+        delta = W.foda_delta(batch.ret, batch.terminated, v(batch.next_obs), v(batch.s0))
+        factor = W.foda_factor_paper if cfg.foda_norm == "paper" else W.foda_factor_code
+        f, eta = factor(delta, h.inv_eta0)
+        w = w * f
+        m.update(delta_mean=jnp.mean(delta), eta=eta, f_min=jnp.min(f))
+    if "remert" in L:
+        hsteps = replay.steps_to_end(st.replay, idx, running_t)
+        tau = W.remert_tau(hsteps, h.remert_k, h.remert_b, h.remert_lo, h.remert_hi)
+        w = w * W.select(h.remert_on, tau)
+    if "errnet" in L:
+        a2, _ = ag.losses.policy(st.actor.params, batch.next_obs, key)
+        err_next = ag.errnet.apply(st.errnet.target, batch.next_obs, a2)
+        e = W.remern_weight(batch.terminated, err_next, cfg.gamma, st.remern_temp)
+        w = w * W.select(h.remern_on, e)
+        m["err_next"] = err_next
+    if "per" in L:
+        prob = replay.per_probabilities(st.replay, idx, h.per_alpha)
+        w = w * W.per_weight(prob, replay.size(st.replay).astype(jnp.float32), h.per_beta)
+    w = jax.lax.stop_gradient(w)
+    m.update(w_mean=jnp.mean(w), w_std=jnp.std(w), w_max=jnp.max(w), ess=W.effective_sample_size(w))
+    return w, m
+
+
+def _sac_step(ag: Agent, st: TrainState, batch: Transition, w: Array, keys):
+    """Critic, actor and temperature updates. Returns (state, losses, abs_td)."""
+    cfg, ls = ag.cfg, ag.losses
+    alpha = jnp.exp(st.log_alpha.params)
+    y = ls.target(st.critic.target, st.actor.params, alpha, batch, keys[0], cfg.gamma)
+    (c_loss, (q, abs_td)), g = jax.value_and_grad(ls.critic, has_aux=True)(
+        st.critic.params, batch.obs, batch.action, y, w)
+    critic = sac.apply_grads(st.critic, g, ag.critic_tx)
+    (a_loss, logp), g = jax.value_and_grad(ls.actor, has_aux=True)(
+        st.actor.params, critic.params, alpha, batch.obs, keys[1])
+    actor = sac.apply_grads(st.actor, g, ag.actor_tx)
+    al_loss, g = jax.value_and_grad(ls.alpha)(st.log_alpha.params, logp)
+    log_alpha = sac.apply_grads(st.log_alpha, g, ag.actor_tx)
+    critic = sac.polyak(critic, cfg.tau)
+    st = st.replace(critic=critic, actor=actor, log_alpha=log_alpha)
+    out = dict(critic_loss=c_loss, actor_loss=a_loss, alpha_loss=al_loss, alpha=alpha,
+               entropy=-jnp.mean(logp), q_mean=jnp.mean(q))
+    return st, out, abs_td
+
+
+def _aux_step(ag: Agent, st: TrainState, batch: Transition, fast: Transition,
+              abs_td: Array, wm: Dict[str, Array], key: Array):
+    """Discriminator, value-net and error-net updates. Returns (state, losses)."""
+    cfg, tx, out = ag.cfg, ag.critic_tx, {}
+    if ag.disc is not None:
+        def d_loss(p):
+            return W.discriminator_loss(ag.disc.apply(p, fast.obs, fast.action),
+                                        ag.disc.apply(p, batch.obs, batch.action))
+        (loss, acc), g = jax.value_and_grad(d_loss, has_aux=True)(st.disc.params)
+        st = st.replace(disc=sac.apply_grads(st.disc, g, tx))
+        out.update(disc_loss=loss, disc_acc=acc)
+    if ag.value is not None:
+        y = W.value_target(batch.reward, batch.terminated,
+                           ag.value.apply(st.value.target, batch.next_obs), cfg.gamma)
+        v_loss = lambda p: jnp.mean((ag.value.apply(p, batch.obs) - y) ** 2)  # noqa: E731
+        loss, g = jax.value_and_grad(v_loss)(st.value.params)
+        st = st.replace(value=sac.polyak(sac.apply_grads(st.value, g, tx), cfg.tau))
+        out["v_loss"] = loss
+    if ag.errnet is not None:
+        y = W.errnet_target(abs_td, batch.terminated, wm["err_next"], cfg.gamma)
+        def e_loss(p):
+            pred = ag.errnet.apply(p, batch.obs, batch.action)
+            return jnp.mean((pred - jax.lax.stop_gradient(y)) ** 2), pred
+        (loss, pred), g = jax.value_and_grad(e_loss, has_aux=True)(st.errnet.params)
+        temp = (1 - cfg.tau) * st.remern_temp + cfg.tau * jnp.mean(pred)
+        st = st.replace(errnet=sac.polyak(sac.apply_grads(st.errnet, g, tx), cfg.tau),
+                        remern_temp=temp)
+        out["err_loss"] = loss
+    return st, out
+
+
+def _nonfinite_bits(metrics: Dict[str, Array], w: Array) -> Array:
+    """Bitmask (over LOSS_NAMES) of losses / weights that are NaN or Inf."""
+    bits = jnp.zeros((), jnp.int32)
+    for i, name in enumerate(LOSS_NAMES):
+        x = w if name == "weights" else metrics.get(name)
+        if x is not None:
+            bits = bits | jnp.where(jnp.all(jnp.isfinite(x)), 0, 1 << i).astype(jnp.int32)
+    return bits
+
+
+def learn(ag: Agent, st: TrainState, running_t: Array) -> Tuple[TrainState, Dict[str, Array]]:
+    """One gradient update of every learner from a fresh sample of the buffer.
+
+    running_t [num_envs] is the envs' current episode step (ReMERT's h for
+    unfinished episodes). Returns the new state and scalar metrics.
+    """
+    key, k_s, k_w, k_t, k_a, k_x = jax.random.split(st.key, 6)
+    st = st.replace(key=key)
+    idx, fidx = _sample(ag, st, k_s)
+    batch, fast = replay.gather(st.replay, idx), replay.gather(st.replay, fidx)
+    w, wm = compute_weights(ag, st, batch, idx, running_t, k_w)
+    st, m, abs_td = _sac_step(ag, st, batch, w, (k_t, k_a))
+    st, am = _aux_step(ag, st, batch, fast, abs_td, wm, k_x)
+    m.update(am)
+    if "per" in ag.cfg.active_learners:
+        st = st.replace(replay=replay.set_priority(st.replay, idx, abs_td + 1e-6))
+    st = st.replace(nonfinite=st.nonfinite | _nonfinite_bits(m, w))
+    m.update({k: v for k, v in wm.items() if k != "err_next"})
+    return st, m
+
+
+def learn_many(ag: Agent, st: TrainState, running_t: Array):
+    """``cfg.updates_per_iter`` learn steps after warm-up (metrics averaged)."""
+    cfg, n = ag.cfg, ag.cfg.updates_per_iter
+    if n == 0:
+        return st, {}
+
+    def body(s, _):
+        return learn(ag, s, running_t)
+
+    def run(s):
+        s, ms = jax.lax.scan(body, s, None, length=n)
+        return s, jax.tree_util.tree_map(lambda x: jnp.mean(x, 0), ms)
+
+    shape = jax.eval_shape(run, st)[1]
+    skip = lambda s: (s, jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), shape))  # noqa: E731
+    ready = st.step * cfg.num_envs >= cfg.warmup_steps
+    return jax.lax.cond(ready, run, skip, st)
+
+
+def update(ag: Agent, st: TrainState) -> Tuple[TrainState, Dict[str, Array]]:
+    """One iteration: every env takes one step, the batch is stored, then learn."""
+    cfg = ag.cfg
+    key, k_act = jax.random.split(st.key)
+    explore = st.step * cfg.num_envs < cfg.warmup_steps
+    actions = act(ag, st.actor.params, st.env.obs, k_act, explore)
+    env, trans = wrapper.batch_step(ag.spec, st.env, actions)
+    st = st.replace(env=env, key=key, replay=insert(ag, st.replay, trans))
+    st, m = learn_many(ag, st, env.t)
+    done = (trans.terminated | trans.truncated).astype(jnp.float32)
+    m.update(reward=jnp.mean(trans.reward), episodes_done=jnp.sum(done),
+             return_sum=jnp.sum(done * trans.ret))
+    return st.replace(step=st.step + 1), m
+
+
+def make_update(cfg: Config, ag: Optional[Agent] = None):
+    """Notebook API: (init, update) for ``cfg``, both jitted.
+
+    ``init(key, hyper) -> TrainState``; ``update(state) -> (state, metrics)``.
+    """
+    ag = ag if ag is not None else build(cfg)
+    return jax.jit(lambda k, h: init_state(ag, k, h)), jax.jit(lambda s: update(ag, s))
+
+
+def make_chunk(ag: Agent, length: int) -> Callable:
+    """``chunk(state) -> (state, metrics[length])``: ``length`` updates in one scan."""
+    def chunk(st):
+        return jax.lax.scan(lambda s, _: update(ag, s), st, None, length=length)
+    return chunk
+
+
+def make_train(cfg: Config, ag: Optional[Agent] = None) -> Callable:
+    """``train(key, hyper) -> (final TrainState, per-iteration metrics)``: pure, jittable.
+
+    Runs ``total_steps // num_envs`` iterations in a single ``lax.scan``.
+    """
+    ag = ag if ag is not None else build(cfg)
+    iters = max(1, cfg.total_steps // cfg.num_envs)
+
+    def train(key, hyper):
+        return make_chunk(ag, iters)(init_state(ag, key, hyper))
+    return train
+
+
+def make_eval(ag: Agent, episodes: int) -> Callable:
+    """``evaluate(actor_params, key) -> mean return`` of the mean action (tanh(mu)).
+
+    Runs ``episodes`` envs in parallel for one full episode each; returns are
+    counted up to each env's first termination or truncation.
+    """
+    spec = ag.spec
+
+    def evaluate(actor_params, key):
+        env = wrapper.batch_reset(spec, key, episodes)
+
+        def body(carry, _):
+            env, alive, total = carry
+            mean, _ = ag.actor.apply(actor_params, env.obs)
+            env, tr = wrapper.batch_step(spec, env, jnp.tanh(mean))
+            total = total + alive * tr.reward
+            alive = alive * (1.0 - (tr.terminated | tr.truncated).astype(jnp.float32))
+            return (env, alive, total), None
+
+        init = (env, jnp.ones((episodes,)), jnp.zeros((episodes,)))
+        (_, _, total), _ = jax.lax.scan(body, init, None, length=spec.episode_length)
+        return jnp.mean(total)
+    return evaluate
+
+
+def main(argv=None) -> int:
+    """Entry point of ``python -m foda_jax.train``."""
+    from foda_jax import cli
+
+    return cli.main(argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

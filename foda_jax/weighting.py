@@ -1,0 +1,122 @@
+"""Per-sample critic weights w for every method, and their auxiliary losses.
+
+Each weight formula is a small pure function over batch arrays (SPEC.md,
+"Q-loss weights"); :func:`combine` multiplies the factors a method uses,
+selected by the traced coefficients of :class:`foda_jax.config.Hyper`:
+
+    sac    w = 1
+    lfiw   w = omega
+    foda   w = omega * f,   f = max(0, 1 + eta * Delta)   (or the code's form)
+    remert w = omega * tau_temporal
+    remern w = omega * e_err
+    per    w = importance correction of prioritized sampling
+
+Everything here is computed under ``stop_gradient`` by the caller.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import optax
+
+Array = jax.Array
+
+
+# --- LFIW ------------------------------------------------------------------
+def omega(logits: Array, temp: Array) -> Array:
+    """LFIW on-policy weight, self-normalised over the batch.
+
+    logits [N] are the discriminator's f(s,a); omega_i = sigmoid(f_i/T) /
+    mean_j sigmoid(f_j/T). Returns float32 [N] with mean 1.
+    """
+    p = jax.nn.sigmoid(logits / temp)
+    return p / jnp.mean(p)
+
+
+def discriminator_loss(fast_logits: Array, slow_logits: Array):
+    """BCE: fast-buffer samples label 1, slow-buffer samples label 0.
+
+    Returns (loss, accuracy) with accuracy the fraction classified right at 0.
+    """
+    loss = 0.5 * (jnp.mean(optax.sigmoid_binary_cross_entropy(fast_logits, jnp.ones_like(fast_logits)))
+                  + jnp.mean(optax.sigmoid_binary_cross_entropy(slow_logits, jnp.zeros_like(slow_logits))))
+    acc = 0.5 * (jnp.mean(fast_logits > 0) + jnp.mean(slow_logits <= 0))
+    return loss, acc
+
+
+# --- FoDA ------------------------------------------------------------------
+def foda_delta(ret: Array, terminated: Array, v_next: Array, v_s0: Array) -> Array:
+    """Delta_i = C_i + (1 - term_i) V(s'_i) - V(s0_i) (paper, Algorithm 1), [N].
+
+    This is the telescoped sum of advantages r_j + V(s_{j+1}) - V(s_j) along
+    the episode up to t; a true terminal drops V(s').
+    """
+    return ret + (1.0 - terminated.astype(jnp.float32)) * v_next - v_s0
+
+
+def foda_factor_paper(delta: Array, inv_eta0: Array):
+    """Paper normalisation: eta = 1/(eta0 mean|Delta| + 1e-8), f = max(0, 1 + eta Delta).
+
+    Written with inv_eta0 = 1/eta0 so that inv_eta0 = 0 (eta0 = inf) gives
+    eta = 0 and f = 1 exactly. Returns (f [N], eta []).
+    """
+    eta = inv_eta0 / (jnp.mean(jnp.abs(delta)) + 1e-8 * inv_eta0)
+    eta = jnp.where(inv_eta0 > 0, eta, 0.0)
+    return jnp.maximum(0.0, 1.0 + eta * delta), eta
+
+
+def foda_factor_code(delta: Array, inv_eta0: Array):
+    """The authors' code: A = max(Delta, 0), f = 1 + eta0 A / (sum_j A_j + 1e-5).
+
+    inv_eta0 = 0 switches it off (f = 1). Returns (f [N], eta0 / (sum A + 1e-5)).
+    """
+    adv = jnp.maximum(delta, 0.0)
+    eta0 = jnp.where(inv_eta0 > 0, 1.0 / jnp.where(inv_eta0 > 0, inv_eta0, 1.0), 0.0)
+    eta = eta0 / (jnp.sum(adv) + 1e-5)
+    return 1.0 + eta * adv, eta
+
+
+def value_target(reward: Array, terminated: Array, v_targ_next: Array, gamma: float) -> Array:
+    """TD(0) target of FoDA's value net: r + gamma (1 - term) V_targ(s'), [N]."""
+    return reward + gamma * (1.0 - terminated.astype(jnp.float32)) * v_targ_next
+
+
+# --- ReMERT ----------------------------------------------------------------
+def remert_tau(h: Array, k: Array, b: Array, lo: Array, hi: Array) -> Array:
+    """Temporal weight: x = 1 - h / max_j h_j, tau = clip(k x + b, lo, hi) / mean.
+
+    h [N] are steps to the episode end (0 at the last step). Returns [N], mean 1.
+    """
+    x = 1.0 - h / jnp.maximum(jnp.max(h), 1.0)
+    tau = jnp.clip(k * x + b, lo, hi)
+    return tau / jnp.mean(tau)
+
+
+# --- ReMERN ----------------------------------------------------------------
+def errnet_target(abs_td: Array, terminated: Array, err_targ_next: Array, gamma: float) -> Array:
+    """DisCor error target |Q(s,a) - y| + gamma (1 - term) Delta_targ(s', pi(s')), [N]."""
+    return abs_td + gamma * (1.0 - terminated.astype(jnp.float32)) * err_targ_next
+
+
+def remern_weight(terminated: Array, err_targ_next: Array, gamma: float, temp: Array) -> Array:
+    """e_i = N softmax_i(-gamma (1 - term_i) Delta_targ(s'_i, pi(s'_i)) / temp), [N]."""
+    logits = -gamma * (1.0 - terminated.astype(jnp.float32)) * err_targ_next / temp
+    return logits.shape[0] * jax.nn.softmax(logits)
+
+
+# --- PER -------------------------------------------------------------------
+def per_weight(prob: Array, buffer_size: Array, beta: Array) -> Array:
+    """Importance correction (size * P(i))^-beta, normalised by its batch max, [N]."""
+    w = (buffer_size * prob) ** (-beta)
+    return w / jnp.max(w)
+
+
+# --- combination ---------------------------------------------------------
+def select(on: Array, factor: Array) -> Array:
+    """factor where on == 1, ones where on == 0 (``on`` is a traced 0/1 scalar)."""
+    return jnp.where(on > 0, factor, jnp.ones_like(factor))
+
+
+def effective_sample_size(w: Array) -> Array:
+    """(sum w)^2 / sum w^2 / N, in (0, 1]; 1 for uniform weights."""
+    return jnp.sum(w) ** 2 / (jnp.sum(w**2) + 1e-12) / w.shape[0]
