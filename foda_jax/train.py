@@ -241,6 +241,8 @@ def learn_many(ag: Agent, st: TrainState, running_t: Array):
         return learn(ag, s, running_t)
 
     def run(s):
+        if n == 1:  # no inner scan: smaller program, faster compile
+            return learn(ag, s, running_t)
         s, ms = jax.lax.scan(body, s, None, length=n)
         return s, jax.tree_util.tree_map(lambda x: jnp.mean(x, 0), ms)
 

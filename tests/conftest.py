@@ -1,0 +1,30 @@
+"""Shared test helpers: tiny configs so the suite stays fast on a 2-core CPU.
+
+A persistent XLA compilation cache (in the temp dir, shared with the CLI
+subprocesses the tests start) saves recompiling identical programs.
+
+"""
+import os
+import tempfile
+
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(tempfile.gettempdir(), "foda_jax_xla_cache"))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
+# Tests run short programs: cheaper LLVM optimisation compiles them faster.
+os.environ.setdefault("XLA_FLAGS", "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true")
+
+import pytest  # noqa: E402
+
+from foda_jax.config import Config  # noqa: E402
+
+
+def tiny(**kw) -> Config:
+    """A small pendulum config; override any field with kwargs."""
+    base = dict(env="pendulum", total_steps=400, warmup_steps=100, hidden=(16, 16), batch_size=16,
+                buffer_size=2000, fast_size=200, chunk_steps=100, eval_episodes=2)
+    base.update(kw)
+    return Config(**base)
+
+
+@pytest.fixture
+def tiny_cfg():
+    return tiny

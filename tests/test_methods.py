@@ -1,0 +1,168 @@
+"""Method-level checks: FoDA's Delta along stored episodes, eta0=inf == LFIW,
+the LFIW discriminator ranks by density ratio, V learns MC returns, PER
+sampling follows priorities, and every method trains (also vmapped together)."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from scipy import stats
+
+from conftest import tiny
+from foda_jax import networks, replay
+from foda_jax import train as T
+from foda_jax import weighting as W
+from foda_jax.agent import build
+from foda_jax.config import LEARNERS, METHODS, hyper_for
+from foda_jax.envs.base import EnvSpec
+
+
+def _filled_state(cfg, steps, seed=0):
+    """A TrainState whose buffer holds ``steps`` iterations of random-action data."""
+    ag = build(cfg)
+    st = T.init_state(ag, jax.random.PRNGKey(seed), hyper_for(cfg.method))
+    upd = jax.jit(lambda s: T.update(ag, s))
+    for _ in range(steps):
+        st, _ = upd(st)
+    return ag, st
+
+
+def test_delta_is_the_sum_of_one_step_advantages_along_stored_episodes():
+    cfg = tiny(env="pointmass", method="foda", warmup_steps=10_000, buffer_size=600)
+    ag, st = _filled_state(cfg, 300)
+    d = jax.tree_util.tree_map(np.asarray, st.replay.data)
+    v = lambda o: np.asarray(ag.value.apply(st.value.params, jnp.asarray(o)))  # noqa: E731
+    v_obs, v_next = v(d.obs), v(d.next_obs)
+    n_checked, n_term = 0, 0
+    start = 0
+    for i in range(300):  # one env: slots are in time order
+        if d.t[i] == 0:
+            start = i
+        assert d.t[i] == i - start
+        if i > start:
+            np.testing.assert_array_equal(d.obs[i], d.next_obs[i - 1])
+        j = np.arange(start, i + 1)
+        adv = d.reward[j] + np.where(d.terminated[j], 0.0, v_next[j]) - v_obs[j]
+        explicit = adv.sum()
+        delta = float(W.foda_delta(d.ret[i], d.terminated[i], v_next[i], v(d.s0[i:i + 1])[0]))
+        np.testing.assert_allclose(delta, explicit, rtol=1e-4, atol=1e-3)
+        n_checked += 1
+        n_term += int(d.terminated[i])
+    assert n_term > 0  # terminal transitions (which drop V(s')) were covered
+
+
+def test_eta0_infinity_gives_exactly_the_lfiw_weights_and_f_nonnegative():
+    cfg = tiny(method="foda", warmup_steps=10_000)
+    ag, st = _filled_state(cfg, 150)
+    idx = replay.sample(st.replay, jax.random.PRNGKey(1), cfg.batch_size)
+    batch = replay.gather(st.replay, idx)
+    key = jax.random.PRNGKey(2)
+    w_lfiw, _ = T.compute_weights(ag, st.replace(hyper=hyper_for("lfiw")), batch, idx, st.env.t, key)
+    w_inf, _ = T.compute_weights(ag, st.replace(hyper=hyper_for("foda", eta0=float("inf"))), batch, idx,
+                                 st.env.t, key)
+    np.testing.assert_array_equal(np.asarray(w_lfiw), np.asarray(w_inf))
+    for eta0 in (0.01, 1.0, 10.0):
+        w, m = T.compute_weights(ag, st.replace(hyper=hyper_for("foda", eta0=eta0)), batch, idx,
+                                 st.env.t, key)
+        assert float(m["f_min"]) >= 0.0 and np.all(np.asarray(w) >= 0)
+
+
+def test_lfiw_discriminator_ranks_by_known_density_ratio():
+    # fast ~ N(mu, I), slow ~ N(0, I): log ratio = mu.x - |mu|^2/2, monotone in mu.x
+    rng = np.random.default_rng(0)
+    mu = np.array([0.8, -0.4, 0.3], np.float32)
+    net = networks.PairNet((32, 32))
+    params = net.init(jax.random.PRNGKey(0), jnp.zeros((1, 2)), jnp.zeros((1, 1)))
+    tx = optax.adam(3e-3)
+    opt = tx.init(params)
+
+    def loss(p, f, s):
+        return W.discriminator_loss(net.apply(p, f[:, :2], f[:, 2:]), net.apply(p, s[:, :2], s[:, 2:]))[0]
+
+    @jax.jit
+    def step(p, o, f, s):
+        g = jax.grad(loss)(p, f, s)
+        u, o = tx.update(g, o, p)
+        return optax.apply_updates(p, u), o
+
+    for _ in range(600):
+        f = rng.normal(size=(128, 3)).astype(np.float32) + mu
+        s = rng.normal(size=(128, 3)).astype(np.float32)
+        params, opt = step(params, opt, jnp.asarray(f), jnp.asarray(s))
+    x = rng.normal(size=(2000, 3)).astype(np.float32) * 1.5
+    logits = np.asarray(net.apply(params, jnp.asarray(x[:, :2]), jnp.asarray(x[:, 2:])))
+    rho = stats.spearmanr(logits, x @ mu).correlation
+    assert rho > 0.9, rho
+    om = np.asarray(W.omega(jnp.asarray(logits), 5.0))
+    assert stats.spearmanr(om, x @ mu).correlation > 0.9
+
+
+def _chain(n=5):
+    """Deterministic chain: state i -> i+1, reward 1 per step, terminal after state n-1."""
+    def reset(key):
+        i = jax.random.randint(key, (), 0, n)
+        return i, jax.nn.one_hot(i, n)
+
+    def step(i, a):
+        j = i + 1
+        return j, jax.nn.one_hot(jnp.minimum(j, n - 1), n), jnp.float32(1.0), j >= n
+    return EnvSpec("chain", n, 1, 50, reset, step)
+
+
+def test_value_net_learns_monte_carlo_returns_on_a_fixed_policy_chain():
+    n, gamma = 5, 0.9
+    cfg = tiny(env="chain", method="foda", total_steps=3000, warmup_steps=50, gamma=gamma, tau=0.05,
+               critic_lr=3e-3, hidden=(32, 32), batch_size=64, buffer_size=3000)
+    ag = build(cfg, spec=_chain(n))
+    st, m = jax.jit(T.make_train(cfg, ag))(jax.random.PRNGKey(0), hyper_for("foda"))
+    v_loss = np.asarray(m["v_loss"])
+    assert v_loss[100:300].mean() > 3 * v_loss[-300:].mean()
+    v = np.asarray(ag.value.apply(st.value.params, jnp.eye(n)))
+    mc = np.array([sum(gamma**k for k in range(n - i)) for i in range(n)])
+    np.testing.assert_allclose(v, mc, rtol=0.1, atol=0.15)
+
+
+def test_per_sampling_follows_priorities_and_importance_weights():
+    from test_replay import _batch, _example
+    rs = replay.init(_example(), 8)
+    for s in range(2):
+        rs = replay.add(rs, _batch(3, s, [False] * 3, [s] * 3))  # 6 of 8 slots written
+    pr = jnp.asarray([1.0, 2.0, 3.0, 4.0, 0.5, 6.0, 0.0, 0.0])
+    rs = replay.set_priority(rs, jnp.arange(8), pr)
+    alpha = 0.7
+    n = 60_000
+    idx = np.asarray(replay.sample_prioritized(rs, jax.random.PRNGKey(0), n, alpha))
+    assert idx.max() < 6
+    p = np.asarray(pr[:6]) ** alpha
+    p = p / p.sum()
+    counts = np.bincount(idx, minlength=6)
+    chi2 = ((counts - n * p) ** 2 / (n * p)).sum()
+    assert chi2 < stats.chi2.ppf(0.999, df=5), chi2
+    np.testing.assert_allclose(replay.per_probabilities(rs, jnp.arange(6), alpha), p, rtol=1e-5)
+
+
+def test_every_method_trains_pendulum_with_finite_losses_in_one_program():
+    """sac, lfiw, foda, remert and remern share one compiled, vmapped program."""
+    shared = [m for m in METHODS if m != "per"]
+    learners = frozenset().union(*(LEARNERS[m] for m in shared))
+    cfg = tiny(method="foda", learners=learners, total_steps=300)
+    hs = [hyper_for(m) for m in shared] + [hyper_for("foda", eta0=15.0)]
+    hyper = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *hs)
+    keys = jax.random.split(jax.random.PRNGKey(0), len(hs))
+    train = jax.jit(jax.vmap(T.make_train(cfg)))
+    st, m = train(keys, hyper)
+    assert np.asarray(m["w_std"]).shape == (len(hs), 300)
+    assert np.all(np.asarray(st.nonfinite) == 0)
+    for k, v in m.items():
+        assert np.all(np.isfinite(np.asarray(v))), k
+    w_std = np.asarray(m["w_std"])[:, -50:].mean(1)
+    assert w_std[0] == 0.0 and np.all(w_std[1:] > 0)  # sac unweighted, the others not
+    assert train._cache_size() == 1
+
+
+def test_per_trains_pendulum_with_finite_losses():
+    cfg = tiny(method="per", total_steps=300)
+    st, m = jax.jit(T.make_train(cfg))(jax.random.PRNGKey(0), hyper_for("per"))
+    assert int(st.nonfinite) == 0
+    for k, v in m.items():
+        assert np.all(np.isfinite(np.asarray(v))), k
+    assert float(jnp.max(st.replay.priority)) > 0

@@ -1,0 +1,91 @@
+"""SAC losses against a NumPy reference on a tiny batch (independent forward pass)."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from foda_jax import networks, sac
+from foda_jax.envs.wrapper import Transition
+
+
+def _mlp_np(params, x):
+    """Plain NumPy forward pass of a flax MLP's Dense layers (ReLU between)."""
+    layers = sorted(params, key=lambda k: int(k.split("_")[1]))
+    for i, name in enumerate(layers):
+        x = x @ np.asarray(params[name]["kernel"]) + np.asarray(params[name]["bias"])
+        if i < len(layers) - 1:
+            x = np.maximum(x, 0)
+    return x
+
+
+def _critic_np(cparams, obs, act):
+    """[K, B] Q values from the ensemble params (leading member axis)."""
+    p = cparams["params"]["VmapQNet_0"]["MLP_0"]
+    k = next(iter(p.values()))["kernel"].shape[0]
+    x = np.concatenate([obs, act], -1)
+    return np.stack([_mlp_np(jax.tree_util.tree_map(lambda a: np.asarray(a)[i], p), x)[:, 0] for i in range(k)])
+
+
+def _policy_np(aparams, obs, key):
+    out = _mlp_np(aparams["params"]["MLP_0"], obs)
+    mean, log_std = np.split(out, 2, -1)
+    log_std = np.clip(log_std, -5, 2)
+    eps = np.asarray(jax.random.normal(key, mean.shape))
+    u = mean + np.exp(log_std) * eps
+    a = np.tanh(u)
+    logp = (-0.5 * eps**2 - log_std - 0.5 * np.log(2 * np.pi) - np.log(1 - a**2 + 1e-12)).sum(-1)
+    return a, logp
+
+
+def test_losses_match_numpy_reference():
+    B, O, A = 5, 3, 2
+    rng = np.random.default_rng(0)
+    actor, critic = networks.Actor((8, 8), A), networks.Critic((8, 8))
+    obs = rng.normal(size=(B, O)).astype(np.float32)
+    act = rng.uniform(-1, 1, size=(B, A)).astype(np.float32)
+    ap = actor.init(jax.random.PRNGKey(0), obs)
+    cp = critic.init(jax.random.PRNGKey(1), obs, act)
+    ctp = critic.init(jax.random.PRNGKey(2), obs, act)
+    ls = sac.make_losses(actor, critic, A)
+    batch = Transition(obs=jnp.asarray(obs), action=jnp.asarray(act),
+                       reward=jnp.asarray(rng.normal(size=B), jnp.float32),
+                       next_obs=jnp.asarray(rng.normal(size=(B, O)), jnp.float32),
+                       terminated=jnp.asarray([0, 1, 0, 0, 1], bool), truncated=jnp.zeros(B, bool),
+                       t=jnp.zeros(B, jnp.int32), ret=jnp.zeros(B), s0=jnp.asarray(obs))
+    alpha, gamma, key = 0.3, 0.9, jax.random.PRNGKey(7)
+    # policy sample and log-prob (tanh change of variables)
+    a_j, lp_j = ls.policy(ap, batch.obs, key)
+    a_n, lp_n = _policy_np(ap, obs, key)
+    np.testing.assert_allclose(a_j, a_n, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(lp_j, lp_n, rtol=1e-4, atol=1e-4)
+    # clipped double-Q soft target
+    y = np.asarray(ls.target(ctp, ap, alpha, batch, key, gamma))
+    a2, lp2 = _policy_np(ap, np.asarray(batch.next_obs), key)
+    q2 = _critic_np(ctp, np.asarray(batch.next_obs), a2).min(0)
+    term = np.asarray(batch.terminated, np.float32)
+    y_ref = np.asarray(batch.reward) + gamma * (1 - term) * (q2 - alpha * lp2)
+    np.testing.assert_allclose(y, y_ref, rtol=1e-4, atol=1e-5)
+    # weighted critic loss: sum_k mean_i w_i (Q_k - y)^2
+    w = rng.uniform(0, 2, size=B).astype(np.float32)
+    loss, (q, abs_td) = ls.critic(cp, batch.obs, batch.action, jnp.asarray(y), jnp.asarray(w))
+    q_ref = _critic_np(cp, obs, act)
+    np.testing.assert_allclose(q, q_ref, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(float(loss), np.sum(np.mean(w * (q_ref - y) ** 2, axis=1)), rtol=1e-5)
+    np.testing.assert_allclose(abs_td, np.abs(q_ref - y).mean(0), rtol=1e-5)
+    # actor loss: mean(alpha log pi - min_k Q(s, a~pi))
+    aloss, _ = ls.actor(ap, cp, alpha, batch.obs, key)
+    qa = _critic_np(cp, obs, a_n).min(0)
+    np.testing.assert_allclose(float(aloss), np.mean(alpha * lp_n - qa), rtol=1e-4, atol=1e-5)
+    # temperature loss: -log_alpha * (log pi - |A|)
+    la = jnp.asarray(np.log(alpha), jnp.float32)
+    np.testing.assert_allclose(float(ls.alpha(la, lp_j)), -np.log(alpha) * np.mean(lp_n - A), rtol=1e-4)
+
+
+def test_polyak_and_critic_ensemble_members_differ():
+    critic = networks.Critic((4,))
+    p = critic.init(jax.random.PRNGKey(0), jnp.zeros((1, 2)), jnp.zeros((1, 1)))
+    k = p["params"]["VmapQNet_0"]["MLP_0"]["Dense_0"]["kernel"]
+    assert k.shape[0] == 2 and not np.allclose(k[0], k[1])
+    import optax
+    lr = sac.make_learner({"x": jnp.zeros(3)}, optax.sgd(1.0), True)
+    lr = lr.replace(params={"x": jnp.ones(3)})
+    np.testing.assert_allclose(sac.polyak(lr, 0.25).target["x"], 0.25 * np.ones(3))

@@ -1,0 +1,133 @@
+"""Integration smoke tests of the simulator families (CPU, small, skipped if a package is missing).
+
+Each jittable family is built through the registry and stepped through the
+shared wrapper (``batch_reset`` / ``batch_step``) with 2 envs under jit.
+"""
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from foda_jax import envs
+
+
+def _avals(tree):
+    """(shape, dtype, weak_type) of every leaf: equal avals mean no recompile."""
+    return [(jax.tree_util.keystr(path), tuple(x.shape), str(x.dtype),
+             bool(getattr(x, "weak_type", False)))
+            for path, x in jax.tree_util.tree_flatten_with_path(tree)[0]]
+
+
+def _roll(spec, n_steps, action, seed=0):
+    """Reset 2 envs and step them ``n_steps`` times with a fixed action; return all transitions."""
+    reset = jax.jit(functools.partial(envs.batch_reset, spec), static_argnums=1)
+    step = jax.jit(functools.partial(envs.batch_step, spec))
+    state = reset(jax.random.PRNGKey(seed), 2)
+    first_avals = _avals(state)
+    assert state.obs.shape == (2, spec.obs_dim) and state.obs.dtype == jnp.float32
+    assert not np.allclose(state.obs[0], state.obs[1]), "the 2 envs started identically"
+    acts = jnp.broadcast_to(jnp.asarray(action, jnp.float32), (2, spec.act_dim))
+    states, transitions = [state], []
+    for _ in range(n_steps):
+        state, trans = step(state, acts)
+        assert _avals(state) == first_avals, "state avals changed after a step (recompiles)"
+        states.append(state)
+        transitions.append(trans)
+    return states, transitions
+
+
+def _check_transitions(spec, transitions):
+    """Shapes, dtypes and finiteness of the wrapper's transitions."""
+    for tr in transitions:
+        assert tr.obs.shape == tr.next_obs.shape == (2, spec.obs_dim)
+        assert tr.obs.dtype == tr.next_obs.dtype == jnp.float32
+        assert tr.reward.shape == (2,) and tr.reward.dtype == jnp.float32
+        assert tr.terminated.dtype == tr.truncated.dtype == jnp.bool_
+        assert np.all(np.isfinite(tr.reward)) and np.all(np.isfinite(tr.next_obs))
+
+
+def test_brax_inverted_pendulum_mjx():
+    """Brax inverted_pendulum (mjx): steps, terminates when the pole falls, auto-resets."""
+    pytest.importorskip("brax")
+    spec = envs.make("inverted_pendulum", backend="mjx")
+    assert (spec.family, spec.obs_dim, spec.act_dim, spec.episode_length) == ("brax", 4, 1, 1000)
+    # Full push on the cart: the pole passes 0.2 rad within a few dozen steps.
+    states, transitions = _roll(spec, 60, 1.0)
+    _check_transitions(spec, transitions)
+    assert np.allclose(transitions[0].reward, 1.0)
+    term = np.stack([np.asarray(tr.terminated) for tr in transitions])  # [T, 2]
+    assert term.any(axis=0).all(), "the pole never fell"
+    k = int(np.argmax(term[:, 0]))  # first termination of env 0
+    after = states[k + 1]
+    assert int(after.t[0]) == 0 and int(after.episodes[0]) == 1
+    assert not np.allclose(after.obs[0], transitions[k].next_obs[0])  # reset obs != final obs
+    assert abs(float(np.asarray(transitions[k].next_obs[0])[1])) > 0.2  # true final obs kept
+    assert not np.asarray(transitions[k].truncated).any()
+
+
+def test_brax_humanoid_constructs():
+    """Brax humanoid (mjx) builds with the expected sizes (not stepped: slow to compile)."""
+    pytest.importorskip("brax")
+    spec = envs.make("humanoid")
+    assert (spec.family, spec.act_dim, spec.episode_length) == ("brax", 17, 1000)
+    assert spec.obs_dim > 0
+
+
+def test_playground_cartpole_balance():
+    """Playground CartpoleBalance (impl=jax): steps through the wrapper under jit."""
+    pytest.importorskip("mujoco_playground")
+    spec = envs.make("cartpole-balance")
+    assert (spec.family, spec.obs_dim, spec.act_dim, spec.episode_length) == ("playground", 5, 1, 1000)
+    _, transitions = _roll(spec, 5, 0.0)
+    _check_transitions(spec, transitions)
+    assert not any(np.asarray(tr.terminated).any() for tr in transitions)
+    assert np.all(np.asarray(transitions[-1].t) == 4)
+
+
+def test_playground_action_repeat_changes_limit():
+    """action_repeat=k divides the agent-step limit (construction only)."""
+    pytest.importorskip("mujoco_playground")
+    spec = envs.make("cartpole-balance", action_repeat=4)
+    assert spec.episode_length == 250
+
+
+def test_metaworld_reach_host_vec_env():
+    """HostVecEnv('reach'): success info, true final obs, truncation at 500 (MetaWorld's own limit)."""
+    pytest.importorskip("metaworld")
+    from foda_jax.envs.metaworld_env import TRANSITION_FIELDS, HostVecEnv
+
+    env = HostVecEnv("reach", 2, seed=0)
+    obs = env.reset()
+    assert obs.shape == (2, env.obs_dim) == (2, 39) and obs.dtype == np.float32
+    assert not np.allclose(obs[0], obs[1])
+    first, total = obs.copy(), np.zeros(2, np.float64)
+    rng = np.random.default_rng(0)
+    for k in range(env.episode_length):
+        prev = obs
+        obs, tr = env.step(rng.uniform(-1, 1, (2, env.act_dim)))
+        assert set(tr) == set(TRANSITION_FIELDS) | {"info"}
+        assert tr["info"]["success"].shape == (2,) and tr["info"]["success"].dtype == bool
+        assert np.array_equal(tr["obs"], prev) and np.all(tr["t"] == k)
+        assert not tr["terminated"].any() and np.array_equal(tr["s0"], first)
+        total += tr["reward"]
+        if k < env.episode_length - 1:
+            assert not tr["truncated"].any() and np.array_equal(tr["next_obs"], obs)
+    assert tr["truncated"].all() and not tr["terminated"].any()
+    assert not np.allclose(tr["next_obs"], obs)  # true final obs, not the reset obs
+    assert np.all(env.t == 0) and np.all(env.episodes == 1) and np.array_equal(env.s0, obs)
+    assert tr["reward"].dtype == tr["ret"].dtype == np.float32 and tr["t"].dtype == np.int32
+    np.testing.assert_allclose(tr["ret"], total, rtol=1e-4)  # C_t = sum of the episode's rewards
+    env.close()
+
+
+def test_metaworld_spec_refuses_jit():
+    """The host-family EnvSpec carries sizes but refuses to be traced."""
+    pytest.importorskip("metaworld")
+    spec = envs.make("reach")
+    assert (spec.family, spec.obs_dim, spec.act_dim, spec.episode_length) == ("host", 39, 4, 500)
+    with pytest.raises(RuntimeError, match="HostVecEnv"):
+        jax.jit(spec.reset)(jax.random.PRNGKey(0))

@@ -1,0 +1,80 @@
+"""The trainer: SAC learns pendulum; seeds differ; vmap == separate runs; no retrace."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from conftest import tiny
+from foda_jax import train as T
+from foda_jax.agent import build
+from foda_jax.config import hyper_for
+from foda_jax.envs import builtin
+from foda_jax.envs.base import EnvSpec
+
+
+def _leaves(tree):
+    return [np.asarray(x) for x in jax.tree_util.tree_leaves(tree)]
+
+
+def test_sac_learns_pendulum():
+    """Random policies score about -1200 to -1500; a learned swing-up beats -400."""
+    cfg = tiny(method="sac", total_steps=10_000, warmup_steps=1000, hidden=(64, 64), batch_size=128,
+               buffer_size=20_000, critic_lr=3e-4)
+    ag = build(cfg)
+    st, _ = jax.jit(T.make_train(cfg, ag))(jax.random.PRNGKey(0), hyper_for("sac"))
+    ret = float(jax.jit(T.make_eval(ag, 10))(st.actor.params, jax.random.PRNGKey(1)))
+    assert ret > -400, ret
+
+
+def test_seeds_differ_and_one_seed_repeats_exactly():
+    cfg = tiny(method="foda", total_steps=200)
+    train = jax.jit(T.make_train(cfg))
+    h = hyper_for("foda")
+    a, ma = train(jax.random.PRNGKey(1), h)
+    b, mb = train(jax.random.PRNGKey(1), h)
+    c, mc = train(jax.random.PRNGKey(2), h)
+    for x, y in zip(_leaves((a, ma)), _leaves((b, mb))):
+        np.testing.assert_array_equal(x, y)
+    pa, pc = _leaves(a.actor.params), _leaves(c.actor.params)
+    assert all(not np.allclose(x, y) for x, y in zip(pa, pc))
+    assert not np.allclose(np.asarray(ma["critic_loss"]), np.asarray(mc["critic_loss"]))
+
+
+def test_vmap_over_three_seeds_matches_three_separate_runs():
+    cfg = tiny(method="lfiw", total_steps=200)
+    train = T.make_train(cfg)
+    h = hyper_for("lfiw")
+    keys = jax.random.split(jax.random.PRNGKey(5), 3)
+    hs = jax.tree_util.tree_map(lambda x: jnp.stack([x] * 3), h)
+    vst, vm = jax.jit(jax.vmap(train))(keys, hs)
+    single = jax.jit(train)
+    for i in range(3):
+        st, m = single(keys[i], h)
+        np.testing.assert_allclose(np.asarray(vm["critic_loss"][i]), np.asarray(m["critic_loss"]),
+                                   rtol=2e-3, atol=1e-5)
+        for x, y in zip(_leaves(vst.actor.params), _leaves(st.actor.params)):
+            np.testing.assert_allclose(x[i], y, rtol=2e-3, atol=2e-4)
+        np.testing.assert_array_equal(np.asarray(vst.replay.data.action[i][:100]),
+                                      np.asarray(st.replay.data.action[:100]))  # warm-up actions
+
+
+def test_update_is_traced_once():
+    base = builtin.pendulum()
+    traces = []
+
+    def counting_step(inner, action):
+        traces.append(1)
+        return base.step(inner, action)
+
+    spec = EnvSpec("pendulum", base.obs_dim, base.act_dim, base.episode_length, base.reset, counting_step)
+    cfg = tiny(method="foda", warmup_steps=3)
+    ag = build(cfg, spec=spec)
+    init, update = T.make_update(cfg, ag)
+    st = init(jax.random.PRNGKey(0), hyper_for("foda"))
+    n0 = len(traces)  # init resets but does not step
+    for _ in range(6):  # crosses the warm-up boundary
+        st, m = update(st)
+    assert len(traces) - n0 == 1 and update._cache_size() == 1
+    chunk = jax.jit(T.make_chunk(ag, 5))
+    for _ in range(3):
+        st, _ = chunk(st)
+    assert chunk._cache_size() == 1
