@@ -1,4 +1,4 @@
-"""Tabular tools for the Maze MDP of the FoDA paper (Sections 4.1, 5.1 and 6.1).
+"""Tabular tools for the Maze MDP of the FoDA paper (Sections 4.1, 5.1, 6.1).
 
 Everything here works on small tables:
 
@@ -15,9 +15,9 @@ Everything here works on small tables:
   NumPy or JAX arrays and return the same kind.
 
 Notation follows the paper: ``kappa`` is the KL-regularisation coefficient of
-the policy update (Eq. 8), ``eta = (1 - gamma) / kappa`` (Theorem 5.2), ``delta``
-the cumulative advantage along a trajectory, ``d_post`` the visitation
-distribution of the post-update policy.
+the policy update (Eq. 8), ``eta = (1 - gamma) / kappa`` (Theorem 5.2),
+``delta`` the cumulative advantage along a trajectory, ``d_post`` the
+visitation distribution of the post-update policy.
 """
 
 from __future__ import annotations
@@ -28,6 +28,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+import scipy.sparse
+import scipy.sparse.linalg
 
 # The maze of docs/maze.md: 8x8, "S" start (top-left), "E" exit
 # (bottom-right), "#" wall, "." free.  Shortest path: 14 steps.
@@ -98,7 +100,7 @@ class Maze:
         return (len(self.layout), len(self.layout[0]))
 
     def trans_ext(self) -> np.ndarray:
-        """[S, A, S + 1] float64 next-state probabilities; column S is the exit."""
+        """[S, A, S + 1] float64 next-state probabilities; column S = exit."""
         return np.concatenate([self.P, self.term[..., None]], axis=-1)
 
 
@@ -169,7 +171,7 @@ def grid_values(maze: Maze, v) -> np.ndarray:
 
 
 def shortest_path_length(maze: Maze) -> int:
-    """Number of steps of the shortest start-to-exit path (deterministic maze)."""
+    """Steps of the shortest start-to-exit path (deterministic moves)."""
     dist = np.full(maze.n_states, np.inf)
     dist[maze.start] = 0
     frontier = [maze.start]
@@ -211,7 +213,7 @@ def kl_update_log(log_pi, Q, kappa):
 
 
 def kl_update(pi, Q, kappa):
-    """pi_{k+1} proportional to pi_k exp(Q / kappa) (Eq. 8); [S, A] -> [S, A]."""
+    """pi_{k+1} proportional to pi_k exp(Q / kappa) (Eq. 8); [S, A] each."""
     xp = _xp(pi)
     return xp.exp(kl_update_log(xp.log(pi), Q, kappa))
 
@@ -244,20 +246,20 @@ def weighted_bellman_regression(P, R, gamma, Q, pi, d, n_sweeps=1,
     E_{(s,a)~d} (Q(s,a) - y(s,a))^2 over a tabular Q, with the number of times
     (s, a) is drawn replaced by its expectation n_updates * d(s, a):
         Q <- y + (1 - lr) ** (n_updates * d) * (Q - y).
-    ``n_updates=None`` is the exact weighted least-squares solution: Q = y on
-    the support of d, unchanged elsewhere.  A finite budget makes the fit
-    depend on how much mass d puts on each pair, not only on its support.
+    ``n_updates=None`` (or inf) is the exact weighted least-squares solution:
+    Q = y on the support of d, unchanged elsewhere.  A finite budget makes the
+    fit depend on how much mass d puts on each pair, not only on its support.
 
     Args: P [S, A, S]; R, Q, pi, d [S, A] (d normalised to sum 1 or not: only
     n_updates * d matters).  Returns the fitted Q [S, A].
     """
     xp = _xp(Q)
+    n_updates = float("inf") if n_updates is None else n_updates
+    expected_draws = xp.where(d > 0, n_updates, 0.0) * d
+    keep = (1.0 - lr) ** expected_draws
     for _ in range(n_sweeps):
         y = bellman_target(P, R, gamma, Q, pi)
-        if n_updates is None:
-            Q = xp.where(d > 0, y, Q)
-        else:
-            Q = y + (1.0 - lr) ** (n_updates * d) * (Q - y)
+        Q = y + keep * (Q - y)
     return Q
 
 
@@ -276,6 +278,12 @@ def tv_distance(p, q):
 
 # ----------------------------------------------------------------------------
 # Exact quantities (float64 NumPy linear algebra).
+
+def _solve(M, b) -> np.ndarray:
+    """x with M x = b, by sparse LU (M is a sparse (I - gamma T)); single-
+    threaded, unlike a dense LAPACK solve on a busy machine."""
+    return scipy.sparse.linalg.spsolve(scipy.sparse.csc_array(M), b)
+
 
 def state_action_transition(maze: Maze, pi) -> np.ndarray:
     """[S*A, S*A] float64, T[(s,a), (s',a')] = P(s'|s, a) pi(a'|s')."""
@@ -297,14 +305,14 @@ def state_visitation(maze: Maze, pi) -> np.ndarray:
     """
     g = maze.gamma
     M = np.eye(maze.n_states) - g * state_transition(maze, pi)
-    return (1 - g) * np.linalg.solve(M.T, maze.mu0)
+    return (1 - g) * _solve(M.T, maze.mu0)
 
 
 def _resolvent_left(maze: Maze, pi, x) -> np.ndarray:
     """x^T (I - gamma T_pi)^{-1} for x [S, A]; returns [S, A] float64."""
     n = maze.n_states * maze.n_actions
     M = np.eye(n) - maze.gamma * state_action_transition(maze, pi)
-    return np.linalg.solve(M.T, np.asarray(x, np.float64).ravel()).reshape(
+    return _solve(M.T, np.asarray(x, np.float64).ravel()).reshape(
         maze.n_states, maze.n_actions)
 
 
@@ -322,7 +330,7 @@ def q_values(maze: Maze, pi) -> np.ndarray:
     """[S, A] float64, Q^pi solving Q = R + gamma T_pi Q (exit: value 0)."""
     n = maze.n_states * maze.n_actions
     M = np.eye(n) - maze.gamma * state_action_transition(maze, pi)
-    return np.linalg.solve(M, maze.R.ravel()).reshape(maze.R.shape)
+    return _solve(M, maze.R.ravel()).reshape(maze.R.shape)
 
 
 def discounted_advantage_mass(maze: Maze, pi, A) -> np.ndarray:
@@ -345,8 +353,8 @@ def first_order_prediction(maze: Maze, pi, Q, kappa) -> np.ndarray:
     d^{pi_k}; the first line, used here, is the consistent one.)
     """
     eta = (1 - maze.gamma) / kappa
-    M = discounted_advantage_mass(maze, pi, advantage(np.asarray(Q, np.float64),
-                                                      np.asarray(pi, np.float64)))
+    pi, Q = np.asarray(pi, np.float64), np.asarray(Q, np.float64)
+    M = discounted_advantage_mass(maze, pi, advantage(Q, pi))
     return state_action_visitation(maze, pi) + eta * M
 
 
@@ -391,6 +399,34 @@ def expected_return(maze: Maze, pi, horizon: int, discounted=False) -> float:
     d_t, _ = timestep_masses(maze, pi, np.zeros_like(pi), horizon)
     w = maze.gamma ** np.arange(horizon) if discounted else np.ones(horizon)
     return float(np.einsum("t,tsa,sa->", w, d_t, maze.R))
+
+
+def expected_counts(maze: Maze, pis, horizon: int) -> np.ndarray:
+    """Expected step counts within a time limit, batched over policies.
+
+    pis [..., S, A] -> [..., S, A] float64, sum_{t<horizon} P(s_t=s, a_t=a,
+    alive at t): what counting the steps of one episode gives on average.
+    """
+    pis = np.asarray(pis, np.float64)
+    batch = pis.shape[:-2]
+    pis = pis.reshape((-1,) + pis.shape[-2:])
+    n_sa = maze.n_states * maze.n_actions
+    # Sparse P^T: tiny dense products through a multi-threaded BLAS are slow
+    # on a busy 2-core machine; sparse products are single-threaded.
+    P_T = scipy.sparse.csr_array(maze.P.reshape(n_sa, maze.n_states).T)
+    rho = np.broadcast_to(maze.mu0, (pis.shape[0], maze.n_states)).copy()
+    total = np.zeros((pis.shape[0], n_sa))
+    for _ in range(horizon):
+        d = (rho[:, :, None] * pis).reshape(-1, n_sa)
+        total += d
+        rho = (P_T @ d.T).T
+    return total.reshape(batch + (maze.n_states, maze.n_actions))
+
+
+def expected_returns(maze: Maze, pis, horizon: int) -> np.ndarray:
+    """Batched ``expected_return``: pis [..., S, A] -> [...] float64 exact
+    expected undiscounted returns within ``horizon`` steps."""
+    return (expected_counts(maze, pis, horizon) * maze.R).sum((-2, -1))
 
 
 # ----------------------------------------------------------------------------

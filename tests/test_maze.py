@@ -101,6 +101,8 @@ def test_first_order_prediction_recursion_and_derivative(maze):
     np.testing.assert_allclose(
         tb.time_weighted_prediction(d_t, m_t, w, kappa),
         tb.first_order_prediction(maze, pi, Q, kappa), atol=1e-12)
+    np.testing.assert_allclose(tb.expected_counts(maze, pi, 700),
+                               d_t.sum(0), atol=1e-12)
     eps = 1e-4  # eps = 1 / kappa
     fd = (tb.state_action_visitation(maze, tb.kl_update(pi, Q, 1 / eps))
           - tb.state_action_visitation(maze, tb.kl_update(pi, Q, -1 / eps))

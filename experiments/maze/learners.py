@@ -37,78 +37,99 @@ LEARNERS = ("buffer", "on_policy", "post_update", "foda")
 class LearnerConfig:
     """Hyper-parameters shared by all learners (see docs/maze.md).
 
-    kappa: KL coefficient of Eq. 8.  n_episodes: episodes of pi_k per
-    iteration.  horizon: episode time limit.  n_sweeps, n_updates, lr: the
-    regression budget (``weighted_bellman_regression``).
+    n_iterations, n_episodes (episodes of pi_k per iteration), horizon (the
+    episode time limit) and n_sweeps (Bellman backups per iteration) fix the
+    shapes of the computation; kappa (KL coefficient of Eq. 8), n_updates and
+    lr (the regression budget, ``weighted_bellman_regression``; n_updates may
+    be inf for the exact solve) are passed to ``train`` as traced scalars, so
+    a sweep over them does not recompile.
     """
 
     n_iterations: int = 100
     n_episodes: int = 4
     horizon: int = 100
-    kappa: float = 0.5
-    n_sweeps: int = 3
+    n_sweeps: int = 1
+    kappa: float = 2.0
     n_updates: float = 100.0
     lr: float = 0.5
 
+    def hyper(self) -> dict:
+        """The traced hyper-parameters as a dict of float32 scalars."""
+        return {k: jnp.float32(getattr(self, k))
+                for k in ("kappa", "n_updates", "lr")}
 
-def _training_counts(learner, key, tables, cfg, log_pi, Q, traj, buffer):
-    """[S, A] step counts (possibly weighted) that define d for ``learner``."""
-    trans, start, n_s, n_a = tables["trans"], tables["start"], *Q.shape
-    if learner == "buffer":
+
+def _training_counts(key, maze, cfg, hyper, log_pi, Q, traj, buffer):
+    """The [S, A] step counts (possibly weighted) defining d, one per learner,
+    as a tuple of branch functions ordered like ``LEARNERS``."""
+    n_s, n_a = Q.shape
+
+    def buffer_counts():
         return buffer
-    if learner == "on_policy":
+
+    def on_policy_counts():
         return tb.visitation_counts(traj, n_s, n_a)
-    if learner == "post_update":
-        log_tent = tb.kl_update_log(log_pi, Q, cfg.kappa)
-        post = tb.rollout(key, trans, log_tent, start, cfg.n_episodes,
-                          cfg.horizon)
+
+    def post_update_counts():
+        log_tent = tb.kl_update_log(log_pi, Q, hyper["kappa"])
+        post = tb.rollout(key, maze.trans_ext(), log_tent, maze.start,
+                          cfg.n_episodes, cfg.horizon)
         return tb.visitation_counts(post, n_s, n_a)
-    if learner == "foda":
+
+    def foda_counts():
         A = tb.advantage(Q, jnp.exp(log_pi))
-        w = tb.foda_weights(tb.trajectory_delta(traj, A), cfg.kappa)
+        w = tb.foda_weights(tb.trajectory_delta(traj, A), hyper["kappa"])
         return tb.visitation_counts(traj, n_s, n_a, w)
-    raise ValueError(f"unknown learner {learner!r}; choose from {LEARNERS}")
+
+    return (buffer_counts, on_policy_counts, post_update_counts, foda_counts)
 
 
-def make_train(maze: tb.Maze, cfg: LearnerConfig, learner: str):
-    """Returns a jitted ``train(keys [n_seeds]) -> history``.
+def make_train(maze: tb.Maze, cfg: LearnerConfig):
+    """Returns a jitted ``train(keys [n_seeds], learner, hyper) -> history``.
 
-    history (leading axes [n_seeds, n_iterations]): ``log_pi`` [.., S, A]
-    (pi_k, before iteration k's update), ``Q`` [.., S, A] (Q_k), ``buffer``
-    [.., S, A] (buffer step counts after adding iteration k's episodes),
-    ``steps`` [..] (environment steps of pi_k's episodes) and ``d`` [.., S, A]
-    (the normalised training distribution used at iteration k).
+    ``learner`` is an index into ``LEARNERS`` (traced: the four learners share
+    one compilation; use ``learner_index``); ``hyper`` is ``cfg.hyper()`` or
+    any dict with the same keys.  history (leading axes [n_seeds,
+    n_iterations]): ``log_pi`` [.., S, A] (pi_k, before iteration k's update),
+    ``Q`` [.., S, A] (Q_k), ``buffer`` [.., S, A] (buffer step counts after
+    adding iteration k's episodes), ``steps`` [..] (environment steps of
+    pi_k's episodes) and ``d`` [.., S, A] (the normalised training
+    distribution of iteration k).
     """
-    if learner not in LEARNERS:
-        raise ValueError(f"unknown learner {learner!r}; choose from {LEARNERS}")
-    tables = dict(trans=jnp.asarray(maze.trans_ext(), jnp.float32),
-                  start=maze.start)
     P = jnp.asarray(maze.P, jnp.float32)
     R = jnp.asarray(maze.R, jnp.float32)
     n_s, n_a = maze.n_states, maze.n_actions
 
-    def iteration(carry, key):
+    def iteration(learner, hyper, carry, key):
         log_pi, Q, buffer = carry
         k_on, k_post = jax.random.split(key)
-        traj = tb.rollout(k_on, tables["trans"], log_pi, maze.start,
+        traj = tb.rollout(k_on, maze.trans_ext(), log_pi, maze.start,
                           cfg.n_episodes, cfg.horizon)
         c_on = tb.visitation_counts(traj, n_s, n_a)
         buffer = buffer + c_on
-        counts = _training_counts(learner, k_post, tables, cfg, log_pi, Q,
-                                  traj, buffer)
-        d = tb.normalise(counts)
-        pi = jnp.exp(log_pi)
+        branches = _training_counts(k_post, maze, cfg, hyper, log_pi, Q, traj,
+                                    buffer)
+        d = tb.normalise(jax.lax.switch(learner, branches))
         Q_new = tb.weighted_bellman_regression(
-            P, R, maze.gamma, Q, pi, d, cfg.n_sweeps, cfg.n_updates, cfg.lr)
-        log_pi_new = tb.kl_update_log(log_pi, Q_new, cfg.kappa)
+            P, R, maze.gamma, Q, jnp.exp(log_pi), d, cfg.n_sweeps,
+            hyper["n_updates"], hyper["lr"])
+        log_pi_new = tb.kl_update_log(log_pi, Q_new, hyper["kappa"])
         out = dict(log_pi=log_pi, Q=Q, buffer=buffer, steps=c_on.sum(), d=d)
         return (log_pi_new, Q_new, buffer), out
 
-    def train_one(key):
+    def train_one(key, learner, hyper):
         log_pi = jnp.full((n_s, n_a), -jnp.log(n_a), jnp.float32)
         init = (log_pi, jnp.zeros((n_s, n_a)), jnp.zeros((n_s, n_a)))
         keys = jax.random.split(key, cfg.n_iterations)
-        _, hist = jax.lax.scan(iteration, init, keys)
+        _, hist = jax.lax.scan(lambda c, k: iteration(learner, hyper, c, k),
+                               init, keys)
         return hist
 
-    return jax.jit(jax.vmap(train_one))
+    return jax.jit(jax.vmap(train_one, in_axes=(0, None, None)))
+
+
+def learner_index(name: str) -> int:
+    """Position of a learner name in ``LEARNERS`` (raises on unknown names)."""
+    if name not in LEARNERS:
+        raise ValueError(f"unknown learner {name!r}; choose from {LEARNERS}")
+    return LEARNERS.index(name)

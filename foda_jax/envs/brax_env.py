@@ -15,11 +15,15 @@ limits, auto-reset and the t / C_t / s0 bookkeeping live in
 * no action repeat (Brax's ``n_frames`` physics substeps stay as Brax sets
   them); ``episode_length`` defaults to 1000.
 
-The helpers :func:`strong_like`, :func:`strong` and :func:`flat_obs` are shared
-with the Playground adapter; this module imports Brax only inside :func:`make`.
+The helpers :func:`strong_like`, :func:`strong`, :func:`flat_obs` and
+:func:`patch_clip_kwargs` are shared with the Playground adapter; this module
+imports Brax only inside :func:`make`.
 """
 from __future__ import annotations
 
+import importlib
+import inspect
+import types
 from typing import Any, Tuple
 
 import jax
@@ -32,6 +36,51 @@ BACKENDS = ("mjx", "generalized", "positional", "spring")
 
 # Brax envs whose step() already maps actions in [-1, 1] onto their ctrlrange.
 _RESCALE_INSIDE_BRAX = frozenset({"humanoid", "humanoidstandup", "inverted_pendulum", "pusher"})
+
+
+# Modules of mujoco-mjx 3.6.0 / brax 0.14.2 that call jnp.clip(x, a_min=...),
+# keywords JAX >= 0.10 no longer accepts (fish-swim's fluid model hits it).
+_CLIP_KWARG_MODULES = ("mujoco.mjx._src.passive", "mujoco.mjx._src.collision_driver",
+                       "mujoco.mjx._src.forward", "brax.fluid")
+
+
+class _ClipCompatNumpy(types.ModuleType):
+    """``jax.numpy`` whose ``clip`` also takes the old ``a_min`` / ``a_max`` keywords."""
+
+    def __getattr__(self, attr):
+        return getattr(jnp, attr)
+
+    @staticmethod
+    def clip(x, min=None, max=None, *, a_min=None, a_max=None):  # noqa: A002
+        """``jnp.clip`` accepting either ``min``/``max`` or ``a_min``/``a_max``."""
+        return jnp.clip(x, a_min if min is None else min, a_max if max is None else max)
+
+
+def patch_clip_kwargs() -> None:
+    """Let the simulator modules' ``jp.clip(..., a_min=)`` calls run on new JAX.
+
+    Replaces the ``jp`` (= ``jax.numpy``) global of just the modules in
+    ``_CLIP_KWARG_MODULES`` by a proxy whose ``clip`` maps ``a_min``/``a_max``
+    to ``min``/``max``. A no-op when ``jnp.clip`` still takes ``a_min`` or a
+    module is absent; idempotent.
+    """
+    try:
+        if "a_min" in inspect.signature(jnp.clip).parameters:
+            return
+    except (TypeError, ValueError):  # signature unavailable: patching is harmless
+        pass
+    for mod_name in _CLIP_KWARG_MODULES:
+        try:
+            mod = importlib.import_module(mod_name)
+        except ImportError:
+            continue
+        if getattr(mod, "jp", None) is jnp:
+            mod.jp = _ClipCompatNumpy("jax.numpy")
+
+
+def _dtype(x: Any):
+    """dtype of an array leaf (Python scalars -> their JAX default dtype)."""
+    return x.dtype if hasattr(x, "dtype") else jnp.asarray(x).dtype
 
 
 def _cast(x: Any, dtype) -> jax.Array:
@@ -47,7 +96,7 @@ def strong(tree: Any) -> Any:
     A leaf that is weakly typed on reset but strongly typed after a step (or
     the reverse) makes a jitted step recompile and a scan carry mismatch.
     """
-    return jax.tree_util.tree_map(lambda x: _cast(x, jnp.asarray(x).dtype), tree)
+    return jax.tree_util.tree_map(lambda x: _cast(x, _dtype(x)), tree)
 
 
 def strong_like(tree: Any, like: Any) -> Any:
@@ -56,7 +105,7 @@ def strong_like(tree: Any, like: Any) -> Any:
     Both pytrees must have the same structure (the env state before and after
     a step); the result is strongly typed, so its avals equal ``like``'s.
     """
-    return jax.tree_util.tree_map(lambda x, y: _cast(x, jnp.asarray(y).dtype), tree, like)
+    return jax.tree_util.tree_map(lambda x, y: _cast(x, _dtype(y)), tree, like)
 
 
 def flat_obs(obs: Any) -> jax.Array:
@@ -135,6 +184,7 @@ def make(name: str, backend: str = "mjx", episode_length: int = 1000, **env_kwar
       reward f32 [], terminated bool [])``.
     """
     env = _construct(name, backend, **env_kwargs)
+    patch_clip_kwargs()
     to_ctrl = _action_map(name, env)
 
     def reset(key):

@@ -22,6 +22,9 @@ and what this adapter makes of it:
 * **impl**: DMC configs default to ``impl="warp"`` (MuJoCo Warp, CUDA only).
   We pass ``impl="jax"`` (MJX's pure-JAX pipeline, runs on CPU and GPU and
   composes with our vmap/auto-reset) unless ``impl`` is given explicitly.
+* mujoco-mjx 3.6.0 calls ``jnp.clip(..., a_min=)``, which JAX 0.10 removed
+  (fish-swim's fluid model fails to trace); :func:`brax_env.patch_clip_kwargs`
+  patches just those modules' ``jp`` name.
 * actions: every DMC actuator has ctrlrange [-1, 1] (checked at build time;
   another range would be rescaled affinely).
 """
@@ -35,7 +38,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from foda_jax.envs.base import EnvSpec
-from foda_jax.envs.brax_env import finite_reward_and_done, flat_obs, obs_dim_of, strong, strong_like
+from foda_jax.envs.brax_env import (finite_reward_and_done, flat_obs, obs_dim_of,
+                                    patch_clip_kwargs, strong, strong_like)
 from foda_jax.envs.sim_names import DMC_TO_PLAYGROUND
 
 
@@ -127,6 +131,7 @@ def make(name: str, action_repeat: int = 1, impl: Optional[str] = None,
     if int(action_repeat) < 1:
         raise ValueError(f"action_repeat must be >= 1, got {action_repeat}")
     env, cfg = _load(DMC_TO_PLAYGROUND[name], impl, config_overrides or {})
+    patch_clip_kwargs()
     to_ctrl = _action_map(env)
     control_steps = int(episode_length or cfg.episode_length)
 

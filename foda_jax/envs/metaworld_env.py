@@ -1,0 +1,160 @@
+"""MetaWorld v3 (metaworld 3.0.0) on the host's CPU MuJoCo (family "host").
+
+MetaWorld steps ``mujoco`` in Python, so it cannot be jitted. :class:`HostVecEnv`
+is a host-side vectorised env that does the SAME bookkeeping as
+:mod:`foda_jax.envs.wrapper` (auto-reset with fresh randomness per episode,
+true final ``next_obs``, t, C_t, s0, terminated vs truncated) and returns numpy
+arrays with the fields of :class:`foda_jax.envs.wrapper.Transition`.
+
+Tasks follow MetaWorld's MT1 benchmark: ``metaworld.MT1(env_name, seed)``
+pre-samples 50 goal / object configurations ("tasks", goal visible in the 39-d
+observation); every episode of every env draws one of them at random
+(``set_task`` before ``reset``), like MetaWorld's own ``Meta-World/MT1``
+gymnasium env (its RandomTaskSelectWrapper). MetaWorld never reports
+``terminated`` (success does not end an episode); its own limit
+``max_path_length`` (500, after which ``step`` raises) is raised to our
+``episode_length`` so only our wrapper truncates. ``info['success']`` is
+MetaWorld's per-step success flag. Actions are in [-1, 1]^4.
+"""
+from __future__ import annotations
+
+from typing import Dict, Optional, Tuple
+
+import numpy as np
+
+from foda_jax.envs.base import EnvSpec
+from foda_jax.envs.sim_names import METAWORLD
+
+# The fields of foda_jax.envs.wrapper.Transition, in order.
+TRANSITION_FIELDS = ("obs", "action", "reward", "next_obs", "terminated", "truncated",
+                     "t", "ret", "s0")
+
+
+def metaworld_name(name: str) -> str:
+    """Our name (``"stick-push"``) -> MetaWorld v3's (``"stick-push-v3"``)."""
+    if name not in METAWORLD:
+        raise ValueError(f"unknown MetaWorld task {name!r}; valid: {', '.join(METAWORLD)}")
+    return f"{name}-v3"
+
+
+def _metaworld():
+    """The metaworld module, with a clear error if it is missing."""
+    try:
+        import metaworld
+    except ImportError as e:  # pragma: no cover - depends on the install
+        raise ImportError("MetaWorld tasks need metaworld==3.0.0 "
+                          f"(pip install -e '.[metaworld]'): {e}") from e
+    return metaworld
+
+
+class HostVecEnv:
+    """``num_envs`` MetaWorld envs stepped on the host, with FoDA's bookkeeping.
+
+    Attributes:
+      obs_dim, act_dim, episode_length, num_envs: sizes (39, 4, 500 by default).
+      obs: [num_envs, obs_dim] float32, the observations to act from.
+      t: [num_envs] int32, index of the next transition in each episode.
+      ret: [num_envs] float32, return of each episode so far.
+      s0: [num_envs, obs_dim] float32, each episode's first observation.
+      episodes: [num_envs] int32, finished episodes per env.
+    """
+
+    def __init__(self, name: str, num_envs: int, seed: int, episode_length: int = 500,
+                 task_seed: Optional[int] = None):
+        """Build ``num_envs`` copies of task ``name`` sharing one MT1 task set.
+
+        ``task_seed`` (default ``seed``) seeds MT1's 50 goals; ``seed`` seeds the
+        per-env episode streams (env i uses ``default_rng([seed, i])``). An
+        evaluation env can share the training goals with the same ``task_seed``
+        and a different ``seed``.
+        """
+        mw = _metaworld()
+        mw_name = metaworld_name(name)
+        bench = mw.MT1(mw_name, seed=int(seed if task_seed is None else task_seed))
+        self._tasks = list(bench.train_tasks)
+        cls = bench.train_classes[mw_name]
+        self._envs = [cls() for _ in range(num_envs)]
+        for env in self._envs:
+            env.max_path_length = int(episode_length)  # only our wrapper truncates
+        self._rngs = [np.random.default_rng([int(seed), i]) for i in range(num_envs)]
+        self.name, self.num_envs, self.episode_length = name, int(num_envs), int(episode_length)
+        self.obs_dim = int(np.prod(self._envs[0].observation_space.shape))
+        self.act_dim = int(np.prod(self._envs[0].action_space.shape))
+        self.obs = np.zeros((num_envs, self.obs_dim), np.float32)
+        self.s0 = np.zeros_like(self.obs)
+        self.t = np.zeros(num_envs, np.int32)
+        self.ret = np.zeros(num_envs, np.float32)
+        self.episodes = np.zeros(num_envs, np.int32)
+
+    def _reset_one(self, i: int) -> np.ndarray:
+        """Start a new episode in env ``i`` (random MT1 task, fresh seed); obs [obs_dim]."""
+        rng, env = self._rngs[i], self._envs[i]
+        env.set_task(self._tasks[int(rng.integers(len(self._tasks)))])
+        env.seed(int(rng.integers(2**31 - 1)))
+        obs, _ = env.reset()
+        obs = np.asarray(obs, np.float32)
+        self.obs[i], self.s0[i], self.t[i], self.ret[i] = obs, obs, 0, 0.0
+        return obs
+
+    def reset(self) -> np.ndarray:
+        """Reset every env; returns obs [num_envs, obs_dim] float32 (t=0, C=0, s0=obs)."""
+        for i in range(self.num_envs):
+            self._reset_one(i)
+        return self.obs.copy()
+
+    def step(self, actions: np.ndarray) -> Tuple[np.ndarray, Dict[str, np.ndarray]]:
+        """Step every env with ``actions`` [num_envs, act_dim] (clipped to [-1, 1]).
+
+        Returns ``(obs, trans)``: ``obs`` [num_envs, obs_dim] float32 to act from
+        next (a fresh episode's first obs where one ended), and ``trans`` with the
+        :data:`TRANSITION_FIELDS` as numpy arrays with the wrapper's dtypes (obs,
+        action, next_obs, s0, reward, ret float32; t int32; terminated, truncated
+        bool; ``next_obs`` is the true final obs at an episode end) plus
+        ``trans["info"] = {"success": bool [num_envs]}``.
+        """
+        actions = np.clip(np.asarray(actions, np.float32).reshape(self.num_envs, self.act_dim),
+                          -1.0, 1.0)
+        next_obs = np.zeros_like(self.obs)
+        reward = np.zeros(self.num_envs, np.float32)
+        terminated = np.zeros(self.num_envs, bool)
+        success = np.zeros(self.num_envs, bool)
+        for i, env in enumerate(self._envs):
+            o, r, term, _, info = env.step(actions[i])
+            next_obs[i], reward[i], terminated[i] = o, r, bool(term)
+            success[i] = bool(info.get("success", 0.0) > 0.5)
+        truncated = ~terminated & (self.t + 1 >= self.episode_length)
+        ret = self.ret + reward
+        trans = dict(obs=self.obs.copy(), action=actions, reward=reward, next_obs=next_obs.copy(),
+                     terminated=terminated, truncated=truncated, t=self.t.copy(), ret=ret.copy(),
+                     s0=self.s0.copy(), info={"success": success})
+        self.obs, self.t, self.ret = next_obs, self.t + 1, ret
+        for i in np.flatnonzero(terminated | truncated):
+            self._reset_one(int(i))
+            self.episodes[i] += 1
+        return self.obs.copy(), trans
+
+    def close(self) -> None:
+        """Release the MuJoCo resources of every env."""
+        for env in self._envs:
+            env.close()
+
+
+def _not_jittable(*_args, **_kwargs):
+    raise RuntimeError("MetaWorld (family 'host') runs CPU MuJoCo on the host and cannot be "
+                       "jitted or vmapped; use foda_jax.envs.metaworld_env.HostVecEnv("
+                       "spec.name, num_envs, seed, spec.episode_length) instead of "
+                       "spec.reset / spec.step / batch_reset / batch_step.")
+
+
+def make(name: str, episode_length: int = 500) -> EnvSpec:
+    """EnvSpec (family ``"host"``) carrying obs_dim / act_dim / episode_length.
+
+    Its ``reset`` / ``step`` raise a RuntimeError (MetaWorld is not jittable);
+    step the task with :class:`HostVecEnv` instead.
+    """
+    env = _metaworld().env_dict.ALL_V3_ENVIRONMENTS[metaworld_name(name)]()
+    obs_dim = int(np.prod(env.observation_space.shape))
+    act_dim = int(np.prod(env.action_space.shape))
+    env.close()
+    return EnvSpec(name=name, obs_dim=obs_dim, act_dim=act_dim, episode_length=int(episode_length),
+                   reset=_not_jittable, step=_not_jittable, family="host")
