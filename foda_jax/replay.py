@@ -67,16 +67,17 @@ def size(state: ReplayState) -> Array:
     return jnp.minimum(state.count, capacity(state))
 
 
-def add(state: ReplayState, batch: Transition) -> ReplayState:
+def add(state: ReplayState, batch: Transition, prioritized: bool = False) -> ReplayState:
     """Insert a batch of ``num_envs`` transitions (leading env axis); O(num_envs).
 
-    New slots get the buffer's current maximum priority (PER's rule), or 1.
+    With ``prioritized`` (static) new slots get the buffer's current maximum
+    priority (PER's rule, an O(capacity) max), else priority 1.
     """
     cap = capacity(state)
     n = batch.reward.shape[0]
     idx = (state.pos + jnp.arange(n, dtype=jnp.int32)) % cap
     data = jax.tree_util.tree_map(lambda buf, x: buf.at[idx].set(x), state.data, batch)
-    pmax = jnp.maximum(jnp.max(state.priority), 1.0)
+    pmax = jnp.maximum(jnp.max(state.priority), 1.0) if prioritized else jnp.float32(1.0)
     return state.replace(
         data=data,
         env_id=state.env_id.at[idx].set(jnp.arange(n, dtype=jnp.int32)),

@@ -19,7 +19,7 @@ from flax import struct
 
 from foda_jax import replay, sac
 from foda_jax import weighting as W
-from foda_jax.agent import Agent, build
+from foda_jax.agent import Agent, build  # noqa: F401  (build re-exported)
 from foda_jax.config import Config, Hyper
 from foda_jax.envs import wrapper
 from foda_jax.envs.wrapper import EnvState, Transition
@@ -92,7 +92,7 @@ def act(ag: Agent, actor_params, obs: Array, key: Array, explore: Array) -> Arra
 
 def insert(ag: Agent, rs: replay.ReplayState, trans: Transition) -> replay.ReplayState:
     """Add one batch of transitions; record finished episodes if ReMERT needs h."""
-    rs = replay.add(rs, trans)
+    rs = replay.add(rs, trans, prioritized="per" in ag.cfg.active_learners)
     if "remert" in ag.cfg.active_learners:
         rs = replay.close_episodes(rs, trans, ag.spec.episode_length)
     return rs
@@ -119,7 +119,7 @@ def compute_weights(ag: Agent, st: TrainState, batch: Transition, idx: Array,
     """
     cfg, h = ag.cfg, st.hyper
     L = cfg.active_learners
-    w = jnp.ones((cfg.batch_size,), jnp.float32)
+    w = jnp.ones(batch.reward.shape, jnp.float32)
     m: Dict[str, Array] = {}
     if "disc" in L:
         om = W.omega(ag.disc.apply(st.disc.params, batch.obs, batch.action), h.lfiw_temp)
@@ -247,7 +247,8 @@ def learn_many(ag: Agent, st: TrainState, running_t: Array):
         return s, jax.tree_util.tree_map(lambda x: jnp.mean(x, 0), ms)
 
     shape = jax.eval_shape(run, st)[1]
-    skip = lambda s: (s, jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), shape))  # noqa: E731
+    # before learning starts metrics are NaN (the driver averages with nanmean)
+    skip = lambda s: (s, jax.tree_util.tree_map(lambda x: jnp.full(x.shape, jnp.nan, x.dtype), shape))  # noqa: E731
     ready = st.step * cfg.num_envs >= cfg.warmup_steps
     return jax.lax.cond(ready, run, skip, st)
 
