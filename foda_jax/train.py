@@ -48,23 +48,27 @@ class TrainState:
     hyper: Hyper
 
 
+def _aux_learner(ag: Agent, net, key: Array, *inputs, target: bool) -> Optional[sac.Learner]:
+    """A Learner for optional network ``net`` (None when not compiled in)."""
+    if net is None:
+        return None
+    return sac.make_learner(net.init(key, *inputs), ag.critic_tx, target)
+
+
 def init_state(ag: Agent, key: Array, hyper: Hyper) -> TrainState:
     """Fresh TrainState: networks, optimisers, empty buffer, reset envs."""
     cfg, spec = ag.cfg, ag.spec
     keys = jax.random.split(key, 7)
     obs = jnp.zeros((1, spec.obs_dim), jnp.float32)
     act = jnp.zeros((1, spec.act_dim), jnp.float32)
-    ctx, atx = ag.critic_tx, ag.actor_tx
-    opt = lambda p, tx, tgt: sac.make_learner(p, tx, tgt)  # noqa: E731
-    maybe = lambda net, k, *x, tgt: None if net is None else opt(net.init(k, *x), ctx, tgt)  # noqa: E731
     env_state = None if spec.family == "host" else wrapper.batch_reset(spec, keys[5], cfg.num_envs)
     return TrainState(
-        actor=opt(ag.actor.init(keys[0], obs), atx, False),
-        critic=opt(ag.critic.init(keys[1], obs, act), ctx, True),
-        log_alpha=opt(jnp.zeros((), jnp.float32), atx, False),
-        disc=maybe(ag.disc, keys[2], obs, act, tgt=False),
-        value=maybe(ag.value, keys[3], obs, tgt=True),
-        errnet=maybe(ag.errnet, keys[4], obs, act, tgt=True),
+        actor=sac.make_learner(ag.actor.init(keys[0], obs), ag.actor_tx, False),
+        critic=sac.make_learner(ag.critic.init(keys[1], obs, act), ag.critic_tx, True),
+        log_alpha=sac.make_learner(jnp.zeros((), jnp.float32), ag.actor_tx, False),
+        disc=_aux_learner(ag, ag.disc, keys[2], obs, act, target=False),
+        value=_aux_learner(ag, ag.value, keys[3], obs, target=True),
+        errnet=_aux_learner(ag, ag.errnet, keys[4], obs, act, target=True),
         remern_temp=jnp.asarray(10.0, jnp.float32),
         replay=replay.init(example_transition(spec), cfg.buffer_size),
         env=env_state,
