@@ -3,6 +3,9 @@
 ``python -m foda_jax.train --env=pendulum --method=foda --num-seeds=2``.
 Comma lists in ``--method``, ``--eta0`` and ``--lfiw-temp`` build a grid of
 runs (x seeds) that all share ONE compiled program (a vmap over Hyper).
+``--resume RUN_DIR`` continues a run from its newest checkpoint
+(docs/runs.md). Exit codes: 0 done, 2 bad input (flags, run directory,
+checkpoint), 3 stopped on a non-finite loss, 130 interrupted.
 """
 from __future__ import annotations
 
@@ -16,8 +19,17 @@ from typing import List, Optional
 
 import jax
 
-from foda_jax.config import LEARNERS, METHODS, Config, ConfigError, default_eta0, hyper_for
-from foda_jax.envs import sim_names
+from foda_jax.config import (LEARNERS, METHODS, RESUMABLE_FIELDS, Config, ConfigError, changed_fields,
+                             check_limits, default_eta0, hyper_for)
+
+EXIT_OK, EXIT_BAD_INPUT, EXIT_NONFINITE, EXIT_INTERRUPTED = 0, 2, 3, 130
+CHECKPOINT_CHUNKS = 5  # default --checkpoint-every: this many chunks
+# Flags a --resume may give besides the resumable Config fields (docs/runs.md).
+RESUME_OPTIONS = ("resume", "resume_step", "run_dir", "eval_every", "checkpoint_every", "keep",
+                  "no_progress")
+# Flags of the Config fields a resumed run may change (config.RESUMABLE_FIELDS).
+RESUMABLE_FLAGS = {"steps": "total_steps", "chunk_steps": "chunk_steps", "eval_episodes": "eval_episodes",
+                   "debug_nan_at_step": "debug_nan_at_step"}
 
 PRESETS = {
     # the CPU default: small nets, short run, learns pendulum in minutes
@@ -77,15 +89,48 @@ def parser() -> argparse.ArgumentParser:
     a("--eval-every", type=int, default=None, help="env steps between evaluations")
     a("--eval-episodes", type=int, default=None)
     a("--run-dir", default=None, help="output directory (default runs/<env>-<method>-<time>)")
-    a("--resume", default=None, metavar="RUN_DIR", help="continue the run saved in RUN_DIR")
-    a("--checkpoint-every", type=int, default=None, help="env steps between checkpoints")
+    a("--resume", default=None, metavar="RUN_DIR", help="continue the run saved in RUN_DIR (docs/runs.md)")
+    a("--resume-step", type=int, default=None, metavar="ENV_STEP",
+      help="with --resume: continue from this checkpoint instead of the newest "
+           "(newer ones are moved to RUN_DIR/discarded/)")
+    a("--checkpoint-every", type=int, default=None,
+      help=f"env steps between checkpoints (default {CHECKPOINT_CHUNKS} chunks; 0: only at the end)")
     a("--keep", type=int, default=3, help="checkpoints kept")
     a("--no-progress", action="store_true", help="no progress bar")
+    # test hook (docs/runs.md): NaN rewards from this env step on
+    a("--debug-nan-at-step", type=int, default=-1, help=argparse.SUPPRESS)
     return p
+
+
+def given_flags(argv: List[str]) -> dict:
+    """The flags written on the command line ``argv`` (dest -> parsed value), defaults left out."""
+    p = parser()
+    for action in p._actions:  # argparse has no public way to drop every default
+        action.default = argparse.SUPPRESS
+    return vars(p.parse_args(argv))
+
+
+def check_options(args) -> None:
+    """Refuse non-positive counts among the flags that are not Config fields."""
+    if args.num_seeds <= 0:
+        raise ConfigError(f"--num-seeds must be positive, got {args.num_seeds}")
+    for name in ("eval_every", "eval_episodes", "chunk_steps"):
+        v = getattr(args, name)
+        if v is not None and v <= 0:
+            raise ConfigError(f"--{name.replace('_', '-')} must be positive, got {v}")
+    if args.checkpoint_every is not None and args.checkpoint_every < 0:
+        raise ConfigError(f"--checkpoint-every must be >= 0, got {args.checkpoint_every}")
+    if args.keep < 1:
+        raise ConfigError(f"--keep must be >= 1, got {args.keep}")
 
 
 def config_from_args(args) -> Config:
     """Build and validate the static Config from parsed flags."""
+    from foda_jax.envs import registry
+
+    names = registry.valid_names()
+    if args.env not in names:
+        raise ConfigError(f"unknown env {args.env!r}; valid names: {', '.join(names)}")
     methods = args.method.split(",")
     for m in methods:
         if m not in METHODS:
@@ -102,13 +147,15 @@ def config_from_args(args) -> Config:
         preset["fast_size"] = max(1, preset["buffer_size"] // 100)
     steps = args.steps if args.steps is not None else (20_000 if builtin else 1_000_000)
     learners = frozenset().union(*(LEARNERS[m] for m in methods))
-    chunk = args.chunk_steps or max(args.num_envs, min(steps, 1_000 if builtin else 10_000))
+    chunk = args.chunk_steps if args.chunk_steps is not None else max(
+        args.num_envs, min(steps, 1_000 if builtin else 10_000))
+    episodes = args.eval_episodes if args.eval_episodes is not None else (5 if builtin else 10)
     cfg = Config(env=args.env, method=methods[0], total_steps=steps, num_envs=args.num_envs,
                  updates_per_step=args.updates_per_step, gamma=args.gamma, tau=args.tau,
                  foda_norm=args.foda_norm, learners=learners, chunk_steps=chunk,
-                 eval_episodes=args.eval_episodes or (5 if builtin else 10),
-                 brax_backend=args.backend, **preset)
-    return cfg.validate()
+                 eval_episodes=episodes, brax_backend=args.backend,
+                 debug_nan_at_step=args.debug_nan_at_step, **preset)
+    return check_limits(cfg)
 
 
 def grid(args, cfg: Config):
@@ -126,42 +173,156 @@ def grid(args, cfg: Config):
 
 
 def cfg_methods(args) -> List[str]:
+    """The methods of ``--method`` (a comma list), in order."""
     return args.method.split(",")
 
 
 def main(argv: Optional[List[str]] = None) -> int:
-    """Parse flags, run, print; one-line errors with exit code 2."""
+    """Parse flags, run (or resume), print; one-line errors: exit 2 bad input, 3 non-finite."""
+    argv = sys.argv[1:] if argv is None else list(argv)
     args = parser().parse_args(argv)
-    try:
-        return _main(args)
-    except (ConfigError, ValueError, FileNotFoundError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        return 130
-
-
-def _main(args) -> int:
     from foda_jax import driver
 
-    if args.num_seeds <= 0:
-        raise ConfigError(f"--num-seeds must be positive, got {args.num_seeds}")
+    try:
+        check_options(args)
+        if args.resume is not None:
+            return _resume(args, argv)
+        if args.resume_step is not None:
+            raise ConfigError("--resume-step needs --resume RUN_DIR")
+        return _fresh(args, argv)
+    except driver.NonFiniteError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_NONFINITE
+    except (ConfigError, ValueError, FileNotFoundError, ImportError) as e:
+        print(f"error: {_one_line(e)}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+
+
+def _one_line(e: BaseException) -> str:
+    lines = str(e).strip().splitlines()
+    return lines[0] if lines else type(e).__name__
+
+
+def _fresh(args, argv: List[str]) -> int:
+    """A new run: validate everything, then write run_info.json, train, checkpoint."""
+    from foda_jax import driver, envs, runinfo
+    from foda_jax.agent import env_kwargs
+
     cfg = config_from_args(args)
     labels, hypers, seeds = grid(args, cfg)
-    keys = jax.vmap(jax.random.PRNGKey)(jax.numpy.asarray(seeds))
-    spec = driver.RunSpec(cfg, labels, driver.stack_hypers(hypers), keys)
     run_dir = args.run_dir or os.path.join(
         "runs", f"{args.env}-{args.method.replace(',', '+')}-{time.strftime('%Y%m%d-%H%M%S')}")
+    _refuse_existing(run_dir)
+    driver.check_memory(cfg, len(labels), envs.make(cfg.env, **env_kwargs(cfg)))
+    keys = jax.vmap(jax.random.PRNGKey)(jax.numpy.asarray(seeds))
+    spec = driver.RunSpec(cfg, labels, driver.stack_hypers(hypers), keys)
+    options = {"eval_every": args.eval_every or max(cfg.chunk_steps, cfg.total_steps // 20),
+               "checkpoint_every": (args.checkpoint_every if args.checkpoint_every is not None
+                                    else CHECKPOINT_CHUNKS * cfg.chunk_steps),
+               "keep": args.keep}
     print(f"{cfg.env}: {len(labels)} run(s) [{args.method}] x {cfg.total_steps} env steps, "
           f"hidden {cfg.hidden}, batch {cfg.batch_size}, devices {jax.devices()[0].platform}; "
           f"logs in {run_dir}")
+    from foda_jax import checkpoint  # imports orbax: only once the input is known to be good
+
+    os.makedirs(run_dir, exist_ok=True)
+    runinfo.write(run_dir, cfg, labels, argv=[sys.argv[0]] + argv, options=options)
+    ckpt = checkpoint.Manager(run_dir, spec, options["checkpoint_every"], options["keep"],
+                              meta={"options": options, "argv": argv})
+    return _train(spec, run_dir, options, args, ckpt)
+
+
+def _refuse_existing(run_dir: str) -> None:
+    """A fresh run never writes into a directory that already holds a run."""
+    for name in ("checkpoints", "metrics.csv"):
+        if os.path.exists(os.path.join(run_dir, name)):
+            raise ConfigError(f"{run_dir} already holds a run ({name}); continue it with "
+                              f"--resume {run_dir} or choose another --run-dir")
+
+
+def _train(spec, run_dir: str, options: dict, args, ckpt, state=None) -> int:
+    from foda_jax import driver
+
     try:
-        out = driver.run(spec, run_dir, eval_every=args.eval_every or max(cfg.chunk_steps, cfg.total_steps // 20),
-                         progress=not args.no_progress)
-    except driver.NonFiniteError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 3
+        out = driver.run(spec, run_dir, eval_every=options["eval_every"], progress=not args.no_progress,
+                         ckpt=ckpt, state=state)
+    finally:
+        ckpt.close()
     print(f"done in {out['wall_s']:.1f}s, {out['env_steps_per_s']:,.0f} env-steps/s; "
-          f"final eval returns {['%.1f' % x for x in out['final_eval']]}")
-    return 0
+          f"final eval returns {['%.1f' % x for x in out['final_eval'] or []]}")
+    return EXIT_OK
+
+
+def _resume(args, argv: List[str]) -> int:
+    """Continue RUN_DIR from a verified checkpoint; refuses (exit 2) before touching anything."""
+    from foda_jax import checkpoint, runinfo
+
+    given = given_flags(argv)
+    if "run_dir" in given and os.path.abspath(args.run_dir) != os.path.abspath(args.resume):
+        raise ConfigError("--run-dir cannot be given with --resume (the run continues in RUN_DIR)")
+    meta = checkpoint.peek(args.resume, step=args.resume_step)  # flags are checked before the state is read
+    step, saved = meta["env_steps"], checkpoint.config_from_dict(meta["config"])
+    cfg, options = resumed_config(meta, saved, given), resumed_options(meta, given)
+    if step > cfg.total_steps:
+        raise ConfigError(f"--steps {cfg.total_steps} is below the checkpoint's env step {step}")
+    if cfg.chunk_steps != saved.chunk_steps and step % cfg.chunk_steps:
+        raise ConfigError(f"--chunk-steps {cfg.chunk_steps} does not divide the checkpoint's env step {step}")
+    r = checkpoint.load(args.resume, step=step)  # verifies the state
+    if step == cfg.total_steps:
+        print(f"{args.resume}: complete at env step {step} of {cfg.total_steps}; nothing to do "
+              f"(pass --steps to extend it)")
+        return EXIT_OK
+    checkpoint.check_metrics(args.resume, meta)
+    # --- every check passed: from here on the run directory is modified ---
+    moved = checkpoint.discard_after(args.resume, r.step)
+    dropped = checkpoint.truncate_metrics(args.resume, r.meta)
+    runinfo.record_resume(args.resume, r.step, argv=[sys.argv[0]] + argv, options=options,
+                          discarded_checkpoints=moved)
+    spec = dataclasses.replace(r.spec, cfg=cfg)
+    print(f"{args.resume}: resuming {spec.num_runs} run(s) at env step {r.step} of {cfg.total_steps} "
+          f"(dropped {dropped} metrics rows logged after the checkpoint"
+          + (f"; moved checkpoints {moved} to {checkpoint.DISCARDED}/" if moved else "") + ")")
+    meta = {"options": options, **({"argv": r.meta["argv"]} if "argv" in r.meta else {})}
+    ckpt = checkpoint.Manager(args.resume, spec, options["checkpoint_every"], options["keep"], meta=meta)
+    return _train(spec, args.resume, options, args, ckpt, state=r.state)
+
+
+def resumed_config(meta: dict, saved: Config, given: dict) -> Config:
+    """The Config of a resumed run: ``saved`` with the resumable fields given on the command line.
+
+    Any other flag given is checked by re-parsing the saved command line with
+    and without it: if it changes a Config field that may not change (shapes,
+    method, learners, env, optimiser, ...) or the set of runs, it is refused
+    with a message naming the field; if it changes nothing it is accepted.
+    """
+    others = sorted(k for k in given if k not in RESUME_OPTIONS and k not in RESUMABLE_FLAGS)
+    if others and "argv" not in meta:
+        raise ConfigError(f"--resume: this checkpoint was not made by the CLI, so "
+                          f"--{others[0].replace('_', '-')} cannot be checked against it; give only "
+                          f"--steps, --chunk-steps, --eval-episodes and the eval/checkpoint options")
+    if others:
+        base = parser().parse_args(list(meta["argv"]))
+        new = argparse.Namespace(**{**vars(base), **given})
+        cfg_base, cfg_new = config_from_args(base), config_from_args(new)
+        bad = changed_fields(cfg_base, cfg_new, RESUMABLE_FIELDS)
+        if bad:
+            f = bad[0]
+            raise ConfigError(f"--resume: cannot change {f} (saved {getattr(saved, f)!r}, given "
+                              f"{getattr(cfg_new, f)!r}); a resumed run keeps its config (docs/runs.md)")
+        if grid(base, cfg_base)[0] != grid(new, cfg_new)[0]:
+            raise ConfigError("--resume: cannot change the set of runs (--method, --num-seeds, --seed, "
+                              "--eta0, --lfiw-temp); a resumed run keeps its runs")
+    updates = {field: given[flag] for flag, field in RESUMABLE_FLAGS.items() if flag in given}
+    return check_limits(dataclasses.replace(saved, **updates))
+
+
+def resumed_options(meta: dict, given: dict) -> dict:
+    """eval_every, checkpoint_every and keep of a resumed run: given, else the saved ones."""
+    saved = dict(meta.get("options") or {})
+    cfg = meta["config"]
+    defaults = {"eval_every": max(cfg["chunk_steps"], cfg["total_steps"] // 20),
+                "checkpoint_every": CHECKPOINT_CHUNKS * cfg["chunk_steps"], "keep": 3}
+    return {k: given[k] if k in given else saved.get(k, defaults[k]) for k in defaults}

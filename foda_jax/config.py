@@ -67,6 +67,9 @@ class Config:
     chunk_steps: int = 1_000
     eval_episodes: int = 5
     brax_backend: str = "mjx"
+    # test hook (docs/runs.md): from the first chunk boundary at or after this env
+    # step, the driver sets every replay reward to NaN; -1 = off. Host-side only.
+    debug_nan_at_step: int = -1
 
     @property
     def active_learners(self) -> frozenset:
@@ -152,3 +155,28 @@ def jax_floats(h: Hyper) -> Hyper:
     import jax
 
     return jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float32), h)
+
+
+INT32_MAX = 2**31 - 1
+# Config fields a resumed run may change (docs/runs.md); every other field is fixed.
+RESUMABLE_FIELDS = ("total_steps", "chunk_steps", "eval_episodes", "debug_nan_at_step")
+
+
+def check_limits(cfg: Config) -> Config:
+    """Checks beyond ``Config.validate``: counters fit int32, eval_episodes positive.
+
+    Raises ConfigError naming the field; returns ``cfg`` (validated) otherwise.
+    """
+    cfg.validate()
+    if cfg.eval_episodes <= 0:
+        raise ConfigError(f"eval_episodes must be positive, got {cfg.eval_episodes}")
+    for f in ("total_steps", "buffer_size"):  # step, pos and count are int32 in the state
+        if getattr(cfg, f) > INT32_MAX:
+            raise ConfigError(f"{f} {getattr(cfg, f)} exceeds the int32 limit {INT32_MAX}")
+    return cfg
+
+
+def changed_fields(saved: Config, new: Config, allowed=RESUMABLE_FIELDS):
+    """Names of fields that differ between ``saved`` and ``new`` and may not change."""
+    return [f.name for f in dataclasses.fields(Config)
+            if f.name not in allowed and getattr(saved, f.name) != getattr(new, f.name)]

@@ -15,6 +15,7 @@ import json
 import os
 import sys
 import time
+import warnings
 from typing import Dict, List, Optional, Sequence
 
 import jax
@@ -41,6 +42,7 @@ class RunSpec:
 
     @property
     def num_runs(self) -> int:
+        """R, the number of runs."""
         return len(self.labels)
 
 
@@ -52,22 +54,80 @@ def stack_hypers(hs: Sequence[Hyper]) -> Hyper:
 def chunk_summary(metrics: Dict[str, jax.Array]) -> Dict[str, np.ndarray]:
     """Per-run chunk means [R] of every metric; train_return from finished episodes."""
     m = {k: np.asarray(v) for k, v in metrics.items()}  # each [R, L]
-    out = {k: v.mean(axis=1) for k, v in m.items() if k not in ("return_sum", "episodes_done")}
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN before learning starts
+        out = {k: np.nanmean(v, axis=1) for k, v in m.items() if k not in ("return_sum", "episodes_done")}
     done = m["episodes_done"].sum(axis=1)
     out["train_return"] = np.where(done > 0, m["return_sum"].sum(axis=1) / np.maximum(done, 1), np.nan)
     out["episodes"] = done
     return out
 
 
-def nonfinite_message(bits: np.ndarray, labels, env_steps: int) -> Optional[str]:
-    """One line naming the first run and losses that went non-finite, or None."""
+def nonfinite_message(bits: np.ndarray, labels, env_steps: int, metrics=None, start_steps: int = 0,
+                      num_envs: int = 1, last_good: Optional[int] = -1,
+                      warmup_steps: int = 0) -> Optional[str]:
+    """One line naming the first run, the losses and the env step that went non-finite, or None.
+
+    With the chunk's per-iteration ``metrics`` ([R, L] arrays) and the env
+    step ``start_steps`` the chunk began at, the step is exact and the losses
+    named first are those non-finite at that step (others of the chunk follow
+    as "then also"); otherwise the chunk's end is named. ``last_good`` is the
+    newest checkpoint's env step (None: no checkpoint saved; -1: not known).
+    Iterations before ``warmup_steps`` (whose metrics are NaN: nothing was
+    learnt yet) are not counted.
+    """
     bad = np.flatnonzero(bits)
     if bad.size == 0:
         return None
     r = int(bad[0])
     names = [n for i, n in enumerate(T.LOSS_NAMES) if int(bits[r]) >> i & 1]
-    return (f"non-finite {', '.join(names)} in run {r} ({labels[r]}) by env step {env_steps}; "
-            f"stopped (last good checkpoint kept)")
+    skip = max(0, -(-(warmup_steps - start_steps) // num_envs))  # warm-up iterations in this chunk
+    firsts = _first_bad_iterations(metrics, r, names, skip)
+    if firsts:
+        first = min(firsts.values())
+        now = [n for n in names if firsts.get(n) == first]
+        later = [n for n in names if n not in now]
+        where = f"at env step {start_steps + (first + 1) * num_envs}"
+        where += f" (then also {', '.join(later)})" if later else ""
+    else:
+        now, where = names, f"by env step {env_steps}"
+    kept = ("last good checkpoint kept" if last_good == -1 else "no checkpoint saved"
+            if last_good is None else f"last good checkpoint: env step {last_good}")
+    return f"non-finite {', '.join(now)} in run {r} ({labels[r]}) {where}; stopped ({kept})"
+
+
+def _first_bad_iterations(metrics, r: int, names, skip: int = 0) -> Dict[str, int]:
+    """name -> index (within the chunk) of run r's first iteration from ``skip`` on that is non-finite."""
+    out: Dict[str, int] = {}
+    for n in names if metrics is not None else ():
+        x = metrics.get("w_mean" if n == "weights" else n)
+        if x is not None:
+            idx = np.flatnonzero(~np.isfinite(np.asarray(x)[r][skip:])) + skip
+            if idx.size:
+                out[n] = int(idx[0])
+    return out
+
+
+def check_memory(cfg: Config, num_runs: int, spec=None) -> int:
+    """Refuse (ConfigError) replay buffers that cannot fit the device; returns their bytes.
+
+    Estimated before anything is allocated: ``replay.nbytes`` of one run
+    times ``num_runs``, against :func:`foda_jax.runinfo.device_memory_bytes`.
+    """
+    from foda_jax import envs, replay, runinfo
+    from foda_jax.agent import env_kwargs
+    from foda_jax.config import ConfigError
+
+    spec = spec if spec is not None else envs.make(cfg.env, **env_kwargs(cfg))
+    per_run = replay.nbytes(T.example_transition(spec), cfg.buffer_size)
+    need = per_run * num_runs
+    have, where = runinfo.device_memory_bytes()
+    if have is not None and need > have:
+        hb = runinfo.human_bytes
+        raise ConfigError(f"replay buffers need {hb(need)} ({num_runs} run(s) x {cfg.buffer_size} slots x "
+                          f"{per_run // cfg.buffer_size} B) but {where} has {hb(have)}; "
+                          f"lower --buffer-size or the number of runs")
+    return need
 
 
 class Logger:
@@ -108,6 +168,7 @@ class Logger:
             w.writerows(rows)
 
     def close(self):
+        """Flush and close the TensorBoard writer."""
         if self.tb is not None:
             self.tb.close()
 
@@ -132,76 +193,145 @@ def ascii_curve(xs: Sequence[int], ys: Sequence[float], width: int = 60, height:
 
 
 class Programs:
-    """The jitted, run-vmapped functions of one RunSpec (compiled once each)."""
+    """The jitted, run-vmapped functions of one RunSpec (compiled once each).
+
+    ``chunk`` runs ``chunk_iters`` iterations; ``chunk_of(n)`` any other
+    length (compiled on first use: a run's last, shorter chunk).
+    """
 
     def __init__(self, ag: Agent, chunk_iters: int, eval_episodes: int):
+        self.ag, self.chunk_iters = ag, chunk_iters
         self.init = jax.jit(jax.vmap(lambda k, h: T.init_state(ag, k, h)))
-        self.chunk = jax.jit(jax.vmap(T.make_chunk(ag, chunk_iters)), donate_argnums=0)
+        self.chunk = self._make_chunk(chunk_iters)
+        self._chunks = {chunk_iters: self.chunk}
         self.evaluate = jax.jit(jax.vmap(T.make_eval(ag, eval_episodes)))
+
+    def _make_chunk(self, n: int):
+        return jax.jit(jax.vmap(T.make_chunk(self.ag, n)), donate_argnums=0)
+
+    def chunk_of(self, n: int):
+        """The jitted chunk of ``n`` iterations."""
+        if n not in self._chunks:
+            self._chunks[n] = self._make_chunk(n)
+        return self._chunks[n]
 
 
 def run(spec: RunSpec, run_dir: str, eval_every: int = 5_000, progress: bool = True,
         ckpt=None, state=None, log=print) -> Dict[str, object]:
     """Train every run of ``spec`` to cfg.total_steps env steps per run.
 
-    ``ckpt`` (a foda_jax.checkpoint.Manager or None) saves at its interval and
-    at the end; ``state`` resumes from a restored run-stacked TrainState.
-    Returns a summary dict (final eval returns, wall time, env-steps/s).
-    Raises NonFiniteError (after writing logs) if any loss went non-finite.
+    Chunks end on multiples of ``cfg.chunk_steps`` (and at the end), so a
+    resumed run cuts its chunks where an uninterrupted one does. ``ckpt``
+    (a foda_jax.checkpoint.Manager or None) saves at its interval and at the
+    end; ``state`` resumes from a restored run-stacked TrainState. Returns a
+    summary dict (final eval returns, wall time, env-steps/s). Raises
+    NonFiniteError (after writing logs, without saving) if a loss went
+    non-finite, and ConfigError if the replay buffers cannot fit in memory.
     """
     cfg = spec.cfg
     ag = build(cfg)
+    if state is None:
+        check_memory(cfg, spec.num_runs, ag.spec)
     os.makedirs(run_dir, exist_ok=True)
     iters_total = max(1, cfg.total_steps // cfg.num_envs)
-    chunk_iters = max(1, min(cfg.chunk_steps // cfg.num_envs, iters_total))
-    progs = Programs(ag, chunk_iters, cfg.eval_episodes)
+    progs = Programs(ag, max(1, cfg.chunk_steps // cfg.num_envs), cfg.eval_episodes)
     resumed = state is not None
     state = state if resumed else progs.init(spec.keys, spec.hypers)
     logger = Logger(run_dir, spec.labels, append=resumed)
-    eval_key = jax.random.fold_in(spec.keys[0], 12345)
     it = int(np.asarray(state.step).reshape(-1)[0])
-    xs, ys, t0, steps0, evals = [], [], time.time(), it, None
-    t_first, it_first = None, it
+    loop = _Loop(spec, progs, eval_every, it, log)
     bar = _progress_bar(progress, iters_total * cfg.num_envs, it * cfg.num_envs)
     if bar is not None and log is print:
-        log = bar.write
+        loop.log = bar.write
     try:
-        while it < iters_total:
-            state, metrics = progs.chunk(state)
-            it += chunk_iters
-            env_steps = it * cfg.num_envs
-            summary = chunk_summary(metrics)
-            msg = nonfinite_message(np.asarray(state.nonfinite), spec.labels, env_steps)
-            if msg is not None:
-                logger.write(env_steps, summary, None)
-                raise NonFiniteError(msg)
-            due = (env_steps // eval_every) != ((env_steps - chunk_iters * cfg.num_envs) // eval_every)
-            evals = None
-            if due or it >= iters_total:
-                keys = jax.random.split(jax.random.fold_in(eval_key, it), spec.num_runs)
-                evals = np.asarray(progs.evaluate(state.actor.params, keys))
-                xs.append(env_steps), ys.append(float(np.mean(evals)))
-                log(f"env_steps {env_steps:>9d}  eval_return {np.mean(evals):9.2f} "
-                    f"(+- {np.std(evals):.2f} over {spec.num_runs} runs)")
-            logger.write(env_steps, summary, evals)
-            if t_first is None:  # rates exclude the first chunk, which compiles
-                t_first, it_first = time.time(), it
-            rate = (it - it_first) * cfg.num_envs * spec.num_runs / max(time.time() - t_first, 1e-9)
-            _advance(bar, chunk_iters * cfg.num_envs, rate)
-            if ckpt is not None:
-                ckpt.maybe_save(env_steps, state, force=it >= iters_total)
+        while loop.it < iters_total:
+            state = loop.step(state, iters_total, logger, ckpt)
+            _advance(bar, loop.last_n * cfg.num_envs, loop.rate())
     finally:
         logger.close()
         if bar is not None:
             bar.close()
-    wall = time.time() - t0
-    if xs:
-        log(ascii_curve(xs, ys))
-    summary = {"final_eval": [float(x) for x in evals] if evals is not None else None,
-               "wall_s": wall, "env_steps_per_s": (it - steps0) * cfg.num_envs * spec.num_runs / wall}
-    with open(os.path.join(run_dir, "summary.json"), "w") as f:
-        json.dump({"labels": spec.labels, **summary}, f, indent=1, default=str)
-    return {"state": state, **summary}
+    return loop.finish(run_dir, state)
+
+
+class _Loop:
+    """The host loop's bookkeeping: one call of :meth:`step` per chunk."""
+
+    def __init__(self, spec: RunSpec, progs: Programs, eval_every: int, it: int, log):
+        self.spec, self.progs, self.eval_every, self.log = spec, progs, eval_every, log
+        self.cfg = spec.cfg
+        self.it = self.it0 = self.it_first = it
+        self.eval_key = jax.random.fold_in(spec.keys[0], 12345)
+        self.xs, self.ys, self.evals, self.t0, self.t_first, self.last_n = [], [], None, time.time(), None, 0
+        self.poisoned = False
+
+    def step(self, state, iters_total: int, logger: "Logger", ckpt):
+        """Run one chunk to the next boundary; stop on non-finite, eval, log, checkpoint."""
+        cfg, c = self.cfg, self.progs.chunk_iters
+        n = min((self.it // c + 1) * c, iters_total) - self.it
+        state = self._maybe_poison(state)
+        prev = self.it * cfg.num_envs
+        state, metrics = self.progs.chunk_of(n)(state)
+        self.it, self.last_n = self.it + n, n
+        env_steps = self.it * cfg.num_envs
+        summary = chunk_summary(metrics)
+        bits = np.asarray(state.nonfinite)
+        if bits.any():
+            last = None if ckpt is None else ckpt.latest_step() if hasattr(ckpt, "latest_step") else -1
+            msg = nonfinite_message(bits, self.spec.labels, env_steps, metrics, prev, cfg.num_envs, last,
+                                    cfg.warmup_steps)
+            logger.write(env_steps, summary, None)
+            raise NonFiniteError(msg)
+        final = self.it >= iters_total
+        self.evals = self._evaluate(state, env_steps) if final or _crossed(prev, env_steps, self.eval_every) else None
+        logger.write(env_steps, summary, self.evals)
+        if self.t_first is None:  # rates exclude the first chunk, which compiles
+            self.t_first, self.it_first = time.time(), self.it
+        if ckpt is not None:
+            ckpt.maybe_save(env_steps, state, force=final)
+        return state
+
+    def _maybe_poison(self, state):
+        """The debug_nan_at_step test hook: NaN every stored reward once the step is reached."""
+        k = self.cfg.debug_nan_at_step
+        if k < 0 or self.poisoned or self.it * self.cfg.num_envs < k:
+            return state
+        self.poisoned = True
+        data = state.replay.data
+        return state.replace(replay=state.replay.replace(
+            data=data.replace(reward=jnp.full_like(data.reward, jnp.nan))))
+
+    def _evaluate(self, state, env_steps: int) -> np.ndarray:
+        keys = jax.random.split(jax.random.fold_in(self.eval_key, self.it), self.spec.num_runs)
+        evals = np.asarray(self.progs.evaluate(state.actor.params, keys))
+        self.xs.append(env_steps), self.ys.append(float(np.mean(evals)))
+        self.log(f"env_steps {env_steps:>9d}  eval_return {np.mean(evals):9.2f} "
+                 f"(+- {np.std(evals):.2f} over {self.spec.num_runs} runs)")
+        return evals
+
+    def rate(self) -> float:
+        """Env steps per second over all runs, since the first (compiling) chunk."""
+        if self.t_first is None:
+            return 0.0
+        steps = (self.it - self.it_first) * self.cfg.num_envs * self.spec.num_runs
+        return steps / max(time.time() - self.t_first, 1e-9)
+
+    def finish(self, run_dir: str, state) -> Dict[str, object]:
+        """Print the curve, write summary.json, return the summary dict."""
+        wall = time.time() - self.t0
+        if self.xs:
+            self.log(ascii_curve(self.xs, self.ys))
+        evals = self.evals
+        summary = {"final_eval": [float(x) for x in evals] if evals is not None else None, "wall_s": wall,
+                   "env_steps_per_s": (self.it - self.it0) * self.cfg.num_envs * self.spec.num_runs / wall}
+        with open(os.path.join(run_dir, "summary.json"), "w") as f:
+            json.dump({"labels": self.spec.labels, **summary}, f, indent=1, default=str)
+        return {"state": state, **summary}
+
+
+def _crossed(prev: int, now: int, every: int) -> bool:
+    """Whether (prev, now] contains a multiple of ``every`` (never, if every <= 0)."""
+    return every > 0 and now // every != prev // every
 
 
 def _progress_bar(enabled: bool, total: int, initial: int):

@@ -152,8 +152,9 @@ def test_every_method_trains_pendulum_with_finite_losses_in_one_program():
     st, m = train(keys, hyper)
     assert np.asarray(m["w_std"]).shape == (len(hs), 300)
     assert np.all(np.asarray(st.nonfinite) == 0)
+    learning = np.arange(300) >= cfg.warmup_steps  # metrics are NaN before learning starts
     for k, v in m.items():
-        assert np.all(np.isfinite(np.asarray(v))), k
+        assert np.all(np.isfinite(np.asarray(v)[:, learning])), k
     w_std = np.asarray(m["w_std"])[:, -50:].mean(1)
     assert w_std[0] == 0.0 and np.all(w_std[1:] > 0)  # sac unweighted, the others not
     assert train._cache_size() == 1
@@ -164,5 +165,5 @@ def test_per_trains_pendulum_with_finite_losses():
     st, m = jax.jit(T.make_train(cfg))(jax.random.PRNGKey(0), hyper_for("per"))
     assert int(st.nonfinite) == 0
     for k, v in m.items():
-        assert np.all(np.isfinite(np.asarray(v))), k
+        assert np.all(np.isfinite(np.asarray(v)[cfg.warmup_steps:])), k
     assert float(jnp.max(st.replay.priority)) > 0

@@ -1,0 +1,368 @@
+"""Checkpoints of a whole run directory, with orbax (layout: docs/runs.md).
+
+``RUN_DIR/checkpoints/<env_step>/`` holds two orbax items:
+
+* ``state``: the run-stacked TrainState (every network, target and
+  optimiser state, the replay buffer, env states, RNG keys, counters and
+  Hyper), saved from a host copy;
+* ``meta``: JSON with a format name and version, the Config, the RunSpec
+  labels and keys, the driver options (eval/checkpoint interval, keep), the
+  CLI's arguments, the length of ``metrics.csv`` at that moment, and a CRC32
+  of every state leaf (orbax does not checksum data; we verify on load).
+
+Orbax writes each step into ``<step>.orbax-checkpoint-tmp-*`` and renames it
+when complete, and deletes checkpoints beyond the newest ``keep`` only after
+that rename, so a kill mid-save leaves the previous checkpoints intact; an
+unfinished temporary directory is never listed as a step (and is cleaned up
+when a writable :class:`Manager` opens the directory on resume).
+
+:func:`load` only reads: a failed load leaves the run directory untouched.
+"""
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import logging
+import os
+import shutil
+import time
+import zlib
+from typing import Dict, List, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import orbax.checkpoint as ocp
+
+from foda_jax.config import Config, ConfigError, Hyper
+from foda_jax.runinfo import config_dict
+
+FORMAT = "foda_jax.checkpoint"
+FORMAT_VERSION = 1
+SUBDIR = "checkpoints"
+DISCARDED = "discarded"  # where --resume-step moves the checkpoints after the chosen one
+METRICS = "metrics.csv"
+
+
+class CheckpointError(ConfigError):
+    """A missing, foreign, corrupt or incompatible checkpoint; one line, CLI exit 2."""
+
+
+def checkpoint_dir(run_dir: str) -> str:
+    """``RUN_DIR/checkpoints``."""
+    return os.path.join(os.path.abspath(run_dir), SUBDIR)
+
+
+@contextlib.contextmanager
+def _quiet():
+    """Hide orbax's absl INFO/WARNING chatter (errors still show) for one call."""
+    log = logging.getLogger("absl")
+    level = log.level
+    log.setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        log.setLevel(level)
+
+
+def _orbax(directory: str, keep: Optional[int] = None, read_only: bool = False) -> ocp.CheckpointManager:
+    """A synchronous orbax manager over ``directory`` (read-only: creates and deletes nothing)."""
+    with _quiet():
+        opts = ocp.CheckpointManagerOptions(
+            read_only=read_only, create=not read_only, cleanup_tmp_directories=not read_only,
+            enable_async_checkpointing=False,
+            preservation_policy=None if keep is None else ocp.checkpoint_managers.LatestN(keep),
+            atomicity_options=ocp.options.AtomicityOptions(mode=ocp.options.AtomicityMode.ATOMIC_RENAME))
+        return ocp.CheckpointManager(directory, options=opts)
+
+
+# --- (de)serialising the pieces of a RunSpec ---------------------------------
+def config_from_dict(d: dict) -> Config:
+    """Inverse of :func:`foda_jax.runinfo.config_dict`; unknown fields are refused."""
+    known = {f.name for f in dataclasses.fields(Config)}
+    extra = sorted(set(d) - known)
+    if extra:
+        raise CheckpointError(f"checkpoint config has fields this foda_jax does not know: {', '.join(extra)}")
+    d = dict(d)
+    if "hidden" in d:
+        d["hidden"] = tuple(d["hidden"])
+    if d.get("learners") is not None:
+        d["learners"] = frozenset(d["learners"])
+    return Config(**d)
+
+
+def keys_to_list(keys) -> list:
+    """Run keys [R] (raw uint32 or typed) as nested lists of ints."""
+    if jax.dtypes.issubdtype(keys.dtype, jax.dtypes.prng_key):
+        keys = jax.random.key_data(keys)
+    return np.asarray(keys).tolist()
+
+
+def keys_from_list(data) -> jax.Array:
+    """Raw uint32 PRNG keys from :func:`keys_to_list`'s output."""
+    return jnp.asarray(np.asarray(data, np.uint32))
+
+
+def leaf_checksums(tree) -> Dict[str, int]:
+    """CRC32 of every leaf's bytes (with its dtype and shape), keyed by its tree path."""
+    out = {}
+    for path, x in jax.tree_util.tree_leaves_with_path(tree):
+        a = np.ascontiguousarray(np.asarray(x))
+        head = f"{a.dtype.str}{a.shape}".encode()
+        out[jax.tree_util.keystr(path)] = zlib.crc32(a.reshape(-1).view(np.uint8), zlib.crc32(head))
+    return out
+
+
+def metrics_length(run_dir: str) -> Dict[str, int]:
+    """Bytes and data rows of ``RUN_DIR/metrics.csv`` (0 if absent)."""
+    path = os.path.join(run_dir, METRICS)
+    if not os.path.exists(path):
+        return {"bytes": 0, "rows": 0}
+    with open(path, "rb") as f:
+        lines = f.read().count(b"\n")
+    return {"bytes": os.path.getsize(path), "rows": max(0, lines - 1)}
+
+
+# --- writing ---------------------------------------------------------------
+class Manager:
+    """Saves a run's TrainState and metadata under ``RUN_DIR/checkpoints``.
+
+    ``every`` env steps (0: only when forced, i.e. at the end) at chunk
+    boundaries, keeping the newest ``keep``. ``meta`` is extra JSON stored in
+    every checkpoint (the CLI puts its options and arguments there).
+    """
+
+    def __init__(self, run_dir: str, spec, every: int, keep: int = 3, meta: Optional[dict] = None):
+        if every < 0 or keep < 1:
+            raise ConfigError(f"checkpoint interval must be >= 0 and keep >= 1, got {every}, {keep}")
+        self.run_dir, self.spec, self.every, self.keep = run_dir, spec, int(every), int(keep)
+        self.extra = dict(meta or {})
+        self.dir = checkpoint_dir(run_dir)
+        self._mgr = _orbax(self.dir, keep=self.keep)
+        self._last = self.latest_step() or 0
+
+    def all_steps(self) -> List[int]:
+        """Env steps of the finished checkpoints, ascending."""
+        return sorted(self._mgr.all_steps())
+
+    def latest_step(self) -> Optional[int]:
+        """Env step of the newest finished checkpoint, or None."""
+        steps = self.all_steps()
+        return steps[-1] if steps else None
+
+    def exists(self) -> bool:
+        """Whether any finished checkpoint exists."""
+        return bool(self.all_steps())
+
+    def maybe_save(self, env_steps: int, state, force: bool = False) -> bool:
+        """Save if a multiple of ``every`` was passed since the last save, or ``force``."""
+        due = self.every > 0 and env_steps // self.every > self._last // self.every
+        if not (due or force) or env_steps in self.all_steps():
+            return False
+        self.save(env_steps, state)
+        return True
+
+    def save(self, env_steps: int, state) -> None:
+        """Write the checkpoint of ``state`` at ``env_steps`` now (blocking, atomic)."""
+        host = jax.device_get(state)
+        meta = {"format": FORMAT, "version": FORMAT_VERSION, "env_steps": int(env_steps),
+                "iterations": int(np.asarray(host.step).reshape(-1)[0]),
+                "config": config_dict(self.spec.cfg), "labels": self.spec.labels,
+                "keys": keys_to_list(self.spec.keys), "metrics": metrics_length(self.run_dir),
+                "checksums": leaf_checksums(host), "saved_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+                **self.extra}
+        args = ocp.args.Composite(state=ocp.args.StandardSave(host), meta=ocp.args.JsonSave(meta))
+        with _quiet():
+            self._mgr.save(int(env_steps), args=args, force=True)
+            self._mgr.wait_until_finished()
+        self._last = int(env_steps)
+
+    def restore(self, like=None, step: Optional[int] = None):
+        """The (verified) state of checkpoint ``step`` (default newest), on the device.
+
+        ``like`` is accepted for the experiments' checkpointer interface; the
+        structure comes from the saved config.
+        """
+        return load(self.run_dir, step=step).state
+
+    def close(self) -> None:
+        """Release orbax's resources."""
+        with _quiet():
+            self._mgr.close()
+
+
+# --- reading -----------------------------------------------------------------
+@dataclasses.dataclass
+class Restored:
+    """A loaded checkpoint: the RunSpec to continue, the state, its metadata."""
+
+    spec: object  # foda_jax.driver.RunSpec
+    state: object  # run-stacked TrainState on the default device
+    meta: dict
+    step: int  # env steps done
+
+
+def open_run(run_dir: str) -> ocp.CheckpointManager:
+    """A read-only orbax manager of a run directory's checkpoints; refuses non-run dirs."""
+    if not os.path.isdir(run_dir):
+        what = "is not a directory" if os.path.exists(run_dir) else "does not exist"
+        raise CheckpointError(f"run directory {run_dir} {what}")
+    d = checkpoint_dir(run_dir)
+    if not os.path.isdir(d):
+        raise CheckpointError(f"{run_dir} is not a foda_jax run directory (no {SUBDIR}/ inside)")
+    mgr = _orbax(d, read_only=True)
+    if not mgr.all_steps():
+        raise CheckpointError(f"{run_dir} has no finished checkpoint in {SUBDIR}/")
+    return mgr
+
+
+def read_meta(mgr: ocp.CheckpointManager, step: int) -> dict:
+    """The validated JSON metadata of checkpoint ``step``."""
+    where = f"checkpoint {step} in {mgr.directory}"
+    try:
+        with _quiet():
+            meta = mgr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore())).meta
+    except Exception as e:  # orbax raises many types; any of them means unreadable
+        raise CheckpointError(f"{where} has no readable foda_jax metadata "
+                              f"(foreign or corrupt: {_first_line(e)})") from None
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        raise CheckpointError(f"{where} is not a foda_jax checkpoint (foreign format)")
+    if meta.get("version") != FORMAT_VERSION:
+        raise CheckpointError(f"{where} has format version {meta.get('version')}; "
+                              f"this foda_jax reads version {FORMAT_VERSION}")
+    for k in ("env_steps", "config", "labels", "keys", "metrics", "checksums"):
+        if k not in meta:
+            raise CheckpointError(f"{where} metadata lacks {k!r} (corrupt)")
+    return meta
+
+
+def abstract_state(cfg: Config, keys: jax.Array, ag=None):
+    """ShapeDtypeStructs of the run-stacked TrainState of ``cfg`` (nothing allocated)."""
+    from foda_jax import train as T
+    from foda_jax.agent import build
+
+    ag = ag if ag is not None else build(cfg)
+    hypers = jax.tree_util.tree_map(lambda _: jax.ShapeDtypeStruct((keys.shape[0],), jnp.float32), Hyper())
+    return jax.eval_shape(jax.vmap(lambda k, h: T.init_state(ag, k, h)), keys, hypers)
+
+
+def read_state(mgr: ocp.CheckpointManager, step: int, meta: dict, abstract):
+    """The host (numpy) state of checkpoint ``step``, checked against ``meta``'s checksums."""
+    where = f"checkpoint {step} in {mgr.directory}"
+    target = jax.tree_util.tree_map(lambda s: np.zeros(s.shape, s.dtype), abstract)  # lazily zeroed
+    try:
+        with _quiet():
+            host = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(target))).state
+    except Exception as e:
+        raise CheckpointError(f"{where} is corrupt or does not match its config ({_first_line(e)})") from None
+    sums = leaf_checksums(host)
+    bad = [k for k in meta["checksums"] if sums.get(k) != meta["checksums"][k]]
+    if bad or set(sums) != set(meta["checksums"]):
+        what = bad[0] if bad else "its tree structure"
+        raise CheckpointError(f"{where} is corrupt: {what} fails its checksum")
+    if int(np.asarray(host.step).reshape(-1)[0]) * meta["config"].get("num_envs", 1) != meta["env_steps"]:
+        raise CheckpointError(f"{where} is corrupt: its state's step does not match env step {meta['env_steps']}")
+    return host
+
+
+def load(run_dir: str, step: Optional[int] = None, check_memory: bool = True) -> Restored:
+    """Read and verify checkpoint ``step`` (default: newest) of ``run_dir``; modifies nothing.
+
+    Raises CheckpointError (one line) for a non-run directory, a foreign or
+    corrupt checkpoint; when the chosen one is corrupt, the message names the
+    earlier checkpoints that ``--resume-step`` can fall back to.
+    """
+    from foda_jax import driver
+    from foda_jax.agent import build
+
+    with _chosen(run_dir, step) as (mgr, step):
+        meta = read_meta(mgr, step)
+        cfg, keys = _spec_parts(meta, f"checkpoint {step} in {mgr.directory}")
+        ag = build(cfg)
+        if check_memory:
+            driver.check_memory(cfg, keys.shape[0], ag.spec)
+        host = read_state(mgr, step, meta, abstract_state(cfg, keys, ag))
+    state = jax.device_put(host)
+    spec = driver.RunSpec(cfg, list(meta["labels"]), state.hyper, keys)
+    return Restored(spec, state, meta, step)
+
+
+def peek(run_dir: str, step: Optional[int] = None) -> dict:
+    """The validated metadata of checkpoint ``step`` (default: newest), without reading the state."""
+    with _chosen(run_dir, step) as (mgr, step):
+        meta = read_meta(mgr, step)
+        _spec_parts(meta, f"checkpoint {step} in {mgr.directory}")
+    return meta
+
+
+@contextlib.contextmanager
+def _chosen(run_dir: str, step: Optional[int]):
+    """(read-only manager, step) of ``run_dir``; a CheckpointError inside gets the fallback hint."""
+    mgr = open_run(run_dir)
+    try:
+        steps = sorted(mgr.all_steps())
+        if step is not None and step not in steps:
+            raise CheckpointError(f"{run_dir} has no checkpoint at env step {step}; "
+                                  f"it has {', '.join(map(str, steps))}")
+        step = steps[-1] if step is None else step
+        try:
+            yield mgr, step
+        except CheckpointError as e:
+            earlier = [s for s in steps if s < step]
+            if not earlier:
+                raise
+            raise CheckpointError(f"{e}; earlier checkpoints: {', '.join(map(str, reversed(earlier)))} "
+                                  f"(continue from one with --resume-step {earlier[-1]})") from None
+    finally:
+        mgr.close()
+
+
+def _spec_parts(meta: dict, where: str):
+    """(Config, keys) from checkpoint metadata; CheckpointError if they are malformed."""
+    try:
+        cfg = config_from_dict(meta["config"]).validate()
+        keys = keys_from_list(meta["keys"])
+    except CheckpointError:
+        raise
+    except (TypeError, ValueError, OverflowError) as e:
+        raise CheckpointError(f"{where} has corrupt metadata ({_first_line(e)})") from None
+    if keys.ndim != 2 or keys.shape[0] != len(meta["labels"]):
+        raise CheckpointError(f"{where} has corrupt metadata (keys do not match the runs)")
+    return cfg, keys
+
+
+def _first_line(e: BaseException) -> str:
+    text = str(e).strip().splitlines()
+    return f"{type(e).__name__}: {text[0][:200]}" if text else type(e).__name__
+
+
+# --- preparing a run directory for a resume ----------------------------------
+def check_metrics(run_dir: str, meta: dict) -> None:
+    """Refuse a resume whose metrics.csv is shorter than when the checkpoint was taken."""
+    want = int(meta["metrics"]["bytes"])
+    have = metrics_length(run_dir)["bytes"]
+    if have < want:
+        raise CheckpointError(f"{os.path.join(run_dir, METRICS)} has {have} bytes, fewer than the "
+                              f"{want} it had at checkpoint {meta['env_steps']}; it was modified")
+
+
+def truncate_metrics(run_dir: str, meta: dict) -> int:
+    """Cut metrics.csv back to its length at the checkpoint; returns the rows dropped."""
+    check_metrics(run_dir, meta)
+    path = os.path.join(run_dir, METRICS)
+    before = metrics_length(run_dir)["rows"]
+    if os.path.exists(path):
+        os.truncate(path, int(meta["metrics"]["bytes"]))
+    return before - metrics_length(run_dir)["rows"]
+
+
+def discard_after(run_dir: str, step: int) -> List[int]:
+    """Move checkpoints newer than ``step`` to ``RUN_DIR/discarded/<stamp>/`` (never deletes)."""
+    d = checkpoint_dir(run_dir)
+    newer = sorted(int(n) for n in os.listdir(d) if n.isdigit() and int(n) > step)
+    if newer:
+        dest = os.path.join(os.path.abspath(run_dir), DISCARDED, time.strftime("%Y%m%d-%H%M%S"))
+        os.makedirs(dest, exist_ok=True)
+        for s in newer:
+            shutil.move(os.path.join(d, str(s)), os.path.join(dest, str(s)))
+    return newer

@@ -1,0 +1,140 @@
+"""Bad input to the real CLI (``python -m foda_jax.train``): one line on stderr, exit 2.
+
+The subprocesses are started together and awaited together (each costs a
+few seconds of imports), so the file stays fast. The resume cases run
+against a real run directory and must leave it byte-for-byte unchanged.
+"""
+from __future__ import annotations
+
+import hashlib
+import os
+import subprocess
+import sys
+
+import pytest
+
+from foda_jax import cli
+
+# The tiny configuration of tests/test_checkpoint.py (same program: compiled once).
+BASE = ["--env", "pendulum", "--method", "foda", "--num-seeds", "2", "--hidden", "16,16",
+        "--batch-size", "16", "--buffer-size", "1000", "--fast-size", "100", "--warmup", "100",
+        "--chunk-steps", "100", "--eval-every", "200", "--checkpoint-every", "200",
+        "--eval-episodes", "2", "--keep", "3", "--no-progress"]
+
+
+def snapshot(root) -> dict:
+    """relative path -> sha256 (None for directories) of everything under root."""
+    out = {}
+    for d, dirs, files in os.walk(root):
+        out.update({os.path.relpath(os.path.join(d, n), root): None for n in dirs})
+        for n in files:
+            with open(os.path.join(d, n), "rb") as f:
+                out[os.path.relpath(os.path.join(d, n), root)] = hashlib.sha256(f.read()).hexdigest()
+    return out
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    """A real, finished 200-step run directory (two checkpoints: 100 is not one, 200 is)."""
+    d = tmp_path_factory.mktemp("cli") / "run"
+    assert cli.main(BASE + ["--steps", "200", "--checkpoint-every", "100", "--run-dir", str(d)]) == 0
+    return d
+
+
+def dirs(tmp):
+    """A plain directory and one with a foreign checkpoints/ folder."""
+    plain, foreign = tmp / "not_a_run", tmp / "foreign"
+    plain.mkdir()
+    (plain / "notes.txt").write_text("hello")
+    (foreign / "checkpoints" / "5").mkdir(parents=True)
+    (foreign / "checkpoints" / "5" / "blob").write_bytes(os.urandom(64))
+    return plain, foreign
+
+
+def subprocess_cases(run_dir, tmp):
+    """(name, argv, text the error line must contain), run through ``python -m foda_jax.train``."""
+    plain, _ = dirs(tmp)
+    fresh = ["--steps", "200", "--no-progress", "--run-dir", str(tmp / "never")]
+    return [
+        ("env", ["--env=nope"] + fresh, "unknown env 'nope'; valid names: "),
+        ("method", ["--method=nope"] + fresh, "unknown method 'nope'; valid: sac, lfiw, foda"),
+        ("batch0", ["--batch-size=0"] + fresh, "batch_size must be positive, got 0"),
+        ("batch>buffer", ["--batch-size=2000", "--buffer-size=1000"] + fresh,
+         "batch_size 2000 exceeds buffer_size 1000"),
+        ("fast>buffer", ["--fast-size=2000", "--buffer-size=1000"] + fresh,
+         "fast_size 2000 exceeds buffer_size 1000"),
+        # 2e9 slots x 66 B x 64 runs = 8.4 TB: refused before anything is allocated
+        ("memory", ["--buffer-size=2000000000", "--num-seeds=64"] + fresh, "replay buffers need "),
+        ("not-a-run", ["--resume", str(plain)], "is not a foda_jax run directory"),
+        ("hidden", ["--resume", str(run_dir), "--hidden=32,32"],
+         "cannot change hidden (saved (16, 16), given (32, 32))"),
+    ]
+
+
+def in_process_cases(run_dir, tmp):
+    """More bad inputs, through ``cli.main`` in this process (same code path, no start-up cost)."""
+    _, foreign = dirs(tmp)
+    fresh = ["--steps", "200", "--no-progress", "--run-dir", str(tmp / "never")]
+    r = ["--resume", str(run_dir), "--no-progress"]
+    return [
+        ("hidden0", ["--hidden=0,16"] + fresh, "hidden sizes must be positive"),
+        ("steps0", ["--steps=0", "--run-dir", str(tmp / "never")], "total_steps must be positive"),
+        ("eval0", ["--eval-every=0"] + fresh, "--eval-every must be positive"),
+        ("keep0", ["--keep=0"] + fresh, "--keep must be >= 1"),
+        ("existing", BASE + ["--steps", "200", "--run-dir", str(run_dir)], "already holds a run"),
+        ("missing", ["--resume", str(tmp / "nowhere")], "does not exist"),
+        ("foreign", ["--resume", str(foreign)], "no readable foda_jax metadata"),
+        ("step-alone", ["--resume-step=100"] + fresh, "--resume-step needs --resume"),
+        ("buffer", r + ["--buffer-size=2000", "--steps=400"], "cannot change buffer_size"),
+        ("seeds", r + ["--num-seeds=3", "--steps=400"], "cannot change the set of runs"),
+        ("env-resume", r + ["--env=pointmass"], "cannot change env"),
+        ("lr", r + ["--critic-lr=0.1", "--steps=400"], "cannot change critic_lr"),
+        ("run-dir", r + ["--run-dir", str(tmp / "elsewhere")], "--run-dir cannot be given with --resume"),
+        ("shorter", r + ["--steps=100"], "--steps 100 is below the checkpoint's env step 200"),
+        ("chunk", r + ["--steps=400", "--chunk-steps=300"], "--chunk-steps 300 does not divide"),
+        ("step", r + ["--resume-step=150"], "has no checkpoint at env step 150; it has 100, 200"),
+    ]
+
+
+def check(name, rc, err, want):
+    """Exit code 2 and exactly one stderr line, "error: ...", containing ``want``."""
+    lines = err.strip().splitlines()
+    assert rc == 2, (name, rc, err[-2000:])
+    assert len(lines) == 1 and lines[0].startswith("error: "), (name, err[-2000:])
+    assert want in lines[0], (name, lines[0])
+
+
+def test_bad_inputs_real_cli(run_dir, tmp_path):
+    before = snapshot(run_dir)
+    todo = subprocess_cases(run_dir, tmp_path)
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    procs = [subprocess.Popen([sys.executable, "-m", "foda_jax.train", *argv], env=env, text=True,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE) for _, argv, _ in todo]
+    for (name, _, want), p in zip(todo, procs):
+        _, err = p.communicate(timeout=300)
+        check(name, p.returncode, err, want)
+    assert snapshot(run_dir) == before, "a refused command changed the run directory"
+    assert not (tmp_path / "never").exists(), "a refused fresh run created its run directory"
+
+
+def test_bad_inputs_in_process(run_dir, tmp_path, capsys):
+    before = snapshot(run_dir)
+    for name, argv, want in in_process_cases(run_dir, tmp_path):
+        capsys.readouterr()
+        rc = cli.main(argv)
+        check(name, rc, capsys.readouterr().err, want)
+    assert snapshot(run_dir) == before, "a refused command changed the run directory"
+    assert not (tmp_path / "never").exists()
+
+
+def test_env_message_lists_valid_names(capsys):
+    assert cli.main(["--env=nope"]) == 2
+    line = capsys.readouterr().err.strip()
+    assert "pendulum" in line and "pointmass" in line and "\n" not in line
+
+
+def test_complete_run_resumes_to_nothing(run_dir, capsys):
+    before = snapshot(run_dir)
+    assert cli.main(["--resume", str(run_dir), "--no-progress"]) == 0
+    assert "nothing to do" in capsys.readouterr().out
+    assert snapshot(run_dir) == before
