@@ -245,10 +245,16 @@ def _refuse_existing(run_dir: str) -> None:
 
 def _train(spec, run_dir: str, options: dict, args, ckpt, state=None) -> int:
     from foda_jax import driver
+    from foda_jax.envs import sim_names
 
+    # MetaWorld steps on the host CPU: same learning step, host-side env loop
+    loop = driver.run
+    if spec.cfg.env in sim_names.METAWORLD:
+        from foda_jax import host_loop
+        loop = host_loop.run
     try:
-        out = driver.run(spec, run_dir, eval_every=options["eval_every"], progress=not args.no_progress,
-                         ckpt=ckpt, state=state)
+        out = loop(spec, run_dir, eval_every=options["eval_every"], progress=not args.no_progress,
+                   ckpt=ckpt, state=state)
     finally:
         ckpt.close()
     print(f"done in {out['wall_s']:.1f}s, {out['env_steps_per_s']:,.0f} env-steps/s; "
