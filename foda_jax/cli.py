@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import itertools
 import os
 import sys
@@ -19,13 +20,14 @@ from typing import List, Optional
 
 import jax
 
+from foda_jax import sharding
 from foda_jax.config import (LEARNERS, METHODS, RESUMABLE_FIELDS, Config, ConfigError, changed_fields,
                              check_limits, default_eta0, hyper_for)
 
 EXIT_OK, EXIT_BAD_INPUT, EXIT_NONFINITE, EXIT_INTERRUPTED = 0, 2, 3, 130
 CHECKPOINT_CHUNKS = 5  # default --checkpoint-every: this many chunks
 # Flags a --resume may give besides the resumable Config fields (docs/runs.md).
-RESUME_OPTIONS = ("resume", "resume_step", "run_dir", "eval_every", "checkpoint_every", "keep",
+RESUME_OPTIONS = ("resume", "resume_step", "run_dir", "eval_every", "checkpoint_every", "keep", "devices",
                   "no_progress")
 # Flags of the Config fields a resumed run may change (config.RESUMABLE_FIELDS).
 RESUMABLE_FLAGS = {"steps": "total_steps", "chunk_steps": "chunk_steps", "eval_episodes": "eval_episodes",
@@ -97,6 +99,8 @@ def parser() -> argparse.ArgumentParser:
       help=f"env steps between checkpoints (default {CHECKPOINT_CHUNKS} chunks; 0: only at the end)")
     a("--keep", type=int, default=3, help="checkpoints kept")
     a("--no-progress", action="store_true", help="no progress bar")
+    a("--devices", type=sharding.parse_devices, default="all",
+      help="shard the runs over 'all' local devices (as many as divide the runs) or the first N (docs/scaling.md)")
     # test hook (docs/runs.md): NaN rewards from this env step on
     a("--debug-nan-at-step", type=int, default=-1, help=argparse.SUPPRESS)
     return p
@@ -210,21 +214,25 @@ def _fresh(args, argv: List[str]) -> int:
     """A new run: validate everything, then write run_info.json, train, checkpoint."""
     from foda_jax import driver, envs, runinfo
     from foda_jax.agent import env_kwargs
+    from foda_jax.envs import sim_names  # MetaWorld: the host loop, on one device
 
     cfg = config_from_args(args)
     labels, hypers, seeds = grid(args, cfg)
-    run_dir = args.run_dir or os.path.join(
-        "runs", f"{args.env}-{args.method.replace(',', '+')}-{time.strftime('%Y%m%d-%H%M%S')}")
+    host = sharding.host_slice(len(labels))  # several hosts: this one's runs (docs/scaling.md)
+    devs = sharding.resolve_devices(1 if cfg.env in sim_names.METAWORLD else args.devices, len(host))
+    run_dir = sharding.host_run_dir(args.run_dir or os.path.join(
+        "runs", f"{args.env}-{args.method.replace(',', '+')}-{time.strftime('%Y%m%d-%H%M%S')}"), host)
     _refuse_existing(run_dir)
-    driver.check_memory(cfg, len(labels), envs.make(cfg.env, **env_kwargs(cfg)))
+    driver.check_memory(cfg, len(host) // len(devs), envs.make(cfg.env, **env_kwargs(cfg)))
     keys = jax.vmap(jax.random.PRNGKey)(jax.numpy.asarray(seeds))
-    spec = driver.RunSpec(cfg, labels, driver.stack_hypers(hypers), keys)
+    spec = sharding.host_spec(driver.RunSpec(cfg, labels, driver.stack_hypers(hypers), keys), host)
+    labels = spec.labels
     options = {"eval_every": args.eval_every or max(cfg.chunk_steps, cfg.total_steps // 20),
                "checkpoint_every": (args.checkpoint_every if args.checkpoint_every is not None
                                     else CHECKPOINT_CHUNKS * cfg.chunk_steps),
                "keep": args.keep}
     print(f"{cfg.env}: {len(labels)} run(s) [{args.method}] x {cfg.total_steps} env steps, "
-          f"hidden {cfg.hidden}, batch {cfg.batch_size}, devices {jax.devices()[0].platform}; "
+          f"hidden {cfg.hidden}, batch {cfg.batch_size}, {len(devs)} {devs[0].platform} device(s); "
           f"logs in {run_dir}")
     from foda_jax import checkpoint  # imports orbax: only once the input is known to be good
 
@@ -248,7 +256,7 @@ def _train(spec, run_dir: str, options: dict, args, ckpt, state=None) -> int:
     from foda_jax.envs import sim_names
 
     # MetaWorld steps on the host CPU: same learning step, host-side env loop
-    loop = driver.run
+    loop = functools.partial(driver.run, devices=args.devices)
     if spec.cfg.env in sim_names.METAWORLD:
         from foda_jax import host_loop
         loop = host_loop.run
@@ -269,6 +277,7 @@ def _resume(args, argv: List[str]) -> int:
     given = given_flags(argv)
     if "run_dir" in given and os.path.abspath(args.run_dir) != os.path.abspath(args.resume):
         raise ConfigError("--run-dir cannot be given with --resume (the run continues in RUN_DIR)")
+    args.resume = sharding.host_run_dir(args.resume)  # this host's part of a multi-host run
     meta = checkpoint.peek(args.resume, step=args.resume_step)  # flags are checked before the state is read
     step, saved = meta["env_steps"], checkpoint.config_from_dict(meta["config"])
     cfg, options = resumed_config(meta, saved, given), resumed_options(meta, given)

@@ -217,7 +217,7 @@ class Programs:
 
 
 def run(spec: RunSpec, run_dir: str, eval_every: int = 5_000, progress: bool = True,
-        ckpt=None, state=None, log=print) -> Dict[str, object]:
+        ckpt=None, state=None, log=print, devices=None) -> Dict[str, object]:
     """Train every run of ``spec`` to cfg.total_steps env steps per run.
 
     Chunks end on multiples of ``cfg.chunk_steps`` (and at the end), so a
@@ -227,14 +227,19 @@ def run(spec: RunSpec, run_dir: str, eval_every: int = 5_000, progress: bool = T
     summary dict (final eval returns, wall time, env-steps/s). Raises
     NonFiniteError (after writing logs, without saving) if a loss went
     non-finite, and ConfigError if the replay buffers cannot fit in memory.
+    ``devices`` (None = all, or an int): the run axis is sharded over them
+    (foda_jax.sharding.ShardedPrograms; ValueError if they do not divide R).
     """
+    from foda_jax.sharding import ShardedPrograms
+
     cfg = spec.cfg
     ag = build(cfg)
+    progs = ShardedPrograms(ag, max(1, cfg.chunk_steps // cfg.num_envs), cfg.eval_episodes, devices,
+                            num_runs=spec.num_runs)
     if state is None:
-        check_memory(cfg, spec.num_runs, ag.spec)
+        check_memory(cfg, spec.num_runs // progs.num_devices, ag.spec)
     os.makedirs(run_dir, exist_ok=True)
     iters_total = max(1, cfg.total_steps // cfg.num_envs)
-    progs = Programs(ag, max(1, cfg.chunk_steps // cfg.num_envs), cfg.eval_episodes)
     resumed = state is not None
     state = state if resumed else progs.init(spec.keys, spec.hypers)
     logger = Logger(run_dir, spec.labels, append=resumed)
@@ -261,7 +266,8 @@ class _Loop:
         self.spec, self.progs, self.eval_every, self.log = spec, progs, eval_every, log
         self.cfg = spec.cfg
         self.it = self.it0 = self.it_first = it
-        self.eval_key = jax.random.fold_in(spec.keys[0], 12345)
+        # each run's eval episodes derive from its own key and the step only
+        self.eval_keys = jax.vmap(lambda k: jax.random.fold_in(k, 12345))(spec.keys)
         self.xs, self.ys, self.evals, self.t0, self.t_first, self.last_n = [], [], None, time.time(), None, 0
         self.poisoned = False
 
@@ -302,7 +308,7 @@ class _Loop:
             data=data.replace(reward=jnp.full_like(data.reward, jnp.nan))))
 
     def _evaluate(self, state, env_steps: int) -> np.ndarray:
-        keys = jax.random.split(jax.random.fold_in(self.eval_key, self.it), self.spec.num_runs)
+        keys = jax.vmap(lambda k: jax.random.fold_in(k, self.it))(self.eval_keys)
         evals = np.asarray(self.progs.evaluate(state.actor.params, keys))
         self.xs.append(env_steps), self.ys.append(float(np.mean(evals)))
         self.log(f"env_steps {env_steps:>9d}  eval_return {np.mean(evals):9.2f} "

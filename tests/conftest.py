@@ -9,8 +9,10 @@ import tempfile
 
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(tempfile.gettempdir(), "foda_jax_xla_cache"))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
-# Tests run short programs: cheaper LLVM optimisation compiles them faster.
-os.environ.setdefault("XLA_FLAGS", "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true")
+# Tests run short programs: skipping LLVM's expensive passes compiles them
+# faster. (Not --xla_backend_optimization_level=0: on XLA CPU it made vmapped
+# training go NaN, seen with jax 0.10.2.)
+os.environ.setdefault("XLA_FLAGS", "--xla_llvm_disable_expensive_passes=true")
 
 import pytest  # noqa: E402
 

@@ -1,0 +1,761 @@
+"""Throughput benchmark of the learner, the simulators and training end to end.
+
+``python -m experiments.bench [--quick] [--out DIR] [--sections S ...]``
+
+Sections (see docs/performance.md):
+
+* ``updates``: updates/s of the jitted learning step alone (a ``lax.scan`` of
+  :func:`foda_jax.train.learn` over a pre-filled buffer) per method and
+  network width, on a synthetic EnvSpec with cheetah-run's dims (17/6);
+* ``seeds``: the same step vmapped over 1..128 seeds (aggregate, per seed);
+* ``sim``: the wrapped ``batch_step`` alone, zero actions, in a scan;
+* ``e2e``: env-steps/s of the driver's jitted, vmapped chunk
+  (``make_chunk``: act + step + insert + learn) at two update ratios;
+* ``peer``: Brax's own SAC trainer on the same env and sizes.
+
+Every timed function is called twice untimed (compile + one warm run), then
+``--repeats`` times under ``jax.block_until_ready``; rows report the median
+(and min/max), the first call's wall time (compile included) and the jit
+cache size (1 = no retracing). ``DIR/bench.json`` is rewritten after every
+row, and ``DIR/bench.md`` holds the final table. Each section has a time
+budget; a row is skipped (and marked so) once its section or the whole run
+would overrun.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import functools
+import gc
+import json
+import math
+import os
+import platform
+import statistics
+import sys
+import time
+from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
+
+import jax
+import jax.numpy as jnp
+
+from foda_jax import driver, replay
+from foda_jax import train as T
+from foda_jax.agent import Agent, build
+from foda_jax.config import METHODS, Config, hyper_for
+from foda_jax.envs import wrapper
+from foda_jax.envs.base import EnvSpec
+
+SECTIONS = ("updates", "seeds", "sim", "e2e", "peer")
+BENCH_METHODS = ("sac", "lfiw", "foda", "remert", "remern")
+# Seconds per section (full mode) and the first row's expected cost, used to
+# skip a row that would overrun before any row of that section has run.
+BUDGETS = {"updates": 90.0, "seeds": 60.0, "sim": 70.0, "e2e": 170.0, "peer": 120.0}
+FIRST_ROW_ESTIMATE = {"updates": 5.0, "seeds": 5.0, "sim": 10.0, "e2e": 20.0, "peer": 45.0}
+QUICK_BUDGETS = {s: 600.0 for s in SECTIONS}  # quick mode: never skip a row
+MAX_SECONDS = 510.0  # whole run (full mode): inside a 9-minute device call
+SYNTH_OBS, SYNTH_ACT, SYNTH_EPISODE = 17, 6, 1000  # cheetah-run's dims
+
+
+@dataclasses.dataclass(frozen=True)
+class Sizes:
+    """Every size the sections use; ``FULL`` on the GPU, ``QUICK`` on a CPU."""
+
+    hiddens: Tuple[Tuple[int, ...], ...] = ((256, 256), (1024, 1024))
+    batch: int = 256
+    buffer: int = 1 << 20  # a multiple of every env count
+    fast: int = 10_000
+    updates_per_call: int = 500  # learn steps per timed call (updates section)
+    seed_counts: Tuple[int, ...] = (1, 8, 32, 128)
+    seed_methods: Tuple[str, ...] = ("foda", "sac")
+    seed_buffer: int = 1 << 17  # per seed (128 seeds x 2^17 slots fit one GPU)
+    seed_updates_per_call: int = 200
+    envs: Tuple[str, ...] = ("humanoid", "cheetah-run")
+    env_counts: Tuple[int, ...] = (1, 16, 1024)  # sim rows
+    e2e_counts: Tuple[int, ...] = (1, 16, 1024)  # e2e rows
+    sim_steps: int = 300  # scan length per timed call, <= 16 envs
+    sim_steps_big: int = 100  # ... for the largest env count
+    e2e_work: int = 1000  # updates + 4 per iteration, per timed chunk (sets its length)
+    e2e_max_iters: int = 300
+    e2e_hidden: Tuple[int, ...] = (256, 256)
+    peer_env: str = "humanoid"
+    peer_envs: int = 16
+    peer_steps_per_epoch: int = 100  # Brax training steps (of peer_envs env steps) per epoch
+    peer_epochs: int = 4  # the first compiles and is dropped
+    peer_prefill: int = 4096
+    jit_init: bool = True  # False: build initial states eagerly (fewer compiles on a CPU)
+
+
+FULL = Sizes()
+QUICK = Sizes(hiddens=((16, 16),), batch=16, buffer=2048, fast=256, updates_per_call=20,
+              seed_counts=(1, 4), seed_methods=("sac",), seed_buffer=1024, seed_updates_per_call=20,
+              envs=("pendulum",), env_counts=(1, 4), e2e_counts=(4,), sim_steps=50, sim_steps_big=50, e2e_work=40,
+              e2e_max_iters=30, e2e_hidden=(16, 16), jit_init=False)  # the peer is skipped
+
+
+# ----------------------------------------------------------------------------- timing
+
+
+def measure(fn: Callable, state: Any, repeats: int) -> Tuple[Any, float, List[float]]:
+    """Call ``state = fn(state)[0]`` twice untimed, then ``repeats`` times timed.
+
+    Returns (final state, wall seconds of the first call (compile included),
+    the timed calls' seconds). Every call is waited for with
+    ``jax.block_until_ready`` on its whole output.
+    """
+    t0 = time.perf_counter()
+    state = jax.block_until_ready(fn(state))[0]
+    first = time.perf_counter() - t0
+    state = jax.block_until_ready(fn(state))[0]
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        state = jax.block_until_ready(fn(state))[0]
+        times.append(time.perf_counter() - t0)
+    return state, first, times
+
+
+def cache_size(fn: Callable) -> Optional[int]:
+    """Number of compiled variants in jitted ``fn``'s cache (1 = never retraced)."""
+    try:
+        return int(fn._cache_size())
+    except AttributeError:  # not a jax.jit object
+        return None
+
+
+def rate_row(section: str, name: str, settings: Dict[str, Any], work: float, unit: str,
+             first: float, times: Sequence[float], fn: Callable, **extra) -> Dict[str, Any]:
+    """A result row: ``work`` units per timed call -> median / min / max rates."""
+    med = statistics.median(times)
+    row = dict(section=section, name=name, status="ok", unit=unit, value=work / med,
+               min=work / max(times), max=work / min(times), median_s=med, times_s=list(times),
+               first_call_s=first, cache_size=cache_size(fn), settings=settings)
+    row.update(extra)
+    if row["cache_size"] not in (None, 1):
+        row["status"] = f"ok (RETRACED: {row['cache_size']} cache entries)"
+    return row
+
+
+# ----------------------------------------------------------------------------- the learner alone
+
+
+def synthetic_spec(obs_dim: int = SYNTH_OBS, act_dim: int = SYNTH_ACT,
+                   episode_length: int = SYNTH_EPISODE) -> EnvSpec:
+    """A simulator-free EnvSpec with the given dims (never stepped by the learner)."""
+    def reset(key):
+        return jnp.zeros((), jnp.float32), jnp.zeros((obs_dim,), jnp.float32)
+
+    def step(inner, action):
+        return inner, jnp.zeros((obs_dim,), jnp.float32), jnp.zeros((), jnp.float32), jnp.zeros((), jnp.bool_)
+
+    return EnvSpec("synthetic", obs_dim, act_dim, episode_length, reset, step, family="builtin")
+
+
+def fill_replay(rs: replay.ReplayState, key: jax.Array, episode_length: int) -> replay.ReplayState:
+    """Fill every slot of ``rs`` with random transitions of finished episodes.
+
+    Observations and rewards are standard normal, actions uniform in [-1, 1],
+    ``t`` counts 0..episode_length-1 (truncated at the end), 0.1 % terminate;
+    every slot's episode length is known, so ReMERT's h is defined.
+    """
+    cap = replay.capacity(rs)
+    k = jax.random.split(key, 7)
+    d = rs.data
+    t = jnp.arange(cap, dtype=jnp.int32) % episode_length
+    data = d.replace(
+        obs=jax.random.normal(k[0], d.obs.shape), next_obs=jax.random.normal(k[1], d.next_obs.shape),
+        s0=jax.random.normal(k[2], d.s0.shape), action=jax.random.uniform(k[3], d.action.shape, minval=-1.0),
+        reward=jax.random.normal(k[4], d.reward.shape), ret=10.0 * jax.random.normal(k[5], d.ret.shape),
+        terminated=jax.random.uniform(k[6], d.terminated.shape) < 1e-3, truncated=t == episode_length - 1, t=t)
+    return rs.replace(data=data, ep_len=jnp.full((cap,), episode_length, jnp.int32),
+                      priority=jnp.ones((cap,), jnp.float32), env_id=jnp.zeros((cap,), jnp.int32),
+                      pos=jnp.zeros((), jnp.int32), count=jnp.asarray(cap, jnp.int32))
+
+
+def learner_config(method: str, hidden, sz: Sizes, buffer: int) -> Config:
+    """The Config of a learner-only row (one env: the buffer is filled directly)."""
+    return Config(env="synthetic", method=method, hidden=tuple(hidden), batch_size=sz.batch,
+                  buffer_size=buffer, fast_size=min(sz.fast, buffer), num_envs=1, warmup_steps=0)
+
+
+def learner_programs(ag: Agent, n_updates: int, seeds: Optional[int], jit_init: bool = True):
+    """(init, run): prefilled-state init (jitted if ``jit_init``) and a jitted scan of learn steps.
+
+    ``seeds=None``: one unbatched run; else both are vmapped over ``seeds`` runs.
+    ``run(state) -> (state, mean metrics)`` runs ``n_updates`` steps and donates its input.
+    """
+    def init(key):
+        k1, k2 = jax.random.split(key)
+        st = T.init_state(ag, k1, hyper_for(ag.cfg.method))
+        return st.replace(replay=fill_replay(st.replay, k2, ag.spec.episode_length))
+
+    def run(st):
+        running_t = st.env.t
+
+        def body(s, _):
+            return T.learn(ag, s, running_t)
+        st, ms = jax.lax.scan(body, st, None, length=n_updates)
+        return st, jax.tree_util.tree_map(lambda x: jnp.mean(x, 0), ms)
+
+    if seeds is None:
+        return (jax.jit(init) if jit_init else eager(init)), jax.jit(run, donate_argnums=0)
+    run = jax.jit(jax.vmap(run), donate_argnums=0)
+    if jit_init:
+        return jax.jit(jax.vmap(init)), run
+    return (lambda keys: stack_runs(eager(init)(keys[0]), keys)), run
+
+
+def eager(fn: Callable) -> Callable:
+    """``fn`` run op by op, its outputs copied so no two leaves share a buffer (donation-safe)."""
+    def run(*args):
+        return jax.tree_util.tree_map(lambda x: x.copy(), fn(*args))
+    return run
+
+
+def stack_runs(state: T.TrainState, keys: jax.Array) -> T.TrainState:
+    """``len(keys)`` copies of one run's state along a new leading axis, each with its own key.
+
+    A cheap stand-in for a vmapped init when initial states are built eagerly
+    (quick mode): throughput does not depend on the initial weights.
+    """
+    n = keys.shape[0]
+    runs = jax.tree_util.tree_map(lambda x: jnp.stack([x] * n), state)
+    return runs.replace(key=jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys))
+
+
+def bench_learner(section: str, method: str, hidden, sz: Sizes, repeats: int,
+                  seeds: Optional[int] = None) -> Dict[str, Any]:
+    """One row of ``updates`` (seeds=None) or ``seeds``: updates/s of learn alone."""
+    buffer = sz.buffer if seeds is None else sz.seed_buffer
+    n = sz.updates_per_call if seeds is None else sz.seed_updates_per_call
+    ag = build(learner_config(method, hidden, sz, buffer), synthetic_spec())
+    init, run = learner_programs(ag, n, seeds, sz.jit_init)
+    key = jax.random.PRNGKey(0)
+    state = init(key if seeds is None else jax.random.split(key, seeds))
+    state, first, times = measure(run, state, repeats)
+    del state
+    runs = 1 if seeds is None else seeds
+    settings = dict(method=method, hidden=_dims(hidden), batch=sz.batch, buffer=buffer,
+                    obs_act=f"{SYNTH_OBS}/{SYNTH_ACT} (synthetic, cheetah-run dims)",
+                    updates_per_call=n, seeds=runs, vmapped=seeds is not None)
+    name = f"{method} {_dims(hidden)}" + ("" if seeds is None else f" x{seeds} seeds")
+    row = rate_row(section, name, settings, n * runs, "updates/s", first, times, run)
+    row["per_seed"] = row["value"] / runs
+    return row
+
+
+# ----------------------------------------------------------------------------- simulators
+
+
+class SpecCache:
+    """Builds each simulator's EnvSpec once (model loading is slow) and reuses it."""
+
+    def __init__(self):
+        self._specs: Dict[str, EnvSpec] = {}
+
+    def get(self, name: str) -> EnvSpec:
+        """The EnvSpec of ``name`` (Brax envs on the mjx backend)."""
+        if name not in self._specs:
+            from foda_jax import envs
+            from foda_jax.envs import sim_names
+
+            kw = {"backend": "mjx"} if name in sim_names.BRAX else {}
+            self._specs[name] = envs.make(name, **kw)
+        return self._specs[name]
+
+
+def bench_sim(env: str, num_envs: int, sz: Sizes, repeats: int, specs: SpecCache) -> Dict[str, Any]:
+    """One ``sim`` row: env-steps/s of the wrapped batch_step with zero actions."""
+    spec = specs.get(env)
+    steps = sz.sim_steps_big if num_envs >= max(sz.env_counts) else sz.sim_steps
+    zeros = jnp.zeros((num_envs, spec.act_dim), jnp.float32)
+
+    def run(carry):
+        def body(c, _):
+            es, total = c
+            es, tr = wrapper.batch_step(spec, es, zeros)
+            return (es, total + jnp.sum(tr.reward)), None
+        return jax.lax.scan(body, carry, None, length=steps)
+
+    run = jax.jit(run, donate_argnums=0)
+    es = jax.jit(lambda k: wrapper.batch_reset(spec, k, num_envs))(jax.random.PRNGKey(0))
+    _, first, times = measure(run, (es, jnp.zeros((), jnp.float32)), repeats)
+    settings = dict(env=env, family=spec.family, num_envs=num_envs, steps_per_call=steps,
+                    action="zeros", obs_act=f"{spec.obs_dim}/{spec.act_dim}")
+    return rate_row("sim", f"{env} n={num_envs}", settings, steps * num_envs, "env-steps/s",
+                    first, times, run)
+
+
+# ----------------------------------------------------------------------------- end to end
+
+
+def e2e_plan(sz: Sizes, method: str = "sac") -> List[Dict[str, Any]]:
+    """The e2e rows, most informative first (the peer comparison's row leads).
+
+    Two update ratios per env count: ``updates_per_step = 1`` (one gradient
+    update per env step) and ``1/num_envs`` (one update per iteration of all
+    envs; the same as the first at one env, so not repeated).
+    """
+    plan = []
+    for env in sz.envs:
+        for n in sz.e2e_counts:
+            plan.append(dict(env=env, num_envs=n, ratio="1", ups=1.0, method=method))
+            if n > 1:
+                plan.append(dict(env=env, num_envs=n, ratio=f"1/{n}", ups=1.0 / n, method=method))
+    return sorted(plan, key=lambda p: (_e2e_tier(p, sz), sz.envs.index(p["env"]), p["num_envs"]))
+
+
+def _e2e_tier(p: Dict[str, Any], sz: Sizes) -> int:
+    """Run order of an e2e row: 0 = the peer comparison's, then many envs at the low ratio, ..."""
+    n, one = p["num_envs"], p["ratio"] == "1"
+    if p["env"] == sz.peer_env and n == sz.peer_envs and one:
+        return 0
+    big, small = max(sz.e2e_counts), min(sz.e2e_counts)
+    if n == big and not one:
+        return 1
+    if n == small:
+        return 2
+    return 3 if one and n != big else 4
+
+
+def e2e_config(p: Dict[str, Any], sz: Sizes) -> Tuple[Config, int]:
+    """(Config, iterations per timed chunk) of one e2e row.
+
+    The chunk length scales inversely with the work per iteration
+    (updates + ~4 for the env step); warm-up ends within the first untimed chunk.
+    """
+    n = p["num_envs"]
+    probe = Config(num_envs=n, updates_per_step=p["ups"])
+    iters = max(2, min(sz.e2e_max_iters, round(sz.e2e_work / (probe.updates_per_iter + 4))))
+    warmup = n * max(1, min(iters // 2, math.ceil(sz.batch / n)))
+    cfg = Config(env=p["env"], method=p["method"], num_envs=n, updates_per_step=p["ups"],
+                 warmup_steps=warmup, batch_size=sz.batch, buffer_size=sz.buffer,
+                 fast_size=min(sz.fast, sz.buffer), hidden=tuple(sz.e2e_hidden), chunk_steps=iters * n)
+    return cfg, iters
+
+
+def bench_e2e(p: Dict[str, Any], sz: Sizes, repeats: int, specs: SpecCache) -> Dict[str, Any]:
+    """One ``e2e`` row: env-steps/s of the driver's jitted chunk (one run, vmapped as in training)."""
+    cfg, iters = e2e_config(p, sz)
+    ag = build(cfg, specs.get(cfg.env))
+    progs = driver.Programs(ag, iters, eval_episodes=1)
+    keys = jax.random.PRNGKey(0)[None]
+    hypers = driver.stack_hypers([hyper_for(cfg.method)])
+    if sz.jit_init:
+        state = progs.init(keys, hypers)
+    else:
+        state = stack_runs(eager(lambda: T.init_state(ag, keys[0], hyper_for(cfg.method)))(), keys)
+    state, first, times = measure(progs.chunk, state, repeats)
+    timed_from = (int(jnp.ravel(state.step)[0]) - repeats * iters) * cfg.num_envs
+    learning = timed_from >= cfg.warmup_steps
+    del state
+    steps = iters * cfg.num_envs
+    settings = dict(env=cfg.env, method=cfg.method, num_envs=cfg.num_envs, updates_per_step=p["ratio"],
+                    updates_per_iter=cfg.updates_per_iter, hidden=_dims(cfg.hidden), batch=cfg.batch_size,
+                    buffer=cfg.buffer_size, warmup_steps=cfg.warmup_steps, iters_per_chunk=iters,
+                    env_steps_per_chunk=steps, runs=1)
+    name = f"{cfg.env} n={cfg.num_envs} ups={p['ratio']}"
+    row = rate_row("e2e", name, settings, steps, "env-steps/s", first, times, progs.chunk,
+                   learning_in_timed_window=bool(learning), timed_from_env_step=timed_from)
+    row["updates_per_s"] = row["value"] * cfg.updates_per_iter / cfg.num_envs
+    if not learning:
+        row["status"] = "ok (WARNING: warm-up not over before timing)"
+    return row
+
+
+def _dims(hidden) -> str:
+    return "x".join(str(h) for h in hidden)
+
+
+# ----------------------------------------------------------------------------- Brax's SAC (the peer)
+
+
+def install_device_put_replicated_shim() -> bool:
+    """Give JAX back ``jax.device_put_replicated`` (removed upstream) for brax 0.14.2.
+
+    Only when the attribute is missing; single device only (the peer runs
+    with ``max_devices_per_host=1``). Returns whether the shim was installed.
+    """
+    if hasattr(jax, "device_put_replicated"):
+        return False
+
+    def device_put_replicated(x, devices):
+        if len(devices) != 1:
+            raise NotImplementedError("the bench's device_put_replicated shim supports one device")
+        stacked = jax.tree_util.tree_map(lambda a: jnp.stack([jnp.asarray(a)] * len(devices)), x)
+        return jax.device_put(stacked, devices[0])
+
+    jax.device_put_replicated = device_put_replicated
+    return True
+
+
+def peer_settings(sz: Sizes, repeats: int) -> Dict[str, Any]:
+    """Keyword arguments of ``brax.training.agents.sac.train`` (minus env and callbacks)."""
+    epochs = max(sz.peer_epochs, repeats + 1)
+    steps = sz.peer_prefill + epochs * sz.peer_steps_per_epoch * sz.peer_envs
+    return dict(num_timesteps=steps, episode_length=1000, num_envs=sz.peer_envs,
+                num_eval_envs=sz.peer_envs, learning_rate=3e-4, discounting=0.99, seed=0,
+                batch_size=sz.batch, num_evals=epochs + 1, normalize_observations=False,
+                max_devices_per_host=1, tau=0.005, min_replay_size=sz.peer_prefill,
+                max_replay_size=sz.buffer, grad_updates_per_step=sz.peer_envs, deterministic_eval=True)
+
+
+def bench_peer(sz: Sizes, repeats: int) -> Dict[str, Any]:
+    """The ``peer`` row: Brax SAC's env-steps/s (its per-epoch ``training/sps``).
+
+    The first training epoch compiles and is dropped; the others are the
+    timed repeats. Brax's sps excludes its evaluations and the prefill.
+    """
+    from brax import envs as brax_envs
+    from brax.training.agents.sac import networks as sac_networks
+    from brax.training.agents.sac import train as brax_sac
+
+    from foda_jax.envs.brax_env import patch_clip_kwargs
+
+    shim = install_device_put_replicated_shim()
+    env = brax_envs.get_environment(sz.peer_env, backend="mjx")
+    patch_clip_kwargs()
+    kw = peer_settings(sz, repeats)
+    sps: List[float] = []
+
+    def progress(step, metrics):
+        if "training/sps" in metrics:
+            sps.append(float(metrics["training/sps"]))
+
+    factory = functools.partial(sac_networks.make_sac_networks, hidden_layer_sizes=tuple(sz.e2e_hidden))
+    brax_sac.train(environment=env, network_factory=factory, progress_fn=progress, **kw)
+    per_epoch = sz.peer_steps_per_epoch * sz.peer_envs
+    times = [per_epoch / s for s in sps[1:]]
+    settings = dict(trainer="brax.training.agents.sac.train", env=sz.peer_env, backend="mjx",
+                    hidden=_dims(sz.e2e_hidden), env_steps_per_epoch=per_epoch, epochs_timed=len(times),
+                    device_put_replicated_shim=shim, **kw)
+    row = rate_row("peer", f"brax-sac {sz.peer_env} n={sz.peer_envs} ups=1", settings, per_epoch,
+                   "env-steps/s", per_epoch / sps[0], times, None)
+    row["cache_size"] = None
+    return row
+
+
+# ----------------------------------------------------------------------------- budget and report
+
+
+class Budget:
+    """Per-section time budgets plus a limit on the whole run.
+
+    A row is skipped when the time left (in its section, or overall) is less
+    than the expected cost of a row: the last row of that section, or
+    ``estimates[section]`` for its first.
+    """
+
+    def __init__(self, budgets: Dict[str, float], max_seconds: float, estimates: Dict[str, float]):
+        self.budgets, self.max_seconds, self.estimates = budgets, max_seconds, estimates
+        self.t0 = time.perf_counter()
+        self.started: Dict[str, float] = {}
+        self.last: Dict[str, float] = {}
+
+    def start(self, section: str) -> None:
+        """Mark the start of ``section``."""
+        self.started[section] = time.perf_counter()
+
+    def refuse(self, section: str) -> Optional[str]:
+        """Why the next row of ``section`` must be skipped, or None if it may run."""
+        now = time.perf_counter()
+        need = self.last.get(section, self.estimates.get(section, 0.0))
+        left = self.budgets[section] - (now - self.started[section])
+        if left <= 0 or left < need:
+            return f"skipped: section budget {self.budgets[section]:.0f}s (next row ~{need:.0f}s)"
+        if self.max_seconds - (now - self.t0) < need:
+            return f"skipped: run limit {self.max_seconds:.0f}s (next row ~{need:.0f}s)"
+        return None
+
+    def done(self, section: str, seconds: float) -> None:
+        """Record that a row of ``section`` took ``seconds``."""
+        self.last[section] = seconds
+
+
+class Report:
+    """Collects rows, prints each as it lands, rewrites ``bench.json`` every time."""
+
+    def __init__(self, out_dir: str, meta: Dict[str, Any]):
+        os.makedirs(out_dir, exist_ok=True)
+        self.out_dir, self.meta = out_dir, meta
+        self.rows: List[Dict[str, Any]] = []
+        self.sections: Dict[str, Dict[str, float]] = {}
+        self.comparison: Dict[str, Any] = {}
+
+    def add(self, row: Dict[str, Any]) -> None:
+        """Append ``row``, print it and save the JSON."""
+        self.rows.append(row)
+        print(f"[{row['section']}] {row['name']}: {_fmt_value(row)} {row.get('unit', '')} "
+              f"({row['status']})", flush=True)
+        self.save()
+
+    def save(self) -> str:
+        """Write ``bench.json``; returns its path."""
+        path = os.path.join(self.out_dir, "bench.json")
+        with open(path, "w") as f:
+            json.dump(dict(meta=self.meta, sections=self.sections, comparison=self.comparison,
+                           rows=self.rows), f, indent=1, default=str)
+        return path
+
+    def table(self) -> str:
+        """The rows as a Markdown table (settings in the last column)."""
+        head = ("section", "row", "value", "unit", "min..max", "extra", "1st call s", "jit cache",
+                "status", "settings")
+        lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        for r in self.rows:
+            ok = r["status"].startswith("ok")
+            spread = f"{r['min']:,.0f}..{r['max']:,.0f}" if ok else ""
+            first = f"{r['first_call_s']:.1f}" if ok and r.get("first_call_s") is not None else ""
+            cache = "" if not ok else "n/a" if r.get("cache_size") is None else str(r["cache_size"])
+            cells = (r["section"], r["name"], _fmt_value(r), r.get("unit", ""), spread, _extra(r), first,
+                     cache, r["status"], _fmt_settings(r.get("settings", {})))
+            lines.append("| " + " | ".join(cells) + " |")
+        return "\n".join(lines)
+
+
+def _fmt_value(row: Dict[str, Any]) -> str:
+    return f"{row['value']:,.0f}" if row["status"].startswith("ok") else "-"
+
+
+def _extra(row: Dict[str, Any]) -> str:
+    if not row["status"].startswith("ok"):
+        return ""
+    if row["section"] == "seeds":
+        return f"per seed {row['per_seed']:,.0f} updates/s"
+    if row["section"] == "e2e":
+        return f"{row['updates_per_s']:,.0f} updates/s"
+    return ""
+
+
+def _fmt_settings(settings: Dict[str, Any]) -> str:
+    return " ".join(f"{k}={v}" for k, v in settings.items()).replace("|", "/")
+
+
+# ----------------------------------------------------------------------------- sections
+
+
+@dataclasses.dataclass
+class Ctx:
+    """What every section needs: sizes, options, budget, report, env specs."""
+
+    sz: Sizes
+    repeats: int
+    quick: bool
+    methods: Tuple[str, ...]
+    e2e_method: str
+    budget: Budget
+    report: Report
+    specs: SpecCache
+
+
+def run_rows(ctx: Ctx, section: str, items: Sequence[Tuple[str, Callable[[], Dict[str, Any]]]]) -> None:
+    """Run each (name, thunk) of ``section`` within its budget; errors become rows."""
+    ctx.budget.start(section)
+    t0 = time.perf_counter()
+    for name, thunk in items:
+        reason = ctx.budget.refuse(section)
+        if reason is not None:
+            ctx.report.add(dict(section=section, name=name, status=reason))
+            continue
+        t, cpu = time.perf_counter(), time.process_time()
+        try:
+            row = thunk()
+        except Exception as e:  # one failing row must not lose the others
+            row = dict(section=section, name=name, status=f"error: {type(e).__name__}: {str(e)[:300]}")
+        row["row_wall_s"] = time.perf_counter() - t
+        row["row_cpu_s"] = time.process_time() - cpu  # host CPU (compiles), for budgeting
+        ctx.budget.done(section, row["row_wall_s"])
+        ctx.report.add(row)
+        gc.collect()
+    ctx.report.sections[section] = dict(budget_s=ctx.budget.budgets[section],
+                                        elapsed_s=time.perf_counter() - t0)
+
+
+def section_items(ctx: Ctx, section: str) -> List[Tuple[str, Callable[[], Dict[str, Any]]]]:
+    """The (row name, thunk) list of ``section`` in run order."""
+    sz, rep = ctx.sz, ctx.repeats
+    if section == "updates":
+        return [(f"{m} {_dims(h)}", functools.partial(bench_learner, "updates", m, h, sz, rep))
+                for h in sz.hiddens for m in ctx.methods]
+    if section == "seeds":
+        return [(f"{m} {_dims(sz.hiddens[0])} x{n} seeds",
+                 functools.partial(bench_learner, "seeds", m, sz.hiddens[0], sz, rep, n))
+                for m in sz.seed_methods for n in sz.seed_counts]
+    if section == "sim":
+        return [(f"{e} n={n}", functools.partial(bench_sim, e, n, sz, rep, ctx.specs))
+                for n in sorted(sz.env_counts, reverse=True) for e in sz.envs]
+    if section == "e2e":
+        return [(f"{p['env']} n={p['num_envs']} ups={p['ratio']}",
+                 functools.partial(bench_e2e, p, sz, rep, ctx.specs)) for p in e2e_plan(sz, ctx.e2e_method)]
+    if section == "peer":
+        name = f"brax-sac {sz.peer_env} n={sz.peer_envs} ups=1"
+        if ctx.quick:
+            return [(name, lambda: dict(section="peer", name=name, status=(
+                "skipped: quick mode (Brax SAC on an MJX humanoid is not cheap on a CPU)")))]
+        return [(name, functools.partial(bench_peer, sz, rep))]
+    raise ValueError(f"unknown section {section!r}")
+
+
+def compare_peer(rows: Sequence[Dict[str, Any]], sz: Sizes, method: str) -> Dict[str, Any]:
+    """ours/peer env-steps/s at the same settings (our e2e row vs the peer row), if both ran."""
+    ours = [r for r in rows if r["section"] == "e2e" and r["status"].startswith("ok")
+            and r["settings"]["env"] == sz.peer_env and r["settings"]["num_envs"] == sz.peer_envs
+            and r["settings"]["updates_per_step"] == "1" and r["settings"]["method"] == method]
+    peer = [r for r in rows if r["section"] == "peer" and r["status"].startswith("ok")]
+    if not ours or not peer:
+        return {"status": "not available (needs the e2e row and the peer row)"}
+    o, p = ours[0]["value"], peer[0]["value"]
+    return dict(status="ok", ours=o, peer=p, ratio=o / p, ours_row=ours[0]["name"], peer_row=peer[0]["name"],
+                settings=f"{sz.peer_env} mjx, {sz.peer_envs} envs, 1 update/env step, "
+                         f"{_dims(sz.e2e_hidden)}, batch {sz.batch}, {method}")
+
+
+# ----------------------------------------------------------------------------- CLI
+
+
+def parser() -> argparse.ArgumentParser:
+    """The command-line interface of ``python -m experiments.bench``."""
+    p = argparse.ArgumentParser(prog="python -m experiments.bench", description=__doc__.split("\n")[0])
+    p.add_argument("--quick", action="store_true", help="CPU mode: tiny sizes, pendulum, no peer")
+    p.add_argument("--out", default=os.path.join("results", "bench"), help="writes OUT/bench.json and bench.md")
+    p.add_argument("--sections", nargs="+", default=list(SECTIONS),
+                   help=f"any of {', '.join(SECTIONS)} (space or comma separated), run in this order")
+    p.add_argument("--repeats", type=int, default=3, help="timed calls per row (median reported)")
+    p.add_argument("--budget", action="append", default=[], metavar="SECTION=SECONDS",
+                   help="override a section's time budget")
+    p.add_argument("--max-seconds", type=float, default=None,
+                   help=f"limit on the whole run (default {MAX_SECONDS:.0f}; quick: none)")
+    p.add_argument("--methods", default=",".join(BENCH_METHODS), help="methods of the updates section")
+    p.add_argument("--e2e-method", default="sac", help="method of the e2e rows")
+    p.add_argument("--seed-counts", type=_ints, default=None, help="seed counts of the seeds section, e.g. 1,8")
+    p.add_argument("--env-counts", type=_ints, default=None, help="env counts of the sim and e2e rows, e.g. 16,1024")
+    p.add_argument("--compile-cache", default=None, metavar="DIR",
+                   help="persistent XLA compilation cache (speeds up a rerun; '1st call s' then shrinks)")
+    return p
+
+
+def _ints(text: str) -> Tuple[int, ...]:
+    """'1,8,32' -> (1, 8, 32); every entry positive."""
+    try:
+        vals = tuple(int(v) for v in text.split(",") if v)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+    if not vals or min(vals) <= 0:
+        raise argparse.ArgumentTypeError(f"expected positive integers, got {text!r}")
+    return vals
+
+
+def sizes_for(args: argparse.Namespace) -> Sizes:
+    """QUICK or FULL, with the --seed-counts / --env-counts overrides applied."""
+    sz = QUICK if args.quick else FULL
+    if args.seed_counts:
+        sz = dataclasses.replace(sz, seed_counts=args.seed_counts)
+    if args.env_counts:
+        sz = dataclasses.replace(sz, env_counts=args.env_counts, e2e_counts=args.env_counts)
+    if any(sz.buffer % n for n in sz.e2e_counts):
+        raise ValueError(f"env counts must divide the buffer size {sz.buffer}, got {sz.e2e_counts}")
+    return sz
+
+
+def parse_sections(values: Sequence[str]) -> List[str]:
+    """Split space/comma lists into section names; ValueError on an unknown one."""
+    out = [s for v in values for s in v.split(",") if s]
+    bad = [s for s in out if s not in SECTIONS]
+    if bad:
+        raise ValueError(f"unknown section(s) {', '.join(bad)}; valid: {', '.join(SECTIONS)}")
+    return out
+
+
+def parse_budgets(base: Dict[str, float], items: Sequence[str]) -> Dict[str, float]:
+    """``base`` with each SECTION=SECONDS override applied (ValueError if malformed)."""
+    out = dict(base)
+    for item in items:
+        name, _, secs = item.partition("=")
+        if name not in SECTIONS or not secs:
+            raise ValueError(f"bad --budget {item!r}; use SECTION=SECONDS with SECTION in {', '.join(SECTIONS)}")
+        out[name] = float(secs)
+    return out
+
+
+def environment_info(args: argparse.Namespace, sz: Sizes) -> Dict[str, Any]:
+    """Versions, device and options, printed and stored in the JSON's meta."""
+    from importlib import metadata
+
+    def version(pkg):
+        try:
+            return metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            return None
+
+    dev = jax.devices()[0]
+    return dict(jax=jax.__version__, jaxlib=version("jaxlib"), brax=version("brax"),
+                mujoco_mjx=version("mujoco-mjx"), playground=version("playground"),
+                python=platform.python_version(), platform=dev.platform, device_kind=dev.device_kind,
+                device_count=jax.device_count(),
+                matmul_precision=str(getattr(jax.config, "jax_default_matmul_precision", None)),
+                xla_flags=os.environ.get("XLA_FLAGS", ""), quick=args.quick, repeats=args.repeats,
+                sizes=dataclasses.asdict(sz), started=time.strftime("%Y-%m-%d %H:%M:%S"))
+
+
+def summary_text(report: Report) -> str:
+    """Header line, the table, the ours/peer ratio and the shim note (bench.md's text)."""
+    meta, cmp = report.meta, report.comparison
+    head = (f"jax {meta['jax']}, device {meta['device_kind']} ({meta['platform']}), python {meta['python']}, "
+            f"{'QUICK mode (tiny sizes)' if meta['quick'] else 'full sizes'}, {meta['started']}, "
+            f"{meta.get('wall_s', 0):.0f} s")
+    ratio = (f"ours/peer = {cmp['ratio']:.2f} ({cmp['ours']:,.0f} / {cmp['peer']:,.0f} env-steps/s; "
+             f"{cmp['settings']})" if cmp.get("status") == "ok" else f"ours/peer: {cmp.get('status')}")
+    notes = [ratio]
+    if any(r.get("settings", {}).get("device_put_replicated_shim") for r in report.rows):
+        notes.append("peer: jax.device_put_replicated is missing in this JAX; the bench installed a "
+                     "single-device shim for brax")
+    return "\n".join([head, "", report.table(), ""] + notes)
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """Run the selected sections; print the table; write OUT/bench.json and OUT/bench.md."""
+    p = parser()
+    args = p.parse_args(argv)
+    methods = tuple(m for m in args.methods.split(",") if m)
+    try:
+        sections = parse_sections(args.sections)
+        budgets = parse_budgets(QUICK_BUDGETS if args.quick else BUDGETS, args.budget)
+        bad = [m for m in methods + (args.e2e_method,) if m not in METHODS]
+        if bad:
+            raise ValueError(f"unknown method(s) {', '.join(bad)}; valid: {', '.join(METHODS)}")
+        if args.repeats < 1:
+            raise ValueError("--repeats must be >= 1")
+        sz = sizes_for(args)
+    except ValueError as e:
+        p.error(str(e))  # exits 2
+    if args.compile_cache:
+        jax.config.update("jax_compilation_cache_dir", args.compile_cache)
+    limit = args.max_seconds if args.max_seconds is not None else (1e9 if args.quick else MAX_SECONDS)
+    meta = environment_info(args, sz)
+    meta.update(argv=list(argv) if argv is not None else sys.argv[1:], sections=sections, budgets_s=budgets,
+                max_seconds=limit, compile_cache=args.compile_cache)
+    print(f"jax {meta['jax']} on {meta['device_kind']} ({meta['platform']}), python {meta['python']}, "
+          f"{'QUICK (tiny sizes)' if args.quick else 'full sizes'}; sections {', '.join(sections)}", flush=True)
+    budget = Budget(budgets, limit, {} if args.quick else FIRST_ROW_ESTIMATE)
+    ctx = Ctx(sz, args.repeats, args.quick, methods, args.e2e_method, budget, Report(args.out, meta), SpecCache())
+    for s in sections:
+        run_rows(ctx, s, section_items(ctx, s))
+    ctx.report.comparison = compare_peer(ctx.report.rows, sz, args.e2e_method)
+    ctx.report.meta["wall_s"] = time.perf_counter() - ctx.budget.t0
+    text = summary_text(ctx.report)
+    print("\n" + text, flush=True)
+    with open(os.path.join(args.out, "bench.md"), "w") as f:
+        f.write(text + "\n")
+    print(f"wrote {ctx.report.save()} and {os.path.join(args.out, 'bench.md')}", flush=True)
+    return 0
+
+
+# Quick mode compiles a dozen tiny programs: skipping LLVM's expensive passes
+# compiles them faster on a CPU (as tests/conftest.py does; the backend reads
+# XLA_FLAGS when first used, after the imports above).
+QUICK_XLA_FLAGS = "--xla_llvm_disable_expensive_passes=true"
+
+if __name__ == "__main__":
+    if "--quick" in sys.argv[1:]:
+        os.environ.setdefault("XLA_FLAGS", QUICK_XLA_FLAGS)
+    raise SystemExit(main())

@@ -1,0 +1,81 @@
+"""experiments.bench in --quick mode (CPU, tiny sizes, pendulum): table and JSON, every section.
+
+Numbers are not checked (they depend on the machine); only that every
+section produced its rows, timed rows are complete, and nothing retraced.
+"""
+from __future__ import annotations
+
+import json
+import os
+
+import pytest
+
+from experiments import bench
+
+
+# Quick mode, trimmed to one row per learner program (sac; 2 seeds; 1 env) so the
+# test compiles only a few programs (~45 s cold on a 2-core CPU, less with the
+# persistent cache); the other methods' learners are tested in tests/test_methods.py.
+ARGV = ["--quick", "--methods", "sac", "--seed-counts", "2", "--env-counts", "1"]
+
+
+def test_quick_mode_writes_table_and_json(tmp_path, capsys):
+    out = str(tmp_path / "bench")
+    code = bench.main(ARGV + ["--out", out])
+    printed = capsys.readouterr().out
+    assert code == 0
+
+    with open(os.path.join(out, "bench.json")) as f:
+        result = json.load(f)
+    assert result["meta"]["quick"] is True
+    assert result["meta"]["device_kind"] and result["meta"]["jax"]
+    rows = result["rows"]
+    by_section = {s: [r for r in rows if r["section"] == s] for s in bench.SECTIONS}
+    sz = bench.sizes_for(bench.parser().parse_args(ARGV))
+    assert len(by_section["updates"]) == len(sz.hiddens)
+    assert len(by_section["seeds"]) == len(sz.seed_methods) * len(sz.seed_counts)
+    assert len(by_section["sim"]) == len(sz.envs) * len(sz.env_counts)
+    assert len(by_section["e2e"]) == len(bench.e2e_plan(sz))
+    assert [r["status"].split(":")[0] for r in by_section["peer"]] == ["skipped"]
+    for r in rows:
+        if r["section"] == "peer":
+            continue
+        assert r["status"] == "ok", (r["name"], r["status"])
+        assert len(r["times_s"]) == 3 and r["value"] > 0 and r["cache_size"] == 1
+        assert r["settings"]
+    assert all(r["learning_in_timed_window"] for r in by_section["e2e"])
+    assert {r["settings"]["seeds"] for r in by_section["seeds"]} == set(sz.seed_counts)
+
+    with open(os.path.join(out, "bench.md")) as f:
+        table = f.read()
+    for r in rows:
+        assert f"| {r['section']} | {r['name']} |" in table
+        assert f"| {r['section']} | {r['name']} |" in printed
+    assert "ours/peer" in table
+
+
+def test_cli_rejects_unknown_section_budget_and_method(capsys):
+    with pytest.raises(ValueError, match="unknown section"):
+        bench.parse_sections(["updates,nope"])
+    assert bench.parse_sections(["updates,seeds", "e2e"]) == ["updates", "seeds", "e2e"]
+    with pytest.raises(ValueError, match="bad --budget"):
+        bench.parse_budgets(bench.BUDGETS, ["e2e"])
+    assert bench.parse_budgets(bench.BUDGETS, ["e2e=5"])["e2e"] == 5.0
+    for argv in (["--sections", "nope"], ["--methods", "sac,bogus"], ["--budget", "x=1"],
+                 ["--env-counts", "3"], ["--seed-counts", "0"]):
+        with pytest.raises(SystemExit) as e:
+            bench.main(["--quick"] + argv)
+        assert e.value.code == 2
+    assert "unknown method" in capsys.readouterr().err
+
+
+def test_e2e_plan_leads_with_peer_row_and_low_ratio_is_one_update_per_iteration():
+    plan = bench.e2e_plan(bench.FULL)
+    first = plan[0]
+    assert (first["env"], first["num_envs"], first["ratio"]) == ("humanoid", 16, "1")
+    assert len(plan) == 2 * (3 + 2)  # 2 envs x (3 ratio-1 rows + 2 low-ratio rows; none at 1 env)
+    for p in plan:
+        cfg, iters = bench.e2e_config(p, bench.FULL)
+        assert cfg.updates_per_iter == (p["num_envs"] if p["ratio"] == "1" else 1)
+        assert cfg.warmup_steps < iters * cfg.num_envs  # warm-up ends inside the first untimed chunk
+        assert cfg.buffer_size % cfg.num_envs == 0

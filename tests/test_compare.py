@@ -1,0 +1,175 @@
+"""experiments.compare / plot / sensitivity end to end on the pure-JAX pendulum (tiny sizes).
+
+One shared program runs sac and foda x 2 seeds; it is stopped by --max-minutes
+after its first chunk and finished by --resume. Its sac runs must equal a run
+of sac alone with the same seeds (to float tolerance), which checks the
+method-as-Hyper-point sharing and the resume at once.
+
+The training commands run as subprocesses (the real command lines, exit
+codes included) with ``--xla_backend_optimization_level=0`` removed from
+XLA_FLAGS: with that flag (tests/conftest.py sets it) XLA's CPU backend makes
+the vmapped sac/foda chunk on pendulum go non-finite after ~100 updates, which
+the default optimisation level (and ``--xla_llvm_disable_expensive_passes``)
+does not; final states are read back from the runs' checkpoints.
+"""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pandas as pd
+import pytest
+
+from experiments import compare, plot, sensitivity
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+TINY = ["--suite=builtin", "--seeds=2", "--steps=400", "--hidden=16,16", "--batch-size=16",
+        "--buffer-size=2000", "--warmup=100", "--chunk-steps=100", "--eval-every=200",
+        "--eval-episodes=2", "--checkpoint-every=200", "--no-progress", "--bootstrap-reps=200"]
+COMPARED = ["train_return", "critic_loss", "actor_loss", "alpha", "q_mean", "entropy", "eval_return"]
+
+
+def _env() -> dict:
+    """This environment, less the XLA flag that miscompiles the vmapped chunk (see above)."""
+    env = dict(os.environ)
+    flags = [f for f in env.get("XLA_FLAGS", "").split() if not f.startswith("--xla_backend_optimization_level")]
+    env["XLA_FLAGS"] = " ".join(flags)
+    return env
+
+
+def _cli(argv, module="experiments.compare"):
+    """Run ``python -m module argv``; returns (exit code, stdout + stderr)."""
+    p = subprocess.run([sys.executable, "-m", module, *argv], cwd=ROOT, env=_env(),
+                       capture_output=True, text=True, timeout=900)
+    return p.returncode, p.stdout + p.stderr
+
+
+def _final_state(out: str):
+    """The run-stacked TrainState saved at the end of ``out``'s pendulum task."""
+    from foda_jax import checkpoint
+
+    return checkpoint.load(os.path.join(out, "pendulum")).state
+
+
+@pytest.fixture(scope="module")
+def shared(tmp_path_factory):
+    """sac,foda x 2 seeds in one program: paused after one chunk, then resumed to the end."""
+    out = str(tmp_path_factory.mktemp("compare"))
+    argv = TINY + ["--methods=sac,foda", f"--out={out}"]
+    code_paused, log_paused = _cli(argv + ["--max-minutes=0.0001"])
+    with open(os.path.join(out, "pendulum", "metrics.csv")) as f:
+        rows_paused = sum(1 for _ in f) - 1
+    code_done, log_done = _cli(argv + ["--resume"])
+    assert code_done == 0, log_done[-3000:]
+    return dict(out=out, paused=code_paused, rows_paused=rows_paused, done=code_done,
+                log=log_paused + log_done)
+
+
+@pytest.fixture(scope="module")
+def alone(tmp_path_factory):
+    """sac alone (no auxiliary learners compiled in), same 2 seeds, uninterrupted."""
+    out = str(tmp_path_factory.mktemp("alone"))
+    code, log = _cli(TINY + ["--methods=sac", f"--out={out}", "--no-plots"])
+    assert code == 0, log[-3000:]
+    return dict(out=out)
+
+
+def test_pause_and_resume(shared):
+    """--max-minutes stops at the first chunk boundary (exit 75); --resume finishes (exit 0)."""
+    assert shared["paused"] == compare.EXIT_PAUSED and shared["done"] == 0, shared["log"][-3000:]
+    assert "paused (pendulum at env step 100)" in shared["log"] and "resuming at env step 100" in shared["log"]
+    assert shared["rows_paused"] == 4  # 4 runs x the first chunk
+    df = pd.read_csv(os.path.join(shared["out"], "pendulum", "metrics.csv"))
+    assert len(df) == 4 * 4 and not df.duplicated(["run", "env_steps"]).any()
+
+
+def test_every_output_written(shared):
+    """Per-run CSVs, the combined CSV, the curves, the table and the IQM."""
+    out = shared["out"]
+    for name in ("all_runs.csv", "learning_curves.png", "final_scores.md", "iqm.md", "iqm.json", "iqm.png",
+                 "manifest.json"):
+        assert os.path.getsize(os.path.join(out, name)) > 0, name
+    for m in ("sac", "foda"):
+        for s in (0, 1):
+            df = pd.read_csv(os.path.join(out, "pendulum", f"{m}_seed{s}.csv"))
+            assert list(df["env_steps"]) == [100, 200, 300, 400]
+            assert {"eval_return", "train_return", "critic_loss", "w_mean"} <= set(df)
+            assert np.isfinite(df["eval_return"].iloc[[1, 3]]).all()
+            assert (df["method"] == m).all() and (df["seed"] == s).all()
+    table = open(os.path.join(out, "final_scores.md")).read()
+    assert "| pendulum | 400 |" in table and "sac" in table and "foda" in table and "±" in table
+    iqm = json.load(open(os.path.join(out, "iqm.json")))
+    assert set(iqm["methods"]) == {"sac", "foda"}
+    for v in iqm["methods"].values():
+        assert v["ci_low"] <= v["iqm"] <= v["ci_high"] and v["runs"] == 2 and v["tasks"] == 1
+    assert len(pd.read_csv(os.path.join(out, "all_runs.csv"))) == 16
+
+
+def test_shared_program_equals_method_alone(shared, alone):
+    """sac inside the sac+foda program == sac alone, same seeds (rtol 1e-4).
+
+    Not bit-exact: the programs differ in their run-axis size (4 vs 2) and in
+    the learners compiled in, so XLA may order float reductions differently;
+    the RNG streams and the sac update itself are identical.
+    """
+    for s in (0, 1):
+        a = pd.read_csv(os.path.join(shared["out"], "pendulum", f"sac_seed{s}.csv"))
+        b = pd.read_csv(os.path.join(alone["out"], "pendulum", f"sac_seed{s}.csv"))
+        for c in COMPARED:
+            np.testing.assert_allclose(a[c], b[c], rtol=1e-4, atol=1e-5, err_msg=c)
+    sa, sb = _final_state(shared["out"]), _final_state(alone["out"])
+    for x, y in zip(jax.tree_util.tree_leaves((sa.actor.params, sa.critic.params)),
+                    jax.tree_util.tree_leaves((sb.actor.params, sb.critic.params))):
+        np.testing.assert_allclose(np.asarray(x)[:2], np.asarray(y), rtol=1e-4, atol=1e-5)
+
+
+def test_plot_redraws_from_csvs(shared):
+    """experiments.plot re-creates the figures and tables from the saved CSVs alone."""
+    out = shared["out"]
+    before = open(os.path.join(out, "final_scores.md")).read()
+    for name in ("learning_curves.png", "final_scores.md", "iqm.md", "iqm.json", "iqm.png", "all_runs.csv"):
+        os.remove(os.path.join(out, name))
+    assert plot.main([out, "--reps", "200"]) == 0
+    assert open(os.path.join(out, "final_scores.md")).read() == before
+    assert os.path.getsize(os.path.join(out, "learning_curves.png")) > 0
+
+
+def test_refuses_to_overwrite_or_change(shared):
+    """Rerunning into a results dir needs --resume; --resume with other settings is refused."""
+    argv = TINY + ["--methods=sac,foda", f"--out={shared['out']}"]
+    assert compare.main(argv) == 2
+    assert compare.main(argv + ["--resume", "--hidden=8,8"]) == 2
+    assert compare.main(argv[:1] + ["--seeds=3"] + argv[2:] + ["--resume"]) == 2
+
+
+def test_finished_task_is_skipped(shared, capsys):
+    """A finished task is not rerun by --resume (the plots are redrawn)."""
+    assert compare.main(TINY + ["--methods=sac,foda", f"--out={shared['out']}", "--resume"]) == 0
+    assert "finished earlier; skipped" in capsys.readouterr().out
+
+
+def test_sensitivity_grid():
+    """The eta0 sweep: foda only, every eta0 x seed a run of one program, its own CSV name."""
+    args = sensitivity.parser().parse_args(["--tasks=pendulum", "--eta0=5,15", "--seeds=2", "--steps=100",
+                                            "--suite=builtin", "--hidden=8"])
+    args.methods = ["foda"]
+    tasks, methods, eta0s = compare.resolve(args, sweep_eta0=True)
+    cfg = compare.task_config(args, tasks[0], methods)
+    spec = compare.make_spec(cfg, methods, eta0s, [0, 1], args.lfiw_temp, sweep_eta0=True)
+    assert [(lab["eta0"], lab["seed"]) for lab in spec.labels] == [(5.0, 0), (5.0, 1), (15.0, 0), (15.0, 1)]
+    assert [compare.run_stem(lab) for lab in spec.labels][:2] == ["foda_eta0-5_seed0", "foda_eta0-5_seed1"]
+    np.testing.assert_allclose(spec.hypers.inv_eta0, [0.2, 0.2, 1 / 15, 1 / 15], rtol=1e-6)
+    assert cfg.active_learners == frozenset({"disc", "value"})
+
+
+def test_plot_merges_results_dirs(shared, alone, tmp_path):
+    """plot OUT DIR1 DIR2 draws the runs of several results dirs (first copy of a run wins)."""
+    out = str(tmp_path)
+    assert plot.main([out, shared["out"], alone["out"], "--reps", "50"]) == 0
+    df = pd.read_csv(os.path.join(out, "all_runs.csv"))
+    assert len(df) == 16 and set(df["variant"]) == {"sac", "foda"}
+    assert os.path.getsize(os.path.join(out, "learning_curves.png")) > 0

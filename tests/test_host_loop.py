@@ -1,0 +1,115 @@
+"""foda_jax.host_loop: host-stepped envs feeding the jitted, run-vmapped learning.
+
+* MetaWorld ``reach`` (skipped without metaworld): the adapter steps, reports
+  success, and the host loop trains 2 runs (one host env each) with finite losses.
+* pendulum stepped "on the host" (a jitted env behind the host-env interface)
+  trains exactly like the pure-JAX scan of ``foda_jax.driver``.
+"""
+from __future__ import annotations
+
+import os
+
+import jax
+import numpy as np
+import pandas as pd
+import pytest
+
+from foda_jax import driver, host_loop
+from foda_jax.config import Config, hyper_for
+from foda_jax.envs import make, wrapper
+
+SMALL = dict(hidden=(16, 16), batch_size=16, buffer_size=1000, fast_size=100, eval_episodes=1)
+
+
+def _spec(cfg: Config, methods, seeds):
+    labels = [{"method": m, "seed": s} for m in methods for s in seeds]
+    keys = jax.vmap(jax.random.PRNGKey)(np.array([lab["seed"] for lab in labels]))
+    return driver.RunSpec(cfg, labels, driver.stack_hypers([hyper_for(lab["method"]) for lab in labels]), keys)
+
+
+def test_metaworld_reach_steps_with_success():
+    """HostVecEnv('reach') through HostRuns: Transition arrays, success flags, truncation."""
+    pytest.importorskip("metaworld")
+    from foda_jax.envs.metaworld_env import HostVecEnv
+
+    runs = host_loop.HostRuns([HostVecEnv("reach", 2, 0, episode_length=10)])
+    obs = runs.reset()
+    assert obs.shape == (1, 2, 39) and obs.dtype == np.float32
+    rng = np.random.default_rng(0)
+    for i in range(10):
+        _, trans, running_t = runs.step(rng.uniform(-1, 1, (1, 2, 4)))
+        assert trans.obs.shape == (1, 2, 39) and trans.action.shape == (1, 2, 4)
+        assert trans.t.dtype == np.int32 and trans.truncated.dtype == np.bool_
+        np.testing.assert_array_equal(trans.t, i)
+    assert trans.truncated.all() and not trans.terminated.any()
+    np.testing.assert_array_equal(running_t, 0)  # auto-reset after the time limit
+    stats = runs.pop_stats()
+    assert stats["episodes"][0] == 2 and 0.0 <= stats["train_success"][0] <= 1.0
+    assert np.isfinite(stats["train_return"][0])
+    _, raw = runs.envs[0].step(np.zeros((2, 4)))
+    assert host_loop._success(raw, 2).dtype == bool
+    runs.envs[0].close()
+
+
+def test_host_loop_trains_metaworld(tmp_path):
+    """2 foda runs (seeds 0, 1; one HostVecEnv each) learn for 40 updates: finite losses, success logged."""
+    pytest.importorskip("metaworld")
+    from foda_jax.envs.metaworld_env import HostVecEnv
+
+    cfg = Config(env="reach", method="foda", total_steps=60, num_envs=2, warmup_steps=20, chunk_steps=20,
+                 **SMALL)
+    spec = _spec(cfg, ["foda"], [0, 1])
+    mk = lambda off: lambda r, lab, n, L: HostVecEnv("reach", n, lab["seed"] + off, episode_length=15)  # noqa: E731
+    out = host_loop.run(spec, str(tmp_path), eval_every=40, progress=False, log=lambda *_: None,
+                        env_factory=mk(0), eval_env_factory=mk(99))
+    df = pd.read_csv(tmp_path / "metrics.csv")
+    assert list(df["env_steps"]) == [20, 20, 40, 40, 60, 60]
+    late = df[df["env_steps"] > 20]
+    for c in ("critic_loss", "actor_loss", "disc_loss", "v_loss"):
+        assert np.isfinite(late[c]).all() and (late[c] != 0).all(), c
+    ev = df[np.isfinite(df["eval_return"].astype(float))]
+    assert list(ev["env_steps"]) == [40, 40, 60, 60]
+    assert ev["eval_success"].between(0, 1).all() and df["train_success"].dropna().between(0, 1).all()
+    assert df["episodes"].sum() == 2 * 2 * 30 // 15  # 2 runs x 2 envs x 30 steps, 15 per episode
+    assert len(out["final_eval"]) == 2 and int(np.asarray(out["state"].step)[0]) == 30
+    assert not np.allclose(df["train_return"].iloc[0], df["train_return"].iloc[1])  # distinct envs per run
+
+
+class JaxHostEnv:
+    """A jittable env behind HostVecEnv's interface, with the scan's initial env state.
+
+    Its first reset reproduces ``train.init_state``'s env (key split index 5),
+    so the host loop and the scan see identical episodes.
+    """
+
+    def __init__(self, spec, num_envs: int, run_key):
+        self.num_envs = num_envs
+        self.state = wrapper.batch_reset(spec, jax.random.split(run_key, 7)[5], num_envs)
+        self._step = jax.jit(lambda s, a: wrapper.batch_step(spec, s, a))
+
+    @property
+    def t(self):
+        return np.asarray(self.state.t)
+
+    def reset(self):
+        return np.asarray(self.state.obs)
+
+    def step(self, actions):
+        self.state, tr = self._step(self.state, jax.numpy.asarray(actions))
+        return np.asarray(self.state.obs), {k: np.asarray(v) for k, v in vars(tr).items()}
+
+
+def test_host_loop_matches_scan(tmp_path):
+    """pendulum via the host loop == the driver's scan (same keys, same env episodes)."""
+    cfg = Config(env="pendulum", method="sac", total_steps=200, warmup_steps=100, chunk_steps=100, **SMALL)
+    spec = _spec(cfg, ["sac"], [3])
+    penv = make("pendulum")
+    a = driver.run(spec, str(tmp_path / "scan"), eval_every=10**9, progress=False, log=lambda *_: None)
+    b = host_loop.run(spec, str(tmp_path / "host"), eval_every=10**9, progress=False, log=lambda *_: None,
+                      env_factory=lambda r, lab, n, L: JaxHostEnv(penv, n, spec.keys[r]),
+                      eval_env_factory=lambda r, lab, n, L: JaxHostEnv(penv, n, spec.keys[r]))
+    da, db = (pd.read_csv(os.path.join(tmp_path, d, "metrics.csv")) for d in ("scan", "host"))
+    for c in ("critic_loss", "actor_loss", "alpha", "q_mean", "reward"):
+        np.testing.assert_allclose(db[c], da[c], rtol=1e-4, atol=1e-6, err_msg=c)
+    for x, y in zip(jax.tree_util.tree_leaves(a["state"].actor.params), jax.tree_util.tree_leaves(b["state"].actor.params)):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-6)

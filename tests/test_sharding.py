@@ -1,0 +1,342 @@
+"""Run-axis sharding over devices and hosts (foda_jax.sharding, docs/scaling.md).
+
+The device checks need several devices, which on CPU means
+``XLA_FLAGS=--xla_force_host_platform_device_count=4`` before JAX starts, so
+they run in a subprocess: this file executed as a script (``_child``). It
+trains 8 runs (sac and foda x 4 seeds, one program) for 200 env steps in two
+100-step chunks, on 1 device (driver.Programs) and on 4 devices
+(ShardedPrograms), and reports one JSON line that the test asserts on:
+
+* every output leaf stays split over the 4 devices (2 runs each) and the
+  compiled chunk has no cross-device collective;
+* 4 devices give the 1-device results to float tolerance (not bit-exact:
+  each device runs the vmapped program at batch 2 instead of 8, and XLA
+  picks differently vectorised / blocked kernels for the two shapes, so
+  float rounding differs in the last bits; integer state is identical);
+* the state after chunk 1 on 4 devices, gathered with ``unshard`` and saved
+  to / loaded from a .npz, resumes on 1 device and continues like the
+  1-device run (and bit-identically to what the 4-device run does with that
+  saved state when it is put back on 4 devices);
+* driver.run with the sharded programs (the --devices wiring) reproduces the
+  manual sharded chunks bit for bit.
+
+The subprocess does not use ``--xla_backend_optimization_level=0`` (set by
+conftest.py for the rest of the suite): on jax 0.10.2 CPU that level makes
+vmapped runs of this config go NaN (finite losses, NaN actor gradients),
+which the default and level 1 do not.
+
+Set FODA_JAX_TEST_MULTIHOST=1 to also run two hosts (2 CPU devices each), as
+independent processes and through ``jax.distributed``, and check that each
+trains its own contiguous slice of the runs as one process would.
+"""
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+CHILD_XLA_FLAGS = "--xla_backend_optimization_level=1 --xla_llvm_disable_expensive_passes=true"
+METHODS, SEEDS, CHUNK = ("sac", "foda"), 4, 100
+
+
+# --- in-process checks (one device) -----------------------------------------------
+def test_parse_devices():
+    from foda_jax.sharding import parse_devices
+
+    assert parse_devices("all") is None and parse_devices(None) is None
+    assert parse_devices("3") == 3 and parse_devices(2) == 2
+    for bad in ("0", "-1", "two", "1.5"):
+        with pytest.raises(ValueError, match="--devices must be"):
+            parse_devices(bad)
+
+
+def test_one_device_resolution_and_errors():
+    import jax
+
+    from foda_jax import sharding as S
+
+    assert len(S.resolve_devices("all", 7)) == 1 == len(S.resolve_devices(1, 6))
+    with pytest.raises(ValueError, match="more devices than this host has"):
+        S.resolve_devices(jax.local_device_count() + 1, 8)
+    msg = str(S.divisibility_error(8, 3))
+    assert "\n" not in msg and msg.startswith("8 runs do not divide over 3 devices") and "1, 2, 4, 8" in msg
+    with pytest.raises(ValueError, match="leading run axis"):
+        S.shard_runs({"x": np.float32(1.0)}, S.run_mesh(1))
+
+
+def test_host_slices_cover_runs_contiguously(monkeypatch):
+    from foda_jax import sharding as S
+
+    for key in ("JAX_PROCESS_ID", "JAX_NUM_PROCESSES"):
+        monkeypatch.delenv(key, raising=False)
+    slices = [S.host_slice(12, i, 3) for i in range(3)]
+    assert [(s.start, s.stop) for s in slices] == [(0, 4), (4, 8), (8, 12)]
+    assert slices[1].suffix == "host1-of-3" and S.host_slice(5, 0, 1).suffix == ""
+    assert S.host_run_dir("runs/x", slices[2]) == os.path.join("runs/x", "host2-of-3")
+    assert S.host_run_dir("runs/x") == "runs/x" and S.host_index_count() == (0, 1)  # alone
+    env = {"JAX_PROCESS_ID": "2", "JAX_NUM_PROCESSES": "3"}
+    assert S.host_index_count(env) == (2, 3)
+    monkeypatch.setenv("JAX_PROCESS_ID", "1")
+    monkeypatch.setenv("JAX_NUM_PROCESSES", "3")
+    assert S.host_slice(12) == slices[1] and S.host_run_dir("r") == os.path.join("r", "host1-of-3")
+    with pytest.raises(ValueError, match="must be in"):
+        S.host_index_count({"JAX_PROCESS_ID": "3", "JAX_NUM_PROCESSES": "3"})
+    with pytest.raises(ValueError, match="12 runs do not divide over 5 hosts"):
+        S.host_slice(12, 0, 5)
+
+
+def test_host_spec_takes_its_runs():
+    import jax
+    import jax.numpy as jnp
+
+    from conftest import tiny
+    from foda_jax import driver, sharding as S
+    from foda_jax.config import hyper_for
+
+    labels = [{"method": m, "seed": s} for m in ("sac", "foda") for s in range(2)]
+    hypers = driver.stack_hypers([hyper_for(lab["method"]) for lab in labels])
+    keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(4))
+    spec = driver.RunSpec(tiny(), labels, hypers, keys)
+    assert S.host_spec(spec) is spec
+    part = S.host_spec(spec, S.host_slice(4, 1, 2))
+    assert part.labels == labels[2:] and part.num_runs == 2
+    np.testing.assert_array_equal(part.keys, keys[2:])
+    np.testing.assert_array_equal(part.hypers.inv_eta0, hypers.inv_eta0[2:])
+
+
+def test_distributed_only_when_asked():
+    from foda_jax import sharding as S
+
+    assert S.maybe_initialize_distributed(env={}) is False
+    assert S.maybe_initialize_distributed(False, env={"JAX_COORDINATOR_ADDRESS": "h:1"}) is False
+    with pytest.raises(ValueError, match="JAX_NUM_PROCESSES must be an integer"):
+        S.maybe_initialize_distributed(env={"JAX_COORDINATOR_ADDRESS": "h:1", "JAX_NUM_PROCESSES": "x"})
+
+
+def test_collectives_parser():
+    from foda_jax.sharding import collectives
+
+    text = ("%a = f32[2] add(f32[2] %x, f32[2] %y)\n%all-reduce.1 = f32[] all-reduce(f32[] %z)\n"
+            "%ag = f32[8] all-gather-start(f32[2] %p)\n%cp = f32[2] collective-permute(f32[2] %q)")
+    assert collectives(text) == {"all-reduce": 1, "all-gather": 1, "collective-permute": 1}
+    assert collectives("%all-reduce-done.2 = f32[] all-reduce-done(%s)\nfusion(f32[2] %all)") == {}
+
+
+# --- four devices, in a subprocess ---------------------------------------------------
+def _child_env(devices: int, **extra) -> dict:
+    """The subprocess environment: CPU with ``devices`` host devices; the XLA cache passed through."""
+    env = dict(os.environ)
+    env.update(XLA_FLAGS=f"--xla_force_host_platform_device_count={devices} {CHILD_XLA_FLAGS}",
+               JAX_PLATFORMS="cpu", PYTHONPATH=os.pathsep.join([ROOT, env.get("PYTHONPATH", "")]), **extra)
+    return env
+
+
+def _result(proc) -> dict:
+    out = proc.stdout + proc.stderr
+    assert proc.returncode == 0, out[-4000:]
+    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
+    assert lines, out[-4000:]
+    return json.loads(lines[-1][len("RESULT "):])
+
+
+def test_four_devices_match_one_and_resume_on_one(tmp_path):
+    t0 = time.time()
+    proc = subprocess.run([sys.executable, os.path.abspath(__file__), "child", str(tmp_path)], cwd=ROOT,
+                          env=_child_env(4), capture_output=True, text=True, timeout=600)
+    r = _result(proc)
+    assert r["devices"] == 4 and r["nonfinite"] == [0] * 8, r
+    assert r["collectives"] == {}, f"chunk program has cross-device ops: {r['collectives']}"
+    assert r["all_sharded"] and r["shard_rows"] == [2], r
+    assert r["bad_devices_error"].startswith("8 runs do not divide over 3 devices"), r
+    assert r["all_picks"] == {"8": 4, "6": 3, "5": 1}, r
+    for name in ("sharded_vs_one", "resumed_vs_one", "resumed_vs_sharded"):
+        assert r[name]["ints_equal"], (name, r[name])
+        assert r[name]["max_rel"] < 1e-3, (name, r[name])
+    assert r["eval_max_abs"] < 0.5, r
+    assert r["npz_roundtrip_exact"] and r["resharded_back_exact"] and r["driver_exact"], r
+    print(f"child: {r['wall_s']:.1f}s (test {time.time() - t0:.1f}s); diffs {r['sharded_vs_one']}")
+
+
+@pytest.mark.skipif(os.environ.get("FODA_JAX_TEST_MULTIHOST") != "1",
+                    reason="set FODA_JAX_TEST_MULTIHOST=1 (two processes of 2 CPU devices each)")
+@pytest.mark.parametrize("mode", ["independent", "distributed"])
+def test_two_hosts_own_contiguous_runs(tmp_path, mode):
+    """Two hosts (independent processes, or jax.distributed) each train their half of the runs."""
+    extra = {"JAX_NUM_PROCESSES": "2"}
+    if mode == "distributed":
+        with socket.socket() as s:
+            s.bind(("localhost", 0))
+            extra["JAX_COORDINATOR_ADDRESS"] = f"localhost:{s.getsockname()[1]}"
+    procs = [subprocess.Popen([sys.executable, os.path.abspath(__file__), "host", str(tmp_path)], cwd=ROOT,
+                              env=_child_env(2, JAX_PROCESS_ID=str(i), **extra),
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for i in range(2)]
+    results = []
+    for p in procs:
+        out, err = p.communicate(timeout=600)
+        results.append(_result(subprocess.CompletedProcess(p.args, p.returncode, out, err)))
+    assert [(r["start"], r["stop"]) for r in results] == [(0, 4), (4, 8)]
+    assert all(r["local_devices"] == 2 and r["collectives"] == {} for r in results)
+    assert all(r["global_devices"] == (4 if mode == "distributed" else 2) for r in results)
+    assert [r["run_dir"] for r in results] == [os.path.join(str(tmp_path), f"host{i}-of-2") for i in range(2)]
+    proc = subprocess.run([sys.executable, os.path.abspath(__file__), "host", str(tmp_path)], cwd=ROOT,
+                          env=_child_env(1), capture_output=True, text=True, timeout=600)
+    ref = _result(proc)  # all 8 runs in one process on one device
+    assert (ref["start"], ref["stop"], ref["run_dir"]) == (0, 8, str(tmp_path))
+    np.testing.assert_allclose(np.concatenate([r["actor_sum"] for r in results]), ref["actor_sum"], rtol=1e-4)
+
+
+# --- the subprocess side ---------------------------------------------------------------
+def _setup():
+    """The shared tiny config: 8 runs = (sac, foda) x 4 seeds in one program."""
+    import jax
+    import jax.numpy as jnp
+
+    from foda_jax import driver
+    from foda_jax.agent import build
+    from foda_jax.config import LEARNERS, Config, hyper_for
+
+    cfg = Config(env="pendulum", method="foda", learners=LEARNERS["foda"], total_steps=2 * CHUNK,
+                 warmup_steps=50, hidden=(16, 16), batch_size=16, buffer_size=2000, fast_size=200,
+                 chunk_steps=CHUNK, eval_episodes=2)
+    labels = [{"method": m, "seed": s} for m in METHODS for s in range(SEEDS)]
+    hypers = driver.stack_hypers([hyper_for(lab["method"]) for lab in labels])
+    keys = jax.vmap(jax.random.PRNGKey)(jnp.asarray([lab["seed"] for lab in labels]))
+    return build(cfg), driver.RunSpec(cfg, labels, hypers, keys)
+
+
+def _compare(a, b) -> dict:
+    """Largest relative float difference (nan-aware) and whether integer/bool leaves are identical."""
+    import jax
+
+    la, lb = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
+    assert len(la) == len(lb)
+    rel, ints = 0.0, True
+    for x, y in zip(la, lb):
+        x, y = np.asarray(x), np.asarray(y)
+        if x.dtype.kind == "f":
+            ok = np.isfinite(x) & np.isfinite(y)
+            assert np.array_equal(np.isnan(x), np.isnan(y))
+            d = np.abs(x[ok].astype(np.float64) - y[ok]) / (1.0 + np.abs(y[ok]))
+            rel = max(rel, float(d.max()) if d.size else 0.0)
+        else:
+            ints = ints and np.array_equal(x, y)
+    return {"max_rel": rel, "ints_equal": bool(ints)}
+
+
+def _exact(a, b) -> bool:
+    import jax
+
+    return all(np.array_equal(np.asarray(x), np.asarray(y), equal_nan=True)
+               for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
+
+
+def _npz_roundtrip(tree, path: str):
+    """Save a host tree's leaves to .npz and rebuild the tree from the file (a stand-in checkpoint)."""
+    import jax
+
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    np.savez(path, *leaves)
+    with np.load(path) as f:
+        return jax.tree_util.tree_unflatten(treedef, [f[f"arr_{i}"] for i in range(len(leaves))])
+
+
+def _sharding_facts(tree, progs) -> dict:
+    """Whether every leaf has the run sharding, and the set of per-device leading sizes."""
+    import jax
+
+    leaves = jax.tree_util.tree_leaves(tree)
+    ok = all(x.sharding.is_equivalent_to(progs.sharding, x.ndim) and
+             len({s.device for s in x.addressable_shards}) == progs.num_devices for x in leaves)
+    rows = sorted({s.data.shape[0] for x in leaves for s in x.addressable_shards})
+    return {"all_sharded": bool(ok), "shard_rows": rows}
+
+
+def _child(tmp: str) -> dict:
+    """4 devices vs 1, resume on 1 from a 4-device save, the driver loop; returns the facts."""
+    import jax
+
+    from foda_jax import driver, sharding as S
+
+    ag, spec = _setup()
+    one = driver.Programs(ag, CHUNK, spec.cfg.eval_episodes)
+    s1a, _ = one.chunk(one.init(spec.keys, spec.hypers))
+    s1b, _ = one.chunk(s1a)
+    four = S.ShardedPrograms(ag, CHUNK, spec.cfg.eval_episodes, devices=4, num_runs=spec.num_runs)
+    s4 = four.init(spec.keys, spec.hypers)
+    hlo = four.chunk.lower(s4).compile().as_text()
+    s4a, m4a = four.chunk(s4)
+    facts = _sharding_facts((s4a, m4a), four)
+    host4a = S.unshard(s4a)  # what a checkpoint stores
+    saved = _npz_roundtrip(host4a, os.path.join(tmp, "state.npz"))
+    back = S.shard_runs(saved, four.mesh)  # restored onto 4 devices again
+    roundtrip_exact, resharded_exact = _exact(saved, host4a), _exact(back, s4a)
+    s4b, _ = four.chunk(s4a)
+    r4b, _ = four.chunk(back)
+    r1b, _ = one.chunk(saved)  # the 4-device save resumed on 1 device
+    ekeys = jax.random.split(jax.random.PRNGKey(7), spec.num_runs)
+    ev4, ev1 = four.evaluate(s4b.actor.params, ekeys), one.evaluate(s1b.actor.params, ekeys)
+    try:
+        S.ShardedPrograms(ag, CHUNK, 2, devices=3, num_runs=spec.num_runs)
+        bad = ""
+    except ValueError as e:
+        bad = str(e)
+    return {"devices": jax.device_count(), "collectives": S.collectives(hlo), **facts,
+            "nonfinite": np.asarray(s4b.nonfinite).tolist(),
+            "sharded_vs_one": _compare(s4b, s1b), "resumed_vs_one": _compare(r1b, s1b),
+            "resumed_vs_sharded": _compare(r1b, s4b), "npz_roundtrip_exact": roundtrip_exact,
+            "resharded_back_exact": resharded_exact and _exact(r4b, s4b),
+            "eval_max_abs": float(np.max(np.abs(np.asarray(ev4) - np.asarray(ev1)))),
+            "bad_devices_error": bad, "all_picks": {str(n): len(S.resolve_devices("all", n)) for n in (8, 6, 5)},
+            "driver_exact": _driver_matches(four, spec, s4b, tmp)}
+
+
+def _driver_matches(four, spec, want, tmp: str) -> bool:
+    """driver.run with ``four`` as its programs (what --devices wires) ends in state ``want``."""
+    from foda_jax import driver, sharding
+
+    # driver.run builds driver.Programs (before the --devices patch) or sharding.ShardedPrograms
+    # (after it): both names give ``four``, so its compiled programs are reused
+    orig = driver.Programs, sharding.ShardedPrograms
+    driver.Programs = sharding.ShardedPrograms = lambda *a, **k: four
+    try:
+        out = driver.run(spec, os.path.join(tmp, "run"), eval_every=CHUNK, progress=False, log=lambda *a: None)
+    finally:
+        driver.Programs, sharding.ShardedPrograms = orig
+    with open(os.path.join(tmp, "run", "metrics.csv")) as f:
+        rows = sum(1 for _ in f) - 1
+    return _exact(out["state"], want) and rows == 2 * spec.num_runs
+
+
+def _host(tmp: str) -> dict:
+    """One process of a multi-host launch (or the single-process reference): this host's runs."""
+    from foda_jax import sharding as S
+
+    S.maybe_initialize_distributed()
+    import jax
+
+    ag, spec = _setup()
+    sl = S.host_slice(spec.num_runs)
+    mine = S.host_spec(spec, sl)
+    progs = S.ShardedPrograms(ag, CHUNK, spec.cfg.eval_episodes, num_runs=mine.num_runs)
+    st = progs.init(mine.keys, mine.hypers)
+    hlo = progs.chunk.lower(st).compile().as_text()
+    st, _ = progs.chunk(st)
+    host = S.unshard(st.actor.params)
+    sums = np.sum([np.abs(x).reshape(mine.num_runs, -1).sum(1) for x in jax.tree_util.tree_leaves(host)], 0)
+    return {"start": sl.start, "stop": sl.stop, "local_devices": progs.num_devices,
+            "global_devices": jax.device_count(), "collectives": S.collectives(hlo),
+            "run_dir": S.host_run_dir(tmp, sl), "actor_sum": sums.tolist()}
+
+
+if __name__ == "__main__":
+    t = time.time()
+    mode, tmp_dir = sys.argv[1], sys.argv[2]
+    res = _child(tmp_dir) if mode == "child" else _host(tmp_dir)
+    print("RESULT " + json.dumps({**res, "wall_s": time.time() - t}), flush=True)
