@@ -14,12 +14,13 @@ from experiments import bench
 
 
 # Quick mode, trimmed to one row per learner program (sac; 2 seeds; 1 env) so the
-# test compiles only a few programs (~45 s cold on a 2-core CPU, less with the
+# test compiles only a few programs (40-55 s cold on a 2-core CPU, ~30 s with the
 # persistent cache); the other methods' learners are tested in tests/test_methods.py.
 ARGV = ["--quick", "--methods", "sac", "--seed-counts", "2", "--env-counts", "1"]
 
 
 def test_quick_mode_writes_table_and_json(tmp_path, capsys):
+    """Trimmed quick mode in process: every section's rows in bench.json, bench.md and stdout."""
     out = str(tmp_path / "bench")
     code = bench.main(ARGV + ["--out", out])
     printed = capsys.readouterr().out
@@ -55,6 +56,7 @@ def test_quick_mode_writes_table_and_json(tmp_path, capsys):
 
 
 def test_cli_rejects_unknown_section_budget_and_method(capsys):
+    """Malformed --sections / --budget / --methods / counts exit 2 before anything runs."""
     with pytest.raises(ValueError, match="unknown section"):
         bench.parse_sections(["updates,nope"])
     assert bench.parse_sections(["updates,seeds", "e2e"]) == ["updates", "seeds", "e2e"]
@@ -70,6 +72,7 @@ def test_cli_rejects_unknown_section_budget_and_method(capsys):
 
 
 def test_e2e_plan_leads_with_peer_row_and_low_ratio_is_one_update_per_iteration():
+    """Full-mode e2e rows: peer's row first, 1 or N updates per iteration, warm-up untimed."""
     plan = bench.e2e_plan(bench.FULL)
     first = plan[0]
     assert (first["env"], first["num_envs"], first["ratio"]) == ("humanoid", 16, "1")
