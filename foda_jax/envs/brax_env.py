@@ -133,7 +133,8 @@ def finite_reward_and_done(reward: Any, done: Any, obs: Any) -> Tuple[jax.Array,
 
 def obs_dim_of(reset_fn) -> int:
     """Length of the flat observation produced by ``reset_fn(key).obs`` (traced only)."""
-    shapes = jax.eval_shape(reset_fn, jax.random.PRNGKey(0)).obs
+    abstract_key = jax.ShapeDtypeStruct((2,), jnp.uint32)  # a raw PRNG key, shape only
+    shapes = jax.eval_shape(reset_fn, abstract_key).obs
     return int(sum(int(np.prod(s.shape)) for s in jax.tree_util.tree_leaves(shapes)))
 
 
