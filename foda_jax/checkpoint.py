@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import math
 import logging
 import os
 import shutil
@@ -103,6 +104,19 @@ def keys_from_list(data) -> jax.Array:
     return jnp.asarray(np.asarray(data, np.uint32))
 
 
+def _storable(tree):
+    """``tree`` with every zero-size leaf (e.g. MJX's empty ``act`` for a model
+    without actuator state) replaced by a one-element placeholder: orbax
+    refuses to write zero-size arrays. :func:`_restored` undoes it."""
+    return jax.tree_util.tree_map(lambda a: np.zeros((1,), a.dtype) if a.size == 0 else a, tree)
+
+
+def _restored(tree, abstract):
+    """Undo :func:`_storable`: zero-size leaves of ``abstract`` get their own (empty) shape back."""
+    return jax.tree_util.tree_map(
+        lambda a, s: np.zeros(s.shape, s.dtype) if math.prod(s.shape) == 0 else a, tree, abstract)
+
+
 def leaf_checksums(tree) -> Dict[str, int]:
     """CRC32 of every leaf's bytes (with its dtype and shape), keyed by its tree path."""
     out = {}
@@ -171,7 +185,7 @@ class Manager:
                 "keys": keys_to_list(self.spec.keys), "metrics": metrics_length(self.run_dir),
                 "checksums": leaf_checksums(host), "saved_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
                 **self.extra}
-        args = ocp.args.Composite(state=ocp.args.StandardSave(host), meta=ocp.args.JsonSave(meta))
+        args = ocp.args.Composite(state=ocp.args.StandardSave(_storable(host)), meta=ocp.args.JsonSave(meta))
         with _quiet():
             self._mgr.save(int(env_steps), args=args, force=True)
             self._mgr.wait_until_finished()
@@ -249,12 +263,13 @@ def abstract_state(cfg: Config, keys: jax.Array, ag=None):
 def read_state(mgr: ocp.CheckpointManager, step: int, meta: dict, abstract):
     """The host (numpy) state of checkpoint ``step``, checked against ``meta``'s checksums."""
     where = f"checkpoint {step} in {mgr.directory}"
-    target = jax.tree_util.tree_map(lambda s: np.zeros(s.shape, s.dtype), abstract)  # lazily zeroed
+    target = _storable(jax.tree_util.tree_map(lambda s: np.zeros(s.shape, s.dtype), abstract))  # lazily zeroed
     try:
         with _quiet():
             host = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(target))).state
     except Exception as e:
         raise CheckpointError(f"{where} is corrupt or does not match its config ({_first_line(e)})") from None
+    host = _restored(host, abstract)
     sums = leaf_checksums(host)
     bad = [k for k in meta["checksums"] if sums.get(k) != meta["checksums"][k]]
     if bad or set(sums) != set(meta["checksums"]):

@@ -14,6 +14,7 @@ the persistent compilation cache that conftest.py sets up.
 """
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -24,6 +25,7 @@ import sys
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -203,3 +205,31 @@ def test_memory_estimate_refuses_huge_obs():
     with pytest.raises(ConfigError, match=r"replay buffers need .* lower --buffer-size"):
         driver.check_memory(Config(buffer_size=1_000_000, fast_size=10), 4, huge)
     assert driver.check_memory(Config(buffer_size=1000, fast_size=10), 1, huge) > 0
+
+
+def test_zero_size_leaf_survives_save_and_resume(tmp_path, monkeypatch):
+    # MJX Data of a model without actuator state holds a zero-size ``act``
+    # array (every Playground DMC task); orbax refuses to write those.
+    from foda_jax.envs import builtin, registry
+
+    def with_empty_leaf():
+        base = builtin.pendulum()
+
+        def reset(key):
+            inner, obs = base.reset(key)
+            return (inner, jnp.zeros((0, 3), jnp.float32)), obs
+
+        def step(state, action):
+            inner, obs, reward, terminated = base.step(state[0], action)
+            return (inner, state[1]), obs, reward, terminated
+
+        return dataclasses.replace(base, name="pendulum-empty", reset=reset, step=step)
+
+    monkeypatch.setitem(registry.BUILTIN, "pendulum-empty", with_empty_leaf)
+    d = tmp_path / "run"
+    flags = [f if f != "pendulum" else "pendulum-empty" for f in BASE]
+    assert cli.main(flags + ["--run-dir", str(d), "--steps", "400"]) == 0
+    r = checkpoint.load(d)
+    assert r.step == 400 and r.state.env.inner[1].shape == (2, 1, 0, 3)
+    assert cli.main(["--resume", str(d), "--steps", "600", "--no-progress"]) == 0
+    assert checkpoint.load(d).step == 600
