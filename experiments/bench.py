@@ -264,26 +264,36 @@ class SpecCache:
         return self._specs[name]
 
 
-def bench_sim(env: str, num_envs: int, sz: Sizes, repeats: int, specs: SpecCache) -> Dict[str, Any]:
-    """One ``sim`` row: env-steps/s of the wrapped batch_step with zero actions."""
+def bench_sim(env: str, num_envs: int, sz: Sizes, repeats: int, specs: SpecCache,
+              raw: bool = False) -> Dict[str, Any]:
+    """One ``sim`` row: env-steps/s of the wrapped batch_step with zero actions.
+
+    ``raw=True`` times the family adapter's own ``step`` vmapped over envs,
+    without the shared wrapper (no auto-reset, no t / C_t / s0 bookkeeping;
+    finished episodes just keep stepping): the gap to the wrapped row is the
+    wrapper's cost, mostly the reset it computes every step.
+    """
     spec = specs.get(env)
     steps = sz.sim_steps_big if num_envs >= max(sz.env_counts) else sz.sim_steps
     zeros = jnp.zeros((num_envs, spec.act_dim), jnp.float32)
+    raw_step = jax.vmap(spec.step)
 
-    def run(carry):
-        def body(c, _):
-            es, total = c
-            es, tr = wrapper.batch_step(spec, es, zeros)
-            return (es, total + jnp.sum(tr.reward)), None
-        return jax.lax.scan(body, carry, None, length=steps)
+    def body(c, _):
+        es, total = c
+        if raw:
+            inner, _, reward, _ = raw_step(es, zeros)
+            return (inner, total + jnp.sum(reward)), None
+        es, tr = wrapper.batch_step(spec, es, zeros)
+        return (es, total + jnp.sum(tr.reward)), None
 
-    run = jax.jit(run, donate_argnums=0)
+    run = jax.jit(lambda carry: jax.lax.scan(body, carry, None, length=steps), donate_argnums=0)
     es = jax.jit(lambda k: wrapper.batch_reset(spec, k, num_envs))(jax.random.PRNGKey(0))
-    _, first, times = measure(run, (es, jnp.zeros((), jnp.float32)), repeats)
+    _, first, times = measure(run, (es.inner if raw else es, jnp.zeros((), jnp.float32)), repeats)
     settings = dict(env=env, family=spec.family, num_envs=num_envs, steps_per_call=steps,
-                    action="zeros", obs_act=f"{spec.obs_dim}/{spec.act_dim}")
-    return rate_row("sim", f"{env} n={num_envs}", settings, steps * num_envs, "env-steps/s",
-                    first, times, run)
+                    action="zeros", obs_act=f"{spec.obs_dim}/{spec.act_dim}",
+                    wrapper="none (adapter step only)" if raw else "shared (auto-reset + bookkeeping)")
+    return rate_row("sim", f"{env} n={num_envs}" + (" raw" if raw else ""), settings, steps * num_envs,
+                    "env-steps/s", first, times, run)
 
 
 # ----------------------------------------------------------------------------- end to end
@@ -582,8 +592,10 @@ def section_items(ctx: Ctx, section: str) -> List[Tuple[str, Callable[[], Dict[s
                  functools.partial(bench_learner, "seeds", m, sz.hiddens[0], sz, rep, n))
                 for m in sz.seed_methods for n in sz.seed_counts]
     if section == "sim":
-        return [(f"{e} n={n}", functools.partial(bench_sim, e, n, sz, rep, ctx.specs))
-                for n in sorted(sz.env_counts, reverse=True) for e in sz.envs]
+        top = max(sz.env_counts)  # at the most envs also the adapter alone (the wrapper's cost)
+        return [(f"{e} n={n}" + (" raw" if raw else ""), functools.partial(bench_sim, e, n, sz, rep, ctx.specs, raw))
+                for n in sorted(sz.env_counts, reverse=True) for e in sz.envs
+                for raw in ((False, True) if n == top else (False,))]
     if section == "e2e":
         return [(f"{p['env']} n={p['num_envs']} ups={p['ratio']}",
                  functools.partial(bench_e2e, p, sz, rep, ctx.specs)) for p in e2e_plan(sz, ctx.e2e_method)]
