@@ -35,7 +35,8 @@ def test_quick_mode_writes_table_and_json(tmp_path, capsys):
     sz = bench.sizes_for(bench.parser().parse_args(ARGV))
     assert len(by_section["updates"]) == len(sz.hiddens)
     assert len(by_section["seeds"]) == len(sz.seed_methods) * len(sz.seed_counts)
-    assert len(by_section["sim"]) == len(sz.envs) * len(sz.env_counts)
+    assert len(by_section["sim"]) == len(sz.envs) * (len(sz.env_counts) + 1)  # + adapter-only rows at the most envs
+    assert sum(r["name"].endswith(" raw") for r in by_section["sim"]) == len(sz.envs)
     assert len(by_section["e2e"]) == len(bench.e2e_plan(sz))
     assert [r["status"].split(":")[0] for r in by_section["peer"]] == ["skipped"]
     for r in rows:
