@@ -172,10 +172,11 @@ def fill_replay(rs: replay.ReplayState, key: jax.Array, episode_length: int) -> 
                       pos=jnp.zeros((), jnp.int32), count=jnp.asarray(cap, jnp.int32))
 
 
-def learner_config(method: str, hidden, sz: Sizes, buffer: int) -> Config:
+def learner_config(method: str, hidden, sz: Sizes, buffer: int, flat_adam: bool = False) -> Config:
     """The Config of a learner-only row (one env: the buffer is filled directly)."""
     return Config(env="synthetic", method=method, hidden=tuple(hidden), batch_size=sz.batch,
-                  buffer_size=buffer, fast_size=min(sz.fast, buffer), num_envs=1, warmup_steps=0)
+                  buffer_size=buffer, fast_size=min(sz.fast, buffer), num_envs=1, warmup_steps=0,
+                  flat_adam=flat_adam)
 
 
 def learner_programs(ag: Agent, n_updates: int, seeds: Optional[int], jit_init: bool = True):
@@ -224,11 +225,14 @@ def stack_runs(state: T.TrainState, keys: jax.Array) -> T.TrainState:
 
 
 def bench_learner(section: str, method: str, hidden, sz: Sizes, repeats: int,
-                  seeds: Optional[int] = None) -> Dict[str, Any]:
-    """One row of ``updates`` (seeds=None) or ``seeds``: updates/s of learn alone."""
+                  seeds: Optional[int] = None, flat_adam: bool = False) -> Dict[str, Any]:
+    """One row of ``updates`` (seeds=None) or ``seeds``: updates/s of learn alone.
+
+    ``flat_adam``: Adam over raveled parameters (``Config.flat_adam``).
+    """
     buffer = sz.buffer if seeds is None else sz.seed_buffer
     n = sz.updates_per_call if seeds is None else sz.seed_updates_per_call
-    ag = build(learner_config(method, hidden, sz, buffer), synthetic_spec())
+    ag = build(learner_config(method, hidden, sz, buffer, flat_adam), synthetic_spec())
     init, run = learner_programs(ag, n, seeds, sz.jit_init)
     key = jax.random.PRNGKey(0)
     state = init(key if seeds is None else jax.random.split(key, seeds))
@@ -237,8 +241,9 @@ def bench_learner(section: str, method: str, hidden, sz: Sizes, repeats: int,
     runs = 1 if seeds is None else seeds
     settings = dict(method=method, hidden=_dims(hidden), batch=sz.batch, buffer=buffer,
                     obs_act=f"{SYNTH_OBS}/{SYNTH_ACT} (synthetic, cheetah-run dims)",
-                    updates_per_call=n, seeds=runs, vmapped=seeds is not None)
-    name = f"{method} {_dims(hidden)}" + ("" if seeds is None else f" x{seeds} seeds")
+                    updates_per_call=n, seeds=runs, vmapped=seeds is not None, flat_adam=flat_adam)
+    name = f"{method} {_dims(hidden)}" + ("" if seeds is None else f" x{seeds} seeds") + (
+        " flat-adam" if flat_adam else "")
     row = rate_row(section, name, settings, n * runs, "updates/s", first, times, run)
     row["per_seed"] = row["value"] / runs
     return row
@@ -585,8 +590,13 @@ def section_items(ctx: Ctx, section: str) -> List[Tuple[str, Callable[[], Dict[s
     """The (row name, thunk) list of ``section`` in run order."""
     sz, rep = ctx.sz, ctx.repeats
     if section == "updates":
-        return [(f"{m} {_dims(h)}", functools.partial(bench_learner, "updates", m, h, sz, rep))
+        rows = [(f"{m} {_dims(h)}", functools.partial(bench_learner, "updates", m, h, sz, rep))
                 for h in sz.hiddens for m in ctx.methods]
+        m = ctx.methods[-1] if "foda" not in ctx.methods else "foda"  # + Adam over raveled params
+        at = len(ctx.methods)  # after the first width's rows
+        h = sz.hiddens[0]
+        return rows[:at] + [(f"{m} {_dims(h)} flat-adam", functools.partial(
+            bench_learner, "updates", m, h, sz, rep, None, True))] + rows[at:]
     if section == "seeds":
         return [(f"{m} {_dims(sz.hiddens[0])} x{n} seeds",
                  functools.partial(bench_learner, "seeds", m, sz.hiddens[0], sz, rep, n))

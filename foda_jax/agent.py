@@ -36,6 +36,20 @@ def env_kwargs(cfg: Config) -> dict:
     return {"backend": cfg.brax_backend} if cfg.env in sim_names.BRAX else {}
 
 
+def adam(lr: float, flat: bool) -> optax.GradientTransformation:
+    """Adam at ``lr``; ``flat``: over the parameters raveled into one vector.
+
+    Adam is elementwise, so raveling changes only float rounding (XLA fuses
+    the two programs differently; tests/test_sac.py checks one update agrees
+    to 1e-7); it turns one small update per parameter leaf into one update
+    per network: fewer kernels (on a 2-core CPU, 336 instead of 373 fusions
+    in a FoDA learn step; the GPU effect is what ``experiments.bench``'s
+    ``flat-adam`` row measures).
+    """
+    tx = optax.adam(lr)
+    return optax.flatten(tx) if flat else tx
+
+
 def build(cfg: Config, spec: Optional[EnvSpec] = None) -> Agent:
     """Validate ``cfg`` and build the static agent (env spec made if not given)."""
     cfg.validate()
@@ -51,7 +65,7 @@ def build(cfg: Config, spec: Optional[EnvSpec] = None) -> Agent:
         disc=networks.PairNet(cfg.hidden) if "disc" in learners else None,
         value=networks.StateNet(cfg.hidden) if "value" in learners else None,
         errnet=networks.PairNet(cfg.hidden, nonneg=True) if "errnet" in learners else None,
-        actor_tx=optax.adam(cfg.actor_lr),
-        critic_tx=optax.adam(cfg.critic_lr),
+        actor_tx=adam(cfg.actor_lr, cfg.flat_adam),
+        critic_tx=adam(cfg.critic_lr, cfg.flat_adam),
         losses=sac.make_losses(actor, critic, spec.act_dim),
     )

@@ -87,6 +87,7 @@ def parser() -> argparse.ArgumentParser:
     a("--lfiw-temp", type=_floats, default=[5.0], help="LFIW temperature T, comma list sweeps")
     a("--foda-norm", choices=["paper", "code"], default="paper", help="FoDA eta normalisation")
     a("--backend", default="mjx", help="Brax backend (mjx, generalized, positional, spring)")
+    a("--flat-adam", action="store_true", help="Adam over raveled parameters (same maths, fewer kernels)")
     a("--chunk-steps", type=int, default=None, help="env steps per jitted chunk")
     a("--eval-every", type=int, default=None, help="env steps between evaluations")
     a("--eval-episodes", type=int, default=None)
@@ -157,7 +158,7 @@ def config_from_args(args) -> Config:
     cfg = Config(env=args.env, method=methods[0], total_steps=steps, num_envs=args.num_envs,
                  updates_per_step=args.updates_per_step, gamma=args.gamma, tau=args.tau,
                  foda_norm=args.foda_norm, learners=learners, chunk_steps=chunk,
-                 eval_episodes=episodes, brax_backend=args.backend,
+                 eval_episodes=episodes, brax_backend=args.backend, flat_adam=args.flat_adam,
                  debug_nan_at_step=args.debug_nan_at_step, **preset)
     return check_limits(cfg)
 

@@ -63,6 +63,10 @@ class Config:
     critic_lr: float = 3e-4
     foda_norm: str = "paper"
     learners: frozenset | None = None
+    # Adam over each network's parameters raveled into one vector
+    # (optax.flatten): the same elementwise maths (values agree to float
+    # rounding), fewer kernels; off until the GPU benchmark shows it pays.
+    flat_adam: bool = False
     # chunking of the jitted scan for the host driver
     chunk_steps: int = 1_000
     eval_episodes: int = 5

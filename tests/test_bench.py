@@ -33,7 +33,7 @@ def test_quick_mode_writes_table_and_json(tmp_path, capsys):
     rows = result["rows"]
     by_section = {s: [r for r in rows if r["section"] == s] for s in bench.SECTIONS}
     sz = bench.sizes_for(bench.parser().parse_args(ARGV))
-    assert len(by_section["updates"]) == len(sz.hiddens)
+    assert len(by_section["updates"]) == len(sz.hiddens) + 1  # + the flat-adam row
     assert len(by_section["seeds"]) == len(sz.seed_methods) * len(sz.seed_counts)
     assert len(by_section["sim"]) == len(sz.envs) * (len(sz.env_counts) + 1)  # + adapter-only rows at the most envs
     assert sum(r["name"].endswith(" raw") for r in by_section["sim"]) == len(sz.envs)

@@ -89,3 +89,29 @@ def test_polyak_and_critic_ensemble_members_differ():
     lr = sac.make_learner({"x": jnp.zeros(3)}, optax.sgd(1.0), True)
     lr = lr.replace(params={"x": jnp.ones(3)})
     np.testing.assert_allclose(sac.polyak(lr, 0.25).target["x"], 0.25 * np.ones(3))
+
+
+def test_flat_adam_matches_per_leaf_adam():
+    # Adam over raveled parameters is the same maths as per-leaf Adam: after
+    # one FoDA learn step (every network updated) the params agree to rounding.
+    import dataclasses
+
+    from experiments import bench
+    from foda_jax import train as T
+    from foda_jax.agent import build
+    from foda_jax.config import Config, hyper_for
+
+    base = Config(env="pendulum", method="foda", hidden=(16, 16), batch_size=16, buffer_size=512,
+                  fast_size=64, warmup_steps=0)
+    hyper, out = hyper_for("foda", 10.0, 5.0, "paper"), []
+    for flat in (False, True):
+        ag = build(dataclasses.replace(base, flat_adam=flat))
+        st0 = T.init_state(ag, jax.random.PRNGKey(0), hyper)
+        st0 = st0.replace(replay=bench.fill_replay(st0.replay, jax.random.PRNGKey(1), 200))
+        out.append(jax.jit(lambda s, ag=ag: T.learn(ag, s, s.env.t)[0])(st0))
+    leaves = lambda st, name: jax.tree_util.tree_leaves(getattr(st, name).params)  # noqa: E731
+    for name in ("actor", "critic", "disc", "value"):
+        moved = max(float(jnp.max(jnp.abs(x - y))) for x, y in zip(leaves(out[0], name), leaves(st0, name)))
+        assert moved > 1e-5, name  # the step changed the params
+        for x, y in zip(leaves(out[0], name), leaves(out[1], name)):
+            np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=0, atol=1e-7, err_msg=name)
