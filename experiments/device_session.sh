@@ -5,23 +5,28 @@
 #   bash experiments/device_session.sh STAGE OUT_DIR [STEPS]
 #
 # Stages (every step has its own timeout; a failed step does not stop the
-# rest; logs and outputs go to OUT_DIR/<step>/, timings to OUT_DIR/stages.log):
+# rest; each step writes under $WORK/<step>/ (default /tmp/foda_work), and
+# everything but checkpoints is then copied to OUT_DIR/<step>/; timings go
+# to OUT_DIR/stages.log):
 #   smoke    versions + devices; cheetah-run FoDA and humanoid SAC, short runs;
 #            the learner/simulator/e2e benchmark sections
 #   compare  cheetah-run, 4 methods x 3 seeds in one program, STEPS env steps
 #   extra    resume check on the GPU, then the Brax SAC peer row
 set -u
 stage=${1:?stage}; out=${2:?out dir}; steps=${3:-100000}
-mkdir -p "$out"
+work=${WORK:-/tmp/foda_work}
+mkdir -p "$out" "$work"
 log() { echo "$(date +%T) $*" | tee -a "$out/stages.log"; }
 step() {  # step NAME TIMEOUT_S CMD...
   local name=$1 limit=$2; shift 2
-  mkdir -p "$out/$name"
+  mkdir -p "$out/$name" "$work/$name"
   log "start $name (limit ${limit}s): $*"
   local t0=$SECONDS
   timeout --signal=INT --kill-after=15 "$limit" "$@" >"$out/$name/log.txt" 2>&1
   local rc=$?
   log "end   $name rc=$rc in $((SECONDS - t0))s"
+  (cd "$work/$name" && find . -path '*/checkpoints' -prune -o -type f -size -8M -print0 |
+     xargs -0 -r cp --parents -t "$out/$name")
   tail -n 4 "$out/$name/log.txt" | sed 's/^/    /' | tee -a "$out/stages.log"
 }
 export JAX_COMPILATION_CACHE_DIR=/tmp/foda_xla_cache
@@ -33,23 +38,25 @@ print(jax.__version__, jaxlib.__version__, flax.__version__, optax.__version__, 
 print(jax.devices(), jax.devices()[0].device_kind)"
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$out/versions/nvidia-smi.csv" 2>&1
     step cheetah_foda 160 $py -m foda_jax.train --env=cheetah-run --method=foda --steps=30000 --preset=small \
-      --warmup=5000 --chunk-steps=5000 --eval-every=15000 --eval-episodes=4 --no-progress --run-dir "$out/cheetah_foda/run"
+      --buffer-size=100000 --fast-size=10000 --checkpoint-every=100000000 --warmup=5000 --chunk-steps=5000 \
+      --eval-every=15000 --eval-episodes=4 --no-progress --run-dir "$work/cheetah_foda/run"
     step humanoid_sac 140 $py -m foda_jax.train --env=humanoid --method=sac --steps=64000 --preset=small \
-      --num-envs=16 --warmup=8000 --chunk-steps=16000 --eval-every=32000 --eval-episodes=4 --no-progress \
-      --run-dir "$out/humanoid_sac/run"
-    step bench 210 $py -m experiments.bench --out "$out/bench/res" --sections updates seeds sim e2e \
+      --num-envs=16 --buffer-size=100000 --checkpoint-every=100000000 --warmup=8000 --chunk-steps=16000 --eval-every=32000 --eval-episodes=4 --no-progress \
+      --run-dir "$work/humanoid_sac/run"
+    step bench 210 $py -m experiments.bench --out "$work/bench/res" --sections updates seeds sim e2e \
       --budget updates=60 --budget seeds=45 --budget sim=45 --budget e2e=70 --max-seconds 195
     ;;
   compare)
     step compare 560 $py -m experiments.compare --suite=dmc --tasks=cheetah-run --methods=sac,lfiw,remert,foda \
-      --seeds=3 --steps="$steps" --preset=small --eval-every=$((steps / 10)) --eval-episodes=5 \
-      --max-minutes=8.6 --no-progress --out "$out/compare/res"
+      --seeds=3 --steps="$steps" --preset=small --buffer-size=$((steps + 50000)) --fast-size=10000 \
+      --checkpoint-every=100000000 --eval-every=$((steps / 10)) --eval-episodes=5 \
+      --max-minutes=8.6 --no-progress --out "$work/compare/res"
     ;;
   extra)
-    step resume 200 $py -m experiments.resume_check --out "$out/resume/res" -- --env=cheetah-run --method=foda \
+    step resume 200 $py -m experiments.resume_check --out "$work/resume/res" -- --env=cheetah-run --method=foda \
       --num-seeds=2 --preset=small --buffer-size=100000 --warmup=2000 --steps=8000 --chunk-steps=2000 \
       --eval-every=4000 --checkpoint-every=4000 --eval-episodes=2
-    step peer 200 $py -m experiments.bench --out "$out/peer/res" --sections e2e peer --env-counts 16 \
+    step peer 200 $py -m experiments.bench --out "$work/peer/res" --sections e2e peer --env-counts 16 \
       --budget e2e=90 --budget peer=100 --max-seconds 190
     ;;
   *) echo "unknown stage $stage (smoke, compare, extra)"; exit 2 ;;
