@@ -207,7 +207,7 @@ class Programs:
         self.evaluate = jax.jit(jax.vmap(T.make_eval(ag, eval_episodes)))
 
     def _make_chunk(self, n: int):
-        return jax.jit(jax.vmap(T.make_chunk(self.ag, n)), donate_argnums=0)
+        return jax.jit(jax.vmap(T.make_chunk(self.ag, n, T.RUN_AXIS), axis_name=T.RUN_AXIS), donate_argnums=0)
 
     def chunk_of(self, n: int):
         """The jitted chunk of ``n`` iterations."""

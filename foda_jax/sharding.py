@@ -226,7 +226,13 @@ class ShardedPrograms:
     def _make_chunk(self, n: int) -> ShardedFunction:
         from foda_jax import train as T
 
-        return sharded_jit(jax.vmap(T.make_chunk(self.ag, n)), self.mesh, donate_argnums=0)
+        # Each device vmaps over its own runs inside a shard_map, so the chunk's
+        # "did any episode end" psum (train.RUN_AXIS) stays on the device: no
+        # collective, and resets are computed only when a local run needs one.
+        local = jax.vmap(T.make_chunk(self.ag, n, T.RUN_AXIS), axis_name=T.RUN_AXIS)
+        spec = PartitionSpec(AXIS)
+        return sharded_jit(jax.shard_map(local, mesh=self.mesh, in_specs=(spec,), out_specs=spec, check_vma=False),
+                           self.mesh, donate_argnums=0)
 
     def chunk_of(self, n: int) -> ShardedFunction:
         """The sharded jitted chunk of ``n`` iterations (compiled on first use)."""

@@ -257,13 +257,19 @@ def learn_many(ag: Agent, st: TrainState, running_t: Array):
     return jax.lax.cond(ready, run, skip, st)
 
 
-def update(ag: Agent, st: TrainState) -> Tuple[TrainState, Dict[str, Array]]:
-    """One iteration: every env takes one step, the batch is stored, then learn."""
+def update(ag: Agent, st: TrainState, run_axis: Optional[str] = None) -> Tuple[TrainState, Dict[str, Array]]:
+    """One iteration: every env takes one step, the batch is stored, then learn.
+
+    ``run_axis``: the ``axis_name`` of an enclosing ``jax.vmap`` over runs,
+    if any; the env resets are then computed only on steps where some episode
+    of some run ended (see :func:`foda_jax.envs.wrapper.batch_step`). The
+    result is the same either way.
+    """
     cfg = ag.cfg
     key, k_act = jax.random.split(st.key)
     explore = st.step * cfg.num_envs < cfg.warmup_steps
     actions = act(ag, st.actor.params, st.env.obs, k_act, explore)
-    env, trans = wrapper.batch_step(ag.spec, st.env, actions)
+    env, trans = wrapper.batch_step(ag.spec, st.env, actions, run_axis)
     st = st.replace(env=env, key=key, replay=insert(ag, st.replay, trans))
     st, m = learn_many(ag, st, env.t)
     done = (trans.terminated | trans.truncated).astype(jnp.float32)
@@ -281,10 +287,17 @@ def make_update(cfg: Config, ag: Optional[Agent] = None):
     return jax.jit(lambda k, h: init_state(ag, k, h)), jax.jit(lambda s: update(ag, s))
 
 
-def make_chunk(ag: Agent, length: int) -> Callable:
-    """``chunk(state) -> (state, metrics[length])``: ``length`` updates in one scan."""
+RUN_AXIS = "run"  # axis_name of the driver's vmap over runs
+
+
+def make_chunk(ag: Agent, length: int, run_axis: Optional[str] = None) -> Callable:
+    """``chunk(state) -> (state, metrics[length])``: ``length`` updates in one scan.
+
+    Vmap it with ``axis_name=run_axis`` when ``run_axis`` is given (the
+    driver does, with :data:`RUN_AXIS`).
+    """
     def chunk(st):
-        return jax.lax.scan(lambda s, _: update(ag, s), st, None, length=length)
+        return jax.lax.scan(lambda s, _: update(ag, s, run_axis), st, None, length=length)
     return chunk
 
 
@@ -305,7 +318,8 @@ def make_eval(ag: Agent, episodes: int) -> Callable:
     """``evaluate(actor_params, key) -> mean return`` of the mean action (tanh(mu)).
 
     Runs ``episodes`` envs in parallel for one full episode each; returns are
-    counted up to each env's first termination or truncation.
+    counted up to each env's first termination or truncation. Envs are not
+    reset (an ended env keeps stepping, its rewards masked out).
     """
     spec = ag.spec
 
@@ -315,8 +329,8 @@ def make_eval(ag: Agent, episodes: int) -> Callable:
         def body(carry, _):
             env, alive, total = carry
             mean, _ = ag.actor.apply(actor_params, env.obs)
-            env, tr = wrapper.batch_step(spec, env, jnp.tanh(mean))
-            total = total + alive * tr.reward
+            env, tr = wrapper.batch_advance(spec, env, jnp.tanh(mean))
+            total = total + jnp.where(alive > 0, tr.reward, 0.0)
             alive = alive * (1.0 - (tr.terminated | tr.truncated).astype(jnp.float32))
             return (env, alive, total), None
 

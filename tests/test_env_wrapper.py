@@ -84,3 +84,53 @@ def test_unknown_env_lists_valid_names():
         envs.make("nope")
     msg = str(e.value)
     assert "\n" not in msg and "pendulum" in msg and "cheetah-run" in msg and "humanoid" in msg
+
+
+def _random_ends_spec():
+    """pointmass with short random episodes: envs and runs end at different steps."""
+    import dataclasses
+
+    base = builtin.pointmass()
+
+    def reset(key):
+        inner, obs = base.reset(key)
+        return (inner, jax.random.uniform(key, ())), obs
+
+    def step(state, action):
+        inner, obs, reward, _ = base.step(state[0], action)
+        u = jax.random.uniform(jax.random.fold_in(jax.random.PRNGKey(0), jnp.int32(1e6 * state[1])), ())
+        return (inner, u), obs, reward, u < 0.15
+
+    return dataclasses.replace(base, name="random-ends", episode_length=7, reset=reset, step=step)
+
+
+def test_batch_step_resets_only_when_needed_but_equals_vmapped_step():
+    # batch_step computes resets behind a cond (over the runs too, via a psum
+    # on the vmap's axis); the trajectories must equal vmap(step) bit for bit.
+    spec = _random_ends_spec()
+    runs, n, steps = 3, 4, 40
+    keys = jax.random.split(jax.random.PRNGKey(1), runs)
+    acts = jax.random.uniform(jax.random.PRNGKey(2), (steps, runs, n, spec.act_dim), minval=-1, maxval=1)
+    start = jax.vmap(lambda k: wrapper.batch_reset(spec, k, n))(keys)
+
+    def roll(step_fn):
+        return jax.jit(lambda s: jax.lax.scan(lambda c, a: step_fn(c, a), s, acts))(start)
+
+    ref = roll(jax.vmap(jax.vmap(lambda s, a: wrapper.step(spec, s, a))))
+    plain = roll(jax.vmap(lambda s, a: wrapper.batch_step(spec, s, a)))
+    named = roll(jax.vmap(lambda s, a: wrapper.batch_step(spec, s, a, "r"), axis_name="r"))
+    ends = np.asarray(ref[1].terminated | ref[1].truncated)
+    assert ends.any(axis=(1, 2)).sum() < steps and ends.sum() > 2 * runs  # some steps reset, some not
+    assert np.asarray(ref[1].terminated).any() and np.asarray(ref[1].truncated).any()
+    for other in (plain, named):
+        for x, y in zip(jax.tree_util.tree_leaves(ref), jax.tree_util.tree_leaves(other)):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_named_run_axis_makes_the_reset_a_real_branch():
+    spec = builtin.pendulum()
+    st = jax.vmap(lambda k: wrapper.batch_reset(spec, k, 2))(jax.random.split(jax.random.PRNGKey(0), 3))
+    a = jnp.zeros((3, 2, 1))
+    named = jax.make_jaxpr(jax.vmap(lambda s, a: wrapper.batch_step(spec, s, a, "r"), axis_name="r"))(st, a)
+    plain = jax.make_jaxpr(jax.vmap(lambda s, a: wrapper.batch_step(spec, s, a)))(st, a)
+    assert "cond[" in str(named) and "cond[" not in str(plain)  # batched predicate: cond became select

@@ -12,11 +12,18 @@ an :class:`EnvState` that carries what FoDA stores with each transition:
 ``step`` returns the new state and a :class:`Transition` whose ``next_obs`` is
 the true final observation even when the environment was reset, and whose
 ``terminated`` / ``truncated`` flags are kept apart (a time-limit cut is
-``truncated`` and still bootstraps).
+``truncated`` and still bootstraps). ``advance`` is the same step without the
+reset (evaluation uses it: each env plays exactly one episode).
+
+``batch_step`` (many envs) computes the resets only on steps where some
+episode ended, behind a ``lax.cond``: a Playground DM Control reset settles
+the model for many physics steps, so resetting every env at every step and
+selecting with ``where`` made stepping ~190x slower on a CPU (see
+docs/performance.md).
 """
 from __future__ import annotations
 
-from typing import Any, Tuple
+from typing import Any, Optional, Tuple
 
 import jax
 import jax.numpy as jnp
@@ -75,11 +82,11 @@ def reset(spec: EnvSpec, key: Array) -> EnvState:
     )
 
 
-def step(spec: EnvSpec, state: EnvState, action: Array) -> Tuple[EnvState, Transition]:
-    """Step one wrapped env with ``action`` [act_dim]; auto-resets when done.
+def advance(spec: EnvSpec, state: EnvState, action: Array) -> Tuple[EnvState, Transition]:
+    """Step one wrapped env with ``action`` [act_dim], without resetting.
 
-    Returns the state to act from next (the reset state if the episode ended)
-    and the transition just made (with the true final next_obs).
+    Returns the state after the step (t+1, C updated; still the old episode
+    even when it just ended) and the transition just made.
     """
     action = jnp.clip(jnp.asarray(action, jnp.float32), -1.0, 1.0)
     inner, next_obs, reward, terminated = spec.step(state.inner, action)
@@ -92,13 +99,27 @@ def step(spec: EnvSpec, state: EnvState, action: Array) -> Tuple[EnvState, Trans
         obs=state.obs, action=action, reward=reward, next_obs=next_obs,
         terminated=terminated, truncated=truncated, t=state.t, ret=ret, s0=state.s0,
     )
-    done = terminated | truncated
-    running = state.replace(inner=inner, obs=next_obs, t=state.t + 1, ret=ret)
-    fresh = reset(spec, state.key).replace(episodes=state.episodes + 1)
-    new_state = jax.tree_util.tree_map(
-        lambda a, b: jnp.where(done, a, b), fresh, running
-    )
-    return new_state, trans
+    return state.replace(inner=inner, obs=next_obs, t=state.t + 1, ret=ret), trans
+
+
+def _fresh(spec: EnvSpec, state: EnvState) -> EnvState:
+    """The next episode's first state of one env (from its own key; episodes + 1)."""
+    return reset(spec, state.key).replace(episodes=state.episodes + 1)
+
+
+def _select(done: Array, fresh: EnvState, running: EnvState) -> EnvState:
+    """Per env: ``fresh`` where ``done`` [] else ``running``."""
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), fresh, running)
+
+
+def step(spec: EnvSpec, state: EnvState, action: Array) -> Tuple[EnvState, Transition]:
+    """Step one wrapped env with ``action`` [act_dim]; auto-resets when done.
+
+    Returns the state to act from next (the reset state if the episode ended)
+    and the transition just made (with the true final next_obs).
+    """
+    running, trans = advance(spec, state, action)
+    return _select(trans.terminated | trans.truncated, _fresh(spec, state), running), trans
 
 
 def batch_reset(spec: EnvSpec, key: Array, num_envs: int) -> EnvState:
@@ -106,6 +127,31 @@ def batch_reset(spec: EnvSpec, key: Array, num_envs: int) -> EnvState:
     return jax.vmap(lambda k: reset(spec, k))(jax.random.split(key, num_envs))
 
 
-def batch_step(spec: EnvSpec, state: EnvState, action: Array) -> Tuple[EnvState, Transition]:
-    """Vectorised :func:`step`: state and action [num_envs, ...]."""
-    return jax.vmap(lambda s, a: step(spec, s, a))(state, action)
+def batch_advance(spec: EnvSpec, state: EnvState, action: Array) -> Tuple[EnvState, Transition]:
+    """Vectorised :func:`advance` (no resets): state and action [num_envs, ...]."""
+    return jax.vmap(lambda s, a: advance(spec, s, a))(state, action)
+
+
+def batch_step(spec: EnvSpec, state: EnvState, action: Array,
+               run_axis: Optional[str] = None) -> Tuple[EnvState, Transition]:
+    """Vectorised :func:`step`: state and action [num_envs, ...]; auto-resets.
+
+    The same result as ``vmap(step)``, but the resets (for some simulators far
+    dearer than a step: Playground's DM Control tasks settle the model for
+    many physics steps in ``reset``) are computed only when some env's
+    episode ended, behind a ``lax.cond``. Under ``jax.vmap`` over runs a
+    per-run predicate would turn that cond into a select that computes both
+    sides; pass the vmap's ``axis_name`` as ``run_axis`` and the predicate
+    becomes "some env of some run is done" (a ``psum`` over the vmapped axis),
+    which stays a real branch.
+    """
+    running, trans = batch_advance(spec, state, action)
+    done = trans.terminated | trans.truncated
+    need = jnp.any(done)
+    if run_axis is not None:
+        need = jax.lax.psum(need.astype(jnp.int32), run_axis) > 0
+
+    def with_resets(running):
+        return jax.vmap(_select)(done, jax.vmap(lambda s: _fresh(spec, s))(state), running)
+
+    return jax.lax.cond(need, with_resets, lambda r: r, running), trans
