@@ -8,10 +8,12 @@
 # rest; each step writes under $WORK/<step>/ (default /tmp/foda_work), and
 # everything but checkpoints is then copied to OUT_DIR/<step>/; timings go
 # to OUT_DIR/stages.log):
-#   smoke    versions + devices; cheetah-run FoDA and humanoid SAC, short runs;
-#            the learner/simulator/e2e benchmark sections
+#   smoke    versions + devices; cheetah-run FoDA and humanoid SAC, short runs
+#            (progress printed per chunk); the learner benchmark sections
+#   bench    the e2e and simulator sections; then the Brax SAC peer with our
+#            matching e2e row in the same process
 #   compare  cheetah-run, 4 methods x 3 seeds in one program, STEPS env steps
-#   extra    resume check on the GPU, then the Brax SAC peer row
+#   extra    resume check on the GPU (straight vs half + resume)
 set -u
 stage=${1:?stage}; out=${2:?out dir}; steps=${3:-100000}
 work=${WORK:-/tmp/foda_work}
@@ -25,8 +27,9 @@ step() {  # step NAME TIMEOUT_S CMD...
   timeout --signal=INT --kill-after=15 "$limit" "$@" >"$out/$name/log.txt" 2>&1
   local rc=$?
   log "end   $name rc=$rc in $((SECONDS - t0))s"
-  (cd "$work/$name" && find . -path '*/checkpoints' -prune -o -type f -size -8M -print0 |
-     xargs -0 -r cp --parents -t "$out/$name")
+  # flat copies (a/b/c.csv -> a__b__c.csv): the device tool drops deeply nested files
+  (cd "$work/$name" && find . -path '*/checkpoints' -prune -o -path '*/tb' -prune -o -type f -size -8M -print |
+     while read -r f; do f=${f#./}; cp "$f" "$out/$name/${f//\//__}"; done)
   tail -n 4 "$out/$name/log.txt" | sed 's/^/    /' | tee -a "$out/stages.log"
 }
 export JAX_COMPILATION_CACHE_DIR=/tmp/foda_xla_cache
@@ -37,14 +40,20 @@ case $stage in
 print(jax.__version__, jaxlib.__version__, flax.__version__, optax.__version__, brax.__version__, mujoco.__version__); \
 print(jax.devices(), jax.devices()[0].device_kind)"
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$out/versions/nvidia-smi.csv" 2>&1
-    step cheetah_foda 160 $py -m foda_jax.train --env=cheetah-run --method=foda --steps=30000 --preset=small \
+    step cheetah_foda 150 $py -m foda_jax.train --env=cheetah-run --method=foda --steps=30000 --preset=small \
       --buffer-size=100000 --fast-size=10000 --checkpoint-every=100000000 --warmup=5000 --chunk-steps=5000 \
-      --eval-every=15000 --eval-episodes=4 --no-progress --run-dir "$work/cheetah_foda/run"
-    step humanoid_sac 140 $py -m foda_jax.train --env=humanoid --method=sac --steps=64000 --preset=small \
-      --num-envs=16 --buffer-size=100000 --checkpoint-every=100000000 --warmup=8000 --chunk-steps=16000 --eval-every=32000 --eval-episodes=4 --no-progress \
-      --run-dir "$work/humanoid_sac/run"
-    step bench 210 $py -m experiments.bench --out "$work/bench/res" --sections updates seeds sim e2e \
-      --budget updates=60 --budget seeds=45 --budget sim=45 --budget e2e=70 --max-seconds 195
+      --eval-every=15000 --eval-episodes=4 --run-dir "$work/cheetah_foda/run"
+    step humanoid_sac 150 $py -m foda_jax.train --env=humanoid --method=sac --steps=64000 --preset=small \
+      --num-envs=16 --buffer-size=100000 --checkpoint-every=100000000 --warmup=8000 --chunk-steps=16000 \
+      --eval-every=32000 --eval-episodes=4 --run-dir "$work/humanoid_sac/run"
+    step bench 230 $py -m experiments.bench --out "$work/bench/res" --sections updates seeds \
+      --budget updates=120 --budget seeds=90 --max-seconds 215
+    ;;
+  bench)
+    step bench_sim_e2e 330 $py -m experiments.bench --out "$work/bench_sim_e2e/res" --sections e2e sim \
+      --budget e2e=200 --budget sim=100 --max-seconds 315
+    step bench_peer 200 $py -m experiments.bench --out "$work/bench_peer/res" --sections e2e peer \
+      --env-counts 16 --budget e2e=60 --budget peer=130 --max-seconds 190
     ;;
   compare)
     step compare 560 $py -m experiments.compare --suite=dmc --tasks=cheetah-run --methods=sac,lfiw,remert,foda \
@@ -56,9 +65,7 @@ print(jax.devices(), jax.devices()[0].device_kind)"
     step resume 200 $py -m experiments.resume_check --out "$work/resume/res" -- --env=cheetah-run --method=foda \
       --num-seeds=2 --preset=small --buffer-size=100000 --warmup=2000 --steps=8000 --chunk-steps=2000 \
       --eval-every=4000 --checkpoint-every=4000 --eval-episodes=2
-    step peer 200 $py -m experiments.bench --out "$work/peer/res" --sections e2e peer --env-counts 16 \
-      --budget e2e=90 --budget peer=100 --max-seconds 190
     ;;
-  *) echo "unknown stage $stage (smoke, compare, extra)"; exit 2 ;;
+  *) echo "unknown stage $stage (smoke, bench, compare, extra)"; exit 2 ;;
 esac
 log "stage $stage done"
