@@ -233,3 +233,21 @@ def test_zero_size_leaf_survives_save_and_resume(tmp_path, monkeypatch):
     assert r.step == 400 and r.state.env.inner[1].shape == (2, 1, 0, 3)
     assert cli.main(["--resume", str(d), "--steps", "600", "--no-progress"]) == 0
     assert checkpoint.load(d).step == 600
+
+
+def test_resume_check_tool(tmp_path):
+    # experiments.resume_check: straight vs half + --resume, compared leaf by leaf
+    from experiments import resume_check
+
+    flags = [f for f in BASE if f != "--no-progress"] + ["--steps", "400"]
+    assert resume_check.main(["--out", str(tmp_path), "--"] + flags) == 0
+    rep = json.loads(read(tmp_path / "resume_check.json"))
+    assert rep["identical_final_state"] and rep["metrics"]["first_step"] == 300
+    assert all(v["rel_max"] == 0 for v in rep["metrics"]["columns"].values())
+    # and it does see a difference when there is one
+    st = checkpoint.load(tmp_path / "straight").state
+    bumped = st.replace(critic=st.critic.replace(params=jax.tree_util.tree_map(lambda x: x + 1e-3,
+                                                                                st.critic.params)))
+    d = resume_check.leaf_diffs(st, bumped)
+    assert not d[".critic.params"]["identical"] and abs(d[".critic.params"]["max_abs"] - 1e-3) < 1e-4
+    assert d[".actor.params"]["identical"] and d[".actor.params"]["max_abs"] == 0
