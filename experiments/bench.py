@@ -17,7 +17,8 @@ Every timed function is called twice untimed (compile + one warm run), then
 ``--repeats`` times under ``jax.block_until_ready``; rows report the median
 (and min/max), the first call's wall time (compile included) and the jit
 cache size (1 = no retracing). ``DIR/bench.json`` is rewritten after every
-row, and ``DIR/bench.md`` holds the final table. Each section has a time
+row (with a provisional ``DIR/bench.md``), and the finished run writes the
+final ``DIR/bench.md``. Each section has a time
 budget; a row is skipped (and marked so) once its section or the whole run
 would overrun.
 """
@@ -505,11 +506,14 @@ class Report:
         self.save()
 
     def save(self) -> str:
-        """Write ``bench.json``; returns its path."""
+        """Write ``bench.json`` and a provisional ``bench.md`` (so a killed run keeps a table); returns the JSON's path."""
         path = os.path.join(self.out_dir, "bench.json")
         with open(path, "w") as f:
             json.dump(dict(meta=self.meta, sections=self.sections, comparison=self.comparison,
                            rows=self.rows), f, indent=1, default=str)
+        with open(os.path.join(self.out_dir, "bench.md"), "w") as f:
+            f.write(f"(in progress: {len(self.rows)} rows so far; the finished run rewrites this file)\n\n"
+                    + self.table() + "\n")
         return path
 
     def table(self) -> str:
@@ -766,9 +770,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     ctx.report.meta["wall_s"] = time.perf_counter() - ctx.budget.t0
     text = summary_text(ctx.report)
     print("\n" + text, flush=True)
+    json_path = ctx.report.save()  # (also the provisional table, replaced next)
     with open(os.path.join(args.out, "bench.md"), "w") as f:
         f.write(text + "\n")
-    print(f"wrote {ctx.report.save()} and {os.path.join(args.out, 'bench.md')}", flush=True)
+    print(f"wrote {json_path} and {os.path.join(args.out, 'bench.md')}", flush=True)
     return 0
 
 
