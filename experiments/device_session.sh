@@ -58,7 +58,7 @@ print(jax.devices(), jax.devices()[0].device_kind)"
   compare)
     step compare 560 $py -m experiments.compare --suite=dmc --tasks=cheetah-run --methods=sac,lfiw,remert,foda \
       --seeds=3 --steps="$steps" --preset=small --buffer-size=$((steps + 50000)) --fast-size=10000 \
-      --checkpoint-every=100000000 --eval-every=$((steps / 10)) --eval-episodes=5 \
+      --checkpoint-every=100000000 --chunk-steps=$((steps / 30)) --eval-every=$((steps / 10)) --eval-episodes=5 \
       --max-minutes=8.6 --no-progress --out "$work/compare/res"
     ;;
   extra)

@@ -235,8 +235,12 @@ def learn(ag: Agent, st: TrainState, running_t: Array) -> Tuple[TrainState, Dict
     return st, m
 
 
-def learn_many(ag: Agent, st: TrainState, running_t: Array):
-    """``cfg.updates_per_iter`` learn steps after warm-up (metrics averaged)."""
+def learn_many(ag: Agent, st: TrainState, running_t: Array, run_axis: Optional[str] = None):
+    """``cfg.updates_per_iter`` learn steps after warm-up (metrics averaged).
+
+    ``run_axis`` as in :func:`update`: with it, the warm-up test is a real
+    branch under the run vmap (no learning computed while no run is ready).
+    """
     cfg, n = ag.cfg, ag.cfg.updates_per_iter
     if n == 0:
         return st, {}
@@ -254,7 +258,15 @@ def learn_many(ag: Agent, st: TrainState, running_t: Array):
     # before learning starts metrics are NaN (the driver averages with nanmean)
     skip = lambda s: (s, jax.tree_util.tree_map(lambda x: jnp.full(x.shape, jnp.nan, x.dtype), shape))  # noqa: E731
     ready = st.step * cfg.num_envs >= cfg.warmup_steps
-    return jax.lax.cond(ready, run, skip, st)
+    if run_axis is None:
+        return jax.lax.cond(ready, run, skip, st)
+    # under the run vmap a per-run predicate is batched (the cond would become
+    # a select that always learns): branch on "some run is ready", then select
+    # per run (all runs of a program share the step counter, so it is exact)
+    per_run = lambda s: jax.tree_util.tree_map(  # noqa: E731
+        lambda a, b: jnp.where(ready, a, b), run(s), skip(s))
+    any_ready = jax.lax.psum(ready.astype(jnp.int32), run_axis) > 0
+    return jax.lax.cond(any_ready, per_run, skip, st)
 
 
 def update(ag: Agent, st: TrainState, run_axis: Optional[str] = None) -> Tuple[TrainState, Dict[str, Array]]:
@@ -271,7 +283,7 @@ def update(ag: Agent, st: TrainState, run_axis: Optional[str] = None) -> Tuple[T
     actions = act(ag, st.actor.params, st.env.obs, k_act, explore)
     env, trans = wrapper.batch_step(ag.spec, st.env, actions, run_axis)
     st = st.replace(env=env, key=key, replay=insert(ag, st.replay, trans))
-    st, m = learn_many(ag, st, env.t)
+    st, m = learn_many(ag, st, env.t, run_axis)
     done = (trans.terminated | trans.truncated).astype(jnp.float32)
     m.update(reward=jnp.mean(trans.reward), episodes_done=jnp.sum(done),
              return_sum=jnp.sum(done * trans.ret))

@@ -78,3 +78,22 @@ def test_update_is_traced_once():
     for _ in range(3):
         st, _ = chunk(st)
     assert chunk._cache_size() == 1
+
+
+def test_named_run_axis_chunk_matches_plain_vmap():
+    # The driver vmaps runs with axis_name=RUN_AXIS so the warm-up test and the
+    # env resets are real branches; the result must match the plain vmap.
+    from foda_jax import driver
+
+    cfg = tiny(method="foda", total_steps=200, warmup_steps=100)
+    ag = build(cfg)
+    keys = jax.random.split(jax.random.PRNGKey(3), 2)
+    hs = jax.tree_util.tree_map(lambda x: jnp.stack([x] * 2), hyper_for("foda"))
+    progs = driver.Programs(ag, 200, 2)
+    named, nm = progs.chunk(progs.init(keys, hs))
+    plain, pm = jax.jit(jax.vmap(T.make_chunk(ag, 200)))(progs.init(keys, hs))
+    assert int(np.asarray(named.env.episodes).sum()) == 2  # one reset per run (200-step episodes)
+    np.testing.assert_array_equal(np.asarray(named.replay.data.obs), np.asarray(plain.replay.data.obs))
+    for x, y in zip(_leaves((named.actor.params, nm["critic_loss"])), _leaves((plain.actor.params, pm["critic_loss"]))):
+        np.testing.assert_allclose(x, y, rtol=2e-3, atol=2e-4, equal_nan=True)
+    assert np.isnan(np.asarray(nm["critic_loss"])[:, :99]).all()  # no learning before warm-up
