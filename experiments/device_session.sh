@@ -46,8 +46,8 @@ print(jax.devices(), jax.devices()[0].device_kind)"
     step humanoid_sac 150 $py -m foda_jax.train --env=humanoid --method=sac --steps=64000 --preset=small \
       --num-envs=16 --buffer-size=100000 --checkpoint-every=100000000 --warmup=8000 --chunk-steps=16000 \
       --eval-every=32000 --eval-episodes=4 --run-dir "$work/humanoid_sac/run"
-    step bench 230 $py -m experiments.bench --out "$work/bench/res" --sections updates seeds \
-      --budget updates=120 --budget seeds=90 --max-seconds 215
+    step bench 215 $py -m experiments.bench --out "$work/bench/res" --sections updates seeds \
+      --budget updates=115 --budget seeds=80 --max-seconds 195
     ;;
   bench)
     step bench_sim_e2e 330 $py -m experiments.bench --out "$work/bench_sim_e2e/res" --sections e2e sim \
