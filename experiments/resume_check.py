@@ -41,7 +41,7 @@ def _steps(flags: List[str]) -> int:
 def _with_steps(flags: List[str], n: int) -> List[str]:
     """``flags`` with its ``--steps`` value replaced by ``n``."""
     out, skip = [], False
-    for i, f in enumerate(flags):
+    for f in flags:
         if skip:
             skip = False
             continue

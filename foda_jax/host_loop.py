@@ -54,13 +54,14 @@ def act_step(ag: Agent, st: T.TrainState, obs: jax.Array):
 
 
 def host_step(ag: Agent, st: T.TrainState, trans: Transition, running_t: jax.Array,
-              next_obs: jax.Array):
+              next_obs: jax.Array, run_axis=None):
     """Insert one host transition batch, learn, count the step, act on ``next_obs``.
 
-    Returns (state, next actions [E, act], learn metrics).
+    Returns (state, next actions [E, act], learn metrics). ``run_axis`` as in
+    :func:`foda_jax.train.update`.
     """
     st = st.replace(replay=T.insert(ag, st.replay, trans))
-    st, m = T.learn_many(ag, st, running_t)
+    st, m = T.learn_many(ag, st, running_t, run_axis)
     st = st.replace(step=st.step + 1)
     st, actions = act_step(ag, st, next_obs)
     return st, actions, m
@@ -75,8 +76,8 @@ class HostPrograms:
         one = lambda kh: T.init_state(ag, *kh).replace(env=None)  # noqa: E731
         self.init = jax.jit(lambda keys, hypers: jax.lax.map(one, (keys, hypers)))
         self.act = jax.jit(jax.vmap(lambda st, o: act_step(ag, st, o)), donate_argnums=0)
-        self.step = jax.jit(jax.vmap(lambda st, tr, rt, o: host_step(ag, st, tr, rt, o)),
-                            donate_argnums=0)
+        self.step = jax.jit(jax.vmap(lambda st, tr, rt, o: host_step(ag, st, tr, rt, o, T.RUN_AXIS),
+                                     axis_name=T.RUN_AXIS), donate_argnums=0)
         self.mean_action = jax.jit(jax.vmap(lambda p, o: jnp.tanh(ag.actor.apply(p, o)[0])))
 
 

@@ -265,8 +265,7 @@ def learn_many(ag: Agent, st: TrainState, running_t: Array, run_axis: Optional[s
     # per run (all runs of a program share the step counter, so it is exact)
     per_run = lambda s: jax.tree_util.tree_map(  # noqa: E731
         lambda a, b: jnp.where(ready, a, b), run(s), skip(s))
-    any_ready = jax.lax.psum(ready.astype(jnp.int32), run_axis) > 0
-    return jax.lax.cond(any_ready, per_run, skip, st)
+    return jax.lax.cond(wrapper.any_over_runs(ready, run_axis), per_run, skip, st)
 
 
 def update(ag: Agent, st: TrainState, run_axis: Optional[str] = None) -> Tuple[TrainState, Dict[str, Array]]:
@@ -313,16 +312,21 @@ def make_chunk(ag: Agent, length: int, run_axis: Optional[str] = None) -> Callab
     return chunk
 
 
-def make_train(cfg: Config, ag: Optional[Agent] = None) -> Callable:
+def make_train(cfg: Config, ag: Optional[Agent] = None, run_axis: Optional[str] = None) -> Callable:
     """``train(key, hyper) -> (final TrainState, per-iteration metrics)``: pure, jittable.
 
     Runs ``total_steps // num_envs`` iterations in a single ``lax.scan``.
+    For many runs, ``jax.vmap(make_train(cfg, run_axis=RUN_AXIS),
+    axis_name=RUN_AXIS)(keys, hypers)`` keeps env resets and the warm-up test
+    real branches (a plain ``jax.vmap(make_train(cfg))`` gives the same
+    result but computes a reset every step, which is slow for Playground's
+    DM Control tasks).
     """
     ag = ag if ag is not None else build(cfg)
     iters = max(1, cfg.total_steps // cfg.num_envs)
 
     def train(key, hyper):
-        return make_chunk(ag, iters)(init_state(ag, key, hyper))
+        return make_chunk(ag, iters, run_axis)(init_state(ag, key, hyper))
     return train
 
 

@@ -55,6 +55,13 @@ def test_vmap_over_three_seeds_matches_three_separate_runs():
             np.testing.assert_allclose(x[i], y, rtol=2e-3, atol=2e-4)
         np.testing.assert_array_equal(np.asarray(vst.replay.data.action[i][:100]),
                                       np.asarray(st.replay.data.action[:100]))  # warm-up actions
+    # the same with the named run axis (real branches for resets and warm-up)
+    named = T.make_train(cfg, run_axis=T.RUN_AXIS)
+    nst, nm = jax.jit(jax.vmap(named, axis_name=T.RUN_AXIS))(keys, hs)
+    np.testing.assert_array_equal(np.asarray(nst.replay.data.action[:, :100]),
+                                  np.asarray(vst.replay.data.action[:, :100]))
+    np.testing.assert_allclose(np.asarray(nm["critic_loss"]), np.asarray(vm["critic_loss"]),
+                               rtol=2e-3, atol=1e-5, equal_nan=True)
 
 
 def test_update_is_traced_once():

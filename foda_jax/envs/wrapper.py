@@ -132,6 +132,16 @@ def batch_advance(spec: EnvSpec, state: EnvState, action: Array) -> Tuple[EnvSta
     return jax.vmap(lambda s, a: advance(spec, s, a))(state, action)
 
 
+def any_over_runs(pred: Array, run_axis: Optional[str]) -> Array:
+    """``any(pred)`` [] over this run's values and, with ``run_axis`` (the
+    ``axis_name`` of an enclosing vmap over runs), over every run: unbatched
+    under that vmap, so a ``lax.cond`` on it stays a real branch."""
+    pred = jnp.any(pred)
+    if run_axis is None:
+        return pred
+    return jax.lax.psum(pred.astype(jnp.int32), run_axis) > 0
+
+
 def batch_step(spec: EnvSpec, state: EnvState, action: Array,
                run_axis: Optional[str] = None) -> Tuple[EnvState, Transition]:
     """Vectorised :func:`step`: state and action [num_envs, ...]; auto-resets.
@@ -147,11 +157,8 @@ def batch_step(spec: EnvSpec, state: EnvState, action: Array,
     """
     running, trans = batch_advance(spec, state, action)
     done = trans.terminated | trans.truncated
-    need = jnp.any(done)
-    if run_axis is not None:
-        need = jax.lax.psum(need.astype(jnp.int32), run_axis) > 0
 
     def with_resets(running):
         return jax.vmap(_select)(done, jax.vmap(lambda s: _fresh(spec, s))(state), running)
 
-    return jax.lax.cond(need, with_resets, lambda r: r, running), trans
+    return jax.lax.cond(any_over_runs(done, run_axis), with_resets, lambda r: r, running), trans
