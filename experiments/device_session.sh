@@ -14,7 +14,8 @@
 #            (progress printed per chunk); the learner benchmark sections
 #   bench    the e2e and simulator sections; then the Brax SAC peer with our
 #            matching e2e row in the same process
-#   compare  cheetah-run, 4 methods x 3 seeds in one program, STEPS env steps
+#   compare  $TASKS (cheetah-run), 4 methods x 3 seeds in one program per task,
+#            STEPS env steps, $NUM_ENVS (1) envs per run
 #   extra    resume check on the GPU (straight vs half + resume)
 set -u
 stage=${1:?stage}; out=${2:?out dir}; steps=${3:-100000}
@@ -72,11 +73,12 @@ print(jax.devices(), jax.devices()[0].device_kind)"
     step bench_peer 200 $py -m experiments.bench --out "$work/bench_peer/res" --sections e2e peer \
       --env-counts 16 --budget e2e=60 --budget peer=130 --max-seconds 190
     ;;
-  compare)
-    step compare 560 $py -m experiments.compare --suite=dmc --tasks=cheetah-run --methods=sac,lfiw,remert,foda \
-      --seeds=3 --steps="$steps" --preset=small --buffer-size=$((steps + 50000)) --fast-size=10000 \
-      --checkpoint-every=100000000 --chunk-steps=$((steps / 30)) --eval-every=$((steps / 10)) --eval-episodes=5 \
-      --max-minutes=8.6 --no-progress --out "$work/compare/res"
+  compare)  # TASKS (default cheetah-run) and NUM_ENVS (default 1) from the environment
+    tasks=${TASKS:-cheetah-run}; envs=${NUM_ENVS:-1}
+    step compare 560 $py -m experiments.compare --suite=dmc --tasks="$tasks" --methods=sac,lfiw,remert,foda \
+      --seeds=3 --steps="$steps" --num-envs="$envs" --preset=small --buffer-size=$((steps + 50000)) \
+      --fast-size=10000 --checkpoint-every=100000000 --chunk-steps=$((steps / 20)) \
+      --eval-every=$((steps / 10)) --eval-episodes=5 --max-minutes=8.6 --no-progress --out "$work/compare/res"
     ;;
   extra)
     step resume 200 $py -m experiments.resume_check --out "$work/resume/res" -- --env=cheetah-run --method=foda \
