@@ -10,6 +10,7 @@
 # to OUT_DIR/stages.log):
 #   core     versions; cheetah-run FoDA and humanoid SAC CLI runs; the resume
 #            check (the trainer's own GPU evidence, no benchmarks)
+#   trainer  core without the resume check
 #   smoke    versions + devices; cheetah-run FoDA and humanoid SAC, short runs
 #            (progress printed per chunk); the learner benchmark sections
 #   bench    the e2e and simulator sections; then the Brax SAC peer with our
@@ -38,7 +39,7 @@ step() {  # step NAME TIMEOUT_S CMD...
 export JAX_COMPILATION_CACHE_DIR=/tmp/foda_xla_cache
 py=python3
 case $stage in
-  core)
+  core|trainer)
     step versions 60 $py -c "import jax, jaxlib, flax, optax, brax, mujoco, mujoco_playground as p; \
 print(jax.__version__, jaxlib.__version__, flax.__version__, optax.__version__, brax.__version__, mujoco.__version__); \
 print(jax.devices(), jax.devices()[0].device_kind)"
@@ -49,7 +50,7 @@ print(jax.devices(), jax.devices()[0].device_kind)"
     step humanoid_sac 150 $py -m foda_jax.train --env=humanoid --method=sac --steps=64000 --preset=small \
       --num-envs=16 --buffer-size=100000 --checkpoint-every=100000000 --warmup=8000 --chunk-steps=16000 \
       --eval-every=32000 --eval-episodes=4 --run-dir "$work/humanoid_sac/run"
-    step resume 200 $py -m experiments.resume_check --out "$work/resume/res" -- --env=cheetah-run --method=foda \
+    [ "$stage" = core ] && step resume 200 $py -m experiments.resume_check --out "$work/resume/res" -- --env=cheetah-run --method=foda \
       --num-seeds=2 --preset=small --buffer-size=100000 --warmup=2000 --steps=8000 --chunk-steps=2000 \
       --eval-every=4000 --checkpoint-every=4000 --eval-episodes=2
     ;;
@@ -85,6 +86,6 @@ print(jax.devices(), jax.devices()[0].device_kind)"
       --num-seeds=2 --preset=small --buffer-size=100000 --warmup=2000 --steps=8000 --chunk-steps=2000 \
       --eval-every=4000 --checkpoint-every=4000 --eval-episodes=2
     ;;
-  *) echo "unknown stage $stage (core, smoke, bench, compare, extra)"; exit 2 ;;
+  *) echo "unknown stage $stage (core, trainer, smoke, bench, compare, extra)"; exit 2 ;;
 esac
 log "stage $stage done"
