@@ -10,7 +10,8 @@
 # to OUT_DIR/stages.log):
 #   core     versions; cheetah-run FoDA and humanoid SAC CLI runs; the resume
 #            check (the trainer's own GPU evidence, no benchmarks)
-#   trainer  core without the resume check
+#   trainer  core without the resume check (CHEETAH_STEPS, HUMANOID_STEPS, RUN_LIMIT
+#            override 30000, 64000 and 150 s)
 #   smoke    versions + devices; cheetah-run FoDA and humanoid SAC, short runs
 #            (progress printed per chunk); the learner benchmark sections
 #   bench    the e2e and simulator sections; then the Brax SAC peer with our
@@ -44,12 +45,12 @@ case $stage in
 print(jax.__version__, jaxlib.__version__, flax.__version__, optax.__version__, brax.__version__, mujoco.__version__); \
 print(jax.devices(), jax.devices()[0].device_kind)"
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$out/versions/nvidia-smi.csv" 2>&1
-    step cheetah_foda 150 $py -m foda_jax.train --env=cheetah-run --method=foda --steps=30000 --preset=small \
+    step cheetah_foda ${RUN_LIMIT:-150} $py -m foda_jax.train --env=cheetah-run --method=foda --steps=${CHEETAH_STEPS:-30000} --preset=small \
       --buffer-size=100000 --fast-size=10000 --checkpoint-every=100000000 --warmup=5000 --chunk-steps=5000 \
-      --eval-every=15000 --eval-episodes=4 --run-dir "$work/cheetah_foda/run"
-    step humanoid_sac 150 $py -m foda_jax.train --env=humanoid --method=sac --steps=64000 --preset=small \
+      --eval-every=$((${CHEETAH_STEPS:-30000} / 2)) --eval-episodes=4 --run-dir "$work/cheetah_foda/run"
+    step humanoid_sac ${RUN_LIMIT:-150} $py -m foda_jax.train --env=humanoid --method=sac --steps=${HUMANOID_STEPS:-64000} --preset=small \
       --num-envs=16 --buffer-size=100000 --checkpoint-every=100000000 --warmup=8000 --chunk-steps=16000 \
-      --eval-every=32000 --eval-episodes=4 --run-dir "$work/humanoid_sac/run"
+      --eval-every=$((${HUMANOID_STEPS:-64000} / 2)) --eval-episodes=4 --run-dir "$work/humanoid_sac/run"
     [ "$stage" = core ] && step resume 200 $py -m experiments.resume_check --out "$work/resume/res" -- --env=cheetah-run --method=foda \
       --num-seeds=2 --preset=small --buffer-size=100000 --warmup=2000 --steps=8000 --chunk-steps=2000 \
       --eval-every=4000 --checkpoint-every=4000 --eval-episodes=2
