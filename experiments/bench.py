@@ -310,12 +310,16 @@ def e2e_plan(sz: Sizes, method: str = "sac") -> List[Dict[str, Any]]:
 
     Two update ratios per env count: ``updates_per_step = 1`` (one gradient
     update per env step) and ``1/num_envs`` (one update per iteration of all
-    envs; the same as the first at one env, so not repeated).
+    envs; the same as the first at one env, so not repeated). The peer's
+    setting also gets an ``unbatched`` row: the same chunk compiled without
+    the run vmap (one run), which prices the vmap over a run axis of size 1.
     """
     plan = []
     for env in sz.envs:
         for n in sz.e2e_counts:
             plan.append(dict(env=env, num_envs=n, ratio="1", ups=1.0, method=method))
+            if env == sz.peer_env and n == sz.peer_envs:  # the same chunk without the run vmap
+                plan.append(dict(env=env, num_envs=n, ratio="1", ups=1.0, method=method, unbatched=True))
             if n > 1:
                 plan.append(dict(env=env, num_envs=n, ratio=f"1/{n}", ups=1.0 / n, method=method))
     return sorted(plan, key=lambda p: (_e2e_tier(p, sz), sz.envs.index(p["env"]), p["num_envs"]))
@@ -325,13 +329,13 @@ def _e2e_tier(p: Dict[str, Any], sz: Sizes) -> int:
     """Run order of an e2e row: 0 = the peer comparison's, then many envs at the low ratio, ..."""
     n, one = p["num_envs"], p["ratio"] == "1"
     if p["env"] == sz.peer_env and n == sz.peer_envs and one:
-        return 0
+        return 1 if p.get("unbatched") else 0
     big, small = max(sz.e2e_counts), min(sz.e2e_counts)
     if n == big and not one:
-        return 1
-    if n == small:
         return 2
-    return 3 if one and n != big else 4
+    if n == small:
+        return 3
+    return 4 if one and n != big else 5
 
 
 def e2e_config(p: Dict[str, Any], sz: Sizes) -> Tuple[Config, int]:
@@ -350,18 +354,38 @@ def e2e_config(p: Dict[str, Any], sz: Sizes) -> Tuple[Config, int]:
     return cfg, iters
 
 
+def e2e_name(p: Dict[str, Any]) -> str:
+    """The row name of an e2e plan entry."""
+    return f"{p['env']} n={p['num_envs']} ups={p['ratio']}" + (" unbatched" if p.get("unbatched") else "")
+
+
+def unbatched_chunk(ag: Agent, iters: int) -> Callable:
+    """The driver's chunk for one run compiled without the run vmap.
+
+    Takes and returns the driver's run-stacked state (leading axis of 1), so
+    it times against ``driver.Programs.chunk`` on the same state; donated.
+    """
+    inner = T.make_chunk(ag, iters, None)
+
+    def chunk(st):
+        st, ms = inner(jax.tree_util.tree_map(lambda x: x[0], st))
+        return jax.tree_util.tree_map(lambda x: x[None], (st, ms))
+    return jax.jit(chunk, donate_argnums=0)
+
+
 def bench_e2e(p: Dict[str, Any], sz: Sizes, repeats: int, specs: SpecCache) -> Dict[str, Any]:
     """One ``e2e`` row: env-steps/s of the driver's jitted chunk (one run, vmapped as in training)."""
     cfg, iters = e2e_config(p, sz)
     ag = build(cfg, specs.get(cfg.env))
     progs = driver.Programs(ag, iters, eval_episodes=1)
+    chunk = unbatched_chunk(ag, iters) if p.get("unbatched") else progs.chunk
     keys = jax.random.PRNGKey(0)[None]
     hypers = driver.stack_hypers([hyper_for(cfg.method)])
     if sz.jit_init:
         state = progs.init(keys, hypers)
     else:
         state = stack_runs(eager(lambda: T.init_state(ag, keys[0], hyper_for(cfg.method)))(), keys)
-    state, first, times = measure(progs.chunk, state, repeats)
+    state, first, times = measure(chunk, state, repeats)
     timed_from = (int(jnp.ravel(state.step)[0]) - repeats * iters) * cfg.num_envs
     learning = timed_from >= cfg.warmup_steps
     del state
@@ -369,9 +393,9 @@ def bench_e2e(p: Dict[str, Any], sz: Sizes, repeats: int, specs: SpecCache) -> D
     settings = dict(env=cfg.env, method=cfg.method, num_envs=cfg.num_envs, updates_per_step=p["ratio"],
                     updates_per_iter=cfg.updates_per_iter, hidden=_dims(cfg.hidden), batch=cfg.batch_size,
                     buffer=cfg.buffer_size, warmup_steps=cfg.warmup_steps, iters_per_chunk=iters,
-                    env_steps_per_chunk=steps, runs=1)
-    name = f"{cfg.env} n={cfg.num_envs} ups={p['ratio']}"
-    row = rate_row("e2e", name, settings, steps, "env-steps/s", first, times, progs.chunk,
+                    env_steps_per_chunk=steps, runs=1, run_vmap=not p.get("unbatched", False))
+    name = e2e_name(p)
+    row = rate_row("e2e", name, settings, steps, "env-steps/s", first, times, chunk,
                    learning_in_timed_window=bool(learning), timed_from_env_step=timed_from)
     row["updates_per_s"] = row["value"] * cfg.updates_per_iter / cfg.num_envs
     if not learning:
@@ -611,8 +635,8 @@ def section_items(ctx: Ctx, section: str) -> List[Tuple[str, Callable[[], Dict[s
                 for n in sorted(sz.env_counts, reverse=True) for e in sz.envs
                 for raw in ((False, True) if n == top else (False,))]
     if section == "e2e":
-        return [(f"{p['env']} n={p['num_envs']} ups={p['ratio']}",
-                 functools.partial(bench_e2e, p, sz, rep, ctx.specs)) for p in e2e_plan(sz, ctx.e2e_method)]
+        return [(e2e_name(p), functools.partial(bench_e2e, p, sz, rep, ctx.specs))
+                for p in e2e_plan(sz, ctx.e2e_method)]
     if section == "peer":
         name = f"brax-sac {sz.peer_env} n={sz.peer_envs} ups=1"
         if ctx.quick:
@@ -626,7 +650,8 @@ def compare_peer(rows: Sequence[Dict[str, Any]], sz: Sizes, method: str) -> Dict
     """ours/peer env-steps/s at the same settings (our e2e row vs the peer row), if both ran."""
     ours = [r for r in rows if r["section"] == "e2e" and r["status"].startswith("ok")
             and r["settings"]["env"] == sz.peer_env and r["settings"]["num_envs"] == sz.peer_envs
-            and r["settings"]["updates_per_step"] == "1" and r["settings"]["method"] == method]
+            and r["settings"]["updates_per_step"] == "1" and r["settings"]["method"] == method
+            and r["settings"].get("run_vmap", True)]
     peer = [r for r in rows if r["section"] == "peer" and r["status"].startswith("ok")]
     if not ours or not peer:
         return {"status": "not available (needs the e2e row and the peer row)"}

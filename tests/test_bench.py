@@ -77,9 +77,33 @@ def test_e2e_plan_leads_with_peer_row_and_low_ratio_is_one_update_per_iteration(
     plan = bench.e2e_plan(bench.FULL)
     first = plan[0]
     assert (first["env"], first["num_envs"], first["ratio"]) == ("humanoid", 16, "1")
-    assert len(plan) == 2 * (3 + 2)  # 2 envs x (3 ratio-1 rows + 2 low-ratio rows; none at 1 env)
+    assert not first.get("unbatched") and plan[1] == dict(first, unbatched=True)
+    assert len(plan) == 2 * (3 + 2) + 1  # 2 envs x (3 ratio-1 rows + 2 low-ratio rows; none at 1 env) + unbatched
     for p in plan:
         cfg, iters = bench.e2e_config(p, bench.FULL)
         assert cfg.updates_per_iter == (p["num_envs"] if p["ratio"] == "1" else 1)
         assert cfg.warmup_steps < iters * cfg.num_envs  # warm-up ends inside the first untimed chunk
         assert cfg.buffer_size % cfg.num_envs == 0
+
+
+def test_unbatched_chunk_matches_the_driver_chunk():
+    """The e2e ``unbatched`` row times the same computation as the driver's vmapped chunk."""
+    import jax
+    import numpy as np
+
+    from foda_jax import driver
+    from foda_jax.agent import build
+    from foda_jax.config import Config, hyper_for
+
+    cfg = Config(env="pendulum", method="sac", num_envs=4, hidden=(16, 16), batch_size=16,
+                 buffer_size=256, fast_size=64, warmup_steps=16, chunk_steps=32)
+    ag = build(cfg)
+    progs = driver.Programs(ag, 8, eval_episodes=1)
+    init = lambda: progs.init(jax.random.PRNGKey(3)[None], driver.stack_hypers([hyper_for("sac")]))  # noqa: E731
+    a, ma = progs.chunk(init())
+    b, mb = bench.unbatched_chunk(ag, 8)(init())
+    la, lb = jax.tree_util.tree_leaves((a, ma)), jax.tree_util.tree_leaves((b, mb))
+    assert len(la) == len(lb)
+    for x, y in zip(la, lb):
+        assert x.shape == y.shape
+        np.testing.assert_allclose(np.asarray(x, np.float64), np.asarray(y, np.float64), rtol=1e-4, atol=1e-4)
