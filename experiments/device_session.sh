@@ -70,10 +70,10 @@ print(jax.devices(), jax.devices()[0].device_kind)"
       --budget updates=115 --budget seeds=80 --max-seconds 195
     ;;
   bench)
-    step bench_sim_e2e 330 $py -m experiments.bench --out "$work/bench_sim_e2e/res" --sections e2e sim \
-      --budget e2e=200 --budget sim=100 --max-seconds 315
-    step bench_peer 200 $py -m experiments.bench --out "$work/bench_peer/res" --sections e2e peer \
-      --env-counts 16 --budget e2e=60 --budget peer=130 --max-seconds 190
+    step bench_sim_e2e 290 $py -m experiments.bench --out "$work/bench_sim_e2e/res" --sections e2e sim \
+      --budget e2e=170 --budget sim=100 --max-seconds 275
+    step bench_peer 270 $py -m experiments.bench --out "$work/bench_peer/res" --sections e2e peer \
+      --env-counts 16 --budget e2e=115 --budget peer=130 --max-seconds 255
     ;;
   compare)  # TASKS (default cheetah-run) and NUM_ENVS (default 1) from the environment
     tasks=${TASKS:-cheetah-run}; envs=${NUM_ENVS:-1}
