@@ -18,6 +18,8 @@
 #            matching e2e row in the same process
 #   compare  $TASKS (cheetah-run), 4 methods x 3 seeds in one program per task,
 #            STEPS env steps, $NUM_ENVS (1) envs per run
+#   speed    jax.profiler summaries of one humanoid chunk (16 envs, 1 update per
+#            env step), with and without the run vmap
 #   extra    resume check on the GPU (straight vs half + resume)
 set -u
 stage=${1:?stage}; out=${2:?out dir}; steps=${3:-100000}
@@ -82,11 +84,16 @@ print(jax.devices(), jax.devices()[0].device_kind)"
       --fast-size=10000 --checkpoint-every=100000000 --chunk-steps=$((steps / 20)) \
       --eval-every=$((steps / 10)) --eval-episodes=5 --max-minutes=8.6 --no-progress --out "$work/compare/res"
     ;;
+  speed)
+    step profile 200 $py -m experiments.profile_chunk --env humanoid --num-envs 16 --out "$work/profile/res"
+    step profile_unbatched 200 $py -m experiments.profile_chunk --env humanoid --num-envs 16 --unbatched \
+      --out "$work/profile_unbatched/res"
+    ;;
   extra)
     step resume 200 $py -m experiments.resume_check --out "$work/resume/res" -- --env=cheetah-run --method=foda \
       --num-seeds=2 --preset=small --buffer-size=100000 --warmup=2000 --steps=8000 --chunk-steps=2000 \
       --eval-every=4000 --checkpoint-every=4000 --eval-episodes=2
     ;;
-  *) echo "unknown stage $stage (core, trainer, smoke, bench, compare, extra)"; exit 2 ;;
+  *) echo "unknown stage $stage (core, trainer, smoke, bench, compare, speed, extra)"; exit 2 ;;
 esac
 log "stage $stage done"

@@ -107,3 +107,17 @@ def test_unbatched_chunk_matches_the_driver_chunk():
     for x, y in zip(la, lb):
         assert x.shape == y.shape
         np.testing.assert_allclose(np.asarray(x, np.float64), np.asarray(y, np.float64), rtol=1e-4, atol=1e-4)
+
+
+def test_profile_chunk_writes_its_report(tmp_path):
+    """experiments.profile_chunk on a tiny pendulum row: the trace is read back and summarised."""
+    from experiments import profile_chunk
+
+    out = str(tmp_path / "prof")
+    assert profile_chunk.main(["--env", "pendulum", "--num-envs", "4", "--quick", "--calls", "1", "--out", out]) == 0
+    with open(os.path.join(out, "profile.json")) as f:
+        rep = json.load(f)
+    assert rep["row"] == "pendulum n=4 ups=1" and rep["iters"] > 0 and rep["top"]
+    assert all(r["count"] > 0 and r["total_ms"] >= 0 and not r["name"].startswith("$") for r in rep["top"])
+    assert os.path.exists(os.path.join(out, "profile.md"))
+    assert profile_chunk.main(["--env", "nope", "--quick", "--out", out]) == 2

@@ -1,0 +1,157 @@
+"""Profile one training chunk: where the device time of an e2e row goes.
+
+    python -m experiments.profile_chunk --env humanoid --num-envs 16 --out OUT
+    python -m experiments.profile_chunk --env pendulum --num-envs 4 --quick --out OUT   # CPU check
+
+Builds the chunk of one ``experiments.bench`` e2e row (same Config, the
+driver's jitted, run-vmapped chunk; ``--unbatched`` for the chunk without the
+run vmap), runs it twice untimed, then traces ``--calls`` calls with
+``jax.profiler`` (a Perfetto trace). It then sums the trace's complete events
+by name, per device/host thread, and writes the top kernels, their counts
+per chunk iteration and their share of the traced time to
+``OUT/profile.md`` and ``OUT/profile.json`` (Python-frame events left
+out). On a GPU the device threads' events are the kernels (and memcpys); on
+a CPU they are XLA's thunks. The raw trace stays under
+``OUT/trace`` (open it in Perfetto or TensorBoard).
+"""
+from __future__ import annotations
+
+import argparse
+import collections
+import glob
+import gzip
+import json
+import os
+import sys
+import time
+from typing import Any, Dict, List, Optional, Sequence
+
+import jax
+
+from experiments import bench
+from foda_jax import driver
+from foda_jax.agent import build
+from foda_jax.config import METHODS, hyper_for
+
+
+def parser() -> argparse.ArgumentParser:
+    """The CLI flags."""
+    p = argparse.ArgumentParser(prog="python -m experiments.profile_chunk", description=__doc__.split("\n")[0])
+    p.add_argument("--env", default="humanoid")
+    p.add_argument("--num-envs", type=int, default=16)
+    p.add_argument("--ratio", choices=["1", "low"], default="1",
+                   help="1 update per env step, or one per iteration ('low')")
+    p.add_argument("--method", choices=METHODS, default="sac")
+    p.add_argument("--unbatched", action="store_true", help="the chunk without the run vmap")
+    p.add_argument("--calls", type=int, default=3, help="traced chunk calls")
+    p.add_argument("--top", type=int, default=25, help="rows in the table")
+    p.add_argument("--quick", action="store_true", help="tiny sizes (CPU check)")
+    p.add_argument("--out", required=True)
+    return p
+
+
+def build_row(args) -> Dict[str, Any]:
+    """(chunk fn, state, iterations per chunk, Config) of the requested e2e row."""
+    sz = bench.QUICK if args.quick else bench.FULL
+    n = args.num_envs
+    p = dict(env=args.env, num_envs=n, ratio="1" if args.ratio == "1" else f"1/{n}",
+             ups=1.0 if args.ratio == "1" else 1.0 / n, method=args.method, unbatched=args.unbatched)
+    cfg, iters = bench.e2e_config(p, sz)
+    ag = build(cfg)
+    progs = driver.Programs(ag, iters, eval_episodes=1)
+    state = progs.init(jax.random.PRNGKey(0)[None], driver.stack_hypers([hyper_for(cfg.method)]))
+    chunk = bench.unbatched_chunk(ag, iters) if args.unbatched else progs.chunk
+    return dict(chunk=chunk, state=state, iters=iters, cfg=cfg, name=bench.e2e_name(p))
+
+
+def trace_calls(chunk, state, calls: int, trace_dir: str):
+    """Two untimed calls, then ``calls`` traced ones; returns (state, wall seconds traced)."""
+    for _ in range(2):
+        state = jax.block_until_ready(chunk(state)[0])
+    with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
+        t0 = time.perf_counter()
+        for _ in range(calls):
+            state = jax.block_until_ready(chunk(state)[0])
+        wall = time.perf_counter() - t0
+    return state, wall
+
+
+def load_events(trace_dir: str) -> List[Dict[str, Any]]:
+    """The complete ('X') events of the newest Perfetto trace under ``trace_dir``, with thread names."""
+    paths = sorted(glob.glob(os.path.join(trace_dir, "**", "*.trace.json.gz"), recursive=True), key=os.path.getmtime)
+    if not paths:
+        raise FileNotFoundError(f"no *.trace.json.gz under {trace_dir}")
+    with gzip.open(paths[-1], "rt") as f:
+        data = json.load(f)
+    events = data["traceEvents"] if isinstance(data, dict) else data
+    names = {}
+    for e in events:
+        if e.get("ph") == "M" and e.get("name") in ("process_name", "thread_name"):
+            names[(e.get("pid"), e.get("tid") if e["name"] == "thread_name" else None)] = e["args"]["name"]
+    out = []
+    for e in events:
+        if e.get("ph") == "X" and "dur" in e and not str(e.get("name", "")).startswith("$"):  # "$": Python frames
+            where = f"{names.get((e.get('pid'), None), e.get('pid'))} / {names.get((e.get('pid'), e.get('tid')), e.get('tid'))}"
+            out.append(dict(name=e.get("name", "?"), dur_us=float(e["dur"]), where=where))
+    return out
+
+
+def summarise(events: Sequence[Dict[str, Any]], calls: int, iters: int, top: int) -> Dict[str, Any]:
+    """Per (thread, name): count, total ms, per-iteration count, share of its thread's busy time."""
+    per = collections.defaultdict(lambda: [0, 0.0])
+    busy = collections.Counter()
+    for e in events:
+        k = (e["where"], e["name"])
+        per[k][0] += 1
+        per[k][1] += e["dur_us"]
+        busy[e["where"]] += e["dur_us"]
+    rows = [dict(where=w, name=n, count=c, total_ms=d / 1e3, per_iter=c / (calls * iters),
+                 share=d / busy[w] if busy[w] else 0.0) for (w, n), (c, d) in per.items()]
+    rows.sort(key=lambda r: -r["total_ms"])
+    threads = [dict(where=w, busy_ms=b / 1e3, events=sum(r["count"] for r in rows if r["where"] == w))
+               for w, b in busy.most_common()]
+    return dict(threads=threads, top=rows[:top])
+
+
+def write_report(out: str, meta: Dict[str, Any], summary: Dict[str, Any]) -> str:
+    """OUT/profile.json and OUT/profile.md; returns the Markdown text."""
+    with open(os.path.join(out, "profile.json"), "w") as f:
+        json.dump(dict(meta, **summary), f, indent=1)
+    lines = [f"# Profile: {meta['row']}", "", f"{meta['device']}, jax {meta['jax']}; {meta['calls']} traced calls x "
+             f"{meta['iters']} iterations ({meta['env_steps_per_call']} env steps per call), "
+             f"{meta['wall_s']:.3f} s wall traced ({meta['env_steps_per_s']:,.0f} env-steps/s).", "",
+             "| thread | busy ms | events |", "|---|---|---|"]
+    lines += [f"| {t['where']} | {t['busy_ms']:.1f} | {t['events']} |" for t in summary["threads"]]
+    lines += ["", "| thread | event | count | per iteration | total ms | share of thread |", "|---|---|---|---|---|---|"]
+    lines += [f"| {r['where']} | `{r['name'][:80]}` | {r['count']} | {r['per_iter']:.2f} | {r['total_ms']:.2f} | "
+              f"{100 * r['share']:.1f}% |" for r in summary["top"]]
+    text = "\n".join(lines) + "\n"
+    with open(os.path.join(out, "profile.md"), "w") as f:
+        f.write(text)
+    return text
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """Entry point: build, trace, summarise; exit 2 on a bad flag or unknown env."""
+    args = parser().parse_args(argv)
+    if args.num_envs < 1 or args.calls < 1:
+        print("error: --num-envs and --calls must be positive", file=sys.stderr)
+        return 2
+    os.makedirs(args.out, exist_ok=True)
+    try:
+        row = build_row(args)
+    except ValueError as e:  # unknown env, bad sizes
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    trace_dir = os.path.join(args.out, "trace")
+    _, wall = trace_calls(row["chunk"], row["state"], args.calls, trace_dir)
+    steps = row["iters"] * row["cfg"].num_envs
+    meta = dict(row=row["name"], device=jax.devices()[0].device_kind, jax=jax.__version__, calls=args.calls,
+                iters=row["iters"], env_steps_per_call=steps, wall_s=wall, env_steps_per_s=args.calls * steps / wall)
+    summary = summarise(load_events(trace_dir), args.calls, row["iters"], args.top)
+    print(write_report(args.out, meta, summary))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
