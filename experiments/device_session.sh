@@ -41,33 +41,28 @@ step() {  # step NAME TIMEOUT_S CMD...
 }
 export JAX_COMPILATION_CACHE_DIR=/tmp/foda_xla_cache
 py=python3
-case $stage in
-  core|trainer)
-    step versions 60 $py -c "import jax, jaxlib, flax, optax, brax, mujoco, mujoco_playground as p; \
+trainer_runs() {  # versions, then the two CLI training runs (sizes from the environment)
+  step versions 60 $py -c "import jax, jaxlib, flax, optax, brax, mujoco, mujoco_playground as p; \
 print(jax.__version__, jaxlib.__version__, flax.__version__, optax.__version__, brax.__version__, mujoco.__version__); \
 print(jax.devices(), jax.devices()[0].device_kind)"
-    nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$out/versions/nvidia-smi.csv" 2>&1
-    step cheetah_foda ${RUN_LIMIT:-150} $py -m foda_jax.train --env=cheetah-run --method=foda --steps=${CHEETAH_STEPS:-30000} --preset=small \
-      --buffer-size=100000 --fast-size=10000 --checkpoint-every=100000000 --warmup=5000 --chunk-steps=5000 \
-      --eval-every=$((${CHEETAH_STEPS:-30000} / 2)) --eval-episodes=4 --run-dir "$work/cheetah_foda/run"
-    step humanoid_sac ${RUN_LIMIT:-150} $py -m foda_jax.train --env=humanoid --method=sac --steps=${HUMANOID_STEPS:-64000} --preset=small \
-      --num-envs=16 --buffer-size=100000 --checkpoint-every=100000000 --warmup=8000 --chunk-steps=16000 \
-      --eval-every=$((${HUMANOID_STEPS:-64000} / 2)) --eval-episodes=4 --run-dir "$work/humanoid_sac/run"
+  nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$out/versions/nvidia-smi.csv" 2>&1
+  local cs=${CHEETAH_STEPS:-30000} hs=${HUMANOID_STEPS:-64000} lim=${RUN_LIMIT:-150}
+  step cheetah_foda "$lim" $py -m foda_jax.train --env=cheetah-run --method=foda --steps="$cs" --preset=small \
+    --buffer-size=100000 --fast-size=10000 --checkpoint-every=100000000 --warmup=5000 --chunk-steps=5000 \
+    --eval-every=$((cs / 2)) --eval-episodes=4 --run-dir "$work/cheetah_foda/run"
+  step humanoid_sac "$lim" $py -m foda_jax.train --env=humanoid --method=sac --steps="$hs" --preset=small \
+    --num-envs=16 --buffer-size=100000 --checkpoint-every=100000000 --warmup=8000 --chunk-steps=16000 \
+    --eval-every=$((hs / 2)) --eval-episodes=4 --run-dir "$work/humanoid_sac/run"
+}
+case $stage in
+  core|trainer)
+    trainer_runs
     [ "$stage" = core ] && step resume 200 $py -m experiments.resume_check --out "$work/resume/res" -- --env=cheetah-run --method=foda \
       --num-seeds=2 --preset=small --buffer-size=100000 --warmup=2000 --steps=8000 --chunk-steps=2000 \
       --eval-every=4000 --checkpoint-every=4000 --eval-episodes=2
     ;;
   smoke)
-    step versions 60 $py -c "import jax, jaxlib, flax, optax, brax, mujoco, mujoco_playground as p; \
-print(jax.__version__, jaxlib.__version__, flax.__version__, optax.__version__, brax.__version__, mujoco.__version__); \
-print(jax.devices(), jax.devices()[0].device_kind)"
-    nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$out/versions/nvidia-smi.csv" 2>&1
-    step cheetah_foda 150 $py -m foda_jax.train --env=cheetah-run --method=foda --steps=30000 --preset=small \
-      --buffer-size=100000 --fast-size=10000 --checkpoint-every=100000000 --warmup=5000 --chunk-steps=5000 \
-      --eval-every=15000 --eval-episodes=4 --run-dir "$work/cheetah_foda/run"
-    step humanoid_sac 150 $py -m foda_jax.train --env=humanoid --method=sac --steps=64000 --preset=small \
-      --num-envs=16 --buffer-size=100000 --checkpoint-every=100000000 --warmup=8000 --chunk-steps=16000 \
-      --eval-every=32000 --eval-episodes=4 --run-dir "$work/humanoid_sac/run"
+    trainer_runs
     step bench 215 $py -m experiments.bench --out "$work/bench/res" --sections updates seeds \
       --budget updates=115 --budget seeds=80 --max-seconds 195
     ;;
