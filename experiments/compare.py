@@ -228,12 +228,12 @@ class BudgetCheckpointer:
         return self.inner.latest_step() if hasattr(self.inner, "latest_step") else None
 
     def maybe_save(self, env_steps: int, state, force: bool = False):
-        """Delegate; past the deadline force a save and stop (unless this was the final save)."""
+        """Delegate (True if it saved); past the deadline force a save and stop (unless final)."""
         stop = self.deadline is not None and time.time() >= self.deadline and not force
-        if self.inner is not None:
-            self.inner.maybe_save(env_steps, state, force=force or stop)
+        saved = self.inner is not None and self.inner.maybe_save(env_steps, state, force=force or stop)
         if stop:
             raise Paused(env_steps)
+        return saved
 
 
 def open_checkpoints(task_dir: str, spec, every: int, keep: int, eval_every: int):

@@ -167,6 +167,21 @@ class Logger:
                 w.writeheader()
             w.writerows(rows)
 
+    def timing(self, env_steps: int, steps: int, chunk_s: float, eval_s: float, save_s: float):
+        """Append one row to timing.csv: where this chunk's wall time went.
+
+        ``steps`` env steps over all runs took ``chunk_s`` seconds (the first
+        chunk includes compilation), then ``eval_s`` evaluating (0 if no
+        eval) and ``save_s`` checkpointing (0 if none). Kept apart from
+        metrics.csv, whose rows are reproducible bit for bit.
+        """
+        path = os.path.join(self.run_dir, "timing.csv")
+        new = not os.path.exists(path)
+        with open(path, "a") as f:
+            if new:
+                f.write("env_steps,chunk_s,env_steps_per_s,eval_s,save_s\n")
+            f.write(f"{env_steps},{chunk_s:.3f},{steps / max(chunk_s, 1e-9):.1f},{eval_s:.3f},{save_s:.3f}\n")
+
     def close(self):
         """Flush and close the TensorBoard writer."""
         if self.tb is not None:
@@ -277,10 +292,12 @@ class _Loop:
         n = min((self.it // c + 1) * c, iters_total) - self.it
         state = self._maybe_poison(state)
         prev = self.it * cfg.num_envs
+        t0 = time.time()
         state, metrics = self.progs.chunk_of(n)(state)
         self.it, self.last_n = self.it + n, n
         env_steps = self.it * cfg.num_envs
-        summary = chunk_summary(metrics)
+        summary = chunk_summary(metrics)  # blocks until the chunk is done
+        t1 = time.time()
         bits = np.asarray(state.nonfinite)
         if bits.any():
             last = None if ckpt is None else ckpt.latest_step() if hasattr(ckpt, "latest_step") else -1
@@ -290,11 +307,13 @@ class _Loop:
             raise NonFiniteError(msg)
         final = self.it >= iters_total
         self.evals = self._evaluate(state, env_steps) if final or _crossed(prev, env_steps, self.eval_every) else None
+        t2 = time.time()
         logger.write(env_steps, summary, self.evals)
         if self.t_first is None:  # rates exclude the first chunk, which compiles
             self.t_first, self.it_first = time.time(), self.it
-        if ckpt is not None:
-            ckpt.maybe_save(env_steps, state, force=final)
+        saved = ckpt is not None and ckpt.maybe_save(env_steps, state, force=final)
+        logger.timing(env_steps, n * cfg.num_envs * self.spec.num_runs, t1 - t0, t2 - t1,
+                      time.time() - t2 if saved else 0.0)
         return state
 
     def _maybe_poison(self, state):

@@ -27,6 +27,7 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pandas as pd
 import pytest
 
 from foda_jax import checkpoint, cli, runinfo
@@ -91,6 +92,9 @@ def test_layout_keep_and_run_info(reference):
         assert k in info, k
     assert {"jax", "jaxlib", "flax", "optax", "orbax-checkpoint"} <= set(info["packages"])
     assert info["config"]["hidden"] == [16, 16] and info["resumes"] == []
+    timing = pd.read_csv(reference / "timing.csv")  # one row per chunk; saves where checkpoints were written
+    assert list(timing.env_steps) == list(range(100, STEPS + 1, 100)) and (timing.chunk_s > 0).all()
+    assert list(timing.env_steps[timing.save_s > 0]) == list(range(200, STEPS + 1, 200))
 
 
 def test_extend_then_resume_equals_uninterrupted(reference, tmp_path):
