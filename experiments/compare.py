@@ -336,7 +336,7 @@ def run_task(args, task: str, methods, eta0s, sweep_eta0: bool, deadline: Option
         if ckpt is not None:
             ckpt.close()
         export_runs(task_dir, task)
-    done = {k: out[k] for k in ("final_eval", "wall_s", "env_steps_per_s")}
+    done = {k: out.get(k) for k in ("final_eval", "wall_s", "env_steps_per_s", "steady_env_steps_per_s")}
     with open(os.path.join(task_dir, "done.json"), "w") as f:
         json.dump({"labels": spec.labels, **done}, f, indent=1)
     return out

@@ -342,13 +342,21 @@ class _Loop:
         return steps / max(time.time() - self.t_first, 1e-9)
 
     def finish(self, run_dir: str, state) -> Dict[str, object]:
-        """Print the curve, write summary.json, return the summary dict."""
+        """Print the curve, write summary.json, return the summary dict.
+
+        ``env_steps_per_s`` is over the whole wall time (compiles included);
+        ``steady_env_steps_per_s`` (None after a single chunk) counts from the
+        end of the first chunk (and its eval, if it had one), so it leaves out
+        the chunk's compile (and that eval's).
+        """
         wall = time.time() - self.t0
         if self.xs:
             self.log(ascii_curve(self.xs, self.ys))
         evals = self.evals
+        later = self.it > self.it_first  # a chunk ran after the first (compiling) one
         summary = {"final_eval": [float(x) for x in evals] if evals is not None else None, "wall_s": wall,
-                   "env_steps_per_s": (self.it - self.it0) * self.cfg.num_envs * self.spec.num_runs / wall}
+                   "env_steps_per_s": (self.it - self.it0) * self.cfg.num_envs * self.spec.num_runs / wall,
+                   "steady_env_steps_per_s": self.rate() if later else None}
         with open(os.path.join(run_dir, "summary.json"), "w") as f:
             json.dump({"labels": self.spec.labels, **summary}, f, indent=1, default=str)
         return {"state": state, **summary}

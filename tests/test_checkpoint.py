@@ -95,6 +95,8 @@ def test_layout_keep_and_run_info(reference):
     timing = pd.read_csv(reference / "timing.csv")  # one row per chunk; saves where checkpoints were written
     assert list(timing.env_steps) == list(range(100, STEPS + 1, 100)) and (timing.chunk_s > 0).all()
     assert list(timing.env_steps[timing.save_s > 0]) == list(range(200, STEPS + 1, 200))
+    summary = json.loads(read(reference / "summary.json"))
+    assert summary["steady_env_steps_per_s"] > 0 and summary["env_steps_per_s"] > 0
 
 
 def test_extend_then_resume_equals_uninterrupted(reference, tmp_path):
