@@ -6,8 +6,9 @@
 #
 # Stages (every step has its own timeout; a failed step does not stop the
 # rest; each step writes under $WORK/<step>/ (default /tmp/foda_work), and
-# everything but checkpoints is then copied to OUT_DIR/<step>/; timings go
-# to OUT_DIR/stages.log):
+# everything but checkpoints is then copied to $WORK/_out/<step>/ and packed,
+# after every step, into OUT_DIR/bundle.tgz (the device tool returns at most
+# 8 files; unpack with `tar xzf bundle.tgz`); timings go to OUT_DIR/stages.log):
 #   core     versions; cheetah-run FoDA and humanoid SAC CLI runs; the resume
 #            check (the trainer's own GPU evidence, no benchmarks)
 #   trainer  core without the resume check (CHEETAH_STEPS, HUMANOID_STEPS, RUN_LIMIT
@@ -24,28 +25,29 @@
 set -u
 stage=${1:?stage}; out=${2:?out dir}; steps=${3:-100000}
 work=${WORK:-/tmp/foda_work}
-mkdir -p "$out" "$work"
+pack=$work/_out
+mkdir -p "$out" "$work" "$pack"
 log() { echo "$(date +%T) $*" | tee -a "$out/stages.log"; }
 step() {  # step NAME TIMEOUT_S CMD...
   local name=$1 limit=$2; shift 2
-  mkdir -p "$out/$name" "$work/$name"
+  mkdir -p "$pack/$name" "$work/$name"
   log "start $name (limit ${limit}s): $*"
   local t0=$SECONDS
-  timeout --signal=INT --kill-after=15 "$limit" "$@" >"$out/$name/log.txt" 2>&1
+  timeout --signal=INT --kill-after=15 "$limit" "$@" >"$pack/$name/log.txt" 2>&1
   local rc=$?
   log "end   $name rc=$rc in $((SECONDS - t0))s"
-  # flat copies (a/b/c.csv -> a__b__c.csv): the device tool drops deeply nested files
   (cd "$work/$name" && find . -path '*/checkpoints' -prune -o -path '*/tb' -prune -o -type f -size -8M -print |
-     while read -r f; do f=${f#./}; cp "$f" "$out/$name/${f//\//__}"; done)
-  tail -n 4 "$out/$name/log.txt" | sed 's/^/    /' | tee -a "$out/stages.log"
+     while read -r f; do f=${f#./}; mkdir -p "$pack/$name/$(dirname "$f")"; cp "$f" "$pack/$name/$f"; done)
+  tr '\r' '\n' < "$pack/$name/log.txt" | grep -v '^ *$' | tail -n 4 | sed 's/^/    /' | tee -a "$out/stages.log"
+  cp "$out/stages.log" "$pack/stages.log" && tar czf "$out/bundle.tgz" -C "$pack" .
 }
 export JAX_COMPILATION_CACHE_DIR=/tmp/foda_xla_cache
-py=python3
+py=${PY:-python3}  # PY: another interpreter (the tests use a stub)
 trainer_runs() {  # versions, then the two CLI training runs (sizes from the environment)
   step versions 60 $py -c "import jax, jaxlib, flax, optax, brax, mujoco, mujoco_playground as p; \
 print(jax.__version__, jaxlib.__version__, flax.__version__, optax.__version__, brax.__version__, mujoco.__version__); \
 print(jax.devices(), jax.devices()[0].device_kind)"
-  nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$out/versions/nvidia-smi.csv" 2>&1
+  nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$pack/versions/nvidia-smi.csv" 2>&1
   local cs=${CHEETAH_STEPS:-30000} hs=${HUMANOID_STEPS:-64000} lim=${RUN_LIMIT:-150}
   step cheetah_foda "$lim" $py -m foda_jax.train --env=cheetah-run --method=foda --steps="$cs" --preset=small \
     --buffer-size=100000 --fast-size=10000 --checkpoint-every=100000000 --warmup=5000 --chunk-steps=5000 \

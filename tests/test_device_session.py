@@ -1,0 +1,53 @@
+"""experiments/device_session.sh: each step's outputs come back packed in one file.
+
+The device tool returns at most 8 files from $OUT, so the script packs every
+step's outputs (nested paths kept, checkpoints left out) into OUT/bundle.tgz
+after each step. A stub interpreter stands in for python3 (PY=...), so no
+training runs here.
+"""
+from __future__ import annotations
+
+import os
+import subprocess
+import tarfile
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SCRIPT = os.path.join(ROOT, "experiments", "device_session.sh")
+
+STUB = """#!/bin/bash
+# writes what a run writes: a nested CSV and a checkpoint under --out
+prev=""
+for a in "$@"; do
+  if [ "$prev" = "--out" ]; then
+    mkdir -p "$a/task/checkpoints/10"; echo 1,2 > "$a/task/runs.csv"; echo big > "$a/task/checkpoints/10/state"
+  fi
+  prev=$a
+done
+echo "stub ran $#"
+"""
+
+
+def _run(tmp_path, stage):
+    stub = tmp_path / "py"
+    stub.write_text(STUB)
+    stub.chmod(0o755)
+    env = dict(os.environ, PY=str(stub), WORK=str(tmp_path / "work"))
+    return subprocess.run(["bash", SCRIPT, stage, str(tmp_path / "out")], env=env, capture_output=True,
+                          text=True, timeout=60)
+
+
+def test_outputs_are_packed_without_checkpoints(tmp_path):
+    proc = _run(tmp_path, "extra")
+    assert proc.returncode == 0, proc.stderr
+    out = tmp_path / "out"
+    assert sorted(os.listdir(out)) == ["bundle.tgz", "stages.log"]
+    with tarfile.open(out / "bundle.tgz") as t:
+        names = {n.lstrip("./") for n in t.getnames()}
+    assert {"resume/log.txt", "resume/res/task/runs.csv", "stages.log"} <= names
+    assert not any("checkpoints" in n for n in names)
+    assert "end   resume rc=0" in (out / "stages.log").read_text()
+
+
+def test_unknown_stage_is_refused(tmp_path):
+    proc = _run(tmp_path, "nonsense")
+    assert proc.returncode == 2 and "unknown stage" in proc.stdout
