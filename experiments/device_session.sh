@@ -21,7 +21,10 @@
 #            STEPS env steps, $NUM_ENVS (1) envs per run
 #   speed    jax.profiler summaries of one humanoid chunk (16 envs, 1 update per
 #            env step), with and without the run vmap
-#   extra    resume check on the GPU (straight vs half + resume)
+#   extra    resume check on the GPU (straight vs half + resume, pendulum: compiles in seconds)
+#   rho      cheetah-run, sac/lfiw/remert/remern/foda x 1 seed in one program, paper preset, 1 env,
+#            RHO_STEPS (20000) steps: its timing.csv gives docs/scaling.md's rho_shared(5)
+#   next     extra then rho (about 4 minutes: what a short call should take next)
 set -u
 stage=${1:?stage}; out=${2:?out dir}; steps=${3:-100000}
 work=${WORK:-/tmp/foda_work}
@@ -56,6 +59,13 @@ print(jax.devices(), jax.devices()[0].device_kind)"
     --num-envs=16 --buffer-size=100000 --checkpoint-every=100000000 --warmup=8000 --chunk-steps=16000 \
     --eval-every=$((hs / 2)) --eval-episodes=4 --run-dir "$work/humanoid_sac/run"
 }
+rho_run() {  # docs/scaling.md's rho_shared(5): the five shared-program methods, one seed each, paper preset, one env
+  local n=${RHO_STEPS:-20000}
+  step rho 150 $py -m experiments.compare --suite=dmc --tasks=cheetah-run --methods=sac,lfiw,remert,remern,foda \
+    --seeds=1 --steps="$n" --num-envs=1 --preset=paper --buffer-size=$((n + 10000)) --fast-size=10000 --warmup=5000 \
+    --checkpoint-every=100000000 --chunk-steps=2500 --eval-every="$n" --eval-episodes=2 --max-minutes=2.0 \
+    --no-progress --no-plots --out "$work/rho/res"
+}
 case $stage in
   core|trainer)
     trainer_runs
@@ -86,11 +96,16 @@ case $stage in
     step profile_unbatched 200 $py -m experiments.profile_chunk --env humanoid --num-envs 16 --unbatched \
       --out "$work/profile_unbatched/res"
     ;;
-  extra)
-    step resume 200 $py -m experiments.resume_check --out "$work/resume/res" -- --env=cheetah-run --method=foda \
-      --num-seeds=2 --preset=small --buffer-size=100000 --warmup=2000 --steps=8000 --chunk-steps=2000 \
-      --eval-every=4000 --checkpoint-every=4000 --eval-episodes=2
+  extra|next)
+    # pendulum: three short CLI processes that compile in seconds (an MJX task's compiles would take ~100 s each)
+    step resume 90 $py -m experiments.resume_check --out "$work/resume/res" -- --env=pendulum --method=foda \
+      --num-seeds=2 --preset=small --buffer-size=10000 --warmup=1000 --steps=4000 --chunk-steps=1000 \
+      --eval-every=2000 --checkpoint-every=2000 --eval-episodes=2 --no-progress
+    [ "$stage" = next ] && rho_run
     ;;
-  *) echo "unknown stage $stage (core, trainer, smoke, bench, compare, speed, extra)"; exit 2 ;;
+  rho)
+    rho_run
+    ;;
+  *) echo "unknown stage $stage (core, trainer, smoke, bench, compare, speed, extra, rho, next)"; exit 2 ;;
 esac
 log "stage $stage done"
