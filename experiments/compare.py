@@ -33,6 +33,7 @@ from typing import Dict, List, Optional, Sequence
 import jax
 import jax.numpy as jnp
 
+from foda_jax import compile_cache
 from foda_jax.config import LEARNERS, METHODS, Config, ConfigError, default_eta0, hyper_for
 from foda_jax.envs import sim_names
 
@@ -105,6 +106,8 @@ def add_size_flags(p: argparse.ArgumentParser) -> None:
       help="stop cleanly at the first chunk boundary after this many minutes (saved; exit 75)")
     a("--bootstrap-reps", type=int, default=2000, help="stratified bootstrap replicates for the IQM CI")
     a("--no-progress", action="store_true")
+    a("--compile-cache", default=None, metavar="DIR",
+      help="XLA compilation cache ('off' to disable; default $JAX_COMPILATION_CACHE_DIR or ~/.cache/foda_jax/xla)")
     a("--no-plots", action="store_true", help="skip PNG/table/IQM (run experiments.plot later)")
 
 
@@ -431,6 +434,7 @@ def main(argv: Optional[List[str]] = None, sweep_eta0: bool = False, prog_parser
 
     args = (prog_parser or parser()).parse_args(argv)
     try:
+        compile_cache.enable(args.compile_cache)
         if getattr(args, "measure_cost", False):
             return measure_cost(args)
         return run_suite(args, sweep_eta0)[0]

@@ -20,7 +20,7 @@ from typing import List, Optional
 
 import jax
 
-from foda_jax import sharding
+from foda_jax import compile_cache, sharding
 from foda_jax.config import (LEARNERS, METHODS, RESUMABLE_FIELDS, Config, ConfigError, changed_fields,
                              check_limits, default_eta0, hyper_for)
 
@@ -28,7 +28,7 @@ EXIT_OK, EXIT_BAD_INPUT, EXIT_NONFINITE, EXIT_INTERRUPTED = 0, 2, 3, 130
 CHECKPOINT_CHUNKS = 5  # default --checkpoint-every: this many chunks
 # Flags a --resume may give besides the resumable Config fields (docs/runs.md).
 RESUME_OPTIONS = ("resume", "resume_step", "run_dir", "eval_every", "checkpoint_every", "keep", "devices",
-                  "no_progress")
+                  "no_progress", "compile_cache")
 # Flags of the Config fields a resumed run may change (config.RESUMABLE_FIELDS).
 RESUMABLE_FLAGS = {"steps": "total_steps", "chunk_steps": "chunk_steps", "eval_episodes": "eval_episodes",
                    "debug_nan_at_step": "debug_nan_at_step"}
@@ -100,6 +100,8 @@ def parser() -> argparse.ArgumentParser:
       help=f"env steps between checkpoints (default {CHECKPOINT_CHUNKS} chunks; 0: only at the end)")
     a("--keep", type=int, default=3, help="checkpoints kept")
     a("--no-progress", action="store_true", help="no progress bar")
+    a("--compile-cache", default=None, metavar="DIR",
+      help="XLA compilation cache ('off' to disable; default $JAX_COMPILATION_CACHE_DIR or ~/.cache/foda_jax/xla)")
     a("--devices", type=sharding.parse_devices, default="all",
       help="shard the runs over 'all' local devices (as many as divide the runs) or the first N (docs/scaling.md)")
     # test hook (docs/runs.md): NaN rewards from this env step on
@@ -190,6 +192,7 @@ def main(argv: Optional[List[str]] = None) -> int:
 
     try:
         check_options(args)
+        compile_cache.enable(args.compile_cache)
         if args.resume is not None:
             return _resume(args, argv)
         if args.resume_step is not None:

@@ -76,7 +76,9 @@ def in_process_cases(run_dir, tmp):
     _, foreign = dirs(tmp)
     fresh = ["--steps", "200", "--no-progress", "--run-dir", str(tmp / "never")]
     r = ["--resume", str(run_dir), "--no-progress"]
+    (tmp / "a_file").write_text("not a directory")
     return [
+        ("cache", ["--compile-cache", str(tmp / "a_file" / "xla")] + fresh, "cannot create it"),
         ("hidden0", ["--hidden=0,16"] + fresh, "hidden sizes must be positive"),
         ("steps0", ["--steps=0", "--run-dir", str(tmp / "never")], "total_steps must be positive"),
         ("eval0", ["--eval-every=0"] + fresh, "--eval-every must be positive"),
@@ -138,3 +140,17 @@ def test_complete_run_resumes_to_nothing(run_dir, capsys):
     assert cli.main(["--resume", str(run_dir), "--no-progress"]) == 0
     assert "nothing to do" in capsys.readouterr().out
     assert snapshot(run_dir) == before
+
+
+def test_compile_cache_flag(tmp_path):
+    import jax
+
+    from foda_jax import compile_cache
+
+    before = jax.config.jax_compilation_cache_dir
+    try:
+        assert compile_cache.enable("off") is None and jax.config.jax_compilation_cache_dir == before
+        d = compile_cache.enable(str(tmp_path / "xla"))
+        assert d == str(tmp_path / "xla") and os.path.isdir(d) and jax.config.jax_compilation_cache_dir == d
+    finally:
+        jax.config.update("jax_compilation_cache_dir", before)
