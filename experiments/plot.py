@@ -137,7 +137,7 @@ def plot_curves(cur, tasks: List[str], variants: List[str], metric: str, path: s
     handles = [plt.Line2D([], [], color=colors[v], lw=2) for v in variants]
     fig.legend(handles, variants, loc="lower center", ncol=min(len(variants), 6), frameon=False)
     fig.tight_layout(rect=(0, 0.42 / (3.2 * rows + 0.6), 1, 1))
-    fig.savefig(path, dpi=120)
+    fig.savefig(path, dpi=120, bbox_inches="tight")  # the legend may be wider than the panels
     plt.close(fig)
     return path
 
@@ -197,7 +197,7 @@ def plot_iqm(agg: Dict[str, dict], variants: List[str], path: str, xlabel: str) 
     ax.set_title("IQM (95% stratified bootstrap CI)")
     ax.grid(axis="x", alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    fig.savefig(path, dpi=120, bbox_inches="tight")  # the legend may be wider than the panels
     plt.close(fig)
     return path
 
