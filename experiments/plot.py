@@ -197,7 +197,7 @@ def plot_iqm(agg: Dict[str, dict], variants: List[str], path: str, xlabel: str) 
     ax.set_title("IQM (95% stratified bootstrap CI)")
     ax.grid(axis="x", alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=120, bbox_inches="tight")  # the legend may be wider than the panels
+    fig.savefig(path, dpi=120, bbox_inches="tight")  # long variant labels stay inside the image
     plt.close(fig)
     return path
 

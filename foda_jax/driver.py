@@ -131,7 +131,7 @@ def check_memory(cfg: Config, num_runs: int, spec=None) -> int:
 
 
 class Logger:
-    """metrics.csv (long format) plus TensorBoard events, in the run directory."""
+    """metrics.csv (long format), timing.csv and TensorBoard events, in the run directory."""
 
     def __init__(self, run_dir: str, labels, append: bool = False):
         self.run_dir, self.labels = run_dir, labels
