@@ -40,7 +40,7 @@ from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 import jax
 import jax.numpy as jnp
 
-from foda_jax import driver, replay
+from foda_jax import compile_cache, driver, replay
 from foda_jax import train as T
 from foda_jax.agent import Agent, build
 from foda_jax.config import METHODS, Config, hyper_for
@@ -777,10 +777,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         if args.repeats < 1:
             raise ValueError("--repeats must be >= 1")
         sz = sizes_for(args)
+        if args.compile_cache:  # off unless asked: the '1st call s' column times the compile
+            compile_cache.enable(args.compile_cache)
     except ValueError as e:
         p.error(str(e))  # exits 2
-    if args.compile_cache:
-        jax.config.update("jax_compilation_cache_dir", args.compile_cache)
     limit = args.max_seconds if args.max_seconds is not None else (1e9 if args.quick else MAX_SECONDS)
     meta = environment_info(args, sz)
     meta.update(argv=list(argv) if argv is not None else sys.argv[1:], sections=sections, budgets_s=budgets,
