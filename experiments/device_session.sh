@@ -17,8 +17,14 @@
 #            (progress printed per chunk); the learner benchmark sections
 #   bench    the e2e and simulator sections; then the Brax SAC peer with our
 #            matching e2e row in the same process
+#   peer     the Brax SAC peer, then our matching e2e row, in one process ($PEER_LIMIT,
+#            360 s: the step's timeout; the peer row alone took more than 150 s on an H200)
 #   compare  $TASKS (cheetah-run), 4 methods x 3 seeds in one program per task,
-#            STEPS env steps, $NUM_ENVS (1) envs per run
+#            STEPS env steps, $NUM_ENVS (1) envs per run; $MAX_MINUTES (8.6) is the
+#            compare budget, $LIMIT (560 s) the step's timeout; also $SUITE (dmc),
+#            $METHODS (sac,lfiw,remert,foda), $CHUNK_STEPS (STEPS/20: pick one whose
+#            iterations divide STEPS/NUM_ENVS, or the last short chunk compiles anew)
+#            and $NAME (compare: the step's name and output folder)
 #   speed    jax.profiler summaries of one humanoid chunk (16 envs, 1 update per
 #            env step), with and without the run vmap
 #   extra    resume check on the GPU (straight vs half + resume, pendulum: compiles in seconds)
@@ -84,12 +90,18 @@ case $stage in
     step bench_peer 270 $py -m experiments.bench --out "$work/bench_peer/res" --sections e2e peer \
       --env-counts 16 --budget e2e=115 --budget peer=130 --max-seconds 255
     ;;
-  compare)  # TASKS (default cheetah-run) and NUM_ENVS (default 1) from the environment
-    tasks=${TASKS:-cheetah-run}; envs=${NUM_ENVS:-1}
-    step compare 560 $py -m experiments.compare --suite=dmc --tasks="$tasks" --methods=sac,lfiw,remert,foda \
+  peer)  # PEER_LIMIT (360 s): the step's timeout; the peer runs first (its row took >150 s on an H200)
+    lim=${PEER_LIMIT:-360}
+    step bench_peer "$lim" $py -m experiments.bench --out "$work/bench_peer/res" --sections peer e2e \
+      --env-counts 16 --budget peer=$((lim - 120)) --budget e2e=100 --max-seconds $((lim - 15))
+    ;;
+  compare)  # overrides from the environment: see the stage list above
+    tasks=${TASKS:-cheetah-run}; envs=${NUM_ENVS:-1}; name=${NAME:-compare}
+    step "$name" "${LIMIT:-560}" $py -m experiments.compare --suite="${SUITE:-dmc}" --tasks="$tasks" \
+      --methods="${METHODS:-sac,lfiw,remert,foda}" \
       --seeds=3 --steps="$steps" --num-envs="$envs" --preset=small --buffer-size=$((steps + 50000)) \
-      --fast-size=10000 --checkpoint-every=100000000 --chunk-steps=$((steps / 20)) \
-      --eval-every=$((steps / 10)) --eval-episodes=5 --max-minutes=8.6 --no-progress --out "$work/compare/res"
+      --fast-size=10000 --checkpoint-every=100000000 --chunk-steps="${CHUNK_STEPS:-$((steps / 20))}" \
+      --eval-every=$((steps / 10)) --eval-episodes=5 --max-minutes="${MAX_MINUTES:-8.6}" --no-progress --out "$work/$name/res"
     ;;
   speed)
     step profile 200 $py -m experiments.profile_chunk --env humanoid --num-envs 16 --out "$work/profile/res"
@@ -106,6 +118,6 @@ case $stage in
   rho)
     rho_run
     ;;
-  *) echo "unknown stage $stage (core, trainer, smoke, bench, compare, speed, extra, rho, next)"; exit 2 ;;
+  *) echo "unknown stage $stage (core, trainer, smoke, bench, peer, compare, speed, extra, rho, next)"; exit 2 ;;
 esac
 log "stage $stage done"

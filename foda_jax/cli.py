@@ -270,7 +270,7 @@ def _train(spec, run_dir: str, options: dict, args, ckpt, state=None) -> int:
     finally:
         ckpt.close()
     steady = out.get("steady_env_steps_per_s")
-    after = f" ({steady:,.0f} after the first, compiling chunk)" if steady else ""
+    after = f" ({steady:,.0f} steady, compiles left out)" if steady else ""
     print(f"done in {out['wall_s']:.1f}s, {out['env_steps_per_s']:,.0f} env-steps/s{after}; "
           f"final eval returns {['%.1f' % x for x in out['final_eval'] or []]}")
     return EXIT_OK

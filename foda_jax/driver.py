@@ -260,6 +260,11 @@ def run(spec: RunSpec, run_dir: str, eval_every: int = 5_000, progress: bool = T
     logger = Logger(run_dir, spec.labels, append=resumed)
     it = int(np.asarray(state.step).reshape(-1)[0])
     loop = _Loop(spec, progs, eval_every, it, log)
+    tail = iters_total % progs.chunk_iters
+    if tail and iters_total > progs.chunk_iters:
+        log(f"note: the last chunk is {tail * cfg.num_envs} env steps, shorter than the others "
+            f"({progs.chunk_iters * cfg.num_envs}), and compiles its own program; a --chunk-steps whose "
+            f"iterations divide the run's {iters_total} avoids that")
     bar = _progress_bar(progress, iters_total * cfg.num_envs, it * cfg.num_envs)
     if bar is not None and log is print:
         loop.log = bar.write
@@ -280,11 +285,13 @@ class _Loop:
     def __init__(self, spec: RunSpec, progs: Programs, eval_every: int, it: int, log):
         self.spec, self.progs, self.eval_every, self.log = spec, progs, eval_every, log
         self.cfg = spec.cfg
-        self.it = self.it0 = self.it_first = it
+        self.it = self.it0 = it
         # each run's eval episodes derive from its own key and the step only
         self.eval_keys = jax.vmap(lambda k: jax.random.fold_in(k, 12345))(spec.keys)
-        self.xs, self.ys, self.evals, self.t0, self.t_first, self.last_n = [], [], None, time.time(), None, 0
+        self.xs, self.ys, self.evals, self.t0, self.last_n = [], [], None, time.time(), 0
         self.poisoned = False
+        # the steady rate counts only work whose program had already compiled in this process
+        self.ran_lengths, self.evaluated, self.steady_steps, self.steady_s = set(), False, 0, 0.0
 
     def step(self, state, iters_total: int, logger: "Logger", ckpt):
         """Run one chunk to the next boundary; stop on non-finite, eval, log, checkpoint."""
@@ -306,15 +313,30 @@ class _Loop:
             logger.write(env_steps, summary, None)
             raise NonFiniteError(msg)
         final = self.it >= iters_total
+        eval_compiled = self.evaluated
         self.evals = self._evaluate(state, env_steps) if final or _crossed(prev, env_steps, self.eval_every) else None
         t2 = time.time()
         logger.write(env_steps, summary, self.evals)
-        if self.t_first is None:  # rates exclude the first chunk, which compiles
-            self.t_first, self.it_first = time.time(), self.it
         saved = ckpt is not None and ckpt.maybe_save(env_steps, state, force=final)
-        logger.timing(env_steps, n * cfg.num_envs * self.spec.num_runs, t1 - t0, t2 - t1,
-                      time.time() - t2 if saved else 0.0)
+        t3 = time.time()
+        steps = n * cfg.num_envs * self.spec.num_runs
+        logger.timing(env_steps, steps, t1 - t0, t2 - t1, t3 - t2 if saved else 0.0)
+        self._count_steady(n, steps, t1 - t0, t2 - t1 if eval_compiled else 0.0, t3 - t2)
         return state
+
+    def _count_steady(self, n: int, steps: int, chunk_s: float, eval_s: float, save_s: float):
+        """Add this chunk to the steady rate unless its program compiled during it.
+
+        A chunk of a length not yet run compiles (the first chunk, and a run's
+        last, shorter one); the first evaluation compiles too and is left out
+        (``eval_s`` 0). Evaluations and saves after that count as overhead.
+        """
+        if n in self.ran_lengths:
+            self.steady_steps += steps
+            self.steady_s += chunk_s
+        self.ran_lengths.add(n)
+        self.evaluated = self.evaluated or self.evals is not None
+        self.steady_s += eval_s + save_s
 
     def _maybe_poison(self, state):
         """The debug_nan_at_step test hook: NaN every stored reward once the step is reached."""
@@ -335,28 +357,25 @@ class _Loop:
         return evals
 
     def rate(self) -> float:
-        """Env steps per second over all runs, since the first (compiling) chunk."""
-        if self.t_first is None:
-            return 0.0
-        steps = (self.it - self.it_first) * self.cfg.num_envs * self.spec.num_runs
-        return steps / max(time.time() - self.t_first, 1e-9)
+        """Env steps per second over all runs, of chunks that did not compile (evals, saves included)."""
+        return self.steady_steps / max(self.steady_s, 1e-9)
 
     def finish(self, run_dir: str, state) -> Dict[str, object]:
         """Print the curve, write summary.json, return the summary dict.
 
         ``env_steps_per_s`` is over the whole wall time (compiles included);
-        ``steady_env_steps_per_s`` (None after a single chunk) counts from the
-        end of the first chunk (and its eval, if it had one), so it leaves out
-        the chunk's compile (and that eval's).
+        ``steady_env_steps_per_s`` (None if every chunk compiled its program)
+        counts only chunks whose program had already run, plus the
+        evaluations and saves after the first evaluation: it leaves out every
+        compile (first chunk, a shorter last chunk, first evaluation).
         """
         wall = time.time() - self.t0
         if self.xs:
             self.log(ascii_curve(self.xs, self.ys))
         evals = self.evals
-        later = self.it > self.it_first  # a chunk ran after the first (compiling) one
         summary = {"final_eval": [float(x) for x in evals] if evals is not None else None, "wall_s": wall,
                    "env_steps_per_s": (self.it - self.it0) * self.cfg.num_envs * self.spec.num_runs / wall,
-                   "steady_env_steps_per_s": self.rate() if later else None}
+                   "steady_env_steps_per_s": self.rate() if self.steady_steps else None}
         with open(os.path.join(run_dir, "summary.json"), "w") as f:
             json.dump({"labels": self.spec.labels, **summary}, f, indent=1, default=str)
         return {"state": state, **summary}
