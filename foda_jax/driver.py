@@ -279,6 +279,33 @@ def run(spec: RunSpec, run_dir: str, eval_every: int = 5_000, progress: bool = T
     return loop.finish(run_dir, state)
 
 
+class SteadyRate:
+    """Env steps per second of work whose program had already compiled in this process.
+
+    ``add(program, ...)`` once per chunk: the first chunk of each ``program``
+    (the driver: its length in iterations, so a run's shorter last chunk
+    counts as new) compiles, so its steps and seconds are left out; so is
+    the first evaluation's time. Later evaluations and every save count as
+    overhead of the steps around them.
+    """
+
+    def __init__(self):
+        self.programs, self.evaluated, self.steps, self.seconds = set(), False, 0, 0.0
+
+    def add(self, program, steps: int, chunk_s: float, eval_s: float = 0.0, save_s: float = 0.0,
+            evaluated: bool = False) -> None:
+        """Count one chunk of ``steps`` env steps (all runs) and where its wall time went."""
+        if program in self.programs:
+            self.steps, self.seconds = self.steps + steps, self.seconds + chunk_s
+        self.programs.add(program)
+        self.seconds += (eval_s if self.evaluated else 0.0) + save_s
+        self.evaluated = self.evaluated or evaluated
+
+    def rate(self) -> Optional[float]:
+        """The steady env-steps/s, or None while every chunk has compiled."""
+        return self.steps / max(self.seconds, 1e-9) if self.steps else None
+
+
 class _Loop:
     """The host loop's bookkeeping: one call of :meth:`step` per chunk."""
 
@@ -290,8 +317,7 @@ class _Loop:
         self.eval_keys = jax.vmap(lambda k: jax.random.fold_in(k, 12345))(spec.keys)
         self.xs, self.ys, self.evals, self.t0, self.last_n = [], [], None, time.time(), 0
         self.poisoned = False
-        # the steady rate counts only work whose program had already compiled in this process
-        self.ran_lengths, self.evaluated, self.steady_steps, self.steady_s = set(), False, 0, 0.0
+        self.steady = SteadyRate()
 
     def step(self, state, iters_total: int, logger: "Logger", ckpt):
         """Run one chunk to the next boundary; stop on non-finite, eval, log, checkpoint."""
@@ -313,30 +339,15 @@ class _Loop:
             logger.write(env_steps, summary, None)
             raise NonFiniteError(msg)
         final = self.it >= iters_total
-        eval_compiled = self.evaluated
         self.evals = self._evaluate(state, env_steps) if final or _crossed(prev, env_steps, self.eval_every) else None
         t2 = time.time()
         logger.write(env_steps, summary, self.evals)
         saved = ckpt is not None and ckpt.maybe_save(env_steps, state, force=final)
         t3 = time.time()
-        steps = n * cfg.num_envs * self.spec.num_runs
-        logger.timing(env_steps, steps, t1 - t0, t2 - t1, t3 - t2 if saved else 0.0)
-        self._count_steady(n, steps, t1 - t0, t2 - t1 if eval_compiled else 0.0, t3 - t2)
+        steps, save_s = n * cfg.num_envs * self.spec.num_runs, t3 - t2 if saved else 0.0
+        logger.timing(env_steps, steps, t1 - t0, t2 - t1, save_s)
+        self.steady.add(n, steps, t1 - t0, t2 - t1, save_s, evaluated=self.evals is not None)
         return state
-
-    def _count_steady(self, n: int, steps: int, chunk_s: float, eval_s: float, save_s: float):
-        """Add this chunk to the steady rate unless its program compiled during it.
-
-        A chunk of a length not yet run compiles (the first chunk, and a run's
-        last, shorter one); the first evaluation compiles too and is left out
-        (``eval_s`` 0). Evaluations and saves after that count as overhead.
-        """
-        if n in self.ran_lengths:
-            self.steady_steps += steps
-            self.steady_s += chunk_s
-        self.ran_lengths.add(n)
-        self.evaluated = self.evaluated or self.evals is not None
-        self.steady_s += eval_s + save_s
 
     def _maybe_poison(self, state):
         """The debug_nan_at_step test hook: NaN every stored reward once the step is reached."""
@@ -358,7 +369,7 @@ class _Loop:
 
     def rate(self) -> float:
         """Env steps per second over all runs, of chunks that did not compile (evals, saves included)."""
-        return self.steady_steps / max(self.steady_s, 1e-9)
+        return self.steady.rate() or 0.0
 
     def finish(self, run_dir: str, state) -> Dict[str, object]:
         """Print the curve, write summary.json, return the summary dict.
@@ -375,7 +386,7 @@ class _Loop:
         evals = self.evals
         summary = {"final_eval": [float(x) for x in evals] if evals is not None else None, "wall_s": wall,
                    "env_steps_per_s": (self.it - self.it0) * self.cfg.num_envs * self.spec.num_runs / wall,
-                   "steady_env_steps_per_s": self.rate() if self.steady_steps else None}
+                   "steady_env_steps_per_s": self.steady.rate()}
         with open(os.path.join(run_dir, "summary.json"), "w") as f:
             json.dump({"labels": self.spec.labels, **summary}, f, indent=1, default=str)
         return {"state": state, **summary}

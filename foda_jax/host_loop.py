@@ -199,7 +199,8 @@ def run(spec: driver.RunSpec, run_dir: str, eval_every: int = 5_000, progress: b
     vector env (default: MetaWorld's ``HostVecEnv`` seeded by the label's seed);
     ``eval_env_factory`` the eval env (default: the same with seed offset
     ``EVAL_SEED_OFFSET``, ``cfg.eval_episodes`` envs). Writes ``metrics.csv``
-    (adds ``train_success`` / ``eval_success``) and ``summary.json``.
+    (adds ``train_success`` / ``eval_success``), ``timing.csv`` (as the
+    driver's: chunk, evaluation and save seconds per chunk) and ``summary.json``.
     """
     cfg = spec.cfg
     ag = build(cfg)
@@ -217,28 +218,33 @@ def run(spec: driver.RunSpec, run_dir: str, eval_every: int = 5_000, progress: b
     state, actions = progs.act(state, jnp.asarray(runs.reset()))
     logger = driver.Logger(run_dir, spec.labels, append=resumed)
     it = int(np.asarray(state.step).reshape(-1)[0])
-    t0, it0, evals, curve = time.time(), it, None, ([], [])
+    t0, it0, evals, curve, steady = time.time(), it, None, ([], []), driver.SteadyRate()
     try:
         while it < iters_total:
             n = min((it // chunk_iters + 1) * chunk_iters, iters_total) - it  # chunks end on multiples
+            t1 = time.time()
             state, actions, summary = _chunk(progs, runs, state, actions, n)
             it += n
-            env_steps = it * cfg.num_envs
+            env_steps, t2 = it * cfg.num_envs, time.time()
             due = env_steps // eval_every != (env_steps - n * cfg.num_envs) // eval_every
             evals = _check_and_eval(progs, spec, state, summary, env_steps, logger,
                                     eval_envs if due or it >= iters_total else None, L, curve, log)
+            t3 = time.time()
             if progress:
                 rate = (it - it0) * cfg.num_envs * spec.num_runs / max(time.time() - t0, 1e-9)
                 print(f"[host] {env_steps}/{iters_total * cfg.num_envs} env steps per run, "
                       f"{rate:,.0f} env-steps/s (all runs)", file=sys.stderr)
-            if ckpt is not None:
-                ckpt.maybe_save(env_steps, state, force=it >= iters_total)
+            saved = ckpt is not None and ckpt.maybe_save(env_steps, state, force=it >= iters_total)
+            steps, save_s = n * cfg.num_envs * spec.num_runs, time.time() - t3 if saved else 0.0
+            logger.timing(env_steps, steps, t2 - t1, t3 - t2, save_s)
+            # one jitted step per iteration whatever the chunk's length: only the first chunk compiles
+            steady.add("host", steps, t2 - t1, t3 - t2, save_s, evaluated=evals is not None)
     finally:
         logger.close()
         for e in runs.envs + eval_envs:
             getattr(e, "close", lambda: None)()
     return _finish(run_dir, spec, state, evals, curve, time.time() - t0,
-                   (it - it0) * cfg.num_envs * spec.num_runs, log)
+                   (it - it0) * cfg.num_envs * spec.num_runs, steady.rate(), log)
 
 
 def _check_and_eval(progs, spec, state, summary, env_steps, logger, eval_envs, L, curve, log):
@@ -258,12 +264,12 @@ def _check_and_eval(progs, spec, state, summary, env_steps, logger, eval_envs, L
     return evals
 
 
-def _finish(run_dir, spec, state, evals, curve, wall, steps, log) -> Dict[str, object]:
+def _finish(run_dir, spec, state, evals, curve, wall, steps, steady, log) -> Dict[str, object]:
     """Print the curve, write summary.json, return the driver-style summary dict."""
     if curve[0]:
         log(driver.ascii_curve(*curve))
     summary = {"final_eval": [float(x) for x in evals] if evals is not None else None,
-               "wall_s": wall, "env_steps_per_s": steps / max(wall, 1e-9)}
+               "wall_s": wall, "env_steps_per_s": steps / max(wall, 1e-9), "steady_env_steps_per_s": steady}
     with open(os.path.join(run_dir, "summary.json"), "w") as f:
         json.dump({"labels": spec.labels, **summary}, f, indent=1, default=str)
     return {"state": state, **summary}

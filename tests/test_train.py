@@ -107,18 +107,15 @@ def test_named_run_axis_chunk_matches_plain_vmap():
 
 
 def test_steady_rate_leaves_out_compiling_chunks_and_the_first_eval():
-    """driver._Loop's steady rate: a chunk length's first run and the first eval compile, so neither counts."""
-    from types import SimpleNamespace
+    """driver.SteadyRate: a chunk length's first run and the first eval compile, so neither counts."""
+    from foda_jax.driver import SteadyRate
 
-    from foda_jax.driver import _Loop
-
-    loop = SimpleNamespace(ran_lengths=set(), evaluated=False, steady_steps=0, steady_s=0.0, evals=None)
-    count = lambda n, steps, chunk_s, eval_s, save_s, evals=None: (  # noqa: E731
-        setattr(loop, "evals", evals), _Loop._count_steady(loop, n, steps, chunk_s, eval_s, save_s))
-    count(10, 100, 60.0, 0.0, 0.0)             # first chunk: compiles, left out
-    count(10, 100, 2.0, 0.0, 0.5, evals=[1])   # first eval: the driver passes eval_s=0 (it compiled)
-    count(10, 100, 2.0, 1.0, 0.0, evals=[1])   # a later eval counts as overhead
-    count(3, 30, 50.0, 1.0, 0.5, evals=[1])    # a shorter last chunk compiles: its chunk time is left out
-    assert loop.steady_steps == 200
-    np.testing.assert_allclose(loop.steady_s, 2.0 + 0.5 + 2.0 + 1.0 + 1.0 + 0.5)
-    assert _Loop.rate(loop) == 200 / 7.0
+    r = SteadyRate()
+    r.add(10, 100, 60.0)                            # first chunk: compiles, left out
+    assert r.rate() is None
+    r.add(10, 100, 2.0, 40.0, 0.5, evaluated=True)  # first eval compiles: its 40 s are left out
+    r.add(10, 100, 2.0, 1.0, 0.0, evaluated=True)   # a later eval counts as overhead
+    r.add(3, 30, 50.0, 1.0, 0.5, evaluated=True)    # a shorter last chunk compiles: its steps and time left out
+    assert r.steps == 200
+    np.testing.assert_allclose(r.seconds, 2.0 + 0.5 + 2.0 + 1.0 + 1.0 + 0.5)
+    assert r.rate() == 200 / 7.0
