@@ -18,7 +18,7 @@
 #   bench    the e2e and simulator sections; then the Brax SAC peer with our
 #            matching e2e row in the same process
 #   peer     the Brax SAC peer, then our matching e2e row, in one process ($PEER_LIMIT,
-#            360 s: the step's timeout; the peer row alone took more than 150 s on an H200)
+#            360 s: the step's timeout; the peer row alone took more than 160 s on an H200)
 #   compare  $TASKS (cheetah-run), 4 methods x 3 seeds in one program per task,
 #            STEPS env steps, $NUM_ENVS (1) envs per run; $MAX_MINUTES (8.6) is the
 #            compare budget, $LIMIT (560 s) the step's timeout; also $SUITE (dmc),
@@ -90,7 +90,7 @@ case $stage in
     step bench_peer 270 $py -m experiments.bench --out "$work/bench_peer/res" --sections e2e peer \
       --env-counts 16 --budget e2e=115 --budget peer=130 --max-seconds 255
     ;;
-  peer)  # PEER_LIMIT (360 s): the step's timeout; the peer runs first (its row took >150 s on an H200)
+  peer)  # PEER_LIMIT (360 s): the step's timeout; the peer runs first (its row took >160 s on an H200)
     lim=${PEER_LIMIT:-360}
     step bench_peer "$lim" $py -m experiments.bench --out "$work/bench_peer/res" --sections peer e2e \
       --env-counts 16 --budget peer=$((lim - 120)) --budget e2e=100 --max-seconds $((lim - 15))
