@@ -11,7 +11,9 @@ Sections (see docs/performance.md):
 * ``sim``: the wrapped ``batch_step`` alone, zero actions, in a scan;
 * ``e2e``: env-steps/s of the driver's jitted, vmapped chunk
   (``make_chunk``: act + step + insert + learn) at two update ratios;
-* ``peer``: Brax's own SAC trainer on the same env and sizes.
+* ``peer``: Brax's own SAC trainer on the same env and sizes;
+* ``host``: MetaWorld's host-stepped vector env alone (``HostVecEnv``,
+  random actions), the ceiling of :mod:`foda_jax.host_loop`'s collection.
 
 Every timed function is called twice untimed (compile + one warm run), then
 ``--repeats`` times under ``jax.block_until_ready``; rows report the median
@@ -47,12 +49,12 @@ from foda_jax.config import METHODS, Config, hyper_for
 from foda_jax.envs import wrapper
 from foda_jax.envs.base import EnvSpec
 
-SECTIONS = ("updates", "seeds", "sim", "e2e", "peer")
+SECTIONS = ("updates", "seeds", "sim", "e2e", "peer", "host")
 BENCH_METHODS = ("sac", "lfiw", "foda", "remert", "remern")
 # Seconds per section (full mode) and the first row's expected cost, used to
 # skip a row that would overrun before any row of that section has run.
-BUDGETS = {"updates": 90.0, "seeds": 60.0, "sim": 70.0, "e2e": 170.0, "peer": 120.0}
-FIRST_ROW_ESTIMATE = {"updates": 5.0, "seeds": 5.0, "sim": 10.0, "e2e": 20.0, "peer": 45.0}
+BUDGETS = {"updates": 90.0, "seeds": 60.0, "sim": 70.0, "e2e": 170.0, "peer": 120.0, "host": 40.0}
+FIRST_ROW_ESTIMATE = {"updates": 5.0, "seeds": 5.0, "sim": 10.0, "e2e": 20.0, "peer": 45.0, "host": 5.0}
 QUICK_BUDGETS = {s: 600.0 for s in SECTIONS}  # quick mode: never skip a row
 MAX_SECONDS = 510.0  # whole run (full mode): inside a 9-minute device call
 SYNTH_OBS, SYNTH_ACT, SYNTH_EPISODE = 17, 6, 1000  # cheetah-run's dims
@@ -85,13 +87,17 @@ class Sizes:
     peer_epochs: int = 4  # the first compiles and is dropped
     peer_prefill: int = 4096
     jit_init: bool = True  # False: build initial states eagerly (fewer compiles on a CPU)
+    host_tasks: Tuple[str, ...] = ("stick-push", "pick-place", "basketball", "peg-insert-side", "sweep", "hammer")
+    host_envs: int = 16
+    host_steps: int = 50  # host steps of all host_envs per timed call
 
 
 FULL = Sizes()
 QUICK = Sizes(hiddens=((16, 16),), batch=16, buffer=2048, fast=256, updates_per_call=20,
               seed_counts=(1, 4), seed_methods=("sac",), seed_buffer=1024, seed_updates_per_call=20,
               envs=("pendulum",), env_counts=(1, 4), e2e_counts=(4,), sim_steps=50, sim_steps_big=50, e2e_work=40,
-              e2e_max_iters=30, e2e_hidden=(16, 16), jit_init=False)  # the peer is skipped
+              e2e_max_iters=30, e2e_hidden=(16, 16), jit_init=False,  # the peer is skipped
+              host_tasks=("reach",), host_envs=2, host_steps=5)
 
 
 # ----------------------------------------------------------------------------- timing
@@ -300,6 +306,36 @@ def bench_sim(env: str, num_envs: int, sz: Sizes, repeats: int, specs: SpecCache
                     wrapper="none (adapter step only)" if raw else "shared (auto-reset + bookkeeping)")
     return rate_row("sim", f"{env} n={num_envs}" + (" raw" if raw else ""), settings, steps * num_envs,
                     "env-steps/s", first, times, run)
+
+
+def bench_host(task: str, sz: Sizes, repeats: int) -> Dict[str, Any]:
+    """One ``host`` row: env-steps/s of MetaWorld's ``HostVecEnv`` (CPU MuJoCo), random actions.
+
+    Each timed call is ``sz.host_steps`` steps of all ``sz.host_envs`` envs,
+    with the episode bookkeeping and resets the host loop uses; no JAX.
+    """
+    import numpy as np
+
+    try:
+        from foda_jax.envs.metaworld_env import HostVecEnv
+        env = HostVecEnv(task, sz.host_envs, 0)
+    except ImportError as e:
+        return dict(section="host", name=f"{task} n={sz.host_envs}", status=f"skipped: {e}")
+    env.reset()
+    rng = np.random.default_rng(0)
+
+    def call(_):
+        for _ in range(sz.host_steps):
+            env.step(rng.uniform(-1, 1, (sz.host_envs, env.act_dim)).astype(np.float32))
+        return (None,)
+
+    _, first, times = measure(call, None, repeats)
+    settings = dict(env=task, family="host", num_envs=sz.host_envs, steps_per_call=sz.host_steps,
+                    action="uniform random", obs_act=f"{env.obs_dim}/{env.act_dim}", cpus=os.cpu_count())
+    row = rate_row("host", f"{task} n={sz.host_envs}", settings, sz.host_steps * sz.host_envs,
+                   "env-steps/s", first, times, call)
+    row["us_per_env_step"] = 1e6 * statistics.median(times) / (sz.host_steps * sz.host_envs)
+    return row
 
 
 # ----------------------------------------------------------------------------- end to end
@@ -643,6 +679,8 @@ def section_items(ctx: Ctx, section: str) -> List[Tuple[str, Callable[[], Dict[s
             return [(name, lambda: dict(section="peer", name=name, status=(
                 "skipped: quick mode (Brax SAC on an MJX humanoid is not cheap on a CPU)")))]
         return [(name, functools.partial(bench_peer, sz, rep))]
+    if section == "host":
+        return [(f"{t} n={sz.host_envs}", functools.partial(bench_host, t, sz, rep)) for t in sz.host_tasks]
     raise ValueError(f"unknown section {section!r}")
 
 

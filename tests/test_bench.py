@@ -5,6 +5,7 @@ section produced its rows, timed rows are complete, and nothing retraced.
 """
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 
@@ -39,11 +40,14 @@ def test_quick_mode_writes_table_and_json(tmp_path, capsys):
     assert sum(r["name"].endswith(" raw") for r in by_section["sim"]) == len(sz.envs)
     assert len(by_section["e2e"]) == len(bench.e2e_plan(sz))
     assert [r["status"].split(":")[0] for r in by_section["peer"]] == ["skipped"]
+    assert len(by_section["host"]) == len(sz.host_tasks)
+    has_metaworld = importlib.util.find_spec("metaworld") is not None
     for r in rows:
-        if r["section"] == "peer":
+        if r["section"] == "peer" or (r["section"] == "host" and not has_metaworld):
             continue
         assert r["status"] == "ok", (r["name"], r["status"])
-        assert len(r["times_s"]) == 3 and r["value"] > 0 and r["cache_size"] == 1
+        assert len(r["times_s"]) == 3 and r["value"] > 0
+        assert r["cache_size"] == (None if r["section"] == "host" else 1)  # the host row runs no jitted code
         assert r["settings"]
     assert all(r["learning_in_timed_window"] for r in by_section["e2e"])
     assert {r["settings"]["seeds"] for r in by_section["seeds"]} == set(sz.seed_counts)
