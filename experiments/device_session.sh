@@ -30,7 +30,8 @@
 #   extra    resume check on the GPU (straight vs half + resume, pendulum: compiles in seconds)
 #   rho      cheetah-run, sac/lfiw/remert/remern/foda x 1 seed in one program, paper preset, 1 env,
 #            RHO_STEPS (20000) steps: its timing.csv gives docs/scaling.md's rho_shared(5)
-#   next     extra then rho (about 4 minutes: what a short call should take next)
+#   next     extra then rho (about 6 minutes; session 5's rho spent 2 minutes compiling
+#            the 1024x1024 five-method program and its first warm-up chunk)
 set -u
 stage=${1:?stage}; out=${2:?out dir}; steps=${3:-100000}
 work=${WORK:-/tmp/foda_work}
@@ -67,9 +68,9 @@ print(jax.devices(), jax.devices()[0].device_kind)"
 }
 rho_run() {  # docs/scaling.md's rho_shared(5): the five shared-program methods, one seed each, paper preset, one env
   local n=${RHO_STEPS:-20000}
-  step rho 150 $py -m experiments.compare --suite=dmc --tasks=cheetah-run --methods=sac,lfiw,remert,remern,foda \
+  step rho 280 $py -m experiments.compare --suite=dmc --tasks=cheetah-run --methods=sac,lfiw,remert,remern,foda \
     --seeds=1 --steps="$n" --num-envs=1 --preset=paper --buffer-size=$((n + 10000)) --fast-size=10000 --warmup=5000 \
-    --checkpoint-every=100000000 --chunk-steps=2500 --eval-every="$n" --eval-episodes=2 --max-minutes=2.0 \
+    --checkpoint-every=100000000 --chunk-steps=2500 --eval-every="$n" --eval-episodes=2 --max-minutes=4.3 \
     --no-progress --no-plots --out "$work/rho/res"
 }
 case $stage in
