@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import os
 import shutil
@@ -109,6 +110,8 @@ def add_size_flags(p: argparse.ArgumentParser) -> None:
     a("--compile-cache", default=None, metavar="DIR",
       help="XLA compilation cache ('off' to disable; default $JAX_COMPILATION_CACHE_DIR or ~/.cache/foda_jax/xla)")
     a("--no-plots", action="store_true", help="skip PNG/table/IQM (run experiments.plot later)")
+    a("--host-workers", type=int, default=None, metavar="N",
+      help="MetaWorld: step the runs' envs in N worker processes (default: one per run up to the CPU count; 0: none)")
 
 
 def parser() -> argparse.ArgumentParser:
@@ -201,6 +204,8 @@ def resolve(args, sweep_eta0: bool = False):
     args.steps = args.steps or suite.steps
     if args.seeds <= 0:
         raise ConfigError(f"--seeds must be positive, got {args.seeds}")
+    if args.host_workers is not None and args.host_workers < 0:
+        raise ConfigError(f"--host-workers must be >= 0, got {args.host_workers}")
     eta0s = list(args.eta0s) if sweep_eta0 else [args.eta0 or default_eta0(args.foda_norm)]
     if any(not e > 0 for e in eta0s):
         raise ConfigError(f"eta0 must be positive, got {eta0s}")
@@ -331,7 +336,7 @@ def run_task(args, task: str, methods, eta0s, sweep_eta0: bool, deadline: Option
     print(f"{task}: {spec.num_runs} runs ({', '.join(dict.fromkeys(lab['variant'] for lab in spec.labels))} "
           f"x {args.seeds} seeds) in one program, learners {sorted(cfg.active_learners)}, "
           f"{cfg.total_steps} env steps each, hidden {cfg.hidden}; {jax.devices()[0].platform}")
-    runner = host_loop.run if is_host_task(task) else driver.run
+    runner = functools.partial(host_loop.run, workers=args.host_workers) if is_host_task(task) else driver.run
     try:
         out = runner(spec, task_dir, eval_every=eval_every, progress=not args.no_progress,
                      ckpt=BudgetCheckpointer(ckpt, deadline), state=state)

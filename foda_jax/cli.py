@@ -28,7 +28,7 @@ EXIT_OK, EXIT_BAD_INPUT, EXIT_NONFINITE, EXIT_INTERRUPTED = 0, 2, 3, 130
 CHECKPOINT_CHUNKS = 5  # default --checkpoint-every: this many chunks
 # Flags a --resume may give besides the resumable Config fields (docs/runs.md).
 RESUME_OPTIONS = ("resume", "resume_step", "run_dir", "eval_every", "checkpoint_every", "keep", "devices",
-                  "no_progress", "compile_cache")
+                  "no_progress", "compile_cache", "host_workers")
 # Flags of the Config fields a resumed run may change (config.RESUMABLE_FIELDS).
 RESUMABLE_FLAGS = {"steps": "total_steps", "chunk_steps": "chunk_steps", "eval_episodes": "eval_episodes",
                    "debug_nan_at_step": "debug_nan_at_step"}
@@ -102,6 +102,9 @@ def parser() -> argparse.ArgumentParser:
     a("--no-progress", action="store_true", help="no progress bar")
     a("--compile-cache", default=None, metavar="DIR",
       help="XLA compilation cache ('off' to disable; default $JAX_COMPILATION_CACHE_DIR or ~/.cache/foda_jax/xla)")
+    a("--host-workers", type=int, default=None, metavar="N",
+      help="MetaWorld: step the runs' envs in N worker processes (default: one per run up to the CPU count; "
+           "0: in this process; same results)")
     a("--devices", type=sharding.parse_devices, default="all",
       help="shard the runs over 'all' local devices (as many as divide the runs) or the first N (docs/scaling.md)")
     # test hook (docs/runs.md): NaN rewards from this env step on
@@ -129,6 +132,8 @@ def check_options(args) -> None:
         raise ConfigError(f"--checkpoint-every must be >= 0, got {args.checkpoint_every}")
     if args.keep < 1:
         raise ConfigError(f"--keep must be >= 1, got {args.keep}")
+    if getattr(args, "host_workers", None) is not None and args.host_workers < 0:
+        raise ConfigError(f"--host-workers must be >= 0, got {args.host_workers}")
 
 
 def config_from_args(args) -> Config:
@@ -263,7 +268,7 @@ def _train(spec, run_dir: str, options: dict, args, ckpt, state=None) -> int:
     loop = functools.partial(driver.run, devices=args.devices)
     if spec.cfg.env in sim_names.METAWORLD:
         from foda_jax import host_loop
-        loop = host_loop.run
+        loop = functools.partial(host_loop.run, workers=args.host_workers)
     try:
         out = loop(spec, run_dir, eval_every=options["eval_every"], progress=not args.no_progress,
                    ckpt=ckpt, state=state)

@@ -38,6 +38,7 @@ from foda_jax import driver
 from foda_jax import train as T
 from foda_jax.agent import Agent, build
 from foda_jax.envs.wrapper import Transition
+from foda_jax.host_workers import LocalEnvs, WorkerEnvs, auto_workers
 
 # Transition fields and the dtypes the replay buffer stores (train.example_transition).
 _DTYPES = dict(obs=np.float32, action=np.float32, reward=np.float32, next_obs=np.float32,
@@ -90,11 +91,17 @@ def _success(trans: Dict[str, object], n: int) -> np.ndarray:
 
 
 class HostRuns:
-    """R host vector envs (one per run) stepped together, with episode statistics."""
+    """R host vector envs (one per run) stepped together, with episode statistics.
 
-    def __init__(self, envs: Sequence[object]):
-        self.envs = list(envs)
-        self.R, self.E = len(self.envs), int(self.envs[0].num_envs)
+    ``envs``: a list of env objects (stepped in this process) or a group from
+    :mod:`foda_jax.host_workers` (e.g. ``WorkerEnvs``: stepped in worker
+    processes at the same time); the numbers are the same either way.
+    """
+
+    def __init__(self, envs):
+        self.group = envs if isinstance(envs, (LocalEnvs, WorkerEnvs)) else LocalEnvs(envs)
+        self.envs = getattr(self.group, "envs", None)  # the env objects, when they live in this process
+        self.R, self.E = len(self.group.num_envs), int(self.group.num_envs[0])
         self.ep_success = np.zeros((self.R, self.E), bool)
         self._zero_stats()
 
@@ -105,13 +112,13 @@ class HostRuns:
     def reset(self) -> np.ndarray:
         """Reset every env; obs [R, E, obs_dim]."""
         self.ep_success[:] = False
-        return np.stack([np.asarray(e.reset(), np.float32) for e in self.envs])
+        return np.stack(self.group.reset()).astype(np.float32)
 
     def step(self, actions: np.ndarray):
         """Step run r's envs with actions[r]; returns (next_obs, Transition, running_t), [R, E, ...]."""
-        outs = [e.step(a) for e, a in zip(self.envs, actions)]
-        fields = {f: np.stack([np.asarray(tr[f], dt) for _, tr in outs]) for f, dt in _DTYPES.items()}
-        success = np.stack([_success(tr, self.E) for _, tr in outs])
+        outs = self.group.step(actions)
+        fields = {f: np.stack([np.asarray(tr[f], dt) for _, tr, _ in outs]) for f, dt in _DTYPES.items()}
+        success = np.stack([_success(tr, self.E) for _, tr, _ in outs])
         done = fields["terminated"] | fields["truncated"]
         self.ep_success |= success
         self.ret_sum += (done * fields["ret"]).sum(1)
@@ -120,8 +127,12 @@ class HostRuns:
         self.reward += fields["reward"].mean(1)
         self.steps += 1
         self.ep_success[done] = False
-        running_t = np.stack([np.asarray(e.t, np.int32) for e in self.envs])
-        return np.stack([o for o, _ in outs]).astype(np.float32), Transition(**fields), running_t
+        running_t = np.stack([t for _, _, t in outs])
+        return np.stack([o for o, _, _ in outs]).astype(np.float32), Transition(**fields), running_t
+
+    def close(self) -> None:
+        """Close the envs (and stop their worker processes, if any)."""
+        self.group.close()
 
     def pop_stats(self) -> Dict[str, np.ndarray]:
         """Per-run train statistics since the last call: return, success, episodes, reward."""
@@ -133,11 +144,11 @@ class HostRuns:
         return out
 
 
-def evaluate(progs: HostPrograms, eval_envs: Sequence[object], actor_params,
-             episode_length: int):
+def evaluate(progs: HostPrograms, eval_envs, actor_params, episode_length: int):
     """Deterministic episodes, one per env of each run's eval env: (returns [R], success [R]).
 
-    Each env counts reward and success up to its first episode end.
+    ``eval_envs``: a list of env objects or a :mod:`foda_jax.host_workers`
+    group. Each env counts reward and success up to its first episode end.
     """
     runs = HostRuns(eval_envs)
     obs = runs.reset()
@@ -146,9 +157,9 @@ def evaluate(progs: HostPrograms, eval_envs: Sequence[object], actor_params,
     success = np.zeros((runs.R, runs.E), bool)
     for _ in range(episode_length):
         actions = np.asarray(progs.mean_action(actor_params, jnp.asarray(obs)))
-        outs = [e.step(a) for e, a in zip(runs.envs, actions)]
-        obs = np.stack([o for o, _ in outs]).astype(np.float32)
-        for r, (_, tr) in enumerate(outs):
+        outs = runs.group.step(actions)
+        obs = np.stack([o for o, _, _ in outs]).astype(np.float32)
+        for r, (_, tr, _) in enumerate(outs):
             total[r] += alive[r] * np.asarray(tr["reward"])
             success[r] |= alive[r] & _success(tr, runs.E)
             alive[r] &= ~(np.asarray(tr["terminated"]) | np.asarray(tr["truncated"]))
@@ -157,14 +168,44 @@ def evaluate(progs: HostPrograms, eval_envs: Sequence[object], actor_params,
     return total.mean(1), success.mean(1)
 
 
+def metaworld_recipe(task: str, label: Dict[str, object], num_envs: int, episode_length: int,
+                     seed_offset: int = 0):
+    """Run ``label``'s MetaWorld env as a picklable (constructor, args) pair (its seed plus the offset)."""
+    from foda_jax.envs.metaworld_env import HostVecEnv
+
+    return HostVecEnv, (task, int(num_envs), int(label["seed"]) + seed_offset, int(episode_length))
+
+
 def metaworld_factory(task: str, seed_offset: int = 0) -> EnvFactory:
     """Env factory: run r gets ``HostVecEnv(task, num_envs, seed_r + seed_offset, episode_length)``."""
     def factory(r, label, num_envs, episode_length):
         """Run r's host env: its label's seed plus the offset."""
-        from foda_jax.envs.metaworld_env import HostVecEnv
-
-        return HostVecEnv(task, num_envs, int(label["seed"]) + seed_offset, episode_length)
+        ctor, args = metaworld_recipe(task, label, num_envs, episode_length, seed_offset)
+        return ctor(*args)
     return factory
+
+
+def _env_groups(spec: driver.RunSpec, L: int, env_factory, eval_env_factory, workers: Optional[int]):
+    """The training and evaluation env groups: worker processes for MetaWorld, else in-process.
+
+    ``workers`` None picks :func:`host_workers.auto_workers`; 0 steps in this
+    process. Custom factories (tests, other host envs) always run in-process.
+    """
+    cfg = spec.cfg
+    if env_factory is None and eval_env_factory is None:
+        w = auto_workers(spec.num_runs) if workers is None else int(workers)
+        if w > 0:
+            recipes = lambda n, off: [metaworld_recipe(cfg.env, lab, n, L, off) for lab in spec.labels]  # noqa: E731
+            train_envs = WorkerEnvs(recipes(cfg.num_envs, 0), w)
+            try:
+                return train_envs, WorkerEnvs(recipes(cfg.eval_episodes, EVAL_SEED_OFFSET), w), w
+            except BaseException:
+                train_envs.close()
+                raise
+    env_factory = env_factory or metaworld_factory(cfg.env)
+    eval_env_factory = eval_env_factory or metaworld_factory(cfg.env, EVAL_SEED_OFFSET)
+    return (LocalEnvs([env_factory(r, lab, cfg.num_envs, L) for r, lab in enumerate(spec.labels)]),
+            LocalEnvs([eval_env_factory(r, lab, cfg.eval_episodes, L) for r, lab in enumerate(spec.labels)]), 0)
 
 
 def _chunk(progs, runs: HostRuns, state, actions, iters: int):
@@ -192,27 +233,29 @@ def _chunk(progs, runs: HostRuns, state, actions, iters: int):
 
 def run(spec: driver.RunSpec, run_dir: str, eval_every: int = 5_000, progress: bool = True,
         ckpt=None, state=None, log=print, env_factory: Optional[EnvFactory] = None,
-        eval_env_factory: Optional[EnvFactory] = None) -> Dict[str, object]:
+        eval_env_factory: Optional[EnvFactory] = None, workers: Optional[int] = None) -> Dict[str, object]:
     """Train every run of ``spec`` on host envs; same contract as :func:`driver.run`.
 
     ``env_factory(r, label, num_envs, episode_length)`` builds run r's host
     vector env (default: MetaWorld's ``HostVecEnv`` seeded by the label's seed);
     ``eval_env_factory`` the eval env (default: the same with seed offset
-    ``EVAL_SEED_OFFSET``, ``cfg.eval_episodes`` envs). Writes ``metrics.csv``
+    ``EVAL_SEED_OFFSET``, ``cfg.eval_episodes`` envs). The default MetaWorld
+    envs are stepped in ``workers`` processes (None: one per run up to the
+    CPU count; 0: in this process; the numbers are the same). Writes ``metrics.csv``
     (adds ``train_success`` / ``eval_success``), ``timing.csv`` (as the
     driver's: chunk, evaluation and save seconds per chunk) and ``summary.json``.
     """
     cfg = spec.cfg
     ag = build(cfg)
     L = ag.spec.episode_length
-    env_factory = env_factory or metaworld_factory(cfg.env)
-    eval_env_factory = eval_env_factory or metaworld_factory(cfg.env, EVAL_SEED_OFFSET)
     os.makedirs(run_dir, exist_ok=True)
     iters_total = max(1, cfg.total_steps // cfg.num_envs)
     chunk_iters = max(1, min(cfg.chunk_steps // cfg.num_envs, iters_total))
     progs = HostPrograms(ag)
-    runs = HostRuns([env_factory(r, lab, cfg.num_envs, L) for r, lab in enumerate(spec.labels)])
-    eval_envs = [eval_env_factory(r, lab, cfg.eval_episodes, L) for r, lab in enumerate(spec.labels)]
+    train_envs, eval_envs, w = _env_groups(spec, L, env_factory, eval_env_factory, workers)
+    if w:
+        log(f"host envs: {spec.num_runs} run(s) stepped in {w} worker process(es)")
+    runs = HostRuns(train_envs)
     resumed = state is not None
     state = state if resumed else progs.init(spec.keys, spec.hypers)
     state, actions = progs.act(state, jnp.asarray(runs.reset()))
@@ -241,8 +284,8 @@ def run(spec: driver.RunSpec, run_dir: str, eval_every: int = 5_000, progress: b
             steady.add("host", steps, t2 - t1, t3 - t2, save_s, evaluated=evals is not None)
     finally:
         logger.close()
-        for e in runs.envs + eval_envs:
-            getattr(e, "close", lambda: None)()
+        runs.close()
+        eval_envs.close()
     return _finish(run_dir, spec, state, evals, curve, time.time() - t0,
                    (it - it0) * cfg.num_envs * spec.num_runs, steady.rate(), log)
 

@@ -83,6 +83,7 @@ def in_process_cases(run_dir, tmp):
         ("steps0", ["--steps=0", "--run-dir", str(tmp / "never")], "total_steps must be positive"),
         ("eval0", ["--eval-every=0"] + fresh, "--eval-every must be positive"),
         ("keep0", ["--keep=0"] + fresh, "--keep must be >= 1"),
+        ("workers", ["--host-workers=-1"] + fresh, "--host-workers must be >= 0"),
         ("existing", BASE + ["--steps", "200", "--run-dir", str(run_dir)], "already holds a run"),
         ("missing", ["--resume", str(tmp / "nowhere")], "does not exist"),
         ("foreign", ["--resume", str(foreign)], "no readable foda_jax metadata"),

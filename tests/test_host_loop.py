@@ -116,3 +116,53 @@ def test_host_loop_matches_scan(tmp_path):
         np.testing.assert_allclose(db[c], da[c], rtol=1e-4, atol=1e-6, err_msg=c)
     for x, y in zip(jax.tree_util.tree_leaves(a["state"].actor.params), jax.tree_util.tree_leaves(b["state"].actor.params)):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-6)
+
+
+def test_worker_processes_train_exactly_like_one_process(tmp_path):
+    """MetaWorld reach, 2 runs: envs stepped in 2 worker processes == stepped in this process."""
+    pytest.importorskip("metaworld")
+    cfg = Config(env="reach", method="sac", total_steps=40, num_envs=2, warmup_steps=20, chunk_steps=20, **SMALL)
+    spec = _spec(cfg, ["sac"], [0, 1])
+    quiet = dict(eval_every=10**9, progress=False, log=lambda *_: None)  # one (final) evaluation
+    a = host_loop.run(spec, str(tmp_path / "local"), workers=0, **quiet)
+    b = host_loop.run(spec, str(tmp_path / "workers"), workers=2, **quiet)
+    da, db = (pd.read_csv(tmp_path / d / "metrics.csv") for d in ("local", "workers"))
+    pd.testing.assert_frame_equal(da, db)
+    assert np.isfinite(da["eval_return"].iloc[-2:]).all()  # the evaluation ran (a full 500-step episode)
+    for x, y in zip(jax.tree_util.tree_leaves(a["state"]), jax.tree_util.tree_leaves(b["state"])):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_worker_envs_step_like_local_envs_across_episode_ends():
+    """WorkerEnvs (2 processes, 3 envs) == LocalEnvs over 505 random steps, through a reset at 500."""
+    pytest.importorskip("metaworld")
+    from foda_jax.envs.metaworld_env import HostVecEnv
+    from foda_jax.host_workers import LocalEnvs, WorkerEnvs
+
+    recipes = [(HostVecEnv, ("reach", 1, seed)) for seed in (0, 1, 2)]
+    local, workers = LocalEnvs([c(*a) for c, a in recipes]), WorkerEnvs(recipes, workers=2)
+    try:
+        for x, y in zip(local.reset(), workers.reset()):
+            np.testing.assert_array_equal(x, y)
+        rng = np.random.default_rng(0)
+        for _ in range(505):
+            acts = [rng.uniform(-1, 1, (1, 4)).astype(np.float32) for _ in recipes]
+            for (o1, tr1, t1), (o2, tr2, t2) in zip(local.step(acts), workers.step(acts)):
+                np.testing.assert_array_equal(o1, o2), np.testing.assert_array_equal(t1, t2)
+                for k in ("reward", "next_obs", "terminated", "truncated", "ret", "s0"):
+                    np.testing.assert_array_equal(tr1[k], tr2[k], err_msg=k)
+        assert all(int(t[0]) == 6 for _, _, t in workers.step(acts))  # every env restarted after step 500
+    finally:
+        local.close(), workers.close()
+
+
+def _broken_env(message):
+    raise ValueError(message)
+
+
+def test_a_worker_error_comes_back_with_its_message():
+    """An env that fails to build in a worker raises RuntimeError naming the worker and the error."""
+    from foda_jax.host_workers import WorkerEnvs
+
+    with pytest.raises(RuntimeError, match=r"host worker 0 \(envs \[0\]\): ValueError: no such task"):
+        WorkerEnvs([(_broken_env, ("no such task",))], workers=1)
