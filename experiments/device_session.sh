@@ -50,8 +50,29 @@ step() {  # step NAME TIMEOUT_S CMD...
      while read -r f; do f=${f#./}; mkdir -p "$pack/$name/$(dirname "$f")"; cp "$f" "$pack/$name/$f"; done)
   tr '\r' '\n' < "$pack/$name/log.txt" | grep -v '^ *$' | tail -n 4 | sed 's/^/    /' | tee -a "$out/stages.log"
   cp "$out/stages.log" "$pack/stages.log" && tar czf "$out/bundle.tgz" -C "$pack" .
+  pack_cache
 }
-export JAX_COMPILATION_CACHE_DIR=/tmp/foda_xla_cache
+# The XLA cache: seeded from $XLA_SEED (default .xla_cache, carried from an earlier call's
+# OUT/xla_cache.tgz) and packed back after every step, so the next call loads instead of compiling.
+export JAX_COMPILATION_CACHE_DIR=${XLA_CACHE:-/tmp/foda_xla_cache}
+seed=${XLA_SEED:-.xla_cache}
+if [ -d "$seed" ]; then
+  mkdir -p "$JAX_COMPILATION_CACHE_DIR" && cp -r "$seed"/. "$JAX_COMPILATION_CACHE_DIR"/
+  log "xla cache: seeded $(find "$seed" -type f | wc -l) files from $seed"
+fi
+pack_cache() {  # the newest cache files up to $XLA_PACK_MB (30) MB into OUT/xla_cache.tgz (16 MiB come back)
+  local dir=$JAX_COMPILATION_CACHE_DIR cap=$((${XLA_PACK_MB:-30} * 1048576)) total=0 f s
+  [ -d "$dir" ] || return 0
+  (cd "$dir" && find . -type f -printf '%T@ %s %P\n' | sort -rn) | while read -r _ s f; do
+    [ $((total + s)) -gt "$cap" ] && continue
+    total=$((total + s)); echo "$f"
+  done > "$work/_cache_list"
+  [ -s "$work/_cache_list" ] || return 0
+  tar czf "$out/xla_cache.tgz" -C "$dir" -T "$work/_cache_list"
+  if [ "$(stat -c %s "$out/xla_cache.tgz")" -gt 16000000 ]; then
+    rm -f "$out/xla_cache.tgz"; log "xla cache: over 16 MB packed; not returned (lower XLA_PACK_MB)"
+  fi
+}
 py=${PY:-python3}  # PY: another interpreter (the tests use a stub)
 trainer_runs() {  # versions, then the two CLI training runs (sizes from the environment)
   step versions 60 $py -c "import jax, jaxlib, flax, optax, brax, mujoco, mujoco_playground as p; \

@@ -31,7 +31,8 @@ def _run(tmp_path, stage):
     stub = tmp_path / "py"
     stub.write_text(STUB)
     stub.chmod(0o755)
-    env = dict(os.environ, PY=str(stub), WORK=str(tmp_path / "work"))
+    env = dict(os.environ, PY=str(stub), WORK=str(tmp_path / "work"), XLA_CACHE=str(tmp_path / "cache"),
+               XLA_SEED=str(tmp_path / "no_seed"))
     return subprocess.run(["bash", SCRIPT, stage, str(tmp_path / "out")], env=env, capture_output=True,
                           text=True, timeout=60)
 
@@ -51,3 +52,27 @@ def test_outputs_are_packed_without_checkpoints(tmp_path):
 def test_unknown_stage_is_refused(tmp_path):
     proc = _run(tmp_path, "nonsense")
     assert proc.returncode == 2 and "unknown stage" in proc.stdout
+
+
+CACHE_STUB = """#!/bin/bash
+# compiles one program: writes a new entry into JAX's cache directory
+mkdir -p "$JAX_COMPILATION_CACHE_DIR" && echo compiled > "$JAX_COMPILATION_CACHE_DIR/new-cache"
+"""
+
+
+def test_xla_cache_is_seeded_and_packed_back(tmp_path):
+    """XLA_SEED's entries go into the cache before the first step; the cache comes back as xla_cache.tgz."""
+    stub = tmp_path / "py"
+    stub.write_text(CACHE_STUB)
+    stub.chmod(0o755)
+    seed = tmp_path / "seed"
+    seed.mkdir()
+    (seed / "old-cache").write_text("from an earlier call")
+    env = dict(os.environ, PY=str(stub), WORK=str(tmp_path / "work"), XLA_CACHE=str(tmp_path / "cache"),
+               XLA_SEED=str(seed))
+    proc = subprocess.run(["bash", SCRIPT, "extra", str(tmp_path / "out")], env=env, capture_output=True,
+                          text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    assert "xla cache: seeded 1 files" in (tmp_path / "out" / "stages.log").read_text()
+    with tarfile.open(tmp_path / "out" / "xla_cache.tgz") as t:
+        assert sorted(t.getnames()) == ["new-cache", "old-cache"]
