@@ -19,6 +19,8 @@
 #            matching e2e row in the same process
 #   peer     the Brax SAC peer, then our matching e2e row, in one process ($PEER_LIMIT,
 #            360 s: the step's timeout; the peer row alone took more than 160 s on an H200)
+#   flags    the e2e humanoid n=16 row twice: as is, then with XLA_FLAGS=$CB_FLAGS (command
+#            buffers for fusions, cuBLAS, conditionals and while loops); about 5 minutes
 #   compare  $TASKS (cheetah-run), 4 methods x 3 seeds in one program per task,
 #            STEPS env steps, $NUM_ENVS (1) envs per run; $MAX_MINUTES (8.6) is the
 #            compare budget, $LIMIT (560 s) the step's timeout; also $SUITE (dmc),
@@ -117,6 +119,13 @@ case $stage in
     step bench_peer "$lim" $py -m experiments.bench --out "$work/bench_peer/res" --sections peer e2e \
       --env-counts 16 --budget peer=$((lim - 120)) --budget e2e=100 --max-seconds $((lim - 15))
     ;;
+  flags)  # XLA GPU command buffers (CUDA graphs) around the loops: the e2e humanoid row without, then with
+    cb=${CB_FLAGS:---xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,CONDITIONAL,WHILE}
+    step e2e_base 160 $py -m experiments.bench --out "$work/e2e_base/res" --sections e2e --env-counts 16 \
+      --budget e2e=100 --max-seconds 150
+    step e2e_cmdbuf 160 env XLA_FLAGS="$cb" $py -m experiments.bench --out "$work/e2e_cmdbuf/res" --sections e2e \
+      --env-counts 16 --budget e2e=100 --max-seconds 150
+    ;;
   compare)  # overrides from the environment: see the stage list above
     tasks=${TASKS:-cheetah-run}; envs=${NUM_ENVS:-1}; name=${NAME:-compare}
     step "$name" "${LIMIT:-560}" $py -m experiments.compare --suite="${SUITE:-dmc}" --tasks="$tasks" \
@@ -140,6 +149,6 @@ case $stage in
   rho)
     rho_run
     ;;
-  *) echo "unknown stage $stage (core, trainer, smoke, bench, peer, compare, speed, extra, rho, next)"; exit 2 ;;
+  *) echo "unknown stage $stage (core, trainer, smoke, bench, peer, flags, compare, speed, extra, rho, next)"; exit 2 ;;
 esac
 log "stage $stage done"
