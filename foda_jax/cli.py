@@ -223,12 +223,11 @@ def _fresh(args, argv: List[str]) -> int:
     """A new run: validate everything, then write run_info.json, train, checkpoint."""
     from foda_jax import driver, envs, runinfo
     from foda_jax.agent import env_kwargs
-    from foda_jax.envs import sim_names  # MetaWorld: the host loop, on one device
 
     cfg = config_from_args(args)
     labels, hypers, seeds = grid(args, cfg)
     host = sharding.host_slice(len(labels))  # several hosts: this one's runs (docs/scaling.md)
-    devs = sharding.resolve_devices(1 if cfg.env in sim_names.METAWORLD else args.devices, len(host))
+    devs = sharding.resolve_devices(args.devices, len(host))
     run_dir = sharding.host_run_dir(args.run_dir or os.path.join(
         "runs", f"{args.env}-{args.method.replace(',', '+')}-{time.strftime('%Y%m%d-%H%M%S')}"), host)
     _refuse_existing(run_dir)
@@ -268,7 +267,7 @@ def _train(spec, run_dir: str, options: dict, args, ckpt, state=None) -> int:
     loop = functools.partial(driver.run, devices=args.devices)
     if spec.cfg.env in sim_names.METAWORLD:
         from foda_jax import host_loop
-        loop = functools.partial(host_loop.run, workers=args.host_workers)
+        loop = functools.partial(host_loop.run, workers=args.host_workers, devices=args.devices)
     try:
         out = loop(spec, run_dir, eval_every=options["eval_every"], progress=not args.no_progress,
                    ckpt=ckpt, state=state)

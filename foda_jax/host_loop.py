@@ -24,6 +24,7 @@ simulators cannot be saved, so their episodes restart from fresh resets.
 """
 from __future__ import annotations
 
+import functools
 import json
 import os
 import sys
@@ -69,17 +70,39 @@ def host_step(ag: Agent, st: T.TrainState, trans: Transition, running_t: jax.Arr
 
 
 class HostPrograms:
-    """The jitted, run-vmapped functions of the host loop (compiled once each)."""
+    """The jitted, run-vmapped functions of the host loop (compiled once each).
 
-    def __init__(self, ag: Agent):
+    ``mesh`` (a :func:`foda_jax.sharding.run_mesh` of several devices) splits
+    the run axis over its devices: each program runs inside a ``shard_map``,
+    every device on its own runs (no cross-device collective), and host
+    arrays passed in are placed on the mesh first. None: one device.
+    """
+
+    def __init__(self, ag: Agent, mesh=None):
         # lax.map, not vmap: the same states, but XLA compiles flax's initialisers
         # for one run (about 3x faster to compile than their batched form on CPU).
         one = lambda kh: T.init_state(ag, *kh).replace(env=None)  # noqa: E731
-        self.init = jax.jit(lambda keys, hypers: jax.lax.map(one, (keys, hypers)))
-        self.act = jax.jit(jax.vmap(lambda st, o: act_step(ag, st, o)), donate_argnums=0)
-        self.step = jax.jit(jax.vmap(lambda st, tr, rt, o: host_step(ag, st, tr, rt, o, T.RUN_AXIS),
-                                     axis_name=T.RUN_AXIS), donate_argnums=0)
-        self.mean_action = jax.jit(jax.vmap(lambda p, o: jnp.tanh(ag.actor.apply(p, o)[0])))
+        init = lambda keys, hypers: jax.lax.map(one, (keys, hypers))  # noqa: E731
+        act = jax.vmap(lambda st, o: act_step(ag, st, o))
+        step = jax.vmap(lambda st, tr, rt, o: host_step(ag, st, tr, rt, o, T.RUN_AXIS), axis_name=T.RUN_AXIS)
+        mean_action = jax.vmap(lambda p, o: jnp.tanh(ag.actor.apply(p, o)[0]))
+        wrap = functools.partial(_run_sharded, mesh) if mesh is not None else _jit
+        self.init, self.act = wrap(init, 2), wrap(act, 2, donate=True)
+        self.step, self.mean_action = wrap(step, 4, donate=True), wrap(mean_action, 2)
+
+
+def _jit(fn, nargs: int, donate: bool = False):
+    """``jax.jit`` (state donated when ``donate``)."""
+    return jax.jit(fn, donate_argnums=0 if donate else ())
+
+
+def _run_sharded(mesh, fn, nargs: int, donate: bool = False):
+    """``fn`` of ``nargs`` run-stacked arguments, each device running its own runs (shard_map)."""
+    from foda_jax import sharding
+
+    spec = jax.sharding.PartitionSpec(sharding.AXIS)
+    local = jax.shard_map(fn, mesh=mesh, in_specs=(spec,) * nargs, out_specs=spec, check_vma=False)
+    return sharding.sharded_jit(local, mesh, donate_argnums=0 if donate else ())
 
 
 def _success(trans: Dict[str, object], n: int) -> np.ndarray:
@@ -233,7 +256,8 @@ def _chunk(progs, runs: HostRuns, state, actions, iters: int):
 
 def run(spec: driver.RunSpec, run_dir: str, eval_every: int = 5_000, progress: bool = True,
         ckpt=None, state=None, log=print, env_factory: Optional[EnvFactory] = None,
-        eval_env_factory: Optional[EnvFactory] = None, workers: Optional[int] = None) -> Dict[str, object]:
+        eval_env_factory: Optional[EnvFactory] = None, workers: Optional[int] = None,
+        devices=None) -> Dict[str, object]:
     """Train every run of ``spec`` on host envs; same contract as :func:`driver.run`.
 
     ``env_factory(r, label, num_envs, episode_length)`` builds run r's host
@@ -241,7 +265,9 @@ def run(spec: driver.RunSpec, run_dir: str, eval_every: int = 5_000, progress: b
     ``eval_env_factory`` the eval env (default: the same with seed offset
     ``EVAL_SEED_OFFSET``, ``cfg.eval_episodes`` envs). The default MetaWorld
     envs are stepped in ``workers`` processes (None: one per run up to the
-    CPU count; 0: in this process; the numbers are the same). Writes ``metrics.csv``
+    CPU count; 0: in this process; the numbers are the same). ``devices``
+    (1, None = all, an int): the learner's run axis is split over that many
+    local devices, as :func:`driver.run` does. Writes ``metrics.csv``
     (adds ``train_success`` / ``eval_success``), ``timing.csv`` (as the
     driver's: chunk, evaluation and save seconds per chunk) and ``summary.json``.
     """
@@ -251,7 +277,7 @@ def run(spec: driver.RunSpec, run_dir: str, eval_every: int = 5_000, progress: b
     os.makedirs(run_dir, exist_ok=True)
     iters_total = max(1, cfg.total_steps // cfg.num_envs)
     chunk_iters = max(1, min(cfg.chunk_steps // cfg.num_envs, iters_total))
-    progs = HostPrograms(ag)
+    progs = HostPrograms(ag, _mesh(devices, spec.num_runs))
     train_envs, eval_envs, w = _env_groups(spec, L, env_factory, eval_env_factory, workers)
     if w:
         log(f"host envs: {spec.num_runs} run(s) stepped in {w} worker process(es)")
@@ -288,6 +314,14 @@ def run(spec: driver.RunSpec, run_dir: str, eval_every: int = 5_000, progress: b
         eval_envs.close()
     return _finish(run_dir, spec, state, evals, curve, time.time() - t0,
                    (it - it0) * cfg.num_envs * spec.num_runs, steady.rate(), log)
+
+
+def _mesh(devices, num_runs: int):
+    """The device mesh for ``devices`` runs' worth of programs, or None for a single device."""
+    from foda_jax import sharding
+
+    devs = sharding.resolve_devices(devices, num_runs)
+    return sharding.run_mesh(devs) if len(devs) > 1 else None
 
 
 def _check_and_eval(progs, spec, state, summary, env_steps, logger, eval_envs, L, curve, log):

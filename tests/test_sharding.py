@@ -164,6 +164,16 @@ def test_four_devices_match_one_and_resume_on_one(tmp_path):
     print(f"child: {r['wall_s']:.1f}s (test {time.time() - t0:.1f}s); diffs {r['sharded_vs_one']}")
 
 
+def test_host_loop_on_four_devices_matches_one(tmp_path):
+    """The host loop (pendulum behind the host-env interface, 8 runs) on 4 devices == on 1, no collectives."""
+    proc = subprocess.run([sys.executable, os.path.abspath(__file__), "hostloop", str(tmp_path)], cwd=ROOT,
+                          env=_child_env(4), capture_output=True, text=True, timeout=600)
+    r = _result(proc)
+    assert r["collectives"] == {}, f"host step program has cross-device ops: {r['collectives']}"
+    assert r["shard_devices"] == 4 and r["metrics_rows"] == [2 * 8, 2 * 8], r
+    assert r["four_vs_one"]["ints_equal"] and r["four_vs_one"]["max_rel"] < 1e-3, r
+
+
 @pytest.mark.skipif(os.environ.get("FODA_JAX_TEST_MULTIHOST") != "1",
                     reason="set FODA_JAX_TEST_MULTIHOST=1 (two processes of 2 CPU devices each)")
 @pytest.mark.parametrize("mode", ["independent", "distributed"])
@@ -335,8 +345,40 @@ def _host(tmp: str) -> dict:
             "run_dir": S.host_run_dir(tmp, sl), "actor_sum": sums.tolist()}
 
 
+def _host_loop(tmp: str) -> dict:
+    """foda_jax.host_loop on 4 devices and on 1 (same host envs, keys, runs); returns the facts."""
+    import jax
+    import jax.numpy as jnp
+
+    from foda_jax import host_loop, sharding as S
+    from foda_jax.envs import make
+    from test_host_loop import JaxHostEnv  # this file's folder is on sys.path in script mode
+
+    ag, spec = _setup()
+    penv = make("pendulum")
+    envs = lambda r, lab, n, L: JaxHostEnv(penv, n, spec.keys[r])  # noqa: E731
+    outs, rows = {}, []
+    for d in (4, 1):
+        out = host_loop.run(spec, os.path.join(tmp, f"d{d}"), eval_every=CHUNK, progress=False,
+                            log=lambda *a: None, env_factory=envs, eval_env_factory=envs, devices=d)
+        outs[d] = out["state"]
+        with open(os.path.join(tmp, f"d{d}", "metrics.csv")) as f:
+            rows.append(sum(1 for _ in f) - 1)
+    progs = host_loop.HostPrograms(ag, S.run_mesh(4))
+    st = progs.init(spec.keys, spec.hypers)
+    E, obs = spec.cfg.num_envs, jnp.zeros((spec.num_runs, spec.cfg.num_envs, penv.obs_dim))
+    trans = JaxHostEnv(penv, E, spec.keys[0]).step(np.zeros((E, penv.act_dim), np.float32))[1]
+    trans = host_loop.Transition(**{f: np.stack([np.asarray(trans[f], dt)] * spec.num_runs)
+                                    for f, dt in host_loop._DTYPES.items()})
+    running_t = np.zeros((spec.num_runs, E), np.int32)
+    hlo = progs.step.lower(st, trans, running_t, obs).compile().as_text()
+    devs = {s.device for x in jax.tree_util.tree_leaves(outs[4]) for s in x.addressable_shards}
+    return {"collectives": S.collectives(hlo), "shard_devices": len(devs), "metrics_rows": rows,
+            "four_vs_one": _compare(outs[4], outs[1])}
+
+
 if __name__ == "__main__":
     t = time.time()
     mode, tmp_dir = sys.argv[1], sys.argv[2]
-    res = _child(tmp_dir) if mode == "child" else _host(tmp_dir)
+    res = {"child": _child, "hostloop": _host_loop}.get(mode, _host)(tmp_dir)
     print("RESULT " + json.dumps({**res, "wall_s": time.time() - t}), flush=True)
