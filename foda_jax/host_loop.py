@@ -266,8 +266,8 @@ def run(spec: driver.RunSpec, run_dir: str, eval_every: int = 5_000, progress: b
     ``EVAL_SEED_OFFSET``, ``cfg.eval_episodes`` envs). The default MetaWorld
     envs are stepped in ``workers`` processes (None: one per run up to the
     CPU count; 0: in this process; the numbers are the same). ``devices``
-    (1, None = all, an int): the learner's run axis is split over that many
-    local devices, as :func:`driver.run` does. Writes ``metrics.csv``
+    (None = all, or an int): the learner's run axis is split over that many
+    local devices, as in :func:`driver.run`. Writes ``metrics.csv``
     (adds ``train_success`` / ``eval_success``), ``timing.csv`` (as the
     driver's: chunk, evaluation and save seconds per chunk) and ``summary.json``.
     """
@@ -300,9 +300,7 @@ def run(spec: driver.RunSpec, run_dir: str, eval_every: int = 5_000, progress: b
                                     eval_envs if due or it >= iters_total else None, L, curve, log)
             t3 = time.time()
             if progress:
-                rate = (it - it0) * cfg.num_envs * spec.num_runs / max(time.time() - t0, 1e-9)
-                print(f"[host] {env_steps}/{iters_total * cfg.num_envs} env steps per run, "
-                      f"{rate:,.0f} env-steps/s (all runs)", file=sys.stderr)
+                _progress(env_steps, iters_total * cfg.num_envs, (it - it0) * cfg.num_envs * spec.num_runs, t0)
             saved = ckpt is not None and ckpt.maybe_save(env_steps, state, force=it >= iters_total)
             steps, save_s = n * cfg.num_envs * spec.num_runs, time.time() - t3 if saved else 0.0
             logger.timing(env_steps, steps, t2 - t1, t3 - t2, save_s)
@@ -314,6 +312,12 @@ def run(spec: driver.RunSpec, run_dir: str, eval_every: int = 5_000, progress: b
         eval_envs.close()
     return _finish(run_dir, spec, state, evals, curve, time.time() - t0,
                    (it - it0) * cfg.num_envs * spec.num_runs, steady.rate(), log)
+
+
+def _progress(env_steps: int, total: int, steps_all_runs: int, t0: float) -> None:
+    """One stderr line per chunk: env steps per run so far, and env-steps/s over all runs."""
+    rate = steps_all_runs / max(time.time() - t0, 1e-9)
+    print(f"[host] {env_steps}/{total} env steps per run, {rate:,.0f} env-steps/s (all runs)", file=sys.stderr)
 
 
 def _mesh(devices, num_runs: int):
