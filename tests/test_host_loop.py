@@ -166,3 +166,21 @@ def test_a_worker_error_comes_back_with_its_message():
 
     with pytest.raises(RuntimeError, match=r"host worker 0 \(envs \[0\]\): ValueError: no such task"):
         WorkerEnvs([(_broken_env, ("no such task",))], workers=1)
+
+
+def test_cli_trains_metaworld_with_worker_processes(tmp_path):
+    """``python -m foda_jax.train --env=reach --host-workers=2``: exits 0, says so, writes its logs."""
+    pytest.importorskip("metaworld")
+    import subprocess
+    import sys
+
+    run_dir = tmp_path / "run"
+    proc = subprocess.run([sys.executable, "-m", "foda_jax.train", "--env=reach", "--method=sac", "--num-seeds=2",
+                           "--num-envs=2", "--hidden=16,16", "--batch-size=16", "--buffer-size=1000",
+                           "--steps=40", "--warmup=20", "--chunk-steps=20", "--eval-episodes=1", "--host-workers=2",
+                           "--no-progress", "--run-dir", str(run_dir)],
+                          cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "2 run(s) stepped in 2 worker process(es)" in proc.stdout
+    assert len(pd.read_csv(run_dir / "metrics.csv")) == 4 and (run_dir / "timing.csv").exists()
