@@ -86,23 +86,22 @@ class HostPrograms:
         act = jax.vmap(lambda st, o: act_step(ag, st, o))
         step = jax.vmap(lambda st, tr, rt, o: host_step(ag, st, tr, rt, o, T.RUN_AXIS), axis_name=T.RUN_AXIS)
         mean_action = jax.vmap(lambda p, o: jnp.tanh(ag.actor.apply(p, o)[0]))
-        wrap = functools.partial(_run_sharded, mesh) if mesh is not None else _jit
-        self.init, self.act = wrap(init, 2), wrap(act, 2, donate=True)
-        self.step, self.mean_action = wrap(step, 4, donate=True), wrap(mean_action, 2)
+        wrap = functools.partial(_run_sharded, mesh)
+        self.init, self.act = wrap(init), wrap(act, donate=True)
+        self.step, self.mean_action = wrap(step, donate=True), wrap(mean_action)
 
 
-def _jit(fn, nargs: int, donate: bool = False):
-    """``jax.jit`` (state donated when ``donate``)."""
-    return jax.jit(fn, donate_argnums=0 if donate else ())
-
-
-def _run_sharded(mesh, fn, nargs: int, donate: bool = False):
-    """``fn`` of ``nargs`` run-stacked arguments, each device running its own runs (shard_map)."""
+def _run_sharded(mesh, fn, donate: bool = False):
+    """``jax.jit`` of ``fn`` (first argument donated when ``donate``); with a ``mesh``, each
+    device runs its own runs of every run-stacked argument (shard_map), host arrays placed first."""
     from foda_jax import sharding
 
-    spec = jax.sharding.PartitionSpec(sharding.AXIS)
-    local = jax.shard_map(fn, mesh=mesh, in_specs=(spec,) * nargs, out_specs=spec, check_vma=False)
-    return sharding.sharded_jit(local, mesh, donate_argnums=0 if donate else ())
+    donate_argnums = 0 if donate else ()
+    if mesh is None:
+        return jax.jit(fn, donate_argnums=donate_argnums)
+    spec = jax.sharding.PartitionSpec(sharding.AXIS)  # a prefix of every argument and of the output
+    local = jax.shard_map(fn, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
+    return sharding.sharded_jit(local, mesh, donate_argnums=donate_argnums)
 
 
 def _success(trans: Dict[str, object], n: int) -> np.ndarray:
@@ -179,7 +178,7 @@ def evaluate(progs: HostPrograms, eval_envs, actor_params, episode_length: int):
     total = np.zeros((runs.R, runs.E))
     success = np.zeros((runs.R, runs.E), bool)
     for _ in range(episode_length):
-        actions = np.asarray(progs.mean_action(actor_params, jnp.asarray(obs)))
+        actions = np.asarray(progs.mean_action(actor_params, obs))
         outs = runs.group.step(actions)
         obs = np.stack([o for o, _, _ in outs]).astype(np.float32)
         for r, (_, tr, _) in enumerate(outs):
@@ -241,8 +240,8 @@ def _chunk(progs, runs: HostRuns, state, actions, iters: int):
     counts: Dict[str, np.ndarray] = {}
     for _ in range(iters):
         next_obs, trans, running_t = runs.step(np.asarray(actions))
-        state, actions, m = progs.step(state, jax.tree_util.tree_map(jnp.asarray, trans),
-                                       jnp.asarray(running_t), jnp.asarray(next_obs))
+        # host arrays go in as they are: one transfer each (onto the mesh, when sharded)
+        state, actions, m = progs.step(state, trans, running_t, next_obs)
         actions, m = jax.device_get((actions, m))  # one transfer; the envs need the actions anyway
         for k, v in m.items():
             v = np.asarray(v, np.float64)
@@ -284,7 +283,7 @@ def run(spec: driver.RunSpec, run_dir: str, eval_every: int = 5_000, progress: b
     runs = HostRuns(train_envs)
     resumed = state is not None
     state = state if resumed else progs.init(spec.keys, spec.hypers)
-    state, actions = progs.act(state, jnp.asarray(runs.reset()))
+    state, actions = progs.act(state, runs.reset())
     logger = driver.Logger(run_dir, spec.labels, append=resumed)
     it = int(np.asarray(state.step).reshape(-1)[0])
     t0, it0, evals, curve, steady = time.time(), it, None, ([], []), driver.SteadyRate()
