@@ -20,7 +20,10 @@
 #   peer     the Brax SAC peer, then our matching e2e row, in one process ($PEER_LIMIT,
 #            360 s: the step's timeout; the peer row alone took more than 160 s on an H200)
 #   flags    the e2e humanoid n=16 row twice: as is, then with XLA_FLAGS=$CB_FLAGS (command
-#            buffers for fusions, cuBLAS, conditionals and while loops); about 5 minutes
+#            buffers for fusions, cuBLAS, conditionals and while loops); about 5 minutes;
+#            FLAGS_BASE=0 skips the first (when a peer stage on the same machine gave it)
+#   scale    the many-seeds and many-envs rows: FoDA and SAC learners x32 seeds, then e2e and
+#            the simulator alone at 1024 envs (issue 9's 70%-of-the-simulator target); ~8 minutes
 #   compare  $TASKS (cheetah-run), 4 methods x 3 seeds in one program per task,
 #            STEPS env steps, $NUM_ENVS (1) envs per run; $MAX_MINUTES (8.6) is the
 #            compare budget, $LIMIT (560 s) the step's timeout; also $SUITE (dmc),
@@ -121,10 +124,17 @@ case $stage in
     ;;
   flags)  # XLA GPU command buffers (CUDA graphs) around the loops: the e2e humanoid row without, then with
     cb=${CB_FLAGS:---xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,CONDITIONAL,WHILE}
-    step e2e_base 160 $py -m experiments.bench --out "$work/e2e_base/res" --sections e2e --env-counts 16 \
-      --budget e2e=100 --max-seconds 150
+    [ "${FLAGS_BASE:-1}" = 0 ] || step e2e_base 160 $py -m experiments.bench --out "$work/e2e_base/res" \
+      --sections e2e --env-counts 16 --budget e2e=100 --max-seconds 150
     step e2e_cmdbuf 160 env XLA_FLAGS="$cb" $py -m experiments.bench --out "$work/e2e_cmdbuf/res" --sections e2e \
       --env-counts 16 --budget e2e=100 --max-seconds 150
+    ;;
+  scale)
+    step scale_seeds 150 $py -m experiments.bench --out "$work/scale_seeds/res" --sections seeds \
+      --seed-counts "${SEED_COUNTS:-32}" --budget seeds=120 --max-seconds 140
+    step scale_envs "${SCALE_LIMIT:-330}" $py -m experiments.bench --out "$work/scale_envs/res" --sections e2e sim \
+      --env-counts 1024 --budget e2e=$(( ${SCALE_LIMIT:-330} / 2 )) --budget sim=$(( ${SCALE_LIMIT:-330} / 2 - 30 )) \
+      --max-seconds $(( ${SCALE_LIMIT:-330} - 15 ))
     ;;
   compare)  # overrides from the environment: see the stage list above
     tasks=${TASKS:-cheetah-run}; envs=${NUM_ENVS:-1}; name=${NAME:-compare}
@@ -149,6 +159,6 @@ case $stage in
   rho)
     rho_run
     ;;
-  *) echo "unknown stage $stage (core, trainer, smoke, bench, peer, flags, compare, speed, extra, rho, next)"; exit 2 ;;
+  *) echo "unknown stage $stage (core, trainer, smoke, bench, peer, flags, scale, compare, speed, extra, rho, next)"; exit 2 ;;
 esac
 log "stage $stage done"
