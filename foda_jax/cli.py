@@ -31,7 +31,7 @@ RESUME_OPTIONS = ("resume", "resume_step", "run_dir", "eval_every", "checkpoint_
                   "no_progress", "compile_cache", "host_workers")
 # Flags of the Config fields a resumed run may change (config.RESUMABLE_FIELDS).
 RESUMABLE_FLAGS = {"steps": "total_steps", "chunk_steps": "chunk_steps", "eval_episodes": "eval_episodes",
-                   "debug_nan_at_step": "debug_nan_at_step"}
+                   "debug_nan_at_step": "debug_nan_at_step", "update_unroll": "update_unroll"}
 
 PRESETS = {
     # the CPU default: small nets, short run, learns pendulum in minutes
@@ -88,6 +88,9 @@ def parser() -> argparse.ArgumentParser:
     a("--foda-norm", choices=["paper", "code"], default="paper", help="FoDA eta normalisation")
     a("--backend", default="mjx", help="Brax backend (mjx, generalized, positional, spring)")
     a("--flat-adam", action="store_true", help="Adam over raveled parameters (same maths, fewer kernels)")
+    a("--update-unroll", type=int, default=1, metavar="N",
+      help="unroll the scan over an iteration's gradient updates N times (same maths, fewer loop trips; "
+           "may change on --resume)")
     a("--chunk-steps", type=int, default=None, help="env steps per jitted chunk")
     a("--eval-every", type=int, default=None, help="env steps between evaluations")
     a("--eval-episodes", type=int, default=None)
@@ -166,6 +169,7 @@ def config_from_args(args) -> Config:
                  updates_per_step=args.updates_per_step, gamma=args.gamma, tau=args.tau,
                  foda_norm=args.foda_norm, learners=learners, chunk_steps=chunk,
                  eval_episodes=episodes, brax_backend=args.backend, flat_adam=args.flat_adam,
+                 update_unroll=args.update_unroll,
                  debug_nan_at_step=args.debug_nan_at_step, **preset)
     return check_limits(cfg)
 
@@ -327,7 +331,7 @@ def resumed_config(meta: dict, saved: Config, given: dict) -> Config:
     if others and "argv" not in meta:
         raise ConfigError(f"--resume: this checkpoint was not made by the CLI, so "
                           f"--{others[0].replace('_', '-')} cannot be checked against it; give only "
-                          f"--steps, --chunk-steps, --eval-episodes and the eval/checkpoint options")
+                          f"--steps, --chunk-steps, --eval-episodes, --update-unroll and the eval/checkpoint options")
     if others:
         base = parser().parse_args(list(meta["argv"]))
         new = argparse.Namespace(**{**vars(base), **given})

@@ -67,6 +67,10 @@ class Config:
     # (optax.flatten): the same elementwise maths (values agree to float
     # rounding), fewer kernels; off until the GPU benchmark shows it pays.
     flat_adam: bool = False
+    # unroll factor of the scan over a scan iteration's gradient updates
+    # (lax.scan unroll): the same maths, fewer loop trips on the device;
+    # 1 = a rolled loop. Speed only, so a resumed run may change it.
+    update_unroll: int = 1
     # chunking of the jitted scan for the host driver
     chunk_steps: int = 1_000
     eval_episodes: int = 5
@@ -108,6 +112,8 @@ class Config:
             raise ConfigError("gamma must be in (0,1) and tau in (0,1]")
         if self.warmup_steps < 0:
             raise ConfigError(f"warmup_steps must be >= 0, got {self.warmup_steps}")
+        if self.update_unroll < 1:
+            raise ConfigError(f"update_unroll must be >= 1, got {self.update_unroll}")
         return self
 
 
@@ -163,7 +169,7 @@ def jax_floats(h: Hyper) -> Hyper:
 
 INT32_MAX = 2**31 - 1
 # Config fields a resumed run may change (docs/runs.md); every other field is fixed.
-RESUMABLE_FIELDS = ("total_steps", "chunk_steps", "eval_episodes", "debug_nan_at_step")
+RESUMABLE_FIELDS = ("total_steps", "chunk_steps", "eval_episodes", "debug_nan_at_step", "update_unroll")
 
 
 def check_limits(cfg: Config) -> Config:

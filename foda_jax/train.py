@@ -238,6 +238,9 @@ def learn(ag: Agent, st: TrainState, running_t: Array) -> Tuple[TrainState, Dict
 def learn_many(ag: Agent, st: TrainState, running_t: Array, run_axis: Optional[str] = None):
     """``cfg.updates_per_iter`` learn steps after warm-up (metrics averaged).
 
+    Several updates are a ``lax.scan`` unrolled ``cfg.update_unroll`` times
+    (capped at their number): the same result, fewer loop trips.
+
     ``run_axis`` as in :func:`update`: with it, the warm-up test is a real
     branch under the run vmap (no learning computed while no run is ready).
     """
@@ -251,7 +254,7 @@ def learn_many(ag: Agent, st: TrainState, running_t: Array, run_axis: Optional[s
     def run(s):
         if n == 1:  # no inner scan: smaller program, faster compile
             return learn(ag, s, running_t)
-        s, ms = jax.lax.scan(body, s, None, length=n)
+        s, ms = jax.lax.scan(body, s, None, length=n, unroll=min(cfg.update_unroll, n))
         return s, jax.tree_util.tree_map(lambda x: jnp.mean(x, 0), ms)
 
     shape = jax.eval_shape(run, st)[1]

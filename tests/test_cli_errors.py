@@ -84,6 +84,8 @@ def in_process_cases(run_dir, tmp):
         ("eval0", ["--eval-every=0"] + fresh, "--eval-every must be positive"),
         ("keep0", ["--keep=0"] + fresh, "--keep must be >= 1"),
         ("workers", ["--host-workers=-1"] + fresh, "--host-workers must be >= 0"),
+        ("unroll0", ["--update-unroll=0"] + fresh, "update_unroll must be >= 1, got 0"),
+        ("unroll-", ["--update-unroll=-3"] + fresh, "update_unroll must be >= 1, got -3"),
         ("existing", BASE + ["--steps", "200", "--run-dir", str(run_dir)], "already holds a run"),
         ("missing", ["--resume", str(tmp / "nowhere")], "does not exist"),
         ("foreign", ["--resume", str(foreign)], "no readable foda_jax metadata"),
@@ -140,6 +142,16 @@ def test_complete_run_resumes_to_nothing(run_dir, capsys):
     before = snapshot(run_dir)
     assert cli.main(["--resume", str(run_dir), "--no-progress"]) == 0
     assert "nothing to do" in capsys.readouterr().out
+    assert snapshot(run_dir) == before
+
+
+def test_resume_may_change_update_unroll(run_dir, capsys):
+    """--update-unroll changes speed, not results: a resume accepts it (a bad value still exits 2)."""
+    before = snapshot(run_dir)
+    assert cli.main(["--resume", str(run_dir), "--update-unroll", "4", "--no-progress"]) == 0
+    assert "nothing to do" in capsys.readouterr().out
+    check("unroll-resume", cli.main(["--resume", str(run_dir), "--update-unroll", "0", "--no-progress"]),
+          capsys.readouterr().err, "update_unroll must be >= 1, got 0")
     assert snapshot(run_dir) == before
 
 

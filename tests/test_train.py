@@ -119,3 +119,35 @@ def test_steady_rate_leaves_out_compiling_chunks_and_the_first_eval():
     assert r.steps == 200
     np.testing.assert_allclose(r.seconds, 2.0 + 0.5 + 2.0 + 1.0 + 1.0 + 0.5)
     assert r.rate() == 200 / 7.0
+
+
+def test_update_unroll_gives_the_same_training():
+    """Config.update_unroll unrolls the scan over an iteration's updates: same final state."""
+    import dataclasses
+
+    # 4 envs x 1 update per env step = 4 updates per iteration; 30 iterations, learning from 60 on
+    cfg = tiny(method="foda", num_envs=4, updates_per_step=1.0, total_steps=120, warmup_steps=60,
+               buffer_size=400, fast_size=40)
+    assert cfg.updates_per_iter == 4
+    out = {}
+    for unroll in (1, 4):
+        c = dataclasses.replace(cfg, update_unroll=unroll).validate()
+        out[unroll] = jax.jit(T.make_train(c))(jax.random.PRNGKey(7), hyper_for("foda"))
+    (a, ma), (b, mb) = out[1], out[4]
+    assert np.isfinite(np.asarray(ma["critic_loss"])[-1])  # it learned
+    # every leaf of the final state: networks, targets, optimisers, replay, envs, keys, counters
+    for x, y in zip(_leaves(a), _leaves(b)):
+        np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(ma["critic_loss"]), np.asarray(mb["critic_loss"]),
+                               rtol=1e-5, atol=1e-6, equal_nan=True)
+
+
+def test_update_unroll_must_be_positive():
+    import pytest
+
+    from foda_jax.config import ConfigError
+
+    for bad in (0, -2):
+        with pytest.raises(ConfigError, match=f"^update_unroll must be >= 1, got {bad}$"):
+            tiny(update_unroll=bad).validate()
+    assert tiny(update_unroll=3).validate().update_unroll == 3
