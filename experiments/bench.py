@@ -8,7 +8,8 @@ Sections (see docs/performance.md):
   :func:`foda_jax.train.learn` over a pre-filled buffer) per method and
   network width, on a synthetic EnvSpec with cheetah-run's dims (17/6);
 * ``seeds``: the same step vmapped over 1..128 seeds (aggregate, per seed);
-* ``sim``: the wrapped ``batch_step`` alone, zero actions, in a scan;
+* ``sim``: the wrapped ``batch_step`` alone, zero actions, in a scan (at
+  the most envs also with uniform random actions, and the adapter alone);
 * ``e2e``: env-steps/s of the driver's jitted, vmapped chunk
   (``make_chunk``: act + step + insert + learn) at two update ratios;
 * ``peer``: Brax's own SAC trainer on the same env and sizes;
@@ -276,35 +277,69 @@ class SpecCache:
         return self._specs[name]
 
 
-def bench_sim(env: str, num_envs: int, sz: Sizes, repeats: int, specs: SpecCache,
-              raw: bool = False) -> Dict[str, Any]:
-    """One ``sim`` row: env-steps/s of the wrapped batch_step with zero actions.
+# sim row variants: zero actions through the wrapper, uniform random actions
+# through the wrapper, zero actions through the adapter alone (no wrapper)
+SIM_VARIANTS = ("plain", "uniform", "raw")
 
-    ``raw=True`` times the family adapter's own ``step`` vmapped over envs,
-    without the shared wrapper (no auto-reset, no t / C_t / s0 bookkeeping;
-    finished episodes just keep stepping): the gap to the wrapped row is the
-    wrapper's cost, mostly the reset it computes every step.
+
+def sim_name(env: str, num_envs: int, variant: str = "plain") -> str:
+    """The row name of a ``sim`` row, e.g. ``humanoid n=1024 uniform`` (plain rows: no suffix)."""
+    return f"{env} n={num_envs}" + ("" if variant == "plain" else f" {variant}")
+
+
+def sim_body(spec: EnvSpec, num_envs: int, variant: str) -> Callable:
+    """The scan body of a ``sim`` row: ``(state, reward total [], key) -> same``, one step of all envs.
+
+    ``state`` is the wrapper's batched EnvState (``plain``, ``uniform``) or
+    the adapter's own batched inner state (``raw``); actions are
+    [num_envs, act_dim], zeros, or for ``uniform`` drawn uniform in [-1, 1]
+    fresh each step from the carried key (the key is untouched otherwise).
     """
-    spec = specs.get(env)
-    steps = sz.sim_steps_big if num_envs >= max(sz.env_counts) else sz.sim_steps
+    if variant not in SIM_VARIANTS:
+        raise ValueError(f"unknown sim variant {variant!r}; valid: {', '.join(SIM_VARIANTS)}")
     zeros = jnp.zeros((num_envs, spec.act_dim), jnp.float32)
     raw_step = jax.vmap(spec.step)
 
     def body(c, _):
-        es, total = c
-        if raw:
+        es, total, key = c
+        if variant == "raw":
             inner, _, reward, _ = raw_step(es, zeros)
-            return (inner, total + jnp.sum(reward)), None
-        es, tr = wrapper.batch_step(spec, es, zeros)
-        return (es, total + jnp.sum(tr.reward)), None
+            return (inner, total + jnp.sum(reward), key), None
+        actions = zeros
+        if variant == "uniform":
+            key, k = jax.random.split(key)
+            actions = jax.random.uniform(k, zeros.shape, jnp.float32, minval=-1.0, maxval=1.0)
+        es, tr = wrapper.batch_step(spec, es, actions)
+        return (es, total + jnp.sum(tr.reward), key), None
+    return body
 
+
+def bench_sim(env: str, num_envs: int, sz: Sizes, repeats: int, specs: SpecCache,
+              variant: str = "plain") -> Dict[str, Any]:
+    """One ``sim`` row: env-steps/s of ``num_envs`` envs stepped in a jitted scan.
+
+    ``variant`` (:data:`SIM_VARIANTS`): ``plain`` times the wrapped
+    batch_step with zero actions; ``uniform`` the same with actions drawn
+    uniform in [-1, 1] each step (policy-like actions: MJX's solvers iterate
+    to a tolerance, so zero actions can be cheaper); ``raw`` the family
+    adapter's own ``step`` vmapped over envs with zero actions, without the
+    shared wrapper (no auto-reset, no t / C_t / s0 bookkeeping; finished
+    episodes just keep stepping): its gap to ``plain`` is the wrapper's cost,
+    mostly the reset it computes every step.
+    """
+    spec = specs.get(env)
+    steps = sz.sim_steps_big if num_envs >= max(sz.env_counts) else sz.sim_steps
+    body = sim_body(spec, num_envs, variant)
     run = jax.jit(lambda carry: jax.lax.scan(body, carry, None, length=steps), donate_argnums=0)
     es = jax.jit(lambda k: wrapper.batch_reset(spec, k, num_envs))(jax.random.PRNGKey(0))
-    _, first, times = measure(run, (es.inner if raw else es, jnp.zeros((), jnp.float32)), repeats)
+    raw = variant == "raw"
+    carry = (es.inner if raw else es, jnp.zeros((), jnp.float32), jax.random.PRNGKey(1))
+    _, first, times = measure(run, carry, repeats)
     settings = dict(env=env, family=spec.family, num_envs=num_envs, steps_per_call=steps,
-                    action="zeros", obs_act=f"{spec.obs_dim}/{spec.act_dim}",
+                    action="uniform [-1,1]" if variant == "uniform" else "zeros",
+                    obs_act=f"{spec.obs_dim}/{spec.act_dim}",
                     wrapper="none (adapter step only)" if raw else "shared (auto-reset + bookkeeping)")
-    return rate_row("sim", f"{env} n={num_envs}" + (" raw" if raw else ""), settings, steps * num_envs,
+    return rate_row("sim", sim_name(env, num_envs, variant), settings, steps * num_envs,
                     "env-steps/s", first, times, run)
 
 
@@ -347,31 +382,38 @@ def e2e_plan(sz: Sizes, method: str = "sac") -> List[Dict[str, Any]]:
     Two update ratios per env count: ``updates_per_step = 1`` (one gradient
     update per env step) and ``1/num_envs`` (one update per iteration of all
     envs; the same as the first at one env, so not repeated). The peer's
-    setting also gets an ``unbatched`` row: the same chunk compiled without
-    the run vmap (one run), which prices the vmap over a run axis of size 1.
+    setting also gets an ``unroll`` row (the same chunk with the scan over
+    an iteration's updates fully unrolled, ``Config.update_unroll`` =
+    updates per iteration) and an ``unbatched`` row: the same chunk compiled
+    without the run vmap (one run), which prices the vmap over a run axis of
+    size 1. Run order: the peer's setting plain, unroll, unbatched, then the rest.
     """
     plan = []
     for env in sz.envs:
         for n in sz.e2e_counts:
-            plan.append(dict(env=env, num_envs=n, ratio="1", ups=1.0, method=method))
-            if env == sz.peer_env and n == sz.peer_envs:  # the same chunk without the run vmap
-                plan.append(dict(env=env, num_envs=n, ratio="1", ups=1.0, method=method, unbatched=True))
+            plain = dict(env=env, num_envs=n, ratio="1", ups=1.0, method=method)
+            plan.append(plain)
+            if env == sz.peer_env and n == sz.peer_envs:
+                ups = Config(num_envs=n, updates_per_step=1.0).updates_per_iter
+                plan.append(dict(plain, unroll=ups))  # the updates' scan fully unrolled
+                plan.append(dict(plain, unbatched=True))  # the same chunk without the run vmap
             if n > 1:
                 plan.append(dict(env=env, num_envs=n, ratio=f"1/{n}", ups=1.0 / n, method=method))
     return sorted(plan, key=lambda p: (_e2e_tier(p, sz), sz.envs.index(p["env"]), p["num_envs"]))
 
 
 def _e2e_tier(p: Dict[str, Any], sz: Sizes) -> int:
-    """Run order of an e2e row: 0 = the peer comparison's, then many envs at the low ratio, ..."""
+    """Run order of an e2e row: 0 = the peer comparison's, 1 its unroll row, 2 its unbatched row,
+    then many envs at the low ratio, ..."""
     n, one = p["num_envs"], p["ratio"] == "1"
     if p["env"] == sz.peer_env and n == sz.peer_envs and one:
-        return 1 if p.get("unbatched") else 0
+        return 2 if p.get("unbatched") else 1 if p.get("unroll") else 0
     big, small = max(sz.e2e_counts), min(sz.e2e_counts)
     if n == big and not one:
-        return 2
-    if n == small:
         return 3
-    return 4 if one and n != big else 5
+    if n == small:
+        return 4
+    return 5 if one and n != big else 6
 
 
 def e2e_config(p: Dict[str, Any], sz: Sizes) -> Tuple[Config, int]:
@@ -379,6 +421,7 @@ def e2e_config(p: Dict[str, Any], sz: Sizes) -> Tuple[Config, int]:
 
     The chunk length scales inversely with the work per iteration
     (updates + ~4 for the env step); warm-up ends within the first untimed chunk.
+    ``p["unroll"]`` (default 1) is ``Config.update_unroll``.
     """
     n = p["num_envs"]
     probe = Config(num_envs=n, updates_per_step=p["ups"])
@@ -386,13 +429,15 @@ def e2e_config(p: Dict[str, Any], sz: Sizes) -> Tuple[Config, int]:
     warmup = n * max(1, min(iters // 2, math.ceil(sz.batch / n)))
     cfg = Config(env=p["env"], method=p["method"], num_envs=n, updates_per_step=p["ups"],
                  warmup_steps=warmup, batch_size=sz.batch, buffer_size=sz.buffer,
-                 fast_size=min(sz.fast, sz.buffer), hidden=tuple(sz.e2e_hidden), chunk_steps=iters * n)
+                 fast_size=min(sz.fast, sz.buffer), hidden=tuple(sz.e2e_hidden), chunk_steps=iters * n,
+                 update_unroll=p.get("unroll", 1))
     return cfg, iters
 
 
 def e2e_name(p: Dict[str, Any]) -> str:
-    """The row name of an e2e plan entry."""
-    return f"{p['env']} n={p['num_envs']} ups={p['ratio']}" + (" unbatched" if p.get("unbatched") else "")
+    """The row name of an e2e plan entry, e.g. ``humanoid n=16 ups=1 unroll=16``."""
+    return (f"{p['env']} n={p['num_envs']} ups={p['ratio']}"
+            + (f" unroll={p['unroll']}" if p.get("unroll") else "") + (" unbatched" if p.get("unbatched") else ""))
 
 
 def unbatched_chunk(ag: Agent, iters: int) -> Callable:
@@ -429,7 +474,8 @@ def bench_e2e(p: Dict[str, Any], sz: Sizes, repeats: int, specs: SpecCache) -> D
     settings = dict(env=cfg.env, method=cfg.method, num_envs=cfg.num_envs, updates_per_step=p["ratio"],
                     updates_per_iter=cfg.updates_per_iter, hidden=_dims(cfg.hidden), batch=cfg.batch_size,
                     buffer=cfg.buffer_size, warmup_steps=cfg.warmup_steps, iters_per_chunk=iters,
-                    env_steps_per_chunk=steps, runs=1, run_vmap=not p.get("unbatched", False))
+                    env_steps_per_chunk=steps, runs=1, run_vmap=not p.get("unbatched", False),
+                    update_unroll=cfg.update_unroll)
     name = e2e_name(p)
     row = rate_row("e2e", name, settings, steps, "env-steps/s", first, times, chunk,
                    learning_in_timed_window=bool(learning), timed_from_env_step=timed_from)
@@ -666,10 +712,10 @@ def section_items(ctx: Ctx, section: str) -> List[Tuple[str, Callable[[], Dict[s
                  functools.partial(bench_learner, "seeds", m, sz.hiddens[0], sz, rep, n))
                 for m in sz.seed_methods for n in sz.seed_counts]
     if section == "sim":
-        top = max(sz.env_counts)  # at the most envs also the adapter alone (the wrapper's cost)
-        return [(f"{e} n={n}" + (" raw" if raw else ""), functools.partial(bench_sim, e, n, sz, rep, ctx.specs, raw))
+        top = max(sz.env_counts)  # at the most envs also random actions and the adapter alone
+        return [(sim_name(e, n, v), functools.partial(bench_sim, e, n, sz, rep, ctx.specs, v))
                 for n in sorted(sz.env_counts, reverse=True) for e in sz.envs
-                for raw in ((False, True) if n == top else (False,))]
+                for v in (SIM_VARIANTS if n == top else ("plain",))]
     if section == "e2e":
         return [(e2e_name(p), functools.partial(bench_e2e, p, sz, rep, ctx.specs))
                 for p in e2e_plan(sz, ctx.e2e_method)]
@@ -689,7 +735,7 @@ def compare_peer(rows: Sequence[Dict[str, Any]], sz: Sizes, method: str) -> Dict
     ours = [r for r in rows if r["section"] == "e2e" and r["status"].startswith("ok")
             and r["settings"]["env"] == sz.peer_env and r["settings"]["num_envs"] == sz.peer_envs
             and r["settings"]["updates_per_step"] == "1" and r["settings"]["method"] == method
-            and r["settings"].get("run_vmap", True)]
+            and r["settings"].get("run_vmap", True) and r["settings"].get("update_unroll", 1) == 1]
     peer = [r for r in rows if r["section"] == "peer" and r["status"].startswith("ok")]
     if not ours or not peer:
         return {"status": "not available (needs the e2e row and the peer row)"}

@@ -36,8 +36,15 @@ def test_quick_mode_writes_table_and_json(tmp_path, capsys):
     sz = bench.sizes_for(bench.parser().parse_args(ARGV))
     assert len(by_section["updates"]) == len(sz.hiddens) + 1  # + the flat-adam row
     assert len(by_section["seeds"]) == len(sz.seed_methods) * len(sz.seed_counts)
-    assert len(by_section["sim"]) == len(sz.envs) * (len(sz.env_counts) + 1)  # + adapter-only rows at the most envs
+    # + a uniform-action row and an adapter-only row per env at the most envs
+    assert len(by_section["sim"]) == len(sz.envs) * (len(sz.env_counts) + 2)
     assert sum(r["name"].endswith(" raw") for r in by_section["sim"]) == len(sz.envs)
+    uniform = [r for r in by_section["sim"] if r["name"].endswith(" uniform")]
+    assert len(uniform) == len(sz.envs) and all(r["status"] == "ok" for r in uniform)
+    assert all(r["settings"]["action"] == "uniform [-1,1]" for r in uniform)
+    top = max(sz.env_counts)  # at the most envs: plain, uniform, raw
+    assert [r["name"] for r in by_section["sim"][:3]] == [bench.sim_name(sz.envs[0], top, v)
+                                                        for v in bench.SIM_VARIANTS]
     assert len(by_section["e2e"]) == len(bench.e2e_plan(sz))
     assert [r["status"].split(":")[0] for r in by_section["peer"]] == ["skipped"]
     assert len(by_section["host"]) == len(sz.host_tasks)
@@ -81,11 +88,16 @@ def test_e2e_plan_leads_with_peer_row_and_low_ratio_is_one_update_per_iteration(
     plan = bench.e2e_plan(bench.FULL)
     first = plan[0]
     assert (first["env"], first["num_envs"], first["ratio"]) == ("humanoid", 16, "1")
-    assert not first.get("unbatched") and plan[1] == dict(first, unbatched=True)
-    assert len(plan) == 2 * (3 + 2) + 1  # 2 envs x (3 ratio-1 rows + 2 low-ratio rows; none at 1 env) + unbatched
+    assert not first.get("unbatched") and not first.get("unroll")
+    # then the same setting with the updates' scan fully unrolled, then without the run vmap
+    assert plan[1] == dict(first, unroll=16) and bench.e2e_name(plan[1]) == "humanoid n=16 ups=1 unroll=16"
+    assert plan[2] == dict(first, unbatched=True)
+    assert sum(bool(p.get("unroll")) for p in plan) == 1
+    assert len(plan) == 2 * (3 + 2) + 2  # 2 envs x (3 ratio-1 rows + 2 low-ratio rows; none at 1 env) + unroll, unbatched
     for p in plan:
         cfg, iters = bench.e2e_config(p, bench.FULL)
         assert cfg.updates_per_iter == (p["num_envs"] if p["ratio"] == "1" else 1)
+        assert cfg.update_unroll == (cfg.updates_per_iter if p.get("unroll") else 1)
         assert cfg.warmup_steps < iters * cfg.num_envs  # warm-up ends inside the first untimed chunk
         assert cfg.buffer_size % cfg.num_envs == 0
 
