@@ -24,6 +24,9 @@
 #            FLAGS_BASE=0 skips the first (when a peer stage on the same machine gave it)
 #   scale    the many-seeds and many-envs rows: FoDA and SAC learners x32 seeds, then e2e and
 #            the simulator alone at 1024 envs (issue 9's 70%-of-the-simulator target); ~8 minutes
+#   fast     the speed-only variants, one process per step: the e2e humanoid n=16 rows (plain,
+#            unroll=16: Config.update_unroll, unbatched, ...), then the simulator at 1024 envs
+#            (zero actions, uniform random actions, the adapter alone); about 8.5 minutes
 #   compare  $TASKS (cheetah-run), 4 methods x 3 seeds in one program per task,
 #            STEPS env steps, $NUM_ENVS (1) envs per run; $MAX_MINUTES (8.6) is the
 #            compare budget, $LIMIT (560 s) the step's timeout; also $SUITE (dmc),
@@ -136,6 +139,12 @@ case $stage in
       --env-counts 1024 --budget e2e=$(( ${SCALE_LIMIT:-330} / 2 )) --budget sim=$(( ${SCALE_LIMIT:-330} / 2 - 30 )) \
       --max-seconds $(( ${SCALE_LIMIT:-330} - 15 ))
     ;;
+  fast)  # the first three e2e rows: plain, unroll=16, unbatched
+    step fast_e2e 300 $py -m experiments.bench --out "$work/fast_e2e/res" --sections e2e --env-counts 16 \
+      --budget e2e=270 --max-seconds 285
+    step fast_sim 200 $py -m experiments.bench --out "$work/fast_sim/res" --sections sim --env-counts 1024 \
+      --budget sim=170 --max-seconds 185
+    ;;
   compare)  # overrides from the environment: see the stage list above
     tasks=${TASKS:-cheetah-run}; envs=${NUM_ENVS:-1}; name=${NAME:-compare}
     step "$name" "${LIMIT:-560}" $py -m experiments.compare --suite="${SUITE:-dmc}" --tasks="$tasks" \
@@ -159,6 +168,6 @@ case $stage in
   rho)
     rho_run
     ;;
-  *) echo "unknown stage $stage (core, trainer, smoke, bench, peer, flags, scale, compare, speed, extra, rho, next)"; exit 2 ;;
+  *) echo "unknown stage $stage (core, trainer, smoke, bench, peer, flags, scale, fast, compare, speed, extra, rho, next)"; exit 2 ;;
 esac
 log "stage $stage done"
