@@ -180,11 +180,15 @@ def fill_replay(rs: replay.ReplayState, key: jax.Array, episode_length: int) -> 
                       pos=jnp.zeros((), jnp.int32), count=jnp.asarray(cap, jnp.int32))
 
 
-def learner_config(method: str, hidden, sz: Sizes, buffer: int, flat_adam: bool = False) -> Config:
+# learner-row variants: row-name suffix -> Config overrides (the same maths, other kernels)
+LEARNER_VARIANTS = {"": {}, "flat-adam": {"flat_adam": True}, "bf16": {"matmul_dtype": "bfloat16"}}
+
+
+def learner_config(method: str, hidden, sz: Sizes, buffer: int, variant: str = "") -> Config:
     """The Config of a learner-only row (one env: the buffer is filled directly)."""
     return Config(env="synthetic", method=method, hidden=tuple(hidden), batch_size=sz.batch,
                   buffer_size=buffer, fast_size=min(sz.fast, buffer), num_envs=1, warmup_steps=0,
-                  flat_adam=flat_adam)
+                  **LEARNER_VARIANTS[variant])
 
 
 def learner_programs(ag: Agent, n_updates: int, seeds: Optional[int], jit_init: bool = True):
@@ -233,28 +237,53 @@ def stack_runs(state: T.TrainState, keys: jax.Array) -> T.TrainState:
 
 
 def bench_learner(section: str, method: str, hidden, sz: Sizes, repeats: int,
-                  seeds: Optional[int] = None, flat_adam: bool = False) -> Dict[str, Any]:
+                  seeds: Optional[int] = None, variant: str = "") -> Dict[str, Any]:
     """One row of ``updates`` (seeds=None) or ``seeds``: updates/s of learn alone.
 
-    ``flat_adam``: Adam over raveled parameters (``Config.flat_adam``).
+    ``variant``: a key of ``LEARNER_VARIANTS`` ("flat-adam": Adam over raveled
+    parameters; "bf16": bf16 matmuls). The row also reports XLA's count of
+    floating-point operations per update and the rate it implies.
     """
     buffer = sz.buffer if seeds is None else sz.seed_buffer
     n = sz.updates_per_call if seeds is None else sz.seed_updates_per_call
-    ag = build(learner_config(method, hidden, sz, buffer, flat_adam), synthetic_spec())
+    cfg = learner_config(method, hidden, sz, buffer, variant)
+    ag = build(cfg, synthetic_spec())
     init, run = learner_programs(ag, n, seeds, sz.jit_init)
     key = jax.random.PRNGKey(0)
     state = init(key if seeds is None else jax.random.split(key, seeds))
+    flops = program_flops(run, state)
     state, first, times = measure(run, state, repeats)
     del state
     runs = 1 if seeds is None else seeds
     settings = dict(method=method, hidden=_dims(hidden), batch=sz.batch, buffer=buffer,
                     obs_act=f"{SYNTH_OBS}/{SYNTH_ACT} (synthetic, cheetah-run dims)",
-                    updates_per_call=n, seeds=runs, vmapped=seeds is not None, flat_adam=flat_adam)
+                    updates_per_call=n, seeds=runs, vmapped=seeds is not None, flat_adam=cfg.flat_adam,
+                    matmul_dtype=cfg.matmul_dtype)
     name = f"{method} {_dims(hidden)}" + ("" if seeds is None else f" x{seeds} seeds") + (
-        " flat-adam" if flat_adam else "")
+        f" {variant}" if variant else "")
     row = rate_row(section, name, settings, n * runs, "updates/s", first, times, run)
     row["per_seed"] = row["value"] / runs
+    if flops is not None and row.get("value"):
+        row["gflop_per_update"] = flops / (n * runs) / 1e9
+        row["tflop_per_s"] = row["gflop_per_update"] * row["value"] / 1e3
     return row
+
+
+def program_flops(fn: Callable, *args) -> Optional[float]:
+    """XLA's floating-point operation count of one call of jitted ``fn`` (None if unavailable).
+
+    From ``fn.lower(*args).compile().cost_analysis()``: the compiler's
+    count for the compiled program (loops counted by trip count), so flops
+    per update = this / updates per call. Compiles ``fn`` once more (the
+    executable is cached for the timed calls).
+    """
+    try:
+        cost = fn.lower(*args).compile().cost_analysis()
+        cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+        flops = float(cost.get("flops", 0.0))
+        return flops if flops > 0 else None
+    except Exception:  # noqa: BLE001 - a missing cost model must not lose the row
+        return None
 
 
 # ----------------------------------------------------------------------------- simulators
@@ -645,8 +674,12 @@ def _fmt_value(row: Dict[str, Any]) -> str:
 def _extra(row: Dict[str, Any]) -> str:
     if not row["status"].startswith("ok"):
         return ""
+    flops = f"{row['gflop_per_update']:.3g} GFLOP/update, {row['tflop_per_s']:.3g} TFLOP/s" \
+        if "tflop_per_s" in row else ""
     if row["section"] == "seeds":
-        return f"per seed {row['per_seed']:,.0f} updates/s"
+        return f"per seed {row['per_seed']:,.0f} updates/s" + (f"; {flops}" if flops else "")
+    if row["section"] == "updates":
+        return flops
     if row["section"] == "e2e":
         return f"{row['updates_per_s']:,.0f} updates/s"
     return ""
@@ -696,21 +729,37 @@ def run_rows(ctx: Ctx, section: str, items: Sequence[Tuple[str, Callable[[], Dic
                                         elapsed_s=time.perf_counter() - t0)
 
 
+def learner_items(ctx: Ctx, section: str) -> List[Tuple[str, Callable[[], Dict[str, Any]]]]:
+    """The rows of ``updates`` or ``seeds`` in run order, variants next to their plain row.
+
+    updates: per width, each method, then FoDA's (or the last method's)
+    variants: flat-adam at the first width, bf16 at every width. seeds:
+    each seed method x seed count, then the first method's bf16 row at the
+    largest count.
+    """
+    sz, rep = ctx.sz, ctx.repeats
+
+    def item(m, h, seeds=None, variant=""):
+        name = f"{m} {_dims(h)}" + ("" if seeds is None else f" x{seeds} seeds") + (f" {variant}" if variant else "")
+        return name, functools.partial(bench_learner, section, m, h, sz, rep, seeds, variant)
+
+    if section == "seeds":
+        h, top = sz.hiddens[0], max(sz.seed_counts)
+        return [item(m, h, n) for m in sz.seed_methods for n in sz.seed_counts] + [
+            item(sz.seed_methods[0], h, top, "bf16")]
+    m = ctx.methods[-1] if "foda" not in ctx.methods else "foda"
+    rows = []
+    for i, h in enumerate(sz.hiddens):
+        rows += [item(x, h) for x in ctx.methods]
+        rows += [item(m, h, None, v) for v in (("flat-adam", "bf16") if i == 0 else ("bf16",))]
+    return rows
+
+
 def section_items(ctx: Ctx, section: str) -> List[Tuple[str, Callable[[], Dict[str, Any]]]]:
     """The (row name, thunk) list of ``section`` in run order."""
     sz, rep = ctx.sz, ctx.repeats
-    if section == "updates":
-        rows = [(f"{m} {_dims(h)}", functools.partial(bench_learner, "updates", m, h, sz, rep))
-                for h in sz.hiddens for m in ctx.methods]
-        m = ctx.methods[-1] if "foda" not in ctx.methods else "foda"  # + Adam over raveled params
-        at = len(ctx.methods)  # after the first width's rows
-        h = sz.hiddens[0]
-        return rows[:at] + [(f"{m} {_dims(h)} flat-adam", functools.partial(
-            bench_learner, "updates", m, h, sz, rep, None, True))] + rows[at:]
-    if section == "seeds":
-        return [(f"{m} {_dims(sz.hiddens[0])} x{n} seeds",
-                 functools.partial(bench_learner, "seeds", m, sz.hiddens[0], sz, rep, n))
-                for m in sz.seed_methods for n in sz.seed_counts]
+    if section in ("updates", "seeds"):
+        return learner_items(ctx, section)
     if section == "sim":
         top = max(sz.env_counts)  # at the most envs also random actions and the adapter alone
         return [(sim_name(e, n, v), functools.partial(bench_sim, e, n, sz, rep, ctx.specs, v))

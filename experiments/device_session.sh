@@ -24,9 +24,12 @@
 #            FLAGS_BASE=0 skips the first (when a peer stage on the same machine gave it)
 #   scale    the many-seeds and many-envs rows: FoDA and SAC learners x32 seeds, then e2e and
 #            the simulator alone at 1024 envs (issue 9's 70%-of-the-simulator target); ~8 minutes
-#   fast     the speed-only variants, one process per step: the e2e humanoid n=16 rows (plain,
-#            unroll=16: Config.update_unroll, unbatched, ...), then the simulator at 1024 envs
-#            (zero actions, uniform random actions, the adapter alone); about 8.5 minutes
+#   fast     the speed-only variants of the e2e humanoid n=16 row, one process per method:
+#            sac (plain, unroll=16: Config.update_unroll, unbatched, ...), then foda (plain,
+#            unroll=16: issue 9's FoDA-vs-peer row); about 8 minutes
+#   fastlearn  the learner variants (foda plain / flat-adam / bf16 at both widths; foda and sac
+#            x32 seeds, foda x32 bf16), then the simulator at 1024 envs (zero actions, uniform
+#            random actions, the adapter alone); about 7 minutes
 #   compare  $TASKS (cheetah-run), 4 methods x 3 seeds in one program per task,
 #            STEPS env steps, $NUM_ENVS (1) envs per run; $MAX_MINUTES (8.6) is the
 #            compare budget, $LIMIT (560 s) the step's timeout; also $SUITE (dmc),
@@ -139,9 +142,15 @@ case $stage in
       --env-counts 1024 --budget e2e=$(( ${SCALE_LIMIT:-330} / 2 )) --budget sim=$(( ${SCALE_LIMIT:-330} / 2 - 30 )) \
       --max-seconds $(( ${SCALE_LIMIT:-330} - 15 ))
     ;;
-  fast)  # the first three e2e rows: plain, unroll=16, unbatched
-    step fast_e2e 300 $py -m experiments.bench --out "$work/fast_e2e/res" --sections e2e --env-counts 16 \
-      --budget e2e=270 --max-seconds 285
+  fast)  # per method the first e2e rows: plain, unroll=16 (sac also: unbatched)
+    step fast_e2e 230 $py -m experiments.bench --out "$work/fast_e2e/res" --sections e2e --env-counts 16 \
+      --budget e2e=200 --max-seconds 215
+    step fast_foda 230 $py -m experiments.bench --out "$work/fast_foda/res" --sections e2e --env-counts 16 \
+      --e2e-method foda --budget e2e=200 --max-seconds 215
+    ;;
+  fastlearn)
+    step fast_learn 230 $py -m experiments.bench --out "$work/fast_learn/res" --sections updates seeds \
+      --methods foda --seed-counts 32 --budget updates=110 --budget seeds=100 --max-seconds 215
     step fast_sim 200 $py -m experiments.bench --out "$work/fast_sim/res" --sections sim --env-counts 1024 \
       --budget sim=170 --max-seconds 185
     ;;
@@ -168,6 +177,6 @@ case $stage in
   rho)
     rho_run
     ;;
-  *) echo "unknown stage $stage (core, trainer, smoke, bench, peer, flags, scale, fast, compare, speed, extra, rho, next)"; exit 2 ;;
+  *) echo "unknown stage $stage (core, trainer, smoke, bench, peer, flags, scale, fast, fastlearn, compare, speed, extra, rho, next)"; exit 2 ;;
 esac
 log "stage $stage done"

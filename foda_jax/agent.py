@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from typing import NamedTuple, Optional
 
+import jax.numpy as jnp
 import optax
 
 from foda_jax import envs, networks, sac
@@ -55,16 +56,17 @@ def build(cfg: Config, spec: Optional[EnvSpec] = None) -> Agent:
     cfg.validate()
     spec = spec if spec is not None else envs.make(cfg.env, **env_kwargs(cfg))
     learners = cfg.active_learners
-    actor = networks.Actor(cfg.hidden, spec.act_dim)
-    critic = networks.Critic(cfg.hidden)
+    dt = jnp.dtype(cfg.matmul_dtype)
+    actor = networks.Actor(cfg.hidden, spec.act_dim, dtype=dt)
+    critic = networks.Critic(cfg.hidden, dtype=dt)
     return Agent(
         cfg=cfg,
         spec=spec,
         actor=actor,
         critic=critic,
-        disc=networks.PairNet(cfg.hidden) if "disc" in learners else None,
-        value=networks.StateNet(cfg.hidden) if "value" in learners else None,
-        errnet=networks.PairNet(cfg.hidden, nonneg=True) if "errnet" in learners else None,
+        disc=networks.PairNet(cfg.hidden, dtype=dt) if "disc" in learners else None,
+        value=networks.StateNet(cfg.hidden, dtype=dt) if "value" in learners else None,
+        errnet=networks.PairNet(cfg.hidden, nonneg=True, dtype=dt) if "errnet" in learners else None,
         actor_tx=adam(cfg.actor_lr, cfg.flat_adam),
         critic_tx=adam(cfg.critic_lr, cfg.flat_adam),
         losses=sac.make_losses(actor, critic, spec.act_dim),

@@ -88,6 +88,8 @@ def parser() -> argparse.ArgumentParser:
     a("--foda-norm", choices=["paper", "code"], default="paper", help="FoDA eta normalisation")
     a("--backend", default="mjx", help="Brax backend (mjx, generalized, positional, spring)")
     a("--flat-adam", action="store_true", help="Adam over raveled parameters (same maths, fewer kernels)")
+    a("--matmul-dtype", choices=["float32", "bfloat16"], default="float32",
+      help="dtype of the networks' matmuls (bfloat16: bf16 matmuls, float32 parameters and losses)")
     a("--update-unroll", type=int, default=1, metavar="N",
       help="unroll the scan over an iteration's gradient updates N times (same maths, fewer loop trips; "
            "may change on --resume)")
@@ -169,7 +171,7 @@ def config_from_args(args) -> Config:
                  updates_per_step=args.updates_per_step, gamma=args.gamma, tau=args.tau,
                  foda_norm=args.foda_norm, learners=learners, chunk_steps=chunk,
                  eval_episodes=episodes, brax_backend=args.backend, flat_adam=args.flat_adam,
-                 update_unroll=args.update_unroll,
+                 update_unroll=args.update_unroll, matmul_dtype=args.matmul_dtype,
                  debug_nan_at_step=args.debug_nan_at_step, **preset)
     return check_limits(cfg)
 

@@ -21,6 +21,7 @@ from flax import struct
 
 METHODS = ("sac", "lfiw", "foda", "remert", "remern", "per")
 FODA_NORMS = ("paper", "code")
+MATMUL_DTYPES = ("float32", "bfloat16")
 # Which auxiliary learners each method needs (static: decides what is built).
 LEARNERS = {
     "sac": frozenset(),
@@ -71,6 +72,10 @@ class Config:
     # (lax.scan unroll): the same maths, fewer loop trips on the device;
     # 1 = a rolled loop. Speed only, so a resumed run may change it.
     update_unroll: int = 1
+    # dtype the networks' dense layers compute in: "float32", or "bfloat16"
+    # (bf16 matmuls; parameters, optimiser states and losses stay float32).
+    # Changes results at bf16 rounding, so a resume may not change it.
+    matmul_dtype: str = "float32"
     # chunking of the jitted scan for the host driver
     chunk_steps: int = 1_000
     eval_episodes: int = 5
@@ -112,6 +117,8 @@ class Config:
             raise ConfigError("gamma must be in (0,1) and tau in (0,1]")
         if self.warmup_steps < 0:
             raise ConfigError(f"warmup_steps must be >= 0, got {self.warmup_steps}")
+        if self.matmul_dtype not in MATMUL_DTYPES:
+            raise ConfigError(f"matmul_dtype must be one of {', '.join(MATMUL_DTYPES)}, got {self.matmul_dtype!r}")
         if self.update_unroll < 1:
             raise ConfigError(f"update_unroll must be >= 1, got {self.update_unroll}")
         return self

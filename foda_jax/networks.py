@@ -2,10 +2,15 @@
 
 All are MLPs over flat float32 inputs. The twin critics are ONE module whose
 parameters carry a leading ensemble axis (``nn.vmap``), not two copies.
+
+``dtype`` (every module) is the dtype the dense layers compute in:
+float32 (the default), or bfloat16 for bf16 matmuls (``Config.matmul_dtype``).
+Parameters stay float32 either way, and every module's outputs are float32,
+so the losses, targets and optimiser states never see bf16.
 """
 from __future__ import annotations
 
-from typing import Sequence, Tuple
+from typing import Any, Sequence, Tuple
 
 import flax.linen as nn
 import jax
@@ -15,16 +20,17 @@ LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
 
 class MLP(nn.Module):
-    """ReLU MLP: [..., in] -> [..., out]."""
+    """ReLU MLP: [..., in] -> [..., out] float32 (layers computed in ``dtype``)."""
 
     hidden: Sequence[int]
     out: int
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, x):
         for h in self.hidden:
-            x = nn.relu(nn.Dense(h)(x))
-        return nn.Dense(self.out)(x)
+            x = nn.relu(nn.Dense(h, dtype=self.dtype)(x))
+        return nn.Dense(self.out, dtype=self.dtype)(x).astype(jnp.float32)
 
 
 class Actor(nn.Module):
@@ -32,10 +38,11 @@ class Actor(nn.Module):
 
     hidden: Sequence[int]
     act_dim: int
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, obs) -> Tuple[jax.Array, jax.Array]:
-        out = MLP(self.hidden, 2 * self.act_dim)(obs)
+        out = MLP(self.hidden, 2 * self.act_dim, self.dtype)(obs)
         mean, log_std = jnp.split(out, 2, axis=-1)
         return mean, jnp.clip(log_std, LOG_STD_MIN, LOG_STD_MAX)
 
@@ -44,10 +51,11 @@ class QNet(nn.Module):
     """One critic: (obs, act) -> Q [...]."""
 
     hidden: Sequence[int]
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, obs, act):
-        return MLP(self.hidden, 1)(jnp.concatenate([obs, act], -1))[..., 0]
+        return MLP(self.hidden, 1, self.dtype)(jnp.concatenate([obs, act], -1))[..., 0]
 
 
 class Critic(nn.Module):
@@ -55,6 +63,7 @@ class Critic(nn.Module):
 
     hidden: Sequence[int]
     n: int = 2
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, obs, act):
@@ -62,17 +71,18 @@ class Critic(nn.Module):
             QNet, variable_axes={"params": 0}, split_rngs={"params": True},
             in_axes=None, out_axes=0, axis_size=self.n,
         )
-        return ens(self.hidden)(obs, act)
+        return ens(self.hidden, self.dtype)(obs, act)
 
 
 class StateNet(nn.Module):
     """Scalar function of the state, V(s) -> [...] (FoDA's value net)."""
 
     hidden: Sequence[int]
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, obs):
-        return MLP(self.hidden, 1)(obs)[..., 0]
+        return MLP(self.hidden, 1, self.dtype)(obs)[..., 0]
 
 
 class PairNet(nn.Module):
@@ -80,10 +90,11 @@ class PairNet(nn.Module):
 
     hidden: Sequence[int]
     nonneg: bool = False
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, obs, act):
-        y = MLP(self.hidden, 1)(jnp.concatenate([obs, act], -1))[..., 0]
+        y = MLP(self.hidden, 1, self.dtype)(jnp.concatenate([obs, act], -1))[..., 0]
         return nn.softplus(y) if self.nonneg else y
 
 

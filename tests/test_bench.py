@@ -34,8 +34,13 @@ def test_quick_mode_writes_table_and_json(tmp_path, capsys):
     rows = result["rows"]
     by_section = {s: [r for r in rows if r["section"] == s] for s in bench.SECTIONS}
     sz = bench.sizes_for(bench.parser().parse_args(ARGV))
-    assert len(by_section["updates"]) == len(sz.hiddens) + 1  # + the flat-adam row
-    assert len(by_section["seeds"]) == len(sz.seed_methods) * len(sz.seed_counts)
+    # + the flat-adam and bf16 rows (one width in quick mode)
+    assert [r["name"].split()[-1] for r in by_section["updates"]] == ["16x16", "flat-adam", "bf16"]
+    assert by_section["updates"][2]["settings"]["matmul_dtype"] == "bfloat16"
+    assert len(by_section["seeds"]) == len(sz.seed_methods) * len(sz.seed_counts) + 1  # + bf16 at the most seeds
+    assert by_section["seeds"][-1]["name"].endswith(" bf16")
+    for r in by_section["updates"] + by_section["seeds"]:  # XLA's flop count and the rate it implies
+        assert r["gflop_per_update"] > 0 and r["tflop_per_s"] > 0, r["name"]
     # + a uniform-action row and an adapter-only row per env at the most envs
     assert len(by_section["sim"]) == len(sz.envs) * (len(sz.env_counts) + 2)
     assert sum(r["name"].endswith(" raw") for r in by_section["sim"]) == len(sz.envs)

@@ -94,6 +94,7 @@ def in_process_cases(run_dir, tmp):
         ("seeds", r + ["--num-seeds=3", "--steps=400"], "cannot change the set of runs"),
         ("env-resume", r + ["--env=pointmass"], "cannot change env"),
         ("lr", r + ["--critic-lr=0.1", "--steps=400"], "cannot change critic_lr"),
+        ("bf16-resume", r + ["--matmul-dtype=bfloat16", "--steps=400"], "cannot change matmul_dtype"),
         ("run-dir", r + ["--run-dir", str(tmp / "elsewhere")], "--run-dir cannot be given with --resume"),
         ("shorter", r + ["--steps=100"], "--steps 100 is below the checkpoint's env step 200"),
         ("chunk", r + ["--steps=400", "--chunk-steps=300"], "--chunk-steps 300 does not divide"),

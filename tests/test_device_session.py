@@ -28,6 +28,7 @@ echo "stub ran $#"
 
 
 def _run(tmp_path, stage):
+    tmp_path.mkdir(parents=True, exist_ok=True)
     stub = tmp_path / "py"
     stub.write_text(STUB)
     stub.chmod(0o755)
@@ -49,22 +50,27 @@ def test_outputs_are_packed_without_checkpoints(tmp_path):
     assert "end   resume rc=0" in (out / "stages.log").read_text()
 
 
-def test_fast_stage_runs_e2e_then_sim_each_in_its_own_step(tmp_path):
-    proc = _run(tmp_path, "fast")
-    assert proc.returncode == 0, proc.stderr
-    log = (tmp_path / "out" / "stages.log").read_text()
-    e2e, sim = log.index("start fast_e2e (limit 300s)"), log.index("start fast_sim (limit 200s)")
-    assert e2e < sim and "end   fast_e2e rc=0" in log and "end   fast_sim rc=0" in log
-    assert "--sections e2e --env-counts 16 --budget e2e=270 --max-seconds 285" in log
-    assert "--sections sim --env-counts 1024 --budget sim=170 --max-seconds 185" in log
-    with tarfile.open(tmp_path / "out" / "bundle.tgz") as t:
-        names = {n.lstrip("./") for n in t.getnames()}
-    assert {"fast_e2e/res/task/runs.csv", "fast_sim/res/task/runs.csv"} <= names
+def test_fast_stages_run_each_step_in_its_own_process(tmp_path):
+    for stage, steps, args in (
+            ("fast", ("fast_e2e", "fast_foda"),
+             ("--sections e2e --env-counts 16 --budget e2e=200 --max-seconds 215",
+              "--e2e-method foda --budget e2e=200 --max-seconds 215")),
+            ("fastlearn", ("fast_learn", "fast_sim"),
+             ("--sections updates seeds --methods foda --seed-counts 32",
+              "--sections sim --env-counts 1024 --budget sim=170 --max-seconds 185"))):
+        proc = _run(tmp_path / stage, stage)
+        assert proc.returncode == 0, proc.stderr
+        log = (tmp_path / stage / "out" / "stages.log").read_text()
+        assert log.index(f"start {steps[0]} (limit") < log.index(f"start {steps[1]} (limit")
+        assert all(f"end   {s} rc=0" in log for s in steps) and all(a in log for a in args)
+        with tarfile.open(tmp_path / stage / "out" / "bundle.tgz") as t:
+            names = {n.lstrip("./") for n in t.getnames()}
+        assert {f"{s}/res/task/runs.csv" for s in steps} <= names
 
 
 def test_unknown_stage_is_refused(tmp_path):
     proc = _run(tmp_path, "nonsense")
-    assert proc.returncode == 2 and "unknown stage" in proc.stdout and " fast," in proc.stdout
+    assert proc.returncode == 2 and "unknown stage" in proc.stdout and " fast, fastlearn," in proc.stdout
 
 
 CACHE_STUB = """#!/bin/bash

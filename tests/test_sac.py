@@ -115,3 +115,49 @@ def test_flat_adam_matches_per_leaf_adam():
         assert moved > 1e-5, name  # the step changed the params
         for x, y in zip(leaves(out[0], name), leaves(out[1], name)):
             np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=0, atol=1e-7, err_msg=name)
+
+
+def test_bf16_matmuls_keep_float32_state_and_track_float32():
+    # matmul_dtype="bfloat16": the dense layers compute in bf16, but every
+    # parameter, optimiser state and metric stays float32, and one FoDA learn
+    # step lands close to the float32 one (bf16 keeps 8 mantissa bits).
+    import dataclasses
+
+    from experiments import bench
+    from foda_jax import train as T
+    from foda_jax.agent import build
+    from foda_jax.config import Config, ConfigError, hyper_for
+
+    base = Config(env="pendulum", method="foda", hidden=(32, 32), batch_size=32, buffer_size=512,
+                  fast_size=64, warmup_steps=0)
+    hyper, out, metrics = hyper_for("foda", 10.0, 5.0, "paper"), [], []
+    for dt in ("float32", "bfloat16"):
+        ag = build(dataclasses.replace(base, matmul_dtype=dt))
+        st0 = T.init_state(ag, jax.random.PRNGKey(0), hyper)
+        st0 = st0.replace(replay=bench.fill_replay(st0.replay, jax.random.PRNGKey(1), 200))
+        st, m = jax.jit(lambda s, ag=ag: T.learn(ag, s, s.env.t))(st0)
+        out.append(st)
+        metrics.append(m)
+    for leaf in jax.tree_util.tree_leaves(out[1]):
+        if jnp.issubdtype(leaf.dtype, jnp.floating):
+            assert leaf.dtype == jnp.float32
+    for k in ("critic_loss", "actor_loss", "v_loss", "disc_loss"):
+        a, b = float(metrics[0][k]), float(metrics[1][k])
+        assert np.isfinite(b) and abs(a - b) <= 0.05 * abs(a) + 1e-3, (k, a, b)
+    leaves = lambda st, name: jax.tree_util.tree_leaves(getattr(st, name).params)  # noqa: E731
+    for name in ("actor", "critic", "disc", "value"):
+        for x, y in zip(leaves(out[0], name), leaves(out[1], name)):
+            np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=0, atol=2e-3, err_msg=name)
+    # the bf16 forward pass differs from float32 (so the option does something)
+    net = networks.MLP((32,), 1, jnp.bfloat16)
+    x = jax.random.normal(jax.random.PRNGKey(2), (8, 5))
+    p = net.init(jax.random.PRNGKey(3), x)
+    y16, y32 = net.apply(p, x), networks.MLP((32,), 1).apply(p, x)
+    assert y16.dtype == jnp.float32 and float(jnp.max(jnp.abs(y16 - y32))) > 0
+    np.testing.assert_allclose(np.asarray(y16), np.asarray(y32), rtol=0.05, atol=0.05)
+    try:
+        dataclasses.replace(base, matmul_dtype="float16").validate()
+    except ConfigError as e:
+        assert "matmul_dtype" in str(e)
+    else:
+        raise AssertionError("float16 accepted")
