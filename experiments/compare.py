@@ -112,6 +112,10 @@ def add_size_flags(p: argparse.ArgumentParser) -> None:
     a("--no-plots", action="store_true", help="skip PNG/table/IQM (run experiments.plot later)")
     a("--host-workers", type=int, default=None, metavar="N",
       help="MetaWorld: step the runs' envs in N worker processes (default: one per run up to the CPU count; 0: none)")
+    a("--flat-adam", action="store_true", help="Adam over raveled parameters (same maths, fewer kernels)")
+    a("--matmul-dtype", choices=["float32", "bfloat16"], default="float32", help="dtype of the networks' matmuls")
+    a("--update-unroll", type=int, default=1, metavar="N",
+      help="unroll the scan over an iteration's updates N times (speed only; may change on --resume)")
 
 
 def parser() -> argparse.ArgumentParser:
@@ -149,7 +153,8 @@ def task_config(args, task: str, methods: Sequence[str]) -> Config:
                   updates_per_step=args.updates_per_step, gamma=args.gamma, tau=args.tau,
                   foda_norm=args.foda_norm, learners=frozenset().union(*(LEARNERS[m] for m in methods)),
                   chunk_steps=chunk, eval_episodes=args.eval_episodes or (5 if builtin else 10),
-                  brax_backend=args.backend, **preset).validate()
+                  brax_backend=args.backend, flat_adam=args.flat_adam, matmul_dtype=args.matmul_dtype,
+                  update_unroll=args.update_unroll, **preset).validate()
 
 
 def variant_name(method: str, eta0: float, sweep_eta0: bool) -> str:
@@ -285,6 +290,19 @@ def task_identity(cfg: Config, spec) -> dict:
     return {"config": c, "labels": spec.labels}
 
 
+# Config fields that change speed, not results: a --resume may change them
+SPEED_ONLY_FIELDS = ("update_unroll",)
+
+
+def comparable_identity(identity: dict) -> dict:
+    """``identity`` as --resume compares it: speed-only fields dropped, and fields
+    added to Config since it was saved filled in at their defaults (older
+    results dirs resume as long as what they ran is unchanged)."""
+    defaults = json.loads(json.dumps(task_identity(Config(), argparse.Namespace(labels=None))["config"]))
+    config = {**defaults, **identity["config"]}
+    return {**identity, "config": {k: v for k, v in config.items() if k not in SPEED_ONLY_FIELDS}}
+
+
 def prepare_task_dir(task_dir: str, identity: dict, resume: bool) -> str:
     """Check ``task_dir`` against ``identity``: returns "done", "resume" or "fresh"."""
     meta = os.path.join(task_dir, "task.json")
@@ -293,8 +311,8 @@ def prepare_task_dir(task_dir: str, identity: dict, resume: bool) -> str:
             raise ConfigError(f"{task_dir} already holds results; pass --resume to continue "
                               "them, or choose another --out")
         with open(meta) as f:
-            old = json.load(f)
-        if old != identity:
+            old = comparable_identity(json.load(f))
+        if old != comparable_identity(identity):
             diff = sorted(k for k in set(old["config"]) | set(identity["config"])
                           if old["config"].get(k) != identity["config"].get(k))
             raise ConfigError(f"--resume: {task_dir} was made with other settings "

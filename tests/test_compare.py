@@ -173,3 +173,26 @@ def test_plot_merges_results_dirs(shared, alone, tmp_path):
     df = pd.read_csv(os.path.join(out, "all_runs.csv"))
     assert len(df) == 16 and set(df["variant"]) == {"sac", "foda"}
     assert os.path.getsize(os.path.join(out, "learning_curves.png")) > 0
+
+
+def test_resume_accepts_older_results_and_speed_only_changes(shared, tmp_path, capsys):
+    """A results dir saved before a Config field existed still resumes (the field at its
+    default), and --update-unroll (speed only) may change on --resume; a real change may not."""
+    import json
+    import shutil
+
+    out = str(tmp_path / "old")
+    shutil.copytree(shared["out"], out)
+    meta = os.path.join(out, "pendulum", "task.json")
+    with open(meta) as f:
+        identity = json.load(f)
+    for field in ("matmul_dtype", "update_unroll"):  # as written before session 6
+        del identity["config"][field]
+    with open(meta, "w") as f:
+        json.dump(identity, f)
+    argv = TINY + ["--methods=sac,foda", f"--out={out}", "--resume", "--no-plots"]
+    assert compare.main(argv + ["--update-unroll=2"]) == 0
+    assert "finished earlier; skipped" in capsys.readouterr().out
+    assert compare.main(argv + ["--matmul-dtype=bfloat16"]) == 2
+    cap = capsys.readouterr()
+    assert "differs in: matmul_dtype" in cap.out + cap.err
