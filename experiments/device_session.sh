@@ -35,7 +35,8 @@
 #            compare budget, $LIMIT (560 s) the step's timeout; also $SUITE (dmc),
 #            $METHODS (sac,lfiw,remert,foda), $CHUNK_STEPS (STEPS/20: pick one whose
 #            iterations divide STEPS/NUM_ENVS, or the last short chunk compiles anew)
-#            and $NAME (compare: the step's name and output folder)
+#            $NAME (compare: the step's name and output folder) and $EXTRA (more compare
+#            flags, word-split, e.g. EXTRA=--matmul-dtype=bfloat16)
 #   speed    jax.profiler summaries of one humanoid chunk (16 envs, 1 update per
 #            env step), with and without the run vmap
 #   extra    resume check on the GPU (straight vs half + resume, pendulum: compiles in seconds)
@@ -160,7 +161,8 @@ case $stage in
       --methods="${METHODS:-sac,lfiw,remert,foda}" \
       --seeds=3 --steps="$steps" --num-envs="$envs" --preset=small --buffer-size=$((steps + 50000)) \
       --fast-size=10000 --checkpoint-every=100000000 --chunk-steps="${CHUNK_STEPS:-$((steps / 20))}" \
-      --eval-every=$((steps / 10)) --eval-episodes=5 --max-minutes="${MAX_MINUTES:-8.6}" --no-progress --out "$work/$name/res"
+      --eval-every=$((steps / 10)) --eval-episodes=5 --max-minutes="${MAX_MINUTES:-8.6}" --no-progress --out "$work/$name/res" \
+      ${EXTRA:-}
     ;;
   speed)
     step profile 200 $py -m experiments.profile_chunk --env humanoid --num-envs 16 --out "$work/profile/res"

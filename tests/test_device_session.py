@@ -27,13 +27,13 @@ echo "stub ran $#"
 """
 
 
-def _run(tmp_path, stage):
+def _run(tmp_path, stage, **extra_env):
     tmp_path.mkdir(parents=True, exist_ok=True)
     stub = tmp_path / "py"
     stub.write_text(STUB)
     stub.chmod(0o755)
     env = dict(os.environ, PY=str(stub), WORK=str(tmp_path / "work"), XLA_CACHE=str(tmp_path / "cache"),
-               XLA_SEED=str(tmp_path / "no_seed"))
+               XLA_SEED=str(tmp_path / "no_seed"), **extra_env)
     return subprocess.run(["bash", SCRIPT, stage, str(tmp_path / "out")], env=env, capture_output=True,
                           text=True, timeout=60)
 
@@ -66,6 +66,14 @@ def test_fast_stages_run_each_step_in_its_own_process(tmp_path):
         with tarfile.open(tmp_path / stage / "out" / "bundle.tgz") as t:
             names = {n.lstrip("./") for n in t.getnames()}
         assert {f"{s}/res/task/runs.csv" for s in steps} <= names
+
+
+def test_compare_stage_takes_extra_flags(tmp_path):
+    proc = _run(tmp_path, "compare", NAME="cmp_bf16", EXTRA="--matmul-dtype=bfloat16 --update-unroll=2")
+    assert proc.returncode == 0, proc.stderr
+    log = (tmp_path / "out" / "stages.log").read_text()
+    assert "start cmp_bf16 (limit 560s)" in log
+    assert "--no-progress --out" in log and "res --matmul-dtype=bfloat16 --update-unroll=2" in log
 
 
 def test_unknown_stage_is_refused(tmp_path):
