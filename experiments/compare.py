@@ -112,10 +112,9 @@ def add_size_flags(p: argparse.ArgumentParser) -> None:
     a("--no-plots", action="store_true", help="skip PNG/table/IQM (run experiments.plot later)")
     a("--host-workers", type=int, default=None, metavar="N",
       help="MetaWorld: step the runs' envs in N worker processes (default: one per run up to the CPU count; 0: none)")
-    a("--flat-adam", action="store_true", help="Adam over raveled parameters (same maths, fewer kernels)")
-    a("--matmul-dtype", choices=["float32", "bfloat16"], default="float32", help="dtype of the networks' matmuls")
-    a("--update-unroll", type=int, default=1, metavar="N",
-      help="unroll the scan over an iteration's updates N times (speed only; may change on --resume)")
+    from foda_jax import cli
+
+    cli.add_speed_flags(p)
 
 
 def parser() -> argparse.ArgumentParser:

@@ -21,8 +21,8 @@ from typing import List, Optional
 import jax
 
 from foda_jax import compile_cache, sharding
-from foda_jax.config import (LEARNERS, METHODS, RESUMABLE_FIELDS, Config, ConfigError, changed_fields,
-                             check_limits, default_eta0, hyper_for)
+from foda_jax.config import (LEARNERS, MATMUL_DTYPES, METHODS, RESUMABLE_FIELDS, Config, ConfigError,
+                             changed_fields, check_limits, default_eta0, hyper_for)
 
 EXIT_OK, EXIT_BAD_INPUT, EXIT_NONFINITE, EXIT_INTERRUPTED = 0, 2, 3, 130
 CHECKPOINT_CHUNKS = 5  # default --checkpoint-every: this many chunks
@@ -60,6 +60,17 @@ def _ints(s: str):
         raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {s!r}")
 
 
+def add_speed_flags(p: argparse.ArgumentParser) -> None:
+    """The speed options (train, compare, sensitivity): --flat-adam, --matmul-dtype, --update-unroll."""
+    a = p.add_argument
+    a("--flat-adam", action="store_true", help="Adam over raveled parameters (same maths, fewer kernels)")
+    a("--matmul-dtype", choices=list(MATMUL_DTYPES), default="float32",
+      help="dtype of the networks' matmuls (bfloat16: bf16 matmuls, float32 parameters and losses)")
+    a("--update-unroll", type=int, default=1, metavar="N",
+      help="unroll the scan over an iteration's gradient updates N times (same maths, fewer loop trips; "
+           "may change on --resume)")
+
+
 def parser() -> argparse.ArgumentParser:
     """The CLI's argument parser (``--help`` documents every flag)."""
     p = argparse.ArgumentParser(prog="python -m foda_jax.train", description=__doc__,
@@ -87,12 +98,7 @@ def parser() -> argparse.ArgumentParser:
     a("--lfiw-temp", type=_floats, default=[5.0], help="LFIW temperature T, comma list sweeps")
     a("--foda-norm", choices=["paper", "code"], default="paper", help="FoDA eta normalisation")
     a("--backend", default="mjx", help="Brax backend (mjx, generalized, positional, spring)")
-    a("--flat-adam", action="store_true", help="Adam over raveled parameters (same maths, fewer kernels)")
-    a("--matmul-dtype", choices=["float32", "bfloat16"], default="float32",
-      help="dtype of the networks' matmuls (bfloat16: bf16 matmuls, float32 parameters and losses)")
-    a("--update-unroll", type=int, default=1, metavar="N",
-      help="unroll the scan over an iteration's gradient updates N times (same maths, fewer loop trips; "
-           "may change on --resume)")
+    add_speed_flags(p)
     a("--chunk-steps", type=int, default=None, help="env steps per jitted chunk")
     a("--eval-every", type=int, default=None, help="env steps between evaluations")
     a("--eval-episodes", type=int, default=None)
