@@ -38,7 +38,8 @@
 #            $NAME (compare: the step's name and output folder) and $EXTRA (more compare
 #            flags, word-split, e.g. EXTRA=--matmul-dtype=bfloat16)
 #   speed    jax.profiler summaries of one humanoid chunk (16 envs, 1 update per
-#            env step), with and without the run vmap
+#            env step), with and without the run vmap; then one cheetah-run chunk at
+#            1024 envs and one update per iteration (where the low-ratio e2e time goes)
 #   extra    resume check on the GPU (straight vs half + resume, pendulum: compiles in seconds)
 #   rho      cheetah-run, sac/lfiw/remert/remern/foda x 1 seed in one program, paper preset, 1 env,
 #            RHO_STEPS (20000) steps: its timing.csv gives docs/scaling.md's rho_shared(5)
@@ -168,6 +169,8 @@ case $stage in
     step profile 200 $py -m experiments.profile_chunk --env humanoid --num-envs 16 --out "$work/profile/res"
     step profile_unbatched 200 $py -m experiments.profile_chunk --env humanoid --num-envs 16 --unbatched \
       --out "$work/profile_unbatched/res"
+    step profile_wide 180 $py -m experiments.profile_chunk --env cheetah-run --num-envs 1024 --ratio low \
+      --out "$work/profile_wide/res"
     ;;
   extra|next)
     # pendulum: three short CLI processes that compile in seconds (an MJX task's compiles would take ~100 s each)
