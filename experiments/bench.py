@@ -259,14 +259,18 @@ def bench_learner(section: str, method: str, hidden, sz: Sizes, repeats: int,
                     obs_act=f"{SYNTH_OBS}/{SYNTH_ACT} (synthetic, cheetah-run dims)",
                     updates_per_call=n, seeds=runs, vmapped=seeds is not None, flat_adam=cfg.flat_adam,
                     matmul_dtype=cfg.matmul_dtype)
-    name = f"{method} {_dims(hidden)}" + ("" if seeds is None else f" x{seeds} seeds") + (
-        f" {variant}" if variant else "")
-    row = rate_row(section, name, settings, n * runs, "updates/s", first, times, run)
+    row = rate_row(section, learner_name(method, hidden, seeds, variant), settings, n * runs, "updates/s", first, times, run)
     row["per_seed"] = row["value"] / runs
     if flops is not None and row.get("value"):
         row["gflop_per_update"] = flops / (n * runs) / 1e9
         row["tflop_per_s"] = row["gflop_per_update"] * row["value"] / 1e3
     return row
+
+
+def learner_name(method: str, hidden, seeds: Optional[int] = None, variant: str = "") -> str:
+    """The row name of a learner row, e.g. ``foda 256x256 x32 seeds bf16``."""
+    return f"{method} {_dims(hidden)}" + ("" if seeds is None else f" x{seeds} seeds") + (
+        f" {variant}" if variant else "")
 
 
 def program_flops(fn: Callable, *args) -> Optional[float]:
@@ -740,8 +744,7 @@ def learner_items(ctx: Ctx, section: str) -> List[Tuple[str, Callable[[], Dict[s
     sz, rep = ctx.sz, ctx.repeats
 
     def item(m, h, seeds=None, variant=""):
-        name = f"{m} {_dims(h)}" + ("" if seeds is None else f" x{seeds} seeds") + (f" {variant}" if variant else "")
-        return name, functools.partial(bench_learner, section, m, h, sz, rep, seeds, variant)
+        return learner_name(m, h, seeds, variant), functools.partial(bench_learner, section, m, h, sz, rep, seeds, variant)
 
     if section == "seeds":
         h, top = sz.hiddens[0], max(sz.seed_counts)
