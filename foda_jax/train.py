@@ -114,23 +114,52 @@ def _sample(ag: Agent, st: TrainState, key: Array):
     return idx, fast
 
 
-def compute_weights(ag: Agent, st: TrainState, batch: Transition, idx: Array,
-                    running_t: Array, key: Array) -> Tuple[Array, Dict[str, Array]]:
+def _disc_step(ag: Agent, st: TrainState, batch: Transition, fast: Transition):
+    """LFIW discriminator update from ONE forward over the rows [fast; batch].
+
+    fast, batch: [N] transitions each, so the forward has 2N rows. Returns
+    (updated disc Learner, slow_logits [N] of ``batch`` under the params
+    BEFORE the update (stop-gradient; omega's input), losses), or
+    (None, None, {}) when no discriminator is compiled in.
+    """
+    if ag.disc is None:
+        return st.disc, None, {}
+    n = fast.reward.shape[0]
+    obs = jnp.concatenate([fast.obs, batch.obs])
+    action = jnp.concatenate([fast.action, batch.action])
+
+    def d_loss(p):
+        logits = ag.disc.apply(p, obs, action)  # [2N]: fast rows, then slow rows
+        loss, acc = W.discriminator_loss(logits[:n], logits[n:])
+        return loss, (acc, logits[n:])
+    (loss, (acc, slow_logits)), g = jax.value_and_grad(d_loss, has_aux=True)(st.disc.params)
+    disc = sac.apply_grads(st.disc, g, ag.critic_tx)
+    return disc, jax.lax.stop_gradient(slow_logits), dict(disc_loss=loss, disc_acc=acc)
+
+
+def compute_weights(ag: Agent, st: TrainState, batch: Transition, idx: Array, running_t: Array,
+                    key: Array, slow_logits: Optional[Array] = None) -> Tuple[Array, Dict[str, Array]]:
     """The critic weights w [N] for this batch and their diagnostics.
 
     Each factor is computed only if its learner is compiled in, and applied
     only where its Hyper coefficient switches it on (see foda_jax.weighting).
+    ``slow_logits`` [N] are the discriminator's logits of ``batch`` under
+    ``st.disc.params`` (``learn`` passes those of :func:`_disc_step`); None
+    computes them here.
     """
     cfg, h = ag.cfg, st.hyper
     L = cfg.active_learners
-    w = jnp.ones(batch.reward.shape, jnp.float32)
+    n = batch.reward.shape[0]
+    w = jnp.ones((n,), jnp.float32)
     m: Dict[str, Array] = {}
     if "disc" in L:
-        om = W.omega(ag.disc.apply(st.disc.params, batch.obs, batch.action), h.lfiw_temp)
-        w = w * W.select(h.omega_on, om)
+        if slow_logits is None:
+            slow_logits = ag.disc.apply(st.disc.params, batch.obs, batch.action)
+        w = w * W.select(h.omega_on, W.omega(slow_logits, h.lfiw_temp))
     if "value" in L:
-        v = lambda o: ag.value.apply(st.value.params, o)  # noqa: E731
-        delta = W.foda_delta(batch.ret, batch.terminated, v(batch.next_obs), v(batch.s0))
+        # V(s') and V(s0): one forward over the 2N rows [next_obs; s0]
+        v = ag.value.apply(st.value.params, jnp.concatenate([batch.next_obs, batch.s0]))
+        delta = W.foda_delta(batch.ret, batch.terminated, v[:n], v[n:])
         factor = W.foda_factor_paper if cfg.foda_norm == "paper" else W.foda_factor_code
         f, eta = factor(delta, h.inv_eta0)
         w = w * f
@@ -173,17 +202,12 @@ def _sac_step(ag: Agent, st: TrainState, batch: Transition, w: Array, keys):
     return st, out, abs_td
 
 
-def _aux_step(ag: Agent, st: TrainState, batch: Transition, fast: Transition,
-              abs_td: Array, wm: Dict[str, Array], key: Array):
-    """Discriminator, value-net and error-net updates. Returns (state, losses)."""
+def _aux_step(ag: Agent, st: TrainState, batch: Transition, abs_td: Array, wm: Dict[str, Array]):
+    """Value-net and error-net updates (batch [N]). Returns (state, losses).
+
+    (The discriminator's update is :func:`_disc_step`.)
+    """
     cfg, tx, out = ag.cfg, ag.critic_tx, {}
-    if ag.disc is not None:
-        def d_loss(p):
-            return W.discriminator_loss(ag.disc.apply(p, fast.obs, fast.action),
-                                        ag.disc.apply(p, batch.obs, batch.action))
-        (loss, acc), g = jax.value_and_grad(d_loss, has_aux=True)(st.disc.params)
-        st = st.replace(disc=sac.apply_grads(st.disc, g, tx))
-        out.update(disc_loss=loss, disc_acc=acc)
     if ag.value is not None:
         y = W.value_target(batch.reward, batch.terminated,
                            ag.value.apply(st.value.target, batch.next_obs), cfg.gamma)
@@ -220,13 +244,16 @@ def learn(ag: Agent, st: TrainState, running_t: Array) -> Tuple[TrainState, Dict
     running_t [num_envs] is the envs' current episode step (ReMERT's h for
     unfinished episodes). Returns the new state and scalar metrics.
     """
-    key, k_s, k_w, k_t, k_a, k_x = jax.random.split(st.key, 6)
+    key, k_s, k_w, k_t, k_a, _ = jax.random.split(st.key, 6)  # 6: keeps the key streams
     st = st.replace(key=key)
     idx, fidx = _sample(ag, st, k_s)
     batch, fast = replay.gather(st.replay, idx), replay.gather(st.replay, fidx)
-    w, wm = compute_weights(ag, st, batch, idx, running_t, k_w)
+    disc, slow_logits, dm = _disc_step(ag, st, batch, fast)
+    w, wm = compute_weights(ag, st, batch, idx, running_t, k_w, slow_logits)
+    st = st.replace(disc=disc)  # the SAC step never reads the discriminator
     st, m, abs_td = _sac_step(ag, st, batch, w, (k_t, k_a))
-    st, am = _aux_step(ag, st, batch, fast, abs_td, wm, k_x)
+    st, am = _aux_step(ag, st, batch, abs_td, wm)
+    m.update(dm)
     m.update(am)
     if "per" in ag.cfg.active_learners:
         st = st.replace(replay=replay.set_priority(st.replay, idx, abs_td + 1e-6))

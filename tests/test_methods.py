@@ -167,3 +167,49 @@ def test_per_trains_pendulum_with_finite_losses():
     for k, v in m.items():
         assert np.all(np.isfinite(np.asarray(v)[cfg.warmup_steps:])), k
     assert float(jnp.max(st.replay.priority)) > 0
+
+
+def test_foda_learn_step_matches_a_reference_with_separate_forwards():
+    # learn runs the discriminator once over [fast; batch] and V once over
+    # [next_obs; s0]; the reference here runs each half as its own forward.
+    from experiments import bench
+    from foda_jax import sac
+
+    cfg = tiny(method="foda", warmup_steps=0, buffer_size=512, fast_size=64)
+    ag = build(cfg)
+    st0 = T.init_state(ag, jax.random.PRNGKey(0), hyper_for("foda", 10.0, 5.0, "paper"))
+    st0 = st0.replace(replay=bench.fill_replay(st0.replay, jax.random.PRNGKey(1), 200))
+    st1, m = jax.jit(lambda s: T.learn(ag, s, s.env.t))(st0)
+
+    @jax.jit
+    def reference(st):
+        h = st.hyper
+        _, k_s, _, k_t, k_a, _ = jax.random.split(st.key, 6)
+        idx, fidx = T._sample(ag, st, k_s)
+        batch, fast = replay.gather(st.replay, idx), replay.gather(st.replay, fidx)
+
+        def d_loss(p):
+            return W.discriminator_loss(ag.disc.apply(p, fast.obs, fast.action),
+                                        ag.disc.apply(p, batch.obs, batch.action))
+        (loss, acc), g = jax.value_and_grad(d_loss, has_aux=True)(st.disc.params)
+        disc = sac.apply_grads(st.disc, g, ag.critic_tx)
+        omega = W.omega(ag.disc.apply(st.disc.params, batch.obs, batch.action), h.lfiw_temp)
+        v = lambda o: ag.value.apply(st.value.params, o)  # noqa: E731
+        delta = W.foda_delta(batch.ret, batch.terminated, v(batch.next_obs), v(batch.s0))
+        f, eta = W.foda_factor_paper(delta, h.inv_eta0)
+        w = omega * f
+        critic = T._sac_step(ag, st, batch, w, (k_t, k_a))[0].critic
+        ref = dict(disc_loss=loss, disc_acc=acc, eta=eta, delta_mean=jnp.mean(delta), f_min=jnp.min(f),
+                   w_mean=jnp.mean(w), w_std=jnp.std(w), w_max=jnp.max(w))
+        return disc, critic, ref
+
+    disc, critic, ref = reference(st0)
+    assert float(ref["w_std"]) > 0.05  # omega and f really vary over the batch
+    for k, v in ref.items():
+        np.testing.assert_allclose(np.asarray(m[k]), np.asarray(v), rtol=1e-5, atol=1e-6, err_msg=k)
+    for name, got, want in (("disc", st1.disc.params, disc.params), ("critic", st1.critic.params, critic.params)):
+        for x, y in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want)):
+            np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-6, err_msg=name)
+    moved = max(float(jnp.max(jnp.abs(x - y))) for x, y in
+                zip(jax.tree_util.tree_leaves(st1.disc.params), jax.tree_util.tree_leaves(st0.disc.params)))
+    assert moved > 1e-5  # the discriminator was updated
