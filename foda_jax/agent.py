@@ -43,9 +43,9 @@ def adam(lr: float, flat: bool) -> optax.GradientTransformation:
     Adam is elementwise, so raveling changes only float rounding (XLA fuses
     the two programs differently; tests/test_sac.py checks one update agrees
     to 1e-7); it turns one small update per parameter leaf into one update
-    per network: fewer kernels (on a 2-core CPU, 336 instead of 373 fusions
-    in a FoDA learn step; the GPU effect is what ``experiments.bench``'s
-    ``flat-adam`` row measures).
+    per network: fewer kernels (2-core CPU, jax 0.10.2, ``Config(method='foda')``:
+    343 instead of 380 ``fusion(`` instructions in the compiled learn step;
+    the GPU effect is what ``experiments.bench``'s ``flat-adam`` row measures).
     """
     tx = optax.adam(lr)
     return optax.flatten(tx) if flat else tx
