@@ -251,7 +251,7 @@ def bench_learner(section: str, method: str, hidden, sz: Sizes, repeats: int,
     init, run = learner_programs(ag, n, seeds, sz.jit_init)
     key = jax.random.PRNGKey(0)
     state = init(key if seeds is None else jax.random.split(key, seeds))
-    flops = program_flops(run, state)
+    flops = program_flops(one_update_program(ag, seeds), state)
     state, first, times = measure(run, state, repeats)
     del state
     runs = 1 if seeds is None else seeds
@@ -262,7 +262,7 @@ def bench_learner(section: str, method: str, hidden, sz: Sizes, repeats: int,
     row = rate_row(section, learner_name(method, hidden, seeds, variant), settings, n * runs, "updates/s", first, times, run)
     row["per_seed"] = row["value"] / runs
     if flops is not None and row.get("value"):
-        row["gflop_per_update"] = flops / (n * runs) / 1e9
+        row["gflop_per_update"] = flops / runs / 1e9
         row["tflop_per_s"] = row["gflop_per_update"] * row["value"] / 1e3
     return row
 
@@ -273,13 +273,24 @@ def learner_name(method: str, hidden, seeds: Optional[int] = None, variant: str 
         f" {variant}" if variant else "")
 
 
+def one_update_program(ag: Agent, seeds: Optional[int]) -> Callable:
+    """jit of ONE ``learn`` step (vmapped over runs if ``seeds``), no loop: what the flop count reads.
+
+    XLA's cost analysis counts a ``while`` body once whatever its trip count
+    (checked on the CPU, jax 0.10.2: a 1-update and a 10-update scan both
+    count 0.59 GFLOP for SAC), so the timed scan's count would be wrong by its
+    length; a loop-free program's count is exact.
+    """
+    def one(st):
+        return T.learn(ag, st, st.env.t)
+    return jax.jit(one if seeds is None else jax.vmap(one))
+
+
 def program_flops(fn: Callable, *args) -> Optional[float]:
     """XLA's floating-point operation count of one call of jitted ``fn`` (None if unavailable).
 
-    From ``fn.lower(*args).compile().cost_analysis()``: the compiler's
-    count for the compiled program (loops counted by trip count), so flops
-    per update = this / updates per call. Compiles ``fn`` once more (the
-    executable is cached for the timed calls).
+    From ``fn.lower(*args).compile().cost_analysis()`` (compiles ``fn``);
+    give it a loop-free program (:func:`one_update_program`).
     """
     try:
         cost = fn.lower(*args).compile().cost_analysis()

@@ -130,6 +130,31 @@ def test_unbatched_chunk_matches_the_driver_chunk():
         np.testing.assert_allclose(np.asarray(x, np.float64), np.asarray(y, np.float64), rtol=1e-4, atol=1e-4)
 
 
+def test_flop_count_is_per_update_whatever_the_scan_length_and_seed_count():
+    """One learn step's flops: a hand count of its matmuls bounds it; two vmapped seeds count twice one."""
+    import dataclasses
+
+    import jax
+
+    from foda_jax.agent import build
+
+    sz = dataclasses.replace(bench.QUICK, buffer=1024, seed_buffer=1024)
+    cfg = bench.learner_config("sac", (32, 32), sz, sz.buffer, "")
+    ag = build(cfg, bench.synthetic_spec())
+    init, _ = bench.learner_programs(ag, 3, None)
+    one = bench.program_flops(bench.one_update_program(ag, None), init(jax.random.PRNGKey(0)))
+    init2, _ = bench.learner_programs(ag, 3, 2)
+    two = bench.program_flops(bench.one_update_program(ag, 2), init2(jax.random.split(jax.random.PRNGKey(0), 2)))
+    assert two == pytest.approx(2 * one, rel=0.02)
+    # matmul flops alone (2 per multiply-add), forward units of a SAC update: target actor 1 + target
+    # twin Q 2 + critic fwd+bwd 2x3 + actor fwd+bwd 3 + twin Q in the actor loss fwd+bwd(input) ~2x2
+    o, a, h, b = bench.SYNTH_OBS, bench.SYNTH_ACT, 32, cfg.batch_size
+    q = 2 * b * ((o + a) * h + h * h + h)
+    pi = 2 * b * (o * h + h * h + h * 2 * a)
+    lower = 2 * q + 3 * pi + 6 * q + 4 * q
+    assert lower < one < 2 * lower, (one, lower)
+
+
 def test_profile_chunk_writes_its_report(tmp_path):
     """experiments.profile_chunk on a tiny pendulum row: the trace is read back and summarised."""
     from experiments import profile_chunk
