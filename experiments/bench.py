@@ -827,6 +827,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--e2e-method", default="sac", help="method of the e2e rows")
     p.add_argument("--seed-counts", type=_ints, default=None, help="seed counts of the seeds section, e.g. 1,8")
     p.add_argument("--env-counts", type=_ints, default=None, help="env counts of the sim and e2e rows, e.g. 16,1024")
+    p.add_argument("--envs", default=None,
+                   help="envs of the sim and e2e rows, comma separated (default humanoid,cheetah-run)")
     p.add_argument("--compile-cache", default=None, metavar="DIR",
                    help="persistent XLA compilation cache (speeds up a rerun; '1st call s' then shrinks)")
     return p
@@ -844,12 +846,18 @@ def _ints(text: str) -> Tuple[int, ...]:
 
 
 def sizes_for(args: argparse.Namespace) -> Sizes:
-    """QUICK or FULL, with the --seed-counts / --env-counts overrides applied."""
+    """QUICK or FULL, with the --seed-counts / --env-counts / --envs overrides applied."""
     sz = QUICK if args.quick else FULL
     if args.seed_counts:
         sz = dataclasses.replace(sz, seed_counts=args.seed_counts)
     if args.env_counts:
         sz = dataclasses.replace(sz, env_counts=args.env_counts, e2e_counts=args.env_counts)
+    if args.envs:
+        envs = tuple(e for e in args.envs.split(",") if e)
+        bad = [e for e in envs if e not in sz.envs]
+        if bad or not envs:
+            raise ValueError(f"unknown --envs {','.join(bad) or args.envs!r}; valid: {', '.join(sz.envs)}")
+        sz = dataclasses.replace(sz, envs=envs)
     if any(sz.buffer % n for n in sz.e2e_counts):
         raise ValueError(f"env counts must divide the buffer size {sz.buffer}, got {sz.e2e_counts}")
     return sz

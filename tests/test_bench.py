@@ -81,11 +81,13 @@ def test_cli_rejects_unknown_section_budget_and_method(capsys):
         bench.parse_budgets(bench.BUDGETS, ["e2e"])
     assert bench.parse_budgets(bench.BUDGETS, ["e2e=5"])["e2e"] == 5.0
     for argv in (["--sections", "nope"], ["--methods", "sac,bogus"], ["--budget", "x=1"],
-                 ["--env-counts", "3"], ["--seed-counts", "0"]):
+                 ["--env-counts", "3"], ["--seed-counts", "0"], ["--envs", "cheetah-runn"]):
         with pytest.raises(SystemExit) as e:
             bench.main(["--quick"] + argv)
         assert e.value.code == 2
     assert "unknown method" in capsys.readouterr().err
+    only = bench.sizes_for(bench.parser().parse_args(["--envs", "cheetah-run", "--env-counts", "1024"]))
+    assert only.envs == ("cheetah-run",) and only.env_counts == (1024,)
 
 
 def test_e2e_plan_leads_with_peer_row_and_low_ratio_is_one_update_per_iteration():
