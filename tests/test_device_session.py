@@ -57,11 +57,15 @@ def test_fast_stages_run_each_step_in_its_own_process(tmp_path):
               "--e2e-method foda --budget e2e=200 --max-seconds 215")),
             ("fastlearn", ("fast_learn", "fast_sim"),
              ("--sections updates seeds --methods foda --seed-counts 32",
-              "--sections sim --env-counts 1024 --budget sim=170 --max-seconds 185"))):
+              "--sections sim --env-counts 1024 --budget sim=170 --max-seconds 185")),
+            ("priority", ("prio_e2e", "prio_seeds", "prio_sim"),
+             ("--env-counts 16 --envs humanoid", "--sections seeds --seed-counts 32",
+              "--env-counts 1024 --envs cheetah-run"))):
         proc = _run(tmp_path / stage, stage)
         assert proc.returncode == 0, proc.stderr
         log = (tmp_path / stage / "out" / "stages.log").read_text()
-        assert log.index(f"start {steps[0]} (limit") < log.index(f"start {steps[1]} (limit")
+        starts = [log.index(f"start {s} (limit") for s in steps]
+        assert starts == sorted(starts)
         assert all(f"end   {s} rc=0" in log for s in steps) and all(a in log for a in args)
         with tarfile.open(tmp_path / stage / "out" / "bundle.tgz") as t:
             names = {n.lstrip("./") for n in t.getnames()}
