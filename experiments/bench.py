@@ -279,7 +279,8 @@ def one_update_program(ag: Agent, seeds: Optional[int]) -> Callable:
     XLA's cost analysis counts a ``while`` body once whatever its trip count
     (checked on the CPU, jax 0.10.2: a 1-update and a 10-update scan both
     count 0.59 GFLOP for SAC), so the timed scan's count would be wrong by its
-    length; a loop-free program's count is exact.
+    length; a loop-free program's count is exact. It costs one more compile
+    per learner row (of one update: seconds), outside the timed calls.
     """
     def one(st):
         return T.learn(ag, st, st.env.t)

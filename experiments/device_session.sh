@@ -30,7 +30,7 @@
 #   fastlearn  the learner variants (foda plain / flat-adam / bf16 at both widths; foda and sac
 #            x32 seeds, foda x32 bf16), then the simulator at 1024 envs (zero actions, uniform
 #            random actions, the adapter alone); about 7 minutes
-#   priority the three open questions of issue 9 in one ~5-minute call, for when device time is
+#   priority the three open questions of issue 9 in one ~6.5-minute call, for when device time is
 #            scarce: humanoid n=16 sac plain vs unroll=16 (launch-bound?), foda/sac x32 seeds
 #            plus foda x32 bf16, cheetah-run n=1024 simulator with zero vs uniform actions
 #   compare  $TASKS (cheetah-run), 4 methods x 3 seeds in one program per task,
