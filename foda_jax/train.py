@@ -123,7 +123,7 @@ def _disc_step(ag: Agent, st: TrainState, batch: Transition, fast: Transition):
     (None, None, {}) when no discriminator is compiled in.
     """
     if ag.disc is None:
-        return st.disc, None, {}
+        return None, None, {}
     n = fast.reward.shape[0]
     obs = jnp.concatenate([fast.obs, batch.obs])
     action = jnp.concatenate([fast.action, batch.action])
