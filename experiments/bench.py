@@ -429,9 +429,12 @@ def e2e_plan(sz: Sizes, method: str = "sac") -> List[Dict[str, Any]]:
     envs; the same as the first at one env, so not repeated). The peer's
     setting also gets an ``unroll`` row (the same chunk with the scan over
     an iteration's updates fully unrolled, ``Config.update_unroll`` =
-    updates per iteration) and an ``unbatched`` row: the same chunk compiled
-    without the run vmap (one run), which prices the vmap over a run axis of
-    size 1. Run order: the peer's setting plain, unroll, unbatched, then the rest.
+    updates per iteration), an ``unroll steady`` row (that chunk as the
+    driver runs it once warm-up is over: compiled without the warm-up test,
+    ``train.make_chunk``'s "learning" phase) and an ``unbatched`` row: the
+    same chunk compiled without the run vmap (one run), which prices the vmap
+    over a run axis of size 1. Run order: the peer's setting plain, unroll,
+    unroll steady, unbatched, then the rest.
     """
     plan = []
     for env in sz.envs:
@@ -441,6 +444,7 @@ def e2e_plan(sz: Sizes, method: str = "sac") -> List[Dict[str, Any]]:
             if env == sz.peer_env and n == sz.peer_envs:
                 ups = Config(num_envs=n, updates_per_step=1.0).updates_per_iter
                 plan.append(dict(plain, unroll=ups))  # the updates' scan fully unrolled
+                plan.append(dict(plain, unroll=ups, steady=True))  # ... and no warm-up test compiled
                 plan.append(dict(plain, unbatched=True))  # the same chunk without the run vmap
             if n > 1:
                 plan.append(dict(env=env, num_envs=n, ratio=f"1/{n}", ups=1.0 / n, method=method))
@@ -448,30 +452,31 @@ def e2e_plan(sz: Sizes, method: str = "sac") -> List[Dict[str, Any]]:
 
 
 def _e2e_tier(p: Dict[str, Any], sz: Sizes) -> int:
-    """Run order of an e2e row: 0 = the peer comparison's, 1 its unroll row, 2 its unbatched row,
-    then many envs at the low ratio, ..."""
+    """Run order of an e2e row: 0 = the peer comparison's, 1 its unroll row, 2 unroll steady,
+    3 its unbatched row, then many envs at the low ratio, ..."""
     n, one = p["num_envs"], p["ratio"] == "1"
     if p["env"] == sz.peer_env and n == sz.peer_envs and one:
-        return 2 if p.get("unbatched") else 1 if p.get("unroll") else 0
+        return 3 if p.get("unbatched") else 2 if p.get("steady") else 1 if p.get("unroll") else 0
     big, small = max(sz.e2e_counts), min(sz.e2e_counts)
     if n == big and not one:
-        return 3
-    if n == small:
         return 4
-    return 5 if one and n != big else 6
+    if n == small:
+        return 5
+    return 6 if one and n != big else 7
 
 
 def e2e_config(p: Dict[str, Any], sz: Sizes) -> Tuple[Config, int]:
     """(Config, iterations per timed chunk) of one e2e row.
 
     The chunk length scales inversely with the work per iteration
-    (updates + ~4 for the env step); warm-up ends within the first untimed chunk.
+    (updates + ~4 for the env step); warm-up ends within the first untimed chunk
+    (a ``steady`` row: with it, so that chunk is all warm-up).
     ``p["unroll"]`` (default 1) is ``Config.update_unroll``.
     """
     n = p["num_envs"]
     probe = Config(num_envs=n, updates_per_step=p["ups"])
     iters = max(2, min(sz.e2e_max_iters, round(sz.e2e_work / (probe.updates_per_iter + 4))))
-    warmup = n * max(1, min(iters // 2, math.ceil(sz.batch / n)))
+    warmup = n * (iters if p.get("steady") else max(1, min(iters // 2, math.ceil(sz.batch / n))))
     cfg = Config(env=p["env"], method=p["method"], num_envs=n, updates_per_step=p["ups"],
                  warmup_steps=warmup, batch_size=sz.batch, buffer_size=sz.buffer,
                  fast_size=min(sz.fast, sz.buffer), hidden=tuple(sz.e2e_hidden), chunk_steps=iters * n,
@@ -482,7 +487,8 @@ def e2e_config(p: Dict[str, Any], sz: Sizes) -> Tuple[Config, int]:
 def e2e_name(p: Dict[str, Any]) -> str:
     """The row name of an e2e plan entry, e.g. ``humanoid n=16 ups=1 unroll=16``."""
     return (f"{p['env']} n={p['num_envs']} ups={p['ratio']}"
-            + (f" unroll={p['unroll']}" if p.get("unroll") else "") + (" unbatched" if p.get("unbatched") else ""))
+            + (f" unroll={p['unroll']}" if p.get("unroll") else "") + (" steady" if p.get("steady") else "")
+            + (" unbatched" if p.get("unbatched") else ""))
 
 
 def unbatched_chunk(ag: Agent, iters: int) -> Callable:
@@ -500,17 +506,28 @@ def unbatched_chunk(ag: Agent, iters: int) -> Callable:
 
 
 def bench_e2e(p: Dict[str, Any], sz: Sizes, repeats: int, specs: SpecCache) -> Dict[str, Any]:
-    """One ``e2e`` row: env-steps/s of the driver's jitted chunk (one run, vmapped as in training)."""
+    """One ``e2e`` row: env-steps/s of the driver's jitted chunk (one run, vmapped as in training).
+
+    A ``steady`` row first runs one warm-up-only chunk (untimed, its wall in
+    ``warmup_chunk_s``), then times the learning-only chunk the driver runs
+    after warm-up; the other rows time the chunk with the warm-up test.
+    """
     cfg, iters = e2e_config(p, sz)
     ag = build(cfg, specs.get(cfg.env))
     progs = driver.Programs(ag, iters, eval_episodes=1)
-    chunk = unbatched_chunk(ag, iters) if p.get("unbatched") else progs.chunk
+    chunk = (unbatched_chunk(ag, iters) if p.get("unbatched") else
+             progs.chunk_of(iters, "learning") if p.get("steady") else progs.chunk)
     keys = jax.random.PRNGKey(0)[None]
     hypers = driver.stack_hypers([hyper_for(cfg.method)])
     if sz.jit_init:
         state = progs.init(keys, hypers)
     else:
         state = stack_runs(eager(lambda: T.init_state(ag, keys[0], hyper_for(cfg.method)))(), keys)
+    extra = {}
+    if p.get("steady"):
+        t0 = time.perf_counter()
+        state = jax.block_until_ready(progs.chunk_of(iters, "warmup")(state))[0]
+        extra["warmup_chunk_s"] = time.perf_counter() - t0
     state, first, times = measure(chunk, state, repeats)
     timed_from = (int(jnp.ravel(state.step)[0]) - repeats * iters) * cfg.num_envs
     learning = timed_from >= cfg.warmup_steps
@@ -520,10 +537,10 @@ def bench_e2e(p: Dict[str, Any], sz: Sizes, repeats: int, specs: SpecCache) -> D
                     updates_per_iter=cfg.updates_per_iter, hidden=_dims(cfg.hidden), batch=cfg.batch_size,
                     buffer=cfg.buffer_size, warmup_steps=cfg.warmup_steps, iters_per_chunk=iters,
                     env_steps_per_chunk=steps, runs=1, run_vmap=not p.get("unbatched", False),
-                    update_unroll=cfg.update_unroll)
+                    update_unroll=cfg.update_unroll, chunk_phase="learning" if p.get("steady") else "any")
     name = e2e_name(p)
     row = rate_row("e2e", name, settings, steps, "env-steps/s", first, times, chunk,
-                   learning_in_timed_window=bool(learning), timed_from_env_step=timed_from)
+                   learning_in_timed_window=bool(learning), timed_from_env_step=timed_from, **extra)
     row["updates_per_s"] = row["value"] * cfg.updates_per_iter / cfg.num_envs
     if not learning:
         row["status"] = "ok (WARNING: warm-up not over before timing)"
@@ -799,7 +816,8 @@ def compare_peer(rows: Sequence[Dict[str, Any]], sz: Sizes, method: str) -> Dict
     ours = [r for r in rows if r["section"] == "e2e" and r["status"].startswith("ok")
             and r["settings"]["env"] == sz.peer_env and r["settings"]["num_envs"] == sz.peer_envs
             and r["settings"]["updates_per_step"] == "1" and r["settings"]["method"] == method
-            and r["settings"].get("run_vmap", True) and r["settings"].get("update_unroll", 1) == 1]
+            and r["settings"].get("run_vmap", True) and r["settings"].get("update_unroll", 1) == 1
+            and r["settings"].get("chunk_phase", "any") == "any"]
     peer = [r for r in rows if r["section"] == "peer" and r["status"].startswith("ok")]
     if not ours or not peer:
         return {"status": "not available (needs the e2e row and the peer row)"}

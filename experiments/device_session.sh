@@ -30,8 +30,8 @@
 #   fastlearn  the learner variants (foda plain / flat-adam / bf16 at both widths; foda and sac
 #            x32 seeds, foda x32 bf16), then the simulator at 1024 envs (zero actions, uniform
 #            random actions, the adapter alone); about 7 minutes
-#   priority the three open questions of issue 9 in one ~6.5-minute call, for when device time is
-#            scarce: humanoid n=16 sac plain vs unroll=16 (launch-bound?), foda/sac x32 seeds
+#   priority the three open questions of issue 9 in one ~7.5-minute call, for when device time is
+#            scarce: humanoid n=16 sac plain vs unroll=16 vs unroll=16 steady (launch-bound?), foda/sac x32 seeds
 #            plus foda x32 bf16, cheetah-run n=1024 simulator with zero vs uniform actions
 #   compare  $TASKS (cheetah-run), 4 methods x 3 seeds in one program per task,
 #            STEPS env steps, $NUM_ENVS (1) envs per run; $MAX_MINUTES (8.6) is the
@@ -160,8 +160,8 @@ case $stage in
       --budget sim=170 --max-seconds 185
     ;;
   priority)
-    step prio_e2e 175 $py -m experiments.bench --out "$work/prio_e2e/res" --sections e2e --env-counts 16 \
-      --envs humanoid --budget e2e=150 --max-seconds 165
+    step prio_e2e 250 $py -m experiments.bench --out "$work/prio_e2e/res" --sections e2e --env-counts 16 \
+      --envs humanoid --budget e2e=225 --max-seconds 240
     step prio_seeds 110 $py -m experiments.bench --out "$work/prio_seeds/res" --sections seeds --seed-counts 32 \
       --budget seeds=90 --max-seconds 100
     step prio_sim 90 $py -m experiments.bench --out "$work/prio_sim/res" --sections sim --env-counts 1024 \

@@ -210,25 +210,28 @@ def ascii_curve(xs: Sequence[int], ys: Sequence[float], width: int = 60, height:
 class Programs:
     """The jitted, run-vmapped functions of one RunSpec (compiled once each).
 
-    ``chunk`` runs ``chunk_iters`` iterations; ``chunk_of(n)`` any other
-    length (compiled on first use: a run's last, shorter chunk).
+    ``chunk`` runs ``chunk_iters`` iterations, testing the warm-up at each;
+    ``chunk_of(n, phase)`` any length and :data:`train.PHASES` entry
+    (compiled on first use: a run's last, shorter chunk; the warm-up-only
+    and learning-only chunks the driver runs).
     """
 
     def __init__(self, ag: Agent, chunk_iters: int, eval_episodes: int):
         self.ag, self.chunk_iters = ag, chunk_iters
         self.init = jax.jit(jax.vmap(lambda k, h: T.init_state(ag, k, h)))
-        self.chunk = self._make_chunk(chunk_iters)
-        self._chunks = {chunk_iters: self.chunk}
+        self._chunks = {}
+        self.chunk = self.chunk_of(chunk_iters)
         self.evaluate = jax.jit(jax.vmap(T.make_eval(ag, eval_episodes)))
 
-    def _make_chunk(self, n: int):
-        return jax.jit(jax.vmap(T.make_chunk(self.ag, n, T.RUN_AXIS), axis_name=T.RUN_AXIS), donate_argnums=0)
+    def _make_chunk(self, n: int, phase: str):
+        return jax.jit(jax.vmap(T.make_chunk(self.ag, n, T.RUN_AXIS, phase), axis_name=T.RUN_AXIS),
+                       donate_argnums=0)
 
-    def chunk_of(self, n: int):
-        """The jitted chunk of ``n`` iterations."""
-        if n not in self._chunks:
-            self._chunks[n] = self._make_chunk(n)
-        return self._chunks[n]
+    def chunk_of(self, n: int, phase: str = "any"):
+        """The jitted chunk of ``n`` iterations in ``phase`` (see :func:`train.make_chunk`)."""
+        if (n, phase) not in self._chunks:
+            self._chunks[n, phase] = self._make_chunk(n, phase)
+        return self._chunks[n, phase]
 
 
 def run(spec: RunSpec, run_dir: str, eval_every: int = 5_000, progress: bool = True,
@@ -283,8 +286,8 @@ class SteadyRate:
     """Env steps per second of work whose program had already compiled in this process.
 
     ``add(program, ...)`` once per chunk: the first chunk of each ``program``
-    (the driver: its length in iterations, so a run's shorter last chunk
-    counts as new) compiles, so its steps and seconds are left out; so is
+    (the driver: its length in iterations and phase, so a run's shorter
+    last chunk and its first learning chunk count as new) compiles, so its steps and seconds are left out; so is
     the first evaluation's time. Later evaluations and every save count as
     overhead of the steps around them.
     """
@@ -326,7 +329,8 @@ class _Loop:
         state = self._maybe_poison(state)
         prev = self.it * cfg.num_envs
         t0 = time.time()
-        state, metrics = self.progs.chunk_of(n)(state)
+        phase = T.chunk_phase(cfg, self.it, n)  # no warm-up test compiled where the host knows
+        state, metrics = self.progs.chunk_of(n, phase)(state)
         self.it, self.last_n = self.it + n, n
         env_steps = self.it * cfg.num_envs
         summary = chunk_summary(metrics)  # blocks until the chunk is done
@@ -346,7 +350,7 @@ class _Loop:
         t3 = time.time()
         steps, save_s = n * cfg.num_envs * self.spec.num_runs, t3 - t2 if saved else 0.0
         logger.timing(env_steps, steps, t1 - t0, t2 - t1, save_s)
-        self.steady.add(n, steps, t1 - t0, t2 - t1, save_s, evaluated=self.evals is not None)
+        self.steady.add((n, phase), steps, t1 - t0, t2 - t1, save_s, evaluated=self.evals is not None)
         return state
 
     def _maybe_poison(self, state):

@@ -205,7 +205,7 @@ class ShardedPrograms:
     :func:`resolve_devices`; with ``num_runs`` given, "all" picks the largest
     dividing count and an explicit count is checked now, otherwise at the
     first call). ``init(keys, hypers)``, ``chunk(state)``,
-    ``chunk_of(n)(state)`` and ``evaluate(params, keys)`` accept run-stacked
+    ``chunk_of(n, phase)(state)`` and ``evaluate(params, keys)`` accept run-stacked
     trees on any device (host numpy, one device, another mesh), move them
     onto this mesh, and return trees sharded over it.
     """
@@ -219,26 +219,26 @@ class ShardedPrograms:
         self.num_devices = self.mesh.devices.size
         self.sharding = run_sharding(self.mesh)
         self.init = sharded_jit(jax.vmap(lambda k, h: T.init_state(ag, k, h)), self.mesh)
-        self.chunk = self._make_chunk(chunk_iters)
-        self._chunks = {chunk_iters: self.chunk}
+        self._chunks = {}
+        self.chunk = self.chunk_of(chunk_iters)
         self.evaluate = sharded_jit(jax.vmap(T.make_eval(ag, eval_episodes)), self.mesh)
 
-    def _make_chunk(self, n: int) -> ShardedFunction:
+    def _make_chunk(self, n: int, phase: str) -> ShardedFunction:
         from foda_jax import train as T
 
         # Each device vmaps over its own runs inside a shard_map, so the chunk's
         # "did any episode end" psum (train.RUN_AXIS) stays on the device: no
         # collective, and resets are computed only when a local run needs one.
-        local = jax.vmap(T.make_chunk(self.ag, n, T.RUN_AXIS), axis_name=T.RUN_AXIS)
+        local = jax.vmap(T.make_chunk(self.ag, n, T.RUN_AXIS, phase), axis_name=T.RUN_AXIS)
         spec = PartitionSpec(AXIS)
         return sharded_jit(jax.shard_map(local, mesh=self.mesh, in_specs=(spec,), out_specs=spec, check_vma=False),
                            self.mesh, donate_argnums=0)
 
-    def chunk_of(self, n: int) -> ShardedFunction:
-        """The sharded jitted chunk of ``n`` iterations (compiled on first use)."""
-        if n not in self._chunks:
-            self._chunks[n] = self._make_chunk(n)
-        return self._chunks[n]
+    def chunk_of(self, n: int, phase: str = "any") -> ShardedFunction:
+        """The sharded jitted chunk of ``n`` iterations in ``phase`` (compiled on first use)."""
+        if (n, phase) not in self._chunks:
+            self._chunks[n, phase] = self._make_chunk(n, phase)
+        return self._chunks[n, phase]
 
     def describe(self) -> str:
         """One line for the run's banner, e.g. ``sharded over 4 gpu device(s) of 8``."""

@@ -262,7 +262,11 @@ def learn(ag: Agent, st: TrainState, running_t: Array) -> Tuple[TrainState, Dict
     return st, m
 
 
-def learn_many(ag: Agent, st: TrainState, running_t: Array, run_axis: Optional[str] = None):
+PHASES = ("any", "warmup", "learning")  # what a chunk's iterations are known to be (see make_chunk)
+
+
+def learn_many(ag: Agent, st: TrainState, running_t: Array, run_axis: Optional[str] = None,
+               phase: str = "any"):
     """``cfg.updates_per_iter`` learn steps after warm-up (metrics averaged).
 
     Several updates are a ``lax.scan`` unrolled ``cfg.update_unroll`` times
@@ -270,6 +274,8 @@ def learn_many(ag: Agent, st: TrainState, running_t: Array, run_axis: Optional[s
 
     ``run_axis`` as in :func:`update`: with it, the warm-up test is a real
     branch under the run vmap (no learning computed while no run is ready).
+    ``phase`` "learning" / "warmup" compiles no warm-up test at all: the
+    caller promises that warm-up is over / not over (see :func:`make_chunk`).
     """
     cfg, n = ag.cfg, ag.cfg.updates_per_iter
     if n == 0:
@@ -284,9 +290,13 @@ def learn_many(ag: Agent, st: TrainState, running_t: Array, run_axis: Optional[s
         s, ms = jax.lax.scan(body, s, None, length=n, unroll=min(cfg.update_unroll, n))
         return s, jax.tree_util.tree_map(lambda x: jnp.mean(x, 0), ms)
 
+    if phase == "learning":
+        return run(st)
     shape = jax.eval_shape(run, st)[1]
     # before learning starts metrics are NaN (the driver averages with nanmean)
     skip = lambda s: (s, jax.tree_util.tree_map(lambda x: jnp.full(x.shape, jnp.nan, x.dtype), shape))  # noqa: E731
+    if phase == "warmup":
+        return skip(st)
     ready = st.step * cfg.num_envs >= cfg.warmup_steps
     if run_axis is None:
         return jax.lax.cond(ready, run, skip, st)
@@ -298,21 +308,24 @@ def learn_many(ag: Agent, st: TrainState, running_t: Array, run_axis: Optional[s
     return jax.lax.cond(wrapper.any_over_runs(ready, run_axis), per_run, skip, st)
 
 
-def update(ag: Agent, st: TrainState, run_axis: Optional[str] = None) -> Tuple[TrainState, Dict[str, Array]]:
+def update(ag: Agent, st: TrainState, run_axis: Optional[str] = None,
+           phase: str = "any") -> Tuple[TrainState, Dict[str, Array]]:
     """One iteration: every env takes one step, the batch is stored, then learn.
 
     ``run_axis``: the ``axis_name`` of an enclosing ``jax.vmap`` over runs,
     if any; the env resets are then computed only on steps where some episode
     of some run ended (see :func:`foda_jax.envs.wrapper.batch_step`). The
-    result is the same either way.
+    result is the same either way. ``phase``: see :func:`make_chunk`.
     """
     cfg = ag.cfg
+    if phase not in PHASES:
+        raise ValueError(f"phase must be one of {PHASES}, got {phase!r}")
     key, k_act = jax.random.split(st.key)
-    explore = st.step * cfg.num_envs < cfg.warmup_steps
+    explore = {"warmup": True, "learning": False}.get(phase, st.step * cfg.num_envs < cfg.warmup_steps)
     actions = act(ag, st.actor.params, st.env.obs, k_act, explore)
     env, trans = wrapper.batch_step(ag.spec, st.env, actions, run_axis)
     st = st.replace(env=env, key=key, replay=insert(ag, st.replay, trans))
-    st, m = learn_many(ag, st, env.t, run_axis)
+    st, m = learn_many(ag, st, env.t, run_axis, phase)
     done = (trans.terminated | trans.truncated).astype(jnp.float32)
     m.update(reward=jnp.mean(trans.reward), episodes_done=jnp.sum(done),
              return_sum=jnp.sum(done * trans.ret))
@@ -331,15 +344,33 @@ def make_update(cfg: Config, ag: Optional[Agent] = None):
 RUN_AXIS = "run"  # axis_name of the driver's vmap over runs
 
 
-def make_chunk(ag: Agent, length: int, run_axis: Optional[str] = None) -> Callable:
+def make_chunk(ag: Agent, length: int, run_axis: Optional[str] = None, phase: str = "any") -> Callable:
     """``chunk(state) -> (state, metrics[length])``: ``length`` updates in one scan.
 
     Vmap it with ``axis_name=run_axis`` when ``run_axis`` is given (the
-    driver does, with :data:`RUN_AXIS`).
+    driver does, with :data:`RUN_AXIS`). ``phase`` (one of :data:`PHASES`):
+    "any" tests at every iteration whether warm-up is over; "warmup" and
+    "learning" compile that test away (no branch, no predicate read back to
+    the host on a GPU), for a chunk whose every iteration is known to be
+    before / after ``cfg.warmup_steps`` (:func:`chunk_phase` says which).
+    The result is the same as "any"'s on such a chunk.
     """
+    if phase not in PHASES:
+        raise ValueError(f"phase must be one of {PHASES}, got {phase!r}")
+
     def chunk(st):
-        return jax.lax.scan(lambda s, _: update(ag, s, run_axis), st, None, length=length)
+        return jax.lax.scan(lambda s, _: update(ag, s, run_axis, phase), st, None, length=length)
     return chunk
+
+
+def chunk_phase(cfg: Config, it: int, n: int) -> str:
+    """The :data:`PHASES` entry of iterations ``[it, it + n)``: "warmup" if none of them
+    learns, "learning" if all do, else "any" (iteration i learns iff i * num_envs >= warmup_steps)."""
+    if it * cfg.num_envs >= cfg.warmup_steps:
+        return "learning"
+    if (it + n - 1) * cfg.num_envs < cfg.warmup_steps:
+        return "warmup"
+    return "any"
 
 
 def make_train(cfg: Config, ag: Optional[Agent] = None, run_axis: Optional[str] = None) -> Callable:

@@ -12,6 +12,7 @@ import os
 import pytest
 
 from experiments import bench
+from foda_jax import train as T
 
 
 # Quick mode, trimmed to one row per learner program (sac; 2 seeds; 1 env) so the
@@ -96,16 +97,22 @@ def test_e2e_plan_leads_with_peer_row_and_low_ratio_is_one_update_per_iteration(
     first = plan[0]
     assert (first["env"], first["num_envs"], first["ratio"]) == ("humanoid", 16, "1")
     assert not first.get("unbatched") and not first.get("unroll")
-    # then the same setting with the updates' scan fully unrolled, then without the run vmap
+    # then the same setting with the updates' scan fully unrolled (with the warm-up test, then
+    # without it, as the driver runs it after warm-up), then without the run vmap
     assert plan[1] == dict(first, unroll=16) and bench.e2e_name(plan[1]) == "humanoid n=16 ups=1 unroll=16"
-    assert plan[2] == dict(first, unbatched=True)
-    assert sum(bool(p.get("unroll")) for p in plan) == 1
-    assert len(plan) == 2 * (3 + 2) + 2  # 2 envs x (3 ratio-1 rows + 2 low-ratio rows; none at 1 env) + unroll, unbatched
+    assert plan[2] == dict(first, unroll=16, steady=True)
+    assert bench.e2e_name(plan[2]) == "humanoid n=16 ups=1 unroll=16 steady"
+    assert plan[3] == dict(first, unbatched=True)
+    assert sum(bool(p.get("unroll")) for p in plan) == 2
+    assert len(plan) == 2 * (3 + 2) + 3  # 2 envs x (3 ratio-1 rows + 2 low-ratio rows; none at 1 env) + 3 variants
     for p in plan:
         cfg, iters = bench.e2e_config(p, bench.FULL)
         assert cfg.updates_per_iter == (p["num_envs"] if p["ratio"] == "1" else 1)
         assert cfg.update_unroll == (cfg.updates_per_iter if p.get("unroll") else 1)
-        assert cfg.warmup_steps < iters * cfg.num_envs  # warm-up ends inside the first untimed chunk
+        if p.get("steady"):  # the first untimed chunk is all warm-up, the timed ones all learn
+            assert T.chunk_phase(cfg, 0, iters) == "warmup" and T.chunk_phase(cfg, iters, iters) == "learning"
+        else:
+            assert cfg.warmup_steps < iters * cfg.num_envs  # warm-up ends inside the first untimed chunk
         assert cfg.buffer_size % cfg.num_envs == 0
 
 
@@ -169,3 +176,12 @@ def test_profile_chunk_writes_its_report(tmp_path):
     assert all(r["count"] > 0 and r["total_ms"] >= 0 and not r["name"].startswith("$") for r in rep["top"])
     assert os.path.exists(os.path.join(out, "profile.md"))
     assert profile_chunk.main(["--env", "nope", "--quick", "--out", out]) == 2
+
+
+def test_steady_e2e_row_times_the_learning_only_chunk():
+    """An e2e ``steady`` row: one warm-up-only chunk untimed, then learning in every timed call."""
+    p = dict(env="pendulum", num_envs=4, ratio="1", ups=1.0, method="sac", unroll=4, steady=True)
+    row = bench.bench_e2e(p, bench.QUICK, 1, bench.SpecCache())
+    assert row["status"] == "ok" and row["name"] == "pendulum n=4 ups=1 unroll=4 steady", row
+    assert row["settings"]["chunk_phase"] == "learning" and row["learning_in_timed_window"]
+    assert row["warmup_chunk_s"] > 0 and row["value"] > 0

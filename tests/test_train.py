@@ -2,6 +2,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from conftest import tiny
 from foda_jax import train as T
@@ -151,3 +152,28 @@ def test_update_unroll_must_be_positive():
         with pytest.raises(ConfigError, match=f"^update_unroll must be >= 1, got {bad}$"):
             tiny(update_unroll=bad).validate()
     assert tiny(update_unroll=3).validate().update_unroll == 3
+
+
+def test_phase_chunks_give_the_same_training_as_the_warmup_test():
+    """make_chunk's "warmup"/"learning" phases (no warm-up test compiled) match "any" chunk by chunk."""
+    from foda_jax import driver
+
+    # 25 iterations of 4 envs; warm-up ends at env step 40 (iteration 10): phases warmup, any, learning
+    cfg = tiny(method="foda", num_envs=4, total_steps=100, warmup_steps=40, buffer_size=400, fast_size=40)
+    ag = build(cfg)
+    keys = jax.random.split(jax.random.PRNGKey(5), 2)
+    hs = jax.tree_util.tree_map(lambda x: jnp.stack([x] * 2), hyper_for("foda"))
+    progs = driver.Programs(ag, 8, 1)
+    assert [T.chunk_phase(cfg, it, 8) for it in (0, 8, 16)] == ["warmup", "any", "learning"]
+    # iteration 9 (env step 36) is the last warm-up one, iteration 10 the first that learns
+    assert T.chunk_phase(cfg, 1, 9) == "warmup" and T.chunk_phase(cfg, 2, 9) == "any"
+    assert T.chunk_phase(cfg, 10, 1) == "learning"
+    a, b = progs.init(keys, hs), progs.init(keys, hs)  # two copies: chunks donate their input
+    for it, n in ((0, 8), (8, 8), (16, 8)):
+        a, ma = progs.chunk_of(n)(a)
+        b, mb = progs.chunk_of(n, T.chunk_phase(cfg, it, n))(b)
+        for x, y in zip(_leaves((a, ma)), _leaves((b, mb))):
+            np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-5, equal_nan=True)
+    assert np.isnan(np.asarray(mb["critic_loss"])).sum() == 0
+    with pytest.raises(ValueError, match="phase"):
+        T.make_chunk(ag, 3, phase="learn")
