@@ -181,7 +181,8 @@ def fill_replay(rs: replay.ReplayState, key: jax.Array, episode_length: int) -> 
 
 
 # learner-row variants: row-name suffix -> Config overrides (the same maths, other kernels)
-LEARNER_VARIANTS = {"": {}, "flat-adam": {"flat_adam": True}, "bf16": {"matmul_dtype": "bfloat16"}}
+LEARNER_VARIANTS = {"": {}, "flat-adam": {"flat_adam": True}, "bf16": {"matmul_dtype": "bfloat16"},
+                    "bf16 flat-adam": {"matmul_dtype": "bfloat16", "flat_adam": True}}
 
 
 def learner_config(method: str, hidden, sz: Sizes, buffer: int, variant: str = "") -> Config:
@@ -429,12 +430,12 @@ def e2e_plan(sz: Sizes, method: str = "sac") -> List[Dict[str, Any]]:
     envs; the same as the first at one env, so not repeated). The peer's
     setting also gets an ``unroll`` row (the same chunk with the scan over
     an iteration's updates fully unrolled, ``Config.update_unroll`` =
-    updates per iteration), an ``unroll steady`` row (that chunk as the
-    driver runs it once warm-up is over: compiled without the warm-up test,
+    updates per iteration), a ``steady`` row (the plain chunk as the driver
+    runs it once warm-up is over: compiled without the warm-up test,
     ``train.make_chunk``'s "learning" phase) and an ``unbatched`` row: the
     same chunk compiled without the run vmap (one run), which prices the vmap
-    over a run axis of size 1. Run order: the peer's setting plain, unroll,
-    unroll steady, unbatched, then the rest.
+    over a run axis of size 1. Run order: the peer's setting plain, steady,
+    unroll, unbatched, then the rest.
     """
     plan = []
     for env in sz.envs:
@@ -444,7 +445,7 @@ def e2e_plan(sz: Sizes, method: str = "sac") -> List[Dict[str, Any]]:
             if env == sz.peer_env and n == sz.peer_envs:
                 ups = Config(num_envs=n, updates_per_step=1.0).updates_per_iter
                 plan.append(dict(plain, unroll=ups))  # the updates' scan fully unrolled
-                plan.append(dict(plain, unroll=ups, steady=True))  # ... and no warm-up test compiled
+                plan.append(dict(plain, steady=True))  # no warm-up test compiled
                 plan.append(dict(plain, unbatched=True))  # the same chunk without the run vmap
             if n > 1:
                 plan.append(dict(env=env, num_envs=n, ratio=f"1/{n}", ups=1.0 / n, method=method))
@@ -452,11 +453,11 @@ def e2e_plan(sz: Sizes, method: str = "sac") -> List[Dict[str, Any]]:
 
 
 def _e2e_tier(p: Dict[str, Any], sz: Sizes) -> int:
-    """Run order of an e2e row: 0 = the peer comparison's, 1 its unroll row, 2 unroll steady,
+    """Run order of an e2e row: 0 = the peer comparison's, 1 its steady row, 2 unroll,
     3 its unbatched row, then many envs at the low ratio, ..."""
     n, one = p["num_envs"], p["ratio"] == "1"
     if p["env"] == sz.peer_env and n == sz.peer_envs and one:
-        return 3 if p.get("unbatched") else 2 if p.get("steady") else 1 if p.get("unroll") else 0
+        return 3 if p.get("unbatched") else 2 if p.get("unroll") else 1 if p.get("steady") else 0
     big, small = max(sz.e2e_counts), min(sz.e2e_counts)
     if n == big and not one:
         return 4
@@ -767,8 +768,8 @@ def learner_items(ctx: Ctx, section: str) -> List[Tuple[str, Callable[[], Dict[s
 
     updates: per width, each method, then FoDA's (or the last method's)
     variants: flat-adam at the first width, bf16 at every width. seeds:
-    each seed method x seed count, then the first method's bf16 row at the
-    largest count.
+    each seed method x seed count, then the first method's bf16 and bf16
+    flat-adam rows at the largest count.
     """
     sz, rep = ctx.sz, ctx.repeats
 
@@ -778,7 +779,7 @@ def learner_items(ctx: Ctx, section: str) -> List[Tuple[str, Callable[[], Dict[s
     if section == "seeds":
         h, top = sz.hiddens[0], max(sz.seed_counts)
         return [item(m, h, n) for m in sz.seed_methods for n in sz.seed_counts] + [
-            item(sz.seed_methods[0], h, top, "bf16")]
+            item(sz.seed_methods[0], h, top, v) for v in ("bf16", "bf16 flat-adam")]
     m = ctx.methods[-1] if "foda" not in ctx.methods else "foda"
     rows = []
     for i, h in enumerate(sz.hiddens):
@@ -848,6 +849,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--env-counts", type=_ints, default=None, help="env counts of the sim and e2e rows, e.g. 16,1024")
     p.add_argument("--envs", default=None,
                    help="envs of the sim and e2e rows, comma separated (default humanoid,cheetah-run)")
+    p.add_argument("--only", default=None, metavar="TEXT[,TEXT]",
+                   help="run only the rows of these exact names, e.g. 'humanoid n=16 ups=1,cheetah-run n=1024 uniform'")
     p.add_argument("--compile-cache", default=None, metavar="DIR",
                    help="persistent XLA compilation cache (speeds up a rerun; '1st call s' then shrinks)")
     return p
@@ -963,8 +966,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
           f"{'QUICK (tiny sizes)' if args.quick else 'full sizes'}; sections {', '.join(sections)}", flush=True)
     budget = Budget(budgets, limit, {} if args.quick else FIRST_ROW_ESTIMATE)
     ctx = Ctx(sz, args.repeats, args.quick, methods, args.e2e_method, budget, Report(args.out, meta), SpecCache())
+    only = [t for t in (args.only or "").split(",") if t]
     for s in sections:
-        run_rows(ctx, s, section_items(ctx, s))
+        run_rows(ctx, s, [it for it in section_items(ctx, s) if not only or it[0] in only])
     ctx.report.comparison = compare_peer(ctx.report.rows, sz, args.e2e_method)
     ctx.report.meta["wall_s"] = time.perf_counter() - ctx.budget.t0
     text = summary_text(ctx.report)

@@ -33,6 +33,9 @@
 #   priority the three open questions of issue 9 in one ~7.5-minute call, for when device time is
 #            scarce: humanoid n=16 sac plain vs unroll=16 vs unroll=16 steady (launch-bound?), foda/sac x32 seeds
 #            plus foda x32 bf16, cheetah-run n=1024 simulator with zero vs uniform actions
+#   priority2 after priority (session 8: unroll=16 was 2.9x slower): humanoid n=16 sac plain vs
+#            steady (no warm-up test compiled), the same row with foda, foda x32 bf16 flat-adam,
+#            cheetah-run n=1024 uniform actions (about 8 minutes of steps)
 #   compare  $TASKS (cheetah-run), 4 methods x 3 seeds in one program per task,
 #            STEPS env steps, $NUM_ENVS (1) envs per run; $MAX_MINUTES (8.6) is the
 #            compare budget, $LIMIT (560 s) the step's timeout; also $SUITE (dmc),
@@ -167,6 +170,16 @@ case $stage in
     step prio_sim 90 $py -m experiments.bench --out "$work/prio_sim/res" --sections sim --env-counts 1024 \
       --envs cheetah-run --budget sim=75 --max-seconds 82
     ;;
+  priority2)
+    step p2_e2e 200 $py -m experiments.bench --out "$work/p2_e2e/res" --sections e2e --env-counts 16 --envs humanoid \
+      --only "humanoid n=16 ups=1,humanoid n=16 ups=1 steady" --budget e2e=180 --max-seconds 190
+    step p2_foda 140 $py -m experiments.bench --out "$work/p2_foda/res" --sections e2e --e2e-method foda \
+      --env-counts 16 --envs humanoid --only "humanoid n=16 ups=1" --budget e2e=120 --max-seconds 130
+    step p2_seeds 60 $py -m experiments.bench --out "$work/p2_seeds/res" --sections seeds --seed-counts 32 \
+      --only "foda 256x256 x32 seeds bf16 flat-adam" --budget seeds=45 --max-seconds 50
+    step p2_sim 100 $py -m experiments.bench --out "$work/p2_sim/res" --sections sim --env-counts 1024 \
+      --envs cheetah-run --only "cheetah-run n=1024 uniform" --budget sim=85 --max-seconds 90
+    ;;
   compare)  # overrides from the environment: see the stage list above
     tasks=${TASKS:-cheetah-run}; envs=${NUM_ENVS:-1}; name=${NAME:-compare}
     step "$name" "${LIMIT:-560}" $py -m experiments.compare --suite="${SUITE:-dmc}" --tasks="$tasks" \
@@ -193,6 +206,6 @@ case $stage in
   rho)
     rho_run
     ;;
-  *) echo "unknown stage $stage (core, trainer, smoke, bench, peer, flags, scale, fast, fastlearn, priority, compare, speed, extra, rho, next)"; exit 2 ;;
+  *) echo "unknown stage $stage (core, trainer, smoke, bench, peer, flags, scale, fast, fastlearn, priority, priority2, compare, speed, extra, rho, next)"; exit 2 ;;
 esac
 log "stage $stage done"

@@ -38,8 +38,10 @@ def test_quick_mode_writes_table_and_json(tmp_path, capsys):
     # + the flat-adam and bf16 rows (one width in quick mode)
     assert [r["name"].split()[-1] for r in by_section["updates"]] == ["16x16", "flat-adam", "bf16"]
     assert by_section["updates"][2]["settings"]["matmul_dtype"] == "bfloat16"
-    assert len(by_section["seeds"]) == len(sz.seed_methods) * len(sz.seed_counts) + 1  # + bf16 at the most seeds
-    assert by_section["seeds"][-1]["name"].endswith(" bf16")
+    # + bf16 and bf16 flat-adam at the most seeds
+    assert len(by_section["seeds"]) == len(sz.seed_methods) * len(sz.seed_counts) + 2
+    assert by_section["seeds"][-2]["name"].endswith(" bf16")
+    assert by_section["seeds"][-1]["name"].endswith(" bf16 flat-adam")
     for r in by_section["updates"] + by_section["seeds"]:  # XLA's flop count and the rate it implies
         assert r["gflop_per_update"] > 0 and r["tflop_per_s"] > 0, r["name"]
     # + a uniform-action row and an adapter-only row per env at the most envs
@@ -97,13 +99,12 @@ def test_e2e_plan_leads_with_peer_row_and_low_ratio_is_one_update_per_iteration(
     first = plan[0]
     assert (first["env"], first["num_envs"], first["ratio"]) == ("humanoid", 16, "1")
     assert not first.get("unbatched") and not first.get("unroll")
-    # then the same setting with the updates' scan fully unrolled (with the warm-up test, then
-    # without it, as the driver runs it after warm-up), then without the run vmap
-    assert plan[1] == dict(first, unroll=16) and bench.e2e_name(plan[1]) == "humanoid n=16 ups=1 unroll=16"
-    assert plan[2] == dict(first, unroll=16, steady=True)
-    assert bench.e2e_name(plan[2]) == "humanoid n=16 ups=1 unroll=16 steady"
+    # then the same setting without the warm-up test (as the driver runs it after warm-up),
+    # with the updates' scan fully unrolled, then without the run vmap
+    assert plan[1] == dict(first, steady=True) and bench.e2e_name(plan[1]) == "humanoid n=16 ups=1 steady"
+    assert plan[2] == dict(first, unroll=16) and bench.e2e_name(plan[2]) == "humanoid n=16 ups=1 unroll=16"
     assert plan[3] == dict(first, unbatched=True)
-    assert sum(bool(p.get("unroll")) for p in plan) == 2
+    assert sum(bool(p.get("unroll")) for p in plan) == 1
     assert len(plan) == 2 * (3 + 2) + 3  # 2 envs x (3 ratio-1 rows + 2 low-ratio rows; none at 1 env) + 3 variants
     for p in plan:
         cfg, iters = bench.e2e_config(p, bench.FULL)
@@ -176,6 +177,15 @@ def test_profile_chunk_writes_its_report(tmp_path):
     assert all(r["count"] > 0 and r["total_ms"] >= 0 and not r["name"].startswith("$") for r in rep["top"])
     assert os.path.exists(os.path.join(out, "profile.md"))
     assert profile_chunk.main(["--env", "nope", "--quick", "--out", out]) == 2
+
+
+def test_only_runs_the_rows_whose_name_matches(tmp_path):
+    """--only NAME[,NAME]: the other rows are not run (nor listed)."""
+    out = str(tmp_path / "b")
+    assert bench.main(["--quick", "--sections", "sim", "--only", "pendulum n=4 uniform,pendulum n=4 raw",
+                       "--out", out]) == 0
+    names = [r["name"] for r in json.load(open(os.path.join(out, "bench.json")))["rows"]]
+    assert names == ["pendulum n=4 uniform", "pendulum n=4 raw"], names
 
 
 def test_steady_e2e_row_times_the_learning_only_chunk():
