@@ -171,12 +171,12 @@ case $stage in
       --envs cheetah-run --budget sim=75 --max-seconds 82
     ;;
   priority2)
+    step p2_seeds 60 $py -m experiments.bench --out "$work/p2_seeds/res" --sections seeds --seed-counts 32 \
+      --only "foda 256x256 x32 seeds bf16 flat-adam" --budget seeds=45 --max-seconds 50
     step p2_e2e 200 $py -m experiments.bench --out "$work/p2_e2e/res" --sections e2e --env-counts 16 --envs humanoid \
       --only "humanoid n=16 ups=1,humanoid n=16 ups=1 steady" --budget e2e=180 --max-seconds 190
     step p2_foda 140 $py -m experiments.bench --out "$work/p2_foda/res" --sections e2e --e2e-method foda \
       --env-counts 16 --envs humanoid --only "humanoid n=16 ups=1" --budget e2e=120 --max-seconds 130
-    step p2_seeds 60 $py -m experiments.bench --out "$work/p2_seeds/res" --sections seeds --seed-counts 32 \
-      --only "foda 256x256 x32 seeds bf16 flat-adam" --budget seeds=45 --max-seconds 50
     step p2_sim 100 $py -m experiments.bench --out "$work/p2_sim/res" --sections sim --env-counts 1024 \
       --envs cheetah-run --only "cheetah-run n=1024 uniform" --budget sim=85 --max-seconds 90
     ;;
