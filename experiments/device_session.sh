@@ -35,7 +35,7 @@
 #            plus foda x32 bf16, cheetah-run n=1024 simulator with zero vs uniform actions
 #   priority2 after priority (session 8: unroll=16 was 2.9x slower): humanoid n=16 sac plain vs
 #            steady (no warm-up test compiled), the same row with foda, foda x32 bf16 flat-adam,
-#            cheetah-run n=1024 uniform actions (about 8 minutes of steps)
+#            cheetah-run n=1024 uniform actions (about 8 minutes of steps; P2_NO_SIM=1 skips the last)
 #   compare  $TASKS (cheetah-run), 4 methods x 3 seeds in one program per task,
 #            STEPS env steps, $NUM_ENVS (1) envs per run; $MAX_MINUTES (8.6) is the
 #            compare budget, $LIMIT (560 s) the step's timeout; also $SUITE (dmc),
@@ -177,7 +177,7 @@ case $stage in
       --only "humanoid n=16 ups=1,humanoid n=16 ups=1 steady" --budget e2e=180 --max-seconds 190
     step p2_foda 140 $py -m experiments.bench --out "$work/p2_foda/res" --sections e2e --e2e-method foda \
       --env-counts 16 --envs humanoid --only "humanoid n=16 ups=1" --budget e2e=120 --max-seconds 130
-    step p2_sim 100 $py -m experiments.bench --out "$work/p2_sim/res" --sections sim --env-counts 1024 \
+    [ -n "${P2_NO_SIM:-}" ] || step p2_sim 100 $py -m experiments.bench --out "$work/p2_sim/res" --sections sim --env-counts 1024 \
       --envs cheetah-run --only "cheetah-run n=1024 uniform" --budget sim=85 --max-seconds 90
     ;;
   compare)  # overrides from the environment: see the stage list above
