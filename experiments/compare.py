@@ -485,7 +485,7 @@ class TimedProgram:
         self.updates = max(1, cfg.chunk_steps // cfg.num_envs) * cfg.updates_per_iter  # per run and chunk
         iters = max(1, cfg.chunk_steps // cfg.num_envs)
         progs = driver.Programs(build(cfg), iters, cfg.eval_episodes)
-        self.chunk = progs.chunk_of(iters, "learning")  # what the driver runs after warm-up
+        self.chunk = progs.chunk  # what the driver runs
         self.state, m = self.chunk(progs.init(spec.keys, spec.hypers))  # compiles
         jax.block_until_ready(m)
         self.best = float("inf")

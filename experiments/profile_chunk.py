@@ -31,7 +31,7 @@ import jax
 from experiments import bench
 from foda_jax import driver
 from foda_jax.agent import build
-from foda_jax.config import METHODS, hyper_for
+from foda_jax.config import METHODS, Config, hyper_for
 
 
 def parser() -> argparse.ArgumentParser:
@@ -43,6 +43,8 @@ def parser() -> argparse.ArgumentParser:
                    help="1 update per env step, or one per iteration ('low')")
     p.add_argument("--method", choices=METHODS, default="sac")
     p.add_argument("--unbatched", action="store_true", help="the chunk without the run vmap")
+    p.add_argument("--unroll", action="store_true",
+                   help="the updates' scan fully unrolled (the e2e 'unroll' row: 2.9x slower on an H100, session 8)")
     p.add_argument("--calls", type=int, default=3, help="traced chunk calls")
     p.add_argument("--top", type=int, default=25, help="rows in the table")
     p.add_argument("--quick", action="store_true", help="tiny sizes (CPU check)")
@@ -56,6 +58,8 @@ def build_row(args) -> Dict[str, Any]:
     n = args.num_envs
     p = dict(env=args.env, num_envs=n, ratio="1" if args.ratio == "1" else f"1/{n}",
              ups=1.0 if args.ratio == "1" else 1.0 / n, method=args.method, unbatched=args.unbatched)
+    if args.unroll:
+        p["unroll"] = Config(num_envs=n, updates_per_step=p["ups"]).updates_per_iter
     cfg, iters = bench.e2e_config(p, sz)
     ag = build(cfg)
     progs = driver.Programs(ag, iters, eval_episodes=1)

@@ -68,7 +68,7 @@ def add_speed_flags(p: argparse.ArgumentParser) -> None:
       help="dtype of the networks' matmuls (bfloat16: bf16 matmuls, float32 parameters and losses)")
     a("--update-unroll", type=int, default=1, metavar="N",
       help="unroll the scan over an iteration's gradient updates N times (same maths, fewer loop trips; "
-           "may change on --resume)")
+           "may change on --resume; N=16 ran 2.9x slower on an H100, docs/performance.md)")
 
 
 def parser() -> argparse.ArgumentParser:

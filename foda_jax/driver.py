@@ -212,8 +212,8 @@ class Programs:
 
     ``chunk`` runs ``chunk_iters`` iterations, testing the warm-up at each;
     ``chunk_of(n, phase)`` any length and :data:`train.PHASES` entry
-    (compiled on first use: a run's last, shorter chunk; the warm-up-only
-    and learning-only chunks the driver runs).
+    (compiled on first use: a run's last, shorter chunk; the bench's
+    warm-up-only and learning-only chunks).
     """
 
     def __init__(self, ag: Agent, chunk_iters: int, eval_episodes: int):
@@ -286,8 +286,8 @@ class SteadyRate:
     """Env steps per second of work whose program had already compiled in this process.
 
     ``add(program, ...)`` once per chunk: the first chunk of each ``program``
-    (the driver: its length in iterations and phase, so a run's shorter
-    last chunk and its first learning chunk count as new) compiles, so its steps and seconds are left out; so is
+    (the driver: its length in iterations, so a run's shorter last chunk
+    counts as new) compiles, so its steps and seconds are left out; so is
     the first evaluation's time. Later evaluations and every save count as
     overhead of the steps around them.
     """
@@ -329,8 +329,9 @@ class _Loop:
         state = self._maybe_poison(state)
         prev = self.it * cfg.num_envs
         t0 = time.time()
-        phase = T.chunk_phase(cfg, self.it, n)  # no warm-up test compiled where the host knows
-        state, metrics = self.progs.chunk_of(n, phase)(state)
+        # the chunk with the warm-up test ("any") also past warm-up: the learning-only program
+        # copied the replay buffer every iteration at one env on the CPU (docs/performance.md, session 8)
+        state, metrics = self.progs.chunk_of(n)(state)
         self.it, self.last_n = self.it + n, n
         env_steps = self.it * cfg.num_envs
         summary = chunk_summary(metrics)  # blocks until the chunk is done
@@ -350,7 +351,7 @@ class _Loop:
         t3 = time.time()
         steps, save_s = n * cfg.num_envs * self.spec.num_runs, t3 - t2 if saved else 0.0
         logger.timing(env_steps, steps, t1 - t0, t2 - t1, save_s)
-        self.steady.add((n, phase), steps, t1 - t0, t2 - t1, save_s, evaluated=self.evals is not None)
+        self.steady.add(n, steps, t1 - t0, t2 - t1, save_s, evaluated=self.evals is not None)
         return state
 
     def _maybe_poison(self, state):

@@ -176,6 +176,8 @@ def test_profile_chunk_writes_its_report(tmp_path):
     assert rep["row"] == "pendulum n=4 ups=1" and rep["iters"] > 0 and rep["top"]
     assert all(r["count"] > 0 and r["total_ms"] >= 0 and not r["name"].startswith("$") for r in rep["top"])
     assert os.path.exists(os.path.join(out, "profile.md"))
+    assert profile_chunk.build_row(profile_chunk.parser().parse_args(
+        ["--env", "pendulum", "--num-envs", "4", "--quick", "--unroll", "--out", out]))["cfg"].update_unroll == 4
     assert profile_chunk.main(["--env", "nope", "--quick", "--out", out]) == 2
 
 

@@ -124,8 +124,7 @@ def test_shared_program_equals_method_alone(shared, alone):
     sa, sb = _final_state(shared["out"]), _final_state(alone["out"])
     for x, y in zip(jax.tree_util.tree_leaves((sa.actor.params, sa.critic.params)),
                     jax.tree_util.tree_leaves((sb.actor.params, sb.critic.params))):
-        # params are ~0.03: atol 1e-4 is rounding drift over 400 updates, far below any maths change
-        np.testing.assert_allclose(np.asarray(x)[:2], np.asarray(y), rtol=1e-4, atol=1e-4)
+        np.testing.assert_allclose(np.asarray(x)[:2], np.asarray(y), rtol=1e-4, atol=1e-5)
 
 
 def test_plot_redraws_from_csvs(shared):

@@ -290,8 +290,6 @@ def _child(tmp: str) -> dict:
     s4b, _ = four.chunk(s4a)
     r4b, _ = four.chunk(back)
     r1b, _ = one.chunk(saved)  # the 4-device save resumed on 1 device
-    # the driver runs its second chunk (all past warm-up) without the warm-up test
-    d4b, _ = four.chunk_of(CHUNK, "learning")(S.shard_runs(saved, four.mesh))
     ekeys = jax.random.split(jax.random.PRNGKey(7), spec.num_runs)
     ev4, ev1 = four.evaluate(s4b.actor.params, ekeys), one.evaluate(s1b.actor.params, ekeys)
     try:
@@ -306,7 +304,7 @@ def _child(tmp: str) -> dict:
             "resharded_back_exact": resharded_exact and _exact(r4b, s4b),
             "eval_max_abs": float(np.max(np.abs(np.asarray(ev4) - np.asarray(ev1)))),
             "bad_devices_error": bad, "all_picks": {str(n): len(S.resolve_devices("all", n)) for n in (8, 6, 5)},
-            "driver_exact": _driver_matches(four, spec, d4b, tmp)}
+            "driver_exact": _driver_matches(four, spec, s4b, tmp)}
 
 
 def _driver_matches(four, spec, want, tmp: str) -> bool:
