@@ -967,8 +967,12 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     budget = Budget(budgets, limit, {} if args.quick else FIRST_ROW_ESTIMATE)
     ctx = Ctx(sz, args.repeats, args.quick, methods, args.e2e_method, budget, Report(args.out, meta), SpecCache())
     only = [t for t in (args.only or "").split(",") if t]
+    items = {s: section_items(ctx, s) for s in sections}
+    unknown = sorted(set(only) - {name for its in items.values() for name, _ in its})
+    if unknown:
+        p.error(f"--only: no row named {', '.join(map(repr, unknown))} in sections {', '.join(sections)}")
     for s in sections:
-        run_rows(ctx, s, [it for it in section_items(ctx, s) if not only or it[0] in only])
+        run_rows(ctx, s, [it for it in items[s] if not only or it[0] in only])
     ctx.report.comparison = compare_peer(ctx.report.rows, sz, args.e2e_method)
     ctx.report.meta["wall_s"] = time.perf_counter() - ctx.budget.t0
     text = summary_text(ctx.report)

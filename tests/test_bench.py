@@ -188,6 +188,9 @@ def test_only_runs_the_rows_whose_name_matches(tmp_path):
                        "--out", out]) == 0
     names = [r["name"] for r in json.load(open(os.path.join(out, "bench.json")))["rows"]]
     assert names == ["pendulum n=4 uniform", "pendulum n=4 raw"], names
+    with pytest.raises(SystemExit) as e:  # a name no row has: one clear line, exit 2
+        bench.main(["--quick", "--sections", "sim", "--only", "pendulum n=5", "--out", out])
+    assert e.value.code == 2
 
 
 def test_steady_e2e_row_times_the_learning_only_chunk():
