@@ -483,9 +483,8 @@ class TimedProgram:
         spec = make_spec(cfg, methods, eta0s, range(args.seed, args.seed + args.seeds), args.lfiw_temp)
         self.name, self.runs, self.learners = "+".join(methods), spec.num_runs, sorted(cfg.active_learners)
         self.updates = max(1, cfg.chunk_steps // cfg.num_envs) * cfg.updates_per_iter  # per run and chunk
-        iters = max(1, cfg.chunk_steps // cfg.num_envs)
-        progs = driver.Programs(build(cfg), iters, cfg.eval_episodes)
-        self.chunk = progs.chunk  # what the driver runs
+        progs = driver.Programs(build(cfg), max(1, cfg.chunk_steps // cfg.num_envs), cfg.eval_episodes)
+        self.chunk = progs.chunk
         self.state, m = self.chunk(progs.init(spec.keys, spec.hypers))  # compiles
         jax.block_until_ready(m)
         self.best = float("inf")
