@@ -430,9 +430,9 @@ def e2e_plan(sz: Sizes, method: str = "sac") -> List[Dict[str, Any]]:
     envs; the same as the first at one env, so not repeated). The peer's
     setting also gets an ``unroll`` row (the same chunk with the scan over
     an iteration's updates fully unrolled, ``Config.update_unroll`` =
-    updates per iteration), a ``steady`` row (the plain chunk as the driver
-    runs it once warm-up is over: compiled without the warm-up test,
-    ``train.make_chunk``'s "learning" phase) and an ``unbatched`` row: the
+    updates per iteration), a ``steady`` row (the plain chunk compiled
+    without the warm-up test, ``train.make_chunk``'s "learning" phase, which
+    the driver does not use yet) and an ``unbatched`` row: the
     same chunk compiled without the run vmap (one run), which prices the vmap
     over a run axis of size 1. Run order: the peer's setting plain, steady,
     unroll, unbatched, then the rest.
@@ -510,8 +510,8 @@ def bench_e2e(p: Dict[str, Any], sz: Sizes, repeats: int, specs: SpecCache) -> D
     """One ``e2e`` row: env-steps/s of the driver's jitted chunk (one run, vmapped as in training).
 
     A ``steady`` row first runs one warm-up-only chunk (untimed, its wall in
-    ``warmup_chunk_s``), then times the learning-only chunk the driver runs
-    after warm-up; the other rows time the chunk with the warm-up test.
+    ``warmup_chunk_s``), then times the learning-only chunk; the other rows
+    time the chunk with the warm-up test, the one the driver runs.
     """
     cfg, iters = e2e_config(p, sz)
     ag = build(cfg, specs.get(cfg.env))
@@ -849,7 +849,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--env-counts", type=_ints, default=None, help="env counts of the sim and e2e rows, e.g. 16,1024")
     p.add_argument("--envs", default=None,
                    help="envs of the sim and e2e rows, comma separated (default humanoid,cheetah-run)")
-    p.add_argument("--only", default=None, metavar="TEXT[,TEXT]",
+    p.add_argument("--only", default=None, metavar="NAME[,NAME]",
                    help="run only the rows of these exact names, e.g. 'humanoid n=16 ups=1,cheetah-run n=1024 uniform'")
     p.add_argument("--compile-cache", default=None, metavar="DIR",
                    help="persistent XLA compilation cache (speeds up a rerun; '1st call s' then shrinks)")

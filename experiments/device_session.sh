@@ -30,7 +30,7 @@
 #   fastlearn  the learner variants (foda plain / flat-adam / bf16 at both widths; foda and sac
 #            x32 seeds, foda x32 bf16), then the simulator at 1024 envs (zero actions, uniform
 #            random actions, the adapter alone); about 7 minutes
-#   priority the three open questions of issue 9 in one ~7.5-minute call, for when device time is
+#   priority the three open questions of issue 9 in one call of at most ~7.5 minutes, for when device time is
 #            scarce: humanoid n=16 sac plain vs unroll=16 vs unroll=16 steady (launch-bound?), foda/sac x32 seeds
 #            plus foda x32 bf16, cheetah-run n=1024 simulator with zero vs uniform actions
 #   priority2 after priority (session 8: unroll=16 was 2.9x slower): humanoid n=16 sac plain vs

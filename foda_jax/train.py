@@ -265,6 +265,12 @@ def learn(ag: Agent, st: TrainState, running_t: Array) -> Tuple[TrainState, Dict
 PHASES = ("any", "warmup", "learning")  # what a chunk's iterations are known to be (see make_chunk)
 
 
+def _check_phase(phase: str) -> None:
+    """ValueError unless ``phase`` is one of :data:`PHASES`."""
+    if phase not in PHASES:
+        raise ValueError(f"phase must be one of {PHASES}, got {phase!r}")
+
+
 def learn_many(ag: Agent, st: TrainState, running_t: Array, run_axis: Optional[str] = None,
                phase: str = "any"):
     """``cfg.updates_per_iter`` learn steps after warm-up (metrics averaged).
@@ -318,8 +324,7 @@ def update(ag: Agent, st: TrainState, run_axis: Optional[str] = None,
     result is the same either way. ``phase``: see :func:`make_chunk`.
     """
     cfg = ag.cfg
-    if phase not in PHASES:
-        raise ValueError(f"phase must be one of {PHASES}, got {phase!r}")
+    _check_phase(phase)
     key, k_act = jax.random.split(st.key)
     explore = {"warmup": True, "learning": False}.get(phase, st.step * cfg.num_envs < cfg.warmup_steps)
     actions = act(ag, st.actor.params, st.env.obs, k_act, explore)
@@ -358,8 +363,7 @@ def make_chunk(ag: Agent, length: int, run_axis: Optional[str] = None, phase: st
     gathers in a "learning" chunk and copies the buffer every iteration
     (docs/performance.md, session 8).
     """
-    if phase not in PHASES:
-        raise ValueError(f"phase must be one of {PHASES}, got {phase!r}")
+    _check_phase(phase)
 
     def chunk(st):
         return jax.lax.scan(lambda s, _: update(ag, s, run_axis, phase), st, None, length=length)
