@@ -182,7 +182,9 @@ def fill_replay(rs: replay.ReplayState, key: jax.Array, episode_length: int) -> 
 
 # learner-row variants: row-name suffix -> Config overrides (the same maths, other kernels)
 LEARNER_VARIANTS = {"": {}, "flat-adam": {"flat_adam": True}, "bf16": {"matmul_dtype": "bfloat16"},
-                    "bf16 flat-adam": {"matmul_dtype": "bfloat16", "flat_adam": True}}
+                    "bf16 flat-adam": {"matmul_dtype": "bfloat16", "flat_adam": True},
+                    "ahead": {"sample_ahead": True},
+                    "bf16 flat-adam ahead": {"matmul_dtype": "bfloat16", "flat_adam": True, "sample_ahead": True}}
 
 
 def learner_config(method: str, hidden, sz: Sizes, buffer: int, variant: str = "") -> Config:
@@ -204,11 +206,7 @@ def learner_programs(ag: Agent, n_updates: int, seeds: Optional[int], jit_init: 
         return st.replace(replay=fill_replay(st.replay, k2, ag.spec.episode_length))
 
     def run(st):
-        running_t = st.env.t
-
-        def body(s, _):
-            return T.learn(ag, s, running_t)
-        st, ms = jax.lax.scan(body, st, None, length=n_updates)
+        st, ms = T.learn_steps(ag, st, st.env.t, n_updates)
         return st, jax.tree_util.tree_map(lambda x: jnp.mean(x, 0), ms)
 
     if seeds is None:
@@ -242,7 +240,8 @@ def bench_learner(section: str, method: str, hidden, sz: Sizes, repeats: int,
     """One row of ``updates`` (seeds=None) or ``seeds``: updates/s of learn alone.
 
     ``variant``: a key of ``LEARNER_VARIANTS`` ("flat-adam": Adam over raveled
-    parameters; "bf16": bf16 matmuls). The row also reports XLA's count of
+    parameters; "bf16": bf16 matmuls; "ahead": ``Config.sample_ahead``, all
+    the call's minibatches gathered before its first update). The row also reports XLA's count of
     floating-point operations per update and the rate it implies.
     """
     buffer = sz.buffer if seeds is None else sz.seed_buffer
@@ -259,7 +258,7 @@ def bench_learner(section: str, method: str, hidden, sz: Sizes, repeats: int,
     settings = dict(method=method, hidden=_dims(hidden), batch=sz.batch, buffer=buffer,
                     obs_act=f"{SYNTH_OBS}/{SYNTH_ACT} (synthetic, cheetah-run dims)",
                     updates_per_call=n, seeds=runs, vmapped=seeds is not None, flat_adam=cfg.flat_adam,
-                    matmul_dtype=cfg.matmul_dtype)
+                    matmul_dtype=cfg.matmul_dtype, sample_ahead=cfg.sample_ahead)
     row = rate_row(section, learner_name(method, hidden, seeds, variant), settings, n * runs, "updates/s", first, times, run)
     row["per_seed"] = row["value"] / runs
     if flops is not None and row.get("value"):
@@ -432,10 +431,12 @@ def e2e_plan(sz: Sizes, method: str = "sac") -> List[Dict[str, Any]]:
     an iteration's updates fully unrolled, ``Config.update_unroll`` =
     updates per iteration), a ``steady`` row (the plain chunk compiled
     without the warm-up test, ``train.make_chunk``'s "learning" phase, which
-    the driver does not use yet) and an ``unbatched`` row: the
-    same chunk compiled without the run vmap (one run), which prices the vmap
-    over a run axis of size 1. Run order: the peer's setting plain, steady,
-    unroll, unbatched, then the rest.
+    the driver does not use yet), ``ahead`` and ``steady ahead`` rows (with
+    ``Config.sample_ahead``: an iteration's minibatches gathered at once) and
+    an ``unbatched`` row: the same chunk compiled without the run vmap (one
+    run), which prices the vmap over a run axis of size 1. Run order: the
+    peer's setting plain, steady, ahead, steady ahead, unroll, unbatched,
+    then the rest.
     """
     plan = []
     for env in sz.envs:
@@ -446,6 +447,8 @@ def e2e_plan(sz: Sizes, method: str = "sac") -> List[Dict[str, Any]]:
                 ups = Config(num_envs=n, updates_per_step=1.0).updates_per_iter
                 plan.append(dict(plain, unroll=ups))  # the updates' scan fully unrolled
                 plan.append(dict(plain, steady=True))  # no warm-up test compiled
+                plan.append(dict(plain, ahead=True))  # minibatches gathered at once
+                plan.append(dict(plain, steady=True, ahead=True))
                 plan.append(dict(plain, unbatched=True))  # the same chunk without the run vmap
             if n > 1:
                 plan.append(dict(env=env, num_envs=n, ratio=f"1/{n}", ups=1.0 / n, method=method))
@@ -453,17 +456,19 @@ def e2e_plan(sz: Sizes, method: str = "sac") -> List[Dict[str, Any]]:
 
 
 def _e2e_tier(p: Dict[str, Any], sz: Sizes) -> int:
-    """Run order of an e2e row: 0 = the peer comparison's, 1 its steady row, 2 unroll,
-    3 its unbatched row, then many envs at the low ratio, ..."""
+    """Run order of an e2e row: 0 = the peer comparison's, then its steady, ahead,
+    steady ahead, unroll and unbatched rows (1-5), then many envs at the low ratio, ..."""
     n, one = p["num_envs"], p["ratio"] == "1"
     if p["env"] == sz.peer_env and n == sz.peer_envs and one:
-        return 3 if p.get("unbatched") else 2 if p.get("unroll") else 1 if p.get("steady") else 0
+        if p.get("unbatched") or p.get("unroll"):
+            return 5 if p.get("unbatched") else 4
+        return int(bool(p.get("steady"))) + 2 * int(bool(p.get("ahead")))
     big, small = max(sz.e2e_counts), min(sz.e2e_counts)
     if n == big and not one:
-        return 4
+        return 6
     if n == small:
-        return 5
-    return 6 if one and n != big else 7
+        return 7
+    return 8 if one and n != big else 9
 
 
 def e2e_config(p: Dict[str, Any], sz: Sizes) -> Tuple[Config, int]:
@@ -472,7 +477,8 @@ def e2e_config(p: Dict[str, Any], sz: Sizes) -> Tuple[Config, int]:
     The chunk length scales inversely with the work per iteration
     (updates + ~4 for the env step); warm-up ends within the first untimed chunk
     (a ``steady`` row: with it, so that chunk is all warm-up).
-    ``p["unroll"]`` (default 1) is ``Config.update_unroll``.
+    ``p["unroll"]`` (default 1) is ``Config.update_unroll``, ``p["ahead"]``
+    ``Config.sample_ahead``.
     """
     n = p["num_envs"]
     probe = Config(num_envs=n, updates_per_step=p["ups"])
@@ -481,7 +487,7 @@ def e2e_config(p: Dict[str, Any], sz: Sizes) -> Tuple[Config, int]:
     cfg = Config(env=p["env"], method=p["method"], num_envs=n, updates_per_step=p["ups"],
                  warmup_steps=warmup, batch_size=sz.batch, buffer_size=sz.buffer,
                  fast_size=min(sz.fast, sz.buffer), hidden=tuple(sz.e2e_hidden), chunk_steps=iters * n,
-                 update_unroll=p.get("unroll", 1))
+                 update_unroll=p.get("unroll", 1), sample_ahead=bool(p.get("ahead")))
     return cfg, iters
 
 
@@ -489,6 +495,7 @@ def e2e_name(p: Dict[str, Any]) -> str:
     """The row name of an e2e plan entry, e.g. ``humanoid n=16 ups=1 unroll=16``."""
     return (f"{p['env']} n={p['num_envs']} ups={p['ratio']}"
             + (f" unroll={p['unroll']}" if p.get("unroll") else "") + (" steady" if p.get("steady") else "")
+            + (" ahead" if p.get("ahead") else "")
             + (" unbatched" if p.get("unbatched") else ""))
 
 
@@ -538,7 +545,7 @@ def bench_e2e(p: Dict[str, Any], sz: Sizes, repeats: int, specs: SpecCache) -> D
                     updates_per_iter=cfg.updates_per_iter, hidden=_dims(cfg.hidden), batch=cfg.batch_size,
                     buffer=cfg.buffer_size, warmup_steps=cfg.warmup_steps, iters_per_chunk=iters,
                     env_steps_per_chunk=steps, runs=1, run_vmap=not p.get("unbatched", False),
-                    update_unroll=cfg.update_unroll, chunk_phase="learning" if p.get("steady") else "any")
+                    update_unroll=cfg.update_unroll, sample_ahead=cfg.sample_ahead, chunk_phase="learning" if p.get("steady") else "any")
     name = e2e_name(p)
     row = rate_row("e2e", name, settings, steps, "env-steps/s", first, times, chunk,
                    learning_in_timed_window=bool(learning), timed_from_env_step=timed_from, **extra)
@@ -768,8 +775,8 @@ def learner_items(ctx: Ctx, section: str) -> List[Tuple[str, Callable[[], Dict[s
 
     updates: per width, each method, then FoDA's (or the last method's)
     variants: flat-adam at the first width, bf16 at every width. seeds:
-    each seed method x seed count, then the first method's bf16 and bf16
-    flat-adam rows at the largest count.
+    each seed method x seed count, then the first method's bf16, bf16
+    flat-adam and bf16 flat-adam ahead rows at the largest count.
     """
     sz, rep = ctx.sz, ctx.repeats
 
@@ -779,7 +786,7 @@ def learner_items(ctx: Ctx, section: str) -> List[Tuple[str, Callable[[], Dict[s
     if section == "seeds":
         h, top = sz.hiddens[0], max(sz.seed_counts)
         return [item(m, h, n) for m in sz.seed_methods for n in sz.seed_counts] + [
-            item(sz.seed_methods[0], h, top, v) for v in ("bf16", "bf16 flat-adam")]
+            item(sz.seed_methods[0], h, top, v) for v in ("bf16", "bf16 flat-adam", "bf16 flat-adam ahead")]
     m = ctx.methods[-1] if "foda" not in ctx.methods else "foda"
     rows = []
     for i, h in enumerate(sz.hiddens):
@@ -818,7 +825,7 @@ def compare_peer(rows: Sequence[Dict[str, Any]], sz: Sizes, method: str) -> Dict
             and r["settings"]["env"] == sz.peer_env and r["settings"]["num_envs"] == sz.peer_envs
             and r["settings"]["updates_per_step"] == "1" and r["settings"]["method"] == method
             and r["settings"].get("run_vmap", True) and r["settings"].get("update_unroll", 1) == 1
-            and r["settings"].get("chunk_phase", "any") == "any"]
+            and r["settings"].get("chunk_phase", "any") == "any" and not r["settings"].get("sample_ahead")]
     peer = [r for r in rows if r["section"] == "peer" and r["status"].startswith("ok")]
     if not ours or not peer:
         return {"status": "not available (needs the e2e row and the peer row)"}

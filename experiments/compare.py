@@ -153,7 +153,7 @@ def task_config(args, task: str, methods: Sequence[str]) -> Config:
                   foda_norm=args.foda_norm, learners=frozenset().union(*(LEARNERS[m] for m in methods)),
                   chunk_steps=chunk, eval_episodes=args.eval_episodes or (5 if builtin else 10),
                   brax_backend=args.backend, flat_adam=args.flat_adam, matmul_dtype=args.matmul_dtype,
-                  update_unroll=args.update_unroll, **preset).validate()
+                  update_unroll=args.update_unroll, sample_ahead=args.sample_ahead, **preset).validate()
 
 
 def variant_name(method: str, eta0: float, sweep_eta0: bool) -> str:
@@ -290,7 +290,7 @@ def task_identity(cfg: Config, spec) -> dict:
 
 
 # Config fields that change speed, not results: a --resume may change them
-SPEED_ONLY_FIELDS = ("update_unroll",)
+SPEED_ONLY_FIELDS = ("update_unroll", "sample_ahead")
 
 
 def comparable_identity(identity: dict) -> dict:

@@ -36,6 +36,10 @@
 #   priority2 after priority (session 8: unroll=16 was 2.9x slower): humanoid n=16 sac plain vs
 #            steady (no warm-up test compiled), the same row with foda, foda x32 bf16 flat-adam,
 #            cheetah-run n=1024 uniform actions (about 8 minutes of steps; P2_NO_SIM=1 skips the last)
+#   priority3 after priority2 was not run (session 9): humanoid n=16 sac plain, steady,
+#            ahead (Config.sample_ahead) and steady ahead (about 7 minutes)
+#   priority3b foda humanoid n=16 plain and steady ahead, then foda x32 bf16 flat-adam with and
+#            without ahead (about 6 minutes)
 #   compare  $TASKS (cheetah-run), 4 methods x 3 seeds in one program per task,
 #            STEPS env steps, $NUM_ENVS (1) envs per run; $MAX_MINUTES (8.6) is the
 #            compare budget, $LIMIT (560 s) the step's timeout; also $SUITE (dmc),
@@ -180,6 +184,19 @@ case $stage in
     [ -n "${P2_NO_SIM:-}" ] || step p2_sim 100 $py -m experiments.bench --out "$work/p2_sim/res" --sections sim --env-counts 1024 \
       --envs cheetah-run --only "cheetah-run n=1024 uniform" --budget sim=85 --max-seconds 90
     ;;
+  priority3)
+    step p3_e2e 440 $py -m experiments.bench --out "$work/p3_e2e/res" --sections e2e --env-counts 16 --envs humanoid \
+      --only "humanoid n=16 ups=1,humanoid n=16 ups=1 steady,humanoid n=16 ups=1 ahead,humanoid n=16 ups=1 steady ahead" \
+      --budget e2e=420 --max-seconds 430
+    ;;
+  priority3b)
+    step p3_foda 260 $py -m experiments.bench --out "$work/p3_foda/res" --sections e2e --e2e-method foda \
+      --env-counts 16 --envs humanoid --only "humanoid n=16 ups=1,humanoid n=16 ups=1 steady ahead" \
+      --budget e2e=240 --max-seconds 250
+    step p3_seeds 110 $py -m experiments.bench --out "$work/p3_seeds/res" --sections seeds --seed-counts 32 \
+      --only "foda 256x256 x32 seeds bf16 flat-adam,foda 256x256 x32 seeds bf16 flat-adam ahead" \
+      --budget seeds=95 --max-seconds 100
+    ;;
   compare)  # overrides from the environment: see the stage list above
     tasks=${TASKS:-cheetah-run}; envs=${NUM_ENVS:-1}; name=${NAME:-compare}
     step "$name" "${LIMIT:-560}" $py -m experiments.compare --suite="${SUITE:-dmc}" --tasks="$tasks" \
@@ -206,6 +223,6 @@ case $stage in
   rho)
     rho_run
     ;;
-  *) echo "unknown stage $stage (core, trainer, smoke, bench, peer, flags, scale, fast, fastlearn, priority, priority2, compare, speed, extra, rho, next)"; exit 2 ;;
+  *) echo "unknown stage $stage (core, trainer, smoke, bench, peer, flags, scale, fast, fastlearn, priority, priority2, priority3, priority3b, compare, speed, extra, rho, next)"; exit 2 ;;
 esac
 log "stage $stage done"

@@ -31,7 +31,8 @@ RESUME_OPTIONS = ("resume", "resume_step", "run_dir", "eval_every", "checkpoint_
                   "no_progress", "compile_cache", "host_workers")
 # Flags of the Config fields a resumed run may change (config.RESUMABLE_FIELDS).
 RESUMABLE_FLAGS = {"steps": "total_steps", "chunk_steps": "chunk_steps", "eval_episodes": "eval_episodes",
-                   "debug_nan_at_step": "debug_nan_at_step", "update_unroll": "update_unroll"}
+                   "debug_nan_at_step": "debug_nan_at_step", "update_unroll": "update_unroll",
+                   "sample_ahead": "sample_ahead"}
 
 PRESETS = {
     # the CPU default: small nets, short run, learns pendulum in minutes
@@ -61,7 +62,8 @@ def _ints(s: str):
 
 
 def add_speed_flags(p: argparse.ArgumentParser) -> None:
-    """The speed options (train, compare, sensitivity): --flat-adam, --matmul-dtype, --update-unroll."""
+    """The speed options (train, compare, sensitivity): --flat-adam, --matmul-dtype, --update-unroll,
+    --sample-ahead."""
     a = p.add_argument
     a("--flat-adam", action="store_true", help="Adam over raveled parameters (same maths, fewer kernels)")
     a("--matmul-dtype", choices=list(MATMUL_DTYPES), default="float32",
@@ -69,6 +71,9 @@ def add_speed_flags(p: argparse.ArgumentParser) -> None:
     a("--update-unroll", type=int, default=1, metavar="N",
       help="unroll the scan over an iteration's gradient updates N times (same maths, fewer loop trips; "
            "may change on --resume; N=16 ran 2.9x slower on an H100, docs/performance.md)")
+    a("--sample-ahead", action="store_true",
+      help="draw and gather an iteration's minibatches before its updates (same batches and results; "
+           "not with PER; may change on --resume)")
 
 
 def parser() -> argparse.ArgumentParser:
@@ -177,8 +182,8 @@ def config_from_args(args) -> Config:
                  updates_per_step=args.updates_per_step, gamma=args.gamma, tau=args.tau,
                  foda_norm=args.foda_norm, learners=learners, chunk_steps=chunk,
                  eval_episodes=episodes, brax_backend=args.backend, flat_adam=args.flat_adam,
-                 update_unroll=args.update_unroll, matmul_dtype=args.matmul_dtype,
-                 debug_nan_at_step=args.debug_nan_at_step, **preset)
+                 update_unroll=args.update_unroll, sample_ahead=args.sample_ahead,
+                 matmul_dtype=args.matmul_dtype, debug_nan_at_step=args.debug_nan_at_step, **preset)
     return check_limits(cfg)
 
 
@@ -339,7 +344,8 @@ def resumed_config(meta: dict, saved: Config, given: dict) -> Config:
     if others and "argv" not in meta:
         raise ConfigError(f"--resume: this checkpoint was not made by the CLI, so "
                           f"--{others[0].replace('_', '-')} cannot be checked against it; give only "
-                          f"--steps, --chunk-steps, --eval-episodes, --update-unroll and the eval/checkpoint options")
+                          f"--steps, --chunk-steps, --eval-episodes, --update-unroll, --sample-ahead and "
+                          f"the eval/checkpoint options")
     if others:
         base = parser().parse_args(list(meta["argv"]))
         new = argparse.Namespace(**{**vars(base), **given})

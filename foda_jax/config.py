@@ -72,6 +72,11 @@ class Config:
     # (lax.scan unroll): the same maths, fewer loop trips on the device;
     # 1 = a rolled loop. Speed only, so a resumed run may change it.
     update_unroll: int = 1
+    # draw and gather all of a scan iteration's minibatches before its first
+    # gradient update (one gather per buffer field instead of one per
+    # update; not with PER): the same keys and batches, the same result.
+    # Speed only, so a resumed run may change it.
+    sample_ahead: bool = False
     # dtype the networks' dense layers compute in: "float32", or "bfloat16"
     # (bf16 matmuls; parameters, optimiser states and losses stay float32).
     # Changes results at bf16 rounding, so a resume may not change it.
@@ -176,7 +181,7 @@ def jax_floats(h: Hyper) -> Hyper:
 
 INT32_MAX = 2**31 - 1
 # Config fields a resumed run may change (docs/runs.md); every other field is fixed.
-RESUMABLE_FIELDS = ("total_steps", "chunk_steps", "eval_episodes", "debug_nan_at_step", "update_unroll")
+RESUMABLE_FIELDS = ("total_steps", "chunk_steps", "eval_episodes", "debug_nan_at_step", "update_unroll", "sample_ahead")
 
 
 def check_limits(cfg: Config) -> Config:

@@ -238,16 +238,30 @@ def _nonfinite_bits(metrics: Dict[str, Array], w: Array) -> Array:
     return bits
 
 
+def _learn_keys(key: Array):
+    """(carried key, (k_s, k_w, k_t, k_a)): the split every learn step makes of ``st.key``."""
+    key, k_s, k_w, k_t, k_a, _ = jax.random.split(key, 6)  # 6: keeps the key streams
+    return key, (k_s, k_w, k_t, k_a)
+
+
 def learn(ag: Agent, st: TrainState, running_t: Array) -> Tuple[TrainState, Dict[str, Array]]:
     """One gradient update of every learner from a fresh sample of the buffer.
 
     running_t [num_envs] is the envs' current episode step (ReMERT's h for
     unfinished episodes). Returns the new state and scalar metrics.
     """
-    key, k_s, k_w, k_t, k_a, _ = jax.random.split(st.key, 6)  # 6: keeps the key streams
+    key, (k_s, k_w, k_t, k_a) = _learn_keys(st.key)
     st = st.replace(key=key)
     idx, fidx = _sample(ag, st, k_s)
     batch, fast = replay.gather(st.replay, idx), replay.gather(st.replay, fidx)
+    return learn_from(ag, st, running_t, idx, batch, fast, (k_w, k_t, k_a))
+
+
+def learn_from(ag: Agent, st: TrainState, running_t: Array, idx: Array, batch: Transition,
+               fast: Transition, keys) -> Tuple[TrainState, Dict[str, Array]]:
+    """The update of :func:`learn` from a drawn minibatch: slow-batch slots ``idx`` [N],
+    their transitions ``batch`` [N], fast-batch transitions ``fast`` [N], keys (k_w, k_t, k_a)."""
+    k_w, k_t, k_a = keys
     disc, slow_logits, dm = _disc_step(ag, st, batch, fast)
     w, wm = compute_weights(ag, st, batch, idx, running_t, k_w, slow_logits)
     st = st.replace(disc=disc)  # the SAC step never reads the discriminator
@@ -260,6 +274,29 @@ def learn(ag: Agent, st: TrainState, running_t: Array) -> Tuple[TrainState, Dict
     st = st.replace(nonfinite=st.nonfinite | _nonfinite_bits(m, w))
     m.update({k: v for k, v in wm.items() if k != "err_next"})
     return st, m
+
+
+def learn_steps(ag: Agent, st: TrainState, running_t: Array, n: int) -> Tuple[TrainState, Dict[str, Array]]:
+    """``n`` :func:`learn` steps in one ``lax.scan`` (unrolled ``cfg.update_unroll`` times);
+    metrics stacked [n].
+
+    With ``cfg.sample_ahead`` (and no PER, whose priorities change between
+    updates) the n minibatches are drawn and gathered before the first
+    update, in one gather per buffer field: the same keys, the same batches,
+    the same result as drawing each one in its own step.
+    """
+    cfg = ag.cfg
+    unroll = min(cfg.update_unroll, n)
+    if not cfg.sample_ahead or "per" in cfg.active_learners:
+        return jax.lax.scan(lambda s, _: learn(ag, s, running_t), st, None, length=n, unroll=unroll)
+    key, (k_s, *keys) = jax.lax.scan(lambda k, _: _learn_keys(k), st.key, None, length=n)
+    idx, fidx = jax.vmap(lambda k: _sample(ag, st, k))(k_s)  # [n, N] each
+    batch, fast = replay.gather(st.replay, idx), replay.gather(st.replay, fidx)  # [n, N, ...]
+
+    def body(s, x):
+        i, b, f, ks = x
+        return learn_from(ag, s, running_t, i, b, f, ks)
+    return jax.lax.scan(body, st.replace(key=key), (idx, batch, fast, tuple(keys)), unroll=unroll)
 
 
 PHASES = ("any", "warmup", "learning")  # what a chunk's iterations are known to be (see make_chunk)
@@ -275,8 +312,8 @@ def learn_many(ag: Agent, st: TrainState, running_t: Array, run_axis: Optional[s
                phase: str = "any"):
     """``cfg.updates_per_iter`` learn steps after warm-up (metrics averaged).
 
-    Several updates are a ``lax.scan`` unrolled ``cfg.update_unroll`` times
-    (capped at their number): the same result, fewer loop trips.
+    Several updates are :func:`learn_steps` (its ``update_unroll`` and
+    ``sample_ahead`` change speed, not results).
 
     ``run_axis`` as in :func:`update`: with it, the warm-up test is a real
     branch under the run vmap (no learning computed while no run is ready).
@@ -287,13 +324,10 @@ def learn_many(ag: Agent, st: TrainState, running_t: Array, run_axis: Optional[s
     if n == 0:
         return st, {}
 
-    def body(s, _):
-        return learn(ag, s, running_t)
-
     def run(s):
         if n == 1:  # no inner scan: smaller program, faster compile
             return learn(ag, s, running_t)
-        s, ms = jax.lax.scan(body, s, None, length=n, unroll=min(cfg.update_unroll, n))
+        s, ms = learn_steps(ag, s, running_t, n)
         return s, jax.tree_util.tree_map(lambda x: jnp.mean(x, 0), ms)
 
     if phase == "learning":

@@ -38,10 +38,12 @@ def test_quick_mode_writes_table_and_json(tmp_path, capsys):
     # + the flat-adam and bf16 rows (one width in quick mode)
     assert [r["name"].split()[-1] for r in by_section["updates"]] == ["16x16", "flat-adam", "bf16"]
     assert by_section["updates"][2]["settings"]["matmul_dtype"] == "bfloat16"
-    # + bf16 and bf16 flat-adam at the most seeds
-    assert len(by_section["seeds"]) == len(sz.seed_methods) * len(sz.seed_counts) + 2
-    assert by_section["seeds"][-2]["name"].endswith(" bf16")
-    assert by_section["seeds"][-1]["name"].endswith(" bf16 flat-adam")
+    # + bf16, bf16 flat-adam and bf16 flat-adam ahead at the most seeds
+    assert len(by_section["seeds"]) == len(sz.seed_methods) * len(sz.seed_counts) + 3
+    assert by_section["seeds"][-3]["name"].endswith(" bf16")
+    assert by_section["seeds"][-2]["name"].endswith(" bf16 flat-adam")
+    assert by_section["seeds"][-1]["name"].endswith(" bf16 flat-adam ahead")
+    assert [r["settings"]["sample_ahead"] for r in by_section["seeds"][-2:]] == [False, True]
     for r in by_section["updates"] + by_section["seeds"]:  # XLA's flop count and the rate it implies
         assert r["gflop_per_update"] > 0 and r["tflop_per_s"] > 0, r["name"]
     # + a uniform-action row and an adapter-only row per env at the most envs
@@ -100,16 +102,21 @@ def test_e2e_plan_leads_with_peer_row_and_low_ratio_is_one_update_per_iteration(
     assert (first["env"], first["num_envs"], first["ratio"]) == ("humanoid", 16, "1")
     assert not first.get("unbatched") and not first.get("unroll")
     # then the same setting without the warm-up test (as the driver runs it after warm-up),
-    # with the updates' scan fully unrolled, then without the run vmap
+    # with the minibatches gathered ahead (with and without the test), with the updates'
+    # scan fully unrolled, then without the run vmap
     assert plan[1] == dict(first, steady=True) and bench.e2e_name(plan[1]) == "humanoid n=16 ups=1 steady"
-    assert plan[2] == dict(first, unroll=16) and bench.e2e_name(plan[2]) == "humanoid n=16 ups=1 unroll=16"
-    assert plan[3] == dict(first, unbatched=True)
+    assert plan[2] == dict(first, ahead=True) and bench.e2e_name(plan[2]) == "humanoid n=16 ups=1 ahead"
+    assert plan[3] == dict(first, steady=True, ahead=True)
+    assert bench.e2e_name(plan[3]) == "humanoid n=16 ups=1 steady ahead"
+    assert plan[4] == dict(first, unroll=16) and bench.e2e_name(plan[4]) == "humanoid n=16 ups=1 unroll=16"
+    assert plan[5] == dict(first, unbatched=True)
     assert sum(bool(p.get("unroll")) for p in plan) == 1
-    assert len(plan) == 2 * (3 + 2) + 3  # 2 envs x (3 ratio-1 rows + 2 low-ratio rows; none at 1 env) + 3 variants
+    assert len(plan) == 2 * (3 + 2) + 5  # 2 envs x (3 ratio-1 rows + 2 low-ratio rows; none at 1 env) + 5 variants
     for p in plan:
         cfg, iters = bench.e2e_config(p, bench.FULL)
         assert cfg.updates_per_iter == (p["num_envs"] if p["ratio"] == "1" else 1)
         assert cfg.update_unroll == (cfg.updates_per_iter if p.get("unroll") else 1)
+        assert cfg.sample_ahead == bool(p.get("ahead"))
         if p.get("steady"):  # the first untimed chunk is all warm-up, the timed ones all learn
             assert T.chunk_phase(cfg, 0, iters) == "warmup" and T.chunk_phase(cfg, iters, iters) == "learning"
         else:

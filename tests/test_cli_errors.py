@@ -153,6 +153,8 @@ def test_resume_may_change_update_unroll(run_dir, capsys):
     assert "nothing to do" in capsys.readouterr().out
     check("unroll-resume", cli.main(["--resume", str(run_dir), "--update-unroll", "0", "--no-progress"]),
           capsys.readouterr().err, "update_unroll must be >= 1, got 0")
+    assert cli.main(["--resume", str(run_dir), "--sample-ahead", "--no-progress"]) == 0  # speed only, too
+    assert "nothing to do" in capsys.readouterr().out
     assert snapshot(run_dir) == before
 
 

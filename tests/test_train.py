@@ -143,6 +143,26 @@ def test_update_unroll_gives_the_same_training():
                                rtol=1e-5, atol=1e-6, equal_nan=True)
 
 
+@pytest.mark.parametrize("method", ["foda", "remert", "remern", "per"])
+def test_sample_ahead_gives_the_same_training(method):
+    """Config.sample_ahead draws an iteration's minibatches before its updates: same final state.
+
+    (PER keeps drawing one minibatch per update: its priorities change in between.)
+    """
+    import dataclasses
+
+    cfg = tiny(method=method, num_envs=4, updates_per_step=1.0, total_steps=120, warmup_steps=60,
+               buffer_size=400, fast_size=40)
+    out = {}
+    for ahead in (False, True):
+        c = dataclasses.replace(cfg, sample_ahead=ahead).validate()
+        out[ahead] = jax.jit(T.make_train(c))(jax.random.PRNGKey(3), hyper_for(method))
+    (a, ma), (b, mb) = out[False], out[True]
+    assert np.isfinite(np.asarray(ma["critic_loss"])[-1])  # it learned
+    for x, y in zip(_leaves((a, ma)), _leaves((b, mb))):
+        np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6, equal_nan=True)
+
+
 def test_update_unroll_must_be_positive():
     import pytest
 
