@@ -421,8 +421,11 @@ def bench_host(task: str, sz: Sizes, repeats: int) -> Dict[str, Any]:
 # ----------------------------------------------------------------------------- end to end
 
 
-def e2e_plan(sz: Sizes, method: str = "sac") -> List[Dict[str, Any]]:
+def e2e_plan(sz: Sizes, method: str = "sac", variant: str = "") -> List[Dict[str, Any]]:
     """The e2e rows, most informative first (the peer comparison's row leads).
+
+    ``variant``: a key of ``LEARNER_VARIANTS`` applied to every row (its
+    name ends with it; not compared with the peer).
 
     Two update ratios per env count: ``updates_per_step = 1`` (one gradient
     update per env step) and ``1/num_envs`` (one update per iteration of all
@@ -431,7 +434,7 @@ def e2e_plan(sz: Sizes, method: str = "sac") -> List[Dict[str, Any]]:
     an iteration's updates fully unrolled, ``Config.update_unroll`` =
     updates per iteration), a ``steady`` row (the plain chunk compiled
     without the warm-up test, ``train.make_chunk``'s "learning" phase, which
-    the driver does not use yet), ``ahead`` and ``steady ahead`` rows (with
+    the driver runs when warm-up ends at a chunk boundary), ``ahead`` and ``steady ahead`` rows (with
     ``Config.sample_ahead``: an iteration's minibatches gathered at once) and
     an ``unbatched`` row: the same chunk compiled without the run vmap (one
     run), which prices the vmap over a run axis of size 1. Run order: the
@@ -441,7 +444,7 @@ def e2e_plan(sz: Sizes, method: str = "sac") -> List[Dict[str, Any]]:
     plan = []
     for env in sz.envs:
         for n in sz.e2e_counts:
-            plain = dict(env=env, num_envs=n, ratio="1", ups=1.0, method=method)
+            plain = dict(env=env, num_envs=n, ratio="1", ups=1.0, method=method, variant=variant)
             plan.append(plain)
             if env == sz.peer_env and n == sz.peer_envs:
                 ups = Config(num_envs=n, updates_per_step=1.0).updates_per_iter
@@ -451,7 +454,7 @@ def e2e_plan(sz: Sizes, method: str = "sac") -> List[Dict[str, Any]]:
                 plan.append(dict(plain, steady=True, ahead=True))
                 plan.append(dict(plain, unbatched=True))  # the same chunk without the run vmap
             if n > 1:
-                plan.append(dict(env=env, num_envs=n, ratio=f"1/{n}", ups=1.0 / n, method=method))
+                plan.append(dict(env=env, num_envs=n, ratio=f"1/{n}", ups=1.0 / n, method=method, variant=variant))
     return sorted(plan, key=lambda p: (_e2e_tier(p, sz), sz.envs.index(p["env"]), p["num_envs"]))
 
 
@@ -478,7 +481,7 @@ def e2e_config(p: Dict[str, Any], sz: Sizes) -> Tuple[Config, int]:
     (updates + ~4 for the env step); warm-up ends within the first untimed chunk
     (a ``steady`` row: with it, so that chunk is all warm-up).
     ``p["unroll"]`` (default 1) is ``Config.update_unroll``, ``p["ahead"]``
-    ``Config.sample_ahead``.
+    ``Config.sample_ahead``; ``p["variant"]`` a ``LEARNER_VARIANTS`` key.
     """
     n = p["num_envs"]
     probe = Config(num_envs=n, updates_per_step=p["ups"])
@@ -487,7 +490,8 @@ def e2e_config(p: Dict[str, Any], sz: Sizes) -> Tuple[Config, int]:
     cfg = Config(env=p["env"], method=p["method"], num_envs=n, updates_per_step=p["ups"],
                  warmup_steps=warmup, batch_size=sz.batch, buffer_size=sz.buffer,
                  fast_size=min(sz.fast, sz.buffer), hidden=tuple(sz.e2e_hidden), chunk_steps=iters * n,
-                 update_unroll=p.get("unroll", 1), sample_ahead=bool(p.get("ahead")))
+                 update_unroll=p.get("unroll", 1),
+                 **{"sample_ahead": bool(p.get("ahead")), **LEARNER_VARIANTS[p.get("variant", "")]})
     return cfg, iters
 
 
@@ -495,7 +499,7 @@ def e2e_name(p: Dict[str, Any]) -> str:
     """The row name of an e2e plan entry, e.g. ``humanoid n=16 ups=1 unroll=16``."""
     return (f"{p['env']} n={p['num_envs']} ups={p['ratio']}"
             + (f" unroll={p['unroll']}" if p.get("unroll") else "") + (" steady" if p.get("steady") else "")
-            + (" ahead" if p.get("ahead") else "")
+            + (" ahead" if p.get("ahead") else "") + (f" {p['variant']}" if p.get("variant") else "")
             + (" unbatched" if p.get("unbatched") else ""))
 
 
@@ -517,8 +521,9 @@ def bench_e2e(p: Dict[str, Any], sz: Sizes, repeats: int, specs: SpecCache) -> D
     """One ``e2e`` row: env-steps/s of the driver's jitted chunk (one run, vmapped as in training).
 
     A ``steady`` row first runs one warm-up-only chunk (untimed, its wall in
-    ``warmup_chunk_s``), then times the learning-only chunk; the other rows
-    time the chunk with the warm-up test, the one the driver runs.
+    ``warmup_chunk_s``), then times the learning-only chunk (the driver's
+    when warm-up ends at a chunk boundary); the other rows time the chunk
+    with the warm-up test (the driver's when it ends inside one).
     """
     cfg, iters = e2e_config(p, sz)
     ag = build(cfg, specs.get(cfg.env))
@@ -545,7 +550,8 @@ def bench_e2e(p: Dict[str, Any], sz: Sizes, repeats: int, specs: SpecCache) -> D
                     updates_per_iter=cfg.updates_per_iter, hidden=_dims(cfg.hidden), batch=cfg.batch_size,
                     buffer=cfg.buffer_size, warmup_steps=cfg.warmup_steps, iters_per_chunk=iters,
                     env_steps_per_chunk=steps, runs=1, run_vmap=not p.get("unbatched", False),
-                    update_unroll=cfg.update_unroll, sample_ahead=cfg.sample_ahead, chunk_phase="learning" if p.get("steady") else "any")
+                    update_unroll=cfg.update_unroll, sample_ahead=cfg.sample_ahead,
+                    matmul_dtype=cfg.matmul_dtype, flat_adam=cfg.flat_adam, chunk_phase="learning" if p.get("steady") else "any")
     name = e2e_name(p)
     row = rate_row("e2e", name, settings, steps, "env-steps/s", first, times, chunk,
                    learning_in_timed_window=bool(learning), timed_from_env_step=timed_from, **extra)
@@ -745,6 +751,7 @@ class Ctx:
     budget: Budget
     report: Report
     specs: SpecCache
+    e2e_variant: str = ""
 
 
 def run_rows(ctx: Ctx, section: str, items: Sequence[Tuple[str, Callable[[], Dict[str, Any]]]]) -> None:
@@ -807,7 +814,7 @@ def section_items(ctx: Ctx, section: str) -> List[Tuple[str, Callable[[], Dict[s
                 for v in (SIM_VARIANTS if n == top else ("plain",))]
     if section == "e2e":
         return [(e2e_name(p), functools.partial(bench_e2e, p, sz, rep, ctx.specs))
-                for p in e2e_plan(sz, ctx.e2e_method)]
+                for p in e2e_plan(sz, ctx.e2e_method, ctx.e2e_variant)]
     if section == "peer":
         name = f"brax-sac {sz.peer_env} n={sz.peer_envs} ups=1"
         if ctx.quick:
@@ -825,7 +832,8 @@ def compare_peer(rows: Sequence[Dict[str, Any]], sz: Sizes, method: str) -> Dict
             and r["settings"]["env"] == sz.peer_env and r["settings"]["num_envs"] == sz.peer_envs
             and r["settings"]["updates_per_step"] == "1" and r["settings"]["method"] == method
             and r["settings"].get("run_vmap", True) and r["settings"].get("update_unroll", 1) == 1
-            and r["settings"].get("chunk_phase", "any") == "any" and not r["settings"].get("sample_ahead")]
+            and r["settings"].get("chunk_phase", "any") == "any" and not r["settings"].get("sample_ahead")
+            and r["settings"].get("matmul_dtype", "float32") == "float32" and not r["settings"].get("flat_adam")]
     peer = [r for r in rows if r["section"] == "peer" and r["status"].startswith("ok")]
     if not ours or not peer:
         return {"status": "not available (needs the e2e row and the peer row)"}
@@ -852,6 +860,8 @@ def parser() -> argparse.ArgumentParser:
                    help=f"limit on the whole run (default {MAX_SECONDS:.0f}; quick: none)")
     p.add_argument("--methods", default=",".join(BENCH_METHODS), help="methods of the updates section")
     p.add_argument("--e2e-method", default="sac", help="method of the e2e rows")
+    p.add_argument("--e2e-variant", default="", choices=list(LEARNER_VARIANTS),
+                   help="learner variant of every e2e row (e.g. 'bf16 flat-adam')")
     p.add_argument("--seed-counts", type=_ints, default=None, help="seed counts of the seeds section, e.g. 1,8")
     p.add_argument("--env-counts", type=_ints, default=None, help="env counts of the sim and e2e rows, e.g. 16,1024")
     p.add_argument("--envs", default=None,
@@ -972,7 +982,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     print(f"jax {meta['jax']} on {meta['device_kind']} ({meta['platform']}), python {meta['python']}, "
           f"{'QUICK (tiny sizes)' if args.quick else 'full sizes'}; sections {', '.join(sections)}", flush=True)
     budget = Budget(budgets, limit, {} if args.quick else FIRST_ROW_ESTIMATE)
-    ctx = Ctx(sz, args.repeats, args.quick, methods, args.e2e_method, budget, Report(args.out, meta), SpecCache())
+    ctx = Ctx(sz, args.repeats, args.quick, methods, args.e2e_method, budget, Report(args.out, meta), SpecCache(),
+              args.e2e_variant)
     only = [t for t in (args.only or "").split(",") if t]
     items = {s: section_items(ctx, s) for s in sections}
     unknown = sorted(set(only) - {name for its in items.values() for name, _ in its})

@@ -73,7 +73,8 @@ def add_speed_flags(p: argparse.ArgumentParser) -> None:
            "may change on --resume; N=16 ran 2.9x slower on an H100, docs/performance.md)")
     a("--sample-ahead", action="store_true",
       help="draw and gather an iteration's minibatches before its updates (same batches and results; "
-           "not with PER; may change on --resume)")
+           "not with PER; may change on --resume; 2-7%% slower on an H200 at 16 updates per iteration, "
+           "docs/performance.md)")
 
 
 def parser() -> argparse.ArgumentParser:

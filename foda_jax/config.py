@@ -75,7 +75,8 @@ class Config:
     # draw and gather all of a scan iteration's minibatches before its first
     # gradient update (one gather per buffer field instead of one per
     # update; not with PER): the same keys and batches, the same result.
-    # Speed only, so a resumed run may change it.
+    # Speed only, so a resumed run may change it. Off: it ran 2-7% slower
+    # end to end on an H200 (docs/performance.md, session 9).
     sample_ahead: bool = False
     # dtype the networks' dense layers compute in: "float32", or "bfloat16"
     # (bf16 matmuls; parameters, optimiser states and losses stay float32).

@@ -207,10 +207,29 @@ def ascii_curve(xs: Sequence[int], ys: Sequence[float], width: int = 60, height:
     return "\n".join(lines)
 
 
+def first_learning_iter(cfg: Config) -> int:
+    """Index of the first scan iteration that learns: ceil(warmup_steps / num_envs)."""
+    return -(-cfg.warmup_steps // cfg.num_envs)
+
+
+def run_phase(cfg: Config, it: int, n: int, chunk_iters: int) -> str:
+    """The :data:`train.PHASES` entry the driver compiles iterations ``[it, it + n)`` in.
+
+    "warmup" while the chunk is all warm-up; after it "learning" (no warm-up
+    test) if warm-up ends at a chunk boundary, else "any" from the chunk it
+    ends in on: one learning program per chunk length, never two.
+    """
+    phase = T.chunk_phase(cfg, it, n)
+    if phase == "learning" and first_learning_iter(cfg) % chunk_iters:
+        return "any"
+    return phase
+
+
 class Programs:
     """The jitted, run-vmapped functions of one RunSpec (compiled once each).
 
-    ``chunk`` runs ``chunk_iters`` iterations, testing the warm-up at each;
+    ``chunk`` runs ``chunk_iters`` iterations, testing the warm-up at each
+    (the driver runs :func:`run_phase`'s ``chunk_of``);
     ``chunk_of(n, phase)`` any length and :data:`train.PHASES` entry
     (compiled on first use: a run's last, shorter chunk; the bench's
     warm-up-only and learning-only chunks).
@@ -224,6 +243,7 @@ class Programs:
         self.evaluate = jax.jit(jax.vmap(T.make_eval(ag, eval_episodes)))
 
     def _make_chunk(self, n: int, phase: str):
+        """The jitted chunk of ``n`` iterations in ``phase`` (a subclass shards it)."""
         return jax.jit(jax.vmap(T.make_chunk(self.ag, n, T.RUN_AXIS, phase), axis_name=T.RUN_AXIS),
                        donate_argnums=0)
 
@@ -268,6 +288,11 @@ def run(spec: RunSpec, run_dir: str, eval_every: int = 5_000, progress: bool = T
         log(f"note: the last chunk is {tail * cfg.num_envs} env steps, shorter than the others "
             f"({progs.chunk_iters * cfg.num_envs}), and compiles its own program; a --chunk-steps whose "
             f"iterations divide the run's {iters_total} avoids that")
+    first_learning = first_learning_iter(cfg)
+    if it < first_learning < iters_total and first_learning % progs.chunk_iters:
+        log(f"note: warm-up ({cfg.warmup_steps} env steps) ends inside a chunk, so every learning chunk "
+            f"tests for it (about 4% slower on a GPU, docs/performance.md); a --warmup that is a multiple "
+            f"of --chunk-steps ({progs.chunk_iters * cfg.num_envs}) avoids that")
     bar = _progress_bar(progress, iters_total * cfg.num_envs, it * cfg.num_envs)
     if bar is not None and log is print:
         loop.log = bar.write
@@ -286,8 +311,8 @@ class SteadyRate:
     """Env steps per second of work whose program had already compiled in this process.
 
     ``add(program, ...)`` once per chunk: the first chunk of each ``program``
-    (the driver: its length in iterations, so a run's shorter last chunk
-    counts as new) compiles, so its steps and seconds are left out; so is
+    (the driver: its length in iterations and phase, so a run's shorter
+    last chunk and its first learning chunk count as new) compiles, so its steps and seconds are left out; so is
     the first evaluation's time. Later evaluations and every save count as
     overhead of the steps around them.
     """
@@ -329,9 +354,8 @@ class _Loop:
         state = self._maybe_poison(state)
         prev = self.it * cfg.num_envs
         t0 = time.time()
-        # the chunk with the warm-up test ("any") also past warm-up: the learning-only program
-        # copied the replay buffer every iteration at one env on the CPU (docs/performance.md, session 8)
-        state, metrics = self.progs.chunk_of(n)(state)
+        phase = run_phase(cfg, self.it, n, c)
+        state, metrics = self.progs.chunk_of(n, phase)(state)
         self.it, self.last_n = self.it + n, n
         env_steps = self.it * cfg.num_envs
         summary = chunk_summary(metrics)  # blocks until the chunk is done
@@ -351,7 +375,7 @@ class _Loop:
         t3 = time.time()
         steps, save_s = n * cfg.num_envs * self.spec.num_runs, t3 - t2 if saved else 0.0
         logger.timing(env_steps, steps, t1 - t0, t2 - t1, save_s)
-        self.steady.add(n, steps, t1 - t0, t2 - t1, save_s, evaluated=self.evals is not None)
+        self.steady.add((n, phase), steps, t1 - t0, t2 - t1, save_s, evaluated=self.evals is not None)
         return state
 
     def _maybe_poison(self, state):

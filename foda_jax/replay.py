@@ -76,16 +76,32 @@ def add(state: ReplayState, batch: Transition, prioritized: bool = False) -> Rep
     cap = capacity(state)
     n = batch.reward.shape[0]
     idx = (state.pos + jnp.arange(n, dtype=jnp.int32)) % cap
-    data = jax.tree_util.tree_map(lambda buf, x: buf.at[idx].set(x), state.data, batch)
+    env_id = jnp.arange(n, dtype=jnp.int32)
+    if n == 1:  # see _scatter_rows
+        idx, batch, env_id = _scatter_rows(idx, batch, env_id, cap)
+    put = lambda buf, x: buf.at[idx].set(x, mode="drop")  # noqa: E731
     pmax = jnp.maximum(jnp.max(state.priority), 1.0) if prioritized else jnp.float32(1.0)
     return state.replace(
-        data=data,
-        env_id=state.env_id.at[idx].set(jnp.arange(n, dtype=jnp.int32)),
-        ep_len=state.ep_len.at[idx].set(-1),
-        priority=state.priority.at[idx].set(pmax),
+        data=jax.tree_util.tree_map(put, state.data, batch),
+        env_id=put(state.env_id, env_id),
+        ep_len=put(state.ep_len, jnp.full(idx.shape, -1, jnp.int32)),
+        priority=put(state.priority, jnp.full(idx.shape, pmax, jnp.float32)),
         pos=(state.pos + n) % cap,
         count=state.count + n,
     )
+
+
+def _scatter_rows(idx: Array, batch: Transition, env_id: Array, cap: int):
+    """One env's insert as a two-row scatter whose second row (slot ``cap``) is dropped.
+
+    A one-row scatter becomes a dynamic-update-slice, which XLA's CPU backend
+    fuses into the learn step's buffer gathers when no branch separates them,
+    and then copies the whole buffer every iteration (docs/performance.md,
+    session 8); a scatter it keeps in place.
+    """
+    pad = lambda x: jnp.concatenate([x, x])  # noqa: E731
+    return (jnp.concatenate([idx, jnp.full((1,), cap, jnp.int32)]),
+            jax.tree_util.tree_map(pad, batch), pad(env_id))
 
 
 def close_episodes(state: ReplayState, batch: Transition, max_len: int) -> ReplayState:

@@ -38,6 +38,8 @@ import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from foda_jax.driver import Programs
+
 AXIS = "runs"
 # Cross-device HLO ops; a run-sharded program must contain none of them.
 COLLECTIVE_OPS = ("all-reduce", "all-gather", "reduce-scatter", "all-to-all", "ragged-all-to-all",
@@ -198,7 +200,7 @@ def sharded_jit(fn: Callable, mesh: Mesh, donate_argnums: Union[int, Sequence[in
     return ShardedFunction(fn, mesh, donate_argnums)
 
 
-class ShardedPrograms:
+class ShardedPrograms(Programs):
     """``driver.Programs`` with the run axis split over ``devices`` (same attributes and calls).
 
     ``devices``: None / ``"all"``, an int, or a sequence of devices (see
@@ -233,12 +235,6 @@ class ShardedPrograms:
         spec = PartitionSpec(AXIS)
         return sharded_jit(jax.shard_map(local, mesh=self.mesh, in_specs=(spec,), out_specs=spec, check_vma=False),
                            self.mesh, donate_argnums=0)
-
-    def chunk_of(self, n: int, phase: str = "any") -> ShardedFunction:
-        """The sharded jitted chunk of ``n`` iterations in ``phase`` (compiled on first use)."""
-        if (n, phase) not in self._chunks:
-            self._chunks[n, phase] = self._make_chunk(n, phase)
-        return self._chunks[n, phase]
 
     def describe(self) -> str:
         """One line for the run's banner, e.g. ``sharded over 4 gpu device(s) of 8``."""

@@ -392,10 +392,9 @@ def make_chunk(ag: Agent, length: int, run_axis: Optional[str] = None, phase: st
     "learning" compile that test away (no branch, no predicate read back to
     the host on a GPU), for a chunk whose every iteration is known to be
     before / after ``cfg.warmup_steps`` (:func:`chunk_phase` says which).
-    The result is the same as "any"'s on such a chunk. The driver runs "any":
-    at one env XLA's CPU backend fuses the insert into the learn step's
-    gathers in a "learning" chunk and copies the buffer every iteration
-    (docs/performance.md, session 8).
+    The result is the same as "any"'s on such a chunk (to float rounding:
+    XLA fuses the program differently). :func:`foda_jax.driver.run_phase`
+    says which the driver runs.
     """
     _check_phase(phase)
 

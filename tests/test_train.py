@@ -197,3 +197,36 @@ def test_phase_chunks_give_the_same_training_as_the_warmup_test():
     assert np.isnan(np.asarray(mb["critic_loss"])).sum() == 0
     with pytest.raises(ValueError, match="phase"):
         T.make_chunk(ag, 3, phase="learn")
+
+
+def test_driver_runs_the_learning_chunk_only_when_warmup_ends_at_a_chunk_boundary():
+    """driver.run_phase: warm-up chunks "warmup"; after them "learning" if warm-up ended on a
+    chunk boundary, else "any" from the chunk it ends in (one learning program, not two)."""
+    from foda_jax.driver import run_phase
+
+    cfg = tiny(num_envs=4, warmup_steps=40, buffer_size=400)  # iteration 10 is the first to learn
+    assert [run_phase(cfg, it, 8, 8) for it in (0, 8, 16)] == ["warmup", "any", "any"]
+    assert [run_phase(cfg, it, 5, 5) for it in (0, 5, 10, 15)] == ["warmup", "warmup", "learning", "learning"]
+    assert run_phase(cfg, 10, 3, 5) == "learning"  # a resumed run's chunk that starts off a boundary
+    odd = tiny(num_envs=4, warmup_steps=38, buffer_size=400)  # still iteration 10 (38/4 rounds up)
+    assert [run_phase(odd, it, 5, 5) for it in (5, 10)] == ["warmup", "learning"]
+    assert run_phase(tiny(warmup_steps=0), 0, 7, 7) == "learning"
+
+
+def test_one_env_learning_chunk_copies_no_buffer():
+    """At one env the insert stays a scatter: a learning-only chunk's compiled program holds no
+    copy of a buffer-sized array (a dynamic-update-slice there was copied 8x per iteration)."""
+    import re
+
+    from foda_jax import driver
+
+    cap = 1237  # a size no other array has
+    cfg = tiny(method="sac", num_envs=1, buffer_size=cap, warmup_steps=10)
+    progs = driver.Programs(build(cfg), 20, 1)
+    st = progs.init(jax.random.PRNGKey(0)[None], driver.stack_hypers([hyper_for("sac")]))
+    shape = re.compile(r"\[(1,)?%d[,\]]" % cap)
+    for phase in ("any", "learning"):
+        hlo = progs.chunk_of(20, phase).lower(st).compile().as_text()
+        assert any(shape.search(line) for line in hlo.splitlines())  # the pattern finds the buffer
+        copies = [line for line in hlo.splitlines() if " copy(" in line and shape.search(line.split("=")[1])]
+        assert not copies, (phase, copies[:2])
