@@ -40,6 +40,8 @@
 #            ahead (Config.sample_ahead) and steady ahead (about 7 minutes)
 #   priority3b foda humanoid n=16 plain and steady ahead, then foda x32 bf16 flat-adam with and
 #            without ahead (about 6 minutes)
+#   priority4 what session 9 left: cheetah-run n=1024 uniform vs zero actions, then the
+#            humanoid chunk's profile plain and with --unroll (about 8.5 minutes)
 #   compare  $TASKS (cheetah-run), 4 methods x 3 seeds in one program per task,
 #            STEPS env steps, $NUM_ENVS (1) envs per run; $MAX_MINUTES (8.6) is the
 #            compare budget, $LIMIT (560 s) the step's timeout; also $SUITE (dmc),
@@ -197,6 +199,13 @@ case $stage in
       --only "foda 256x256 x32 seeds bf16 flat-adam,foda 256x256 x32 seeds bf16 flat-adam ahead" \
       --budget seeds=95 --max-seconds 100
     ;;
+  priority4)
+    step p4_sim 100 $py -m experiments.bench --out "$work/p4_sim/res" --sections sim --env-counts 1024 \
+      --envs cheetah-run --only "cheetah-run n=1024 uniform,cheetah-run n=1024" --budget sim=85 --max-seconds 90
+    step p4_prof 190 $py -m experiments.profile_chunk --env humanoid --num-envs 16 --out "$work/p4_prof/res"
+    step p4_prof_unroll 210 $py -m experiments.profile_chunk --env humanoid --num-envs 16 --unroll \
+      --out "$work/p4_prof_unroll/res"
+    ;;
   compare)  # overrides from the environment: see the stage list above
     tasks=${TASKS:-cheetah-run}; envs=${NUM_ENVS:-1}; name=${NAME:-compare}
     step "$name" "${LIMIT:-560}" $py -m experiments.compare --suite="${SUITE:-dmc}" --tasks="$tasks" \
@@ -223,6 +232,6 @@ case $stage in
   rho)
     rho_run
     ;;
-  *) echo "unknown stage $stage (core, trainer, smoke, bench, peer, flags, scale, fast, fastlearn, priority, priority2, priority3, priority3b, compare, speed, extra, rho, next)"; exit 2 ;;
+  *) echo "unknown stage $stage (core, trainer, smoke, bench, peer, flags, scale, fast, fastlearn, priority, priority2, priority3, priority3b, priority4, compare, speed, extra, rho, next)"; exit 2 ;;
 esac
 log "stage $stage done"

@@ -124,6 +124,28 @@ def test_e2e_plan_leads_with_peer_row_and_low_ratio_is_one_update_per_iteration(
         assert cfg.buffer_size % cfg.num_envs == 0
 
 
+def test_e2e_variant_rows_and_the_peer_ratio_reads_only_the_plain_row():
+    """--e2e-variant names and configures every e2e row; ours/peer uses the plain float32 row."""
+    plan = bench.e2e_plan(bench.FULL, "foda", "bf16 flat-adam")
+    assert bench.e2e_name(plan[0]) == "humanoid n=16 ups=1 bf16 flat-adam"
+    assert bench.e2e_name(plan[3]) == "humanoid n=16 ups=1 steady ahead bf16 flat-adam"
+    for p in plan:
+        cfg, _ = bench.e2e_config(p, bench.FULL)
+        assert (cfg.matmul_dtype, cfg.flat_adam, cfg.sample_ahead) == ("bfloat16", True, bool(p.get("ahead")))
+    base = dict(env="humanoid", num_envs=16, updates_per_step="1", method="sac")
+
+    def row(value, **settings):
+        return dict(section="e2e", status="ok", name=str(settings), value=value, settings={**base, **settings})
+    peer = dict(section="peer", status="ok", name="brax-sac", value=1000.0)
+    rows = [row(5000.0, matmul_dtype="bfloat16"), row(4000.0, sample_ahead=True),
+            row(3000.0, chunk_phase="learning"), row(1500.0, flat_adam=True), row(2000.0), peer]
+    assert bench.compare_peer(rows, bench.FULL, "sac")["ratio"] == 2.0
+    assert bench.compare_peer(rows[:4] + [peer], bench.FULL, "sac")["status"].startswith("not available")
+    with pytest.raises(SystemExit) as e:
+        bench.parser().parse_args(["--e2e-variant", "fp8"])
+    assert e.value.code == 2
+
+
 def test_unbatched_chunk_matches_the_driver_chunk():
     """The e2e ``unbatched`` row times the same computation as the driver's vmapped chunk."""
     import jax

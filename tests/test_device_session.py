@@ -60,7 +60,11 @@ def test_fast_stages_run_each_step_in_its_own_process(tmp_path):
               "--sections sim --env-counts 1024 --budget sim=170 --max-seconds 185")),
             ("priority", ("prio_e2e", "prio_seeds", "prio_sim"),
              ("--env-counts 16 --envs humanoid", "--sections seeds --seed-counts 32",
-              "--env-counts 1024 --envs cheetah-run"))):
+              "--env-counts 1024 --envs cheetah-run")),
+            ("priority3", ("p3_e2e",), ("humanoid n=16 ups=1 steady ahead",)),
+            ("priority3b", ("p3_foda", "p3_seeds"), ("--e2e-method foda", "x32 seeds bf16 flat-adam ahead")),
+            ("priority4", ("p4_sim", "p4_prof", "p4_prof_unroll"),
+             ("cheetah-run n=1024 uniform", "--num-envs 16 --unroll"))):
         proc = _run(tmp_path / stage, stage)
         assert proc.returncode == 0, proc.stderr
         log = (tmp_path / stage / "out" / "stages.log").read_text()
