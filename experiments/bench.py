@@ -551,7 +551,8 @@ def bench_e2e(p: Dict[str, Any], sz: Sizes, repeats: int, specs: SpecCache) -> D
                     buffer=cfg.buffer_size, warmup_steps=cfg.warmup_steps, iters_per_chunk=iters,
                     env_steps_per_chunk=steps, runs=1, run_vmap=not p.get("unbatched", False),
                     update_unroll=cfg.update_unroll, sample_ahead=cfg.sample_ahead,
-                    matmul_dtype=cfg.matmul_dtype, flat_adam=cfg.flat_adam, chunk_phase="learning" if p.get("steady") else "any")
+                    matmul_dtype=cfg.matmul_dtype, flat_adam=cfg.flat_adam,
+                    chunk_phase="learning" if p.get("steady") else "any")
     name = e2e_name(p)
     row = rate_row("e2e", name, settings, steps, "env-steps/s", first, times, chunk,
                    learning_in_timed_window=bool(learning), timed_from_env_step=timed_from, **extra)

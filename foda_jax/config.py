@@ -182,7 +182,8 @@ def jax_floats(h: Hyper) -> Hyper:
 
 INT32_MAX = 2**31 - 1
 # Config fields a resumed run may change (docs/runs.md); every other field is fixed.
-RESUMABLE_FIELDS = ("total_steps", "chunk_steps", "eval_episodes", "debug_nan_at_step", "update_unroll", "sample_ahead")
+RESUMABLE_FIELDS = ("total_steps", "chunk_steps", "eval_episodes", "debug_nan_at_step", "update_unroll",
+                    "sample_ahead")
 
 
 def check_limits(cfg: Config) -> Config:
