@@ -207,9 +207,10 @@ def ascii_curve(xs: Sequence[int], ys: Sequence[float], width: int = 60, height:
     return "\n".join(lines)
 
 
-def first_learning_iter(cfg: Config) -> int:
-    """Index of the first scan iteration that learns: ceil(warmup_steps / num_envs)."""
-    return -(-cfg.warmup_steps // cfg.num_envs)
+def warmup_ends_inside_a_chunk(cfg: Config, chunk_iters: int) -> bool:
+    """Whether the first learning iteration falls strictly inside a chunk (chunks end on
+    multiples of ``chunk_iters``): then the driver keeps the chunk with the warm-up test."""
+    return T.first_learning_iter(cfg) % chunk_iters != 0
 
 
 def run_phase(cfg: Config, it: int, n: int, chunk_iters: int) -> str:
@@ -220,7 +221,7 @@ def run_phase(cfg: Config, it: int, n: int, chunk_iters: int) -> str:
     ends in on: one learning program per chunk length, never two.
     """
     phase = T.chunk_phase(cfg, it, n)
-    if phase == "learning" and first_learning_iter(cfg) % chunk_iters:
+    if phase == "learning" and warmup_ends_inside_a_chunk(cfg, chunk_iters):
         return "any"
     return phase
 
@@ -288,8 +289,7 @@ def run(spec: RunSpec, run_dir: str, eval_every: int = 5_000, progress: bool = T
         log(f"note: the last chunk is {tail * cfg.num_envs} env steps, shorter than the others "
             f"({progs.chunk_iters * cfg.num_envs}), and compiles its own program; a --chunk-steps whose "
             f"iterations divide the run's {iters_total} avoids that")
-    first_learning = first_learning_iter(cfg)
-    if it < first_learning < iters_total and first_learning % progs.chunk_iters:
+    if it < T.first_learning_iter(cfg) < iters_total and warmup_ends_inside_a_chunk(cfg, progs.chunk_iters):
         log(f"note: warm-up ({cfg.warmup_steps} env steps) ends inside a chunk, so every learning chunk "
             f"tests for it (about 4% slower on a GPU, docs/performance.md); a --warmup that is a multiple "
             f"of --chunk-steps ({progs.chunk_iters * cfg.num_envs}) avoids that")

@@ -403,12 +403,19 @@ def make_chunk(ag: Agent, length: int, run_axis: Optional[str] = None, phase: st
     return chunk
 
 
+def first_learning_iter(cfg: Config) -> int:
+    """Index of the first scan iteration that learns (iteration i learns iff
+    i * num_envs >= warmup_steps): ceil(warmup_steps / num_envs)."""
+    return -(-cfg.warmup_steps // cfg.num_envs)
+
+
 def chunk_phase(cfg: Config, it: int, n: int) -> str:
     """The :data:`PHASES` entry of iterations ``[it, it + n)``: "warmup" if none of them
-    learns, "learning" if all do, else "any" (iteration i learns iff i * num_envs >= warmup_steps)."""
-    if it * cfg.num_envs >= cfg.warmup_steps:
+    learns, "learning" if all do, else "any"."""
+    first = first_learning_iter(cfg)
+    if it >= first:
         return "learning"
-    if (it + n - 1) * cfg.num_envs < cfg.warmup_steps:
+    if it + n <= first:
         return "warmup"
     return "any"
 
