@@ -42,6 +42,8 @@
 #            without ahead (about 6 minutes)
 #   priority4 what session 9 left: cheetah-run n=1024 uniform vs zero actions, then the
 #            humanoid chunk's profile plain and with --unroll (about 8.5 minutes)
+#   priority5 humanoid n=16 steady e2e rows, sac and foda, float32 and flat Adam (4 processes),
+#            then cheetah-run n=1024 uniform vs zero actions (about 8 minutes)
 #   compare  $TASKS (cheetah-run), 4 methods x 3 seeds in one program per task,
 #            STEPS env steps, $NUM_ENVS (1) envs per run; $MAX_MINUTES (8.6) is the
 #            compare budget, $LIMIT (560 s) the step's timeout; also $SUITE (dmc),
@@ -206,6 +208,18 @@ case $stage in
     step p4_prof_unroll 210 $py -m experiments.profile_chunk --env humanoid --num-envs 16 --unroll \
       --out "$work/p4_prof_unroll/res"
     ;;
+  priority5)
+    # the same-machine baselines first, then flat Adam alone (session 9's 1.106x was bf16 + flat Adam)
+    for m in sac foda; do
+      for v in "" flat-adam; do
+        step "p5_${m}${v:+_flat}" 110 $py -m experiments.bench --out "$work/p5_${m}${v:+_flat}/res" --sections e2e \
+          --e2e-method $m ${v:+--e2e-variant $v} --env-counts 16 --envs humanoid \
+          --only "humanoid n=16 ups=1 steady${v:+ $v}" --budget e2e=95 --max-seconds 100
+      done
+    done
+    step p5_sim 100 $py -m experiments.bench --out "$work/p5_sim/res" --sections sim --env-counts 1024 \
+      --envs cheetah-run --only "cheetah-run n=1024 uniform,cheetah-run n=1024" --budget sim=85 --max-seconds 90
+    ;;
   compare)  # overrides from the environment: see the stage list above
     tasks=${TASKS:-cheetah-run}; envs=${NUM_ENVS:-1}; name=${NAME:-compare}
     step "$name" "${LIMIT:-560}" $py -m experiments.compare --suite="${SUITE:-dmc}" --tasks="$tasks" \
@@ -232,6 +246,6 @@ case $stage in
   rho)
     rho_run
     ;;
-  *) echo "unknown stage $stage (core, trainer, smoke, bench, peer, flags, scale, fast, fastlearn, priority, priority2, priority3, priority3b, priority4, compare, speed, extra, rho, next)"; exit 2 ;;
+  *) echo "unknown stage $stage (core, trainer, smoke, bench, peer, flags, scale, fast, fastlearn, priority, priority2, priority3, priority3b, priority4, priority5, compare, speed, extra, rho, next)"; exit 2 ;;
 esac
 log "stage $stage done"
