@@ -40,8 +40,8 @@
 #            ahead (Config.sample_ahead) and steady ahead (about 7 minutes)
 #   priority3b foda humanoid n=16 plain and steady ahead, then foda x32 bf16 flat-adam with and
 #            without ahead (about 6 minutes)
-#   priority4 what session 9 left: cheetah-run n=1024 uniform vs zero actions, then the
-#            humanoid chunk's profile plain and with --unroll (about 8.5 minutes)
+#   priority4 what session 9 left: cheetah-run n=1024 uniform vs zero actions (P4_NO_SIM=1
+#            skips it), then the humanoid chunk's profile plain and with --unroll (about 8.5 minutes)
 #   priority5 humanoid n=16 steady e2e rows, sac and foda, float32 and flat Adam (4 processes),
 #            then cheetah-run n=1024 uniform vs zero actions (about 8 minutes)
 #   compare  $TASKS (cheetah-run), 4 methods x 3 seeds in one program per task,
@@ -202,10 +202,10 @@ case $stage in
       --budget seeds=95 --max-seconds 100
     ;;
   priority4)
-    step p4_sim 100 $py -m experiments.bench --out "$work/p4_sim/res" --sections sim --env-counts 1024 \
-      --envs cheetah-run --only "cheetah-run n=1024 uniform,cheetah-run n=1024" --budget sim=85 --max-seconds 90
-    step p4_prof 190 $py -m experiments.profile_chunk --env humanoid --num-envs 16 --out "$work/p4_prof/res"
-    step p4_prof_unroll 210 $py -m experiments.profile_chunk --env humanoid --num-envs 16 --unroll \
+    [ -n "${P4_NO_SIM:-}" ] || step p4_sim 100 $py -m experiments.bench --out "$work/p4_sim/res" --sections sim \
+      --env-counts 1024 --envs cheetah-run --only "cheetah-run n=1024 uniform,cheetah-run n=1024" --budget sim=85 --max-seconds 90
+    step p4_prof 190 $py -m experiments.profile_chunk --env humanoid --num-envs 16 --top 60 --out "$work/p4_prof/res"
+    step p4_prof_unroll 210 $py -m experiments.profile_chunk --env humanoid --num-envs 16 --unroll --top 60 \
       --out "$work/p4_prof_unroll/res"
     ;;
   priority5)

@@ -96,8 +96,61 @@ def load_events(trace_dir: str) -> List[Dict[str, Any]]:
     for e in events:
         if e.get("ph") == "X" and "dur" in e and not str(e.get("name", "")).startswith("$"):  # "$": Python frames
             where = f"{names.get((e.get('pid'), None), e.get('pid'))} / {names.get((e.get('pid'), e.get('tid')), e.get('tid'))}"
-            out.append(dict(name=e.get("name", "?"), dur_us=float(e["dur"]), where=where))
+            out.append(dict(name=e.get("name", "?"), dur_us=float(e["dur"]), where=where, ts=float(e.get("ts", 0.0))))
     return out
+
+
+def _innermost_at(host: Sequence[Dict[str, Any]], times: Sequence[float]) -> List[Optional[str]]:
+    """For ascending ``times``, the name of the innermost event of one host thread open at each
+    (its events nest; sorted by start), or None."""
+    out, stack, i = [], [], 0
+    for t in times:
+        while i < len(host) and host[i]["ts"] <= t:
+            e = host[i]
+            while stack and stack[-1]["ts"] + stack[-1]["dur_us"] <= e["ts"]:
+                stack.pop()
+            stack.append(e)
+            i += 1
+        while stack and stack[-1]["ts"] + stack[-1]["dur_us"] < t:
+            stack.pop()
+        out.append(stack[-1]["name"] if stack else None)
+    return out
+
+
+def device_gaps(events: Sequence[Dict[str, Any]], top: int, min_us: float = 5.0) -> Dict[str, Any]:
+    """Idle time of the busiest device thread between its events (kernels, memcpys).
+
+    A gap is the time from the end of the work so far to the next event's
+    start on that thread. Gaps of at least ``min_us`` are summed by the name
+    of the event that ENDS them (the work the device waited for) and by the
+    innermost event of the busiest host thread open when the gap ended (what
+    the host was doing as the device started again). Returns {} if the trace
+    has no device thread.
+    """
+    busy = collections.Counter()
+    for e in events:
+        busy[e["where"]] += e["dur_us"]
+    dev = [w for w in busy if "device" in w.lower() or "gpu" in w.lower()]
+    hosts = [w for w in busy if w not in dev]
+    if not dev:
+        return {}
+    thread = max(dev, key=busy.__getitem__)
+    kern = sorted((e for e in events if e["where"] == thread), key=lambda e: e["ts"])
+    gaps, end = [], kern[0]["ts"] + kern[0]["dur_us"]
+    for e in kern[1:]:
+        if e["ts"] - end >= min_us:
+            gaps.append((e["ts"], e["ts"] - end, e["name"][:80]))
+        end = max(end, e["ts"] + e["dur_us"])
+    by_next, by_host = collections.Counter(), collections.Counter()
+    host = sorted((e for e in events if hosts and e["where"] == max(hosts, key=busy.__getitem__)),
+                  key=lambda e: e["ts"])
+    for (t, gap, name), h in zip(gaps, _innermost_at(host, [g[0] for g in gaps])):
+        by_next[name] += gap
+        by_host[(h or "(none)")[:80]] += gap
+    return dict(thread=thread, span_ms=(end - kern[0]["ts"]) / 1e3, idle_ms=sum(g[1] for g in gaps) / 1e3,
+                gaps=len(gaps), min_gap_us=min_us,
+                by_next=[dict(name=n, idle_ms=v / 1e3) for n, v in by_next.most_common(top)],
+                by_host=[dict(name=n, idle_ms=v / 1e3) for n, v in by_host.most_common(top)])
 
 
 def summarise(events: Sequence[Dict[str, Any]], calls: int, iters: int, top: int) -> Dict[str, Any]:
@@ -129,6 +182,14 @@ def write_report(out: str, meta: Dict[str, Any], summary: Dict[str, Any]) -> str
     lines += ["", "| thread | event | count | per iteration | total ms | share of thread |", "|---|---|---|---|---|---|"]
     lines += [f"| {r['where']} | `{r['name'][:80]}` | {r['count']} | {r['per_iter']:.2f} | {r['total_ms']:.2f} | "
               f"{100 * r['share']:.1f}% |" for r in summary["top"]]
+    g = summary.get("gaps") or {}
+    if g:
+        lines += ["", f"Device idle on `{g['thread']}`: {g['idle_ms']:.1f} ms of a {g['span_ms']:.1f} ms span in "
+                  f"{g['gaps']} gaps of at least {g['min_gap_us']:g} us.", "",
+                  "| the gap ended with (device event) | idle ms |", "|---|---|"]
+        lines += [f"| `{r['name']}` | {r['idle_ms']:.2f} |" for r in g["by_next"]]
+        lines += ["", "| host event open as the gap ended | idle ms |", "|---|---|"]
+        lines += [f"| `{r['name']}` | {r['idle_ms']:.2f} |" for r in g["by_host"]]
     text = "\n".join(lines) + "\n"
     with open(os.path.join(out, "profile.md"), "w") as f:
         f.write(text)
@@ -152,7 +213,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     steps = row["iters"] * row["cfg"].num_envs
     meta = dict(row=row["name"], device=jax.devices()[0].device_kind, jax=jax.__version__, calls=args.calls,
                 iters=row["iters"], env_steps_per_call=steps, wall_s=wall, env_steps_per_s=args.calls * steps / wall)
-    summary = summarise(load_events(trace_dir), args.calls, row["iters"], args.top)
+    events = load_events(trace_dir)
+    summary = dict(summarise(events, args.calls, row["iters"], args.top), gaps=device_gaps(events, args.top))
     print(write_report(args.out, meta, summary))
     return 0
 

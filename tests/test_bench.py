@@ -210,6 +210,25 @@ def test_profile_chunk_writes_its_report(tmp_path):
     assert profile_chunk.main(["--env", "nope", "--quick", "--out", out]) == 2
 
 
+def test_profile_gaps_are_summed_by_the_work_that_ends_them():
+    """device_gaps on a hand-made trace: two gaps (10 us, 30 us), one too small to count (2 us)."""
+    from experiments.profile_chunk import device_gaps
+
+    gpu, host = "/device:GPU:0 / Stream #1", "/host:CPU / python3"
+
+    def ev(name, ts, dur, where):
+        return dict(name=name, ts=float(ts), dur_us=float(dur), where=where)
+    events = [ev("k1", 0, 10, gpu), ev("k2", 20, 5, gpu), ev("k3", 27, 3, gpu), ev("k2", 60, 10, gpu),
+              ev("execute", 0, 100, host), ev("launchA", 15, 6, host), ev("sync", 50, 11, host)]
+    g = device_gaps(events, top=5)
+    assert g["thread"] == gpu and g["gaps"] == 2 and g["idle_ms"] == pytest.approx(0.040)
+    assert g["span_ms"] == pytest.approx(0.070)
+    assert g["by_next"] == [dict(name="k2", idle_ms=pytest.approx(0.040))]
+    assert {r["name"]: r["idle_ms"] for r in g["by_host"]} == {"launchA": pytest.approx(0.010),
+                                                               "sync": pytest.approx(0.030)}
+    assert device_gaps([ev("x", 0, 1, host)], top=5) == {}
+
+
 def test_only_runs_the_rows_whose_name_matches(tmp_path):
     """--only NAME[,NAME]: the other rows are not run (nor listed)."""
     out = str(tmp_path / "b")
