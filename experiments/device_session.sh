@@ -49,8 +49,11 @@
 #            compare budget, $LIMIT (560 s) the step's timeout; also $SUITE (dmc),
 #            $METHODS (sac,lfiw,remert,foda), $CHUNK_STEPS (STEPS/20: pick one whose
 #            iterations divide STEPS/NUM_ENVS, or the last short chunk compiles anew)
-#            $NAME (compare: the step's name and output folder) and $EXTRA (more compare
-#            flags, word-split, e.g. EXTRA=--matmul-dtype=bfloat16)
+#            $NAME (compare: the step's name and output folder), $EXTRA (more compare
+#            flags, word-split, e.g. EXTRA=--matmul-dtype=bfloat16), $SEEDS (3) and $BUFFER
+#            (STEPS + 50000). The 20-run rate of issue 9's 4x5 2M-step comparison:
+#            SEEDS=5 NUM_ENVS=16 BUFFER=1000000 CHUNK_STEPS=10000 MAX_MINUTES=7.5 LIMIT=570 NAME=scale20
+#            bash experiments/device_session.sh compare OUT 2000000
 #   speed    jax.profiler summaries of one humanoid chunk (16 envs, 1 update per
 #            env step), with and without the run vmap; then one cheetah-run chunk at
 #            1024 envs and one update per iteration (where the low-ratio e2e time goes)
@@ -224,7 +227,7 @@ case $stage in
     tasks=${TASKS:-cheetah-run}; envs=${NUM_ENVS:-1}; name=${NAME:-compare}
     step "$name" "${LIMIT:-560}" $py -m experiments.compare --suite="${SUITE:-dmc}" --tasks="$tasks" \
       --methods="${METHODS:-sac,lfiw,remert,foda}" \
-      --seeds=3 --steps="$steps" --num-envs="$envs" --preset=small --buffer-size=$((steps + 50000)) \
+      --seeds="${SEEDS:-3}" --steps="$steps" --num-envs="$envs" --preset=small --buffer-size="${BUFFER:-$((steps + 50000))}" \
       --fast-size=10000 --checkpoint-every=100000000 --chunk-steps="${CHUNK_STEPS:-$((steps / 20))}" \
       --eval-every=$((steps / 10)) --eval-episodes=5 --max-minutes="${MAX_MINUTES:-8.6}" --no-progress --out "$work/$name/res" \
       ${EXTRA:-}

@@ -85,6 +85,10 @@ def test_compare_stage_takes_extra_flags(tmp_path):
     log = (tmp_path / "out" / "stages.log").read_text()
     assert "start cmp_bf16 (limit 560s)" in log
     assert "--no-progress --out" in log and "res --matmul-dtype=bfloat16 --update-unroll=2" in log
+    proc = _run(tmp_path / "s20", "compare", NAME="scale20", SEEDS="5", BUFFER="1000000")
+    assert proc.returncode == 0, proc.stderr
+    log = (tmp_path / "s20" / "out" / "stages.log").read_text()
+    assert "--seeds=5 --steps=100000" in log and "--buffer-size=1000000 " in log
 
 
 def test_unknown_stage_is_refused(tmp_path):
