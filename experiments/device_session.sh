@@ -42,7 +42,7 @@
 #            without ahead (about 6 minutes)
 #   priority4 what session 9 left: cheetah-run n=1024 uniform vs zero actions (P4_NO_SIM=1
 #            skips it), then the humanoid chunk's profile plain and with --unroll (about 8.5 minutes)
-#   priority5 humanoid n=16 steady e2e rows, sac and foda, float32 and flat Adam (4 processes),
+#   priority5 kernel counts of the learn step (experiments.kernel_count), humanoid n=16 steady e2e rows, sac and foda, float32 and flat Adam (4 processes),
 #            then cheetah-run n=1024 uniform vs zero actions (about 8 minutes)
 #   compare  $TASKS (cheetah-run), 4 methods x 3 seeds in one program per task,
 #            STEPS env steps, $NUM_ENVS (1) envs per run; $MAX_MINUTES (8.6) is the
@@ -212,6 +212,7 @@ case $stage in
       --out "$work/p4_prof_unroll/res"
     ;;
   priority5)
+    step p5_kernels 90 $py -m experiments.kernel_count --methods sac,foda --out "$work/p5_kernels/res"
     # the same-machine baselines first, then flat Adam alone (session 9's 1.106x was bf16 + flat Adam)
     for m in sac foda; do
       for v in "" flat-adam; do

@@ -229,6 +229,22 @@ def test_profile_gaps_are_summed_by_the_work_that_ends_them():
     assert device_gaps([ev("x", 0, 1, host)], top=5) == {}
 
 
+def test_kernel_count_prices_the_bookkeeping(tmp_path):
+    """experiments.kernel_count: dropping the metrics, then the nonfinite bits, never adds kernels;
+    the hand-made HLO line counts as one fusion."""
+    from experiments import kernel_count
+
+    assert kernel_count.count_ops("  %f = f32[] fusion(%a), kind=kLoop\n  %d = f32[2] dot(%x, %y)") == dict(
+        fusion=1, dot=1, reduce=0, **{"custom-call": 0})
+    per = kernel_count.count_method("sac", (16, 16), batch=8)
+    assert per["full"]["fusion"] > per["state"]["fusion"] >= per["bare"]["fusion"] > 0
+    out = str(tmp_path / "k")
+    assert kernel_count.main(["--methods", "sac", "--hidden", "8", "--out", out]) == 0
+    with open(os.path.join(out, "kernels.json")) as f:
+        assert set(json.load(f)["counts"]["sac"]) == set(kernel_count.VARIANTS)
+    assert kernel_count.main(["--methods", "nope"]) == 2
+
+
 def test_only_runs_the_rows_whose_name_matches(tmp_path):
     """--only NAME[,NAME]: the other rows are not run (nor listed)."""
     out = str(tmp_path / "b")

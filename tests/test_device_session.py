@@ -65,7 +65,7 @@ def test_fast_stages_run_each_step_in_its_own_process(tmp_path):
             ("priority3b", ("p3_foda", "p3_seeds"), ("--e2e-method foda", "x32 seeds bf16 flat-adam ahead")),
             ("priority4", ("p4_sim", "p4_prof", "p4_prof_unroll"),
              ("cheetah-run n=1024 uniform", "--num-envs 16 --unroll")),
-            ("priority5", ("p5_sac", "p5_sac_flat", "p5_foda", "p5_foda_flat", "p5_sim"),
+            ("priority5", ("p5_kernels", "p5_sac", "p5_sac_flat", "p5_foda", "p5_foda_flat", "p5_sim"),
              ("--e2e-method foda --e2e-variant flat-adam", "ups=1 steady flat-adam --budget",
               "ups=1 steady --budget", "cheetah-run n=1024 uniform"))):
         proc = _run(tmp_path / stage, stage)
