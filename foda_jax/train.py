@@ -244,21 +244,24 @@ def _learn_keys(key: Array):
     return key, (k_s, k_w, k_t, k_a)
 
 
-def learn(ag: Agent, st: TrainState, running_t: Array) -> Tuple[TrainState, Dict[str, Array]]:
+def learn(ag: Agent, st: TrainState, running_t: Array, check: bool = True) -> Tuple[TrainState, Dict[str, Array]]:
     """One gradient update of every learner from a fresh sample of the buffer.
 
     running_t [num_envs] is the envs' current episode step (ReMERT's h for
     unfinished episodes). Returns the new state and scalar metrics.
+    ``check``: set the state's ``nonfinite`` bits from this update's losses
+    and weights (:func:`learn_many` checks the mean of several updates
+    instead: the same bits, fewer kernels).
     """
     key, (k_s, k_w, k_t, k_a) = _learn_keys(st.key)
     st = st.replace(key=key)
     idx, fidx = _sample(ag, st, k_s)
     batch, fast = replay.gather(st.replay, idx), replay.gather(st.replay, fidx)
-    return learn_from(ag, st, running_t, idx, batch, fast, (k_w, k_t, k_a))
+    return learn_from(ag, st, running_t, idx, batch, fast, (k_w, k_t, k_a), check)
 
 
 def learn_from(ag: Agent, st: TrainState, running_t: Array, idx: Array, batch: Transition,
-               fast: Transition, keys) -> Tuple[TrainState, Dict[str, Array]]:
+               fast: Transition, keys, check: bool = True) -> Tuple[TrainState, Dict[str, Array]]:
     """The update of :func:`learn` from a drawn minibatch: slow-batch slots ``idx`` [N],
     their transitions ``batch`` [N], fast-batch transitions ``fast`` [N], keys (k_w, k_t, k_a)."""
     k_w, k_t, k_a = keys
@@ -271,14 +274,16 @@ def learn_from(ag: Agent, st: TrainState, running_t: Array, idx: Array, batch: T
     m.update(am)
     if "per" in ag.cfg.active_learners:
         st = st.replace(replay=replay.set_priority(st.replay, idx, abs_td + 1e-6))
-    st = st.replace(nonfinite=st.nonfinite | _nonfinite_bits(m, w))
+    if check:
+        st = st.replace(nonfinite=st.nonfinite | _nonfinite_bits(m, w))
     m.update({k: v for k, v in wm.items() if k != "err_next"})
     return st, m
 
 
-def learn_steps(ag: Agent, st: TrainState, running_t: Array, n: int) -> Tuple[TrainState, Dict[str, Array]]:
+def learn_steps(ag: Agent, st: TrainState, running_t: Array, n: int,
+                check: bool = True) -> Tuple[TrainState, Dict[str, Array]]:
     """``n`` :func:`learn` steps in one ``lax.scan`` (unrolled ``cfg.update_unroll`` times);
-    metrics stacked [n].
+    metrics stacked [n]. ``check`` as in :func:`learn`, at every step.
 
     With ``cfg.sample_ahead`` (and no PER, whose priorities change between
     updates) the n minibatches are drawn and gathered before the first
@@ -288,14 +293,14 @@ def learn_steps(ag: Agent, st: TrainState, running_t: Array, n: int) -> Tuple[Tr
     cfg = ag.cfg
     unroll = min(cfg.update_unroll, n)
     if not cfg.sample_ahead or "per" in cfg.active_learners:
-        return jax.lax.scan(lambda s, _: learn(ag, s, running_t), st, None, length=n, unroll=unroll)
+        return jax.lax.scan(lambda s, _: learn(ag, s, running_t, check), st, None, length=n, unroll=unroll)
     key, (k_s, *keys) = jax.lax.scan(lambda k, _: _learn_keys(k), st.key, None, length=n)
     idx, fidx = jax.vmap(lambda k: _sample(ag, st, k))(k_s)  # [n, N] each
     batch, fast = replay.gather(st.replay, idx), replay.gather(st.replay, fidx)  # [n, N, ...]
 
     def body(s, x):
         i, b, f, ks = x
-        return learn_from(ag, s, running_t, i, b, f, ks)
+        return learn_from(ag, s, running_t, i, b, f, ks, check)
     return jax.lax.scan(body, st.replace(key=key), (idx, batch, fast, tuple(keys)), unroll=unroll)
 
 
@@ -327,8 +332,10 @@ def learn_many(ag: Agent, st: TrainState, running_t: Array, run_axis: Optional[s
     def run(s):
         if n == 1:  # no inner scan: smaller program, faster compile
             return learn(ag, s, running_t)
-        s, ms = learn_steps(ag, s, running_t, n)
-        return s, jax.tree_util.tree_map(lambda x: jnp.mean(x, 0), ms)
+        s, ms = learn_steps(ag, s, running_t, n, check=False)
+        m = jax.tree_util.tree_map(lambda x: jnp.mean(x, 0), ms)
+        # a mean over the n updates is non-finite iff one of its terms is
+        return s.replace(nonfinite=s.nonfinite | _nonfinite_bits(m, m["w_mean"])), m
 
     if phase == "learning":
         return run(st)

@@ -163,6 +163,24 @@ def test_sample_ahead_gives_the_same_training(method):
         np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6, equal_nan=True)
 
 
+@pytest.mark.parametrize("poison", ["reward", "obs"])
+def test_several_updates_set_the_nonfinite_bits_each_would(poison):
+    """learn_many checks the mean of its updates' losses and weights once: the same bits as
+    checking every update (:func:`T.learn` with ``check``), here after a NaN enters the buffer."""
+    cfg = tiny(method="foda", num_envs=4, updates_per_step=1.0, buffer_size=400, fast_size=40, warmup_steps=0)
+    ag = build(cfg)
+    st = T.init_state(ag, jax.random.PRNGKey(0), hyper_for("foda"))
+    st = jax.jit(lambda s: jax.lax.scan(lambda c, _: (T.update(ag, c)[0], None), s, None, length=30)[0])(st)
+    assert int(st.nonfinite) == 0
+    field = getattr(st.replay.data, poison)
+    st = st.replace(replay=st.replay.replace(data=st.replay.data.replace(**{poison: field.at[:40].set(jnp.nan)})))
+    many, _ = jax.jit(lambda s: T.learn_many(ag, s, s.env.t, phase="learning"))(st)
+    one_by_one = jax.jit(lambda s: T.learn_steps(ag, s, s.env.t, cfg.updates_per_iter, check=True))(st)[0]
+    assert int(many.nonfinite) != 0 and int(many.nonfinite) == int(one_by_one.nonfinite)
+    names = [n for i, n in enumerate(T.LOSS_NAMES) if int(many.nonfinite) >> i & 1]
+    assert "critic_loss" in names, names
+
+
 def test_update_unroll_must_be_positive():
     import pytest
 
