@@ -43,7 +43,7 @@
 #   priority4 what session 9 left: cheetah-run n=1024 uniform vs zero actions (P4_NO_SIM=1
 #            skips it), then the humanoid chunk's profile plain and with --unroll (about 8.5 minutes)
 #   priority5 kernel counts of the learn step (experiments.kernel_count), humanoid n=16 steady e2e rows, sac and foda, float32 and flat Adam (4 processes),
-#            then cheetah-run n=1024 uniform vs zero actions (about 8 minutes)
+#            then cheetah-run n=1024 uniform vs zero actions (about 8 minutes; P5_METHODS=foda: 5)
 #   compare  $TASKS (cheetah-run), 4 methods x 3 seeds in one program per task,
 #            STEPS env steps, $NUM_ENVS (1) envs per run; $MAX_MINUTES (8.6) is the
 #            compare budget, $LIMIT (560 s) the step's timeout; also $SUITE (dmc),
@@ -214,7 +214,7 @@ case $stage in
   priority5)
     step p5_kernels 90 $py -m experiments.kernel_count --methods sac,foda --out "$work/p5_kernels/res"
     # the same-machine baselines first, then flat Adam alone (session 9's 1.106x was bf16 + flat Adam)
-    for m in sac foda; do
+    for m in ${P5_METHODS:-sac foda}; do
       for v in "" flat-adam; do
         step "p5_${m}${v:+_flat}" 110 $py -m experiments.bench --out "$work/p5_${m}${v:+_flat}/res" --sections e2e \
           --e2e-method $m ${v:+--e2e-variant $v} --env-counts 16 --envs humanoid \
