@@ -43,7 +43,8 @@
 #   priority4 what session 9 left: cheetah-run n=1024 uniform vs zero actions (P4_NO_SIM=1
 #            skips it), then the humanoid chunk's profile plain and with --unroll (about 8.5 minutes)
 #   priority5 kernel counts of the learn step (experiments.kernel_count), humanoid n=16 steady e2e rows, sac and foda, float32 and flat Adam (4 processes),
-#            then cheetah-run n=1024 uniform vs zero actions (about 8 minutes; P5_METHODS=foda: 5)
+#            then cheetah-run n=1024 uniform vs zero actions (about 8 minutes; P5_METHODS=foda: 5;
+#            P5_NO_SIM=1 skips the sim row)
 #   compare  $TASKS (cheetah-run), 4 methods x 3 seeds in one program per task,
 #            STEPS env steps, $NUM_ENVS (1) envs per run; $MAX_MINUTES (8.6) is the
 #            compare budget, $LIMIT (560 s) the step's timeout; also $SUITE (dmc),
@@ -221,7 +222,7 @@ case $stage in
           --only "humanoid n=16 ups=1 steady${v:+ $v}" --budget e2e=95 --max-seconds 100
       done
     done
-    step p5_sim 100 $py -m experiments.bench --out "$work/p5_sim/res" --sections sim --env-counts 1024 \
+    [ -n "${P5_NO_SIM:-}" ] || step p5_sim 100 $py -m experiments.bench --out "$work/p5_sim/res" --sections sim --env-counts 1024 \
       --envs cheetah-run --only "cheetah-run n=1024 uniform,cheetah-run n=1024" --budget sim=85 --max-seconds 90
     ;;
   compare)  # overrides from the environment: see the stage list above
