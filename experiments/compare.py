@@ -34,7 +34,7 @@ from typing import Dict, List, Optional, Sequence
 import jax
 import jax.numpy as jnp
 
-from foda_jax import compile_cache
+from foda_jax import cli, compile_cache
 from foda_jax.config import LEARNERS, METHODS, Config, ConfigError, default_eta0, hyper_for
 from foda_jax.envs import sim_names
 
@@ -112,8 +112,6 @@ def add_size_flags(p: argparse.ArgumentParser) -> None:
     a("--no-plots", action="store_true", help="skip PNG/table/IQM (run experiments.plot later)")
     a("--host-workers", type=int, default=None, metavar="N",
       help="MetaWorld: step the runs' envs in N worker processes (default: one per run up to the CPU count; 0: none)")
-    from foda_jax import cli
-
     cli.add_speed_flags(p)
 
 
@@ -152,7 +150,8 @@ def task_config(args, task: str, methods: Sequence[str]) -> Config:
                   updates_per_step=args.updates_per_step, gamma=args.gamma, tau=args.tau,
                   foda_norm=args.foda_norm, learners=frozenset().union(*(LEARNERS[m] for m in methods)),
                   chunk_steps=chunk, eval_episodes=args.eval_episodes or (5 if builtin else 10),
-                  brax_backend=args.backend, flat_adam=args.flat_adam, matmul_dtype=args.matmul_dtype,
+                  brax_backend=args.backend, flat_adam=cli.flat_adam_default(args.flat_adam),
+                  matmul_dtype=args.matmul_dtype,
                   update_unroll=args.update_unroll, sample_ahead=args.sample_ahead, **preset).validate()
 
 

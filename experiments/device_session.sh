@@ -91,8 +91,8 @@ if [ -d "$seed" ]; then
   mkdir -p "$JAX_COMPILATION_CACHE_DIR" && cp -r "$seed"/. "$JAX_COMPILATION_CACHE_DIR"/
   log "xla cache: seeded $(find "$seed" -type f | wc -l) files from $seed"
 fi
-pack_cache() {  # the newest cache files up to $XLA_PACK_MB (30) MB into OUT/xla_cache.tgz (16 MiB come back)
-  local dir=$JAX_COMPILATION_CACHE_DIR cap=$((${XLA_PACK_MB:-30} * 1048576)) total=0 f s
+pack_cache() {  # the newest cache files up to $XLA_PACK_MB (20) MB into OUT/xla_cache.tgz (16 MiB come back)
+  local dir=$JAX_COMPILATION_CACHE_DIR cap=$((${XLA_PACK_MB:-20} * 1048576)) total=0 f s
   [ -d "$dir" ] || return 0
   (cd "$dir" && find . -type f -printf '%T@ %s %P\n' | sort -rn) | while read -r _ s f; do
     [ $((total + s)) -gt "$cap" ] && continue

@@ -65,7 +65,9 @@ def add_speed_flags(p: argparse.ArgumentParser) -> None:
     """The speed options (train, compare, sensitivity): --flat-adam, --matmul-dtype, --update-unroll,
     --sample-ahead."""
     a = p.add_argument
-    a("--flat-adam", action="store_true", help="Adam over raveled parameters (same maths, fewer kernels)")
+    a("--flat-adam", action=argparse.BooleanOptionalAction, default=None,
+      help="Adam over raveled parameters (same maths, fewer kernels); unset: on where JAX's backend is "
+           "a GPU (FoDA trained 6.6%% faster on an H100), off on the CPU (slower there), docs/performance.md")
     a("--matmul-dtype", choices=list(MATMUL_DTYPES), default="float32",
       help="dtype of the networks' matmuls (bfloat16: bf16 matmuls, float32 parameters and losses)")
     a("--update-unroll", type=int, default=1, metavar="N",
@@ -75,6 +77,11 @@ def add_speed_flags(p: argparse.ArgumentParser) -> None:
       help="draw and gather an iteration's minibatches before its updates (same batches and results; "
            "not with PER; may change on --resume; 2-7%% slower on an H200 at 16 updates per iteration, "
            "docs/performance.md)")
+
+
+def flat_adam_default(flag: Optional[bool]) -> bool:
+    """``--flat-adam`` / ``--no-flat-adam`` as given, else on iff JAX's default backend is a GPU."""
+    return flag if flag is not None else jax.default_backend() == "gpu"
 
 
 def parser() -> argparse.ArgumentParser:
@@ -182,7 +189,8 @@ def config_from_args(args) -> Config:
     cfg = Config(env=args.env, method=methods[0], total_steps=steps, num_envs=args.num_envs,
                  updates_per_step=args.updates_per_step, gamma=args.gamma, tau=args.tau,
                  foda_norm=args.foda_norm, learners=learners, chunk_steps=chunk,
-                 eval_episodes=episodes, brax_backend=args.backend, flat_adam=args.flat_adam,
+                 eval_episodes=episodes, brax_backend=args.backend,
+                 flat_adam=flat_adam_default(args.flat_adam),
                  update_unroll=args.update_unroll, sample_ahead=args.sample_ahead,
                  matmul_dtype=args.matmul_dtype, debug_nan_at_step=args.debug_nan_at_step, **preset)
     return check_limits(cfg)
@@ -349,6 +357,8 @@ def resumed_config(meta: dict, saved: Config, given: dict) -> Config:
                           f"the eval/checkpoint options")
     if others:
         base = parser().parse_args(list(meta["argv"]))
+        if base.flat_adam is None:  # the saved run's backend decided it, not this one's
+            base.flat_adam = saved.flat_adam
         new = argparse.Namespace(**{**vars(base), **given})
         cfg_base, cfg_new = config_from_args(base), config_from_args(new)
         bad = changed_fields(cfg_base, cfg_new, RESUMABLE_FIELDS)

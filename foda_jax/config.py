@@ -66,7 +66,10 @@ class Config:
     learners: frozenset | None = None
     # Adam over each network's parameters raveled into one vector
     # (optax.flatten): the same elementwise maths (values agree to float
-    # rounding), fewer kernels; off until the GPU benchmark shows it pays.
+    # rounding), fewer kernels. FoDA's humanoid chunk ran 6.6% faster with it
+    # on an H100; on the 2-core CPU it is slower. So the CLI turns it on
+    # where JAX's backend is a GPU (cli.flat_adam_default); a Config built
+    # by hand keeps this default.
     flat_adam: bool = False
     # unroll factor of the scan over a scan iteration's gradient updates
     # (lax.scan unroll): the same maths, fewer loop trips on the device;

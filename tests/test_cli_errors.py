@@ -158,6 +158,25 @@ def test_resume_may_change_update_unroll(run_dir, capsys):
     assert snapshot(run_dir) == before
 
 
+@pytest.mark.parametrize("backend, flags, flat", [("gpu", [], True), ("gpu", ["--no-flat-adam"], False),
+                                                   ("cpu", [], False), ("cpu", ["--flat-adam"], True)])
+def test_flat_adam_is_on_by_default_on_a_gpu_only(monkeypatch, backend, flags, flat):
+    monkeypatch.setattr(cli.jax, "default_backend", lambda: backend)
+    assert cli.config_from_args(cli.parser().parse_args(BASE + flags)).flat_adam is flat
+
+
+def test_resume_on_a_gpu_keeps_the_saved_flat_adam(run_dir, capsys, monkeypatch):
+    """A run made on the CPU (per-leaf Adam) resumes on a GPU as it was made, and refuses --flat-adam."""
+    before = snapshot(run_dir)
+    monkeypatch.setattr(cli.jax, "default_backend", lambda: "gpu")
+    for flags in ([], ["--no-flat-adam"]):
+        assert cli.main(["--resume", str(run_dir), "--no-progress"] + flags) == 0
+        assert "nothing to do" in capsys.readouterr().out
+    check("flat-resume", cli.main(["--resume", str(run_dir), "--flat-adam", "--no-progress"]),
+          capsys.readouterr().err, "cannot change flat_adam (saved False, given True)")
+    assert snapshot(run_dir) == before
+
+
 def test_compile_cache_flag(tmp_path):
     import jax
 
