@@ -331,13 +331,23 @@ def _clear_logs(task_dir: str) -> None:
     shutil.rmtree(os.path.join(task_dir, "tb"), ignore_errors=True)
 
 
+def saved_flat_adam(args, task_dir: str, cfg: Config) -> Config:
+    """``cfg`` with the saved task's ``flat_adam`` on a --resume that gives neither --flat-adam nor
+    --no-flat-adam (the default depends on the backend, so a resume elsewhere keeps the saved one)."""
+    meta = os.path.join(task_dir, "task.json")
+    if not args.resume or args.flat_adam is not None or not os.path.exists(meta):
+        return cfg
+    with open(meta) as f:
+        return dataclasses.replace(cfg, flat_adam=bool(json.load(f)["config"].get("flat_adam", False)))
+
+
 def run_task(args, task: str, methods, eta0s, sweep_eta0: bool, deadline: Optional[float]) -> dict:
     """Train every method x seed of ``task`` in one program; write its CSVs. May raise Paused."""
     from foda_jax import driver, host_loop
 
-    cfg = task_config(args, task, methods)
-    spec = make_spec(cfg, methods, eta0s, range(args.seed, args.seed + args.seeds), args.lfiw_temp, sweep_eta0)
     task_dir = os.path.join(args.out, task)
+    cfg = saved_flat_adam(args, task_dir, task_config(args, task, methods))
+    spec = make_spec(cfg, methods, eta0s, range(args.seed, args.seed + args.seeds), args.lfiw_temp, sweep_eta0)
     status = prepare_task_dir(task_dir, task_identity(cfg, spec), args.resume)
     if status == "done":
         print(f"{task}: finished earlier; skipped")

@@ -197,3 +197,21 @@ def test_resume_accepts_older_results_and_speed_only_changes(shared, tmp_path, c
     assert compare.main(argv + ["--matmul-dtype=bfloat16"]) == 2
     cap = capsys.readouterr()
     assert "differs in: matmul_dtype" in cap.out + cap.err
+
+
+def test_resume_keeps_the_saved_flat_adam_whatever_the_backend(shared, tmp_path, capsys, monkeypatch):
+    """A results dir made on the CPU (per-leaf Adam) resumes on a GPU backend as it was made,
+    unless --flat-adam asks for the other layout (refused)."""
+    import shutil
+
+    from foda_jax import cli
+
+    out = str(tmp_path / "cpu_made")
+    shutil.copytree(shared["out"], out)
+    monkeypatch.setattr(cli.jax, "default_backend", lambda: "gpu")
+    argv = TINY + ["--methods=sac,foda", f"--out={out}", "--resume", "--no-plots"]
+    assert compare.main(argv) == 0
+    assert "finished earlier; skipped" in capsys.readouterr().out
+    assert compare.main(argv + ["--flat-adam"]) == 2
+    cap = capsys.readouterr()
+    assert "differs in: flat_adam" in cap.out + cap.err
