@@ -142,8 +142,8 @@ def device_gaps(events: Sequence[Dict[str, Any]], top: int, min_us: float = 5.0)
             gaps.append((e["ts"], e["ts"] - end, e["name"][:80]))
         end = max(end, e["ts"] + e["dur_us"])
     by_next, by_host = collections.Counter(), collections.Counter()
-    host = sorted((e for e in events if hosts and e["where"] == max(hosts, key=busy.__getitem__)),
-                  key=lambda e: e["ts"])
+    main_host = max(hosts, key=busy.__getitem__) if hosts else None
+    host = sorted((e for e in events if e["where"] == main_host), key=lambda e: e["ts"])
     for (t, gap, name), h in zip(gaps, _innermost_at(host, [g[0] for g in gaps])):
         by_next[name] += gap
         by_host[(h or "(none)")[:80]] += gap
