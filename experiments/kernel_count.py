@@ -10,7 +10,8 @@ the instructions that become kernels or library calls: ``fusion``,
 
 * ``full``: the step as the trainer runs it (new state and metrics);
 * ``state``: the new state only (the metrics' reductions are dead code);
-* ``bare``: the new state without the ``nonfinite`` bits as well.
+* ``bare``: the new state without the ``nonfinite`` bits as well;
+* ``flat``: ``full`` with ``flat_adam`` (the CLI's GPU default).
 
 At one seed and 16 envs the GPU is bound by launches (docs/performance.md),
 so these counts, not the flops, price the update. Writes ``OUT/kernels.md``
@@ -32,7 +33,7 @@ from foda_jax.agent import build
 from foda_jax.config import METHODS, Config, hyper_for
 
 OPS = ("fusion", "custom-call", "dot", "reduce")
-VARIANTS = ("full", "state", "bare")
+VARIANTS = ("full", "state", "bare", "flat")
 
 
 def count_ops(hlo_text: str) -> Dict[str, int]:
@@ -45,7 +46,7 @@ def learn_variant(ag, variant: str):
     """``state -> outputs`` of one learn step, for a :data:`VARIANTS` entry."""
     def f(st):
         new, metrics = T.learn(ag, st, jnp.zeros((ag.cfg.num_envs,), jnp.int32))
-        if variant == "full":
+        if variant in ("full", "flat"):
             return new, metrics
         if variant == "state":
             return new
@@ -55,11 +56,14 @@ def learn_variant(ag, variant: str):
 
 def count_method(method: str, hidden: Sequence[int], batch: int = 256) -> Dict[str, Dict[str, int]]:
     """{variant: op counts} of ``method``'s compiled learn step."""
-    cfg = Config(method=method, env="pendulum", num_envs=1, warmup_steps=0, buffer_size=4 * batch,
-                 batch_size=batch, fast_size=batch, hidden=tuple(hidden))
-    ag = build(cfg)
-    st = T.init_state(ag, jax.random.PRNGKey(0), hyper_for(method))
-    return {v: count_ops(jax.jit(learn_variant(ag, v)).lower(st).compile().as_text()) for v in VARIANTS}
+    out = {}
+    for v in VARIANTS:
+        cfg = Config(method=method, env="pendulum", num_envs=1, warmup_steps=0, buffer_size=4 * batch,
+                     batch_size=batch, fast_size=batch, hidden=tuple(hidden), flat_adam=v == "flat")
+        ag = build(cfg)
+        st = T.init_state(ag, jax.random.PRNGKey(0), hyper_for(method))
+        out[v] = count_ops(jax.jit(learn_variant(ag, v)).lower(st).compile().as_text())
+    return out
 
 
 def report(counts: Dict[str, Dict[str, Dict[str, int]]], hidden: Sequence[int]) -> str:
