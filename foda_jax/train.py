@@ -163,7 +163,7 @@ def compute_weights(ag: Agent, st: TrainState, batch: Transition, idx: Array, ru
         factor = W.foda_factor_paper if cfg.foda_norm == "paper" else W.foda_factor_code
         f, eta = factor(delta, h.inv_eta0)
         w = w * f
-        m.update(delta_mean=jnp.mean(delta), eta=eta, f_min=jnp.min(f))
+        m.update(delta_mean=jnp.mean(delta), eta=eta, f_min=jnp.min(f), **W.factor_stats(f, delta, batch.t))
     if "remert" in L:
         hsteps = replay.steps_to_end(st.replay, idx, running_t)
         tau = W.remert_tau(hsteps, h.remert_k, h.remert_b, h.remert_lo, h.remert_hi)

@@ -27,10 +27,14 @@ def omega(logits: Array, temp: Array) -> Array:
     """LFIW on-policy weight, self-normalised over the batch.
 
     logits [N] are the discriminator's f(s,a); omega_i = sigmoid(f_i/T) /
-    mean_j sigmoid(f_j/T). Returns float32 [N] with mean 1.
+    mean_j sigmoid(f_j/T). Returns float32 [N] with mean 1. Computed in log
+    space (log-sigmoid, then a log-mean-exp over the batch) so it stays
+    finite where every sigmoid(f_j/T) underflows to 0 in float32 (f/T below
+    about -104), which the plain ratio turns into 0/0.
     """
-    p = jax.nn.sigmoid(logits / temp)
-    return p / jnp.mean(p)
+    log_p = jax.nn.log_sigmoid(logits / temp)
+    log_mean = jax.nn.logsumexp(log_p) - jnp.log(jnp.asarray(log_p.shape[0], log_p.dtype))
+    return jnp.exp(log_p - log_mean)
 
 
 def discriminator_loss(fast_logits: Array, slow_logits: Array):
@@ -74,6 +78,23 @@ def foda_factor_code(delta: Array, inv_eta0: Array):
     eta0 = jnp.where(inv_eta0 > 0, 1.0 / jnp.where(inv_eta0 > 0, inv_eta0, 1.0), 0.0)
     eta = eta0 / (jnp.sum(adv) + 1e-5)
     return 1.0 + eta * adv, eta
+
+
+def factor_stats(f: Array, delta: Array, t: Array) -> dict:
+    """What FoDA's factor does to a batch: f [N], Delta [N], episode step t [N].
+
+    Returns scalars: the 10/50/90% quantiles of f, the fraction of f < 1
+    (down-weighted) and of Delta < 0, and the Pearson correlation of f with
+    t (positive: late-episode transitions are up-weighted; 0 when f is
+    constant).
+    """
+    q = jnp.quantile(f, jnp.asarray([0.1, 0.5, 0.9], f.dtype))
+    tf = t.astype(f.dtype)
+    fc, tc = f - jnp.mean(f), tf - jnp.mean(tf)
+    denom = jnp.sqrt(jnp.mean(fc**2) * jnp.mean(tc**2))
+    corr = jnp.where(denom > 0, jnp.mean(fc * tc) / jnp.where(denom > 0, denom, 1.0), 0.0)
+    return dict(f_q10=q[0], f_median=q[1], f_q90=q[2], f_below1=jnp.mean(f < 1.0),
+                delta_neg=jnp.mean(delta < 0.0), f_t_corr=corr)
 
 
 def value_target(reward: Array, terminated: Array, v_targ_next: Array, gamma: float) -> Array:
