@@ -1,4 +1,5 @@
-# Two commands do all set-up: `make train` and `make test` both bootstrap .venv.
+# Two commands do all set-up: `make train` and `make test` both bootstrap .venv
+# (re-installed when pyproject.toml or constraints.txt change).
 PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
@@ -6,10 +7,10 @@ STAMP := $(VENV)/.installed
 
 .PHONY: train test venv bench clean
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml constraints.txt
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip==25.3
-	$(BIN)/pip install -q -e ".[sim,metaworld,test]"
+	$(BIN)/pip install -q -c constraints.txt -e ".[sim,metaworld,test]"
 	touch $(STAMP)
 
 venv: $(STAMP)
