@@ -139,7 +139,7 @@ print(jax.devices(), jax.devices()[0].device_kind)"
     ;;
   peer)  # the peer first: its compile alone takes about 100 s
     lim=${PEER_LIMIT:-360}
-    bench peer "$lim" --sections peer e2e --env-counts 16 --envs humanoid --budget peer=$((lim - 120)) \
+    bench peer "$lim" --sections peer e2e --env-counts 16 --budget peer=$((lim - 120)) \
       --budget e2e=100 --max-seconds $((lim - 15))
     ;;
   cmdbuf)
