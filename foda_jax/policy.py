@@ -1,0 +1,198 @@
+"""Trained policies: :func:`load_policy` turns a run directory into a jitted ``obs -> action``.
+
+::
+
+    from foda_jax import load_policy
+    pi = load_policy("runs/pendulum-foda", run="foda-seed1")   # newest checkpoint
+    action = pi(obs)                    # obs [obs_dim] or [B, obs_dim] -> [act_dim] / [B, act_dim]
+    pi = load_policy(run_dir, run=0, deterministic=False)
+    action = pi(obs, key)               # a sample of the tanh-Gaussian policy
+
+Any run of a multi-run program is chosen by index, by (partial) name or by a
+dict of label values (:func:`foda_jax.runnames.select_run`). The actor comes
+from a checkpoint (only the actor's arrays are read, checked against the
+checkpoint's checksums; never the replay buffer) or from a policy-only
+export (:mod:`foda_jax.policy_export`).
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+from typing import Callable, Optional, Union
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import orbax.checkpoint as ocp
+
+from foda_jax import networks, policy_export, runnames
+from foda_jax._host_api import checkpoint
+from foda_jax.config import Config, ConfigError
+
+SOURCES = ("auto", "checkpoint", "export")
+Step = Union[int, str, None]  # an env step, "best" (exports only) or None (the newest)
+
+
+@dataclasses.dataclass(frozen=True)
+class Policy:
+    """A trained actor as a callable: ``policy(obs)`` (mean action) or ``policy(obs, key)`` (a sample).
+
+    ``obs`` [obs_dim] or [B, obs_dim] float -> actions [act_dim] / [B, act_dim] in [-1, 1].
+    ``apply(params, obs[, key])`` is the same jitted function with the
+    parameters as an argument (for a caller's own jit or scan).
+    """
+
+    cfg: Config
+    label: dict
+    name: str
+    run: int  # index of the run in its program
+    env_step: int  # env steps of training behind these parameters
+    source: str  # "checkpoint" or "export"
+    params: dict  # the actor's parameters of this run (unstacked)
+    deterministic: bool
+    apply: Callable
+    obs_dim: int
+    act_dim: int
+    eval_return: Optional[float] = None  # the export's eval return, if known
+
+    def __call__(self, obs, key=None):
+        """Actions for ``obs`` ([obs_dim] or [B, obs_dim]); ``key`` only for a sampling policy."""
+        obs = jnp.asarray(obs, jnp.float32)
+        if obs.ndim not in (1, 2) or obs.shape[-1] != self.obs_dim:
+            raise ValueError(f"obs must be [{self.obs_dim}] or [B, {self.obs_dim}], got shape {obs.shape}")
+        if self.deterministic:
+            if key is not None:
+                raise ValueError("a deterministic policy takes no key (load it with deterministic=False)")
+            return self.apply(self.params, obs)
+        if key is None:
+            raise ValueError("a sampling policy needs a PRNG key: policy(obs, key)")
+        return self.apply(self.params, obs, key)
+
+
+def make_apply(cfg: Config, act_dim: int, deterministic: bool = True) -> Callable:
+    """Jitted ``apply(params, obs) -> tanh(mu)`` or ``apply(params, obs, key) -> a ~ pi(.|obs)``."""
+    actor = networks.Actor(cfg.hidden, act_dim, dtype=jnp.dtype(cfg.matmul_dtype))
+
+    def mean_action(params, obs):
+        mean, _ = actor.apply(params, obs)
+        return jnp.tanh(mean)
+
+    def sampled_action(params, obs, key):
+        mean, log_std = actor.apply(params, obs)
+        return networks.sample_action(mean, log_std, key)[0]
+    return jax.jit(mean_action if deterministic else sampled_action)
+
+
+def _check_run_dir(run_dir: str) -> None:
+    if not os.path.isdir(run_dir):
+        what = "is not a directory" if os.path.exists(run_dir) else "does not exist"
+        raise checkpoint.CheckpointError(f"run directory {run_dir} {what}")
+
+
+def has_checkpoint(run_dir: str) -> bool:
+    """Whether ``run_dir`` holds a finished checkpoint."""
+    d = checkpoint.checkpoint_dir(run_dir)
+    return os.path.isdir(d) and any(
+        n.isdigit() and os.path.exists(os.path.join(d, n, "state")) for n in os.listdir(d))
+
+
+def _actor_from_checkpoint(run_dir: str, run, step: Step):
+    """(cfg, labels, r, env_step, actor params of run r) read from a checkpoint."""
+    if step == "best":
+        raise ConfigError("step 'best' names a policy export; checkpoints are chosen by env step")
+    mgr = checkpoint.open_run(run_dir)
+    have = sorted(mgr.all_steps())
+    if step is not None and int(step) not in have:
+        raise checkpoint.CheckpointError(f"{run_dir} has no checkpoint at env step {step}; "
+                                         f"it has {', '.join(map(str, have))}")
+    step = have[-1] if step is None else int(step)
+    meta = checkpoint.read_meta(mgr, step)
+    cfg = checkpoint.config_from_dict(meta["config"])
+    labels = list(meta["labels"])
+    r = runnames.select_run(labels, run)
+    stacked = read_actor(run_dir, step, meta)
+    return cfg, labels, r, step, jax.tree_util.tree_map(lambda a: a[r], stacked)
+
+
+def read_actor(run_dir: str, step: int, meta: dict) -> dict:
+    """The run-stacked actor params of checkpoint ``step`` (only these arrays are read), verified."""
+    where = f"checkpoint {step} in {checkpoint.checkpoint_dir(run_dir)}"
+    path = os.path.join(checkpoint.checkpoint_dir(run_dir), str(step), "state")
+    ckptr = ocp.PyTreeCheckpointer()
+    try:
+        with checkpoint._quiet():
+            tree = ckptr.metadata(path).item_metadata.tree
+            like = {"actor": {"params": jax.tree_util.tree_map(
+                lambda m: np.zeros(m.shape, m.dtype), tree["actor"]["params"])}}
+            args = ocp.args.PyTreeRestore(item=like, partial_restore=True, restore_args=jax.tree_util.tree_map(
+                lambda _: ocp.RestoreArgs(restore_type=np.ndarray), like))
+            params = ckptr.restore(path, args=args)["actor"]["params"]
+    except Exception as e:  # orbax raises many types; any of them means unreadable
+        raise checkpoint.CheckpointError(f"{where}: the actor cannot be read ({checkpoint._first_line(e)})") from None
+    sums = checkpoint.leaf_checksums(params)
+    want = meta["checksums"]
+    bad = [k for k in sums if want.get(".actor.params" + k) != sums[k]]
+    if bad:
+        raise checkpoint.CheckpointError(f"{where} is corrupt: .actor.params{bad[0]} fails its checksum")
+    return params
+
+
+def _actor_from_export(run_dir: str, run, step: Step):
+    """(cfg, labels, r, env_step, params, eval_return) read from a policy export."""
+    labels = policy_export.read_runs(run_dir)
+    if labels is None:
+        raise policy_export.PolicyError(f"{run_dir} has no policy export ({policy_export.SUBDIR}/)")
+    r = runnames.select_run(labels, run)
+    params, meta = policy_export.read(run_dir, runnames.run_names(labels)[r], step)
+    cfg = checkpoint.config_from_dict(meta["config"])
+    return cfg, labels, r, int(meta["env_step"]), params, meta.get("eval_return")
+
+
+def load_policy(run_dir: str, run: runnames.RunChoice = None, step: Step = None,
+                deterministic: bool = True, source: str = "auto") -> Policy:
+    """The trained actor of one run of ``run_dir`` as a :class:`Policy` (a jitted callable).
+
+    ``run``: index, (partial) name such as ``"foda-seed1"``, or a dict of
+    label values; None for a single-run program. ``step``: env step of the
+    checkpoint / export (None: the newest; ``"best"``: the export with the best
+    eval return). ``source``: "checkpoint", "export", or "auto" (the
+    checkpoint at ``step`` if there is one, else the export). ``deterministic``: mean action tanh(mu);
+    False: ``policy(obs, key)`` samples. Raises a ConfigError subclass (one
+    line) for a missing run directory, run, checkpoint or export.
+    """
+    if source not in SOURCES:
+        raise ConfigError(f"source must be one of {', '.join(SOURCES)}, got {source!r}")
+    _check_run_dir(run_dir)
+    if source == "auto":
+        source = _auto_source(run_dir, step)
+    eval_return = None
+    if source == "checkpoint":
+        cfg, labels, r, env_step, params = _actor_from_checkpoint(run_dir, run, step)
+    else:
+        cfg, labels, r, env_step, params, eval_return = _actor_from_export(run_dir, run, step)
+    params = jax.device_put(params)
+    obs_dim, act_dim = policy_export.actor_sizes(params)
+    return Policy(cfg=cfg, label=dict(labels[r]), name=runnames.run_names(labels)[r], run=r, env_step=env_step,
+                  source=source, params=params, deterministic=deterministic,
+                  apply=make_apply(cfg, act_dim, deterministic), obs_dim=obs_dim, act_dim=act_dim,
+                  eval_return=eval_return)
+
+
+def _auto_source(run_dir: str, step: Step) -> str:
+    """"checkpoint" if one has ``step`` (None: any), else "export" if the directory has exports.
+
+    ``step`` "best" is always an export's; a step that neither has is
+    refused by the checkpoint reader (which lists the steps it has).
+    """
+    exports = policy_export.read_runs(run_dir) is not None
+    if step == "best":
+        return "export"
+    if has_checkpoint(run_dir):
+        d = checkpoint.checkpoint_dir(run_dir)
+        ok = step is None or os.path.exists(os.path.join(d, str(int(step)), "state"))
+        return "checkpoint" if ok or not exports else "export"
+    if exports:
+        return "export"
+    raise checkpoint.CheckpointError(f"{run_dir} is not a foda_jax run directory: it has neither a "
+                                     f"checkpoint ({checkpoint.SUBDIR}/) nor a policy export "
+                                     f"({policy_export.SUBDIR}/)")
