@@ -17,8 +17,9 @@ export (:mod:`foda_jax.policy_export`).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
-from typing import Callable, Optional, Union
+from typing import Callable, List, Optional, Union
 
 import jax
 import jax.numpy as jnp
@@ -69,8 +70,12 @@ class Policy:
         return self.apply(self.params, obs, key)
 
 
+@functools.lru_cache(maxsize=32)
 def make_apply(cfg: Config, act_dim: int, deterministic: bool = True) -> Callable:
-    """Jitted ``apply(params, obs) -> tanh(mu)`` or ``apply(params, obs, key) -> a ~ pi(.|obs)``."""
+    """Jitted ``apply(params, obs) -> tanh(mu)`` or ``apply(params, obs, key) -> a ~ pi(.|obs)``.
+
+    One function per (cfg, act_dim, deterministic): the runs of a program share it (and its compiles).
+    """
     actor = networks.Actor(cfg.hidden, act_dim, dtype=jnp.dtype(cfg.matmul_dtype))
 
     def mean_action(params, obs):
@@ -176,6 +181,23 @@ def load_policy(run_dir: str, run: runnames.RunChoice = None, step: Step = None,
                   source=source, params=params, deterministic=deterministic,
                   apply=make_apply(cfg, act_dim, deterministic), obs_dim=obs_dim, act_dim=act_dim,
                   eval_return=eval_return)
+
+
+def run_labels(run_dir: str, step: Step = None, source: str = "auto") -> List[dict]:
+    """The labels of every run of ``run_dir``'s program, from the checkpoint or export
+    :func:`load_policy` would read for ``step`` and ``source``."""
+    if source not in SOURCES:
+        raise ConfigError(f"source must be one of {', '.join(SOURCES)}, got {source!r}")
+    _check_run_dir(run_dir)
+    source = _auto_source(run_dir, step) if source == "auto" else source
+    if source == "export":
+        labels = policy_export.read_runs(run_dir)
+        if labels is None:
+            raise policy_export.PolicyError(f"{run_dir} has no policy export ({policy_export.SUBDIR}/)")
+        return labels
+    if step == "best":
+        raise ConfigError("step 'best' names a policy export; checkpoints are chosen by env step")
+    return list(checkpoint.peek(run_dir, step=None if step is None else int(step))["labels"])
 
 
 def _auto_source(run_dir: str, step: Step) -> str:

@@ -1,0 +1,223 @@
+"""Evaluate a trained run: mean and std of the return over fresh episodes.
+
+``python -m foda_jax.evaluate RUN_DIR [--run NAME] [--episodes N] [--seed S]
+[--step K] [--html out.html] [--video out.mp4]``
+
+Every run of the program is evaluated (one line each) unless ``--run``
+chooses one. Episodes are played by the mean action tanh(mu) (``--sample``:
+draws from the policy) on the run's own task, from ``--seed`` (independent
+of the training and evaluation keys of the run); each episode counts its
+rewards up to its termination or time limit. MetaWorld also reports the
+success rate. ``--html`` writes one episode of a Brax task as an interactive
+page; ``--video`` renders one with mujoco (docs: :mod:`foda_jax.render`).
+Exit codes: 0 done, 2 bad input (run directory, run, checkpoint, task).
+"""
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import sys
+from typing import Dict, List, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from foda_jax import compile_cache, envs, policy as policy_lib, render, runnames
+from foda_jax.agent import env_kwargs
+from foda_jax.config import ConfigError
+from foda_jax.envs import wrapper
+
+EXIT_OK, EXIT_BAD_INPUT = 0, 2
+
+
+def task_spec(cfg):
+    """The EnvSpec of ``cfg``'s task (built once per task and Brax backend)."""
+    return _spec(cfg.env, tuple(sorted(env_kwargs(cfg).items())))
+
+
+@functools.lru_cache(maxsize=8)
+def _spec(env: str, kwargs: tuple):
+    return envs.make(env, **dict(kwargs))
+
+
+def episode_returns(policy, spec, key, episodes: int) -> np.ndarray:
+    """Returns [episodes] of ``policy`` on jittable task ``spec``: one episode per env, from ``key``.
+
+    The same episodes and sums as the training driver's evaluation
+    (:func:`foda_jax.train.make_eval`) for the same key: ``batch_reset(spec,
+    key, episodes)``, then ``episode_length`` steps with rewards counted
+    until each env's first termination or truncation.
+    """
+    return np.asarray(_returns_program(policy.apply, policy.deterministic, spec, episodes)(policy.params, key))
+
+
+@functools.lru_cache(maxsize=16)
+def _returns_program(apply, deterministic: bool, spec, episodes: int):
+    """The jitted ``(params, key) -> returns [episodes]`` of :func:`episode_returns`."""
+    def run(params, key):
+        env = wrapper.batch_reset(spec, key, episodes)
+
+        def body(carry, k):
+            env, alive, total = carry
+            a = apply(params, env.obs) if deterministic else apply(params, env.obs, k)
+            env, tr = wrapper.batch_advance(spec, env, a)
+            total = total + jnp.where(alive > 0, tr.reward, 0.0)
+            alive = alive * (1.0 - (tr.terminated | tr.truncated).astype(jnp.float32))
+            return (env, alive, total), None
+
+        keys = jax.random.split(jax.random.fold_in(key, 1), spec.episode_length)
+        init = (env, jnp.ones((episodes,)), jnp.zeros((episodes,)))
+        (_, _, total), _ = jax.lax.scan(body, init, keys)
+        return total
+    return jax.jit(run)
+
+
+def host_episode_returns(policy, spec, seed: int, episodes: int):
+    """(returns [episodes], success [episodes] bool) on a MetaWorld task (host-stepped).
+
+    The run's MT1 goals (task seed = the run's seed), episode streams from ``seed``.
+    """
+    from foda_jax.envs.metaworld_env import HostVecEnv
+
+    env = HostVecEnv(spec.name, episodes, seed, spec.episode_length,
+                     task_seed=int(policy.label.get("seed", 0)))
+    key = jax.random.PRNGKey(seed)
+    total, alive, success = np.zeros(episodes), np.ones(episodes, bool), np.zeros(episodes, bool)
+    try:
+        obs = env.reset()
+        for _ in range(spec.episode_length):
+            key, k = jax.random.split(key)
+            a = np.asarray(policy(obs) if policy.deterministic else policy(obs, k))
+            obs, tr = env.step(a)
+            total += np.where(alive, tr["reward"], 0.0)
+            success |= alive & tr["info"]["success"]
+            alive &= ~(tr["terminated"] | tr["truncated"])
+            if not alive.any():
+                break
+    finally:
+        env.close()
+    return total, success
+
+
+def evaluate(policy, episodes: int = 10, seed: int = 0, spec=None) -> Dict[str, object]:
+    """Mean/std return (and MetaWorld's success rate) of ``policy`` over ``episodes`` from ``seed``.
+
+    ``spec``: the task's EnvSpec (default: built from ``policy.cfg``; pass one
+    to share its compiled episodes between runs). Returns a JSON-ready dict:
+    run name, label, env step, source, episodes, seed, ``returns``
+    [episodes], ``mean``, ``std`` (and ``success_rate``).
+    """
+    if episodes <= 0:
+        raise ConfigError(f"--episodes must be positive, got {episodes}")
+    spec = spec if spec is not None else task_spec(policy.cfg)
+    out: Dict[str, object] = {"run": policy.name, "label": policy.label, "env_step": policy.env_step,
+                              "source": policy.source, "episodes": episodes, "seed": seed}
+    if spec.family == "host":
+        returns, success = host_episode_returns(policy, spec, seed, episodes)
+        out["success_rate"] = float(np.mean(success))
+    else:
+        returns = episode_returns(policy, spec, jax.random.PRNGKey(seed), episodes)
+    out.update(returns=[float(x) for x in returns], mean=float(np.mean(returns)), std=float(np.std(returns)))
+    return out
+
+
+def parser() -> argparse.ArgumentParser:
+    """The evaluation CLI's argument parser."""
+    p = argparse.ArgumentParser(prog="python -m foda_jax.evaluate", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    a = p.add_argument
+    a("run_dir", metavar="RUN_DIR", help="a training run's output directory")
+    a("--run", default=None, help="index or name of one run (e.g. 0, foda-seed1, foda-eta0_10-seed1); "
+                                  "default: every run")
+    a("--episodes", type=int, default=10, help="episodes per run (default 10)")
+    a("--seed", type=int, default=0, help="seed of the evaluation episodes (default 0)")
+    a("--step", default=None, metavar="K",
+      help="env step of the checkpoint or policy export to load, or 'best' (the export with the best "
+           "eval return); default: the newest")
+    a("--source", choices=policy_lib.SOURCES, default="auto",
+      help="read the actor from a checkpoint, a policy export, or whichever has --step (default auto)")
+    a("--sample", action="store_true", help="sample actions from the policy instead of its mean action")
+    a("--html", default=None, metavar="OUT.html", help="write one episode as an interactive page (Brax tasks)")
+    a("--video", default=None, metavar="OUT.mp4",
+      help="render one episode with mujoco (Brax and Playground tasks; needs MUJOCO_GL; .mp4 or .gif)")
+    a("--json", default=None, metavar="OUT.json", help="also write the results as JSON")
+    a("--compile-cache", default=None, metavar="DIR",
+      help="XLA compilation cache ('off' to disable; default $JAX_COMPILATION_CACHE_DIR or ~/.cache/foda_jax/xla)")
+    return p
+
+
+def _step(text: Optional[str]):
+    if text is None or text == "best":
+        return text
+    try:
+        return int(text)
+    except ValueError:
+        raise ConfigError(f"--step must be an env step or 'best', got {text!r}") from None
+
+
+def _runs(args) -> List[object]:
+    """The runs to evaluate: the one of --run, else every run of the program."""
+    if args.run is not None:
+        return [args.run]
+    labels = policy_lib.run_labels(args.run_dir, args.step, args.source)
+    if (args.html or args.video) and len(labels) > 1:
+        raise ConfigError(f"--html / --video draw one run; choose it with --run "
+                          f"({', '.join(runnames.run_names(labels))})")
+    return list(range(len(labels)))
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    """Entry point of ``python -m foda_jax.evaluate`` / ``foda-evaluate``."""
+    args = parser().parse_args(sys.argv[1:] if argv is None else argv)
+    try:
+        return _main(args)
+    except (ConfigError, ValueError, FileNotFoundError, ImportError) as e:
+        lines = str(e).strip().splitlines()
+        print(f"error: {lines[0] if lines else type(e).__name__}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+
+
+def _main(args) -> int:
+    compile_cache.enable(args.compile_cache)
+    step = _step(args.step)
+    args.step = step
+    if args.episodes <= 0:
+        raise ConfigError(f"--episodes must be positive, got {args.episodes}")
+    results = []
+    for run in _runs(args):
+        pi = policy_lib.load_policy(args.run_dir, run=run, step=step, deterministic=not args.sample,
+                                    source=args.source)
+        if args.html:  # before any episode is played: fail fast
+            render.check_html(pi.cfg)
+        if args.video:
+            render.check_video(pi.cfg, args.video)
+        res = evaluate(pi, args.episodes, args.seed, task_spec(pi.cfg))
+        results.append(res)
+        extra = f", success {res['success_rate']:.2f}" if "success_rate" in res else ""
+        print(f"{res['run']:<24s} env step {res['env_step']:>9d}  return {res['mean']:10.2f} "
+              f"+- {res['std']:.2f} over {args.episodes} episodes (seed {args.seed}){extra}")
+        _draw(args, pi)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(results, f, indent=1)
+    return EXIT_OK
+
+
+def _draw(args, pi) -> None:
+    """Write --html / --video of one episode of ``pi`` (seeded by --seed)."""
+    if not (args.html or args.video):
+        return
+    spec = task_spec(pi.cfg)
+    key = jax.random.PRNGKey(args.seed)
+    if args.html:
+        n = render.write_html(pi, spec, args.html, key)
+        print(f"wrote {args.html} ({n} steps)")
+    if args.video:
+        n = render.write_video(pi, spec, args.video, key)
+        print(f"wrote {args.video} ({n} frames)")
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
