@@ -1,0 +1,73 @@
+"""Optional Weights & Biases tracking (``--track``; off by default).
+
+One W&B run per program: its config holds the Config and every run's label,
+and each metric is logged as ``<run name>/<group>/<metric>`` (the run names
+and groups of the TensorBoard logs, :mod:`foda_jax.tblog`) at its env step.
+``wandb`` is imported only when tracking is on; if it is not installed,
+:func:`open_tracker` raises a one-line :class:`TrackingError` (CLI exit 2)
+before anything runs.
+"""
+from __future__ import annotations
+
+import os
+from typing import Mapping, Optional, Sequence
+
+import numpy as np
+
+from foda_jax import runnames, tblog
+from foda_jax.config import ConfigError
+
+DEFAULT_PROJECT = "foda_jax"
+
+
+class TrackingError(ConfigError):
+    """Tracking was asked for and cannot start; one line, CLI exit 2."""
+
+
+def require_wandb():
+    """The wandb module, or TrackingError if it is not installed."""
+    try:
+        import wandb
+    except ImportError:
+        raise TrackingError("--track needs the wandb package, which is not installed "
+                            "(pip install wandb), or leave --track off") from None
+    return wandb
+
+
+class WandbTracker:
+    """Logs a program's per-run metrics to one W&B run (see the module docstring)."""
+
+    def __init__(self, run_dir: str, labels: Sequence[Mapping[str, object]], config: Mapping[str, object],
+                 project: str = DEFAULT_PROJECT, entity: Optional[str] = None):
+        wandb = require_wandb()
+        self.names = runnames.run_names(labels)
+        name = os.path.basename(os.path.abspath(run_dir))
+        self.run = wandb.init(project=project, entity=entity, name=name, dir=run_dir,
+                              config={"config": dict(config), "runs": dict(zip(self.names, map(dict, labels)))})
+
+    def scalars(self, env_steps: int, per_run: Mapping[str, Sequence[float]]) -> None:
+        """Log metric -> [R] values (finite ones) at ``env_steps``."""
+        row = {}
+        for metric, values in per_run.items():
+            for n, v in zip(self.names, np.asarray(values, float).reshape(-1)):
+                if np.isfinite(v):
+                    row[f"{n}/{tblog.tag(metric)}"] = float(v)
+        if row:
+            self.run.log({"env_steps": env_steps, **row}, step=int(env_steps))
+
+    def speed(self, env_steps: int, values: Mapping[str, float]) -> None:
+        """Log program-wide speed values at ``env_steps``."""
+        self.run.log({"env_steps": env_steps, **{tblog.tag(k): float(v) for k, v in values.items()}},
+                     step=int(env_steps))
+
+    def close(self) -> None:
+        """Finish the W&B run."""
+        self.run.finish()
+
+
+def open_tracker(enabled: bool, run_dir: str, labels, config, project: str = DEFAULT_PROJECT,
+                 entity: Optional[str] = None) -> Optional[WandbTracker]:
+    """A :class:`WandbTracker` if ``enabled`` (TrackingError without wandb), else None."""
+    if not enabled:
+        return None
+    return WandbTracker(run_dir, labels, config, project, entity)
