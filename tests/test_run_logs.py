@@ -1,0 +1,121 @@
+"""Labelled logs: TensorBoard events per run, per-group console lines and curves, optional W&B."""
+from __future__ import annotations
+
+import glob
+import os
+import struct
+import sys
+
+import numpy as np
+import pytest
+
+from foda_jax import groups, tblog, tracking
+from foda_jax.config import ConfigError
+
+LABELS = [{"method": "sac", "seed": 0, "eta0": 10.0, "lfiw_temp": 5.0},
+          {"method": "sac", "seed": 1, "eta0": 10.0, "lfiw_temp": 5.0},
+          {"method": "foda", "seed": 0, "eta0": 10.0, "lfiw_temp": 5.0},
+          {"method": "foda", "seed": 0, "eta0": 5.0, "lfiw_temp": 5.0}]
+
+
+def read_events(run_tb_dir):
+    """Every tensorboard Event in a run's directory, parsed from its TFRecord files with tensorboardX's proto."""
+    from tensorboardX.proto import event_pb2
+
+    events = []
+    for path in sorted(glob.glob(os.path.join(run_tb_dir, "events.out.tfevents.*"))):
+        with open(path, "rb") as f:
+            while True:
+                head = f.read(12)  # uint64 length, uint32 its crc
+                if len(head) < 12:
+                    break
+                (n,) = struct.unpack("<Q", head[:8])
+                events.append(event_pb2.Event.FromString(f.read(n)))
+                f.read(4)  # data crc
+    return events
+
+
+def scalars(run_tb_dir) -> dict:
+    """tag -> [(step, value)] of a run's scalar events."""
+    out = {}
+    for e in read_events(run_tb_dir):
+        for v in e.summary.value:
+            if v.WhichOneof("value") == "simple_value":
+                out.setdefault(v.tag, []).append((e.step, v.simple_value))
+    return out
+
+
+def all_tags(run_tb_dir) -> set:
+    """Every summary tag in a run's events (scalars, text, hparams)."""
+    return {v.tag for e in read_events(run_tb_dir) for v in e.summary.value}
+
+
+def test_tags_are_grouped():
+    assert tblog.tag("critic_loss") == "losses/critic_loss"
+    assert tblog.tag("eval_return") == "eval/eval_return"
+    assert tblog.tag("f_t_corr") == "weights/f_t_corr"
+    assert tblog.tag("eta") == "weights/eta"
+    assert tblog.tag("env_steps_per_s") == "speed/env_steps_per_s"
+    assert tblog.tag("train_return") == "train/train_return"
+    assert tblog.tag("something_new") == "other/something_new"
+
+
+def test_one_event_directory_per_run(tmp_path):
+    pytest.importorskip("tensorboardX")
+    w = tblog.RunWriters(str(tmp_path), LABELS, {"env": "pendulum", "hidden": [16, 16]})
+    w.scalars(100, {"critic_loss": [1.0, 2.0, 3.0, 4.0], "eval_return": [5.0, np.nan, 7.0, 8.0],
+                    "f_q10": [np.nan, np.nan, 0.5, 0.6]})
+    w.speed(100, {"env_steps_per_s": 1234.0})
+    w.close()
+    names = sorted(os.listdir(tmp_path / "tb"))
+    assert names == sorted(["sac-seed0", "sac-seed1", "foda-eta0_10-seed0", "foda-eta0_5-seed0"])
+    foda = scalars(tmp_path / "tb" / "foda-eta0_5-seed0")
+    assert foda["losses/critic_loss"] == [(100, 4.0)] and foda["eval/eval_return"] == [(100, 8.0)]
+    assert foda["weights/f_q10"] == [(100, pytest.approx(0.6))]
+    assert foda["speed/env_steps_per_s"] == [(100, 1234.0)]
+    sac1 = scalars(tmp_path / "tb" / "sac-seed1")
+    assert "eval/eval_return" not in sac1 and "weights/f_q10" not in sac1  # NaNs are not written
+    tags = all_tags(tmp_path / "tb" / "sac-seed0")
+    assert {"_hparams_/experiment", "_hparams_/session_start_info", "config/text_summary"} <= tags
+
+
+def test_hparams_hold_label_and_config():
+    hp = tblog.hparams_of(LABELS[2], {"env": "pendulum", "hidden": [16, 16], "learners": None})
+    assert hp == {"method": "foda", "seed": 0, "eta0": 10.0, "lfiw_temp": 5.0, "cfg.env": "pendulum",
+                  "cfg.hidden": "[16, 16]", "cfg.learners": "None"}
+
+
+def test_missing_tensorboardx_is_said_once(tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "tensorboardX", None)  # import raises ImportError
+    said = []
+    w = tblog.RunWriters(str(tmp_path), LABELS, {}, say=said.append)
+    w.scalars(1, {"critic_loss": [1.0] * 4})
+    w.close()
+    assert said == [tblog.MISSING_NOTE] and not w.enabled and not (tmp_path / "tb").exists()
+
+
+def test_console_reports_each_group():
+    line = groups.eval_line(200, LABELS, [1.0, 3.0, 10.0, np.nan])
+    assert line.startswith("env_steps       200  eval_return  sac ")
+    assert "sac 2.00 +- 1.00 (2 runs)" in line
+    assert "foda-eta0_10 10.00 +- 0.00 (1 run)" in line and "foda-eta0_5 nan +- nan (0 runs)" in line
+    assert groups.group_means(LABELS, [1.0, 3.0, 10.0, 4.0]) == {"sac": 2.0, "foda-eta0_10": 10.0,
+                                                                 "foda-eta0_5": 4.0}
+
+
+def test_curve_draws_one_series_per_group():
+    text = groups.ascii_curves([100, 200, 300], {"sac": [0.0, 1.0, 2.0], "foda-eta0_10": [2.0, 1.0, 0.0]},
+                               height=3)
+    rows = text.splitlines()
+    assert rows[0].endswith("|o *") and rows[2].endswith("|* o")  # top row: the highest values
+    assert rows[1].endswith("| o") or rows[1].endswith("| *")  # both series cross in the middle
+    assert rows[-1].strip() == "* sac  o foda-eta0_10"
+    assert groups.ascii_curves([1], {"sac": [np.nan]}) == "(no evaluations)"
+
+
+def test_track_without_wandb_is_a_clear_error(monkeypatch):
+    monkeypatch.setitem(sys.modules, "wandb", None)
+    assert tracking.open_tracker(False, "run", LABELS, {}) is None  # off: wandb never imported
+    with pytest.raises(ConfigError, match=r"--track needs the wandb package.*pip install wandb") as e:
+        tracking.open_tracker(True, "run", LABELS, {})
+    assert "\n" not in str(e.value)
