@@ -108,7 +108,7 @@ def test_curve_draws_one_series_per_group():
                                height=3)
     rows = text.splitlines()
     assert rows[0].endswith("|o *") and rows[2].endswith("|* o")  # top row: the highest values
-    assert rows[1].endswith("| o") or rows[1].endswith("| *")  # both series cross in the middle
+    assert rows[1].endswith("| o ")  # where both cross, the later group's marker is drawn
     assert rows[-1].strip() == "* sac  o foda-eta0_10"
     assert groups.ascii_curves([1], {"sac": [np.nan]}) == "(no evaluations)"
 
