@@ -29,7 +29,7 @@ from foda_jax.envs import sim_names, wrapper
 
 VIDEO_SUFFIXES = (".mp4", ".gif")
 _GL_PROBE = """
-import os, sys
+import os
 try:
     import mujoco
     m = mujoco.MjModel.from_xml_string('<mujoco><worldbody><geom size="1"/></worldbody></mujoco>')
