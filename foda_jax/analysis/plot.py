@@ -1,51 +1,77 @@
 """Re-draw every figure and table of a results directory from its CSVs.
 
-``python -m experiments.plot RESULTS_DIR [MORE_DIRS ...] [--metric eval_return] [--reps 2000]``
+``python -m experiments.plot RESULTS_DIR [MORE_DIRS ...] [--metric eval_return] [--refs FILE] [--band std|ci]``
 
 Reads the per-run CSVs ``RESULTS_DIR/<task>/<variant>_seed<k>.csv`` written
 by ``experiments.compare`` / ``experiments.sensitivity`` and writes:
 
 * ``all_runs.csv``: every row of every run (long format, ``task`` column);
 * ``learning_curves.png``: one panel per task, the mean over seeds of the
-  evaluation metric with a +-1 standard-deviation band, one colour per method
+  evaluation metric with a band of +-1 standard deviation over seeds
+  (``--band std``, the default) or the 95% bootstrap CI of that mean over
+  seeds (``--band ci``), one colour per method, seed counts in the legend
   (MetaWorld: success rate; ``learning_curves_return.png`` has the returns);
 * ``final_scores.md``: mean +- std over seeds of each run's last evaluation;
-* ``iqm.md``, ``iqm.json``, ``iqm.png``: the interquartile mean across tasks and
-  seeds of per-task normalised final scores, with stratified-bootstrap 95%
-  confidence intervals (``experiments.stats``; returns are min-max
-  normalised over all runs of the task, success rates are used as they are).
+* ``iqm.md``, ``iqm.json``, ``iqm.png``: the interquartile mean and the mean
+  across tasks and seeds of normalised final scores, with stratified-bootstrap
+  95% confidence intervals;
+* ``profiles.png``, ``profiles.json``: performance profiles (fraction of runs
+  whose normalised final score exceeds tau) with 95% stratified-bootstrap bands;
+* ``poi.md``, ``poi.json``, ``poi.png``: the probability of improvement
+  P(X > Y) for each pair of methods, with 95% stratified-bootstrap CIs.
 
-Standard deviations are population ones (numpy's default, ddof = 0).
+Final scores are normalised by fixed per-task (random, reference) scores
+(``foda_jax.analysis.references``: DM Control return / 1000, MetaWorld success
+rate as it is, a table for the builtin and Brax tasks); ``--refs FILE`` adds or
+replaces pairs. Every method, and every grid point of a method such as
+``foda eta0=5``, is aggregated on its own runs. Standard deviations are
+population ones (numpy's default, ddof = 0).
 """
 from __future__ import annotations
 
 import argparse
 import glob
 import json
-import math
 import os
+import sys
 from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 
-from experiments import stats
+from foda_jax.analysis import aggregate, figures, tables
+from foda_jax.analysis.references import load_refs
+from foda_jax.analysis.stats import seed_mean_band
 
-# One fixed colour per method, FoDA highlighted (the paper's figures do the same).
-COLORS = {"foda": "#d62728", "lfiw": "#1f77b4", "sac": "#2ca02c", "remert": "#9467bd",
-          "remern": "#ff7f0e", "per": "#8c564b"}
-ORDER = ("foda", "lfiw", "sac", "remert", "remern", "per")
-YLABEL = {"eval_return": "episode return", "eval_success": "success rate"}
+BANDS = {"std": "mean ± 1 std over seeds", "ci": "mean, 95% bootstrap CI over seeds"}
 
 
 def load_runs(results_dir: str, more_dirs: Sequence[str] = ()):
-    """All per-run CSVs under ``results_dir`` (and ``more_dirs``) as one DataFrame (task column included)."""
+    """All per-run CSVs under ``results_dir`` (and ``more_dirs``) as one DataFrame (task column included).
+
+    A variant whose runs carry several eta0 (or lfiw_temp) values, e.g. after
+    merging results dirs, is split into one variant per value.
+    """
     import pandas as pd
 
     files = [f for d in (results_dir, *more_dirs) for f in sorted(glob.glob(os.path.join(d, "*", "*_seed*.csv")))]
     if not files:
         raise FileNotFoundError(f"no per-run CSVs (<task>/<method>_seed<k>.csv) under {results_dir}")
     df = pd.concat([pd.read_csv(f) for f in files], ignore_index=True)
+    df = split_grid_points(df)
     return df.drop_duplicates(subset=["task", "variant", "seed", "env_steps"], keep="first")
+
+
+def split_grid_points(df):
+    """Rename a variant whose rows hold several values of eta0 or lfiw_temp to ``variant eta0=<v>``."""
+    df = df.copy()
+    for col in ("eta0", "lfiw_temp"):
+        if col not in df:
+            continue
+        for v, g in df.groupby("variant"):
+            if g[col].nunique() > 1:
+                rows = df["variant"] == v
+                df.loc[rows, "variant"] = [f"{v} {col}={x:g}" for x in df.loc[rows, col]]
+    return df
 
 
 def _manifest(results_dir: str) -> dict:
@@ -60,19 +86,8 @@ def variant_order(variants, manifest: Optional[dict] = None) -> List[str]:
     """Variants in the manifest's order, else the paper's method order, then the rest sorted."""
     known = list((manifest or {}).get("variants", []))
     rank = {v: i for i, v in enumerate(known)}
-    key = lambda v: (rank.get(v, len(known)), ORDER.index(v) if v in ORDER else len(ORDER), v)  # noqa: E731
+    key = lambda v: (rank.get(v, len(known)), figures.ORDER.index(v) if v in figures.ORDER else len(figures.ORDER), v)  # noqa: E731
     return sorted(set(variants), key=key)
-
-
-def colors_for(variants: List[str]) -> Dict[str, str]:
-    """A colour per variant: the method's fixed colour, else a viridis ramp (e.g. eta0 sweeps)."""
-    import matplotlib
-
-    other = [v for v in variants if v not in COLORS]
-    ramp = matplotlib.colormaps["viridis"](np.linspace(0.1, 0.85, max(len(other), 1)))
-    out = {v: COLORS[v] for v in variants if v in COLORS}
-    out.update({v: matplotlib.colors.to_hex(ramp[i]) for i, v in enumerate(other)})
-    return out
 
 
 def has_metric(df, metric: str) -> bool:
@@ -80,15 +95,25 @@ def has_metric(df, metric: str) -> bool:
     return metric in df and np.isfinite(df[metric].to_numpy(dtype=float)).any()
 
 
-def curves(df, metric: str):
-    """{task: {variant: (steps [T], mean [T], std [T], seeds)}} over the evaluated rows."""
+def curves(df, metric: str, band: str = "std", reps: int = 2000, seed: int = 0):
+    """{task: {variant: (steps [T], mean [T], low [T], high [T], seeds)}} over the evaluated rows.
+
+    ``band``: ``"std"`` gives mean -+ the population std over seeds, ``"ci"``
+    the 95% bootstrap percentile interval of the mean over seeds.
+    """
+    if band not in BANDS:
+        raise ValueError(f"band must be one of {sorted(BANDS)}, got {band!r}")
     out: Dict[str, Dict[str, tuple]] = {}
     d = df[np.isfinite(df[metric].to_numpy(dtype=float))]
     for (task, variant), g in d.groupby(["task", "variant"], sort=False):
         piv = g.pivot_table(index="env_steps", columns="seed", values=metric, aggfunc="last")
         vals = piv.to_numpy(dtype=float)
-        out.setdefault(task, {})[variant] = (piv.index.to_numpy(), np.nanmean(vals, 1),
-                                             np.nanstd(vals, 1), vals.shape[1])
+        mean = np.nanmean(vals, 1)
+        if band == "std":
+            lo, hi = mean - np.nanstd(vals, 1), mean + np.nanstd(vals, 1)
+        else:
+            lo, hi = seed_mean_band(vals, reps, 0.95, seed)
+        out.setdefault(task, {})[variant] = (piv.index.to_numpy(), mean, lo, hi, vals.shape[1])
     return out
 
 
@@ -108,100 +133,6 @@ def last_eval_steps(df, metric: str) -> Dict[str, int]:
     return {t: int(g.min()) for t, g in per_run.groupby(level=0)}
 
 
-def plot_curves(cur, tasks: List[str], variants: List[str], metric: str, path: str) -> str:
-    """Learning curves, one panel per task (3 per row), mean line and std band per variant."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    cols = min(3, len(tasks))
-    rows = math.ceil(len(tasks) / cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.2 * rows + 0.6), squeeze=False)
-    colors = colors_for(variants)
-    for ax, task in zip(axes.flat, tasks):
-        for v in variants:
-            if v not in cur.get(task, {}):
-                continue
-            x, mean, std, n = cur[task][v]
-            ax.plot(x, mean, color=colors[v], lw=1.6, label=v)
-            ax.fill_between(x, mean - std, mean + std, color=colors[v], alpha=0.2, lw=0)
-        ax.set_title(task)
-        ax.set_xlabel("environment steps")
-        ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 3))
-        ax.grid(alpha=0.3)
-    for ax in axes[:, 0]:
-        ax.set_ylabel(YLABEL.get(metric, metric))
-    for ax in list(axes.flat)[len(tasks):]:
-        ax.set_visible(False)
-    handles = [plt.Line2D([], [], color=colors[v], lw=2) for v in variants]
-    fig.legend(handles, variants, loc="lower center", ncol=min(len(variants), 6), frameon=False)
-    fig.tight_layout(rect=(0, 0.42 / (3.2 * rows + 0.6), 1, 1))
-    fig.savefig(path, dpi=120, bbox_inches="tight")  # the legend may be wider than the panels
-    plt.close(fig)
-    return path
-
-
-def fmt_mean_std(x) -> str:
-    """"mean ± std" with decimals suited to the magnitude (returns ~1000s or success rates)."""
-    m, s = float(np.mean(x)), float(np.std(x))
-    big = max(abs(m), s)
-    d = 0 if big >= 100 else 1 if big >= 10 else 2 if big >= 1 else 3
-    return f"{m:.{d}f} ± {s:.{d}f}"
-
-
-def table_markdown(final, steps: Dict[str, int], tasks: List[str], variants: List[str], metric: str) -> str:
-    """Markdown table: one row per task, "mean ± std (n)" of the final scores per variant."""
-    lines = [f"Final {YLABEL.get(metric, metric)} (last evaluation; mean ± std over seeds, n seeds)", "",
-             "| task | env steps | " + " | ".join(variants) + " |",
-             "|---|---|" + "---|" * len(variants)]
-    for t in tasks:
-        cells = []
-        for v in variants:
-            s = final.get(t, {}).get(v)
-            cells.append("–" if s is None or not len(s) else f"{fmt_mean_std(s)} ({len(s)})")
-        lines.append(f"| {t} | {steps.get(t, '')} | " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
-
-
-def iqm_markdown(agg: Dict[str, dict], variants: List[str], metric: str, norm: str, reps: int) -> str:
-    """Markdown table of the IQM and its stratified-bootstrap CI per variant."""
-    lines = [f"Aggregate IQM of the final {YLABEL.get(metric, metric)} ({norm}), "
-             f"95% stratified-bootstrap CI ({reps} replicates)", "",
-             "| method | IQM | 95% CI | runs | tasks |", "|---|---|---|---|---|"]
-    for v in variants:
-        if v in agg:
-            a = agg[v]
-            lines.append(f"| {v} | {a['iqm']:.3f} | [{a['ci_low']:.3f}, {a['ci_high']:.3f}] | "
-                         f"{a['runs']} | {a['tasks']} |")
-    return "\n".join(lines) + "\n"
-
-
-def plot_iqm(agg: Dict[str, dict], variants: List[str], path: str, xlabel: str) -> str:
-    """Horizontal interval plot of the IQM with its CI per variant (rliable's style)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    vs = [v for v in variants if v in agg]
-    colors = colors_for(variants)
-    fig, ax = plt.subplots(figsize=(5, 0.5 * len(vs) + 1.2))
-    for i, v in enumerate(vs):
-        a = agg[v]
-        ax.barh(i, a["ci_high"] - a["ci_low"], left=a["ci_low"], height=0.6, color=colors[v], alpha=0.35)
-        ax.plot([a["iqm"]] * 2, [i - 0.3, i + 0.3], color=colors[v], lw=2.5)
-    ax.set_yticks(range(len(vs)), vs)
-    ax.invert_yaxis()
-    ax.set_xlabel(xlabel)
-    ax.set_title("IQM (95% stratified bootstrap CI)")
-    ax.grid(axis="x", alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120, bbox_inches="tight")  # long variant labels stay inside the image
-    plt.close(fig)
-    return path
-
-
 def _write(path: str, text: str) -> str:
     with open(path, "w") as f:
         f.write(text)
@@ -209,15 +140,16 @@ def _write(path: str, text: str) -> str:
 
 
 def redraw(results_dir: str, metric: Optional[str] = None, reps: int = 2000, seed: int = 0,
-           more_dirs: Sequence[str] = ()) -> List[str]:
-    """Write all_runs.csv, the learning curves, final-score table and IQM; returns the paths.
+           more_dirs: Sequence[str] = (), refs_path: Optional[str] = None, band: str = "std") -> List[str]:
+    """Write all_runs.csv, the learning curves, final-score table and the aggregates; returns the paths.
 
     Runs are read from ``results_dir`` and any ``more_dirs`` (e.g. methods run
     as separate commands); everything is written to ``results_dir``.
     ``metric`` defaults to ``eval_success`` where runs logged it (MetaWorld), else
-    ``eval_return``. Success rates are aggregated unnormalised (reference 0..1);
-    returns are min-max normalised per task over all its runs' final scores.
+    ``eval_return``. The curves and final-score table are written first; a task
+    without reference scores then raises ValueError naming it and ``--refs``.
     """
+    refs = load_refs(refs_path) if refs_path else None
     df = load_runs(results_dir, more_dirs)
     man = _manifest(results_dir)
     metric = metric or ("eval_success" if has_metric(df, "eval_success") else "eval_return")
@@ -226,26 +158,48 @@ def redraw(results_dir: str, metric: Optional[str] = None, reps: int = 2000, see
     tasks = [t for t in man.get("tasks", []) if t in set(df["task"])]
     tasks += sorted(set(df["task"]) - set(tasks))
     variants = variant_order(df["variant"].unique(), man)
-    paths = [os.path.join(results_dir, "all_runs.csv")]
-    df.to_csv(paths[0], index=False)
     j = lambda name: os.path.join(results_dir, name)  # noqa: E731
-    paths.append(plot_curves(curves(df, metric), tasks, variants, metric, j("learning_curves.png")))
+    paths = [j("all_runs.csv")]
+    df.to_csv(paths[0], index=False)
     table = ""
-    for m in [metric] + [x for x in ("eval_return",) if x != metric and has_metric(df, x)]:
-        table += table_markdown(final_scores(df, m), last_eval_steps(df, m), tasks, variants, m) + "\n"
-        if m != metric:
-            paths.append(plot_curves(curves(df, m), tasks, variants, m, j("learning_curves_return.png")))
+    drawn = [(metric, "learning_curves.png")]
+    if metric != "eval_return" and has_metric(df, "eval_return"):
+        drawn.append(("eval_return", "learning_curves_return.png"))
+    for m, name in drawn:
+        cur = curves(df, m, band, reps, seed)
+        paths.append(figures.plot_curves(cur, tasks, variants, m, BANDS[band], j(name)))
+        table += tables.final_markdown(final_scores(df, m), last_eval_steps(df, m), tasks, variants, m) + "\n"
     paths.append(_write(j("final_scores.md"), table))
-    refs = None
-    norm = "min-max normalised per task over all its runs"
-    if metric == "eval_success":
-        refs, norm = {t: (0.0, 1.0) for t in tasks}, "success rate, not rescaled"
-    agg = stats.aggregate(final_scores(df, metric), refs=refs, reps=reps, seed=seed)
-    paths.append(_write(j("iqm.md"), iqm_markdown(agg, variants, metric, norm, reps)))
-    paths.append(_write(j("iqm.json"), json.dumps({"metric": metric, "normalisation": norm, "reps": reps,
-                                                   "methods": agg}, indent=1)))
-    short = "success rate" if metric == "eval_success" else f"min-max normalised {YLABEL.get(metric, metric)}"
-    paths.append(plot_iqm(agg, variants, j("iqm.png"), f"IQM of final {short}"))
+    return paths + write_aggregates(final_scores(df, metric), tasks, variants, metric, refs, reps, seed, j)
+
+
+def write_aggregates(final, tasks, variants, metric, refs, reps, seed, j) -> List[str]:
+    """Normalise the final scores and write the IQM/mean, profile and probability-of-improvement outputs.
+
+    ``j(name)`` gives the output path of a file name. Warns on stderr, one
+    line per variant, where a variant has fewer than 5 seeds on a task.
+    """
+    final = {t: final[t] for t in tasks if t in final}
+    normed, used = aggregate.normalise_final(final, metric, refs)
+    for line in aggregate.few_seed_warnings(final, variants):
+        print(line, file=sys.stderr)
+    agg = aggregate.aggregate(normed, variants, reps, seed=seed)
+    refs_json = {t: r._asdict() for t, r in used.items()}
+    paths = [_write(j("iqm.md"), tables.aggregate_markdown(agg, variants, metric, reps, used)),
+             _write(j("iqm.json"), json.dumps({"metric": metric, "normalisation": refs_json, "reps": reps,
+                                               "confidence": 0.95, "methods": agg}, indent=1)),
+             figures.plot_aggregates(agg, variants, j("iqm.png"))]
+    taus = aggregate.tau_grid(normed)
+    prof = aggregate.profiles(normed, variants, taus, reps, seed=seed)
+    paths += [figures.plot_profiles(taus, prof, variants, j("profiles.png")),
+              _write(j("profiles.json"), json.dumps({"metric": metric, "taus": taus.tolist(), "reps": reps,
+                                                     "confidence": 0.95, "methods": prof}))]
+    pairs = aggregate.improvement_pairs(normed, variants, reps, seed=seed)
+    paths += [_write(j("poi.md"), tables.poi_markdown(pairs, variants, metric, reps)),
+              _write(j("poi.json"), json.dumps({"metric": metric, "reps": reps, "confidence": 0.95,
+                                                "pairs": pairs}, indent=1))]
+    if pairs:
+        paths.append(figures.plot_poi(pairs, variants, j("poi.png")))
     return paths
 
 
@@ -255,14 +209,24 @@ def main(argv=None) -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("results_dir", help="read its <task>/*_seed*.csv and write the figures here")
     p.add_argument("more_dirs", nargs="*", help="further results dirs whose runs are drawn too")
-    p.add_argument("--metric", default=None, help="eval_return or eval_success (default: auto)")
+    p.add_argument("--metric", default=None, choices=("eval_return", "eval_success"),
+                   help="the evaluation metric to aggregate (default: eval_success where logged)")
     p.add_argument("--reps", type=int, default=2000, help="bootstrap replicates")
+    p.add_argument("--refs", default=None, metavar="FILE",
+                   help="JSON {task: [random, reference]} or CSV task,random,reference: normalisation "
+                        "pairs that add to or replace the built-in table")
+    p.add_argument("--band", choices=sorted(BANDS), default="std",
+                   help="learning-curve band: std over seeds (default) or 95%% bootstrap CI of the mean")
     args = p.parse_args(argv)
+    if args.reps < 1:
+        print(f"error: --reps must be at least 1, got {args.reps}", file=sys.stderr)
+        return 2
     try:
-        for path in redraw(args.results_dir, args.metric, args.reps, more_dirs=args.more_dirs):
+        for path in redraw(args.results_dir, args.metric, args.reps, more_dirs=args.more_dirs,
+                           refs_path=args.refs, band=args.band):
             print(f"wrote {path}")
     except (FileNotFoundError, ValueError) as e:
-        print(f"error: {e}")
+        print(f"error: {e}", file=sys.stderr)
         return 2
     return 0
 
