@@ -11,6 +11,7 @@ import pandas as pd
 import pytest
 
 from foda_jax.analysis import figures, plot
+from foda_jax.analysis.references import REFERENCES
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 STEPS = np.array([1000, 2000, 3000])
@@ -34,7 +35,7 @@ def results(tmp_path):
     pendulum sac at the random level, foda at the reference (normalised 0 and 1).
     """
     out = str(tmp_path / "res")
-    pend = plot_refs()["pendulum"]
+    pend = REFERENCES["pendulum"]
     for s in range(5):
         write_run(out, "cheetah-run", "sac", s, [0.0, 50.0, 100.0 * (s + 1)])
         write_run(out, "pendulum", "sac", s, [-1500.0, -1400.0, pend.random])
@@ -42,12 +43,6 @@ def results(tmp_path):
         write_run(out, "cheetah-run", "foda", s, [0.0, 300.0, 600.0 + 100.0 * s])
         write_run(out, "pendulum", "foda", s, [-1500.0, -600.0, pend.reference])
     return out
-
-
-def plot_refs():
-    from foda_jax.analysis.references import REFERENCES
-
-    return REFERENCES
 
 
 def test_format_steps():

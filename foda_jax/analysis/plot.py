@@ -86,7 +86,10 @@ def variant_order(variants, manifest: Optional[dict] = None) -> List[str]:
     """Variants in the manifest's order, else the paper's method order, then the rest sorted."""
     known = list((manifest or {}).get("variants", []))
     rank = {v: i for i, v in enumerate(known)}
-    key = lambda v: (rank.get(v, len(known)), figures.ORDER.index(v) if v in figures.ORDER else len(figures.ORDER), v)  # noqa: E731
+    order = figures.ORDER
+
+    def key(v):
+        return rank.get(v, len(known)), order.index(v) if v in order else len(order), v
     return sorted(set(variants), key=key)
 
 
