@@ -10,7 +10,7 @@ Sections (see docs/performance.md):
 * ``seeds``: the same step vmapped over 1..128 seeds (aggregate, per seed);
 * ``sim``: the wrapped ``batch_step`` alone, zero actions, in a scan (at
   the most envs also with uniform random actions, and the adapter alone);
-* ``e2e``: env-steps/s of the driver's jitted, vmapped chunk
+* ``e2e``: env-steps/s of the scan loop's jitted, vmapped chunk
   (``make_chunk``: act + step + insert + learn) at two update ratios;
 * ``peer``: Brax's own SAC trainer on the same env and sizes;
 * ``host``: MetaWorld's host-stepped vector env alone (``HostVecEnv``,
@@ -43,8 +43,10 @@ from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 import jax
 import jax.numpy as jnp
 
-from foda_jax import compile_cache, driver, replay
-from foda_jax import train as T
+from foda_jax import replay, train
+from foda_jax.runner import compile_cache
+from foda_jax.runner.programs import Programs
+from foda_jax.runner.spec import stack_hypers
 from foda_jax.agent import Agent, build
 from foda_jax.config import METHODS, Config, hyper_for
 from foda_jax.envs import wrapper
@@ -182,9 +184,7 @@ def fill_replay(rs: replay.ReplayState, key: jax.Array, episode_length: int) -> 
 
 # learner-row variants: row-name suffix -> Config overrides (the same maths, other kernels)
 LEARNER_VARIANTS = {"": {}, "flat-adam": {"flat_adam": True}, "bf16": {"matmul_dtype": "bfloat16"},
-                    "bf16 flat-adam": {"matmul_dtype": "bfloat16", "flat_adam": True},
-                    "ahead": {"sample_ahead": True},
-                    "bf16 flat-adam ahead": {"matmul_dtype": "bfloat16", "flat_adam": True, "sample_ahead": True}}
+                    "bf16 flat-adam": {"matmul_dtype": "bfloat16", "flat_adam": True}}
 
 
 def learner_config(method: str, hidden, sz: Sizes, buffer: int, variant: str = "") -> Config:
@@ -202,11 +202,11 @@ def learner_programs(ag: Agent, n_updates: int, seeds: Optional[int], jit_init: 
     """
     def init(key):
         k1, k2 = jax.random.split(key)
-        st = T.init_state(ag, k1, hyper_for(ag.cfg.method))
+        st = train.init_state(ag, k1, hyper_for(ag.cfg.method))
         return st.replace(replay=fill_replay(st.replay, k2, ag.spec.episode_length))
 
     def run(st):
-        st, ms = T.learn_steps(ag, st, st.env.t, n_updates)
+        st, ms = train.learn_steps(ag, st, st.env.t, n_updates)
         return st, jax.tree_util.tree_map(lambda x: jnp.mean(x, 0), ms)
 
     if seeds is None:
@@ -224,7 +224,7 @@ def eager(fn: Callable) -> Callable:
     return run
 
 
-def stack_runs(state: T.TrainState, keys: jax.Array) -> T.TrainState:
+def stack_runs(state: train.TrainState, keys: jax.Array) -> train.TrainState:
     """``len(keys)`` copies of one run's state along a new leading axis, each with its own key.
 
     A cheap stand-in for a vmapped init when initial states are built eagerly
@@ -240,8 +240,7 @@ def bench_learner(section: str, method: str, hidden, sz: Sizes, repeats: int,
     """One row of ``updates`` (seeds=None) or ``seeds``: updates/s of learn alone.
 
     ``variant``: a key of ``LEARNER_VARIANTS`` ("flat-adam": Adam over raveled
-    parameters; "bf16": bf16 matmuls; "ahead": ``Config.sample_ahead``, all
-    the call's minibatches gathered before its first update). The row also reports XLA's count of
+    parameters; "bf16": bf16 matmuls). The row also reports XLA's count of
     floating-point operations per update and the rate it implies.
     """
     buffer = sz.buffer if seeds is None else sz.seed_buffer
@@ -258,7 +257,7 @@ def bench_learner(section: str, method: str, hidden, sz: Sizes, repeats: int,
     settings = dict(method=method, hidden=_dims(hidden), batch=sz.batch, buffer=buffer,
                     obs_act=f"{SYNTH_OBS}/{SYNTH_ACT} (synthetic, cheetah-run dims)",
                     updates_per_call=n, seeds=runs, vmapped=seeds is not None, flat_adam=cfg.flat_adam,
-                    matmul_dtype=cfg.matmul_dtype, sample_ahead=cfg.sample_ahead)
+                    matmul_dtype=cfg.matmul_dtype)
     row = rate_row(section, learner_name(method, hidden, seeds, variant), settings, n * runs, "updates/s", first, times, run)
     row["per_seed"] = row["value"] / runs
     if flops is not None and row.get("value"):
@@ -283,7 +282,7 @@ def one_update_program(ag: Agent, seeds: Optional[int]) -> Callable:
     per learner row (of one update: seconds), outside the timed calls.
     """
     def one(st):
-        return T.learn(ag, st, st.env.t)
+        return train.learn(ag, st, st.env.t)
     return jax.jit(one if seeds is None else jax.vmap(one))
 
 
@@ -430,16 +429,12 @@ def e2e_plan(sz: Sizes, method: str = "sac", variant: str = "") -> List[Dict[str
     Two update ratios per env count: ``updates_per_step = 1`` (one gradient
     update per env step) and ``1/num_envs`` (one update per iteration of all
     envs; the same as the first at one env, so not repeated). The peer's
-    setting also gets an ``unroll`` row (the same chunk with the scan over
-    an iteration's updates fully unrolled, ``Config.update_unroll`` =
-    updates per iteration), a ``steady`` row (the plain chunk compiled
-    without the warm-up test, ``train.make_chunk``'s "learning" phase, which
-    the driver runs when warm-up ends at a chunk boundary), ``ahead`` and ``steady ahead`` rows (with
-    ``Config.sample_ahead``: an iteration's minibatches gathered at once) and
-    an ``unbatched`` row: the same chunk compiled without the run vmap (one
-    run), which prices the vmap over a run axis of size 1. Run order: the
-    peer's setting plain, steady, ahead, steady ahead, unroll, unbatched,
-    then the rest.
+    setting also gets a ``steady`` row (the plain chunk compiled without the
+    warm-up test, ``train.make_chunk``'s "learning" phase, which the scan
+    loop runs when warm-up ends at a chunk boundary) and an ``unbatched``
+    row: the same chunk compiled without the run vmap (one run), which
+    prices the vmap over a run axis of size 1. Run order: the peer's
+    setting plain, steady, unbatched, then the rest.
     """
     plan = []
     for env in sz.envs:
@@ -447,11 +442,7 @@ def e2e_plan(sz: Sizes, method: str = "sac", variant: str = "") -> List[Dict[str
             plain = dict(env=env, num_envs=n, ratio="1", ups=1.0, method=method, variant=variant)
             plan.append(plain)
             if env == sz.peer_env and n == sz.peer_envs:
-                ups = Config(num_envs=n, updates_per_step=1.0).updates_per_iter
-                plan.append(dict(plain, unroll=ups))  # the updates' scan fully unrolled
                 plan.append(dict(plain, steady=True))  # no warm-up test compiled
-                plan.append(dict(plain, ahead=True))  # minibatches gathered at once
-                plan.append(dict(plain, steady=True, ahead=True))
                 plan.append(dict(plain, unbatched=True))  # the same chunk without the run vmap
             if n > 1:
                 plan.append(dict(env=env, num_envs=n, ratio=f"1/{n}", ups=1.0 / n, method=method, variant=variant))
@@ -459,13 +450,11 @@ def e2e_plan(sz: Sizes, method: str = "sac", variant: str = "") -> List[Dict[str
 
 
 def _e2e_tier(p: Dict[str, Any], sz: Sizes) -> int:
-    """Run order of an e2e row: 0 = the peer comparison's, then its steady, ahead,
-    steady ahead, unroll and unbatched rows (1-5), then many envs at the low ratio, ..."""
+    """Run order of an e2e row: 0 = the peer comparison's, then its steady and unbatched
+    rows (1, 2), then many envs at the low ratio, ..."""
     n, one = p["num_envs"], p["ratio"] == "1"
     if p["env"] == sz.peer_env and n == sz.peer_envs and one:
-        if p.get("unbatched") or p.get("unroll"):
-            return 5 if p.get("unbatched") else 4
-        return int(bool(p.get("steady"))) + 2 * int(bool(p.get("ahead")))
+        return 2 if p.get("unbatched") else int(bool(p.get("steady")))
     big, small = max(sz.e2e_counts), min(sz.e2e_counts)
     if n == big and not one:
         return 6
@@ -480,8 +469,7 @@ def e2e_config(p: Dict[str, Any], sz: Sizes) -> Tuple[Config, int]:
     The chunk length scales inversely with the work per iteration
     (updates + ~4 for the env step); warm-up ends within the first untimed chunk
     (a ``steady`` row: with it, so that chunk is all warm-up).
-    ``p["unroll"]`` (default 1) is ``Config.update_unroll``, ``p["ahead"]``
-    ``Config.sample_ahead``; ``p["variant"]`` a ``LEARNER_VARIANTS`` key.
+    ``p["variant"]`` is a ``LEARNER_VARIANTS`` key.
     """
     n = p["num_envs"]
     probe = Config(num_envs=n, updates_per_step=p["ups"])
@@ -490,26 +478,24 @@ def e2e_config(p: Dict[str, Any], sz: Sizes) -> Tuple[Config, int]:
     cfg = Config(env=p["env"], method=p["method"], num_envs=n, updates_per_step=p["ups"],
                  warmup_steps=warmup, batch_size=sz.batch, buffer_size=sz.buffer,
                  fast_size=min(sz.fast, sz.buffer), hidden=tuple(sz.e2e_hidden), chunk_steps=iters * n,
-                 update_unroll=p.get("unroll", 1),
-                 **{"sample_ahead": bool(p.get("ahead")), **LEARNER_VARIANTS[p.get("variant", "")]})
+                 **LEARNER_VARIANTS[p.get("variant", "")])
     return cfg, iters
 
 
 def e2e_name(p: Dict[str, Any]) -> str:
-    """The row name of an e2e plan entry, e.g. ``humanoid n=16 ups=1 unroll=16``."""
-    return (f"{p['env']} n={p['num_envs']} ups={p['ratio']}"
-            + (f" unroll={p['unroll']}" if p.get("unroll") else "") + (" steady" if p.get("steady") else "")
-            + (" ahead" if p.get("ahead") else "") + (f" {p['variant']}" if p.get("variant") else "")
+    """The row name of an e2e plan entry, e.g. ``humanoid n=16 ups=1 steady``."""
+    return (f"{p['env']} n={p['num_envs']} ups={p['ratio']}" + (" steady" if p.get("steady") else "")
+            + (f" {p['variant']}" if p.get("variant") else "")
             + (" unbatched" if p.get("unbatched") else ""))
 
 
 def unbatched_chunk(ag: Agent, iters: int) -> Callable:
-    """The driver's chunk for one run compiled without the run vmap.
+    """The scan loop's chunk for one run compiled without the run vmap.
 
-    Takes and returns the driver's run-stacked state (leading axis of 1), so
-    it times against ``driver.Programs.chunk`` on the same state; donated.
+    Takes and returns the scan loop's run-stacked state (leading axis of 1), so
+    it times against ``Programs.chunk`` on the same state; donated.
     """
-    inner = T.make_chunk(ag, iters, None)
+    inner = train.make_chunk(ag, iters, None)
 
     def chunk(st):
         st, ms = inner(jax.tree_util.tree_map(lambda x: x[0], st))
@@ -518,24 +504,24 @@ def unbatched_chunk(ag: Agent, iters: int) -> Callable:
 
 
 def bench_e2e(p: Dict[str, Any], sz: Sizes, repeats: int, specs: SpecCache) -> Dict[str, Any]:
-    """One ``e2e`` row: env-steps/s of the driver's jitted chunk (one run, vmapped as in training).
+    """One ``e2e`` row: env-steps/s of the scan loop's jitted chunk (one run, vmapped as in training).
 
     A ``steady`` row first runs one warm-up-only chunk (untimed, its wall in
-    ``warmup_chunk_s``), then times the learning-only chunk (the driver's
+    ``warmup_chunk_s``), then times the learning-only chunk (the scan loop's
     when warm-up ends at a chunk boundary); the other rows time the chunk
-    with the warm-up test (the driver's when it ends inside one).
+    with the warm-up test (the scan loop's when it ends inside one).
     """
     cfg, iters = e2e_config(p, sz)
     ag = build(cfg, specs.get(cfg.env))
-    progs = driver.Programs(ag, iters, eval_episodes=1)
+    progs = Programs(ag, iters, eval_episodes=1)
     chunk = (unbatched_chunk(ag, iters) if p.get("unbatched") else
              progs.chunk_of(iters, "learning") if p.get("steady") else progs.chunk)
     keys = jax.random.PRNGKey(0)[None]
-    hypers = driver.stack_hypers([hyper_for(cfg.method)])
+    hypers = stack_hypers([hyper_for(cfg.method)])
     if sz.jit_init:
         state = progs.init(keys, hypers)
     else:
-        state = stack_runs(eager(lambda: T.init_state(ag, keys[0], hyper_for(cfg.method)))(), keys)
+        state = stack_runs(eager(lambda: train.init_state(ag, keys[0], hyper_for(cfg.method)))(), keys)
     extra = {}
     if p.get("steady"):
         t0 = time.perf_counter()
@@ -550,7 +536,6 @@ def bench_e2e(p: Dict[str, Any], sz: Sizes, repeats: int, specs: SpecCache) -> D
                     updates_per_iter=cfg.updates_per_iter, hidden=_dims(cfg.hidden), batch=cfg.batch_size,
                     buffer=cfg.buffer_size, warmup_steps=cfg.warmup_steps, iters_per_chunk=iters,
                     env_steps_per_chunk=steps, runs=1, run_vmap=not p.get("unbatched", False),
-                    update_unroll=cfg.update_unroll, sample_ahead=cfg.sample_ahead,
                     matmul_dtype=cfg.matmul_dtype, flat_adam=cfg.flat_adam,
                     chunk_phase="learning" if p.get("steady") else "any")
     name = e2e_name(p)
@@ -783,8 +768,8 @@ def learner_items(ctx: Ctx, section: str) -> List[Tuple[str, Callable[[], Dict[s
 
     updates: per width, each method, then FoDA's (or the last method's)
     variants: flat-adam at the first width, bf16 at every width. seeds:
-    each seed method x seed count, then the first method's bf16, bf16
-    flat-adam and bf16 flat-adam ahead rows at the largest count.
+    each seed method x seed count, then the first method's bf16 and bf16
+    flat-adam rows at the largest count.
     """
     sz, rep = ctx.sz, ctx.repeats
 
@@ -794,7 +779,7 @@ def learner_items(ctx: Ctx, section: str) -> List[Tuple[str, Callable[[], Dict[s
     if section == "seeds":
         h, top = sz.hiddens[0], max(sz.seed_counts)
         return [item(m, h, n) for m in sz.seed_methods for n in sz.seed_counts] + [
-            item(sz.seed_methods[0], h, top, v) for v in ("bf16", "bf16 flat-adam", "bf16 flat-adam ahead")]
+            item(sz.seed_methods[0], h, top, v) for v in ("bf16", "bf16 flat-adam")]
     m = ctx.methods[-1] if "foda" not in ctx.methods else "foda"
     rows = []
     for i, h in enumerate(sz.hiddens):
@@ -832,8 +817,8 @@ def compare_peer(rows: Sequence[Dict[str, Any]], sz: Sizes, method: str) -> Dict
     ours = [r for r in rows if r["section"] == "e2e" and r["status"].startswith("ok")
             and r["settings"]["env"] == sz.peer_env and r["settings"]["num_envs"] == sz.peer_envs
             and r["settings"]["updates_per_step"] == "1" and r["settings"]["method"] == method
-            and r["settings"].get("run_vmap", True) and r["settings"].get("update_unroll", 1) == 1
-            and r["settings"].get("chunk_phase", "any") == "any" and not r["settings"].get("sample_ahead")
+            and r["settings"].get("run_vmap", True)
+            and r["settings"].get("chunk_phase", "any") == "any"
             and r["settings"].get("matmul_dtype", "float32") == "float32" and not r["settings"].get("flat_adam")]
     peer = [r for r in rows if r["section"] == "peer" and r["status"].startswith("ok")]
     if not ours or not peer:

@@ -28,7 +28,7 @@ from typing import Dict, List, Optional, Sequence
 import jax
 import jax.numpy as jnp
 
-from foda_jax import train as T
+from foda_jax import train
 from foda_jax.agent import build
 from foda_jax.config import METHODS, Config, hyper_for
 
@@ -45,7 +45,7 @@ def count_ops(hlo_text: str) -> Dict[str, int]:
 def learn_variant(ag, variant: str):
     """``state -> outputs`` of one learn step, for a :data:`VARIANTS` entry."""
     def f(st):
-        new, metrics = T.learn(ag, st, jnp.zeros((ag.cfg.num_envs,), jnp.int32))
+        new, metrics = train.learn(ag, st, jnp.zeros((ag.cfg.num_envs,), jnp.int32))
         if variant in ("full", "flat"):
             return new, metrics
         if variant == "state":
@@ -61,7 +61,7 @@ def count_method(method: str, hidden: Sequence[int], batch: int = 256) -> Dict[s
         cfg = Config(method=method, env="pendulum", num_envs=1, warmup_steps=0, buffer_size=4 * batch,
                      batch_size=batch, fast_size=batch, hidden=tuple(hidden), flat_adam=v == "flat")
         ag = build(cfg)
-        st = T.init_state(ag, jax.random.PRNGKey(0), hyper_for(method))
+        st = train.init_state(ag, jax.random.PRNGKey(0), hyper_for(method))
         out[v] = count_ops(jax.jit(learn_variant(ag, v)).lower(st).compile().as_text())
     return out
 

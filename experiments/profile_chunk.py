@@ -4,7 +4,7 @@
     python -m experiments.profile_chunk --env pendulum --num-envs 4 --quick --out OUT   # CPU check
 
 Builds the chunk of one ``experiments.bench`` e2e row (same Config, the
-driver's jitted, run-vmapped chunk; ``--unbatched`` for the chunk without the
+scan loop's jitted, run-vmapped chunk; ``--unbatched`` for the chunk without the
 run vmap), runs it twice untimed, then traces ``--calls`` calls with
 ``jax.profiler`` (a Perfetto trace). It then sums the trace's complete events
 by name, per device/host thread, and writes the top kernels, their counts
@@ -29,26 +29,25 @@ from typing import Any, Dict, List, Optional, Sequence
 import jax
 
 from experiments import bench
-from foda_jax import driver
 from foda_jax.agent import build
-from foda_jax.config import METHODS, Config, hyper_for
+from foda_jax.config import METHODS, hyper_for
+from foda_jax.runner.programs import Programs
+from foda_jax.runner.spec import stack_hypers
 
 
 def parser() -> argparse.ArgumentParser:
     """The CLI flags."""
     p = argparse.ArgumentParser(prog="python -m experiments.profile_chunk", description=__doc__.split("\n")[0])
-    p.add_argument("--env", default="humanoid")
-    p.add_argument("--num-envs", type=int, default=16)
+    p.add_argument("--env", default="humanoid", help="task of the e2e row")
+    p.add_argument("--num-envs", type=int, default=16, help="parallel envs of the run")
     p.add_argument("--ratio", choices=["1", "low"], default="1",
                    help="1 update per env step, or one per iteration ('low')")
-    p.add_argument("--method", choices=METHODS, default="sac")
+    p.add_argument("--method", choices=METHODS, default="sac", help="method of the run")
     p.add_argument("--unbatched", action="store_true", help="the chunk without the run vmap")
-    p.add_argument("--unroll", action="store_true",
-                   help="the updates' scan fully unrolled (the e2e 'unroll' row: 2.9x slower on an H100, session 8)")
     p.add_argument("--calls", type=int, default=3, help="traced chunk calls")
     p.add_argument("--top", type=int, default=25, help="rows in the table")
     p.add_argument("--quick", action="store_true", help="tiny sizes (CPU check)")
-    p.add_argument("--out", required=True)
+    p.add_argument("--out", required=True, help="writes OUT/profile.md, OUT/profile.json and OUT/trace")
     return p
 
 
@@ -58,12 +57,10 @@ def build_row(args) -> Dict[str, Any]:
     n = args.num_envs
     p = dict(env=args.env, num_envs=n, ratio="1" if args.ratio == "1" else f"1/{n}",
              ups=1.0 if args.ratio == "1" else 1.0 / n, method=args.method, unbatched=args.unbatched)
-    if args.unroll:
-        p["unroll"] = Config(num_envs=n, updates_per_step=p["ups"]).updates_per_iter
     cfg, iters = bench.e2e_config(p, sz)
     ag = build(cfg)
-    progs = driver.Programs(ag, iters, eval_episodes=1)
-    state = progs.init(jax.random.PRNGKey(0)[None], driver.stack_hypers([hyper_for(cfg.method)]))
+    progs = Programs(ag, iters, eval_episodes=1)
+    state = progs.init(jax.random.PRNGKey(0)[None], stack_hypers([hyper_for(cfg.method)]))
     chunk = bench.unbatched_chunk(ag, iters) if args.unbatched else progs.chunk
     return dict(chunk=chunk, state=state, iters=iters, cfg=cfg, name=bench.e2e_name(p))
 

@@ -108,7 +108,8 @@ def main(argv: Optional[List[str]] = None) -> int:
     args = p.parse_args(argv[:cut])
     flags = argv[cut + 1:]
     n = _steps(flags)
-    from foda_jax import checkpoint, cli
+    from foda_jax import cli
+    from foda_jax.runner import checkpoint
 
     straight, resumed = os.path.join(args.out, "straight"), os.path.join(args.out, "resumed")
     for d, steps in ((straight, n), (resumed, n // 2)):

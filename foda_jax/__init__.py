@@ -5,15 +5,15 @@ jitted step for notebooks), :func:`make_train` (a whole run, vmappable).
 """
 
 
-def make_update(cfg, ag=None):
+def make_update(cfg, agent=None):
     """(init, update) jitted for ``cfg``; see :func:`foda_jax.train.make_update`."""
     from foda_jax import train
 
-    return train.make_update(cfg, ag)
+    return train.make_update(cfg, agent)
 
 
-def make_train(cfg, ag=None):
+def make_train(cfg, agent=None):
     """``train(key, hyper)`` for ``cfg``; see :func:`foda_jax.train.make_train`."""
     from foda_jax import train
 
-    return train.make_train(cfg, ag)
+    return train.make_train(cfg, agent)

@@ -5,8 +5,10 @@ closed over by the jitted functions of :mod:`foda_jax.train`.
 """
 from __future__ import annotations
 
+import dataclasses
 from typing import NamedTuple, Optional
 
+import jax
 import jax.numpy as jnp
 import optax
 
@@ -51,10 +53,26 @@ def adam(lr: float, flat: bool) -> optax.GradientTransformation:
     return optax.flatten(tx) if flat else tx
 
 
-def build(cfg: Config, spec: Optional[EnvSpec] = None) -> Agent:
-    """Validate ``cfg`` and build the static agent (env spec made if not given)."""
-    cfg.validate()
-    spec = spec if spec is not None else envs.make(cfg.env, **env_kwargs(cfg))
+def default_flat_adam() -> bool:
+    """Flat Adam's default: on where JAX's default backend is a GPU (fewer kernels pay there),
+    off elsewhere (slower on a CPU)."""
+    return jax.default_backend() == "gpu"
+
+
+def resolve_config(cfg: Config, like: Optional[Config] = None) -> Config:
+    """``cfg`` with the fields left to the backend (``flat_adam`` None) decided: as in ``like``
+    (a resumed run keeps its saved value) or, without ``like``, by :func:`default_flat_adam`."""
+    if cfg.flat_adam is not None:
+        return cfg
+    flat = like.flat_adam if like is not None and like.flat_adam is not None else default_flat_adam()
+    return dataclasses.replace(cfg, flat_adam=flat)
+
+
+def build(cfg: Config, env_spec: Optional[EnvSpec] = None) -> Agent:
+    """Validate ``cfg`` (resolved by :func:`resolve_config`) and build the static agent
+    (its env spec made if not given)."""
+    cfg = resolve_config(cfg).validate()
+    spec = env_spec if env_spec is not None else envs.make(cfg.env, **env_kwargs(cfg))
     learners = cfg.active_learners
     dt = jnp.dtype(cfg.matmul_dtype)
     actor = networks.Actor(cfg.hidden, spec.act_dim, dtype=dt)

@@ -66,31 +66,19 @@ class Config:
     learners: frozenset | None = None
     # Adam over each network's parameters raveled into one vector
     # (optax.flatten): the same elementwise maths (values agree to float
-    # rounding), fewer kernels. FoDA's humanoid chunk ran 6.6% faster with it
-    # on an H100; on the 2-core CPU it is slower. So the CLI turns it on
-    # where JAX's backend is a GPU (cli.flat_adam_default); a Config built
-    # by hand keeps this default.
-    flat_adam: bool = False
-    # unroll factor of the scan over a scan iteration's gradient updates
-    # (lax.scan unroll): the same maths, fewer loop trips on the device;
-    # 1 = a rolled loop. Speed only, so a resumed run may change it.
-    update_unroll: int = 1
-    # draw and gather all of a scan iteration's minibatches before its first
-    # gradient update (one gather per buffer field instead of one per
-    # update; not with PER): the same keys and batches, the same result.
-    # Speed only, so a resumed run may change it. Off: it ran 2-7% slower
-    # end to end on an H200 (docs/performance.md, session 9).
-    sample_ahead: bool = False
+    # rounding), fewer kernels. None: decided by the backend when the agent
+    # is built (foda_jax.agent.resolve_config: on on a GPU).
+    flat_adam: bool | None = False
     # dtype the networks' dense layers compute in: "float32", or "bfloat16"
     # (bf16 matmuls; parameters, optimiser states and losses stay float32).
     # Changes results at bf16 rounding, so a resume may not change it.
     matmul_dtype: str = "float32"
-    # chunking of the jitted scan for the host driver
+    # env steps per jitted chunk of the scan loop
     chunk_steps: int = 1_000
     eval_episodes: int = 5
     brax_backend: str = "mjx"
     # test hook (docs/runs.md): from the first chunk boundary at or after this env
-    # step, the driver sets every replay reward to NaN; -1 = off. Host-side only.
+    # step, the scan loop sets every replay reward to NaN; -1 = off. Host-side only.
     debug_nan_at_step: int = -1
 
     @property
@@ -128,8 +116,6 @@ class Config:
             raise ConfigError(f"warmup_steps must be >= 0, got {self.warmup_steps}")
         if self.matmul_dtype not in MATMUL_DTYPES:
             raise ConfigError(f"matmul_dtype must be one of {', '.join(MATMUL_DTYPES)}, got {self.matmul_dtype!r}")
-        if self.update_unroll < 1:
-            raise ConfigError(f"update_unroll must be >= 1, got {self.update_unroll}")
         return self
 
 
@@ -185,8 +171,7 @@ def jax_floats(h: Hyper) -> Hyper:
 
 INT32_MAX = 2**31 - 1
 # Config fields a resumed run may change (docs/runs.md); every other field is fixed.
-RESUMABLE_FIELDS = ("total_steps", "chunk_steps", "eval_episodes", "debug_nan_at_step", "update_unroll",
-                    "sample_ahead")
+RESUMABLE_FIELDS = ("total_steps", "chunk_steps", "eval_episodes", "debug_nan_at_step")
 
 
 def check_limits(cfg: Config) -> Config:

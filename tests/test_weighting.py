@@ -1,5 +1,4 @@
 """Each weight formula against an independent NumPy reference on random batches."""
-import jax
 import jax.numpy as jnp
 import numpy as np
 

@@ -18,7 +18,7 @@ MetaWorld's per-step success flag. Actions are in [-1, 1]^4.
 """
 from __future__ import annotations
 
-from typing import Dict, Optional, Tuple
+from typing import Callable, Dict, Optional, Tuple
 
 import numpy as np
 
@@ -158,3 +158,24 @@ def make(name: str, episode_length: int = 500) -> EnvSpec:
     env.close()
     return EnvSpec(name=name, obs_dim=obs_dim, act_dim=act_dim, episode_length=int(episode_length),
                    reset=_not_jittable, step=_not_jittable, family="host")
+
+
+# --- how the host loop builds a run's envs ---------------------------------
+EVAL_SEED_OFFSET = 1_000_003  # eval envs use seed + this (disjoint from training envs)
+EnvFactory = Callable[[int, Dict[str, object], int, int], object]  # (run, label, num_envs, episode_length)
+
+
+def metaworld_recipe(task: str, label: Dict[str, object], num_envs: int, episode_length: int,
+                     seed_offset: int = 0) -> Tuple[Callable[..., "HostVecEnv"], tuple]:
+    """Run ``label``'s env as a picklable (constructor, args) pair: ``num_envs`` envs of ``task``
+    seeded by the label's seed plus ``seed_offset`` (what a worker process builds)."""
+    return HostVecEnv, (task, int(num_envs), int(label["seed"]) + seed_offset, int(episode_length))
+
+
+def metaworld_factory(task: str, seed_offset: int = 0) -> EnvFactory:
+    """Env factory: run r gets ``HostVecEnv(task, num_envs, seed_r + seed_offset, episode_length)``."""
+    def factory(r, label, num_envs, episode_length):
+        """Run r's host env: its label's seed plus the offset."""
+        ctor, args = metaworld_recipe(task, label, num_envs, episode_length, seed_offset)
+        return ctor(*args)
+    return factory

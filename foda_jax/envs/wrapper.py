@@ -66,6 +66,19 @@ class Transition:
     s0: Array
 
 
+# The dtype every Transition field is stored with (the replay buffer, the host loop's arrays).
+TRANSITION_DTYPES = dict(obs=jnp.float32, action=jnp.float32, reward=jnp.float32, next_obs=jnp.float32,
+                         terminated=jnp.bool_, truncated=jnp.bool_, t=jnp.int32, ret=jnp.float32,
+                         s0=jnp.float32)
+
+
+def example_transition(env_spec: EnvSpec) -> Transition:
+    """A zero transition of one env with the stored dtypes and shapes (obs [obs_dim], action [act_dim])."""
+    shapes = dict(obs=(env_spec.obs_dim,), action=(env_spec.act_dim,), next_obs=(env_spec.obs_dim,),
+                  s0=(env_spec.obs_dim,))
+    return Transition(**{f: jnp.zeros(shapes.get(f, ()), dt) for f, dt in TRANSITION_DTYPES.items()})
+
+
 def reset(spec: EnvSpec, key: Array) -> EnvState:
     """Reset one wrapped env: key -> EnvState with t=0, C=0, s0=obs."""
     key, sub = jax.random.split(key)

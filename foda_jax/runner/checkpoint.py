@@ -6,7 +6,7 @@
   optimiser state, the replay buffer, env states, RNG keys, counters and
   Hyper), saved from a host copy;
 * ``meta``: JSON with a format name and version, the Config, the RunSpec
-  labels and keys, the driver options (eval/checkpoint interval, keep), the
+  labels and keys, the loop options (eval/checkpoint interval, keep), the
   CLI's arguments, the length of ``metrics.csv`` at that moment, and a CRC32
   of every state leaf (orbax does not checksum data; we verify on load).
 
@@ -35,14 +35,21 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
+from foda_jax import train
+from foda_jax.agent import Agent, build
 from foda_jax.config import Config, ConfigError, Hyper
-from foda_jax.runinfo import config_dict
+from foda_jax.runner.memory import check_memory as check_replay_memory
+from foda_jax.runner.runinfo import config_dict
+from foda_jax.runner.spec import RunSpec
 
 FORMAT = "foda_jax.checkpoint"
 FORMAT_VERSION = 1
 SUBDIR = "checkpoints"
 DISCARDED = "discarded"  # where --resume-step moves the checkpoints after the chosen one
 METRICS = "metrics.csv"
+# Config fields this foda_jax no longer has, with the value that ran as it does now: a checkpoint
+# that holds them at that value loads; any other value is refused as an unknown field.
+REMOVED_FIELDS = {"update_unroll": 1, "sample_ahead": False}
 
 
 class CheckpointError(ConfigError):
@@ -81,10 +88,10 @@ def _orbax(directory: str, keep: Optional[int] = None, read_only: bool = False) 
 def config_from_dict(d: dict) -> Config:
     """Inverse of :func:`foda_jax.runinfo.config_dict`; unknown fields are refused."""
     known = {f.name for f in dataclasses.fields(Config)}
-    extra = sorted(set(d) - known)
+    extra = sorted(k for k in set(d) - known if k not in REMOVED_FIELDS or d[k] != REMOVED_FIELDS[k])
     if extra:
         raise CheckpointError(f"checkpoint config has fields this foda_jax does not know: {', '.join(extra)}")
-    d = dict(d)
+    d = {k: v for k, v in d.items() if k not in REMOVED_FIELDS or v != REMOVED_FIELDS[k]}
     if "hidden" in d:
         d["hidden"] = tuple(d["hidden"])
     if d.get("learners") is not None:
@@ -146,10 +153,10 @@ class Manager:
     every checkpoint (the CLI puts its options and arguments there).
     """
 
-    def __init__(self, run_dir: str, spec, every: int, keep: int = 3, meta: Optional[dict] = None):
+    def __init__(self, run_dir: str, run_spec: RunSpec, every: int, keep: int = 3, meta: Optional[dict] = None):
         if every < 0 or keep < 1:
             raise ConfigError(f"checkpoint interval must be >= 0 and keep >= 1, got {every}, {keep}")
-        self.run_dir, self.spec, self.every, self.keep = run_dir, spec, int(every), int(keep)
+        self.run_dir, self.run_spec, self.every, self.keep = run_dir, run_spec, int(every), int(keep)
         self.extra = dict(meta or {})
         self.dir = checkpoint_dir(run_dir)
         self._mgr = _orbax(self.dir, keep=self.keep)
@@ -164,10 +171,6 @@ class Manager:
         steps = self.all_steps()
         return steps[-1] if steps else None
 
-    def exists(self) -> bool:
-        """Whether any finished checkpoint exists."""
-        return bool(self.all_steps())
-
     def maybe_save(self, env_steps: int, state, force: bool = False) -> bool:
         """Save if a multiple of ``every`` was passed since the last save, or ``force``."""
         due = self.every > 0 and env_steps // self.every > self._last // self.every
@@ -181,8 +184,8 @@ class Manager:
         host = jax.device_get(state)
         meta = {"format": FORMAT, "version": FORMAT_VERSION, "env_steps": int(env_steps),
                 "iterations": int(np.asarray(host.step).reshape(-1)[0]),
-                "config": config_dict(self.spec.cfg), "labels": self.spec.labels,
-                "keys": keys_to_list(self.spec.keys), "metrics": metrics_length(self.run_dir),
+                "config": config_dict(self.run_spec.cfg), "labels": self.run_spec.labels,
+                "keys": keys_to_list(self.run_spec.keys), "metrics": metrics_length(self.run_dir),
                 "checksums": leaf_checksums(host), "saved_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
                 **self.extra}
         args = ocp.args.Composite(state=ocp.args.StandardSave(_storable(host)), meta=ocp.args.JsonSave(meta))
@@ -190,14 +193,6 @@ class Manager:
             self._mgr.save(int(env_steps), args=args, force=True)
             self._mgr.wait_until_finished()
         self._last = int(env_steps)
-
-    def restore(self, like=None, step: Optional[int] = None):
-        """The (verified) state of checkpoint ``step`` (default newest), on the device.
-
-        ``like`` is accepted for the experiments' checkpointer interface; the
-        structure comes from the saved config.
-        """
-        return load(self.run_dir, step=step).state
 
     def close(self) -> None:
         """Release orbax's resources."""
@@ -208,12 +203,13 @@ class Manager:
 # --- reading -----------------------------------------------------------------
 @dataclasses.dataclass
 class Restored:
-    """A loaded checkpoint: the RunSpec to continue, the state, its metadata."""
+    """A loaded checkpoint: the RunSpec to continue, the state, its metadata, the built agent."""
 
-    spec: object  # foda_jax.driver.RunSpec
+    run_spec: RunSpec
     state: object  # run-stacked TrainState on the default device
     meta: dict
     step: int  # env steps done
+    agent: Agent  # built from the saved Config (its env built once)
 
 
 def open_run(run_dir: str) -> ocp.CheckpointManager:
@@ -250,14 +246,11 @@ def read_meta(mgr: ocp.CheckpointManager, step: int) -> dict:
     return meta
 
 
-def abstract_state(cfg: Config, keys: jax.Array, ag=None):
+def abstract_state(cfg: Config, keys: jax.Array, agent: Optional[Agent] = None):
     """ShapeDtypeStructs of the run-stacked TrainState of ``cfg`` (nothing allocated)."""
-    from foda_jax import train as T
-    from foda_jax.agent import build
-
-    ag = ag if ag is not None else build(cfg)
+    agent = agent if agent is not None else build(cfg)
     hypers = jax.tree_util.tree_map(lambda _: jax.ShapeDtypeStruct((keys.shape[0],), jnp.float32), Hyper())
-    return jax.eval_shape(jax.vmap(lambda k, h: T.init_state(ag, k, h)), keys, hypers)
+    return jax.eval_shape(jax.vmap(lambda k, h: train.init_state(agent, k, h)), keys, hypers)
 
 
 def read_state(mgr: ocp.CheckpointManager, step: int, meta: dict, abstract):
@@ -287,19 +280,15 @@ def load(run_dir: str, step: Optional[int] = None, check_memory: bool = True) ->
     corrupt checkpoint; when the chosen one is corrupt, the message names the
     earlier checkpoints that ``--resume-step`` can fall back to.
     """
-    from foda_jax import driver
-    from foda_jax.agent import build
-
     with _chosen(run_dir, step) as (mgr, step):
         meta = read_meta(mgr, step)
         cfg, keys = _spec_parts(meta, f"checkpoint {step} in {mgr.directory}")
-        ag = build(cfg)
+        agent = build(cfg)
         if check_memory:
-            driver.check_memory(cfg, keys.shape[0], ag.spec)
-        host = read_state(mgr, step, meta, abstract_state(cfg, keys, ag))
+            check_replay_memory(cfg, keys.shape[0], agent.spec)
+        host = read_state(mgr, step, meta, abstract_state(cfg, keys, agent))
     state = jax.device_put(host)
-    spec = driver.RunSpec(cfg, list(meta["labels"]), state.hyper, keys)
-    return Restored(spec, state, meta, step)
+    return Restored(RunSpec(cfg, list(meta["labels"]), state.hyper, keys), state, meta, step, agent)
 
 
 def peek(run_dir: str, step: Optional[int] = None) -> dict:

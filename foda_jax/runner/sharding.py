@@ -1,22 +1,22 @@
 """Shard the run axis over devices and hosts (docs/scaling.md).
 
-The driver's programs are ``jax.vmap`` over a run axis R (seeds x methods x
+The programs (:mod:`foda_jax.runner.programs`) are ``jax.vmap`` over a run axis R (seeds x methods x
 swept Hyper points). Runs never talk to each other, so the run axis is
 embarrassingly parallel: here it is split over a 1-D device mesh whose only
 axis is named ``"runs"``. Every leaf of every input and output (keys,
 Hyper, the TrainState, the chunk metrics, the eval returns) carries R as its
 leading axis and gets ``NamedSharding(mesh, P("runs"))``; each device holds
 R/D whole runs and runs the same per-run code as on one device, with no
-cross-device collective in the compiled program (:func:`collectives`).
+cross-device collective in the compiled program.
 
 * :func:`run_mesh` / :func:`shard_runs` / :func:`unshard`: the mesh, placing a
   run-stacked pytree on it, and gathering it back to host numpy (what a
   checkpoint stores, so it restores onto any device count).
-* :class:`ShardedPrograms`: a drop-in for ``driver.Programs``;
-  :func:`sharded_jit` for any other run-vmapped function (the host loop's).
+* :func:`sharded_jit`: ``jax.jit`` of a run-vmapped function with every
+  input and output split over the run axis (what ``Programs`` uses on a mesh).
 * Several hosts, one process each: :func:`host_index_count` (from
-  ``JAX_PROCESS_ID``/``JAX_NUM_PROCESSES``, or ``jax.distributed`` once
-  :func:`maybe_initialize_distributed` started it), :func:`host_slice`,
+  ``JAX_PROCESS_ID``/``JAX_NUM_PROCESSES``, or ``jax.distributed`` if the
+  caller initialised it), :func:`host_slice`,
   :func:`host_spec` and :func:`host_run_dir`: each host takes a contiguous
   slice of the runs, shards it over its own devices and writes its own logs
   and checkpoints. No computation spans hosts.
@@ -31,20 +31,13 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
-import re
-from typing import Any, Callable, Dict, Mapping, Optional, Sequence, Tuple, Union
+from typing import Any, Callable, Mapping, Optional, Sequence, Tuple, Union
 
 import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from foda_jax.driver import Programs
-
 AXIS = "runs"
-# Cross-device HLO ops; a run-sharded program must contain none of them.
-COLLECTIVE_OPS = ("all-reduce", "all-gather", "reduce-scatter", "all-to-all", "ragged-all-to-all",
-                  "collective-permute", "collective-broadcast")
-_COLLECTIVE_RE = re.compile(r"\b(" + "|".join(re.escape(op) for op in COLLECTIVE_OPS) + r")(-start)?\(")
 Devices = Union[None, int, str, Sequence[Any]]
 
 
@@ -156,20 +149,9 @@ def unshard(tree):
 
     This is what checkpoints store (``jax.device_get``), so a state saved
     from D devices restores onto any device count: ``shard_runs`` (or the
-    first call of a :class:`ShardedPrograms` function) places it again.
+    first call of a mesh-placed ``Programs`` function) places it again.
     """
     return jax.device_get(tree)
-
-
-def collectives(compiled_text: str) -> Dict[str, int]:
-    """Count of every cross-device collective op in an HLO text (empty: runs stay independent).
-
-    Pass ``jitted.lower(*args).compile().as_text()``.
-    """
-    out: Dict[str, int] = {}
-    for m in _COLLECTIVE_RE.finditer(compiled_text):
-        out[m.group(1)] = out.get(m.group(1), 0) + 1
-    return out
 
 
 # --- the programs --------------------------------------------------------------
@@ -196,95 +178,11 @@ class ShardedFunction:
 
 def sharded_jit(fn: Callable, mesh: Mesh, donate_argnums: Union[int, Sequence[int]] = ()) -> ShardedFunction:
     """``jax.jit`` of a run-vmapped ``fn`` whose arguments and results all lead with the run axis,
-    split over ``mesh`` (e.g. the host loop's programs)."""
+    split over ``mesh``."""
     return ShardedFunction(fn, mesh, donate_argnums)
 
 
-class ShardedPrograms(Programs):
-    """``driver.Programs`` with the run axis split over ``devices`` (same attributes and calls).
-
-    ``devices``: None / ``"all"``, an int, or a sequence of devices (see
-    :func:`resolve_devices`; with ``num_runs`` given, "all" picks the largest
-    dividing count and an explicit count is checked now, otherwise at the
-    first call). ``init(keys, hypers)``, ``chunk(state)``,
-    ``chunk_of(n, phase)(state)`` and ``evaluate(params, keys)`` accept run-stacked
-    trees on any device (host numpy, one device, another mesh), move them
-    onto this mesh, and return trees sharded over it.
-    """
-
-    def __init__(self, ag, chunk_iters: int, eval_episodes: int, devices: Devices = None,
-                 num_runs: Optional[int] = None):
-        from foda_jax import train as T
-
-        self.mesh = run_mesh(devices if num_runs is None else resolve_devices(devices, num_runs))
-        self.ag, self.chunk_iters = ag, chunk_iters
-        self.num_devices = self.mesh.devices.size
-        self.sharding = run_sharding(self.mesh)
-        self.init = sharded_jit(jax.vmap(lambda k, h: T.init_state(ag, k, h)), self.mesh)
-        self._chunks = {}
-        self.chunk = self.chunk_of(chunk_iters)
-        self.evaluate = sharded_jit(jax.vmap(T.make_eval(ag, eval_episodes)), self.mesh)
-
-    def _make_chunk(self, n: int, phase: str) -> ShardedFunction:
-        from foda_jax import train as T
-
-        # Each device vmaps over its own runs inside a shard_map, so the chunk's
-        # "did any episode end" psum (train.RUN_AXIS) stays on the device: no
-        # collective, and resets are computed only when a local run needs one.
-        local = jax.vmap(T.make_chunk(self.ag, n, T.RUN_AXIS, phase), axis_name=T.RUN_AXIS)
-        spec = PartitionSpec(AXIS)
-        return sharded_jit(jax.shard_map(local, mesh=self.mesh, in_specs=(spec,), out_specs=spec, check_vma=False),
-                           self.mesh, donate_argnums=0)
-
-    def describe(self) -> str:
-        """One line for the run's banner, e.g. ``sharded over 4 gpu device(s) of 8``."""
-        kind = self.mesh.devices.flat[0].platform
-        return f"sharded over {self.num_devices} {kind} device(s) of {jax.local_device_count()}"
-
-
 # --- several hosts ---------------------------------------------------------------
-DISTRIBUTED_ENV = "FODA_JAX_DISTRIBUTED"  # "1"/"auto": initialise from cluster auto-detection
-
-
-def maybe_initialize_distributed(enable: Optional[bool] = None,
-                                 env: Optional[Mapping[str, str]] = None) -> bool:
-    """Call ``jax.distributed.initialize()`` when this is one process of a multi-host launch.
-
-    It is, when ``enable`` is True, or (``enable`` None) when the environment
-    sets ``JAX_COORDINATOR_ADDRESS`` (host:port of process 0; then
-    ``JAX_NUM_PROCESSES`` and ``JAX_PROCESS_ID`` are read too, or left to
-    cluster auto-detection) or ``FODA_JAX_DISTRIBUTED=1`` (SLURM / Open MPI /
-    Kubernetes auto-detection fills in everything). Must run before any
-    other JAX call. Returns whether JAX is now distributed (a no-op if it
-    already was). Raises ValueError (one line) for a bad value.
-
-    Training needs no cross-host communication, and orbax (0.12) in a
-    multi-process JAX writes host (numpy) leaves from process 0 only and
-    refuses host-local device arrays, so per-host checkpoints do not work
-    here: the CLI runs hosts as independent processes instead (only
-    ``JAX_PROCESS_ID``/``JAX_NUM_PROCESSES``, see :func:`host_index_count`).
-    """
-    env = os.environ if env is None else env
-    if enable is None:
-        enable = bool(env.get("JAX_COORDINATOR_ADDRESS")) or \
-            env.get(DISTRIBUTED_ENV, "").lower() in ("1", "true", "auto")
-    if not enable:
-        return False
-    if jax.distributed.is_initialized():
-        return True
-    kw = {}
-    for name, key in (("num_processes", "JAX_NUM_PROCESSES"), ("process_id", "JAX_PROCESS_ID")):
-        if env.get(key):
-            try:
-                kw[name] = int(env[key])
-            except ValueError:
-                raise ValueError(f"{key} must be an integer, got {env[key]!r}") from None
-    if env.get("JAX_COORDINATOR_ADDRESS"):
-        kw["coordinator_address"] = env["JAX_COORDINATOR_ADDRESS"]
-    jax.distributed.initialize(**kw)
-    return True
-
-
 def host_index_count(env: Optional[Mapping[str, str]] = None) -> Tuple[int, int]:
     """(index, count) of this process among the hosts of a launch.
 
@@ -316,15 +214,6 @@ class HostSlice:
     stop: int
     index: int
     count: int
-
-    @property
-    def suffix(self) -> str:
-        """Per-host run-dir component: ``""`` for one process, else e.g. ``"host1-of-4"``."""
-        return "" if self.count == 1 else f"host{self.index}-of-{self.count}"
-
-    def describe(self) -> str:
-        """One line naming the host and its runs, e.g. ``host 1 of 4: runs 8..15``."""
-        return f"host {self.index} of {self.count}: runs {self.start}..{self.stop - 1}"
 
     def __len__(self) -> int:
         return self.stop - self.start

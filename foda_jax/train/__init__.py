@@ -11,7 +11,7 @@
 """
 from __future__ import annotations
 
-from typing import Any, Callable, Dict, Optional, Tuple
+from typing import Callable, Dict, Optional, Tuple
 
 import jax
 import jax.numpy as jnp
@@ -22,7 +22,7 @@ from foda_jax import weighting as W
 from foda_jax.agent import Agent, build  # noqa: F401  (build re-exported)
 from foda_jax.config import Config, Hyper
 from foda_jax.envs import wrapper
-from foda_jax.envs.wrapper import EnvState, Transition
+from foda_jax.envs.wrapper import EnvState, Transition, example_transition  # noqa: F401  (re-exported)
 
 Array = jax.Array
 # Bits of TrainState.nonfinite, in this order (the driver names them).
@@ -77,13 +77,6 @@ def init_state(ag: Agent, key: Array, hyper: Hyper) -> TrainState:
         nonfinite=jnp.zeros((), jnp.int32),
         hyper=hyper,
     )
-
-
-def example_transition(spec) -> Transition:
-    """A zero transition with the stored dtypes and shapes (one env)."""
-    o = jnp.zeros((spec.obs_dim,), jnp.float32)
-    z, b, i = jnp.zeros((), jnp.float32), jnp.zeros((), jnp.bool_), jnp.zeros((), jnp.int32)
-    return Transition(o, jnp.zeros((spec.act_dim,), jnp.float32), z, o, b, b, i, z, o)
 
 
 def act(ag: Agent, actor_params, obs: Array, key: Array, explore: Array) -> Array:
@@ -238,12 +231,6 @@ def _nonfinite_bits(metrics: Dict[str, Array], w: Array) -> Array:
     return bits
 
 
-def _learn_keys(key: Array):
-    """(carried key, (k_s, k_w, k_t, k_a)): the split every learn step makes of ``st.key``."""
-    key, k_s, k_w, k_t, k_a, _ = jax.random.split(key, 6)  # 6: keeps the key streams
-    return key, (k_s, k_w, k_t, k_a)
-
-
 def learn(ag: Agent, st: TrainState, running_t: Array, check: bool = True) -> Tuple[TrainState, Dict[str, Array]]:
     """One gradient update of every learner from a fresh sample of the buffer.
 
@@ -253,18 +240,10 @@ def learn(ag: Agent, st: TrainState, running_t: Array, check: bool = True) -> Tu
     and weights (:func:`learn_many` checks the mean of several updates
     instead: the same bits, fewer kernels).
     """
-    key, (k_s, k_w, k_t, k_a) = _learn_keys(st.key)
+    key, k_s, k_w, k_t, k_a, _ = jax.random.split(st.key, 6)  # 6: keeps the key streams
     st = st.replace(key=key)
     idx, fidx = _sample(ag, st, k_s)
     batch, fast = replay.gather(st.replay, idx), replay.gather(st.replay, fidx)
-    return learn_from(ag, st, running_t, idx, batch, fast, (k_w, k_t, k_a), check)
-
-
-def learn_from(ag: Agent, st: TrainState, running_t: Array, idx: Array, batch: Transition,
-               fast: Transition, keys, check: bool = True) -> Tuple[TrainState, Dict[str, Array]]:
-    """The update of :func:`learn` from a drawn minibatch: slow-batch slots ``idx`` [N],
-    their transitions ``batch`` [N], fast-batch transitions ``fast`` [N], keys (k_w, k_t, k_a)."""
-    k_w, k_t, k_a = keys
     disc, slow_logits, dm = _disc_step(ag, st, batch, fast)
     w, wm = compute_weights(ag, st, batch, idx, running_t, k_w, slow_logits)
     st = st.replace(disc=disc)  # the SAC step never reads the discriminator
@@ -280,28 +259,36 @@ def learn_from(ag: Agent, st: TrainState, running_t: Array, idx: Array, batch: T
     return st, m
 
 
-def learn_steps(ag: Agent, st: TrainState, running_t: Array, n: int,
+def learn_steps(agent: Agent, state: TrainState, running_t: Array, n: int,
                 check: bool = True) -> Tuple[TrainState, Dict[str, Array]]:
-    """``n`` :func:`learn` steps in one ``lax.scan`` (unrolled ``cfg.update_unroll`` times);
-    metrics stacked [n]. ``check`` as in :func:`learn`, at every step.
+    """``n`` :func:`learn` steps in one ``lax.scan``; metrics stacked [n].
 
-    With ``cfg.sample_ahead`` (and no PER, whose priorities change between
-    updates) the n minibatches are drawn and gathered before the first
-    update, in one gather per buffer field: the same keys, the same batches,
-    the same result as drawing each one in its own step.
+    ``check`` as in :func:`learn`, at every step.
     """
-    cfg = ag.cfg
-    unroll = min(cfg.update_unroll, n)
-    if not cfg.sample_ahead or "per" in cfg.active_learners:
-        return jax.lax.scan(lambda s, _: learn(ag, s, running_t, check), st, None, length=n, unroll=unroll)
-    key, (k_s, *keys) = jax.lax.scan(lambda k, _: _learn_keys(k), st.key, None, length=n)
-    idx, fidx = jax.vmap(lambda k: _sample(ag, st, k))(k_s)  # [n, N] each
-    batch, fast = replay.gather(st.replay, idx), replay.gather(st.replay, fidx)  # [n, N, ...]
+    return jax.lax.scan(lambda s, _: learn(agent, s, running_t, check), state, None, length=n)
 
-    def body(s, x):
-        i, b, f, ks = x
-        return learn_from(ag, s, running_t, i, b, f, ks, check)
-    return jax.lax.scan(body, st.replace(key=key), (idx, batch, fast, tuple(keys)), unroll=unroll)
+
+def act_step(agent: Agent, state: TrainState, obs: Array) -> Tuple[TrainState, Array]:
+    """Split the run's key and pick actions [E, act] for obs [E, obs] as :func:`update` does
+    (the host loop's acting half of an iteration, for envs stepped outside the program)."""
+    key, k_act = jax.random.split(state.key)
+    explore = state.step * agent.cfg.num_envs < agent.cfg.warmup_steps
+    return state.replace(key=key), act(agent, state.actor.params, obs, k_act, explore)
+
+
+def host_step(agent: Agent, state: TrainState, trans: Transition, running_t: Array, next_obs: Array,
+              run_axis: Optional[str] = None):
+    """One iteration of a host-stepped env: insert ``trans`` [E], learn, count the step, act on
+    ``next_obs`` [E, obs]. Returns (state, next actions [E, act], learn metrics).
+
+    With :func:`act_step` before the first call, the key splits and step
+    counts are those of :func:`update`. ``run_axis`` as in :func:`update`.
+    """
+    state = state.replace(replay=insert(agent, state.replay, trans))
+    state, m = learn_many(agent, state, running_t, run_axis)
+    state = state.replace(step=state.step + 1)
+    state, actions = act_step(agent, state, next_obs)
+    return state, actions, m
 
 
 PHASES = ("any", "warmup", "learning")  # what a chunk's iterations are known to be (see make_chunk)
@@ -317,8 +304,7 @@ def learn_many(ag: Agent, st: TrainState, running_t: Array, run_axis: Optional[s
                phase: str = "any"):
     """``cfg.updates_per_iter`` learn steps after warm-up (metrics averaged).
 
-    Several updates are :func:`learn_steps` (its ``update_unroll`` and
-    ``sample_ahead`` change speed, not results).
+    Several updates are :func:`learn_steps`.
 
     ``run_axis`` as in :func:`update`: with it, the warm-up test is a real
     branch under the run vmap (no learning computed while no run is ready).
@@ -469,14 +455,3 @@ def make_eval(ag: Agent, episodes: int) -> Callable:
         (_, _, total), _ = jax.lax.scan(body, init, None, length=spec.episode_length)
         return jnp.mean(total)
     return evaluate
-
-
-def main(argv=None) -> int:
-    """Entry point of ``python -m foda_jax.train``."""
-    from foda_jax import cli
-
-    return cli.main(argv)
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

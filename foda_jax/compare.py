@@ -1,0 +1,441 @@
+"""Method comparison on a suite of tasks: one compiled program per task.
+
+``python -m experiments.compare --suite=dmc --method=sac,lfiw,remert,foda --num-seeds=5 --steps=2000000``
+(console script ``foda-compare``)
+
+For every task, every method x seed runs inside ONE jitted program: the
+methods are points of the traced ``Hyper`` (see ``foda_jax.config``) and the
+program compiles the union of their auxiliary learners, so all runs are a
+single ``jax.vmap`` (MetaWorld tasks use the host loop,
+``foda_jax.runner.host_loop``, with the same vmapped learning). Outputs,
+under ``--run-dir RESULTS_DIR``:
+
+* ``<task>/metrics.csv`` (the training loop's long log) and one CSV per run,
+  ``<task>/<method>_seed<k>.csv``;
+* ``all_runs.csv``, learning-curve PNGs, ``final_scores.md`` and the IQM
+  with stratified-bootstrap CIs (``iqm.md``, ``iqm.json``, ``iqm.png``),
+  all re-drawn from the CSVs by ``python -m experiments.plot RESULTS_DIR``.
+
+Long runs checkpoint every ``--checkpoint-every`` env steps; ``--max-minutes``
+stops cleanly at a chunk boundary after saving (exit code 75), and rerunning
+the same command with ``--resume`` continues where it stopped (finished
+tasks are skipped). See docs/experiments.md.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import functools
+import json
+import os
+import shutil
+import sys
+import time
+from typing import Dict, List, Optional, Sequence
+
+import jax
+
+from foda_jax import flags
+from foda_jax.agent import build
+from foda_jax.config import Config, ConfigError
+from foda_jax.runner import checkpoint, compile_cache, sharding, spec
+from foda_jax.runner.logs import NonFiniteError
+from foda_jax.runner.memory import check_memory
+
+EXIT_PAUSED = 75  # stopped by --max-minutes after saving; rerun with --resume
+
+
+@dataclasses.dataclass(frozen=True)
+class Suite:
+    """Default tasks, methods and env steps of a suite (sizes: ``--preset``'s rule)."""
+
+    tasks: tuple
+    methods: tuple
+    steps: int
+
+
+SUITES = {
+    "dmc": Suite(("walker-run", "fish-swim", "hopper-hop", "hopper-stand", "cheetah-run",
+                  "humanoid-stand"), ("foda", "lfiw", "sac", "remert"), 2_000_000),
+    "mujoco": Suite(("humanoid", "ant", "halfcheetah", "hopper", "walker2d"),
+                    ("foda", "lfiw", "sac", "remert"), 1_000_000),
+    "metaworld": Suite(("stick-push", "pick-place", "basketball", "peg-insert-side", "sweep",
+                        "hammer"), ("foda", "lfiw", "sac", "remern"), 1_500_000),
+    "builtin": Suite(("pendulum",), ("foda", "lfiw", "sac", "remert"), 20_000),
+}
+
+
+class Paused(Exception):
+    """Raised at a chunk boundary once the --max-minutes budget is spent (after saving)."""
+
+
+def add_compare_flags(p: argparse.ArgumentParser) -> None:
+    """The run flags of :mod:`foda_jax.flags` plus those only a suite of tasks has."""
+    a = p.add_argument
+    a("--tasks", type=flags.csv_list(str), default=None, help="comma list of tasks (default: the suite's)")
+    flags.add_run_flags(p, steps_help="env steps per run (default: the suite's)",
+                        run_dir_help="results directory (default: results/<suite>)")
+    a("--resume", action="store_true", help="continue the runs saved in --run-dir (finished tasks are skipped)")
+    a("--max-minutes", type=float, default=None,
+      help="stop cleanly at the first chunk boundary after this many minutes (saved; exit 75)")
+    a("--bootstrap-reps", type=int, default=2000, help="stratified bootstrap replicates for the IQM CI")
+    a("--no-plots", action="store_true", help="skip PNG/table/IQM (run experiments.plot later)")
+
+
+def parser() -> argparse.ArgumentParser:
+    """Argument parser of ``python -m experiments.compare``."""
+    p = argparse.ArgumentParser(prog="python -m experiments.compare", description=__doc__,
+                                formatter_class=flags.HelpFormatter)
+    p.add_argument("--suite", choices=sorted(SUITES), default="builtin", help="task suite")
+    p.add_argument("--measure-cost", action="store_true",
+                   help="only time each method alone vs the shared program (first task) and exit")
+    add_compare_flags(p)
+    return p
+
+
+def task_config(args, task: str, methods: Sequence[str], like: Optional[Config] = None) -> Config:
+    """The static Config of ``task``'s shared program (learners = union over ``methods``)."""
+    return flags.config_from_args(args, task, methods, default_steps=SUITES[args.suite].steps, like=like)
+
+
+def run_stem(label: Dict[str, object]) -> str:
+    """Per-run CSV file stem: ``<method>_seed<k>`` or ``foda_eta0-5_seed<k>`` in a sweep."""
+    v = str(label["variant"]).replace(" eta0=", "_eta0-").replace(" ", "_")
+    return f"{v}_seed{label['seed']}"
+
+
+def resolve(args, sweep_eta0: bool = False):
+    """Fill suite defaults into ``args`` and check them; returns (tasks, methods, sweep_eta0).
+
+    Several ``--eta0`` values make an eta0 sweep (one variant per value).
+    """
+    suite = SUITES[args.suite]
+    tasks = list(args.tasks or suite.tasks)
+    methods = flags.methods_of(args, default=suite.methods)
+    from foda_jax.envs import valid_names
+
+    unknown = [t for t in tasks if t not in valid_names()]
+    if unknown:
+        raise ConfigError(f"unknown task(s) {unknown}")
+    flags.check_args(args)
+    if len(args.lfiw_temp) != 1:
+        raise ConfigError(f"--lfiw-temp takes one value here (per-run files are named by method and eta0), "
+                          f"got {args.lfiw_temp}")
+    sweep_eta0 = sweep_eta0 or len(flags.eta0s_of(args)) > 1
+    args.run_dir = args.run_dir or os.path.join("results", "sensitivity" if sweep_eta0 else args.suite)
+    return tasks, methods, sweep_eta0
+
+
+# --- checkpointing -------------------------------------------------------
+class BudgetCheckpointer:
+    """Wraps a checkpoint Manager (or None); past ``deadline`` it saves at the chunk boundary and raises Paused."""
+
+    def __init__(self, inner, deadline: Optional[float]):
+        self.inner, self.deadline = inner, deadline
+
+    def latest_step(self):
+        """The inner manager's newest checkpoint step (None: none saved, -1: unknown)."""
+        return self.inner.latest_step() if hasattr(self.inner, "latest_step") else None
+
+    def maybe_save(self, env_steps: int, state, force: bool = False):
+        """Delegate (True if it saved); past the deadline force a save and stop (unless final)."""
+        stop = self.deadline is not None and time.time() >= self.deadline and not force
+        saved = self.inner is not None and self.inner.maybe_save(env_steps, state, force=force or stop)
+        if stop:
+            raise Paused(env_steps)
+        return saved
+
+
+def open_checkpoints(task_dir: str, run_spec, every: int, keep: int, eval_every: int):
+    """A :class:`foda_jax.runner.checkpoint.Manager` for ``task_dir``.
+
+    Its metadata carries the loop options but no CLI argv, so
+    ``python -m foda_jax.train --resume <task_dir>`` can also continue one task.
+    """
+    options = {"eval_every": eval_every, "checkpoint_every": every, "keep": keep}
+    return checkpoint.Manager(task_dir, run_spec, every, keep, meta={"options": options})
+
+
+def restore_checkpoint(task_dir: str, run_spec):
+    """The newest verified checkpoint of ``task_dir`` (metrics.csv cut back to it), or None if none."""
+    if not os.path.isdir(checkpoint.checkpoint_dir(task_dir)):
+        return None
+    try:
+        restored = checkpoint.load(task_dir)
+    except checkpoint.CheckpointError as e:
+        if "no finished checkpoint" in str(e):
+            return None
+        raise
+    if [dict(lab) for lab in restored.run_spec.labels] != run_spec.labels:
+        raise ConfigError(f"--resume: the checkpoint in {task_dir} holds other runs; rerun the same command")
+    dropped = checkpoint.truncate_metrics(task_dir, restored.meta)
+    print(f"{os.path.basename(task_dir)}: resuming at env step {restored.step} (dropped {dropped} metrics "
+          "rows logged after that checkpoint)")
+    return restored
+
+
+# --- one task ------------------------------------------------------------
+def task_identity(cfg: Config, run_labels) -> dict:
+    """What must not change between a run and its --resume (config and run labels)."""
+    c = dataclasses.asdict(cfg)
+    c["learners"] = sorted(cfg.active_learners)
+    c["hidden"] = list(cfg.hidden)
+    return {"config": c, "labels": run_labels}
+
+
+def comparable_identity(identity: dict) -> dict:
+    """``identity`` as --resume compares it: fields added to Config since it was saved filled
+    in at their defaults, removed ones dropped where they hold the value that ran as now
+    (older results dirs resume as long as what they ran is unchanged)."""
+    defaults = json.loads(json.dumps(task_identity(Config(), None)["config"]))
+    removed = checkpoint.REMOVED_FIELDS
+    config = {k: v for k, v in {**defaults, **identity["config"]}.items()
+              if k not in removed or v != removed[k]}
+    return {**identity, "config": config}
+
+
+def prepare_task_dir(task_dir: str, identity: dict, resume: bool) -> str:
+    """Check ``task_dir`` against ``identity``: returns "done", "resume" or "fresh"."""
+    meta = os.path.join(task_dir, "task.json")
+    if os.path.exists(meta):
+        if not resume:
+            raise ConfigError(f"{task_dir} already holds results; pass --resume to continue "
+                              "them, or choose another --run-dir")
+        with open(meta) as f:
+            old = comparable_identity(json.load(f))
+        if old != comparable_identity(identity):
+            diff = sorted(k for k in set(old["config"]) | set(identity["config"])
+                          if old["config"].get(k) != identity["config"].get(k))
+            raise ConfigError(f"--resume: {task_dir} was made with other settings "
+                              f"(differs in: {', '.join(diff) or 'runs/labels'}); rerun the same command")
+        return "done" if os.path.exists(os.path.join(task_dir, "done.json")) else "resume"
+    os.makedirs(task_dir, exist_ok=True)
+    with open(meta, "w") as f:
+        json.dump(identity, f, indent=1)
+    return "fresh"
+
+
+def _clear_logs(task_dir: str) -> None:
+    """Remove logs of a start that left no checkpoint (the run restarts from step 0)."""
+    for name in ("metrics.csv", "summary.json"):
+        p = os.path.join(task_dir, name)
+        if os.path.exists(p):
+            os.remove(p)
+    shutil.rmtree(os.path.join(task_dir, "tb"), ignore_errors=True)
+
+
+def saved_config(task_dir: str) -> Optional[Config]:
+    """The Config fields a resume keeps from ``task_dir/task.json`` (those the backend decided),
+    or None without one."""
+    meta = os.path.join(task_dir, "task.json")
+    if not os.path.exists(meta):
+        return None
+    with open(meta) as f:
+        return Config(flat_adam=bool(json.load(f)["config"].get("flat_adam", False)))
+
+
+def run_task(args, task: str, methods, sweep_eta0: bool, deadline: Optional[float]) -> dict:
+    """Train every method x seed of ``task`` in one program; write its CSVs. May raise Paused."""
+    from foda_jax.runner import host_loop, loop
+
+    task_dir = os.path.join(args.run_dir, task)
+    cfg = task_config(args, task, methods, like=saved_config(task_dir) if args.resume else None)
+    run_spec = flags.grid(args, cfg, methods, variants=True, sweep_eta0=sweep_eta0)
+    status = prepare_task_dir(task_dir, task_identity(cfg, run_spec.labels), args.resume)
+    if status == "done":
+        print(f"{task}: finished earlier; skipped")
+        with open(os.path.join(task_dir, "done.json")) as f:
+            return json.load(f)
+    eval_every, every = flags.eval_every(args, cfg), flags.checkpoint_every(args, cfg)
+    restored = restore_checkpoint(task_dir, run_spec) if status == "resume" else None
+    if restored is None:
+        _clear_logs(task_dir)
+        state, agent = None, build(cfg)  # builds the env: once per task
+        check_memory(cfg, run_spec.num_runs // len(sharding.resolve_devices(args.devices, run_spec.num_runs)),
+                     agent.spec)
+    else:
+        state, agent = restored.state, restored.agent._replace(cfg=cfg)
+    ckpt = open_checkpoints(task_dir, run_spec, every, args.keep, eval_every)
+    variants = ", ".join(dict.fromkeys(lab["variant"] for lab in run_spec.labels))
+    print(f"{task}: {run_spec.num_runs} runs ({variants} x {args.num_seeds} seeds) in one program, learners "
+          f"{sorted(cfg.active_learners)}, {cfg.total_steps} env steps each, hidden {cfg.hidden}; "
+          f"{jax.devices()[0].platform}")
+    if flags.is_host_task(task):
+        run = functools.partial(host_loop.run, workers=args.host_workers, devices=args.devices)
+    else:
+        run = functools.partial(loop.run, devices=args.devices)
+    try:
+        out = run(run_spec, task_dir, eval_every=eval_every, progress=not args.no_progress,
+                  ckpt=BudgetCheckpointer(ckpt, deadline), state=state, agent=agent)
+    finally:
+        ckpt.close()
+        export_runs(task_dir, task)
+    done = {k: out.get(k) for k in ("final_eval", "wall_s", "env_steps_per_s", "steady_env_steps_per_s")}
+    with open(os.path.join(task_dir, "done.json"), "w") as f:
+        json.dump({"labels": run_spec.labels, **done}, f, indent=1)
+    return out
+
+
+FIRST_COLUMNS = ("task", "variant", "method", "seed", "eta0", "lfiw_temp", "env_steps", "eval_return",
+                 "eval_success", "train_return", "train_success")
+
+
+def export_runs(task_dir: str, task: str) -> List[str]:
+    """Split ``task_dir/metrics.csv`` into one CSV per run (``<stem>.csv``); returns the paths.
+
+    Rows repeated by a resume (logged after the last checkpoint, then redone)
+    are de-duplicated, keeping the later one.
+    """
+    import pandas as pd
+
+    src = os.path.join(task_dir, "metrics.csv")
+    if not os.path.exists(src):
+        return []
+    df = pd.read_csv(src)
+    df = df.drop_duplicates(subset=["run", "env_steps"], keep="last").sort_values(["run", "env_steps"])
+    df.insert(0, "task", task)
+    cols = [c for c in FIRST_COLUMNS if c in df] + sorted(c for c in df if c not in FIRST_COLUMNS and c != "run")
+    paths = []
+    for _, g in df.groupby("run", sort=True):
+        label = g.iloc[0].to_dict()
+        path = os.path.join(task_dir, run_stem(label) + ".csv")
+        g[cols].to_csv(path, index=False)
+        paths.append(path)
+    return paths
+
+
+# --- the suite -----------------------------------------------------------
+def write_manifest(args, tasks, methods, sweep_eta0: bool) -> None:
+    """RESULTS_DIR/manifest.json: what plot needs (tasks, variant order, metric), merged over calls."""
+    path = os.path.join(args.run_dir, "manifest.json")
+    old = {}
+    if os.path.exists(path):
+        with open(path) as f:
+            old = json.load(f)
+    eta0s = flags.eta0s_of(args)
+    variants = [spec.variant_name(m, e, sweep_eta0) for m in methods for e in (eta0s if m == "foda" else eta0s[:1])]
+    metaworld = any(flags.is_host_task(t) for t in tasks)
+    man = {"suite": args.suite, "tasks": list(dict.fromkeys(old.get("tasks", []) + tasks)),
+           "variants": list(dict.fromkeys(old.get("variants", []) + variants)),
+           "metric": "eval_success" if metaworld else "eval_return",
+           "seeds": args.num_seeds, "steps": args.steps or SUITES[args.suite].steps,
+           "command": " ".join(["python -m experiments." + ("sensitivity" if sweep_eta0 else "compare")] + sys.argv[1:])}
+    with open(path, "w") as f:
+        json.dump(man, f, indent=1)
+
+
+def run_suite(args, sweep_eta0: bool = False):
+    """Run every task of ``args`` (one program each), then draw the plots and tables.
+
+    Returns (exit code, {task: the loop's summary incl. the final run-stacked "state"}).
+    Exit code 0 when every task finished, EXIT_PAUSED when --max-minutes stopped it.
+    """
+    tasks, methods, sweep_eta0 = resolve(args, sweep_eta0)
+    deadline = time.time() + 60.0 * args.max_minutes if args.max_minutes else None
+    os.makedirs(args.run_dir, exist_ok=True)
+    write_manifest(args, tasks, methods, sweep_eta0)
+    results, paused = {}, None
+    for task in tasks:
+        if deadline is not None and time.time() >= deadline:
+            paused = f"before {task}"
+            break
+        try:
+            results[task] = run_task(args, task, methods, sweep_eta0, deadline)
+        except Paused as p:
+            paused = f"{task} at env step {p.args[0]}"
+            break
+    if not args.no_plots:
+        from experiments import plot
+
+        try:
+            for path in plot.redraw(args.run_dir, reps=args.bootstrap_reps):
+                print(f"wrote {path}")
+        except (FileNotFoundError, ValueError) as e:
+            print(f"no plots yet: {e}")
+    if paused:
+        print(f"paused ({paused}) after {args.max_minutes} min; state saved. Rerun the same "
+              "command with --resume to continue.")
+        return EXIT_PAUSED, results
+    print(f"all {len(tasks)} task(s) done; results in {args.run_dir}")
+    return 0, results
+
+
+def main(argv: Optional[List[str]] = None, sweep_eta0: bool = False, prog_parser=None) -> int:
+    """Entry point: parse flags, run the suite; one-line errors (exit 2, non-finite 3)."""
+    args = (prog_parser or parser()).parse_args(argv)
+    try:
+        compile_cache.enable(args.compile_cache)
+        if getattr(args, "measure_cost", False):
+            return measure_cost(args)
+        return run_suite(args, sweep_eta0)[0]
+    except (ConfigError, ValueError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except NonFiniteError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 3
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+# --- the shared program's cost -------------------------------------------
+class TimedProgram:
+    """The compiled chunk of ``methods`` x seeds on ``task``, past warm-up, ready to time."""
+
+    def __init__(self, args, task: str, methods):
+        from foda_jax.runner.programs import Programs
+
+        cfg = dataclasses.replace(task_config(args, task, methods), warmup_steps=0)
+        run_spec = flags.grid(args, cfg, methods, variants=True)
+        self.name, self.runs, self.learners = "+".join(methods), run_spec.num_runs, sorted(cfg.active_learners)
+        chunk_iters = max(1, cfg.chunk_steps // cfg.num_envs)
+        self.updates = chunk_iters * cfg.updates_per_iter  # per run and chunk
+        progs = Programs(build(cfg), chunk_iters, cfg.eval_episodes)
+        self.chunk = progs.chunk
+        self.state, m = self.chunk(progs.init(run_spec.keys, run_spec.hypers))  # compiles
+        jax.block_until_ready(m)
+        self.best = float("inf")
+
+    def time_chunk(self) -> None:
+        """Run one chunk; keep the fastest wall time seen."""
+        t0 = time.perf_counter()
+        self.state, m = self.chunk(self.state)
+        jax.block_until_ready(m)
+        self.best = min(self.best, time.perf_counter() - t0)
+
+    def per_run_rate(self) -> float:
+        """Gradient updates per second of one run (all runs progress in parallel)."""
+        return self.updates / self.best
+
+
+def measure_cost(args, rounds: int = 3) -> int:
+    """Print a Markdown table: each method alone vs the shared program, per-run update rates.
+
+    Programs are compiled first, then timed round-robin (``rounds`` chunks
+    each, fastest kept), so a load change on the machine hits all alike.
+    """
+    tasks, methods, _ = resolve(args)
+    if flags.is_host_task(tasks[0]):
+        raise ConfigError("--measure-cost needs a jittable task (the host loop is env-bound)")
+    progs = [TimedProgram(args, tasks[0], [m]) for m in methods]
+    progs.append(TimedProgram(args, tasks[0], methods))
+    for _ in range(rounds):
+        for p in progs:
+            p.time_chunk()
+    shared = progs[-1]
+    cfg = task_config(args, tasks[0], methods)
+    print(f"{tasks[0]}, hidden {cfg.hidden}, batch {cfg.batch_size}, {args.num_seeds} seed(s) per method, "
+          f"{jax.devices()[0].platform}, best of {rounds} chunks of {progs[0].updates} updates:")
+    print("| program | runs | learners | updates/s per run | run-updates/s (all runs) | "
+          "compute per run-update in the shared program |")
+    print("|---|---|---|---|---|---|")
+    for p in progs:
+        r = p.per_run_rate()
+        print(f"| {p.name} | {p.runs} | {','.join(p.learners) or '-'} | {r:.3g} | {r * p.runs:.3g} | "
+              f"{r * p.runs / (shared.per_run_rate() * shared.runs):.2f}x |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,219 @@
+"""The command-line flags shared by ``python -m foda_jax.train`` and the method comparison.
+
+One flag builder (:func:`add_run_flags`), one Config-from-flags
+(:func:`config_from_args`), one run grid (:func:`grid`), one validation
+(:func:`check_args`) and the one list of what a ``--resume`` may change
+(:data:`RESUMABLE_FLAGS`, :data:`RESUME_OPTIONS`), so both entry points take
+the same flags with the same defaults and build the same Config from them.
+"""
+from __future__ import annotations
+
+import argparse
+from typing import List, Optional, Sequence
+
+from foda_jax.agent import resolve_config
+from foda_jax.config import (LEARNERS, MATMUL_DTYPES, METHODS, RESUMABLE_FIELDS, Config, ConfigError,
+                             check_limits, default_eta0)
+from foda_jax.envs import sim_names
+from foda_jax.runner import sharding
+from foda_jax.runner.spec import RunSpec, labels, run_spec
+
+CHECKPOINT_CHUNKS = 5  # default --checkpoint-every: this many chunks
+BUILTIN_TASKS = ("pendulum", "pointmass")
+
+PRESETS = {
+    # the CPU default: small nets, short run, learns pendulum in minutes
+    "cpu": dict(hidden=(64, 64), batch_size=128, buffer_size=100_000, fast_size=1_000,
+                warmup_steps=1_000, actor_lr=3e-4, critic_lr=3e-4),
+    # SPEC.md defaults (DMC, from the authors' code)
+    "paper": dict(hidden=(1024, 1024), batch_size=256, buffer_size=1_000_000, fast_size=10_000,
+                  warmup_steps=10_000, actor_lr=3e-4, critic_lr=1e-4),
+    # the documented cheaper preset: paper settings with 256x256 networks
+    "small": dict(hidden=(256, 256), batch_size=256, buffer_size=1_000_000, fast_size=10_000,
+                  warmup_steps=10_000, actor_lr=3e-4, critic_lr=1e-4),
+}
+
+# The flag of each Config field a resumed run may change (config.RESUMABLE_FIELDS).
+RESUMABLE_FLAGS = {("steps" if field == "total_steps" else field): field for field in RESUMABLE_FIELDS}
+# Flags a --resume may give besides those: where and how the run continues, not what it computes.
+RESUME_OPTIONS = ("resume", "resume_step", "run_dir", "eval_every", "checkpoint_every", "keep", "devices",
+                  "no_progress", "compile_cache", "host_workers")
+
+
+class HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """Keeps the description's layout and appends ``(default: X)`` to a flag's help unless the
+    help already says its default or there is none to say (None, False, suppressed)."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        default = action.default
+        if "default" in text or default is None or default is False or default is argparse.SUPPRESS:
+            return text
+        if isinstance(default, (list, tuple)):
+            default = ",".join(map(str, default))
+        return f"{text} (default: {str(default).replace('%', '%%')})"
+
+
+def csv_list(kind):
+    """argparse type: a comma-separated list of ``kind`` values."""
+    def parse(text: str) -> list:
+        """Split ``text`` on commas and convert every item."""
+        try:
+            return [kind(x) for x in text.split(",") if x]
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a comma-separated list, got {text!r}")
+    return parse
+
+
+def add_run_flags(p: argparse.ArgumentParser, steps_help: str, run_dir_help: str) -> None:
+    """Every flag of a training run shared by the CLI and the comparison (sizes, schedule,
+    method grid, outputs, devices, speed options). ``steps_help`` and ``run_dir_help`` say
+    what their defaults are for ``p``'s program."""
+    a = p.add_argument
+    a("--method", type=csv_list(str), default=None,
+      help=f"comma list of {','.join(METHODS)}; all share one program (default: foda; compare: the suite's)")
+    a("--steps", type=int, default=None, help=steps_help)
+    a("--num-seeds", type=int, default=1, help="seeds per grid point, vmapped in one program")
+    a("--seed", type=int, default=0, help="first seed")
+    a("--num-envs", type=int, default=1, help="parallel envs per run")
+    a("--updates-per-step", type=float, default=1.0, help="gradient updates per env step")
+    a("--preset", choices=sorted(PRESETS), default=None,
+      help="size preset (default: cpu for builtin tasks, paper for simulators)")
+    a("--hidden", type=csv_list(int), default=None, help="hidden sizes, e.g. 256,256 (default: the preset's)")
+    a("--batch-size", type=int, default=None, help="minibatch size N (default: the preset's)")
+    a("--buffer-size", type=int, default=None, help="replay buffer capacity (default: the preset's)")
+    a("--fast-size", type=int, default=None, help="LFIW fast window K (default: buffer size / 100)")
+    a("--warmup", type=int, default=None, help="random-action env steps before learning (default: the preset's)")
+    a("--actor-lr", type=float, default=None, help="actor and temperature learning rate (default: the preset's)")
+    a("--critic-lr", type=float, default=None, help="critic and auxiliary nets' learning rate (default: the preset's)")
+    a("--gamma", type=float, default=0.99, help="discount factor")
+    a("--tau", type=float, default=0.005, help="target network Polyak rate")
+    a("--eta0", type=csv_list(float), default=None,
+      help="FoDA eta0, a comma list sweeps it in one program (default: 10; 7.5 with --foda-norm=code)")
+    a("--lfiw-temp", type=csv_list(float), default=[5.0], help="LFIW temperature T, a comma list sweeps it")
+    a("--foda-norm", choices=["paper", "code"], default="paper", help="FoDA eta normalisation")
+    a("--backend", default="mjx", help="Brax backend (mjx, generalized, positional, spring)")
+    a("--flat-adam", action=argparse.BooleanOptionalAction, default=None,
+      help="Adam over raveled parameters (same maths, fewer kernels); unset: on where JAX's backend is "
+           "a GPU, off on the CPU (docs/performance.md)")
+    a("--matmul-dtype", choices=list(MATMUL_DTYPES), default="float32",
+      help="dtype of the networks' matmuls (bfloat16: bf16 matmuls, float32 parameters and losses)")
+    a("--chunk-steps", type=int, default=None,
+      help="env steps per jitted chunk (default: 1000 on builtin tasks, 10000 otherwise, at most --steps)")
+    a("--eval-every", type=int, default=None, help="env steps between evaluations (default: steps/20, at least a chunk)")
+    a("--eval-episodes", type=int, default=None, help="episodes per evaluation (default: 5 on builtin tasks, 10 otherwise)")
+    a("--run-dir", default=None, help=run_dir_help)
+    a("--checkpoint-every", type=int, default=None,
+      help=f"env steps between checkpoints (default: {CHECKPOINT_CHUNKS} chunks; 0: only at the end)")
+    a("--keep", type=int, default=3, help="checkpoints kept")
+    a("--no-progress", action="store_true", help="no progress bar")
+    a("--compile-cache", default=None, metavar="DIR",
+      help="XLA compilation cache ('off' to disable; default: $JAX_COMPILATION_CACHE_DIR or ~/.cache/foda_jax/xla)")
+    a("--host-workers", type=int, default=None, metavar="N",
+      help="MetaWorld: step the runs' envs in N worker processes (default: one per run up to the CPU count; "
+           "0: in this process; same results)")
+    a("--devices", type=sharding.parse_devices, default="all",
+      help="shard the runs over 'all' local devices (as many as divide the runs) or the first N (docs/scaling.md)")
+    # test hook (docs/runs.md): NaN rewards from this env step on
+    a("--debug-nan-at-step", type=int, default=-1, help=argparse.SUPPRESS)
+
+
+def methods_of(args, default: Sequence[str] = ("foda",)) -> List[str]:
+    """The methods of ``--method`` (``default`` if not given), checked: known, no duplicate,
+    and 'per' alone (it changes sampling)."""
+    methods = list(args.method or default)
+    bad = [m for m in methods if m not in METHODS]
+    if bad:
+        raise ConfigError(f"unknown method {bad[0]!r}; valid: {', '.join(METHODS)}")
+    if len(set(methods)) != len(methods):
+        raise ConfigError(f"duplicate methods in {','.join(methods)}")
+    if len(methods) > 1 and "per" in methods:
+        raise ConfigError("method 'per' changes sampling and cannot share a program with other methods")
+    return methods
+
+
+def eta0s_of(args) -> List[float]:
+    """The eta0 values of ``--eta0`` (default: that of ``--foda-norm``), each positive."""
+    eta0s = list(args.eta0 or [default_eta0(args.foda_norm)])
+    if any(not e > 0 for e in eta0s):
+        raise ConfigError(f"eta0 must be positive, got {eta0s}")
+    return eta0s
+
+
+def check_args(args) -> None:
+    """Refuse non-positive counts among the flags that are not Config fields (ConfigError, one line)."""
+    if args.num_seeds <= 0:
+        raise ConfigError(f"--num-seeds must be positive, got {args.num_seeds}")
+    for name in ("eval_every", "eval_episodes", "chunk_steps"):
+        value = getattr(args, name)
+        if value is not None and value <= 0:
+            raise ConfigError(f"--{name.replace('_', '-')} must be positive, got {value}")
+    if args.checkpoint_every is not None and args.checkpoint_every < 0:
+        raise ConfigError(f"--checkpoint-every must be >= 0, got {args.checkpoint_every}")
+    if args.keep < 1:
+        raise ConfigError(f"--keep must be >= 1, got {args.keep}")
+    if args.host_workers is not None and args.host_workers < 0:
+        raise ConfigError(f"--host-workers must be >= 0, got {args.host_workers}")
+
+
+def config_from_args(args, env: str, methods: Sequence[str], default_steps: Optional[int] = None,
+                     like: Optional[Config] = None) -> Config:
+    """The validated static Config of ``env``'s program for ``methods`` (learners: their union).
+
+    Sizes come from ``--preset`` (default: cpu on builtin tasks, paper
+    otherwise) with the size flags on top. ``--steps`` defaults to
+    ``default_steps``, else 20000 on builtin tasks and 1M otherwise.
+    Fields left to the backend (``--flat-adam`` unset) take ``like``'s value
+    when given (a resumed run's), else the backend's
+    (:func:`foda_jax.agent.resolve_config`).
+    """
+    from foda_jax.envs import registry
+
+    names = registry.valid_names()
+    if env not in names:
+        raise ConfigError(f"unknown env {env!r}; valid names: {', '.join(names)}")
+    builtin = env in BUILTIN_TASKS
+    preset = dict(PRESETS[args.preset or ("cpu" if builtin else "paper")])
+    over = dict(hidden=tuple(args.hidden) if args.hidden else None, batch_size=args.batch_size,
+                buffer_size=args.buffer_size, fast_size=args.fast_size, warmup_steps=args.warmup,
+                actor_lr=args.actor_lr, critic_lr=args.critic_lr)
+    preset.update({k: v for k, v in over.items() if v is not None})
+    if args.fast_size is None:
+        preset["fast_size"] = max(1, preset["buffer_size"] // 100)
+    steps = args.steps if args.steps is not None else default_steps or (20_000 if builtin else 1_000_000)
+    chunk = args.chunk_steps if args.chunk_steps is not None else max(
+        args.num_envs, min(steps, 1_000 if builtin else 10_000))
+    episodes = args.eval_episodes if args.eval_episodes is not None else (5 if builtin else 10)
+    cfg = Config(env=env, method=methods[0], total_steps=steps, num_envs=args.num_envs,
+                 updates_per_step=args.updates_per_step, gamma=args.gamma, tau=args.tau,
+                 foda_norm=args.foda_norm, learners=frozenset().union(*(LEARNERS[m] for m in methods)),
+                 chunk_steps=chunk, eval_episodes=episodes, brax_backend=args.backend,
+                 flat_adam=args.flat_adam, matmul_dtype=args.matmul_dtype,
+                 debug_nan_at_step=args.debug_nan_at_step, **preset)
+    return check_limits(resolve_config(cfg, like))
+
+
+def grid(args, cfg: Config, methods: Sequence[str], variants: bool = False, sweep_eta0: bool = False) -> RunSpec:
+    """The RunSpec of methods x eta0 x T x seeds (eta0 varies only foda); seed s -> PRNGKey(s)."""
+    seeds = range(args.seed, args.seed + args.num_seeds)
+    return run_spec(cfg, labels(methods, eta0s_of(args), args.lfiw_temp, seeds, variants, sweep_eta0))
+
+
+def eval_every(args, cfg: Config) -> int:
+    """``--eval-every``, default a twentieth of the run (at least one chunk)."""
+    return args.eval_every or default_eval_every(cfg.chunk_steps, cfg.total_steps)
+
+
+def default_eval_every(chunk_steps: int, total_steps: int) -> int:
+    """A twentieth of the run, at least one chunk."""
+    return max(chunk_steps, total_steps // 20)
+
+
+def checkpoint_every(args, cfg: Config) -> int:
+    """``--checkpoint-every``, default :data:`CHECKPOINT_CHUNKS` chunks."""
+    return args.checkpoint_every if args.checkpoint_every is not None else CHECKPOINT_CHUNKS * cfg.chunk_steps
+
+
+def is_host_task(env: str) -> bool:
+    """True for tasks stepped on the host (MetaWorld): they run in :mod:`foda_jax.runner.host_loop`."""
+    return env in sim_names.METAWORLD

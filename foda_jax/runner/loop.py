@@ -1,0 +1,203 @@
+"""The scan loop: chunks of the jitted program, progress, evaluation, logging, checkpoints.
+
+One program runs R runs at once (seeds x methods x swept scalars): the
+TrainState has a leading run axis made by ``jax.vmap``. :func:`run` calls
+the jitted chunk (``chunk_steps`` env steps per run), reads back
+chunk-averaged metrics, evaluates, writes ``metrics.csv`` (long format, one
+row per run and chunk) and TensorBoard events, and stops with a clear
+message if a loss went non-finite.
+"""
+from __future__ import annotations
+
+import os
+import sys
+import time
+from typing import Dict, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from foda_jax import train
+from foda_jax.agent import Agent, build
+from foda_jax.config import Config
+from foda_jax.runner import logs, sharding
+from foda_jax.runner.logs import Logger, NonFiniteError, SteadyRate
+from foda_jax.runner.memory import check_memory
+from foda_jax.runner.programs import Programs
+from foda_jax.runner.spec import RunSpec
+
+
+def warmup_ends_inside_a_chunk(cfg: Config, chunk_iters: int) -> bool:
+    """Whether the first learning iteration falls strictly inside a chunk (chunks end on
+    multiples of ``chunk_iters``): then the loop keeps the chunk with the warm-up test."""
+    return train.first_learning_iter(cfg) % chunk_iters != 0
+
+
+def run_phase(cfg: Config, it: int, n: int, chunk_iters: int) -> str:
+    """The :data:`train.PHASES` entry the loop compiles iterations ``[it, it + n)`` in.
+
+    "warmup" while the chunk is all warm-up; after it "learning" (no warm-up
+    test) if warm-up ends at a chunk boundary, else "any" from the chunk it
+    ends in on: one learning program per chunk length, never two.
+    """
+    phase = train.chunk_phase(cfg, it, n)
+    if phase == "learning" and warmup_ends_inside_a_chunk(cfg, chunk_iters):
+        return "any"
+    return phase
+
+
+def run(run_spec: RunSpec, run_dir: str, eval_every: int = 5_000, progress: bool = True,
+        ckpt=None, state=None, log=print, devices=None, agent: Optional[Agent] = None) -> Dict[str, object]:
+    """Train every run of ``run_spec`` to cfg.total_steps env steps per run.
+
+    Chunks end on multiples of ``cfg.chunk_steps`` (and at the end), so a
+    resumed run cuts its chunks where an uninterrupted one does. ``ckpt``
+    (a :class:`foda_jax.runner.checkpoint.Manager` or None) saves at its
+    interval and at the end; ``state`` resumes from a restored run-stacked
+    TrainState. Returns a summary dict (final eval returns, wall time,
+    env-steps/s, the final state). Raises NonFiniteError (after writing
+    logs, without saving) if a loss went non-finite. ``devices`` (None = all,
+    or an int): the run axis is sharded over them (ValueError if they do not
+    divide R). ``agent``: the built agent of ``cfg`` (its env built once by
+    the caller, which has checked the replay memory); None builds it here
+    and, for a fresh run, checks the memory (ConfigError if it cannot fit).
+    """
+    cfg = run_spec.cfg
+    mesh = sharding.run_mesh(sharding.resolve_devices(devices, run_spec.num_runs))
+    if agent is None:
+        agent = build(cfg)
+        if state is None:
+            check_memory(cfg, run_spec.num_runs // mesh.devices.size, agent.spec)
+    progs = Programs(agent, logs.chunk_iters(cfg), cfg.eval_episodes, mesh)
+    os.makedirs(run_dir, exist_ok=True)
+    total = logs.iters_total(cfg)
+    resumed = state is not None
+    state = state if resumed else progs.init(run_spec.keys, run_spec.hypers)
+    logger = Logger(run_dir, run_spec.labels, append=resumed)
+    it = int(np.asarray(state.step).reshape(-1)[0])
+    loop = _Loop(run_spec, progs, eval_every, it, log)
+    _notes(cfg, it, total, progs.chunk_iters, log)
+    bar = _progress_bar(progress, total * cfg.num_envs, it * cfg.num_envs)
+    if bar is not None and log is print:
+        loop.log = bar.write
+    try:
+        while loop.it < total:
+            state = loop.step(state, total, logger, ckpt)
+            _advance(bar, loop.last_n * cfg.num_envs, loop.rate())
+    finally:
+        logger.close()
+        if bar is not None:
+            bar.close()
+    return loop.finish(run_dir, state)
+
+
+def _notes(cfg: Config, it: int, total: int, chunk: int, log) -> None:
+    """Say when the run compiles more programs than it needs (a short last chunk, a warm-up test)."""
+    tail = total % chunk
+    if tail and total > chunk:
+        log(f"note: the last chunk is {tail * cfg.num_envs} env steps, shorter than the others "
+            f"({chunk * cfg.num_envs}), and compiles its own program; a --chunk-steps whose "
+            f"iterations divide the run's {total} avoids that")
+    if it < train.first_learning_iter(cfg) < total and warmup_ends_inside_a_chunk(cfg, chunk):
+        log(f"note: warm-up ({cfg.warmup_steps} env steps) ends inside a chunk, so every learning chunk "
+            f"tests for it (slower, docs/performance.md); a --warmup that is a multiple "
+            f"of --chunk-steps ({chunk * cfg.num_envs}) avoids that")
+
+
+class _Loop:
+    """The scan loop's bookkeeping: one call of :meth:`step` per chunk."""
+
+    def __init__(self, spec: RunSpec, progs: Programs, eval_every: int, it: int, log):
+        self.spec, self.progs, self.eval_every, self.log = spec, progs, eval_every, log
+        self.cfg = spec.cfg
+        self.it = self.it0 = it
+        # each run's eval episodes derive from its own key and the step only
+        self.eval_keys = jax.vmap(lambda k: jax.random.fold_in(k, 12345))(spec.keys)
+        self.xs, self.ys, self.evals, self.t0, self.last_n = [], [], None, time.time(), 0
+        self.poisoned = False
+        self.steady = SteadyRate()
+
+    def step(self, state, iters_total: int, logger: "Logger", ckpt):
+        """Run one chunk to the next boundary; stop on non-finite, eval, log, checkpoint."""
+        cfg, c = self.cfg, self.progs.chunk_iters
+        n = logs.chunk_length(self.it, c, iters_total)
+        state = self._maybe_poison(state)
+        prev = self.it * cfg.num_envs
+        t0 = time.time()
+        phase = run_phase(cfg, self.it, n, c)
+        state, metrics = self.progs.chunk_of(n, phase)(state)
+        self.it, self.last_n = self.it + n, n
+        env_steps = self.it * cfg.num_envs
+        summary = logs.chunk_summary(metrics)  # blocks until the chunk is done
+        t1 = time.time()
+        bits = np.asarray(state.nonfinite)
+        if bits.any():
+            last = None if ckpt is None else ckpt.latest_step() if hasattr(ckpt, "latest_step") else -1
+            msg = logs.nonfinite_message(bits, self.spec.labels, env_steps, metrics, prev, cfg.num_envs, last,
+                                    cfg.warmup_steps)
+            logger.write(env_steps, summary, None)
+            raise NonFiniteError(msg)
+        final = self.it >= iters_total
+        self.evals = self._evaluate(state, env_steps) if final or logs.eval_due(prev, env_steps, self.eval_every) else None
+        t2 = time.time()
+        logger.write(env_steps, summary, self.evals)
+        saved = ckpt is not None and ckpt.maybe_save(env_steps, state, force=final)
+        t3 = time.time()
+        steps, save_s = n * cfg.num_envs * self.spec.num_runs, t3 - t2 if saved else 0.0
+        logger.timing(env_steps, steps, t1 - t0, t2 - t1, save_s)
+        self.steady.add((n, phase), steps, t1 - t0, t2 - t1, save_s, evaluated=self.evals is not None)
+        return state
+
+    def _maybe_poison(self, state):
+        """The debug_nan_at_step test hook: NaN every stored reward once the step is reached."""
+        k = self.cfg.debug_nan_at_step
+        if k < 0 or self.poisoned or self.it * self.cfg.num_envs < k:
+            return state
+        self.poisoned = True
+        data = state.replay.data
+        return state.replace(replay=state.replay.replace(
+            data=data.replace(reward=jnp.full_like(data.reward, jnp.nan))))
+
+    def _evaluate(self, state, env_steps: int) -> np.ndarray:
+        keys = jax.vmap(lambda k: jax.random.fold_in(k, self.it))(self.eval_keys)
+        evals = np.asarray(self.progs.evaluate(state.actor.params, keys))
+        self.xs.append(env_steps), self.ys.append(float(np.mean(evals)))
+        self.log(f"env_steps {env_steps:>9d}  eval_return {np.mean(evals):9.2f} "
+                 f"(+- {np.std(evals):.2f} over {self.spec.num_runs} runs)")
+        return evals
+
+    def rate(self) -> float:
+        """Env steps per second over all runs, of chunks that did not compile (evals, saves included)."""
+        return self.steady.rate() or 0.0
+
+    def finish(self, run_dir: str, state) -> Dict[str, object]:
+        """Print the curve, write summary.json, return the summary dict.
+
+        ``env_steps_per_s`` is over the whole wall time (compiles included);
+        ``steady_env_steps_per_s`` (None if every chunk compiled its program)
+        counts only chunks whose program had already run, plus the
+        evaluations and saves after the first evaluation: it leaves out every
+        compile (first chunk, a shorter last chunk, first evaluation).
+        """
+        wall = time.time() - self.t0
+        if self.xs:
+            self.log(logs.ascii_curve(self.xs, self.ys))
+        steps = (self.it - self.it0) * self.cfg.num_envs * self.spec.num_runs
+        summary = logs.write_summary(run_dir, self.spec.labels, self.evals, wall, steps, self.steady.rate())
+        return {"state": state, **summary}
+
+
+def _progress_bar(enabled: bool, total: int, initial: int):
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=initial, unit="step", file=sys.stderr, dynamic_ncols=True)
+
+
+def _advance(bar, n: int, rate: float):
+    if bar is not None:
+        bar.update(n)
+        if rate > 0:
+            bar.set_postfix_str(f"{rate:,.0f} env-steps/s (all runs)")

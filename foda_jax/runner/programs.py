@@ -1,0 +1,114 @@
+"""The jitted, run-vmapped programs of one Agent, on one device or split over a device mesh.
+
+Every program takes and returns run-stacked trees (leading axis R). With a
+``mesh`` (:func:`foda_jax.runner.sharding.run_mesh`) each device runs its own
+R/D runs inside a ``shard_map`` (no cross-device collective), and host or
+other-device arrays passed in are placed on the mesh first; without one
+every program is a plain ``jax.jit``.
+"""
+from __future__ import annotations
+
+from typing import Callable, Optional
+
+import jax
+import jax.numpy as jnp
+from jax.sharding import Mesh, PartitionSpec
+
+from foda_jax import train
+from foda_jax.agent import Agent
+from foda_jax.runner import sharding
+
+
+class Programs:
+    """The programs of ``agent``, each compiled on first use.
+
+    Scan loop (envs inside the program): ``init(keys, hypers)``,
+    ``chunk_of(n, phase)(state)`` (``n`` iterations in a :data:`train.PHASES`
+    entry), ``chunk`` (= ``chunk_of(chunk_iters)``), ``evaluate(params, keys)``.
+    Host loop (envs stepped outside): ``host_init``, ``act``, ``step``,
+    ``mean_action`` (see :func:`train.act_step`, :func:`train.host_step`).
+    """
+
+    def __init__(self, agent: Agent, chunk_iters: int = 1, eval_episodes: int = 1,
+                 mesh: Optional[Mesh] = None):
+        self.agent, self.chunk_iters, self.eval_episodes, self.mesh = agent, chunk_iters, eval_episodes, mesh
+        self.num_devices = 1 if mesh is None else mesh.devices.size
+        self._chunks, self._cache = {}, {}
+
+    def _jit(self, fn: Callable, donate: bool = False, local: bool = False):
+        """``jax.jit`` of run-vmapped ``fn`` (first argument donated if ``donate``); on a mesh
+        split over the run axis, inside a ``shard_map`` when ``local`` (per-device run vmap)."""
+        donate_argnums = 0 if donate else ()
+        if self.mesh is None:
+            return jax.jit(fn, donate_argnums=donate_argnums)
+        if local:
+            spec = PartitionSpec(sharding.AXIS)  # a prefix of every argument and of the output
+            fn = jax.shard_map(fn, mesh=self.mesh, in_specs=spec, out_specs=spec, check_vma=False)
+        return sharding.sharded_jit(fn, self.mesh, donate_argnums=donate_argnums)
+
+    def _once(self, name: str, make: Callable):
+        if name not in self._cache:
+            self._cache[name] = make()
+        return self._cache[name]
+
+    # --- the scan loop ---------------------------------------------------------
+    @property
+    def init(self):
+        """``init(keys [R], hypers) -> TrainState`` [R]: fresh states with reset envs."""
+        agent = self.agent
+        return self._once("init", lambda: self._jit(jax.vmap(lambda k, h: train.init_state(agent, k, h))))
+
+    @property
+    def chunk(self):
+        """The full chunk: ``chunk_of(chunk_iters)``."""
+        return self.chunk_of(self.chunk_iters)
+
+    def chunk_of(self, n: int, phase: str = "any"):
+        """``chunk(state) -> (state, metrics [R, n])``: ``n`` iterations in ``phase``
+        (:func:`train.make_chunk`); the state is donated."""
+        if (n, phase) not in self._chunks:
+            # each device vmaps over its own runs, so the "did any episode end" reduction over
+            # train.RUN_AXIS stays on the device: resets are computed only when a local run needs one
+            fn = jax.vmap(train.make_chunk(self.agent, n, train.RUN_AXIS, phase), axis_name=train.RUN_AXIS)
+            self._chunks[n, phase] = self._jit(fn, donate=True, local=True)
+        return self._chunks[n, phase]
+
+    @property
+    def evaluate(self):
+        """``evaluate(actor_params [R], keys [R]) -> mean eval return [R]`` (:func:`train.make_eval`)."""
+        return self._once("evaluate", lambda: self._jit(jax.vmap(train.make_eval(self.agent, self.eval_episodes))))
+
+    # --- the host loop ---------------------------------------------------------
+    @property
+    def host_init(self):
+        """``host_init(keys, hypers) -> TrainState`` [R] without env states (host envs hold them)."""
+        agent = self.agent
+
+        def make():
+            # lax.map, not vmap: the same states, but XLA compiles flax's initialisers for one run
+            one = lambda kh: train.init_state(agent, *kh).replace(env=None)  # noqa: E731
+            return self._jit(lambda keys, hypers: jax.lax.map(one, (keys, hypers)), local=True)
+        return self._once("host_init", make)
+
+    @property
+    def act(self):
+        """``act(state, obs [R, E, obs]) -> (state, actions)``: :func:`train.act_step` per run."""
+        agent = self.agent
+        return self._once("act", lambda: self._jit(jax.vmap(lambda s, o: train.act_step(agent, s, o)),
+                                                   donate=True, local=True))
+
+    @property
+    def step(self):
+        """``step(state, trans, running_t, next_obs) -> (state, actions, metrics)``:
+        :func:`train.host_step` per run."""
+        agent = self.agent
+        fn = jax.vmap(lambda s, tr, rt, o: train.host_step(agent, s, tr, rt, o, train.RUN_AXIS),
+                      axis_name=train.RUN_AXIS)
+        return self._once("step", lambda: self._jit(fn, donate=True, local=True))
+
+    @property
+    def mean_action(self):
+        """``mean_action(actor_params, obs [R, E, obs]) -> tanh(mu)``: the deterministic policy."""
+        agent = self.agent
+        fn = jax.vmap(lambda p, o: jnp.tanh(agent.actor.apply(p, o)[0]))
+        return self._once("mean_action", lambda: self._jit(fn, local=True))

@@ -1,0 +1,62 @@
+"""What to run: R labelled runs of one Config, each with its own PRNG key and Hyper point."""
+from __future__ import annotations
+
+import dataclasses
+from typing import Dict, List, Sequence
+
+import jax
+import jax.numpy as jnp
+
+from foda_jax.config import Config, Hyper, hyper_for
+
+
+@dataclasses.dataclass
+class RunSpec:
+    """R labelled runs of one compiled program: a Config, R labels, stacked Hyper points and keys."""
+
+    cfg: Config
+    labels: List[Dict[str, object]]  # e.g. {"method": "foda", "seed": 0, "eta0": 10, "lfiw_temp": 5}
+    hypers: Hyper  # stacked, leading axis R
+    keys: jax.Array  # [R] PRNG keys
+
+    @property
+    def num_runs(self) -> int:
+        """R, the number of runs."""
+        return len(self.labels)
+
+
+def stack_hypers(hypers: Sequence[Hyper]) -> Hyper:
+    """Stack R Hyper points into one Hyper with a leading run axis."""
+    return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *hypers)
+
+
+def variant_name(method: str, eta0: float, sweep_eta0: bool) -> str:
+    """Legend/grouping name of a run: the method, or ``foda eta0=5`` in an eta0 sweep."""
+    return f"{method} eta0={eta0:g}" if sweep_eta0 and method == "foda" else method
+
+
+def labels(methods: Sequence[str], eta0s: Sequence[float], lfiw_temps: Sequence[float],
+           seeds: Sequence[int], variants: bool = False, sweep_eta0: bool = False) -> List[Dict[str, object]]:
+    """The labels of methods x eta0 x T x seeds, in that order (eta0 varies only foda).
+
+    ``variants``: add a ``variant`` entry (:func:`variant_name`), as the
+    method comparison does.
+    """
+    out = []
+    for method in methods:
+        for eta0 in (eta0s if method == "foda" else eta0s[:1]):
+            for temp in lfiw_temps:
+                for seed in seeds:
+                    label = {"method": method, "seed": int(seed), "eta0": float(eta0), "lfiw_temp": float(temp)}
+                    if variants:
+                        label["variant"] = variant_name(method, eta0, sweep_eta0)
+                    out.append(label)
+    return out
+
+
+def run_spec(cfg: Config, run_labels: List[Dict[str, object]]) -> RunSpec:
+    """The RunSpec of ``run_labels`` (from :func:`labels`): each run's Hyper, and PRNGKey(seed)."""
+    hypers = [hyper_for(lab["method"], eta0=lab["eta0"], lfiw_temp=lab["lfiw_temp"], foda_norm=cfg.foda_norm)
+              for lab in run_labels]
+    keys = jax.vmap(jax.random.PRNGKey)(jnp.asarray([lab["seed"] for lab in run_labels]))
+    return RunSpec(cfg, run_labels, stack_hypers(hypers), keys)
