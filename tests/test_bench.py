@@ -12,7 +12,7 @@ import os
 import pytest
 
 from experiments import bench
-from foda_jax import train as T
+from foda_jax import train
 
 
 # Quick mode, trimmed to one row per learner program (sac; 2 seeds; 1 env) so the
@@ -38,12 +38,11 @@ def test_quick_mode_writes_table_and_json(tmp_path, capsys):
     # + the flat-adam and bf16 rows (one width in quick mode)
     assert [r["name"].split()[-1] for r in by_section["updates"]] == ["16x16", "flat-adam", "bf16"]
     assert by_section["updates"][2]["settings"]["matmul_dtype"] == "bfloat16"
-    # + bf16, bf16 flat-adam and bf16 flat-adam ahead at the most seeds
-    assert len(by_section["seeds"]) == len(sz.seed_methods) * len(sz.seed_counts) + 3
-    assert by_section["seeds"][-3]["name"].endswith(" bf16")
-    assert by_section["seeds"][-2]["name"].endswith(" bf16 flat-adam")
-    assert by_section["seeds"][-1]["name"].endswith(" bf16 flat-adam ahead")
-    assert [r["settings"]["sample_ahead"] for r in by_section["seeds"][-2:]] == [False, True]
+    # + bf16 and bf16 flat-adam at the most seeds
+    assert len(by_section["seeds"]) == len(sz.seed_methods) * len(sz.seed_counts) + 2
+    assert by_section["seeds"][-2]["name"].endswith(" bf16")
+    assert by_section["seeds"][-1]["name"].endswith(" bf16 flat-adam")
+    assert [r["settings"]["flat_adam"] for r in by_section["seeds"][-2:]] == [False, True]
     for r in by_section["updates"] + by_section["seeds"]:  # XLA's flop count and the rate it implies
         assert r["gflop_per_update"] > 0 and r["tflop_per_s"] > 0, r["name"]
     # + a uniform-action row and an adapter-only row per env at the most envs
@@ -100,25 +99,17 @@ def test_e2e_plan_leads_with_peer_row_and_low_ratio_is_one_update_per_iteration(
     plan = bench.e2e_plan(bench.FULL)
     first = plan[0]
     assert (first["env"], first["num_envs"], first["ratio"]) == ("humanoid", 16, "1")
-    assert not first.get("unbatched") and not first.get("unroll")
-    # then the same setting without the warm-up test (as the driver runs it after warm-up),
-    # with the minibatches gathered ahead (with and without the test), with the updates'
-    # scan fully unrolled, then without the run vmap
+    assert not first.get("unbatched") and not first.get("steady")
+    # then the same setting without the warm-up test (as the scan loop runs it after warm-up),
+    # then without the run vmap
     assert plan[1] == dict(first, steady=True) and bench.e2e_name(plan[1]) == "humanoid n=16 ups=1 steady"
-    assert plan[2] == dict(first, ahead=True) and bench.e2e_name(plan[2]) == "humanoid n=16 ups=1 ahead"
-    assert plan[3] == dict(first, steady=True, ahead=True)
-    assert bench.e2e_name(plan[3]) == "humanoid n=16 ups=1 steady ahead"
-    assert plan[4] == dict(first, unroll=16) and bench.e2e_name(plan[4]) == "humanoid n=16 ups=1 unroll=16"
-    assert plan[5] == dict(first, unbatched=True)
-    assert sum(bool(p.get("unroll")) for p in plan) == 1
-    assert len(plan) == 2 * (3 + 2) + 5  # 2 envs x (3 ratio-1 rows + 2 low-ratio rows; none at 1 env) + 5 variants
+    assert plan[2] == dict(first, unbatched=True)
+    assert len(plan) == 2 * (3 + 2) + 2  # 2 envs x (3 ratio-1 rows + 2 low-ratio rows; none at 1 env) + 2 variants
     for p in plan:
         cfg, iters = bench.e2e_config(p, bench.FULL)
         assert cfg.updates_per_iter == (p["num_envs"] if p["ratio"] == "1" else 1)
-        assert cfg.update_unroll == (cfg.updates_per_iter if p.get("unroll") else 1)
-        assert cfg.sample_ahead == bool(p.get("ahead"))
         if p.get("steady"):  # the first untimed chunk is all warm-up, the timed ones all learn
-            assert T.chunk_phase(cfg, 0, iters) == "warmup" and T.chunk_phase(cfg, iters, iters) == "learning"
+            assert train.chunk_phase(cfg, 0, iters) == "warmup" and train.chunk_phase(cfg, iters, iters) == "learning"
         else:
             assert cfg.warmup_steps < iters * cfg.num_envs  # warm-up ends inside the first untimed chunk
         assert cfg.buffer_size % cfg.num_envs == 0
@@ -128,16 +119,16 @@ def test_e2e_variant_rows_and_the_peer_ratio_reads_only_the_plain_row():
     """--e2e-variant names and configures every e2e row; ours/peer uses the plain float32 row."""
     plan = bench.e2e_plan(bench.FULL, "foda", "bf16 flat-adam")
     assert bench.e2e_name(plan[0]) == "humanoid n=16 ups=1 bf16 flat-adam"
-    assert bench.e2e_name(plan[3]) == "humanoid n=16 ups=1 steady ahead bf16 flat-adam"
+    assert bench.e2e_name(plan[1]) == "humanoid n=16 ups=1 steady bf16 flat-adam"
     for p in plan:
         cfg, _ = bench.e2e_config(p, bench.FULL)
-        assert (cfg.matmul_dtype, cfg.flat_adam, cfg.sample_ahead) == ("bfloat16", True, bool(p.get("ahead")))
+        assert (cfg.matmul_dtype, cfg.flat_adam) == ("bfloat16", True)
     base = dict(env="humanoid", num_envs=16, updates_per_step="1", method="sac")
 
     def row(value, **settings):
         return dict(section="e2e", status="ok", name=str(settings), value=value, settings={**base, **settings})
     peer = dict(section="peer", status="ok", name="brax-sac", value=1000.0)
-    rows = [row(5000.0, matmul_dtype="bfloat16"), row(4000.0, sample_ahead=True),
+    rows = [row(5000.0, matmul_dtype="bfloat16"), row(4000.0, run_vmap=False),
             row(3000.0, chunk_phase="learning"), row(1500.0, flat_adam=True), row(2000.0), peer]
     assert bench.compare_peer(rows, bench.FULL, "sac")["ratio"] == 2.0
     assert bench.compare_peer(rows[:4] + [peer], bench.FULL, "sac")["status"].startswith("not available")
@@ -146,20 +137,21 @@ def test_e2e_variant_rows_and_the_peer_ratio_reads_only_the_plain_row():
     assert e.value.code == 2
 
 
-def test_unbatched_chunk_matches_the_driver_chunk():
-    """The e2e ``unbatched`` row times the same computation as the driver's vmapped chunk."""
+def test_unbatched_chunk_matches_the_vmapped_chunk():
+    """The e2e ``unbatched`` row times the same computation as the scan loop's vmapped chunk."""
     import jax
     import numpy as np
 
-    from foda_jax import driver
     from foda_jax.agent import build
     from foda_jax.config import Config, hyper_for
+    from foda_jax.runner.programs import Programs
+    from foda_jax.runner.spec import stack_hypers
 
     cfg = Config(env="pendulum", method="sac", num_envs=4, hidden=(16, 16), batch_size=16,
                  buffer_size=256, fast_size=64, warmup_steps=16, chunk_steps=32)
     ag = build(cfg)
-    progs = driver.Programs(ag, 8, eval_episodes=1)
-    init = lambda: progs.init(jax.random.PRNGKey(3)[None], driver.stack_hypers([hyper_for("sac")]))  # noqa: E731
+    progs = Programs(ag, 8, eval_episodes=1)
+    init = lambda: progs.init(jax.random.PRNGKey(3)[None], stack_hypers([hyper_for("sac")]))  # noqa: E731
     a, ma = progs.chunk(init())
     b, mb = bench.unbatched_chunk(ag, 8)(init())
     la, lb = jax.tree_util.tree_leaves((a, ma)), jax.tree_util.tree_leaves((b, mb))
@@ -205,8 +197,6 @@ def test_profile_chunk_writes_its_report(tmp_path):
     assert rep["row"] == "pendulum n=4 ups=1" and rep["iters"] > 0 and rep["top"]
     assert all(r["count"] > 0 and r["total_ms"] >= 0 and not r["name"].startswith("$") for r in rep["top"])
     assert os.path.exists(os.path.join(out, "profile.md"))
-    assert profile_chunk.build_row(profile_chunk.parser().parse_args(
-        ["--env", "pendulum", "--num-envs", "4", "--quick", "--unroll", "--out", out]))["cfg"].update_unroll == 4
     assert profile_chunk.main(["--env", "nope", "--quick", "--out", out]) == 2
 
 
@@ -260,8 +250,8 @@ def test_only_runs_the_rows_whose_name_matches(tmp_path):
 
 def test_steady_e2e_row_times_the_learning_only_chunk():
     """An e2e ``steady`` row: one warm-up-only chunk untimed, then learning in every timed call."""
-    p = dict(env="pendulum", num_envs=4, ratio="1", ups=1.0, method="sac", unroll=4, steady=True)
+    p = dict(env="pendulum", num_envs=4, ratio="1", ups=1.0, method="sac", steady=True)
     row = bench.bench_e2e(p, bench.QUICK, 1, bench.SpecCache())
-    assert row["status"] == "ok" and row["name"] == "pendulum n=4 ups=1 unroll=4 steady", row
+    assert row["status"] == "ok" and row["name"] == "pendulum n=4 ups=1 steady", row
     assert row["settings"]["chunk_phase"] == "learning" and row["learning_in_timed_window"]
     assert row["warmup_chunk_s"] > 0 and row["value"] > 0

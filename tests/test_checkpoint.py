@@ -30,7 +30,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from foda_jax import checkpoint, cli, runinfo
+from foda_jax import cli
+from foda_jax.runner import checkpoint, runinfo
 
 STEPS = 800  # a multiple of --eval-every and --checkpoint-every, as is STEPS // 2
 BASE = ["--env", "pendulum", "--method", "foda", "--num-seeds", "2", "--hidden", "16,16",
@@ -85,7 +86,7 @@ def test_layout_keep_and_run_info(reference):
     r = checkpoint.load(reference)
     assert r.step == STEPS and r.meta["format"] == checkpoint.FORMAT
     assert r.meta["metrics"]["rows"] == 2 * STEPS // 100  # 2 runs x 10 chunks
-    assert [lab["seed"] for lab in r.spec.labels] == [0, 1] and r.spec.cfg.hidden == (16, 16)
+    assert [lab["seed"] for lab in r.run_spec.labels] == [0, 1] and r.run_spec.cfg.hidden == (16, 16)
     assert int(np.asarray(r.state.step)[0]) == STEPS and r.state.replay.data.obs.shape == (2, 1000, 3)
     info = json.loads(read(reference / runinfo.FILENAME))
     for k in ("config", "labels", "packages", "devices", "git_commit", "argv", "time"):
@@ -203,14 +204,24 @@ def test_injected_nan_stops_and_keeps_last_good(tmp_path, capsys):
 
 
 def test_memory_estimate_refuses_huge_obs():
-    from foda_jax import driver
     from foda_jax.config import Config, ConfigError
     from foda_jax.envs.base import EnvSpec
+    from foda_jax.runner.memory import check_memory
 
     huge = EnvSpec("huge", 100_000, 1, 10, reset=None, step=None)  # 1.2 MB per transition
     with pytest.raises(ConfigError, match=r"replay buffers need .* lower --buffer-size"):
-        driver.check_memory(Config(buffer_size=1_000_000, fast_size=10), 4, huge)
-    assert driver.check_memory(Config(buffer_size=1000, fast_size=10), 1, huge) > 0
+        check_memory(Config(buffer_size=1_000_000, fast_size=10), 4, huge)
+    assert check_memory(Config(buffer_size=1000, fast_size=10), 1, huge) > 0
+
+
+def test_config_of_a_removed_field_loads_only_at_the_value_that_ran_as_now():
+    from foda_jax.runner.runinfo import config_dict
+    from foda_jax.config import Config
+
+    saved = {**config_dict(Config()), "update_unroll": 1, "sample_ahead": False}
+    assert checkpoint.config_from_dict(saved) == Config()
+    with pytest.raises(checkpoint.CheckpointError, match="fields this foda_jax does not know: update_unroll"):
+        checkpoint.config_from_dict({**saved, "update_unroll": 4})
 
 
 def test_zero_size_leaf_survives_save_and_resume(tmp_path, monkeypatch):

@@ -84,8 +84,9 @@ def in_process_cases(run_dir, tmp):
         ("eval0", ["--eval-every=0"] + fresh, "--eval-every must be positive"),
         ("keep0", ["--keep=0"] + fresh, "--keep must be >= 1"),
         ("workers", ["--host-workers=-1"] + fresh, "--host-workers must be >= 0"),
-        ("unroll0", ["--update-unroll=0"] + fresh, "update_unroll must be >= 1, got 0"),
-        ("unroll-", ["--update-unroll=-3"] + fresh, "update_unroll must be >= 1, got -3"),
+        ("seeds0", ["--num-seeds=0"] + fresh, "--num-seeds must be positive, got 0"),
+        ("per-mixed", ["--method=sac,per"] + fresh, "method 'per' changes sampling"),
+        ("duplicate", ["--method=sac,sac"] + fresh, "duplicate methods in sac,sac"),
         ("existing", BASE + ["--steps", "200", "--run-dir", str(run_dir)], "already holds a run"),
         ("missing", ["--resume", str(tmp / "nowhere")], "does not exist"),
         ("foreign", ["--resume", str(foreign)], "no readable foda_jax metadata"),
@@ -146,29 +147,21 @@ def test_complete_run_resumes_to_nothing(run_dir, capsys):
     assert snapshot(run_dir) == before
 
 
-def test_resume_may_change_update_unroll(run_dir, capsys):
-    """--update-unroll changes speed, not results: a resume accepts it (a bad value still exits 2)."""
-    before = snapshot(run_dir)
-    assert cli.main(["--resume", str(run_dir), "--update-unroll", "4", "--no-progress"]) == 0
-    assert "nothing to do" in capsys.readouterr().out
-    check("unroll-resume", cli.main(["--resume", str(run_dir), "--update-unroll", "0", "--no-progress"]),
-          capsys.readouterr().err, "update_unroll must be >= 1, got 0")
-    assert cli.main(["--resume", str(run_dir), "--sample-ahead", "--no-progress"]) == 0  # speed only, too
-    assert "nothing to do" in capsys.readouterr().out
-    assert snapshot(run_dir) == before
-
-
 @pytest.mark.parametrize("backend, flags, flat", [("gpu", [], True), ("gpu", ["--no-flat-adam"], False),
                                                    ("cpu", [], False), ("cpu", ["--flat-adam"], True)])
 def test_flat_adam_is_on_by_default_on_a_gpu_only(monkeypatch, backend, flags, flat):
-    monkeypatch.setattr(cli.jax, "default_backend", lambda: backend)
+    import jax
+
+    monkeypatch.setattr(jax, "default_backend", lambda: backend)
     assert cli.config_from_args(cli.parser().parse_args(BASE + flags)).flat_adam is flat
 
 
 def test_resume_on_a_gpu_keeps_the_saved_flat_adam(run_dir, capsys, monkeypatch):
     """A run made on the CPU (per-leaf Adam) resumes on a GPU as it was made, and refuses --flat-adam."""
     before = snapshot(run_dir)
-    monkeypatch.setattr(cli.jax, "default_backend", lambda: "gpu")
+    import jax
+
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
     for flags in ([], ["--no-flat-adam"]):
         assert cli.main(["--resume", str(run_dir), "--no-progress"] + flags) == 0
         assert "nothing to do" in capsys.readouterr().out
@@ -180,7 +173,7 @@ def test_resume_on_a_gpu_keeps_the_saved_flat_adam(run_dir, capsys, monkeypatch)
 def test_compile_cache_flag(tmp_path):
     import jax
 
-    from foda_jax import compile_cache
+    from foda_jax.runner import compile_cache
 
     before = jax.config.jax_compilation_cache_dir
     try:

@@ -1,4 +1,4 @@
-"""experiments.compare / plot / sensitivity end to end on the pure-JAX pendulum (tiny sizes).
+"""foda_jax.compare (``python -m experiments.compare``) / plot / sensitivity end to end on the pure-JAX pendulum (tiny sizes).
 
 One shared program runs sac and foda x 2 seeds; it is stopped by --max-minutes
 after its first chunk and finished by --resume. Its sac runs must equal a run
@@ -24,10 +24,11 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from experiments import compare, plot, sensitivity
+from experiments import plot, sensitivity
+from foda_jax import compare, flags
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-TINY = ["--suite=builtin", "--seeds=2", "--steps=400", "--hidden=16,16", "--batch-size=16",
+TINY = ["--suite=builtin", "--num-seeds=2", "--steps=400", "--hidden=16,16", "--batch-size=16",
         "--buffer-size=2000", "--warmup=100", "--chunk-steps=100", "--eval-every=200",
         "--eval-episodes=2", "--checkpoint-every=200", "--no-progress", "--bootstrap-reps=200"]
 COMPARED = ["train_return", "critic_loss", "actor_loss", "alpha", "q_mean", "entropy", "eval_return"]
@@ -50,7 +51,7 @@ def _cli(argv, module="experiments.compare"):
 
 def _final_state(out: str):
     """The run-stacked TrainState saved at the end of ``out``'s pendulum task."""
-    from foda_jax import checkpoint
+    from foda_jax.runner import checkpoint
 
     return checkpoint.load(os.path.join(out, "pendulum")).state
 
@@ -59,7 +60,7 @@ def _final_state(out: str):
 def shared(tmp_path_factory):
     """sac,foda x 2 seeds in one program: paused after one chunk, then resumed to the end."""
     out = str(tmp_path_factory.mktemp("compare"))
-    argv = TINY + ["--methods=sac,foda", f"--out={out}"]
+    argv = TINY + ["--method=sac,foda", f"--run-dir={out}"]
     code_paused, log_paused = _cli(argv + ["--max-minutes=0.0001"])
     with open(os.path.join(out, "pendulum", "metrics.csv")) as f:
         rows_paused = sum(1 for _ in f) - 1
@@ -73,7 +74,7 @@ def shared(tmp_path_factory):
 def alone(tmp_path_factory):
     """sac alone (no auxiliary learners compiled in), same 2 seeds, uninterrupted."""
     out = str(tmp_path_factory.mktemp("alone"))
-    code, log = _cli(TINY + ["--methods=sac", f"--out={out}", "--no-plots"])
+    code, log = _cli(TINY + ["--method=sac", f"--run-dir={out}", "--no-plots"])
     assert code == 0, log[-3000:]
     return dict(out=out)
 
@@ -141,26 +142,26 @@ def test_plot_redraws_from_csvs(shared):
 
 def test_refuses_to_overwrite_or_change(shared):
     """Rerunning into a results dir needs --resume; --resume with other settings is refused."""
-    argv = TINY + ["--methods=sac,foda", f"--out={shared['out']}"]
+    argv = TINY + ["--method=sac,foda", f"--run-dir={shared['out']}"]
     assert compare.main(argv) == 2
     assert compare.main(argv + ["--resume", "--hidden=8,8"]) == 2
-    assert compare.main(argv[:1] + ["--seeds=3"] + argv[2:] + ["--resume"]) == 2
+    assert compare.main(argv[:1] + ["--num-seeds=3"] + argv[2:] + ["--resume"]) == 2
 
 
 def test_finished_task_is_skipped(shared, capsys):
     """A finished task is not rerun by --resume (the plots are redrawn)."""
-    assert compare.main(TINY + ["--methods=sac,foda", f"--out={shared['out']}", "--resume"]) == 0
+    assert compare.main(TINY + ["--method=sac,foda", f"--run-dir={shared['out']}", "--resume"]) == 0
     assert "finished earlier; skipped" in capsys.readouterr().out
 
 
 def test_sensitivity_grid():
     """The eta0 sweep: foda only, every eta0 x seed a run of one program, its own CSV name."""
-    args = sensitivity.parser().parse_args(["--tasks=pendulum", "--eta0=5,15", "--seeds=2", "--steps=100",
+    args = sensitivity.parser().parse_args(["--tasks=pendulum", "--eta0=5,15", "--num-seeds=2", "--steps=100",
                                             "--suite=builtin", "--hidden=8"])
-    args.methods = ["foda"]
-    tasks, methods, eta0s = compare.resolve(args, sweep_eta0=True)
+    args.method = ["foda"]
+    tasks, methods, sweep = compare.resolve(args, sweep_eta0=True)
     cfg = compare.task_config(args, tasks[0], methods)
-    spec = compare.make_spec(cfg, methods, eta0s, [0, 1], args.lfiw_temp, sweep_eta0=True)
+    spec = flags.grid(args, cfg, methods, variants=True, sweep_eta0=sweep)
     assert [(lab["eta0"], lab["seed"]) for lab in spec.labels] == [(5.0, 0), (5.0, 1), (15.0, 0), (15.0, 1)]
     assert [compare.run_stem(lab) for lab in spec.labels][:2] == ["foda_eta0-5_seed0", "foda_eta0-5_seed1"]
     np.testing.assert_allclose(spec.hypers.inv_eta0, [0.2, 0.2, 1 / 15, 1 / 15], rtol=1e-6)
@@ -176,9 +177,9 @@ def test_plot_merges_results_dirs(shared, alone, tmp_path):
     assert os.path.getsize(os.path.join(out, "learning_curves.png")) > 0
 
 
-def test_resume_accepts_older_results_and_speed_only_changes(shared, tmp_path, capsys):
-    """A results dir saved before a Config field existed still resumes (the field at its
-    default), and --update-unroll (speed only) may change on --resume; a real change may not."""
+def test_resume_accepts_older_results(shared, tmp_path, capsys):
+    """A results dir saved without a Config field (the field at its default) or with a removed
+    one at the value that runs as now still resumes; a real change is refused."""
     import json
     import shutil
 
@@ -187,12 +188,12 @@ def test_resume_accepts_older_results_and_speed_only_changes(shared, tmp_path, c
     meta = os.path.join(out, "pendulum", "task.json")
     with open(meta) as f:
         identity = json.load(f)
-    for field in ("matmul_dtype", "update_unroll"):  # as written before session 6
-        del identity["config"][field]
+    del identity["config"]["matmul_dtype"]
+    identity["config"].update(update_unroll=1, sample_ahead=False)
     with open(meta, "w") as f:
         json.dump(identity, f)
-    argv = TINY + ["--methods=sac,foda", f"--out={out}", "--resume", "--no-plots"]
-    assert compare.main(argv + ["--update-unroll=2"]) == 0
+    argv = TINY + ["--method=sac,foda", f"--run-dir={out}", "--resume", "--no-plots"]
+    assert compare.main(argv) == 0
     assert "finished earlier; skipped" in capsys.readouterr().out
     assert compare.main(argv + ["--matmul-dtype=bfloat16"]) == 2
     cap = capsys.readouterr()
@@ -204,12 +205,10 @@ def test_resume_keeps_the_saved_flat_adam_whatever_the_backend(shared, tmp_path,
     unless --flat-adam asks for the other layout (refused)."""
     import shutil
 
-    from foda_jax import cli
-
     out = str(tmp_path / "cpu_made")
     shutil.copytree(shared["out"], out)
-    monkeypatch.setattr(cli.jax, "default_backend", lambda: "gpu")
-    argv = TINY + ["--methods=sac,foda", f"--out={out}", "--resume", "--no-plots"]
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    argv = TINY + ["--method=sac,foda", f"--run-dir={out}", "--resume", "--no-plots"]
     assert compare.main(argv) == 0
     assert "finished earlier; skipped" in capsys.readouterr().out
     assert compare.main(argv + ["--flat-adam"]) == 2

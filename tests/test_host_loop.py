@@ -1,9 +1,9 @@
-"""foda_jax.host_loop: host-stepped envs feeding the jitted, run-vmapped learning.
+"""foda_jax.runner.host_loop: host-stepped envs feeding the jitted, run-vmapped learning.
 
 * MetaWorld ``reach`` (skipped without metaworld): the adapter steps, reports
   success, and the host loop trains 2 runs (one host env each) with finite losses.
 * pendulum stepped "on the host" (a jitted env behind the host-env interface)
-  trains exactly like the pure-JAX scan of ``foda_jax.driver``.
+  trains exactly like the pure-JAX scan of ``foda_jax.runner.loop``.
 """
 from __future__ import annotations
 
@@ -14,9 +14,10 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from foda_jax import driver, host_loop
 from foda_jax.config import Config, hyper_for
 from foda_jax.envs import make, wrapper
+from foda_jax.runner import host_loop, loop
+from foda_jax.runner.spec import RunSpec, stack_hypers
 
 SMALL = dict(hidden=(16, 16), batch_size=16, buffer_size=1000, fast_size=100, eval_episodes=1)
 
@@ -24,7 +25,7 @@ SMALL = dict(hidden=(16, 16), batch_size=16, buffer_size=1000, fast_size=100, ev
 def _spec(cfg: Config, methods, seeds):
     labels = [{"method": m, "seed": s} for m in methods for s in seeds]
     keys = jax.vmap(jax.random.PRNGKey)(np.array([lab["seed"] for lab in labels]))
-    return driver.RunSpec(cfg, labels, driver.stack_hypers([hyper_for(lab["method"]) for lab in labels]), keys)
+    return RunSpec(cfg, labels, stack_hypers([hyper_for(lab["method"]) for lab in labels]), keys)
 
 
 def test_metaworld_reach_steps_with_success():
@@ -103,11 +104,11 @@ class JaxHostEnv:
 
 
 def test_host_loop_matches_scan(tmp_path):
-    """pendulum via the host loop == the driver's scan (same keys, same env episodes)."""
+    """pendulum via the host loop == the scan loop (same keys, same env episodes)."""
     cfg = Config(env="pendulum", method="sac", total_steps=200, warmup_steps=100, chunk_steps=100, **SMALL)
     spec = _spec(cfg, ["sac"], [3])
     penv = make("pendulum")
-    a = driver.run(spec, str(tmp_path / "scan"), eval_every=10**9, progress=False, log=lambda *_: None)
+    a = loop.run(spec, str(tmp_path / "scan"), eval_every=10**9, progress=False, log=lambda *_: None)
     b = host_loop.run(spec, str(tmp_path / "host"), eval_every=10**9, progress=False, log=lambda *_: None,
                       env_factory=lambda r, lab, n, L: JaxHostEnv(penv, n, spec.keys[r]),
                       eval_env_factory=lambda r, lab, n, L: JaxHostEnv(penv, n, spec.keys[r]))
@@ -137,7 +138,7 @@ def test_worker_envs_step_like_local_envs_across_episode_ends():
     """WorkerEnvs (2 processes, 3 envs) == LocalEnvs over 505 random steps, through a reset at 500."""
     pytest.importorskip("metaworld")
     from foda_jax.envs.metaworld_env import HostVecEnv
-    from foda_jax.host_workers import LocalEnvs, WorkerEnvs
+    from foda_jax.runner.workers import LocalEnvs, WorkerEnvs
 
     recipes = [(HostVecEnv, ("reach", 1, seed)) for seed in (0, 1, 2)]
     local, workers = LocalEnvs([c(*a) for c, a in recipes]), WorkerEnvs(recipes, workers=2)
@@ -162,7 +163,7 @@ def _broken_env(message):
 
 def test_a_worker_error_comes_back_with_its_message():
     """An env that fails to build in a worker raises RuntimeError naming the worker and the error."""
-    from foda_jax.host_workers import WorkerEnvs
+    from foda_jax.runner.workers import WorkerEnvs
 
     with pytest.raises(RuntimeError, match=r"host worker 0 \(envs \[0\]\): ValueError: no such task"):
         WorkerEnvs([(_broken_env, ("no such task",))], workers=1)

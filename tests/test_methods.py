@@ -9,8 +9,7 @@ from scipy import stats
 
 from conftest import tiny
 from foda_jax import networks, replay
-from foda_jax import train as T
-from foda_jax import weighting as W
+from foda_jax import train, weighting
 from foda_jax.agent import build
 from foda_jax.config import LEARNERS, METHODS, hyper_for
 from foda_jax.envs.base import EnvSpec
@@ -19,8 +18,8 @@ from foda_jax.envs.base import EnvSpec
 def _filled_state(cfg, steps, seed=0):
     """A TrainState whose buffer holds ``steps`` iterations of random-action data."""
     ag = build(cfg)
-    st = T.init_state(ag, jax.random.PRNGKey(seed), hyper_for(cfg.method))
-    upd = jax.jit(lambda s: T.update(ag, s))
+    st = train.init_state(ag, jax.random.PRNGKey(seed), hyper_for(cfg.method))
+    upd = jax.jit(lambda s: train.update(ag, s))
     for _ in range(steps):
         st, _ = upd(st)
     return ag, st
@@ -43,7 +42,7 @@ def test_delta_is_the_sum_of_one_step_advantages_along_stored_episodes():
         j = np.arange(start, i + 1)
         adv = d.reward[j] + np.where(d.terminated[j], 0.0, v_next[j]) - v_obs[j]
         explicit = adv.sum()
-        delta = float(W.foda_delta(d.ret[i], d.terminated[i], v_next[i], v(d.s0[i:i + 1])[0]))
+        delta = float(weighting.foda_delta(d.ret[i], d.terminated[i], v_next[i], v(d.s0[i:i + 1])[0]))
         np.testing.assert_allclose(delta, explicit, rtol=1e-4, atol=1e-3)
         n_checked += 1
         n_term += int(d.terminated[i])
@@ -56,12 +55,12 @@ def test_eta0_infinity_gives_exactly_the_lfiw_weights_and_f_nonnegative():
     idx = replay.sample(st.replay, jax.random.PRNGKey(1), cfg.batch_size)
     batch = replay.gather(st.replay, idx)
     key = jax.random.PRNGKey(2)
-    w_lfiw, _ = T.compute_weights(ag, st.replace(hyper=hyper_for("lfiw")), batch, idx, st.env.t, key)
-    w_inf, _ = T.compute_weights(ag, st.replace(hyper=hyper_for("foda", eta0=float("inf"))), batch, idx,
+    w_lfiw, _ = train.compute_weights(ag, st.replace(hyper=hyper_for("lfiw")), batch, idx, st.env.t, key)
+    w_inf, _ = train.compute_weights(ag, st.replace(hyper=hyper_for("foda", eta0=float("inf"))), batch, idx,
                                  st.env.t, key)
     np.testing.assert_array_equal(np.asarray(w_lfiw), np.asarray(w_inf))
     for eta0 in (0.01, 1.0, 10.0):
-        w, m = T.compute_weights(ag, st.replace(hyper=hyper_for("foda", eta0=eta0)), batch, idx,
+        w, m = train.compute_weights(ag, st.replace(hyper=hyper_for("foda", eta0=eta0)), batch, idx,
                                  st.env.t, key)
         assert float(m["f_min"]) >= 0.0 and np.all(np.asarray(w) >= 0)
 
@@ -76,7 +75,7 @@ def test_lfiw_discriminator_ranks_by_known_density_ratio():
     opt = tx.init(params)
 
     def loss(p, f, s):
-        return W.discriminator_loss(net.apply(p, f[:, :2], f[:, 2:]), net.apply(p, s[:, :2], s[:, 2:]))[0]
+        return weighting.discriminator_loss(net.apply(p, f[:, :2], f[:, 2:]), net.apply(p, s[:, :2], s[:, 2:]))[0]
 
     @jax.jit
     def step(p, o, f, s):
@@ -92,7 +91,7 @@ def test_lfiw_discriminator_ranks_by_known_density_ratio():
     logits = np.asarray(net.apply(params, jnp.asarray(x[:, :2]), jnp.asarray(x[:, 2:])))
     rho = stats.spearmanr(logits, x @ mu).correlation
     assert rho > 0.9, rho
-    om = np.asarray(W.omega(jnp.asarray(logits), 5.0))
+    om = np.asarray(weighting.omega(jnp.asarray(logits), 5.0))
     assert stats.spearmanr(om, x @ mu).correlation > 0.9
 
 
@@ -113,7 +112,7 @@ def test_value_net_learns_monte_carlo_returns_on_a_fixed_policy_chain():
     cfg = tiny(env="chain", method="foda", total_steps=3000, warmup_steps=50, gamma=gamma, tau=0.05,
                critic_lr=3e-3, hidden=(32, 32), batch_size=64, buffer_size=3000)
     ag = build(cfg, spec=_chain(n))
-    st, m = jax.jit(T.make_train(cfg, ag))(jax.random.PRNGKey(0), hyper_for("foda"))
+    st, m = jax.jit(train.make_train(cfg, ag))(jax.random.PRNGKey(0), hyper_for("foda"))
     v_loss = np.asarray(m["v_loss"])
     assert v_loss[100:300].mean() > 3 * v_loss[-300:].mean()
     v = np.asarray(ag.value.apply(st.value.params, jnp.eye(n)))
@@ -148,8 +147,8 @@ def test_every_method_trains_pendulum_with_finite_losses_in_one_program():
     hs = [hyper_for(m) for m in shared] + [hyper_for("foda", eta0=15.0)]
     hyper = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *hs)
     keys = jax.random.split(jax.random.PRNGKey(0), len(hs))
-    train = jax.jit(jax.vmap(T.make_train(cfg)))
-    st, m = train(keys, hyper)
+    train_runs = jax.jit(jax.vmap(train.make_train(cfg)))
+    st, m = train_runs(keys, hyper)
     assert np.asarray(m["w_std"]).shape == (len(hs), 300)
     assert np.all(np.asarray(st.nonfinite) == 0)
     learning = np.arange(300) >= cfg.warmup_steps  # metrics are NaN before learning starts
@@ -157,12 +156,12 @@ def test_every_method_trains_pendulum_with_finite_losses_in_one_program():
         assert np.all(np.isfinite(np.asarray(v)[:, learning])), k
     w_std = np.asarray(m["w_std"])[:, -50:].mean(1)
     assert w_std[0] == 0.0 and np.all(w_std[1:] > 0)  # sac unweighted, the others not
-    assert train._cache_size() == 1
+    assert train_runs._cache_size() == 1
 
 
 def test_per_trains_pendulum_with_finite_losses():
     cfg = tiny(method="per", total_steps=300)
-    st, m = jax.jit(T.make_train(cfg))(jax.random.PRNGKey(0), hyper_for("per"))
+    st, m = jax.jit(train.make_train(cfg))(jax.random.PRNGKey(0), hyper_for("per"))
     assert int(st.nonfinite) == 0
     for k, v in m.items():
         assert np.all(np.isfinite(np.asarray(v)[cfg.warmup_steps:])), k
@@ -177,28 +176,28 @@ def test_foda_learn_step_matches_a_reference_with_separate_forwards():
 
     cfg = tiny(method="foda", warmup_steps=0, buffer_size=512, fast_size=64)
     ag = build(cfg)
-    st0 = T.init_state(ag, jax.random.PRNGKey(0), hyper_for("foda", 10.0, 5.0, "paper"))
+    st0 = train.init_state(ag, jax.random.PRNGKey(0), hyper_for("foda", 10.0, 5.0, "paper"))
     st0 = st0.replace(replay=bench.fill_replay(st0.replay, jax.random.PRNGKey(1), 200))
-    st1, m = jax.jit(lambda s: T.learn(ag, s, s.env.t))(st0)
+    st1, m = jax.jit(lambda s: train.learn(ag, s, s.env.t))(st0)
 
     @jax.jit
     def reference(st):
         h = st.hyper
         _, k_s, _, k_t, k_a, _ = jax.random.split(st.key, 6)
-        idx, fidx = T._sample(ag, st, k_s)
+        idx, fidx = train._sample(ag, st, k_s)
         batch, fast = replay.gather(st.replay, idx), replay.gather(st.replay, fidx)
 
         def d_loss(p):
-            return W.discriminator_loss(ag.disc.apply(p, fast.obs, fast.action),
+            return weighting.discriminator_loss(ag.disc.apply(p, fast.obs, fast.action),
                                         ag.disc.apply(p, batch.obs, batch.action))
         (loss, acc), g = jax.value_and_grad(d_loss, has_aux=True)(st.disc.params)
         disc = sac.apply_grads(st.disc, g, ag.critic_tx)
-        omega = W.omega(ag.disc.apply(st.disc.params, batch.obs, batch.action), h.lfiw_temp)
+        omega = weighting.omega(ag.disc.apply(st.disc.params, batch.obs, batch.action), h.lfiw_temp)
         v = lambda o: ag.value.apply(st.value.params, o)  # noqa: E731
-        delta = W.foda_delta(batch.ret, batch.terminated, v(batch.next_obs), v(batch.s0))
-        f, eta = W.foda_factor_paper(delta, h.inv_eta0)
+        delta = weighting.foda_delta(batch.ret, batch.terminated, v(batch.next_obs), v(batch.s0))
+        f, eta = weighting.foda_factor_paper(delta, h.inv_eta0)
         w = omega * f
-        critic = T._sac_step(ag, st, batch, w, (k_t, k_a))[0].critic
+        critic = train._sac_step(ag, st, batch, w, (k_t, k_a))[0].critic
         ref = dict(disc_loss=loss, disc_acc=acc, eta=eta, delta_mean=jnp.mean(delta), f_min=jnp.min(f),
                    w_mean=jnp.mean(w), w_std=jnp.std(w), w_max=jnp.max(w))
         return disc, critic, ref

@@ -97,7 +97,7 @@ def test_flat_adam_matches_per_leaf_adam():
     import dataclasses
 
     from experiments import bench
-    from foda_jax import train as T
+    from foda_jax import train
     from foda_jax.agent import build
     from foda_jax.config import Config, hyper_for
 
@@ -106,9 +106,9 @@ def test_flat_adam_matches_per_leaf_adam():
     hyper, out = hyper_for("foda", 10.0, 5.0, "paper"), []
     for flat in (False, True):
         ag = build(dataclasses.replace(base, flat_adam=flat))
-        st0 = T.init_state(ag, jax.random.PRNGKey(0), hyper)
+        st0 = train.init_state(ag, jax.random.PRNGKey(0), hyper)
         st0 = st0.replace(replay=bench.fill_replay(st0.replay, jax.random.PRNGKey(1), 200))
-        out.append(jax.jit(lambda s, ag=ag: T.learn(ag, s, s.env.t)[0])(st0))
+        out.append(jax.jit(lambda s, ag=ag: train.learn(ag, s, s.env.t)[0])(st0))
     leaves = lambda st, name: jax.tree_util.tree_leaves(getattr(st, name).params)  # noqa: E731
     for name in ("actor", "critic", "disc", "value"):
         moved = max(float(jnp.max(jnp.abs(x - y))) for x, y in zip(leaves(out[0], name), leaves(st0, name)))
@@ -124,7 +124,7 @@ def test_bf16_matmuls_keep_float32_state_and_track_float32():
     import dataclasses
 
     from experiments import bench
-    from foda_jax import train as T
+    from foda_jax import train
     from foda_jax.agent import build
     from foda_jax.config import Config, ConfigError, hyper_for
 
@@ -133,9 +133,9 @@ def test_bf16_matmuls_keep_float32_state_and_track_float32():
     hyper, out, metrics = hyper_for("foda", 10.0, 5.0, "paper"), [], []
     for dt in ("float32", "bfloat16"):
         ag = build(dataclasses.replace(base, matmul_dtype=dt))
-        st0 = T.init_state(ag, jax.random.PRNGKey(0), hyper)
+        st0 = train.init_state(ag, jax.random.PRNGKey(0), hyper)
         st0 = st0.replace(replay=bench.fill_replay(st0.replay, jax.random.PRNGKey(1), 200))
-        st, m = jax.jit(lambda s, ag=ag: T.learn(ag, s, s.env.t))(st0)
+        st, m = jax.jit(lambda s, ag=ag: train.learn(ag, s, s.env.t))(st0)
         out.append(st)
         metrics.append(m)
     for leaf in jax.tree_util.tree_leaves(out[1]):

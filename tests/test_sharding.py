@@ -1,11 +1,11 @@
-"""Run-axis sharding over devices and hosts (foda_jax.sharding, docs/scaling.md).
+"""Run-axis sharding over devices and hosts (foda_jax.runner.sharding, docs/scaling.md).
 
 The device checks need several devices, which on CPU means
 ``XLA_FLAGS=--xla_force_host_platform_device_count=4`` before JAX starts, so
 they run in a subprocess: this file executed as a script (``_child``). It
 trains 8 runs (sac and foda x 4 seeds, one program) for 200 env steps in two
-100-step chunks, on 1 device (driver.Programs) and on 4 devices
-(ShardedPrograms), and reports one JSON line that the test asserts on:
+100-step chunks, on 1 device (``Programs`` without a mesh) and on 4 devices
+(``Programs`` on a 4-device mesh), and reports one JSON line that the test asserts on:
 
 * every output leaf stays split over the 4 devices (2 runs each) and the
   compiled chunk has no cross-device collective;
@@ -17,7 +17,7 @@ trains 8 runs (sac and foda x 4 seeds, one program) for 200 env steps in two
   to / loaded from a .npz, resumes on 1 device and continues like the
   1-device run (and bit-identically to what the 4-device run does with that
   saved state when it is put back on 4 devices);
-* driver.run with the sharded programs (the --devices wiring) reproduces the
+* the scan loop with the sharded programs (the --devices wiring) reproduces the
   manual sharded chunks bit for bit.
 
 The subprocess does not use ``--xla_backend_optimization_level=0`` (set by
@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import socket
 import subprocess
 import sys
@@ -44,11 +45,23 @@ import pytest
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CHILD_XLA_FLAGS = "--xla_backend_optimization_level=1 --xla_llvm_disable_expensive_passes=true"
 METHODS, SEEDS, CHUNK = ("sac", "foda"), 4, 100
+# Cross-device HLO ops; a run-sharded program must contain none of them.
+COLLECTIVE_OPS = ("all-reduce", "all-gather", "reduce-scatter", "all-to-all", "ragged-all-to-all",
+                  "collective-permute", "collective-broadcast")
+_COLLECTIVE_RE = re.compile(r"\b(" + "|".join(re.escape(op) for op in COLLECTIVE_OPS) + r")(-start)?\(")
+
+
+def collectives(compiled_text: str) -> dict:
+    """Count of every cross-device collective op in an HLO text (empty: runs stay independent)."""
+    out: dict = {}
+    for m in _COLLECTIVE_RE.finditer(compiled_text):
+        out[m.group(1)] = out.get(m.group(1), 0) + 1
+    return out
 
 
 # --- in-process checks (one device) -----------------------------------------------
 def test_parse_devices():
-    from foda_jax.sharding import parse_devices
+    from foda_jax.runner.sharding import parse_devices
 
     assert parse_devices("all") is None and parse_devices(None) is None
     assert parse_devices("3") == 3 and parse_devices(2) == 2
@@ -60,36 +73,35 @@ def test_parse_devices():
 def test_one_device_resolution_and_errors():
     import jax
 
-    from foda_jax import sharding as S
+    from foda_jax.runner import sharding
 
-    assert len(S.resolve_devices("all", 7)) == 1 == len(S.resolve_devices(1, 6))
+    assert len(sharding.resolve_devices("all", 7)) == 1 == len(sharding.resolve_devices(1, 6))
     with pytest.raises(ValueError, match="more devices than this host has"):
-        S.resolve_devices(jax.local_device_count() + 1, 8)
-    msg = str(S.divisibility_error(8, 3))
+        sharding.resolve_devices(jax.local_device_count() + 1, 8)
+    msg = str(sharding.divisibility_error(8, 3))
     assert "\n" not in msg and msg.startswith("8 runs do not divide over 3 devices") and "1, 2, 4, 8" in msg
     with pytest.raises(ValueError, match="leading run axis"):
-        S.shard_runs({"x": np.float32(1.0)}, S.run_mesh(1))
+        sharding.shard_runs({"x": np.float32(1.0)}, sharding.run_mesh(1))
 
 
 def test_host_slices_cover_runs_contiguously(monkeypatch):
-    from foda_jax import sharding as S
+    from foda_jax.runner import sharding
 
     for key in ("JAX_PROCESS_ID", "JAX_NUM_PROCESSES"):
         monkeypatch.delenv(key, raising=False)
-    slices = [S.host_slice(12, i, 3) for i in range(3)]
+    slices = [sharding.host_slice(12, i, 3) for i in range(3)]
     assert [(s.start, s.stop) for s in slices] == [(0, 4), (4, 8), (8, 12)]
-    assert slices[1].suffix == "host1-of-3" and S.host_slice(5, 0, 1).suffix == ""
-    assert S.host_run_dir("runs/x", slices[2]) == os.path.join("runs/x", "host2-of-3")
-    assert S.host_run_dir("runs/x") == "runs/x" and S.host_index_count() == (0, 1)  # alone
+    assert sharding.host_run_dir("runs/x", slices[2]) == os.path.join("runs/x", "host2-of-3")
+    assert sharding.host_run_dir("runs/x") == "runs/x" and sharding.host_index_count() == (0, 1)  # alone
     env = {"JAX_PROCESS_ID": "2", "JAX_NUM_PROCESSES": "3"}
-    assert S.host_index_count(env) == (2, 3)
+    assert sharding.host_index_count(env) == (2, 3)
     monkeypatch.setenv("JAX_PROCESS_ID", "1")
     monkeypatch.setenv("JAX_NUM_PROCESSES", "3")
-    assert S.host_slice(12) == slices[1] and S.host_run_dir("r") == os.path.join("r", "host1-of-3")
+    assert sharding.host_slice(12) == slices[1] and sharding.host_run_dir("r") == os.path.join("r", "host1-of-3")
     with pytest.raises(ValueError, match="must be in"):
-        S.host_index_count({"JAX_PROCESS_ID": "3", "JAX_NUM_PROCESSES": "3"})
+        sharding.host_index_count({"JAX_PROCESS_ID": "3", "JAX_NUM_PROCESSES": "3"})
     with pytest.raises(ValueError, match="12 runs do not divide over 5 hosts"):
-        S.host_slice(12, 0, 5)
+        sharding.host_slice(12, 0, 5)
 
 
 def test_host_spec_takes_its_runs():
@@ -97,32 +109,22 @@ def test_host_spec_takes_its_runs():
     import jax.numpy as jnp
 
     from conftest import tiny
-    from foda_jax import driver, sharding as S
     from foda_jax.config import hyper_for
+    from foda_jax.runner import sharding
+    from foda_jax.runner.spec import RunSpec, stack_hypers
 
     labels = [{"method": m, "seed": s} for m in ("sac", "foda") for s in range(2)]
-    hypers = driver.stack_hypers([hyper_for(lab["method"]) for lab in labels])
+    hypers = stack_hypers([hyper_for(lab["method"]) for lab in labels])
     keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(4))
-    spec = driver.RunSpec(tiny(), labels, hypers, keys)
-    assert S.host_spec(spec) is spec
-    part = S.host_spec(spec, S.host_slice(4, 1, 2))
+    spec = RunSpec(tiny(), labels, hypers, keys)
+    assert sharding.host_spec(spec) is spec
+    part = sharding.host_spec(spec, sharding.host_slice(4, 1, 2))
     assert part.labels == labels[2:] and part.num_runs == 2
     np.testing.assert_array_equal(part.keys, keys[2:])
     np.testing.assert_array_equal(part.hypers.inv_eta0, hypers.inv_eta0[2:])
 
 
-def test_distributed_only_when_asked():
-    from foda_jax import sharding as S
-
-    assert S.maybe_initialize_distributed(env={}) is False
-    assert S.maybe_initialize_distributed(False, env={"JAX_COORDINATOR_ADDRESS": "h:1"}) is False
-    with pytest.raises(ValueError, match="JAX_NUM_PROCESSES must be an integer"):
-        S.maybe_initialize_distributed(env={"JAX_COORDINATOR_ADDRESS": "h:1", "JAX_NUM_PROCESSES": "x"})
-
-
 def test_collectives_parser():
-    from foda_jax.sharding import collectives
-
     text = ("%a = f32[2] add(f32[2] %x, f32[2] %y)\n%all-reduce.1 = f32[] all-reduce(f32[] %z)\n"
             "%ag = f32[8] all-gather-start(f32[2] %p)\n%cp = f32[2] collective-permute(f32[2] %q)")
     assert collectives(text) == {"all-reduce": 1, "all-gather": 1, "collective-permute": 1}
@@ -208,17 +210,17 @@ def _setup():
     import jax
     import jax.numpy as jnp
 
-    from foda_jax import driver
     from foda_jax.agent import build
     from foda_jax.config import LEARNERS, Config, hyper_for
+    from foda_jax.runner.spec import RunSpec, stack_hypers
 
     cfg = Config(env="pendulum", method="foda", learners=LEARNERS["foda"], total_steps=2 * CHUNK,
                  warmup_steps=50, hidden=(16, 16), batch_size=16, buffer_size=2000, fast_size=200,
                  chunk_steps=CHUNK, eval_episodes=2)
     labels = [{"method": m, "seed": s} for m in METHODS for s in range(SEEDS)]
-    hypers = driver.stack_hypers([hyper_for(lab["method"]) for lab in labels])
+    hypers = stack_hypers([hyper_for(lab["method"]) for lab in labels])
     keys = jax.vmap(jax.random.PRNGKey)(jnp.asarray([lab["seed"] for lab in labels]))
-    return build(cfg), driver.RunSpec(cfg, labels, hypers, keys)
+    return build(cfg), RunSpec(cfg, labels, hypers, keys)
 
 
 def _compare(a, b) -> dict:
@@ -262,7 +264,9 @@ def _sharding_facts(tree, progs) -> dict:
     import jax
 
     leaves = jax.tree_util.tree_leaves(tree)
-    ok = all(x.sharding.is_equivalent_to(progs.sharding, x.ndim) and
+    from foda_jax.runner import sharding
+
+    ok = all(x.sharding.is_equivalent_to(sharding.run_sharding(progs.mesh), x.ndim) and
              len({s.device for s in x.addressable_shards}) == progs.num_devices for x in leaves)
     rows = sorted({s.data.shape[0] for x in leaves for s in x.addressable_shards})
     return {"all_sharded": bool(ok), "shard_rows": rows}
@@ -272,20 +276,21 @@ def _child(tmp: str) -> dict:
     """4 devices vs 1, resume on 1 from a 4-device save, the driver loop; returns the facts."""
     import jax
 
-    from foda_jax import driver, sharding as S
+    from foda_jax.runner import sharding
+    from foda_jax.runner.programs import Programs
 
     ag, spec = _setup()
-    one = driver.Programs(ag, CHUNK, spec.cfg.eval_episodes)
+    one = Programs(ag, CHUNK, spec.cfg.eval_episodes)
     s1a, _ = one.chunk(one.init(spec.keys, spec.hypers))
     s1b, _ = one.chunk(s1a)
-    four = S.ShardedPrograms(ag, CHUNK, spec.cfg.eval_episodes, devices=4, num_runs=spec.num_runs)
+    four = Programs(ag, CHUNK, spec.cfg.eval_episodes, sharding.run_mesh(sharding.resolve_devices(4, spec.num_runs)))
     s4 = four.init(spec.keys, spec.hypers)
     hlo = four.chunk.lower(s4).compile().as_text()
     s4a, m4a = four.chunk(s4)
     facts = _sharding_facts((s4a, m4a), four)
-    host4a = S.unshard(s4a)  # what a checkpoint stores
+    host4a = sharding.unshard(s4a)  # what a checkpoint stores
     saved = _npz_roundtrip(host4a, os.path.join(tmp, "state.npz"))
-    back = S.shard_runs(saved, four.mesh)  # restored onto 4 devices again
+    back = sharding.shard_runs(saved, four.mesh)  # restored onto 4 devices again
     roundtrip_exact, resharded_exact = _exact(saved, host4a), _exact(back, s4a)
     s4b, _ = four.chunk(s4a)
     r4b, _ = four.chunk(back)
@@ -293,32 +298,30 @@ def _child(tmp: str) -> dict:
     ekeys = jax.random.split(jax.random.PRNGKey(7), spec.num_runs)
     ev4, ev1 = four.evaluate(s4b.actor.params, ekeys), one.evaluate(s1b.actor.params, ekeys)
     try:
-        S.ShardedPrograms(ag, CHUNK, 2, devices=3, num_runs=spec.num_runs)
+        sharding.resolve_devices(3, spec.num_runs)
         bad = ""
     except ValueError as e:
         bad = str(e)
-    return {"devices": jax.device_count(), "collectives": S.collectives(hlo), **facts,
+    return {"devices": jax.device_count(), "collectives": collectives(hlo), **facts,
             "nonfinite": np.asarray(s4b.nonfinite).tolist(),
             "sharded_vs_one": _compare(s4b, s1b), "resumed_vs_one": _compare(r1b, s1b),
             "resumed_vs_sharded": _compare(r1b, s4b), "npz_roundtrip_exact": roundtrip_exact,
             "resharded_back_exact": resharded_exact and _exact(r4b, s4b),
             "eval_max_abs": float(np.max(np.abs(np.asarray(ev4) - np.asarray(ev1)))),
-            "bad_devices_error": bad, "all_picks": {str(n): len(S.resolve_devices("all", n)) for n in (8, 6, 5)},
+            "bad_devices_error": bad, "all_picks": {str(n): len(sharding.resolve_devices("all", n)) for n in (8, 6, 5)},
             "driver_exact": _driver_matches(four, spec, s4b, tmp)}
 
 
 def _driver_matches(four, spec, want, tmp: str) -> bool:
-    """driver.run with ``four`` as its programs (what --devices wires) ends in state ``want``."""
-    from foda_jax import driver, sharding
+    """The scan loop with ``four`` as its programs (what --devices wires) ends in state ``want``."""
+    from foda_jax.runner import loop
 
-    # driver.run builds driver.Programs (before the --devices patch) or sharding.ShardedPrograms
-    # (after it): both names give ``four``, so its compiled programs are reused
-    orig = driver.Programs, sharding.ShardedPrograms
-    driver.Programs = sharding.ShardedPrograms = lambda *a, **k: four
+    orig = loop.Programs  # the loop's Programs gives ``four``, so its compiled programs are reused
+    loop.Programs = lambda *a, **k: four
     try:
-        out = driver.run(spec, os.path.join(tmp, "run"), eval_every=CHUNK, progress=False, log=lambda *a: None)
+        out = loop.run(spec, os.path.join(tmp, "run"), eval_every=CHUNK, progress=False, log=lambda *a: None)
     finally:
-        driver.Programs, sharding.ShardedPrograms = orig
+        loop.Programs = orig
     with open(os.path.join(tmp, "run", "metrics.csv")) as f:
         rows = sum(1 for _ in f) - 1
     return _exact(out["state"], want) and rows == 2 * spec.num_runs
@@ -326,32 +329,37 @@ def _driver_matches(four, spec, want, tmp: str) -> bool:
 
 def _host(tmp: str) -> dict:
     """One process of a multi-host launch (or the single-process reference): this host's runs."""
-    from foda_jax import sharding as S
-
-    S.maybe_initialize_distributed()
     import jax
 
+    if os.environ.get("JAX_COORDINATOR_ADDRESS"):  # the jax.distributed launch
+        jax.distributed.initialize(coordinator_address=os.environ["JAX_COORDINATOR_ADDRESS"],
+                                   num_processes=int(os.environ["JAX_NUM_PROCESSES"]),
+                                   process_id=int(os.environ["JAX_PROCESS_ID"]))
+    from foda_jax.runner import sharding
+    from foda_jax.runner.programs import Programs
+
     ag, spec = _setup()
-    sl = S.host_slice(spec.num_runs)
-    mine = S.host_spec(spec, sl)
-    progs = S.ShardedPrograms(ag, CHUNK, spec.cfg.eval_episodes, num_runs=mine.num_runs)
+    sl = sharding.host_slice(spec.num_runs)
+    mine = sharding.host_spec(spec, sl)
+    progs = Programs(ag, CHUNK, spec.cfg.eval_episodes, sharding.run_mesh(sharding.resolve_devices(None, mine.num_runs)))
     st = progs.init(mine.keys, mine.hypers)
     hlo = progs.chunk.lower(st).compile().as_text()
     st, _ = progs.chunk(st)
-    host = S.unshard(st.actor.params)
+    host = sharding.unshard(st.actor.params)
     sums = np.sum([np.abs(x).reshape(mine.num_runs, -1).sum(1) for x in jax.tree_util.tree_leaves(host)], 0)
     return {"start": sl.start, "stop": sl.stop, "local_devices": progs.num_devices,
-            "global_devices": jax.device_count(), "collectives": S.collectives(hlo),
-            "run_dir": S.host_run_dir(tmp, sl), "actor_sum": sums.tolist()}
+            "global_devices": jax.device_count(), "collectives": collectives(hlo),
+            "run_dir": sharding.host_run_dir(tmp, sl), "actor_sum": sums.tolist()}
 
 
 def _host_loop(tmp: str) -> dict:
-    """foda_jax.host_loop on 4 devices and on 1 (same host envs, keys, runs); returns the facts."""
+    """foda_jax.runner.host_loop on 4 devices and on 1 (same host envs, keys, runs); returns the facts."""
     import jax
     import jax.numpy as jnp
 
-    from foda_jax import host_loop, sharding as S
     from foda_jax.envs import make
+    from foda_jax.runner import host_loop, sharding
+    from foda_jax.runner.programs import Programs
     from test_host_loop import JaxHostEnv  # this file's folder is on sys.path in script mode
 
     ag, spec = _setup()
@@ -364,8 +372,8 @@ def _host_loop(tmp: str) -> dict:
         outs[d] = out["state"]
         with open(os.path.join(tmp, f"d{d}", "metrics.csv")) as f:
             rows.append(sum(1 for _ in f) - 1)
-    progs = host_loop.HostPrograms(ag, S.run_mesh(4))
-    st = progs.init(spec.keys, spec.hypers)
+    progs = Programs(ag, mesh=sharding.run_mesh(4))
+    st = progs.host_init(spec.keys, spec.hypers)
     E, obs = spec.cfg.num_envs, jnp.zeros((spec.num_runs, spec.cfg.num_envs, penv.obs_dim))
     trans = JaxHostEnv(penv, E, spec.keys[0]).step(np.zeros((E, penv.act_dim), np.float32))[1]
     trans = host_loop.Transition(**{f: np.stack([np.asarray(trans[f], dt)] * spec.num_runs)
@@ -373,7 +381,7 @@ def _host_loop(tmp: str) -> dict:
     running_t = np.zeros((spec.num_runs, E), np.int32)
     hlo = progs.step.lower(st, trans, running_t, obs).compile().as_text()
     devs = {s.device for x in jax.tree_util.tree_leaves(outs[4]) for s in x.addressable_shards}
-    return {"collectives": S.collectives(hlo), "shard_devices": len(devs), "metrics_rows": rows,
+    return {"collectives": collectives(hlo), "shard_devices": len(devs), "metrics_rows": rows,
             "four_vs_one": _compare(outs[4], outs[1])}
 
 

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from conftest import tiny
-from foda_jax import train as T
+from foda_jax import train
 from foda_jax.agent import build
 from foda_jax.config import hyper_for
 from foda_jax.envs import builtin
@@ -21,18 +21,18 @@ def test_sac_learns_pendulum():
     cfg = tiny(method="sac", total_steps=10_000, warmup_steps=1000, hidden=(64, 64), batch_size=128,
                buffer_size=20_000, critic_lr=3e-4)
     ag = build(cfg)
-    st, _ = jax.jit(T.make_train(cfg, ag))(jax.random.PRNGKey(0), hyper_for("sac"))
-    ret = float(jax.jit(T.make_eval(ag, 10))(st.actor.params, jax.random.PRNGKey(1)))
+    st, _ = jax.jit(train.make_train(cfg, ag))(jax.random.PRNGKey(0), hyper_for("sac"))
+    ret = float(jax.jit(train.make_eval(ag, 10))(st.actor.params, jax.random.PRNGKey(1)))
     assert ret > -400, ret
 
 
 def test_seeds_differ_and_one_seed_repeats_exactly():
     cfg = tiny(method="foda", total_steps=200)
-    train = jax.jit(T.make_train(cfg))
+    run = jax.jit(train.make_train(cfg))
     h = hyper_for("foda")
-    a, ma = train(jax.random.PRNGKey(1), h)
-    b, mb = train(jax.random.PRNGKey(1), h)
-    c, mc = train(jax.random.PRNGKey(2), h)
+    a, ma = run(jax.random.PRNGKey(1), h)
+    b, mb = run(jax.random.PRNGKey(1), h)
+    c, mc = run(jax.random.PRNGKey(2), h)
     for x, y in zip(_leaves((a, ma)), _leaves((b, mb))):
         np.testing.assert_array_equal(x, y)
     pa, pc = _leaves(a.actor.params), _leaves(c.actor.params)
@@ -42,12 +42,12 @@ def test_seeds_differ_and_one_seed_repeats_exactly():
 
 def test_vmap_over_three_seeds_matches_three_separate_runs():
     cfg = tiny(method="lfiw", total_steps=200)
-    train = T.make_train(cfg)
+    run = train.make_train(cfg)
     h = hyper_for("lfiw")
     keys = jax.random.split(jax.random.PRNGKey(5), 3)
     hs = jax.tree_util.tree_map(lambda x: jnp.stack([x] * 3), h)
-    vst, vm = jax.jit(jax.vmap(train))(keys, hs)
-    single = jax.jit(train)
+    vst, vm = jax.jit(jax.vmap(run))(keys, hs)
+    single = jax.jit(run)
     for i in range(3):
         st, m = single(keys[i], h)
         np.testing.assert_allclose(np.asarray(vm["critic_loss"][i]), np.asarray(m["critic_loss"]),
@@ -57,8 +57,8 @@ def test_vmap_over_three_seeds_matches_three_separate_runs():
         np.testing.assert_array_equal(np.asarray(vst.replay.data.action[i][:100]),
                                       np.asarray(st.replay.data.action[:100]))  # warm-up actions
     # the same with the named run axis (real branches for resets and warm-up)
-    named = T.make_train(cfg, run_axis=T.RUN_AXIS)
-    nst, nm = jax.jit(jax.vmap(named, axis_name=T.RUN_AXIS))(keys, hs)
+    named = train.make_train(cfg, run_axis=train.RUN_AXIS)
+    nst, nm = jax.jit(jax.vmap(named, axis_name=train.RUN_AXIS))(keys, hs)
     np.testing.assert_array_equal(np.asarray(nst.replay.data.action[:, :100]),
                                   np.asarray(vst.replay.data.action[:, :100]))
     np.testing.assert_allclose(np.asarray(nm["critic_loss"]), np.asarray(vm["critic_loss"]),
@@ -76,30 +76,30 @@ def test_update_is_traced_once():
     spec = EnvSpec("pendulum", base.obs_dim, base.act_dim, base.episode_length, base.reset, counting_step)
     cfg = tiny(method="foda", warmup_steps=3)
     ag = build(cfg, spec=spec)
-    init, update = T.make_update(cfg, ag)
+    init, update = train.make_update(cfg, ag)
     st = init(jax.random.PRNGKey(0), hyper_for("foda"))
     n0 = len(traces)  # init resets but does not step
     for _ in range(6):  # crosses the warm-up boundary
         st, m = update(st)
     assert len(traces) - n0 == 1 and update._cache_size() == 1
-    chunk = jax.jit(T.make_chunk(ag, 5))
+    chunk = jax.jit(train.make_chunk(ag, 5))
     for _ in range(3):
         st, _ = chunk(st)
     assert chunk._cache_size() == 1
 
 
 def test_named_run_axis_chunk_matches_plain_vmap():
-    # The driver vmaps runs with axis_name=RUN_AXIS so the warm-up test and the
+    # The programs vmap runs with axis_name=RUN_AXIS so the warm-up test and the
     # env resets are real branches; the result must match the plain vmap.
-    from foda_jax import driver
+    from foda_jax.runner.programs import Programs
 
     cfg = tiny(method="foda", total_steps=200, warmup_steps=100)
     ag = build(cfg)
     keys = jax.random.split(jax.random.PRNGKey(3), 2)
     hs = jax.tree_util.tree_map(lambda x: jnp.stack([x] * 2), hyper_for("foda"))
-    progs = driver.Programs(ag, 200, 2)
+    progs = Programs(ag, 200, 2)
     named, nm = progs.chunk(progs.init(keys, hs))
-    plain, pm = jax.jit(jax.vmap(T.make_chunk(ag, 200)))(progs.init(keys, hs))
+    plain, pm = jax.jit(jax.vmap(train.make_chunk(ag, 200)))(progs.init(keys, hs))
     assert int(np.asarray(named.env.episodes).sum()) == 2  # one reset per run (200-step episodes)
     np.testing.assert_array_equal(np.asarray(named.replay.data.obs), np.asarray(plain.replay.data.obs))
     for x, y in zip(_leaves((named.actor.params, nm["critic_loss"])), _leaves((plain.actor.params, pm["critic_loss"]))):
@@ -108,8 +108,8 @@ def test_named_run_axis_chunk_matches_plain_vmap():
 
 
 def test_steady_rate_leaves_out_compiling_chunks_and_the_first_eval():
-    """driver.SteadyRate: a chunk length's first run and the first eval compile, so neither counts."""
-    from foda_jax.driver import SteadyRate
+    """logs.SteadyRate: a chunk length's first run and the first eval compile, so neither counts."""
+    from foda_jax.runner.logs import SteadyRate
 
     r = SteadyRate()
     r.add(10, 100, 60.0)                            # first chunk: compiles, left out
@@ -122,105 +122,53 @@ def test_steady_rate_leaves_out_compiling_chunks_and_the_first_eval():
     assert r.rate() == 200 / 7.0
 
 
-def test_update_unroll_gives_the_same_training():
-    """Config.update_unroll unrolls the scan over an iteration's updates: same final state."""
-    import dataclasses
-
-    # 4 envs x 1 update per env step = 4 updates per iteration; 30 iterations, learning from 60 on
-    cfg = tiny(method="foda", num_envs=4, updates_per_step=1.0, total_steps=120, warmup_steps=60,
-               buffer_size=400, fast_size=40)
-    assert cfg.updates_per_iter == 4
-    out = {}
-    for unroll in (1, 4):
-        c = dataclasses.replace(cfg, update_unroll=unroll).validate()
-        out[unroll] = jax.jit(T.make_train(c))(jax.random.PRNGKey(7), hyper_for("foda"))
-    (a, ma), (b, mb) = out[1], out[4]
-    assert np.isfinite(np.asarray(ma["critic_loss"])[-1])  # it learned
-    # every leaf of the final state: networks, targets, optimisers, replay, envs, keys, counters
-    for x, y in zip(_leaves(a), _leaves(b)):
-        np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose(np.asarray(ma["critic_loss"]), np.asarray(mb["critic_loss"]),
-                               rtol=1e-5, atol=1e-6, equal_nan=True)
-
-
-@pytest.mark.parametrize("method", ["foda", "remert", "remern", "per"])
-def test_sample_ahead_gives_the_same_training(method):
-    """Config.sample_ahead draws an iteration's minibatches before its updates: same final state.
-
-    (PER keeps drawing one minibatch per update: its priorities change in between.)
-    """
-    import dataclasses
-
-    cfg = tiny(method=method, num_envs=4, updates_per_step=1.0, total_steps=120, warmup_steps=60,
-               buffer_size=400, fast_size=40)
-    out = {}
-    for ahead in (False, True):
-        c = dataclasses.replace(cfg, sample_ahead=ahead).validate()
-        out[ahead] = jax.jit(T.make_train(c))(jax.random.PRNGKey(3), hyper_for(method))
-    (a, ma), (b, mb) = out[False], out[True]
-    assert np.isfinite(np.asarray(ma["critic_loss"])[-1])  # it learned
-    for x, y in zip(_leaves((a, ma)), _leaves((b, mb))):
-        np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6, equal_nan=True)
-
-
 @pytest.mark.parametrize("poison", ["reward", "obs"])
 def test_several_updates_set_the_nonfinite_bits_each_would(poison):
     """learn_many checks the mean of its updates' losses and weights once: the same bits as
-    checking every update (:func:`T.learn` with ``check``), here after a NaN enters the buffer."""
+    checking every update (:func:`train.learn` with ``check``), here after a NaN enters the buffer."""
     cfg = tiny(method="foda", num_envs=4, updates_per_step=1.0, buffer_size=400, fast_size=40, warmup_steps=0)
     ag = build(cfg)
-    st = T.init_state(ag, jax.random.PRNGKey(0), hyper_for("foda"))
-    st = jax.jit(lambda s: jax.lax.scan(lambda c, _: (T.update(ag, c)[0], None), s, None, length=30)[0])(st)
+    st = train.init_state(ag, jax.random.PRNGKey(0), hyper_for("foda"))
+    st = jax.jit(lambda s: jax.lax.scan(lambda c, _: (train.update(ag, c)[0], None), s, None, length=30)[0])(st)
     assert int(st.nonfinite) == 0
     field = getattr(st.replay.data, poison)
     st = st.replace(replay=st.replay.replace(data=st.replay.data.replace(**{poison: field.at[:40].set(jnp.nan)})))
-    many, _ = jax.jit(lambda s: T.learn_many(ag, s, s.env.t, phase="learning"))(st)
-    one_by_one = jax.jit(lambda s: T.learn_steps(ag, s, s.env.t, cfg.updates_per_iter, check=True))(st)[0]
+    many, _ = jax.jit(lambda s: train.learn_many(ag, s, s.env.t, phase="learning"))(st)
+    one_by_one = jax.jit(lambda s: train.learn_steps(ag, s, s.env.t, cfg.updates_per_iter, check=True))(st)[0]
     assert int(many.nonfinite) != 0 and int(many.nonfinite) == int(one_by_one.nonfinite)
-    names = [n for i, n in enumerate(T.LOSS_NAMES) if int(many.nonfinite) >> i & 1]
+    names = [n for i, n in enumerate(train.LOSS_NAMES) if int(many.nonfinite) >> i & 1]
     assert "critic_loss" in names, names
-
-
-def test_update_unroll_must_be_positive():
-    import pytest
-
-    from foda_jax.config import ConfigError
-
-    for bad in (0, -2):
-        with pytest.raises(ConfigError, match=f"^update_unroll must be >= 1, got {bad}$"):
-            tiny(update_unroll=bad).validate()
-    assert tiny(update_unroll=3).validate().update_unroll == 3
 
 
 def test_phase_chunks_give_the_same_training_as_the_warmup_test():
     """make_chunk's "warmup"/"learning" phases (no warm-up test compiled) match "any" chunk by chunk."""
-    from foda_jax import driver
+    from foda_jax.runner.programs import Programs
 
     # 25 iterations of 4 envs; warm-up ends at env step 40 (iteration 10): phases warmup, any, learning
     cfg = tiny(method="foda", num_envs=4, total_steps=100, warmup_steps=40, buffer_size=400, fast_size=40)
     ag = build(cfg)
     keys = jax.random.split(jax.random.PRNGKey(5), 2)
     hs = jax.tree_util.tree_map(lambda x: jnp.stack([x] * 2), hyper_for("foda"))
-    progs = driver.Programs(ag, 8, 1)
-    assert [T.chunk_phase(cfg, it, 8) for it in (0, 8, 16)] == ["warmup", "any", "learning"]
+    progs = Programs(ag, 8, 1)
+    assert [train.chunk_phase(cfg, it, 8) for it in (0, 8, 16)] == ["warmup", "any", "learning"]
     # iteration 9 (env step 36) is the last warm-up one, iteration 10 the first that learns
-    assert T.chunk_phase(cfg, 1, 9) == "warmup" and T.chunk_phase(cfg, 2, 9) == "any"
-    assert T.chunk_phase(cfg, 10, 1) == "learning"
+    assert train.chunk_phase(cfg, 1, 9) == "warmup" and train.chunk_phase(cfg, 2, 9) == "any"
+    assert train.chunk_phase(cfg, 10, 1) == "learning"
     a, b = progs.init(keys, hs), progs.init(keys, hs)  # two copies: chunks donate their input
     for it, n in ((0, 8), (8, 8), (16, 8)):
         a, ma = progs.chunk_of(n)(a)
-        b, mb = progs.chunk_of(n, T.chunk_phase(cfg, it, n))(b)
+        b, mb = progs.chunk_of(n, train.chunk_phase(cfg, it, n))(b)
         for x, y in zip(_leaves((a, ma)), _leaves((b, mb))):
             np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-5, equal_nan=True)
     assert np.isnan(np.asarray(mb["critic_loss"])).sum() == 0
     with pytest.raises(ValueError, match="phase"):
-        T.make_chunk(ag, 3, phase="learn")
+        train.make_chunk(ag, 3, phase="learn")
 
 
-def test_driver_runs_the_learning_chunk_only_when_warmup_ends_at_a_chunk_boundary():
-    """driver.run_phase: warm-up chunks "warmup"; after them "learning" if warm-up ended on a
+def test_loop_runs_the_learning_chunk_only_when_warmup_ends_at_a_chunk_boundary():
+    """loop.run_phase: warm-up chunks "warmup"; after them "learning" if warm-up ended on a
     chunk boundary, else "any" from the chunk it ends in (one learning program, not two)."""
-    from foda_jax.driver import run_phase
+    from foda_jax.runner.loop import run_phase
 
     cfg = tiny(num_envs=4, warmup_steps=40, buffer_size=400)  # iteration 10 is the first to learn
     assert [run_phase(cfg, it, 8, 8) for it in (0, 8, 16)] == ["warmup", "any", "any"]
@@ -231,17 +179,29 @@ def test_driver_runs_the_learning_chunk_only_when_warmup_ends_at_a_chunk_boundar
     assert run_phase(tiny(warmup_steps=0), 0, 7, 7) == "learning"
 
 
+def test_chunks_end_on_multiples_and_evaluations_on_crossings():
+    """logs.chunk_length cuts chunks on multiples of the chunk (a resume off a boundary first
+    finishes its chunk); logs.eval_due fires when (prev, now] holds a multiple of ``every``."""
+    from foda_jax.runner import logs
+
+    assert [logs.chunk_length(it, 8, 20) for it in (0, 8, 16, 3)] == [8, 8, 4, 5]
+    assert logs.iters_total(tiny(total_steps=10, num_envs=4)) == 2 and logs.iters_total(tiny(total_steps=3, num_envs=4)) == 1
+    assert logs.eval_due(0, 100, 100) and not logs.eval_due(100, 150, 100) and logs.eval_due(150, 200, 100)
+    assert not logs.eval_due(0, 100, 0)
+
+
 def test_one_env_learning_chunk_copies_no_buffer():
     """At one env the insert stays a scatter: a learning-only chunk's compiled program holds no
     copy of a buffer-sized array (a dynamic-update-slice there was copied 8x per iteration)."""
     import re
 
-    from foda_jax import driver
+    from foda_jax.runner.programs import Programs
+    from foda_jax.runner.spec import stack_hypers
 
     cap = 1237  # a size no other array has
     cfg = tiny(method="sac", num_envs=1, buffer_size=cap, warmup_steps=10)
-    progs = driver.Programs(build(cfg), 20, 1)
-    st = progs.init(jax.random.PRNGKey(0)[None], driver.stack_hypers([hyper_for("sac")]))
+    progs = Programs(build(cfg), 20, 1)
+    st = progs.init(jax.random.PRNGKey(0)[None], stack_hypers([hyper_for("sac")]))
     shape = re.compile(r"\[(1,)?%d[,\]]" % cap)
     for phase in ("any", "learning"):
         hlo = progs.chunk_of(20, phase).lower(st).compile().as_text()

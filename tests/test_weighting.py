@@ -2,7 +2,7 @@
 import jax.numpy as jnp
 import numpy as np
 
-from foda_jax import weighting as W
+from foda_jax import weighting
 
 RNG = np.random.default_rng(42)
 N = 64
@@ -16,12 +16,12 @@ def test_omega_matches_reference():
     logits = RNG.normal(0, 3, N).astype(np.float32)
     for T in (0.5, 1.0, 5.0):
         p = _sigmoid(logits / T)
-        np.testing.assert_allclose(W.omega(jnp.asarray(logits), T), p / p.mean(), rtol=1e-5)
+        np.testing.assert_allclose(weighting.omega(jnp.asarray(logits), T), p / p.mean(), rtol=1e-5)
 
 
 def test_discriminator_loss_matches_bce():
     f, s = RNG.normal(size=N).astype(np.float32), RNG.normal(size=N).astype(np.float32)
-    loss, acc = W.discriminator_loss(jnp.asarray(f), jnp.asarray(s))
+    loss, acc = weighting.discriminator_loss(jnp.asarray(f), jnp.asarray(s))
     ref = 0.5 * (np.mean(-np.log(_sigmoid(f))) + np.mean(-np.log(1 - _sigmoid(s))))
     np.testing.assert_allclose(float(loss), ref, rtol=1e-5)
     np.testing.assert_allclose(float(acc), 0.5 * ((f > 0).mean() + (s <= 0).mean()), rtol=1e-6)
@@ -30,25 +30,25 @@ def test_discriminator_loss_matches_bce():
 def test_foda_delta_and_paper_factor():
     ret, vn, v0 = (RNG.normal(size=N).astype(np.float32) for _ in range(3))
     term = RNG.random(N) < 0.2
-    delta = np.asarray(W.foda_delta(jnp.asarray(ret), jnp.asarray(term), jnp.asarray(vn), jnp.asarray(v0)))
+    delta = np.asarray(weighting.foda_delta(jnp.asarray(ret), jnp.asarray(term), jnp.asarray(vn), jnp.asarray(v0)))
     ref = ret + np.where(term, 0.0, vn) - v0
     np.testing.assert_allclose(delta, ref, rtol=1e-6, atol=1e-6)
     for eta0 in (5.0, 10.0, 15.0, 0.3):
-        f, eta = W.foda_factor_paper(jnp.asarray(ref), 1.0 / eta0)
+        f, eta = weighting.foda_factor_paper(jnp.asarray(ref), 1.0 / eta0)
         eta_ref = 1.0 / (eta0 * np.abs(ref).mean() + 1e-8)
         np.testing.assert_allclose(float(eta), eta_ref, rtol=1e-5)
         np.testing.assert_allclose(f, np.maximum(0, 1 + eta_ref * ref), rtol=1e-5, atol=1e-6)
         assert np.all(np.asarray(f) >= 0)
-    f, eta = W.foda_factor_paper(jnp.asarray(ref), 0.0)  # eta0 = inf: exactly off
+    f, eta = weighting.foda_factor_paper(jnp.asarray(ref), 0.0)  # eta0 = inf: exactly off
     assert float(eta) == 0.0 and np.all(np.asarray(f) == 1.0)
 
 
 def test_foda_code_factor():
     delta = RNG.normal(size=N).astype(np.float32)
-    f, _ = W.foda_factor_code(jnp.asarray(delta), 1.0 / 7.5)
+    f, _ = weighting.foda_factor_code(jnp.asarray(delta), 1.0 / 7.5)
     a = np.maximum(delta, 0)
     np.testing.assert_allclose(f, 1 + 7.5 * a / (a.sum() + 1e-5), rtol=1e-5)
-    f, _ = W.foda_factor_code(jnp.asarray(delta), 0.0)
+    f, _ = weighting.foda_factor_code(jnp.asarray(delta), 0.0)
     assert np.all(np.asarray(f) == 1.0)
 
 
@@ -56,7 +56,7 @@ def test_remert_tau_matches_reference():
     h = RNG.integers(0, 1000, N).astype(np.float32)
     k, b, lo, hi = 3.0, -0.3, 0.6, 1.5
     tau = np.clip(k * (1 - h / h.max()) + b, lo, hi)
-    np.testing.assert_allclose(W.remert_tau(jnp.asarray(h), k, b, lo, hi), tau / tau.mean(), rtol=1e-5)
+    np.testing.assert_allclose(weighting.remert_tau(jnp.asarray(h), k, b, lo, hi), tau / tau.mean(), rtol=1e-5)
 
 
 def test_remern_weight_and_target():
@@ -64,19 +64,19 @@ def test_remern_weight_and_target():
     td = np.abs(RNG.normal(size=N)).astype(np.float32)
     term = RNG.random(N) < 0.3
     g, temp = 0.99, 3.0
-    np.testing.assert_allclose(W.errnet_target(jnp.asarray(td), jnp.asarray(term), jnp.asarray(err), g),
+    np.testing.assert_allclose(weighting.errnet_target(jnp.asarray(td), jnp.asarray(term), jnp.asarray(err), g),
                                td + g * np.where(term, 0, err), rtol=1e-6)
     z = -g * np.where(term, 0, err) / temp
     e = N * np.exp(z - z.max()) / np.exp(z - z.max()).sum()
-    np.testing.assert_allclose(W.remern_weight(jnp.asarray(term), jnp.asarray(err), g, temp), e, rtol=1e-5)
+    np.testing.assert_allclose(weighting.remern_weight(jnp.asarray(term), jnp.asarray(err), g, temp), e, rtol=1e-5)
 
 
 def test_per_weight_and_ess():
     prob = RNG.dirichlet(np.ones(N)).astype(np.float32)
     size, beta = 1000.0, 0.4
     w = (size * prob) ** -beta
-    np.testing.assert_allclose(W.per_weight(jnp.asarray(prob), size, beta), w / w.max(), rtol=1e-5)
+    np.testing.assert_allclose(weighting.per_weight(jnp.asarray(prob), size, beta), w / w.max(), rtol=1e-5)
     w = RNG.uniform(0, 3, N).astype(np.float32)
-    np.testing.assert_allclose(float(W.effective_sample_size(jnp.asarray(w))),
+    np.testing.assert_allclose(float(weighting.effective_sample_size(jnp.asarray(w))),
                                w.sum() ** 2 / (w**2).sum() / N, rtol=1e-5)
-    assert float(W.effective_sample_size(jnp.ones(N))) == 1.0
+    assert float(weighting.effective_sample_size(jnp.ones(N))) == 1.0

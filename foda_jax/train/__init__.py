@@ -18,7 +18,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from foda_jax import replay, sac
-from foda_jax import weighting as W
+from foda_jax import weighting
 from foda_jax.agent import Agent, build  # noqa: F401  (build re-exported)
 from foda_jax.config import Config, Hyper
 from foda_jax.envs import wrapper
@@ -123,7 +123,7 @@ def _disc_step(ag: Agent, st: TrainState, batch: Transition, fast: Transition):
 
     def d_loss(p):
         logits = ag.disc.apply(p, obs, action)  # [2N]: fast rows, then slow rows
-        loss, acc = W.discriminator_loss(logits[:n], logits[n:])
+        loss, acc = weighting.discriminator_loss(logits[:n], logits[n:])
         return loss, (acc, logits[n:])
     (loss, (acc, slow_logits)), g = jax.value_and_grad(d_loss, has_aux=True)(st.disc.params)
     disc = sac.apply_grads(st.disc, g, ag.critic_tx)
@@ -148,30 +148,30 @@ def compute_weights(ag: Agent, st: TrainState, batch: Transition, idx: Array, ru
     if "disc" in L:
         if slow_logits is None:
             slow_logits = ag.disc.apply(st.disc.params, batch.obs, batch.action)
-        w = w * W.select(h.omega_on, W.omega(slow_logits, h.lfiw_temp))
+        w = w * weighting.select(h.omega_on, weighting.omega(slow_logits, h.lfiw_temp))
     if "value" in L:
         # V(s') and V(s0): one forward over the 2N rows [next_obs; s0]
         v = ag.value.apply(st.value.params, jnp.concatenate([batch.next_obs, batch.s0]))
-        delta = W.foda_delta(batch.ret, batch.terminated, v[:n], v[n:])
-        factor = W.foda_factor_paper if cfg.foda_norm == "paper" else W.foda_factor_code
+        delta = weighting.foda_delta(batch.ret, batch.terminated, v[:n], v[n:])
+        factor = weighting.foda_factor_paper if cfg.foda_norm == "paper" else weighting.foda_factor_code
         f, eta = factor(delta, h.inv_eta0)
         w = w * f
         m.update(delta_mean=jnp.mean(delta), eta=eta, f_min=jnp.min(f))
     if "remert" in L:
         hsteps = replay.steps_to_end(st.replay, idx, running_t)
-        tau = W.remert_tau(hsteps, h.remert_k, h.remert_b, h.remert_lo, h.remert_hi)
-        w = w * W.select(h.remert_on, tau)
+        tau = weighting.remert_tau(hsteps, h.remert_k, h.remert_b, h.remert_lo, h.remert_hi)
+        w = w * weighting.select(h.remert_on, tau)
     if "errnet" in L:
         a2, _ = ag.losses.policy(st.actor.params, batch.next_obs, key)
         err_next = ag.errnet.apply(st.errnet.target, batch.next_obs, a2)
-        e = W.remern_weight(batch.terminated, err_next, cfg.gamma, st.remern_temp)
-        w = w * W.select(h.remern_on, e)
+        e = weighting.remern_weight(batch.terminated, err_next, cfg.gamma, st.remern_temp)
+        w = w * weighting.select(h.remern_on, e)
         m["err_next"] = err_next
     if "per" in L:
         prob = replay.per_probabilities(st.replay, idx, h.per_alpha)
-        w = w * W.per_weight(prob, replay.size(st.replay).astype(jnp.float32), h.per_beta)
+        w = w * weighting.per_weight(prob, replay.size(st.replay).astype(jnp.float32), h.per_beta)
     w = jax.lax.stop_gradient(w)
-    m.update(w_mean=jnp.mean(w), w_std=jnp.std(w), w_max=jnp.max(w), ess=W.effective_sample_size(w))
+    m.update(w_mean=jnp.mean(w), w_std=jnp.std(w), w_max=jnp.max(w), ess=weighting.effective_sample_size(w))
     return w, m
 
 
@@ -202,14 +202,14 @@ def _aux_step(ag: Agent, st: TrainState, batch: Transition, abs_td: Array, wm: D
     """
     cfg, tx, out = ag.cfg, ag.critic_tx, {}
     if ag.value is not None:
-        y = W.value_target(batch.reward, batch.terminated,
+        y = weighting.value_target(batch.reward, batch.terminated,
                            ag.value.apply(st.value.target, batch.next_obs), cfg.gamma)
         v_loss = lambda p: jnp.mean((ag.value.apply(p, batch.obs) - y) ** 2)  # noqa: E731
         loss, g = jax.value_and_grad(v_loss)(st.value.params)
         st = st.replace(value=sac.polyak(sac.apply_grads(st.value, g, tx), cfg.tau))
         out["v_loss"] = loss
     if ag.errnet is not None:
-        y = W.errnet_target(abs_td, batch.terminated, wm["err_next"], cfg.gamma)
+        y = weighting.errnet_target(abs_td, batch.terminated, wm["err_next"], cfg.gamma)
         def e_loss(p):
             pred = ag.errnet.apply(p, batch.obs, batch.action)
             return jnp.mean((pred - jax.lax.stop_gradient(y)) ** 2), pred
