@@ -44,13 +44,14 @@ import jax
 import jax.numpy as jnp
 
 from foda_jax import replay, train
-from foda_jax.runner import compile_cache
-from foda_jax.runner.programs import Programs
-from foda_jax.runner.spec import stack_hypers
 from foda_jax.agent import Agent, build
 from foda_jax.config import METHODS, Config, hyper_for
 from foda_jax.envs import wrapper
 from foda_jax.envs.base import EnvSpec
+from foda_jax.flags import HelpFormatter
+from foda_jax.runner import compile_cache
+from foda_jax.runner.programs import Programs
+from foda_jax.runner.spec import stack_hypers
 
 SECTIONS = ("updates", "seeds", "sim", "e2e", "peer", "host")
 BENCH_METHODS = ("sac", "lfiw", "foda", "remert", "remern")
@@ -59,7 +60,7 @@ BENCH_METHODS = ("sac", "lfiw", "foda", "remert", "remern")
 BUDGETS = {"updates": 90.0, "seeds": 60.0, "sim": 70.0, "e2e": 170.0, "peer": 120.0, "host": 40.0}
 FIRST_ROW_ESTIMATE = {"updates": 5.0, "seeds": 5.0, "sim": 10.0, "e2e": 20.0, "peer": 45.0, "host": 5.0}
 QUICK_BUDGETS = {s: 600.0 for s in SECTIONS}  # quick mode: never skip a row
-MAX_SECONDS = 510.0  # whole run (full mode): inside a 9-minute device call
+MAX_SECONDS = 510.0  # whole run (full mode): stops before 9 minutes
 SYNTH_OBS, SYNTH_ACT, SYNTH_EPISODE = 17, 6, 1000  # cheetah-run's dims
 
 
@@ -194,7 +195,7 @@ def learner_config(method: str, hidden, sz: Sizes, buffer: int, variant: str = "
                   **LEARNER_VARIANTS[variant])
 
 
-def learner_programs(ag: Agent, n_updates: int, seeds: Optional[int], jit_init: bool = True):
+def learner_programs(agent: Agent, n_updates: int, seeds: Optional[int], jit_init: bool = True):
     """(init, run): prefilled-state init (jitted if ``jit_init``) and a jitted scan of learn steps.
 
     ``seeds=None``: one unbatched run; else both are vmapped over ``seeds`` runs.
@@ -202,11 +203,11 @@ def learner_programs(ag: Agent, n_updates: int, seeds: Optional[int], jit_init: 
     """
     def init(key):
         k1, k2 = jax.random.split(key)
-        st = train.init_state(ag, k1, hyper_for(ag.cfg.method))
-        return st.replace(replay=fill_replay(st.replay, k2, ag.spec.episode_length))
+        st = train.init_state(agent, k1, hyper_for(agent.cfg.method))
+        return st.replace(replay=fill_replay(st.replay, k2, agent.spec.episode_length))
 
     def run(st):
-        st, ms = train.learn_steps(ag, st, st.env.t, n_updates)
+        st, ms = train.learn_steps(agent, st, st.env.t, n_updates)
         return st, jax.tree_util.tree_map(lambda x: jnp.mean(x, 0), ms)
 
     if seeds is None:
@@ -246,11 +247,11 @@ def bench_learner(section: str, method: str, hidden, sz: Sizes, repeats: int,
     buffer = sz.buffer if seeds is None else sz.seed_buffer
     n = sz.updates_per_call if seeds is None else sz.seed_updates_per_call
     cfg = learner_config(method, hidden, sz, buffer, variant)
-    ag = build(cfg, synthetic_spec())
-    init, run = learner_programs(ag, n, seeds, sz.jit_init)
+    agent = build(cfg, synthetic_spec())
+    init, run = learner_programs(agent, n, seeds, sz.jit_init)
     key = jax.random.PRNGKey(0)
     state = init(key if seeds is None else jax.random.split(key, seeds))
-    flops = program_flops(one_update_program(ag, seeds), state)
+    flops = program_flops(one_update_program(agent, seeds), state)
     state, first, times = measure(run, state, repeats)
     del state
     runs = 1 if seeds is None else seeds
@@ -272,7 +273,7 @@ def learner_name(method: str, hidden, seeds: Optional[int] = None, variant: str 
         f" {variant}" if variant else "")
 
 
-def one_update_program(ag: Agent, seeds: Optional[int]) -> Callable:
+def one_update_program(agent: Agent, seeds: Optional[int]) -> Callable:
     """jit of ONE ``learn`` step (vmapped over runs if ``seeds``), no loop: what the flop count reads.
 
     XLA's cost analysis counts a ``while`` body once whatever its trip count
@@ -282,7 +283,7 @@ def one_update_program(ag: Agent, seeds: Optional[int]) -> Callable:
     per learner row (of one update: seconds), outside the timed calls.
     """
     def one(st):
-        return train.learn(ag, st, st.env.t)
+        return train.learn(agent, st, st.env.t)
     return jax.jit(one if seeds is None else jax.vmap(one))
 
 
@@ -489,13 +490,13 @@ def e2e_name(p: Dict[str, Any]) -> str:
             + (" unbatched" if p.get("unbatched") else ""))
 
 
-def unbatched_chunk(ag: Agent, iters: int) -> Callable:
+def unbatched_chunk(agent: Agent, iters: int) -> Callable:
     """The scan loop's chunk for one run compiled without the run vmap.
 
     Takes and returns the scan loop's run-stacked state (leading axis of 1), so
     it times against ``Programs.chunk`` on the same state; donated.
     """
-    inner = train.make_chunk(ag, iters, None)
+    inner = train.make_chunk(agent, iters, None)
 
     def chunk(st):
         st, ms = inner(jax.tree_util.tree_map(lambda x: x[0], st))
@@ -512,16 +513,16 @@ def bench_e2e(p: Dict[str, Any], sz: Sizes, repeats: int, specs: SpecCache) -> D
     with the warm-up test (the scan loop's when it ends inside one).
     """
     cfg, iters = e2e_config(p, sz)
-    ag = build(cfg, specs.get(cfg.env))
-    progs = Programs(ag, iters, eval_episodes=1)
-    chunk = (unbatched_chunk(ag, iters) if p.get("unbatched") else
+    agent = build(cfg, specs.get(cfg.env))
+    progs = Programs(agent, iters, eval_episodes=1)
+    chunk = (unbatched_chunk(agent, iters) if p.get("unbatched") else
              progs.chunk_of(iters, "learning") if p.get("steady") else progs.chunk)
     keys = jax.random.PRNGKey(0)[None]
     hypers = stack_hypers([hyper_for(cfg.method)])
     if sz.jit_init:
         state = progs.init(keys, hypers)
     else:
-        state = stack_runs(eager(lambda: train.init_state(ag, keys[0], hyper_for(cfg.method)))(), keys)
+        state = stack_runs(eager(lambda: train.init_state(agent, keys[0], hyper_for(cfg.method)))(), keys)
     extra = {}
     if p.get("steady"):
         t0 = time.perf_counter()
@@ -594,7 +595,7 @@ def bench_peer(sz: Sizes, repeats: int) -> Dict[str, Any]:
     from brax.training.agents.sac import networks as sac_networks
     from brax.training.agents.sac import train as brax_sac
 
-    from foda_jax.envs.brax_env import patch_clip_kwargs
+    from foda_jax.envs.adapters import patch_clip_kwargs
 
     shim = install_device_put_replicated_shim()
     env = brax_envs.get_environment(sz.peer_env, backend="mjx")
@@ -834,7 +835,8 @@ def compare_peer(rows: Sequence[Dict[str, Any]], sz: Sizes, method: str) -> Dict
 
 def parser() -> argparse.ArgumentParser:
     """The command-line interface of ``python -m experiments.bench``."""
-    p = argparse.ArgumentParser(prog="python -m experiments.bench", description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(prog="python -m experiments.bench", description=__doc__.split("\n")[0],
+                                formatter_class=HelpFormatter)
     p.add_argument("--quick", action="store_true", help="CPU mode: tiny sizes, pendulum, no peer")
     p.add_argument("--out", default=os.path.join("results", "bench"), help="writes OUT/bench.json and bench.md")
     p.add_argument("--sections", nargs="+", default=list(SECTIONS),
@@ -843,7 +845,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--budget", action="append", default=[], metavar="SECTION=SECONDS",
                    help="override a section's time budget")
     p.add_argument("--max-seconds", type=float, default=None,
-                   help=f"limit on the whole run (default {MAX_SECONDS:.0f}; quick: none)")
+                   help=f"limit on the whole run (default: {MAX_SECONDS:.0f}; quick: none)")
     p.add_argument("--methods", default=",".join(BENCH_METHODS), help="methods of the updates section")
     p.add_argument("--e2e-method", default="sac", help="method of the e2e rows")
     p.add_argument("--e2e-variant", default="", choices=list(LEARNER_VARIANTS),
@@ -851,7 +853,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--seed-counts", type=_ints, default=None, help="seed counts of the seeds section, e.g. 1,8")
     p.add_argument("--env-counts", type=_ints, default=None, help="env counts of the sim and e2e rows, e.g. 16,1024")
     p.add_argument("--envs", default=None,
-                   help="envs of the sim and e2e rows, comma separated (default humanoid,cheetah-run)")
+                   help="envs of the sim and e2e rows, comma separated (default: humanoid,cheetah-run)")
     p.add_argument("--only", default=None, metavar="NAME[,NAME]",
                    help="run only the rows of these exact names, e.g. 'humanoid n=16 ups=1,cheetah-run n=1024 uniform'")
     p.add_argument("--compile-cache", default=None, metavar="DIR",

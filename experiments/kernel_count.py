@@ -31,6 +31,7 @@ import jax.numpy as jnp
 from foda_jax import train
 from foda_jax.agent import build
 from foda_jax.config import METHODS, Config, hyper_for
+from foda_jax.flags import HelpFormatter
 
 OPS = ("fusion", "custom-call", "dot", "reduce")
 VARIANTS = ("full", "state", "bare", "flat")
@@ -42,10 +43,10 @@ def count_ops(hlo_text: str) -> Dict[str, int]:
     return {op: sum(f" {op}(" in line for line in lines) for op in OPS}
 
 
-def learn_variant(ag, variant: str):
+def learn_variant(agent, variant: str):
     """``state -> outputs`` of one learn step, for a :data:`VARIANTS` entry."""
     def f(st):
-        new, metrics = train.learn(ag, st, jnp.zeros((ag.cfg.num_envs,), jnp.int32))
+        new, metrics = train.learn(agent, st, jnp.zeros((agent.cfg.num_envs,), jnp.int32))
         if variant in ("full", "flat"):
             return new, metrics
         if variant == "state":
@@ -60,9 +61,9 @@ def count_method(method: str, hidden: Sequence[int], batch: int = 256) -> Dict[s
     for v in VARIANTS:
         cfg = Config(method=method, env="pendulum", num_envs=1, warmup_steps=0, buffer_size=4 * batch,
                      batch_size=batch, fast_size=batch, hidden=tuple(hidden), flat_adam=v == "flat")
-        ag = build(cfg)
-        st = train.init_state(ag, jax.random.PRNGKey(0), hyper_for(method))
-        out[v] = count_ops(jax.jit(learn_variant(ag, v)).lower(st).compile().as_text())
+        agent = build(cfg)
+        st = train.init_state(agent, jax.random.PRNGKey(0), hyper_for(method))
+        out[v] = count_ops(jax.jit(learn_variant(agent, v)).lower(st).compile().as_text())
     return out
 
 
@@ -79,10 +80,11 @@ def report(counts: Dict[str, Dict[str, Dict[str, int]]], hidden: Sequence[int]) 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
     """Entry point; exit 2 on an unknown method."""
-    p = argparse.ArgumentParser(prog="python -m experiments.kernel_count", description=__doc__.split("\n")[0])
-    p.add_argument("--methods", default="sac,foda")
-    p.add_argument("--hidden", default="256,256")
-    p.add_argument("--out", default=None)
+    p = argparse.ArgumentParser(prog="python -m experiments.kernel_count", description=__doc__.split("\n")[0],
+                                formatter_class=HelpFormatter)
+    p.add_argument("--methods", default="sac,foda", help="comma list of methods to count")
+    p.add_argument("--hidden", default="256,256", help="hidden sizes of the networks")
+    p.add_argument("--out", default=None, help="also write OUT/kernels.json and OUT/kernels.md")
     args = p.parse_args(argv)
     methods: List[str] = [m for m in args.methods.split(",") if m]
     bad = [m for m in methods if m not in METHODS]

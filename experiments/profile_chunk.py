@@ -31,13 +31,15 @@ import jax
 from experiments import bench
 from foda_jax.agent import build
 from foda_jax.config import METHODS, hyper_for
+from foda_jax.flags import HelpFormatter
 from foda_jax.runner.programs import Programs
 from foda_jax.runner.spec import stack_hypers
 
 
 def parser() -> argparse.ArgumentParser:
     """The CLI flags."""
-    p = argparse.ArgumentParser(prog="python -m experiments.profile_chunk", description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(prog="python -m experiments.profile_chunk", description=__doc__.split("\n")[0],
+                                formatter_class=HelpFormatter)
     p.add_argument("--env", default="humanoid", help="task of the e2e row")
     p.add_argument("--num-envs", type=int, default=16, help="parallel envs of the run")
     p.add_argument("--ratio", choices=["1", "low"], default="1",
@@ -58,10 +60,10 @@ def build_row(args) -> Dict[str, Any]:
     p = dict(env=args.env, num_envs=n, ratio="1" if args.ratio == "1" else f"1/{n}",
              ups=1.0 if args.ratio == "1" else 1.0 / n, method=args.method, unbatched=args.unbatched)
     cfg, iters = bench.e2e_config(p, sz)
-    ag = build(cfg)
-    progs = Programs(ag, iters, eval_episodes=1)
+    agent = build(cfg)
+    progs = Programs(agent, iters, eval_episodes=1)
     state = progs.init(jax.random.PRNGKey(0)[None], stack_hypers([hyper_for(cfg.method)]))
-    chunk = bench.unbatched_chunk(ag, iters) if args.unbatched else progs.chunk
+    chunk = bench.unbatched_chunk(agent, iters) if args.unbatched else progs.chunk
     return dict(chunk=chunk, state=state, iters=iters, cfg=cfg, name=bench.e2e_name(p))
 
 

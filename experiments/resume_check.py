@@ -27,6 +27,8 @@ from typing import Dict, List, Optional
 
 import numpy as np
 
+from foda_jax.flags import HelpFormatter
+
 
 def _steps(flags: List[str]) -> int:
     """The value of ``--steps`` in ``flags`` (either ``--steps N`` or ``--steps=N``)."""
@@ -102,9 +104,9 @@ def main(argv: Optional[List[str]] = None) -> int:
         print("error: usage: python -m experiments.resume_check --out DIR [--tol T] -- TRAIN_FLAGS", file=sys.stderr)
         return 2
     cut = argv.index("--")
-    p = argparse.ArgumentParser(prog="python -m experiments.resume_check")
-    p.add_argument("--out", required=True)
-    p.add_argument("--tol", type=float, default=1e-4)
+    p = argparse.ArgumentParser(prog="python -m experiments.resume_check", formatter_class=HelpFormatter)
+    p.add_argument("--out", required=True, help="directory of the two runs and resume_check.json")
+    p.add_argument("--tol", type=float, default=1e-4, help="largest relative difference counted as equal")
     args = p.parse_args(argv[:cut])
     flags = argv[cut + 1:]
     n = _steps(flags)

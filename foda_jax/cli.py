@@ -32,8 +32,8 @@ def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m foda_jax.train", description=__doc__,
                                 formatter_class=flags.HelpFormatter)
     p.add_argument("--env", default="pendulum", help="task name (docs/environments.md)")
-    flags.add_run_flags(p, steps_help="env steps per run (default: 20000 on builtin tasks, 1M otherwise)",
-                        run_dir_help="output directory (default: runs/<env>-<method>-<time>)")
+    flags.add_run_flags(p, method_default="foda", steps_default="20000 on builtin tasks, 1M otherwise",
+                        run_dir_default="runs/<env>-<method>-<time>")
     p.add_argument("--resume", default=None, metavar="RUN_DIR",
                    help="continue the run saved in RUN_DIR (docs/runs.md)")
     p.add_argument("--resume-step", type=int, default=None, metavar="ENV_STEP",

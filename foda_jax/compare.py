@@ -38,9 +38,10 @@ import jax
 from foda_jax import flags
 from foda_jax.agent import build
 from foda_jax.config import Config, ConfigError
-from foda_jax.runner import checkpoint, compile_cache, sharding, spec
+from foda_jax.runner import checkpoint, compile_cache, sharding
 from foda_jax.runner.logs import NonFiniteError
 from foda_jax.runner.memory import check_memory
+from foda_jax.runner.spec import variant_name
 
 EXIT_PAUSED = 75  # stopped by --max-minutes after saving; rerun with --resume
 
@@ -73,8 +74,8 @@ def add_compare_flags(p: argparse.ArgumentParser) -> None:
     """The run flags of :mod:`foda_jax.flags` plus those only a suite of tasks has."""
     a = p.add_argument
     a("--tasks", type=flags.csv_list(str), default=None, help="comma list of tasks (default: the suite's)")
-    flags.add_run_flags(p, steps_help="env steps per run (default: the suite's)",
-                        run_dir_help="results directory (default: results/<suite>)")
+    flags.add_run_flags(p, method_default="the suite's", steps_default="the suite's",
+                        run_dir_default="results/<suite>")
     a("--resume", action="store_true", help="continue the runs saved in --run-dir (finished tasks are skipped)")
     a("--max-minutes", type=float, default=None,
       help="stop cleanly at the first chunk boundary after this many minutes (saved; exit 75)")
@@ -313,7 +314,7 @@ def write_manifest(args, tasks, methods, sweep_eta0: bool) -> None:
         with open(path) as f:
             old = json.load(f)
     eta0s = flags.eta0s_of(args)
-    variants = [spec.variant_name(m, e, sweep_eta0) for m in methods for e in (eta0s if m == "foda" else eta0s[:1])]
+    variants = [variant_name(m, e, sweep_eta0) for m in methods for e in (eta0s if m == "foda" else eta0s[:1])]
     metaworld = any(flags.is_host_task(t) for t in tasks)
     man = {"suite": args.suite, "tasks": list(dict.fromkeys(old.get("tasks", []) + tasks)),
            "variants": list(dict.fromkeys(old.get("variants", []) + variants)),

@@ -65,14 +65,14 @@ def csv_list(kind):
     return parse
 
 
-def add_run_flags(p: argparse.ArgumentParser, steps_help: str, run_dir_help: str) -> None:
+def add_run_flags(p: argparse.ArgumentParser, method_default: str, steps_default: str, run_dir_default: str) -> None:
     """Every flag of a training run shared by the CLI and the comparison (sizes, schedule,
-    method grid, outputs, devices, speed options). ``steps_help`` and ``run_dir_help`` say
-    what their defaults are for ``p``'s program."""
+    method grid, outputs, devices, speed options). The ``*_default`` texts say what the
+    defaults of ``--method``, ``--steps`` and ``--run-dir`` are for ``p``'s program."""
     a = p.add_argument
     a("--method", type=csv_list(str), default=None,
-      help=f"comma list of {','.join(METHODS)}; all share one program (default: foda; compare: the suite's)")
-    a("--steps", type=int, default=None, help=steps_help)
+      help=f"comma list of {','.join(METHODS)}; all share one program (default: {method_default})")
+    a("--steps", type=int, default=None, help=f"env steps per run (default: {steps_default})")
     a("--num-seeds", type=int, default=1, help="seeds per grid point, vmapped in one program")
     a("--seed", type=int, default=0, help="first seed")
     a("--num-envs", type=int, default=1, help="parallel envs per run")
@@ -102,7 +102,7 @@ def add_run_flags(p: argparse.ArgumentParser, steps_help: str, run_dir_help: str
       help="env steps per jitted chunk (default: 1000 on builtin tasks, 10000 otherwise, at most --steps)")
     a("--eval-every", type=int, default=None, help="env steps between evaluations (default: steps/20, at least a chunk)")
     a("--eval-episodes", type=int, default=None, help="episodes per evaluation (default: 5 on builtin tasks, 10 otherwise)")
-    a("--run-dir", default=None, help=run_dir_help)
+    a("--run-dir", default=None, help=f"output directory (default: {run_dir_default})")
     a("--checkpoint-every", type=int, default=None,
       help=f"env steps between checkpoints (default: {CHECKPOINT_CHUNKS} chunks; 0: only at the end)")
     a("--keep", type=int, default=3, help="checkpoints kept")

@@ -96,8 +96,8 @@ def _scatter_rows(idx: Array, batch: Transition, env_id: Array, cap: int):
 
     A one-row scatter becomes a dynamic-update-slice, which XLA's CPU backend
     fuses into the learn step's buffer gathers when no branch separates them,
-    and then copies the whole buffer every iteration (docs/performance.md,
-    session 8); a scatter it keeps in place.
+    and then copies the whole buffer every iteration (docs/performance.md);
+    a scatter it keeps in place.
     """
     pad = lambda x: jnp.concatenate([x, x])  # noqa: E731
     return (jnp.concatenate([idx, jnp.full((1,), cap, jnp.int32)]),

@@ -74,7 +74,7 @@ def test_host_loop_trains_metaworld(tmp_path):
     assert df["episodes"].sum() == 2 * 2 * 30 // 15  # 2 runs x 2 envs x 30 steps, 15 per episode
     assert len(out["final_eval"]) == 2 and int(np.asarray(out["state"].step)[0]) == 30
     assert not np.allclose(df["train_return"].iloc[0], df["train_return"].iloc[1])  # distinct envs per run
-    timing = pd.read_csv(tmp_path / "timing.csv")  # one row per chunk, as the driver writes it
+    timing = pd.read_csv(tmp_path / "timing.csv")  # one row per chunk, as the scan loop writes it
     assert list(timing.env_steps) == [20, 40, 60] and (timing.chunk_s > 0).all()
     assert (timing.eval_s[1:] > 0).all() and out["steady_env_steps_per_s"] > 0
 

@@ -111,7 +111,7 @@ def test_value_net_learns_monte_carlo_returns_on_a_fixed_policy_chain():
     n, gamma = 5, 0.9
     cfg = tiny(env="chain", method="foda", total_steps=3000, warmup_steps=50, gamma=gamma, tau=0.05,
                critic_lr=3e-3, hidden=(32, 32), batch_size=64, buffer_size=3000)
-    ag = build(cfg, spec=_chain(n))
+    ag = build(cfg, env_spec=_chain(n))
     st, m = jax.jit(train.make_train(cfg, ag))(jax.random.PRNGKey(0), hyper_for("foda"))
     v_loss = np.asarray(m["v_loss"])
     assert v_loss[100:300].mean() > 3 * v_loss[-300:].mean()

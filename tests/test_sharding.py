@@ -162,7 +162,7 @@ def test_four_devices_match_one_and_resume_on_one(tmp_path):
         assert r[name]["ints_equal"], (name, r[name])
         assert r[name]["max_rel"] < 1e-3, (name, r[name])
     assert r["eval_max_abs"] < 0.5, r
-    assert r["npz_roundtrip_exact"] and r["resharded_back_exact"] and r["driver_exact"], r
+    assert r["npz_roundtrip_exact"] and r["resharded_back_exact"] and r["loop_exact"], r
     print(f"child: {r['wall_s']:.1f}s (test {time.time() - t0:.1f}s); diffs {r['sharded_vs_one']}")
 
 
@@ -273,7 +273,7 @@ def _sharding_facts(tree, progs) -> dict:
 
 
 def _child(tmp: str) -> dict:
-    """4 devices vs 1, resume on 1 from a 4-device save, the driver loop; returns the facts."""
+    """4 devices vs 1, resume on 1 from a 4-device save, the scan loop; returns the facts."""
     import jax
 
     from foda_jax.runner import sharding
@@ -309,10 +309,10 @@ def _child(tmp: str) -> dict:
             "resharded_back_exact": resharded_exact and _exact(r4b, s4b),
             "eval_max_abs": float(np.max(np.abs(np.asarray(ev4) - np.asarray(ev1)))),
             "bad_devices_error": bad, "all_picks": {str(n): len(sharding.resolve_devices("all", n)) for n in (8, 6, 5)},
-            "driver_exact": _driver_matches(four, spec, s4b, tmp)}
+            "loop_exact": _loop_matches(four, spec, s4b, tmp)}
 
 
-def _driver_matches(four, spec, want, tmp: str) -> bool:
+def _loop_matches(four, spec, want, tmp: str) -> bool:
     """The scan loop with ``four`` as its programs (what --devices wires) ends in state ``want``."""
     from foda_jax.runner import loop
 

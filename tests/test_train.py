@@ -75,7 +75,7 @@ def test_update_is_traced_once():
 
     spec = EnvSpec("pendulum", base.obs_dim, base.act_dim, base.episode_length, base.reset, counting_step)
     cfg = tiny(method="foda", warmup_steps=3)
-    ag = build(cfg, spec=spec)
+    ag = build(cfg, env_spec=spec)
     init, update = train.make_update(cfg, ag)
     st = init(jax.random.PRNGKey(0), hyper_for("foda"))
     n0 = len(traces)  # init resets but does not step

@@ -23,7 +23,7 @@ and what this adapter makes of it:
   We pass ``impl="jax"`` (MJX's pure-JAX pipeline, runs on CPU and GPU and
   composes with our vmap/auto-reset) unless ``impl`` is given explicitly.
 * mujoco-mjx 3.6.0 calls ``jnp.clip(..., a_min=)``, which JAX 0.10 removed
-  (fish-swim's fluid model fails to trace); :func:`brax_env.patch_clip_kwargs`
+  (fish-swim's fluid model fails to trace); :func:`adapters.patch_clip_kwargs`
   patches just those modules' ``jp`` name.
 * actions: every DMC actuator has ctrlrange [-1, 1] (checked at build time;
   another range would be rescaled affinely).
@@ -38,8 +38,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from foda_jax.envs.base import EnvSpec
-from foda_jax.envs.brax_env import (finite_reward_and_done, flat_obs, obs_dim_of,
-                                    patch_clip_kwargs, strong, strong_like)
+from foda_jax.envs.adapters import (finite_reward_and_done, flat_obs, obs_dim_of, patch_clip_kwargs,
+                                    strong, strong_like)
 from foda_jax.envs.sim_names import DMC_TO_PLAYGROUND
 
 

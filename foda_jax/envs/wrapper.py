@@ -18,8 +18,8 @@ reset (evaluation uses it: each env plays exactly one episode).
 ``batch_step`` (many envs) computes the resets only on steps where some
 episode ended, behind a ``lax.cond``: a Playground DM Control reset settles
 the model for many physics steps (cheetah-run: 200), so resetting every env
-at every step and selecting with ``where`` made stepping ~190x slower on a
-CPU (see docs/performance.md).
+at every step and selecting with ``where`` would make stepping far slower
+(docs/performance.md).
 """
 from __future__ import annotations
 

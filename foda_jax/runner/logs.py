@@ -198,7 +198,7 @@ class SteadyRate:
     """Env steps per second of work whose program had already compiled in this process.
 
     ``add(program, ...)`` once per chunk: the first chunk of each ``program``
-    (the driver: its length in iterations and its phase, so a run's
+    (the scan loop: its length in iterations and its phase, so a run's
     shorter last chunk and its first learning chunk count as new) compiles,
     so its steps and seconds are left out; so is the first evaluation's time. Later evaluations and every save count as
     overhead of the steps around them.

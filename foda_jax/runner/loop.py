@@ -108,12 +108,12 @@ def _notes(cfg: Config, it: int, total: int, chunk: int, log) -> None:
 class _Loop:
     """The scan loop's bookkeeping: one call of :meth:`step` per chunk."""
 
-    def __init__(self, spec: RunSpec, progs: Programs, eval_every: int, it: int, log):
-        self.spec, self.progs, self.eval_every, self.log = spec, progs, eval_every, log
-        self.cfg = spec.cfg
+    def __init__(self, run_spec: RunSpec, progs: Programs, eval_every: int, it: int, log):
+        self.run_spec, self.progs, self.eval_every, self.log = run_spec, progs, eval_every, log
+        self.cfg = run_spec.cfg
         self.it = self.it0 = it
         # each run's eval episodes derive from its own key and the step only
-        self.eval_keys = jax.vmap(lambda k: jax.random.fold_in(k, 12345))(spec.keys)
+        self.eval_keys = jax.vmap(lambda k: jax.random.fold_in(k, 12345))(run_spec.keys)
         self.xs, self.ys, self.evals, self.t0, self.last_n = [], [], None, time.time(), 0
         self.poisoned = False
         self.steady = SteadyRate()
@@ -134,7 +134,7 @@ class _Loop:
         bits = np.asarray(state.nonfinite)
         if bits.any():
             last = None if ckpt is None else ckpt.latest_step() if hasattr(ckpt, "latest_step") else -1
-            msg = logs.nonfinite_message(bits, self.spec.labels, env_steps, metrics, prev, cfg.num_envs, last,
+            msg = logs.nonfinite_message(bits, self.run_spec.labels, env_steps, metrics, prev, cfg.num_envs, last,
                                     cfg.warmup_steps)
             logger.write(env_steps, summary, None)
             raise NonFiniteError(msg)
@@ -144,7 +144,7 @@ class _Loop:
         logger.write(env_steps, summary, self.evals)
         saved = ckpt is not None and ckpt.maybe_save(env_steps, state, force=final)
         t3 = time.time()
-        steps, save_s = n * cfg.num_envs * self.spec.num_runs, t3 - t2 if saved else 0.0
+        steps, save_s = n * cfg.num_envs * self.run_spec.num_runs, t3 - t2 if saved else 0.0
         logger.timing(env_steps, steps, t1 - t0, t2 - t1, save_s)
         self.steady.add((n, phase), steps, t1 - t0, t2 - t1, save_s, evaluated=self.evals is not None)
         return state
@@ -164,7 +164,7 @@ class _Loop:
         evals = np.asarray(self.progs.evaluate(state.actor.params, keys))
         self.xs.append(env_steps), self.ys.append(float(np.mean(evals)))
         self.log(f"env_steps {env_steps:>9d}  eval_return {np.mean(evals):9.2f} "
-                 f"(+- {np.std(evals):.2f} over {self.spec.num_runs} runs)")
+                 f"(+- {np.std(evals):.2f} over {self.run_spec.num_runs} runs)")
         return evals
 
     def rate(self) -> float:
@@ -183,8 +183,8 @@ class _Loop:
         wall = time.time() - self.t0
         if self.xs:
             self.log(logs.ascii_curve(self.xs, self.ys))
-        steps = (self.it - self.it0) * self.cfg.num_envs * self.spec.num_runs
-        summary = logs.write_summary(run_dir, self.spec.labels, self.evals, wall, steps, self.steady.rate())
+        steps = (self.it - self.it0) * self.cfg.num_envs * self.run_spec.num_runs
+        summary = logs.write_summary(run_dir, self.run_spec.labels, self.evals, wall, steps, self.steady.rate())
         return {"state": state, **summary}
 
 

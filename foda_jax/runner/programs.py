@@ -42,8 +42,8 @@ class Programs:
         if self.mesh is None:
             return jax.jit(fn, donate_argnums=donate_argnums)
         if local:
-            spec = PartitionSpec(sharding.AXIS)  # a prefix of every argument and of the output
-            fn = jax.shard_map(fn, mesh=self.mesh, in_specs=spec, out_specs=spec, check_vma=False)
+            runs = PartitionSpec(sharding.AXIS)  # a prefix of every argument and of the output
+            fn = jax.shard_map(fn, mesh=self.mesh, in_specs=runs, out_specs=runs, check_vma=False)
         return sharding.sharded_jit(fn, self.mesh, donate_argnums=donate_argnums)
 
     def _once(self, name: str, make: Callable):

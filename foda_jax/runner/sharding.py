@@ -236,18 +236,18 @@ def host_slice(num_runs: int, index: Optional[int] = None, count: Optional[int] 
     return HostSlice(index * per, (index + 1) * per, index, count)
 
 
-def host_spec(spec, sl: Optional[HostSlice] = None):
+def host_spec(run_spec, sl: Optional[HostSlice] = None):
     """The RunSpec of this host's runs: labels, Hyper points and keys of ``host_slice``.
 
     Each run keeps its own key and Hyper, so its result does not depend on
-    how many hosts or devices there are. One process: ``spec`` itself.
+    how many hosts or devices there are. One process: ``run_spec`` itself.
     """
-    sl = host_slice(spec.num_runs) if sl is None else sl
+    sl = host_slice(run_spec.num_runs) if sl is None else sl
     if sl.count == 1:
-        return spec
+        return run_spec
     take = lambda x: x[sl.start:sl.stop]  # noqa: E731
-    return dataclasses.replace(spec, labels=list(spec.labels[sl.start:sl.stop]),
-                               hypers=jax.tree_util.tree_map(take, spec.hypers), keys=take(spec.keys))
+    return dataclasses.replace(run_spec, labels=list(run_spec.labels[sl.start:sl.stop]),
+                               hypers=jax.tree_util.tree_map(take, run_spec.hypers), keys=take(run_spec.keys))
 
 
 def host_run_dir(run_dir: str, sl: Optional[HostSlice] = None) -> str:

@@ -1,8 +1,8 @@
 """Host vector envs stepped side by side in worker processes.
 
-The host loop (:mod:`foda_jax.host_loop`) steps R host vector envs, one per
-run, every iteration. MetaWorld's envs are Python over CPU MuJoCo (about
-1 ms per env step, ``docs/performance.md``), so stepping them one after
+The host loop (:mod:`foda_jax.runner.host_loop`) steps R host vector envs, one per
+run, every iteration. MetaWorld's envs are Python over CPU MuJoCo
+(``docs/performance.md``), so stepping them one after
 another in one process makes a MetaWorld program CPU-bound. Two
 interchangeable groups of envs:
 

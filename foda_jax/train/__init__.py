@@ -25,7 +25,7 @@ from foda_jax.envs import wrapper
 from foda_jax.envs.wrapper import EnvState, Transition, example_transition  # noqa: F401  (re-exported)
 
 Array = jax.Array
-# Bits of TrainState.nonfinite, in this order (the driver names them).
+# Bits of TrainState.nonfinite, in this order (the runner names them).
 LOSS_NAMES = ("critic_loss", "actor_loss", "alpha_loss", "weights", "disc_loss", "v_loss", "err_loss")
 
 
@@ -48,27 +48,27 @@ class TrainState:
     hyper: Hyper
 
 
-def _aux_learner(ag: Agent, net, key: Array, *inputs, target: bool) -> Optional[sac.Learner]:
+def _aux_learner(agent: Agent, net, key: Array, *inputs, target: bool) -> Optional[sac.Learner]:
     """A Learner for optional network ``net`` (None when not compiled in)."""
     if net is None:
         return None
-    return sac.make_learner(net.init(key, *inputs), ag.critic_tx, target)
+    return sac.make_learner(net.init(key, *inputs), agent.critic_tx, target)
 
 
-def init_state(ag: Agent, key: Array, hyper: Hyper) -> TrainState:
+def init_state(agent: Agent, key: Array, hyper: Hyper) -> TrainState:
     """Fresh TrainState: networks, optimisers, empty buffer, reset envs."""
-    cfg, spec = ag.cfg, ag.spec
+    cfg, spec = agent.cfg, agent.spec
     keys = jax.random.split(key, 7)
     obs = jnp.zeros((1, spec.obs_dim), jnp.float32)
     act = jnp.zeros((1, spec.act_dim), jnp.float32)
     env_state = None if spec.family == "host" else wrapper.batch_reset(spec, keys[5], cfg.num_envs)
     return TrainState(
-        actor=sac.make_learner(ag.actor.init(keys[0], obs), ag.actor_tx, False),
-        critic=sac.make_learner(ag.critic.init(keys[1], obs, act), ag.critic_tx, True),
-        log_alpha=sac.make_learner(jnp.zeros((), jnp.float32), ag.actor_tx, False),
-        disc=_aux_learner(ag, ag.disc, keys[2], obs, act, target=False),
-        value=_aux_learner(ag, ag.value, keys[3], obs, target=True),
-        errnet=_aux_learner(ag, ag.errnet, keys[4], obs, act, target=True),
+        actor=sac.make_learner(agent.actor.init(keys[0], obs), agent.actor_tx, False),
+        critic=sac.make_learner(agent.critic.init(keys[1], obs, act), agent.critic_tx, True),
+        log_alpha=sac.make_learner(jnp.zeros((), jnp.float32), agent.actor_tx, False),
+        disc=_aux_learner(agent, agent.disc, keys[2], obs, act, target=False),
+        value=_aux_learner(agent, agent.value, keys[3], obs, target=True),
+        errnet=_aux_learner(agent, agent.errnet, keys[4], obs, act, target=True),
         remern_temp=jnp.asarray(10.0, jnp.float32),
         replay=replay.init(example_transition(spec), cfg.buffer_size),
         env=env_state,
@@ -79,35 +79,35 @@ def init_state(ag: Agent, key: Array, hyper: Hyper) -> TrainState:
     )
 
 
-def act(ag: Agent, actor_params, obs: Array, key: Array, explore: Array) -> Array:
+def act(agent: Agent, actor_params, obs: Array, key: Array, explore: Array) -> Array:
     """Actions [E, act] for obs [E, obs]: uniform if ``explore``, else pi's sample."""
     k1, k2 = jax.random.split(key)
-    a, _ = ag.losses.policy(actor_params, obs, k1)
+    a, _ = agent.losses.policy(actor_params, obs, k1)
     rand = jax.random.uniform(k2, a.shape, jnp.float32, -1.0, 1.0)
     return jnp.where(explore, rand, a)
 
 
-def insert(ag: Agent, rs: replay.ReplayState, trans: Transition) -> replay.ReplayState:
+def insert(agent: Agent, buffer: replay.ReplayState, trans: Transition) -> replay.ReplayState:
     """Add one batch of transitions; record finished episodes if ReMERT needs h."""
-    rs = replay.add(rs, trans, prioritized="per" in ag.cfg.active_learners)
-    if "remert" in ag.cfg.active_learners:
-        rs = replay.close_episodes(rs, trans, ag.spec.episode_length)
-    return rs
+    buffer = replay.add(buffer, trans, prioritized="per" in agent.cfg.active_learners)
+    if "remert" in agent.cfg.active_learners:
+        buffer = replay.close_episodes(buffer, trans, agent.spec.episode_length)
+    return buffer
 
 
-def _sample(ag: Agent, st: TrainState, key: Array):
+def _sample(agent: Agent, state: TrainState, key: Array):
     """Slow-batch indices (uniform, or prioritized for PER) and fast-batch indices."""
-    cfg = ag.cfg
+    cfg = agent.cfg
     k1, k2 = jax.random.split(key)
     if "per" in cfg.active_learners:
-        idx = replay.sample_prioritized(st.replay, k1, cfg.batch_size, st.hyper.per_alpha)
+        idx = replay.sample_prioritized(state.replay, k1, cfg.batch_size, state.hyper.per_alpha)
     else:
-        idx = replay.sample(st.replay, k1, cfg.batch_size)
-    fast = replay.sample_recent(st.replay, k2, cfg.batch_size, cfg.fast_size)
+        idx = replay.sample(state.replay, k1, cfg.batch_size)
+    fast = replay.sample_recent(state.replay, k2, cfg.batch_size, cfg.fast_size)
     return idx, fast
 
 
-def _disc_step(ag: Agent, st: TrainState, batch: Transition, fast: Transition):
+def _disc_step(agent: Agent, state: TrainState, batch: Transition, fast: Transition):
     """LFIW discriminator update from ONE forward over the rows [fast; batch].
 
     fast, batch: [N] transitions each, so the forward has 2N rows. Returns
@@ -115,110 +115,110 @@ def _disc_step(ag: Agent, st: TrainState, batch: Transition, fast: Transition):
     BEFORE the update (stop-gradient; omega's input), losses), or
     (None, None, {}) when no discriminator is compiled in.
     """
-    if ag.disc is None:
+    if agent.disc is None:
         return None, None, {}
     n = fast.reward.shape[0]
     obs = jnp.concatenate([fast.obs, batch.obs])
     action = jnp.concatenate([fast.action, batch.action])
 
     def d_loss(p):
-        logits = ag.disc.apply(p, obs, action)  # [2N]: fast rows, then slow rows
+        logits = agent.disc.apply(p, obs, action)  # [2N]: fast rows, then slow rows
         loss, acc = weighting.discriminator_loss(logits[:n], logits[n:])
         return loss, (acc, logits[n:])
-    (loss, (acc, slow_logits)), g = jax.value_and_grad(d_loss, has_aux=True)(st.disc.params)
-    disc = sac.apply_grads(st.disc, g, ag.critic_tx)
+    (loss, (acc, slow_logits)), g = jax.value_and_grad(d_loss, has_aux=True)(state.disc.params)
+    disc = sac.apply_grads(state.disc, g, agent.critic_tx)
     return disc, jax.lax.stop_gradient(slow_logits), dict(disc_loss=loss, disc_acc=acc)
 
 
-def compute_weights(ag: Agent, st: TrainState, batch: Transition, idx: Array, running_t: Array,
+def compute_weights(agent: Agent, state: TrainState, batch: Transition, idx: Array, running_t: Array,
                     key: Array, slow_logits: Optional[Array] = None) -> Tuple[Array, Dict[str, Array]]:
     """The critic weights w [N] for this batch and their diagnostics.
 
     Each factor is computed only if its learner is compiled in, and applied
     only where its Hyper coefficient switches it on (see foda_jax.weighting).
     ``slow_logits`` [N] are the discriminator's logits of ``batch`` under
-    ``st.disc.params`` (``learn`` passes those of :func:`_disc_step`); None
+    ``state.disc.params`` (``learn`` passes those of :func:`_disc_step`); None
     computes them here.
     """
-    cfg, h = ag.cfg, st.hyper
+    cfg, h = agent.cfg, state.hyper
     L = cfg.active_learners
     n = batch.reward.shape[0]
     w = jnp.ones((n,), jnp.float32)
     m: Dict[str, Array] = {}
     if "disc" in L:
         if slow_logits is None:
-            slow_logits = ag.disc.apply(st.disc.params, batch.obs, batch.action)
+            slow_logits = agent.disc.apply(state.disc.params, batch.obs, batch.action)
         w = w * weighting.select(h.omega_on, weighting.omega(slow_logits, h.lfiw_temp))
     if "value" in L:
         # V(s') and V(s0): one forward over the 2N rows [next_obs; s0]
-        v = ag.value.apply(st.value.params, jnp.concatenate([batch.next_obs, batch.s0]))
+        v = agent.value.apply(state.value.params, jnp.concatenate([batch.next_obs, batch.s0]))
         delta = weighting.foda_delta(batch.ret, batch.terminated, v[:n], v[n:])
         factor = weighting.foda_factor_paper if cfg.foda_norm == "paper" else weighting.foda_factor_code
         f, eta = factor(delta, h.inv_eta0)
         w = w * f
         m.update(delta_mean=jnp.mean(delta), eta=eta, f_min=jnp.min(f))
     if "remert" in L:
-        hsteps = replay.steps_to_end(st.replay, idx, running_t)
+        hsteps = replay.steps_to_end(state.replay, idx, running_t)
         tau = weighting.remert_tau(hsteps, h.remert_k, h.remert_b, h.remert_lo, h.remert_hi)
         w = w * weighting.select(h.remert_on, tau)
     if "errnet" in L:
-        a2, _ = ag.losses.policy(st.actor.params, batch.next_obs, key)
-        err_next = ag.errnet.apply(st.errnet.target, batch.next_obs, a2)
-        e = weighting.remern_weight(batch.terminated, err_next, cfg.gamma, st.remern_temp)
+        a2, _ = agent.losses.policy(state.actor.params, batch.next_obs, key)
+        err_next = agent.errnet.apply(state.errnet.target, batch.next_obs, a2)
+        e = weighting.remern_weight(batch.terminated, err_next, cfg.gamma, state.remern_temp)
         w = w * weighting.select(h.remern_on, e)
         m["err_next"] = err_next
     if "per" in L:
-        prob = replay.per_probabilities(st.replay, idx, h.per_alpha)
-        w = w * weighting.per_weight(prob, replay.size(st.replay).astype(jnp.float32), h.per_beta)
+        prob = replay.per_probabilities(state.replay, idx, h.per_alpha)
+        w = w * weighting.per_weight(prob, replay.size(state.replay).astype(jnp.float32), h.per_beta)
     w = jax.lax.stop_gradient(w)
     m.update(w_mean=jnp.mean(w), w_std=jnp.std(w), w_max=jnp.max(w), ess=weighting.effective_sample_size(w))
     return w, m
 
 
-def _sac_step(ag: Agent, st: TrainState, batch: Transition, w: Array, keys):
+def _sac_step(agent: Agent, state: TrainState, batch: Transition, w: Array, keys):
     """Critic, actor and temperature updates. Returns (state, losses, abs_td)."""
-    cfg, ls = ag.cfg, ag.losses
-    alpha = jnp.exp(st.log_alpha.params)
-    y = ls.target(st.critic.target, st.actor.params, alpha, batch, keys[0], cfg.gamma)
+    cfg, ls = agent.cfg, agent.losses
+    alpha = jnp.exp(state.log_alpha.params)
+    y = ls.target(state.critic.target, state.actor.params, alpha, batch, keys[0], cfg.gamma)
     (c_loss, (q, abs_td)), g = jax.value_and_grad(ls.critic, has_aux=True)(
-        st.critic.params, batch.obs, batch.action, y, w)
-    critic = sac.apply_grads(st.critic, g, ag.critic_tx)
+        state.critic.params, batch.obs, batch.action, y, w)
+    critic = sac.apply_grads(state.critic, g, agent.critic_tx)
     (a_loss, logp), g = jax.value_and_grad(ls.actor, has_aux=True)(
-        st.actor.params, critic.params, alpha, batch.obs, keys[1])
-    actor = sac.apply_grads(st.actor, g, ag.actor_tx)
-    al_loss, g = jax.value_and_grad(ls.alpha)(st.log_alpha.params, logp)
-    log_alpha = sac.apply_grads(st.log_alpha, g, ag.actor_tx)
+        state.actor.params, critic.params, alpha, batch.obs, keys[1])
+    actor = sac.apply_grads(state.actor, g, agent.actor_tx)
+    al_loss, g = jax.value_and_grad(ls.alpha)(state.log_alpha.params, logp)
+    log_alpha = sac.apply_grads(state.log_alpha, g, agent.actor_tx)
     critic = sac.polyak(critic, cfg.tau)
-    st = st.replace(critic=critic, actor=actor, log_alpha=log_alpha)
+    state = state.replace(critic=critic, actor=actor, log_alpha=log_alpha)
     out = dict(critic_loss=c_loss, actor_loss=a_loss, alpha_loss=al_loss, alpha=alpha,
                entropy=-jnp.mean(logp), q_mean=jnp.mean(q))
-    return st, out, abs_td
+    return state, out, abs_td
 
 
-def _aux_step(ag: Agent, st: TrainState, batch: Transition, abs_td: Array, wm: Dict[str, Array]):
+def _aux_step(agent: Agent, state: TrainState, batch: Transition, abs_td: Array, weight_metrics: Dict[str, Array]):
     """Value-net and error-net updates (batch [N]). Returns (state, losses).
 
     (The discriminator's update is :func:`_disc_step`.)
     """
-    cfg, tx, out = ag.cfg, ag.critic_tx, {}
-    if ag.value is not None:
+    cfg, tx, out = agent.cfg, agent.critic_tx, {}
+    if agent.value is not None:
         y = weighting.value_target(batch.reward, batch.terminated,
-                           ag.value.apply(st.value.target, batch.next_obs), cfg.gamma)
-        v_loss = lambda p: jnp.mean((ag.value.apply(p, batch.obs) - y) ** 2)  # noqa: E731
-        loss, g = jax.value_and_grad(v_loss)(st.value.params)
-        st = st.replace(value=sac.polyak(sac.apply_grads(st.value, g, tx), cfg.tau))
+                           agent.value.apply(state.value.target, batch.next_obs), cfg.gamma)
+        v_loss = lambda p: jnp.mean((agent.value.apply(p, batch.obs) - y) ** 2)  # noqa: E731
+        loss, g = jax.value_and_grad(v_loss)(state.value.params)
+        state = state.replace(value=sac.polyak(sac.apply_grads(state.value, g, tx), cfg.tau))
         out["v_loss"] = loss
-    if ag.errnet is not None:
-        y = weighting.errnet_target(abs_td, batch.terminated, wm["err_next"], cfg.gamma)
+    if agent.errnet is not None:
+        y = weighting.errnet_target(abs_td, batch.terminated, weight_metrics["err_next"], cfg.gamma)
         def e_loss(p):
-            pred = ag.errnet.apply(p, batch.obs, batch.action)
+            pred = agent.errnet.apply(p, batch.obs, batch.action)
             return jnp.mean((pred - jax.lax.stop_gradient(y)) ** 2), pred
-        (loss, pred), g = jax.value_and_grad(e_loss, has_aux=True)(st.errnet.params)
-        temp = (1 - cfg.tau) * st.remern_temp + cfg.tau * jnp.mean(pred)
-        st = st.replace(errnet=sac.polyak(sac.apply_grads(st.errnet, g, tx), cfg.tau),
+        (loss, pred), g = jax.value_and_grad(e_loss, has_aux=True)(state.errnet.params)
+        temp = (1 - cfg.tau) * state.remern_temp + cfg.tau * jnp.mean(pred)
+        state = state.replace(errnet=sac.polyak(sac.apply_grads(state.errnet, g, tx), cfg.tau),
                         remern_temp=temp)
         out["err_loss"] = loss
-    return st, out
+    return state, out
 
 
 def _nonfinite_bits(metrics: Dict[str, Array], w: Array) -> Array:
@@ -231,7 +231,7 @@ def _nonfinite_bits(metrics: Dict[str, Array], w: Array) -> Array:
     return bits
 
 
-def learn(ag: Agent, st: TrainState, running_t: Array, check: bool = True) -> Tuple[TrainState, Dict[str, Array]]:
+def learn(agent: Agent, state: TrainState, running_t: Array, check: bool = True) -> Tuple[TrainState, Dict[str, Array]]:
     """One gradient update of every learner from a fresh sample of the buffer.
 
     running_t [num_envs] is the envs' current episode step (ReMERT's h for
@@ -240,23 +240,23 @@ def learn(ag: Agent, st: TrainState, running_t: Array, check: bool = True) -> Tu
     and weights (:func:`learn_many` checks the mean of several updates
     instead: the same bits, fewer kernels).
     """
-    key, k_s, k_w, k_t, k_a, _ = jax.random.split(st.key, 6)  # 6: keeps the key streams
-    st = st.replace(key=key)
-    idx, fidx = _sample(ag, st, k_s)
-    batch, fast = replay.gather(st.replay, idx), replay.gather(st.replay, fidx)
-    disc, slow_logits, dm = _disc_step(ag, st, batch, fast)
-    w, wm = compute_weights(ag, st, batch, idx, running_t, k_w, slow_logits)
-    st = st.replace(disc=disc)  # the SAC step never reads the discriminator
-    st, m, abs_td = _sac_step(ag, st, batch, w, (k_t, k_a))
-    st, am = _aux_step(ag, st, batch, abs_td, wm)
-    m.update(dm)
-    m.update(am)
-    if "per" in ag.cfg.active_learners:
-        st = st.replace(replay=replay.set_priority(st.replay, idx, abs_td + 1e-6))
+    key, k_s, k_w, k_t, k_a, _ = jax.random.split(state.key, 6)  # 6: keeps the key streams
+    state = state.replace(key=key)
+    idx, fidx = _sample(agent, state, k_s)
+    batch, fast = replay.gather(state.replay, idx), replay.gather(state.replay, fidx)
+    disc, slow_logits, disc_metrics = _disc_step(agent, state, batch, fast)
+    w, weight_metrics = compute_weights(agent, state, batch, idx, running_t, k_w, slow_logits)
+    state = state.replace(disc=disc)  # the SAC step never reads the discriminator
+    state, m, abs_td = _sac_step(agent, state, batch, w, (k_t, k_a))
+    state, aux_metrics = _aux_step(agent, state, batch, abs_td, weight_metrics)
+    m.update(disc_metrics)
+    m.update(aux_metrics)
+    if "per" in agent.cfg.active_learners:
+        state = state.replace(replay=replay.set_priority(state.replay, idx, abs_td + 1e-6))
     if check:
-        st = st.replace(nonfinite=st.nonfinite | _nonfinite_bits(m, w))
-    m.update({k: v for k, v in wm.items() if k != "err_next"})
-    return st, m
+        state = state.replace(nonfinite=state.nonfinite | _nonfinite_bits(m, w))
+    m.update({k: v for k, v in weight_metrics.items() if k != "err_next"})
+    return state, m
 
 
 def learn_steps(agent: Agent, state: TrainState, running_t: Array, n: int,
@@ -300,7 +300,7 @@ def _check_phase(phase: str) -> None:
         raise ValueError(f"phase must be one of {PHASES}, got {phase!r}")
 
 
-def learn_many(ag: Agent, st: TrainState, running_t: Array, run_axis: Optional[str] = None,
+def learn_many(agent: Agent, state: TrainState, running_t: Array, run_axis: Optional[str] = None,
                phase: str = "any"):
     """``cfg.updates_per_iter`` learn steps after warm-up (metrics averaged).
 
@@ -311,37 +311,37 @@ def learn_many(ag: Agent, st: TrainState, running_t: Array, run_axis: Optional[s
     ``phase`` "learning" / "warmup" compiles no warm-up test at all: the
     caller promises that warm-up is over / not over (see :func:`make_chunk`).
     """
-    cfg, n = ag.cfg, ag.cfg.updates_per_iter
+    cfg, n = agent.cfg, agent.cfg.updates_per_iter
     if n == 0:
-        return st, {}
+        return state, {}
 
     def run(s):
         if n == 1:  # no inner scan: smaller program, faster compile
-            return learn(ag, s, running_t)
-        s, ms = learn_steps(ag, s, running_t, n, check=False)
+            return learn(agent, s, running_t)
+        s, ms = learn_steps(agent, s, running_t, n, check=False)
         m = jax.tree_util.tree_map(lambda x: jnp.mean(x, 0), ms)
         # a mean over the n updates is non-finite iff one of its terms is
         return s.replace(nonfinite=s.nonfinite | _nonfinite_bits(m, m["w_mean"])), m
 
     if phase == "learning":
-        return run(st)
-    shape = jax.eval_shape(run, st)[1]
-    # before learning starts metrics are NaN (the driver averages with nanmean)
+        return run(state)
+    shape = jax.eval_shape(run, state)[1]
+    # before learning starts metrics are NaN (the runner averages with nanmean)
     skip = lambda s: (s, jax.tree_util.tree_map(lambda x: jnp.full(x.shape, jnp.nan, x.dtype), shape))  # noqa: E731
     if phase == "warmup":
-        return skip(st)
-    ready = st.step * cfg.num_envs >= cfg.warmup_steps
+        return skip(state)
+    ready = state.step * cfg.num_envs >= cfg.warmup_steps
     if run_axis is None:
-        return jax.lax.cond(ready, run, skip, st)
+        return jax.lax.cond(ready, run, skip, state)
     # under the run vmap a per-run predicate is batched (the cond would become
     # a select that always learns): branch on "some run is ready", then select
     # per run (all runs of a program share the step counter, so it is exact)
     per_run = lambda s: jax.tree_util.tree_map(  # noqa: E731
         lambda a, b: jnp.where(ready, a, b), run(s), skip(s))
-    return jax.lax.cond(wrapper.any_over_runs(ready, run_axis), per_run, skip, st)
+    return jax.lax.cond(wrapper.any_over_runs(ready, run_axis), per_run, skip, state)
 
 
-def update(ag: Agent, st: TrainState, run_axis: Optional[str] = None,
+def update(agent: Agent, state: TrainState, run_axis: Optional[str] = None,
            phase: str = "any") -> Tuple[TrainState, Dict[str, Array]]:
     """One iteration: every env takes one step, the batch is stored, then learn.
 
@@ -350,49 +350,49 @@ def update(ag: Agent, st: TrainState, run_axis: Optional[str] = None,
     of some run ended (see :func:`foda_jax.envs.wrapper.batch_step`). The
     result is the same either way. ``phase``: see :func:`make_chunk`.
     """
-    cfg = ag.cfg
+    cfg = agent.cfg
     _check_phase(phase)
-    key, k_act = jax.random.split(st.key)
-    explore = {"warmup": True, "learning": False}.get(phase, st.step * cfg.num_envs < cfg.warmup_steps)
-    actions = act(ag, st.actor.params, st.env.obs, k_act, explore)
-    env, trans = wrapper.batch_step(ag.spec, st.env, actions, run_axis)
-    st = st.replace(env=env, key=key, replay=insert(ag, st.replay, trans))
-    st, m = learn_many(ag, st, env.t, run_axis, phase)
+    key, k_act = jax.random.split(state.key)
+    explore = {"warmup": True, "learning": False}.get(phase, state.step * cfg.num_envs < cfg.warmup_steps)
+    actions = act(agent, state.actor.params, state.env.obs, k_act, explore)
+    env, trans = wrapper.batch_step(agent.spec, state.env, actions, run_axis)
+    state = state.replace(env=env, key=key, replay=insert(agent, state.replay, trans))
+    state, m = learn_many(agent, state, env.t, run_axis, phase)
     done = (trans.terminated | trans.truncated).astype(jnp.float32)
     m.update(reward=jnp.mean(trans.reward), episodes_done=jnp.sum(done),
              return_sum=jnp.sum(done * trans.ret))
-    return st.replace(step=st.step + 1), m
+    return state.replace(step=state.step + 1), m
 
 
-def make_update(cfg: Config, ag: Optional[Agent] = None):
+def make_update(cfg: Config, agent: Optional[Agent] = None):
     """Notebook API: (init, update) for ``cfg``, both jitted.
 
     ``init(key, hyper) -> TrainState``; ``update(state) -> (state, metrics)``.
     """
-    ag = ag if ag is not None else build(cfg)
-    return jax.jit(lambda k, h: init_state(ag, k, h)), jax.jit(lambda s: update(ag, s))
+    agent = agent if agent is not None else build(cfg)
+    return jax.jit(lambda k, h: init_state(agent, k, h)), jax.jit(lambda s: update(agent, s))
 
 
-RUN_AXIS = "run"  # axis_name of the driver's vmap over runs
+RUN_AXIS = "run"  # axis_name of the runner's vmap over runs
 
 
-def make_chunk(ag: Agent, length: int, run_axis: Optional[str] = None, phase: str = "any") -> Callable:
+def make_chunk(agent: Agent, length: int, run_axis: Optional[str] = None, phase: str = "any") -> Callable:
     """``chunk(state) -> (state, metrics[length])``: ``length`` updates in one scan.
 
     Vmap it with ``axis_name=run_axis`` when ``run_axis`` is given (the
-    driver does, with :data:`RUN_AXIS`). ``phase`` (one of :data:`PHASES`):
+    runner's programs do, with :data:`RUN_AXIS`). ``phase`` (one of :data:`PHASES`):
     "any" tests at every iteration whether warm-up is over; "warmup" and
     "learning" compile that test away (no branch, no predicate read back to
     the host on a GPU), for a chunk whose every iteration is known to be
     before / after ``cfg.warmup_steps`` (:func:`chunk_phase` says which).
     The result is the same as "any"'s on such a chunk (to float rounding:
-    XLA fuses the program differently). :func:`foda_jax.driver.run_phase`
-    says which the driver runs.
+    XLA fuses the program differently). :func:`foda_jax.runner.loop.run_phase`
+    says which the scan loop runs.
     """
     _check_phase(phase)
 
-    def chunk(st):
-        return jax.lax.scan(lambda s, _: update(ag, s, run_axis, phase), st, None, length=length)
+    def chunk(state):
+        return jax.lax.scan(lambda s, _: update(agent, s, run_axis, phase), state, None, length=length)
     return chunk
 
 
@@ -413,7 +413,7 @@ def chunk_phase(cfg: Config, it: int, n: int) -> str:
     return "any"
 
 
-def make_train(cfg: Config, ag: Optional[Agent] = None, run_axis: Optional[str] = None) -> Callable:
+def make_train(cfg: Config, agent: Optional[Agent] = None, run_axis: Optional[str] = None) -> Callable:
     """``train(key, hyper) -> (final TrainState, per-iteration metrics)``: pure, jittable.
 
     Runs ``total_steps // num_envs`` iterations in a single ``lax.scan``.
@@ -423,29 +423,29 @@ def make_train(cfg: Config, ag: Optional[Agent] = None, run_axis: Optional[str] 
     result but computes a reset every step, which is slow for Playground's
     DM Control tasks).
     """
-    ag = ag if ag is not None else build(cfg)
+    agent = agent if agent is not None else build(cfg)
     iters = max(1, cfg.total_steps // cfg.num_envs)
 
     def train(key, hyper):
-        return make_chunk(ag, iters, run_axis)(init_state(ag, key, hyper))
+        return make_chunk(agent, iters, run_axis)(init_state(agent, key, hyper))
     return train
 
 
-def make_eval(ag: Agent, episodes: int) -> Callable:
+def make_eval(agent: Agent, episodes: int) -> Callable:
     """``evaluate(actor_params, key) -> mean return`` of the mean action (tanh(mu)).
 
     Runs ``episodes`` envs in parallel for one full episode each; returns are
     counted up to each env's first termination or truncation. Envs are not
     reset (an ended env keeps stepping, its rewards masked out).
     """
-    spec = ag.spec
+    spec = agent.spec
 
     def evaluate(actor_params, key):
         env = wrapper.batch_reset(spec, key, episodes)
 
         def body(carry, _):
             env, alive, total = carry
-            mean, _ = ag.actor.apply(actor_params, env.obs)
+            mean, _ = agent.actor.apply(actor_params, env.obs)
             env, tr = wrapper.batch_advance(spec, env, jnp.tanh(mean))
             total = total + jnp.where(alive > 0, tr.reward, 0.0)
             alive = alive * (1.0 - (tr.terminated | tr.truncated).astype(jnp.float32))
