@@ -99,7 +99,7 @@ def _fresh(args, argv: List[str]) -> int:
     check_memory(cfg, len(host) // len(devs), agent.spec)
     run_spec = sharding.host_spec(every_run, host)
     options = {"eval_every": flags.eval_every(args, cfg), "checkpoint_every": flags.checkpoint_every(args, cfg),
-               "keep": args.keep}
+               "keep": args.keep, "keep_policies": args.keep_policies}
     print(f"{cfg.env}: {run_spec.num_runs} run(s) [{','.join(methods)}] x {cfg.total_steps} env steps, "
           f"hidden {cfg.hidden}, batch {cfg.batch_size}, {len(devs)} {devs[0].platform} device(s); "
           f"logs in {run_dir}")
@@ -122,15 +122,17 @@ def _refuse_existing(run_dir: str) -> None:
 
 def _train(run_spec, agent, run_dir: str, options: dict, args, ckpt, state=None) -> int:
     """Run the scan loop (or, for MetaWorld, the host loop) with checkpoints; print the result."""
-    from foda_jax.runner import loop
+    from foda_jax.runner import loop, runinfo, tracking
 
     run = functools.partial(loop.run, devices=args.devices)
     if flags.is_host_task(run_spec.cfg.env):  # MetaWorld steps on the host CPU: same learning step
         from foda_jax.runner import host_loop
         run = functools.partial(host_loop.run, workers=args.host_workers, devices=args.devices)
     try:
+        tracker = tracking.open_tracker(args.track, run_dir, run_spec.labels, runinfo.config_dict(run_spec.cfg),
+                                        args.wandb_project, args.wandb_entity)
         out = run(run_spec, run_dir, eval_every=options["eval_every"], progress=not args.no_progress,
-                  ckpt=ckpt, state=state, agent=agent)
+                  ckpt=ckpt, state=state, agent=agent, keep_policies=options["keep_policies"], tracker=tracker)
     finally:
         ckpt.close()
     steady = out.get("steady_env_steps_per_s")
@@ -209,9 +211,9 @@ def resumed_config(meta: dict, saved: Config, given: dict) -> Config:
 
 
 def resumed_options(meta: dict, given: dict) -> dict:
-    """eval_every, checkpoint_every and keep of a resumed run: given, else the saved ones."""
+    """eval_every, checkpoint_every, keep and keep_policies of a resumed run: given, else the saved ones."""
     saved = dict(meta.get("options") or {})
     cfg = meta["config"]
     defaults = {"eval_every": flags.default_eval_every(cfg["chunk_steps"], cfg["total_steps"]),
-                "checkpoint_every": flags.CHECKPOINT_CHUNKS * cfg["chunk_steps"], "keep": 3}
+                "checkpoint_every": flags.CHECKPOINT_CHUNKS * cfg["chunk_steps"], "keep": 3, "keep_policies": 3}
     return {k: given[k] if k in given else saved.get(k, defaults[k]) for k in defaults}

@@ -223,6 +223,7 @@ def _clear_logs(task_dir: str) -> None:
         if os.path.exists(p):
             os.remove(p)
     shutil.rmtree(os.path.join(task_dir, "tb"), ignore_errors=True)
+    shutil.rmtree(os.path.join(task_dir, "policies"), ignore_errors=True)
 
 
 def saved_config(task_dir: str) -> Optional[Config]:
@@ -237,7 +238,7 @@ def saved_config(task_dir: str) -> Optional[Config]:
 
 def run_task(args, task: str, methods, sweep_eta0: bool, deadline: Optional[float]) -> dict:
     """Train every method x seed of ``task`` in one program; write its CSVs. May raise Paused."""
-    from foda_jax.runner import host_loop, loop
+    from foda_jax.runner import host_loop, loop, runinfo, tracking
 
     task_dir = os.path.join(args.run_dir, task)
     cfg = task_config(args, task, methods, like=saved_config(task_dir) if args.resume else None)
@@ -266,8 +267,11 @@ def run_task(args, task: str, methods, sweep_eta0: bool, deadline: Optional[floa
     else:
         run = functools.partial(loop.run, devices=args.devices)
     try:
+        tracker = tracking.open_tracker(args.track, task_dir, run_spec.labels, runinfo.config_dict(cfg),
+                                        args.wandb_project, args.wandb_entity)
         out = run(run_spec, task_dir, eval_every=eval_every, progress=not args.no_progress,
-                  ckpt=BudgetCheckpointer(ckpt, deadline), state=state, agent=agent)
+                  ckpt=BudgetCheckpointer(ckpt, deadline), state=state, agent=agent,
+                  keep_policies=args.keep_policies, tracker=tracker)
     finally:
         ckpt.close()
         export_runs(task_dir, task)

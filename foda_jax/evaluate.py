@@ -24,10 +24,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from foda_jax import compile_cache, envs, policy as policy_lib, render, runnames
+from foda_jax import envs, policy as policy_lib, render
 from foda_jax.agent import env_kwargs
 from foda_jax.config import ConfigError
 from foda_jax.envs import wrapper
+from foda_jax.runner import compile_cache, names
 
 EXIT_OK, EXIT_BAD_INPUT = 0, 2
 
@@ -164,7 +165,7 @@ def _runs(args) -> List[object]:
     labels = policy_lib.run_labels(args.run_dir, args.step, args.source)
     if (args.html or args.video) and len(labels) > 1:
         raise ConfigError(f"--html / --video draw one run; choose it with --run "
-                          f"({', '.join(runnames.run_names(labels))})")
+                          f"({', '.join(names.run_names(labels))})")
     return list(range(len(labels)))
 
 

@@ -37,7 +37,8 @@ PRESETS = {
 RESUMABLE_FLAGS = {("steps" if field == "total_steps" else field): field for field in RESUMABLE_FIELDS}
 # Flags a --resume may give besides those: where and how the run continues, not what it computes.
 RESUME_OPTIONS = ("resume", "resume_step", "run_dir", "eval_every", "checkpoint_every", "keep", "devices",
-                  "no_progress", "compile_cache", "host_workers")
+                  "no_progress", "compile_cache", "host_workers", "keep_policies", "track", "wandb_project",
+                  "wandb_entity")
 
 
 class HelpFormatter(argparse.RawDescriptionHelpFormatter):
@@ -106,6 +107,12 @@ def add_run_flags(p: argparse.ArgumentParser, method_default: str, steps_default
     a("--checkpoint-every", type=int, default=None,
       help=f"env steps between checkpoints (default: {CHECKPOINT_CHUNKS} chunks; 0: only at the end)")
     a("--keep", type=int, default=3, help="checkpoints kept")
+    a("--keep-policies", type=int, default=3, metavar="K",
+      help="policy-only exports kept per run at RUN_DIR/policies/ besides its best by eval return "
+           "(0: none; docs/policies.md)")
+    a("--track", action="store_true", help="log to Weights & Biases too (needs the wandb package; docs/logs.md)")
+    a("--wandb-project", default="foda_jax", help="with --track: the W&B project")
+    a("--wandb-entity", default=None, help="with --track: the W&B entity (team or user; default: wandb's)")
     a("--no-progress", action="store_true", help="no progress bar")
     a("--compile-cache", default=None, metavar="DIR",
       help="XLA compilation cache ('off' to disable; default: $JAX_COMPILATION_CACHE_DIR or ~/.cache/foda_jax/xla)")
@@ -152,6 +159,12 @@ def check_args(args) -> None:
         raise ConfigError(f"--checkpoint-every must be >= 0, got {args.checkpoint_every}")
     if args.keep < 1:
         raise ConfigError(f"--keep must be >= 1, got {args.keep}")
+    if args.keep_policies < 0:
+        raise ConfigError(f"--keep-policies must be >= 0, got {args.keep_policies}")
+    if args.track:
+        from foda_jax.runner import tracking
+
+        tracking.require_wandb()  # before anything runs
     if args.host_workers is not None and args.host_workers < 0:
         raise ConfigError(f"--host-workers must be >= 0, got {args.host_workers}")
 

@@ -9,10 +9,10 @@
     action = pi(obs, key)               # a sample of the tanh-Gaussian policy
 
 Any run of a multi-run program is chosen by index, by (partial) name or by a
-dict of label values (:func:`foda_jax.runnames.select_run`). The actor comes
+dict of label values (:func:`foda_jax.runner.names.select_run`). The actor comes
 from a checkpoint (only the actor's arrays are read, checked against the
 checkpoint's checksums; never the replay buffer) or from a policy-only
-export (:mod:`foda_jax.policy_export`).
+export (:mod:`foda_jax.runner.policy_export`).
 """
 from __future__ import annotations
 
@@ -26,8 +26,8 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
-from foda_jax import networks, policy_export, runnames
-from foda_jax._host_api import checkpoint
+from foda_jax import networks
+from foda_jax.runner import checkpoint, names, policy_export
 from foda_jax.config import Config, ConfigError
 
 SOURCES = ("auto", "checkpoint", "export")
@@ -114,7 +114,7 @@ def _actor_from_checkpoint(run_dir: str, run, step: Step):
     meta = checkpoint.read_meta(mgr, step)
     cfg = checkpoint.config_from_dict(meta["config"])
     labels = list(meta["labels"])
-    r = runnames.select_run(labels, run)
+    r = names.select_run(labels, run)
     stacked = read_actor(run_dir, step, meta)
     return cfg, labels, r, step, jax.tree_util.tree_map(lambda a: a[r], stacked)
 
@@ -147,13 +147,13 @@ def _actor_from_export(run_dir: str, run, step: Step):
     labels = policy_export.read_runs(run_dir)
     if labels is None:
         raise policy_export.PolicyError(f"{run_dir} has no policy export ({policy_export.SUBDIR}/)")
-    r = runnames.select_run(labels, run)
-    params, meta = policy_export.read(run_dir, runnames.run_names(labels)[r], step)
+    r = names.select_run(labels, run)
+    params, meta = policy_export.read(run_dir, names.run_names(labels)[r], step)
     cfg = checkpoint.config_from_dict(meta["config"])
     return cfg, labels, r, int(meta["env_step"]), params, meta.get("eval_return")
 
 
-def load_policy(run_dir: str, run: runnames.RunChoice = None, step: Step = None,
+def load_policy(run_dir: str, run: names.RunChoice = None, step: Step = None,
                 deterministic: bool = True, source: str = "auto") -> Policy:
     """The trained actor of one run of ``run_dir`` as a :class:`Policy` (a jitted callable).
 
@@ -177,7 +177,7 @@ def load_policy(run_dir: str, run: runnames.RunChoice = None, step: Step = None,
         cfg, labels, r, env_step, params, eval_return = _actor_from_export(run_dir, run, step)
     params = jax.device_put(params)
     obs_dim, act_dim = policy_export.actor_sizes(params)
-    return Policy(cfg=cfg, label=dict(labels[r]), name=runnames.run_names(labels)[r], run=r, env_step=env_step,
+    return Policy(cfg=cfg, label=dict(labels[r]), name=names.run_names(labels)[r], run=r, env_step=env_step,
                   source=source, params=params, deterministic=deterministic,
                   apply=make_apply(cfg, act_dim, deterministic), obs_dim=obs_dim, act_dim=act_dim,
                   eval_return=eval_return)

@@ -23,21 +23,23 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from foda_jax import checkpoint, cli, evaluate, networks, policy_export, render, runnames, train
+from foda_jax import cli, evaluate, networks, render, train
 from foda_jax.agent import build
 from foda_jax.config import Config, ConfigError
 from foda_jax.policy import load_policy
+from foda_jax.runner import checkpoint, names, policy_export
 
 STEPS = 400
 FLAGS = ["--env", "pendulum", "--method", "sac,foda", "--num-seeds", "1", "--hidden", "16,16",
          "--batch-size", "16", "--buffer-size", "1000", "--fast-size", "100", "--warmup", "100",
          "--chunk-steps", "100", "--eval-every", "200", "--checkpoint-every", "200",
-         "--eval-episodes", "2", "--keep", "3", "--no-progress", "--steps", str(STEPS)]
+         "--eval-episodes", "2", "--keep", "3", "--keep-policies", "1", "--no-progress", "--steps", str(STEPS)]
 
 
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory):
-    """A finished two-run program (sac-seed0, foda-eta0_10-seed0) with checkpoints at 200 and 400."""
+    """A finished two-run program (sac-seed0, foda-eta0_10-seed0): checkpoints at 200 and 400,
+    evaluations (and policy exports, the newest one kept besides the best) at 200 and 400."""
     d = tmp_path_factory.mktemp("policy") / "run"
     assert cli.main(FLAGS + ["--run-dir", str(d)]) == 0
     return d
@@ -58,25 +60,25 @@ def test_run_names_and_selection():
               {"method": "foda", "seed": 0, "eta0": 10.0, "lfiw_temp": 5.0},
               {"method": "foda", "seed": 0, "eta0": 7.5, "lfiw_temp": 5.0},
               {"method": "lfiw", "seed": 3, "eta0": 10.0, "lfiw_temp": 2.5}]
-    names = runnames.run_names(labels)
-    assert names == ["sac-seed0", "foda-eta0_10-seed0", "foda-eta0_7.5-seed0", "lfiw-temp_2.5-seed3"]
-    assert [runnames.select_run(labels, n) for n in names] == [0, 1, 2, 3]
-    assert runnames.select_run(labels, "foda-eta0_7.5") == 2
-    assert runnames.select_run(labels, {"method": "lfiw"}) == 3
-    assert runnames.select_run(labels, "2") == 2
-    with pytest.raises(runnames.RunChoiceError, match="matches 2 runs"):
-        runnames.select_run(labels, "foda-seed0")
-    with pytest.raises(runnames.RunChoiceError, match="no run matches"):
-        runnames.select_run(labels, "sac-seed1")
-    with pytest.raises(runnames.RunChoiceError, match="cannot read 'fast'"):
-        runnames.select_run(labels, "fast-seed0")
-    with pytest.raises(runnames.RunChoiceError, match="out of range"):
-        runnames.select_run(labels, 4)
-    with pytest.raises(runnames.RunChoiceError, match="has 4 runs"):
-        runnames.select_run(labels, None)
-    assert runnames.select_run(labels[:1], None) == 0
+    run_names = names.run_names(labels)
+    assert run_names == ["sac-seed0", "foda-eta0_10-seed0", "foda-eta0_7.5-seed0", "lfiw-temp_2.5-seed3"]
+    assert [names.select_run(labels, n) for n in run_names] == [0, 1, 2, 3]
+    assert names.select_run(labels, "foda-eta0_7.5") == 2
+    assert names.select_run(labels, {"method": "lfiw"}) == 3
+    assert names.select_run(labels, "2") == 2
+    with pytest.raises(names.RunChoiceError, match="matches 2 runs"):
+        names.select_run(labels, "foda-seed0")
+    with pytest.raises(names.RunChoiceError, match="no run matches"):
+        names.select_run(labels, "sac-seed1")
+    with pytest.raises(names.RunChoiceError, match="cannot read 'fast'"):
+        names.select_run(labels, "fast-seed0")
+    with pytest.raises(names.RunChoiceError, match="out of range"):
+        names.select_run(labels, 4)
+    with pytest.raises(names.RunChoiceError, match="has 4 runs"):
+        names.select_run(labels, None)
+    assert names.select_run(labels[:1], None) == 0
     # a repeated label still gets a unique name
-    assert runnames.run_names(labels[:1] * 2) == ["sac-seed0-run0", "sac-seed0-run1"]
+    assert names.run_names(labels[:1] * 2) == ["sac-seed0-run0", "sac-seed0-run1"]
 
 
 # --- load_policy from checkpoints ------------------------------------------------
@@ -230,6 +232,26 @@ def test_exports_keep_newest_and_best(tmp_path, run_dir):
         load_policy(d, run=0, step=300)
     with pytest.raises(ConfigError, match="policy export"):
         load_policy(run_dir, run=0, step="best")
+
+
+def test_the_loop_exports_at_each_evaluation(run_dir):
+    """--keep-policies 1: each run keeps its newest export and its best by eval return."""
+    import pandas as pd
+
+    metrics = pd.read_csv(run_dir / "metrics.csv")
+    evals = metrics[metrics["eval_return"].notna()]
+    for r, name in enumerate(["sac-seed0", "foda-eta0_10-seed0"]):
+        ret = evals[evals["run"] == r].set_index("env_steps")["eval_return"]
+        assert list(ret.index) == [200, 400]
+        best = int(ret.idxmax())
+        assert policy_export.best(str(run_dir), name) == {"env_step": best, "eval_return": pytest.approx(ret[best])}
+        assert policy_export.steps(str(run_dir), name) == sorted({best, 400})
+        exported = load_policy(run_dir, run=name, source="export")
+        assert exported.env_step == 400 and exported.eval_return == pytest.approx(ret[400])
+        from_ckpt = load_policy(run_dir, run=name)
+        for a, b in zip(jax.tree_util.tree_leaves(exported.params), jax.tree_util.tree_leaves(from_ckpt.params)):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        assert load_policy(run_dir, run=name, step="best").env_step == best
 
 
 def test_export_of_a_trained_run_acts_like_its_checkpoint(run_dir, tmp_path):

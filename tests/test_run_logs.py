@@ -9,8 +9,9 @@ import sys
 import numpy as np
 import pytest
 
-from foda_jax import groups, tblog, tracking
+from foda_jax import cli
 from foda_jax.config import ConfigError
+from foda_jax.runner import logs, tensorboard, tracking
 
 LABELS = [{"method": "sac", "seed": 0, "eta0": 10.0, "lfiw_temp": 5.0},
           {"method": "sac", "seed": 1, "eta0": 10.0, "lfiw_temp": 5.0},
@@ -51,24 +52,24 @@ def all_tags(run_tb_dir) -> set:
 
 
 def test_tags_are_grouped():
-    assert tblog.tag("critic_loss") == "losses/critic_loss"
-    assert tblog.tag("eval_return") == "eval/eval_return"
-    assert tblog.tag("f_t_corr") == "weights/f_t_corr"
-    assert tblog.tag("eta") == "weights/eta"
-    assert tblog.tag("env_steps_per_s") == "speed/env_steps_per_s"
-    assert tblog.tag("train_return") == "train/train_return"
-    assert tblog.tag("something_new") == "other/something_new"
+    assert tensorboard.tag("critic_loss") == "losses/critic_loss"
+    assert tensorboard.tag("eval_return") == "eval/eval_return"
+    assert tensorboard.tag("f_t_corr") == "weights/f_t_corr"
+    assert tensorboard.tag("eta") == "weights/eta"
+    assert tensorboard.tag("env_steps_per_s") == "speed/env_steps_per_s"
+    assert tensorboard.tag("train_return") == "train/train_return"
+    assert tensorboard.tag("something_new") == "other/something_new"
 
 
 def test_one_event_directory_per_run(tmp_path):
     pytest.importorskip("tensorboardX")
-    w = tblog.RunWriters(str(tmp_path), LABELS, {"env": "pendulum", "hidden": [16, 16]})
+    w = tensorboard.RunWriters(str(tmp_path), LABELS, {"env": "pendulum", "hidden": [16, 16]})
     w.scalars(100, {"critic_loss": [1.0, 2.0, 3.0, 4.0], "eval_return": [5.0, np.nan, 7.0, 8.0],
                     "f_q10": [np.nan, np.nan, 0.5, 0.6]})
     w.speed(100, {"env_steps_per_s": 1234.0})
     w.close()
-    names = sorted(os.listdir(tmp_path / "tb"))
-    assert names == sorted(["sac-seed0", "sac-seed1", "foda-eta0_10-seed0", "foda-eta0_5-seed0"])
+    dirs = sorted(os.listdir(tmp_path / "tb"))
+    assert dirs == sorted(["sac-seed0", "sac-seed1", "foda-eta0_10-seed0", "foda-eta0_5-seed0"])
     foda = scalars(tmp_path / "tb" / "foda-eta0_5-seed0")
     assert foda["losses/critic_loss"] == [(100, 4.0)] and foda["eval/eval_return"] == [(100, 8.0)]
     assert foda["weights/f_q10"] == [(100, pytest.approx(0.6))]
@@ -80,7 +81,7 @@ def test_one_event_directory_per_run(tmp_path):
 
 
 def test_hparams_hold_label_and_config():
-    hp = tblog.hparams_of(LABELS[2], {"env": "pendulum", "hidden": [16, 16], "learners": None})
+    hp = tensorboard.hparams_of(LABELS[2], {"env": "pendulum", "hidden": [16, 16], "learners": None})
     assert hp == {"method": "foda", "seed": 0, "eta0": 10.0, "lfiw_temp": 5.0, "cfg.env": "pendulum",
                   "cfg.hidden": "[16, 16]", "cfg.learners": "None"}
 
@@ -88,29 +89,29 @@ def test_hparams_hold_label_and_config():
 def test_missing_tensorboardx_is_said_once(tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "tensorboardX", None)  # import raises ImportError
     said = []
-    w = tblog.RunWriters(str(tmp_path), LABELS, {}, say=said.append)
+    w = tensorboard.RunWriters(str(tmp_path), LABELS, {}, say=said.append)
     w.scalars(1, {"critic_loss": [1.0] * 4})
     w.close()
-    assert said == [tblog.MISSING_NOTE] and not w.enabled and not (tmp_path / "tb").exists()
+    assert said == [tensorboard.MISSING_NOTE] and not w.enabled and not (tmp_path / "tb").exists()
 
 
 def test_console_reports_each_group():
-    line = groups.eval_line(200, LABELS, [1.0, 3.0, 10.0, np.nan])
+    line = logs.eval_line(200, LABELS, [1.0, 3.0, 10.0, np.nan])
     assert line.startswith("env_steps       200  eval_return  sac ")
     assert "sac 2.00 +- 1.00 (2 runs)" in line
     assert "foda-eta0_10 10.00 +- 0.00 (1 run)" in line and "foda-eta0_5 nan +- nan (0 runs)" in line
-    assert groups.group_means(LABELS, [1.0, 3.0, 10.0, 4.0]) == {"sac": 2.0, "foda-eta0_10": 10.0,
+    assert logs.group_means(LABELS, [1.0, 3.0, 10.0, 4.0]) == {"sac": 2.0, "foda-eta0_10": 10.0,
                                                                  "foda-eta0_5": 4.0}
 
 
 def test_curve_draws_one_series_per_group():
-    text = groups.ascii_curves([100, 200, 300], {"sac": [0.0, 1.0, 2.0], "foda-eta0_10": [2.0, 1.0, 0.0]},
+    text = logs.ascii_curves([100, 200, 300], {"sac": [0.0, 1.0, 2.0], "foda-eta0_10": [2.0, 1.0, 0.0]},
                                height=3)
     rows = text.splitlines()
     assert rows[0].endswith("|o *") and rows[2].endswith("|* o")  # top row: the highest values
     assert rows[1].endswith("| o ")  # where both cross, the later group's marker is drawn
     assert rows[-1].strip() == "* sac  o foda-eta0_10"
-    assert groups.ascii_curves([1], {"sac": [np.nan]}) == "(no evaluations)"
+    assert logs.ascii_curves([1], {"sac": [np.nan]}) == "(no evaluations)"
 
 
 def test_track_without_wandb_is_a_clear_error(monkeypatch):
@@ -119,3 +120,52 @@ def test_track_without_wandb_is_a_clear_error(monkeypatch):
     with pytest.raises(ConfigError, match=r"--track needs the wandb package.*pip install wandb") as e:
         tracking.open_tracker(True, "run", LABELS, {})
     assert "\n" not in str(e.value)
+
+
+GRID = ["--env", "pendulum", "--method", "sac,foda", "--eta0", "5,10", "--num-seeds", "1", "--hidden", "16,16",
+        "--batch-size", "16", "--buffer-size", "1000", "--fast-size", "100", "--warmup", "100",
+        "--chunk-steps", "100", "--eval-every", "100", "--eval-episodes", "2", "--steps", "200", "--no-progress"]
+
+
+def test_a_grid_logs_each_run_and_group(tmp_path, capsys):
+    """SAC and FoDA at two eta0 in one program: TensorBoard directories and tags per run, one
+    console mean per group (never one over the whole program), one curve series per group."""
+    pytest.importorskip("tensorboardX")
+    d = tmp_path / "run"
+    assert cli.main(GRID + ["--run-dir", str(d)]) == 0
+    out = capsys.readouterr().out
+    lines = [line for line in out.splitlines() if line.startswith("env_steps")]
+    assert len(lines) == 2 and all("eval_return  sac " in line for line in lines)
+    for line in lines:
+        assert "| foda-eta0_5 " in line and "| foda-eta0_10 " in line and line.count("(1 run)") == 3
+    assert "* sac  o foda-eta0_5  + foda-eta0_10" in out  # the curve's legend
+    runs = ["sac-seed0", "foda-eta0_5-seed0", "foda-eta0_10-seed0"]
+    assert sorted(os.listdir(d / "tb")) == sorted(runs)
+    for name in runs:
+        tags = scalars(d / "tb" / name)
+        assert [s for s, _ in tags["eval/eval_return"]] == [100, 200]
+        assert [s for s, _ in tags["losses/critic_loss"]] == [200]  # NaN during warm-up: not written
+        for t in ("losses/actor_loss", "losses/disc_loss", "losses/v_loss", "weights/w_mean", "weights/ess",
+                  "weights/f_q10", "weights/f_median", "weights/delta_neg", "weights/f_t_corr",
+                  "train/reward", "speed/env_steps_per_s", "speed/chunk_s"):
+            assert t in tags, (name, t)
+        assert {"_hparams_/experiment", "config/text_summary"} <= all_tags(d / "tb" / name)
+    # each run's events hold its own numbers (metrics.csv's)
+    import pandas as pd
+
+    df = pd.read_csv(d / "metrics.csv")
+    for r, name in enumerate(runs):
+        want = df[(df["run"] == r) & (df["env_steps"] == 200)]["eval_return"].item()
+        assert scalars(d / "tb" / name)["eval/eval_return"][-1][1] == pytest.approx(want)
+
+
+def test_track_flag_parses_and_needs_wandb(tmp_path, monkeypatch, capsys):
+    args = cli.parser().parse_args(["--track", "--wandb-project", "p", "--wandb-entity", "me"])
+    assert (args.track, args.wandb_project, args.wandb_entity) == (True, "p", "me")
+    assert cli.parser().parse_args([]).track is False
+    monkeypatch.setitem(sys.modules, "wandb", None)
+    d = tmp_path / "run"
+    assert cli.main(GRID + ["--run-dir", str(d), "--track"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--track needs the wandb package" in err[0]
+    assert not d.exists()  # refused before anything ran

@@ -25,7 +25,6 @@ simulators cannot be saved, so their episodes restart from fresh resets.
 from __future__ import annotations
 
 import os
-import sys
 import time
 from typing import Dict, Optional
 
@@ -37,6 +36,7 @@ from foda_jax.envs.metaworld_env import EVAL_SEED_OFFSET, EnvFactory, metaworld_
 from foda_jax.envs.wrapper import TRANSITION_DTYPES, Transition
 from foda_jax.runner import logs, sharding
 from foda_jax.runner.logs import Logger, NonFiniteError, SteadyRate
+from foda_jax.runner.policy_export import Exporter
 from foda_jax.runner.programs import Programs
 from foda_jax.runner.spec import RunSpec
 from foda_jax.runner.workers import LocalEnvs, WorkerEnvs, auto_workers
@@ -184,7 +184,7 @@ def _chunk(progs: Programs, runs: HostRuns, state, actions, iters: int):
 def run(run_spec: RunSpec, run_dir: str, eval_every: int = 5_000, progress: bool = True,
         ckpt=None, state=None, log=print, env_factory: Optional[EnvFactory] = None,
         eval_env_factory: Optional[EnvFactory] = None, workers: Optional[int] = None,
-        devices=None, agent=None) -> Dict[str, object]:
+        devices=None, agent=None, keep_policies: int = 3, tracker=None) -> Dict[str, object]:
     """Train every run of ``run_spec`` on host envs; same contract as :func:`foda_jax.runner.loop.run`.
 
     ``env_factory(r, label, num_envs, episode_length)`` builds run r's host
@@ -194,10 +194,12 @@ def run(run_spec: RunSpec, run_dir: str, eval_every: int = 5_000, progress: bool
     envs are stepped in ``workers`` processes (None: one per run up to the
     CPU count; 0: in this process; the numbers are the same). ``devices``
     (None = all, or an int): the learner's run axis is split over that many
-    local devices. ``agent``: the built agent (None: built here). Writes
+    local devices. ``agent``: the built agent (None: built here).
+    ``keep_policies`` and ``tracker`` as in the scan loop. Writes
     ``metrics.csv`` (adds ``train_success`` / ``eval_success``),
-    ``timing.csv`` (chunk, evaluation and save seconds per chunk) and
-    ``summary.json``.
+    ``timing.csv`` (chunk, evaluation and save seconds per chunk), the
+    TensorBoard events, the policy exports and ``summary.json``; a progress
+    bar (``progress``) shows the steady rate and the time left.
     """
     cfg = run_spec.cfg
     agent = agent if agent is not None else build(cfg)
@@ -213,9 +215,13 @@ def run(run_spec: RunSpec, run_dir: str, eval_every: int = 5_000, progress: bool
     resumed = state is not None
     state = state if resumed else progs.host_init(run_spec.keys, run_spec.hypers)
     state, actions = progs.act(state, runs.reset())
-    logger = Logger(run_dir, run_spec.labels, append=resumed)
+    logger = Logger(run_dir, run_spec.labels, append=resumed, cfg=cfg, tracker=tracker, say=log)
+    export = Exporter(run_dir, cfg, run_spec.labels, keep_policies)
     it = int(np.asarray(state.step).reshape(-1)[0])
-    t0, it0, evals, curve, steady = time.time(), it, None, ([], []), SteadyRate()
+    t0, it0, evals, curve, steady = time.time(), it, None, logs.GroupCurve(run_spec.labels), SteadyRate()
+    bar = logs.progress_bar(progress, total * cfg.num_envs, it * cfg.num_envs, run_spec.num_runs)
+    if bar is not None and log is print:
+        log = bar.write
     try:
         while it < total:
             n = logs.chunk_length(it, chunk, total)
@@ -226,30 +232,27 @@ def run(run_spec: RunSpec, run_dir: str, eval_every: int = 5_000, progress: bool
             due = logs.eval_due(env_steps - n * cfg.num_envs, env_steps, eval_every) or it >= total
             evals = _check_and_eval(progs, run_spec, state, summary, env_steps, logger,
                                     eval_envs if due else None, length, curve, log)
+            if evals is not None:
+                export(env_steps, state.actor.params, evals)
             t3 = time.time()
-            if progress:
-                _progress(env_steps, total * cfg.num_envs, (it - it0) * cfg.num_envs * run_spec.num_runs, t0)
             saved = ckpt is not None and ckpt.maybe_save(env_steps, state, force=it >= total)
             steps, save_s = n * cfg.num_envs * run_spec.num_runs, time.time() - t3 if saved else 0.0
             logger.timing(env_steps, steps, t2 - t1, t3 - t2, save_s)
             # one jitted step per iteration whatever the chunk's length: only the first chunk compiles
             steady.add("host", steps, t2 - t1, t3 - t2, save_s, evaluated=evals is not None)
+            logs.advance(bar, n * cfg.num_envs, steady.rate())
     finally:
+        if bar is not None:
+            bar.close()
         logger.close()
         runs.close()
         eval_envs.close()
-    if curve[0]:
-        log(logs.ascii_curve(*curve))
+    if curve.xs:
+        log(curve.text())
     wall = time.time() - t0
     summary = logs.write_summary(run_dir, run_spec.labels, evals, wall,
                                  (it - it0) * cfg.num_envs * run_spec.num_runs, steady.rate())
     return {"state": state, **summary}
-
-
-def _progress(env_steps: int, total: int, steps_all_runs: int, t0: float) -> None:
-    """One stderr line per chunk: env steps per run so far, and env-steps/s over all runs."""
-    rate = steps_all_runs / max(time.time() - t0, 1e-9)
-    print(f"[host] {env_steps}/{total} env steps per run, {rate:,.0f} env-steps/s (all runs)", file=sys.stderr)
 
 
 def _check_and_eval(progs, run_spec, state, summary, env_steps, logger, eval_envs, episode_length, curve, log):
@@ -262,8 +265,8 @@ def _check_and_eval(progs, run_spec, state, summary, env_steps, logger, eval_env
     evals = None
     if eval_envs is not None:
         evals, summary["eval_success"] = evaluate(progs, eval_envs, state.actor.params, episode_length)
-        curve[0].append(env_steps), curve[1].append(float(np.mean(evals)))
-        log(f"env_steps {env_steps:>9d}  eval_return {np.mean(evals):9.2f}  "
-            f"eval_success {np.mean(summary['eval_success']):.2f} ({run_spec.num_runs} runs)")
+        curve.add(env_steps, evals)
+        log(logs.eval_line(env_steps, run_spec.labels, evals))
+        log(logs.eval_line(env_steps, run_spec.labels, summary["eval_success"], "eval_success"))
     logger.write(env_steps, summary, evals)
     return evals

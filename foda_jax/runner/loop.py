@@ -4,13 +4,13 @@ One program runs R runs at once (seeds x methods x swept scalars): the
 TrainState has a leading run axis made by ``jax.vmap``. :func:`run` calls
 the jitted chunk (``chunk_steps`` env steps per run), reads back
 chunk-averaged metrics, evaluates, writes ``metrics.csv`` (long format, one
-row per run and chunk) and TensorBoard events, and stops with a clear
-message if a loss went non-finite.
+row per run and chunk), TensorBoard events per run (and W&B scalars with a
+tracker), exports every run's policy at each evaluation, and stops with a
+clear message if a loss went non-finite.
 """
 from __future__ import annotations
 
 import os
-import sys
 import time
 from typing import Dict, Optional
 
@@ -24,6 +24,7 @@ from foda_jax.config import Config
 from foda_jax.runner import logs, sharding
 from foda_jax.runner.logs import Logger, NonFiniteError, SteadyRate
 from foda_jax.runner.memory import check_memory
+from foda_jax.runner.policy_export import Exporter
 from foda_jax.runner.programs import Programs
 from foda_jax.runner.spec import RunSpec
 
@@ -48,7 +49,8 @@ def run_phase(cfg: Config, it: int, n: int, chunk_iters: int) -> str:
 
 
 def run(run_spec: RunSpec, run_dir: str, eval_every: int = 5_000, progress: bool = True,
-        ckpt=None, state=None, log=print, devices=None, agent: Optional[Agent] = None) -> Dict[str, object]:
+        ckpt=None, state=None, log=print, devices=None, agent: Optional[Agent] = None,
+        keep_policies: int = 3, tracker=None) -> Dict[str, object]:
     """Train every run of ``run_spec`` to cfg.total_steps env steps per run.
 
     Chunks end on multiples of ``cfg.chunk_steps`` (and at the end), so a
@@ -62,6 +64,9 @@ def run(run_spec: RunSpec, run_dir: str, eval_every: int = 5_000, progress: bool
     divide R). ``agent``: the built agent of ``cfg`` (its env built once by
     the caller, which has checked the replay memory); None builds it here
     and, for a fresh run, checks the memory (ConfigError if it cannot fit).
+    ``keep_policies``: policy exports kept per run besides its best (0:
+    none; :mod:`foda_jax.runner.policy_export`); ``tracker``: a
+    :class:`foda_jax.runner.tracking.WandbTracker` (closed at the end) or None.
     """
     cfg = run_spec.cfg
     mesh = sharding.run_mesh(sharding.resolve_devices(devices, run_spec.num_runs))
@@ -74,17 +79,17 @@ def run(run_spec: RunSpec, run_dir: str, eval_every: int = 5_000, progress: bool
     total = logs.iters_total(cfg)
     resumed = state is not None
     state = state if resumed else progs.init(run_spec.keys, run_spec.hypers)
-    logger = Logger(run_dir, run_spec.labels, append=resumed)
+    logger = Logger(run_dir, run_spec.labels, append=resumed, cfg=cfg, tracker=tracker, say=log)
     it = int(np.asarray(state.step).reshape(-1)[0])
-    loop = _Loop(run_spec, progs, eval_every, it, log)
+    loop = _Loop(run_spec, progs, eval_every, it, log, Exporter(run_dir, cfg, run_spec.labels, keep_policies))
     _notes(cfg, it, total, progs.chunk_iters, log)
-    bar = _progress_bar(progress, total * cfg.num_envs, it * cfg.num_envs)
+    bar = logs.progress_bar(progress, total * cfg.num_envs, it * cfg.num_envs, run_spec.num_runs)
     if bar is not None and log is print:
         loop.log = bar.write
     try:
         while loop.it < total:
             state = loop.step(state, total, logger, ckpt)
-            _advance(bar, loop.last_n * cfg.num_envs, loop.rate())
+            logs.advance(bar, loop.last_n * cfg.num_envs, loop.rate())
     finally:
         logger.close()
         if bar is not None:
@@ -108,13 +113,14 @@ def _notes(cfg: Config, it: int, total: int, chunk: int, log) -> None:
 class _Loop:
     """The scan loop's bookkeeping: one call of :meth:`step` per chunk."""
 
-    def __init__(self, run_spec: RunSpec, progs: Programs, eval_every: int, it: int, log):
+    def __init__(self, run_spec: RunSpec, progs: Programs, eval_every: int, it: int, log, export):
         self.run_spec, self.progs, self.eval_every, self.log = run_spec, progs, eval_every, log
+        self.export = export
         self.cfg = run_spec.cfg
         self.it = self.it0 = it
         # each run's eval episodes derive from its own key and the step only
         self.eval_keys = jax.vmap(lambda k: jax.random.fold_in(k, 12345))(run_spec.keys)
-        self.xs, self.ys, self.evals, self.t0, self.last_n = [], [], None, time.time(), 0
+        self.curve, self.evals, self.t0, self.last_n = logs.GroupCurve(run_spec.labels), None, time.time(), 0
         self.poisoned = False
         self.steady = SteadyRate()
 
@@ -162,9 +168,9 @@ class _Loop:
     def _evaluate(self, state, env_steps: int) -> np.ndarray:
         keys = jax.vmap(lambda k: jax.random.fold_in(k, self.it))(self.eval_keys)
         evals = np.asarray(self.progs.evaluate(state.actor.params, keys))
-        self.xs.append(env_steps), self.ys.append(float(np.mean(evals)))
-        self.log(f"env_steps {env_steps:>9d}  eval_return {np.mean(evals):9.2f} "
-                 f"(+- {np.std(evals):.2f} over {self.run_spec.num_runs} runs)")
+        self.curve.add(env_steps, evals)
+        self.log(logs.eval_line(env_steps, self.run_spec.labels, evals))
+        self.export(env_steps, state.actor.params, evals)
         return evals
 
     def rate(self) -> float:
@@ -181,23 +187,8 @@ class _Loop:
         compile (first chunk, a shorter last chunk, first evaluation).
         """
         wall = time.time() - self.t0
-        if self.xs:
-            self.log(logs.ascii_curve(self.xs, self.ys))
+        if self.curve.xs:
+            self.log(self.curve.text())
         steps = (self.it - self.it0) * self.cfg.num_envs * self.run_spec.num_runs
         summary = logs.write_summary(run_dir, self.run_spec.labels, self.evals, wall, steps, self.steady.rate())
         return {"state": state, **summary}
-
-
-def _progress_bar(enabled: bool, total: int, initial: int):
-    if not enabled:
-        return None
-    from tqdm import tqdm
-
-    return tqdm(total=total, initial=initial, unit="step", file=sys.stderr, dynamic_ncols=True)
-
-
-def _advance(bar, n: int, rate: float):
-    if bar is not None:
-        bar.update(n)
-        if rate > 0:
-            bar.set_postfix_str(f"{rate:,.0f} env-steps/s (all runs)")

@@ -1,6 +1,6 @@
 """TensorBoard logs: one sub-directory per run, tags grouped by what they measure.
 
-``RUN_DIR/tb/<run name>/`` (names from :func:`foda_jax.runnames.run_names`,
+``RUN_DIR/tb/<run name>/`` (names from :func:`foda_jax.runner.names.run_names`,
 e.g. ``tb/sac-seed0/``, ``tb/foda-eta0_10-seed0/``) holds one run's events,
 so TensorBoard lists SAC and FoDA runs of one program apart. Tags:
 
@@ -24,7 +24,7 @@ from typing import Callable, Dict, Mapping, Optional, Sequence
 
 import numpy as np
 
-from foda_jax import runnames
+from foda_jax.runner import names
 
 SUBDIR = "tb"
 GROUPS = {
@@ -35,7 +35,7 @@ GROUPS = {
     "train": ("train_return", "train_success", "reward", "episodes", "alpha", "entropy", "q_mean"),
     "speed": ("env_steps_per_s", "chunk_s", "eval_s", "save_s"),
 }
-_GROUP_OF = {name: group for group, names in GROUPS.items() for name in names}
+_GROUP_OF = {name: group for group, members in GROUPS.items() for name in members}
 MISSING_NOTE = "note: tensorboardX is not installed, so no TensorBoard logs are written (pip install tensorboardX)"
 
 
@@ -61,14 +61,14 @@ def hparams_of(label: Mapping[str, object], config: Optional[Mapping[str, object
 class RunWriters:
     """One tensorboardX SummaryWriter per run under ``RUN_DIR/tb/<run name>/``.
 
-    ``config``: the Config as a dict (:func:`foda_jax.runinfo.config_dict`),
+    ``config``: the Config as a dict (:func:`foda_jax.runner.runinfo.config_dict`),
     written with each run's label as hparams and text. ``say`` prints the
     one-line note when tensorboardX is missing (then every method is a no-op).
     """
 
     def __init__(self, run_dir: str, labels: Sequence[Mapping[str, object]],
                  config: Optional[Mapping[str, object]] = None, say: Callable[[str], None] = print):
-        self.names = runnames.run_names(labels)
+        self.names = names.run_names(labels)
         try:
             from tensorboardX import SummaryWriter
         except ImportError:

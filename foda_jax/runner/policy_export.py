@@ -2,7 +2,7 @@
 
 A checkpoint holds the whole TrainState, replay buffer included (GBs at the
 paper's sizes); an export holds what acting needs. Layout, per run (its
-name from :func:`foda_jax.runnames.run_names`)::
+name from :func:`foda_jax.runner.names.run_names`)::
 
     RUN_DIR/policies/runs.json                  labels and names of the program's runs
     RUN_DIR/policies/<run name>/<env_step>/
@@ -12,7 +12,8 @@ name from :func:`foda_jax.runnames.run_names`)::
     RUN_DIR/policies/<run name>/best.json       env step and eval return of the best export
 
 :func:`write` keeps the newest ``keep`` exports of every run plus its best
-by eval return (never deleted while it is the best). Each export is written
+by eval return (never deleted while it is the best); the training loops
+call it at each evaluation through :class:`Exporter`. Each export is written
 to a temporary directory and renamed, so a kill mid-write leaves no partial
 export; :func:`read` verifies the checksum.
 """
@@ -29,8 +30,8 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import jax
 import numpy as np
 
-from foda_jax import runnames
-from foda_jax._host_api import config_dict
+from foda_jax.runner import names
+from foda_jax.runner.runinfo import config_dict
 from foda_jax.config import ConfigError
 
 FORMAT = "foda_jax.policy"
@@ -119,7 +120,7 @@ def write_one(run_dir: str, cfg, labels: Sequence[dict], r: int, params, env_ste
     """
     if keep < 1:
         raise ConfigError(f"policy exports kept must be >= 1, got {keep}")
-    name = runnames.run_names(labels)[r]
+    name = names.run_names(labels)[r]
     run_root = os.path.join(policies_dir(run_dir), name)
     os.makedirs(run_root, exist_ok=True)
     blob = _npz_bytes(jax.device_get(params))
@@ -156,7 +157,7 @@ def write(run_dir: str, cfg, labels: Sequence[dict], actor_params, env_step: int
     root = policies_dir(run_dir)
     os.makedirs(root, exist_ok=True)
     _atomic_json(os.path.join(root, RUNS_FILE),
-                 {"labels": [dict(lab) for lab in labels], "names": runnames.run_names(labels)})
+                 {"labels": [dict(lab) for lab in labels], "names": names.run_names(labels)})
     host = jax.device_get(actor_params)
     return [write_one(run_dir, cfg, labels, r, jax.tree_util.tree_map(lambda a, r=r: a[r], host), env_step,
                       None if evals is None else evals[r], keep)
@@ -223,3 +224,20 @@ def read(run_dir: str, name: str, step) -> Tuple[dict, dict]:
     with np.load(io.BytesIO(blob)) as z:
         params = unflatten_params({k: z[k] for k in z.files})
     return params, meta
+
+
+class Exporter:
+    """The training loops' hook: every run's export at each evaluation (``keep`` 0: none).
+
+    ``keep``: exports kept per run besides its best (``--keep-policies``).
+    """
+
+    def __init__(self, run_dir: str, cfg, labels: Sequence[dict], keep: int = 3):
+        if keep < 0:
+            raise ConfigError(f"--keep-policies must be >= 0, got {keep}")
+        self.run_dir, self.cfg, self.labels, self.keep = run_dir, cfg, list(labels), int(keep)
+
+    def __call__(self, env_steps: int, actor_params, evals) -> None:
+        """Export run-stacked ``actor_params`` at ``env_steps`` with the evaluation's returns [R]."""
+        if self.keep:
+            write(self.run_dir, self.cfg, self.labels, actor_params, env_steps, evals, self.keep)

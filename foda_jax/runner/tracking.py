@@ -2,7 +2,7 @@
 
 One W&B run per program: its config holds the Config and every run's label,
 and each metric is logged as ``<run name>/<group>/<metric>`` (the run names
-and groups of the TensorBoard logs, :mod:`foda_jax.tblog`) at its env step.
+and groups of the TensorBoard logs, :mod:`foda_jax.runner.tensorboard`) at its env step.
 ``wandb`` is imported only when tracking is on; if it is not installed,
 :func:`open_tracker` raises a one-line :class:`TrackingError` (CLI exit 2)
 before anything runs.
@@ -14,7 +14,7 @@ from typing import Mapping, Optional, Sequence
 
 import numpy as np
 
-from foda_jax import runnames, tblog
+from foda_jax.runner import names, tensorboard
 from foda_jax.config import ConfigError
 
 DEFAULT_PROJECT = "foda_jax"
@@ -40,7 +40,7 @@ class WandbTracker:
     def __init__(self, run_dir: str, labels: Sequence[Mapping[str, object]], config: Mapping[str, object],
                  project: str = DEFAULT_PROJECT, entity: Optional[str] = None):
         wandb = require_wandb()
-        self.names = runnames.run_names(labels)
+        self.names = names.run_names(labels)
         name = os.path.basename(os.path.abspath(run_dir))
         self.run = wandb.init(project=project, entity=entity, name=name, dir=run_dir,
                               config={"config": dict(config), "runs": dict(zip(self.names, map(dict, labels)))})
@@ -51,13 +51,13 @@ class WandbTracker:
         for metric, values in per_run.items():
             for n, v in zip(self.names, np.asarray(values, float).reshape(-1)):
                 if np.isfinite(v):
-                    row[f"{n}/{tblog.tag(metric)}"] = float(v)
+                    row[f"{n}/{tensorboard.tag(metric)}"] = float(v)
         if row:
             self.run.log({"env_steps": env_steps, **row}, step=int(env_steps))
 
     def speed(self, env_steps: int, values: Mapping[str, float]) -> None:
         """Log program-wide speed values at ``env_steps``."""
-        self.run.log({"env_steps": env_steps, **{tblog.tag(k): float(v) for k, v in values.items()}},
+        self.run.log({"env_steps": env_steps, **{tensorboard.tag(k): float(v) for k, v in values.items()}},
                      step=int(env_steps))
 
     def close(self) -> None:
