@@ -1,7 +1,9 @@
 """foda_jax: Foresight Distribution Adjustment for off-policy RL, in JAX.
 
 Entry points: ``python -m foda_jax.train`` (CLI), :func:`make_update` (the
-jitted step for notebooks), :func:`make_train` (a whole run, vmappable).
+jitted step for notebooks), :func:`make_train` (a whole run, vmappable),
+:func:`load_policy` (a trained run's actor as a jitted ``obs -> action``) and
+``python -m foda_jax.evaluate`` (its returns, an HTML page or a video).
 """
 
 
@@ -17,3 +19,10 @@ def make_train(cfg, agent=None):
     from foda_jax import train
 
     return train.make_train(cfg, agent)
+
+
+def load_policy(run_dir, run=None, step=None, deterministic=True, source="auto"):
+    """One run's trained actor as a jitted ``obs -> action``; see :func:`foda_jax.policy.load_policy`."""
+    from foda_jax import policy
+
+    return policy.load_policy(run_dir, run=run, step=step, deterministic=deterministic, source=source)

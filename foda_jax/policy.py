@@ -168,13 +168,20 @@ def load_policy(run_dir: str, run: names.RunChoice = None, step: Step = None,
     if source not in SOURCES:
         raise ConfigError(f"source must be one of {', '.join(SOURCES)}, got {source!r}")
     _check_run_dir(run_dir)
-    if source == "auto":
-        source = _auto_source(run_dir, step)
+    chosen = _auto_source(run_dir, step) if source == "auto" else source
     eval_return = None
-    if source == "checkpoint":
+    if chosen == "checkpoint":
         cfg, labels, r, env_step, params = _actor_from_checkpoint(run_dir, run, step)
     else:
-        cfg, labels, r, env_step, params, eval_return = _actor_from_export(run_dir, run, step)
+        try:
+            cfg, labels, r, env_step, params, eval_return = _actor_from_export(run_dir, run, step)
+        except policy_export.PolicyError as e:
+            if source == "auto" and has_checkpoint(run_dir) and step not in (None, "best"):
+                have = ", ".join(map(str, sorted(checkpoint.open_run(run_dir).all_steps())))
+                raise checkpoint.CheckpointError(f"{run_dir} has no checkpoint at env step {step} (it has "
+                                                 f"{have}), and {e}") from None
+            raise
+    source = chosen
     params = jax.device_put(params)
     obs_dim, act_dim = policy_export.actor_sizes(params)
     return Policy(cfg=cfg, label=dict(labels[r]), name=names.run_names(labels)[r], run=r, env_step=env_step,

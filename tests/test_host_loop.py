@@ -103,15 +103,19 @@ class JaxHostEnv:
         return np.asarray(self.state.obs), {k: np.asarray(v) for k, v in vars(tr).items()}
 
 
-def test_host_loop_matches_scan(tmp_path):
-    """pendulum via the host loop == the scan loop (same keys, same env episodes)."""
-    cfg = Config(env="pendulum", method="sac", total_steps=200, warmup_steps=100, chunk_steps=100, **SMALL)
+def test_host_loop_matches_scan(tmp_path, capsys):
+    """pendulum via the host loop == the scan loop (same keys, same env episodes); the host loop
+    shows a progress bar with one rate and the time left, and exports the policy at its evaluation."""
+    cfg = Config(env="pendulum", method="sac", total_steps=300, warmup_steps=100, chunk_steps=100, **SMALL)
     spec = _spec(cfg, ["sac"], [3])
     penv = make("pendulum")
     a = loop.run(spec, str(tmp_path / "scan"), eval_every=10**9, progress=False, log=lambda *_: None)
-    b = host_loop.run(spec, str(tmp_path / "host"), eval_every=10**9, progress=False, log=lambda *_: None,
+    b = host_loop.run(spec, str(tmp_path / "host"), eval_every=10**9, progress=True, log=lambda *_: None,
                       env_factory=lambda r, lab, n, L: JaxHostEnv(penv, n, spec.keys[r]),
                       eval_env_factory=lambda r, lab, n, L: JaxHostEnv(penv, n, spec.keys[r]))
+    bar = capsys.readouterr().err.replace("\r", "\n").strip().splitlines()[-1]
+    assert "300/300 env steps per run" in bar and bar.count("env-steps/s") == 1 and "left" in bar
+    assert sorted(os.listdir(tmp_path / "host" / "policies" / "sac-seed3")) == ["300", "best.json"]
     da, db = (pd.read_csv(os.path.join(tmp_path, d, "metrics.csv")) for d in ("scan", "host"))
     for c in ("critic_loss", "actor_loss", "alpha", "q_mean", "reward"):
         np.testing.assert_allclose(db[c], da[c], rtol=1e-4, atol=1e-6, err_msg=c)

@@ -132,8 +132,11 @@ def test_missing_inputs_are_one_line_config_errors(run_dir, tmp_path):
              (dict(run_dir=tmp_path), "neither a checkpoint"),
              (dict(run_dir=run_dir, run="foda-seed7"), "no run matches"),
              (dict(run_dir=run_dir, run=None), "has 2 runs"),
-             (dict(run_dir=run_dir, run=0, step=300), "no checkpoint at env step 300; it has 200, 400"),
-             (dict(run_dir=run_dir, run=0, source="export"), "no policy export")]
+             (dict(run_dir=run_dir, run=0, step=300), r"no checkpoint at env step 300 \(it has 200, 400\), "
+                                                      r"and run sac-seed0 .* has no policy export at env step 300"),
+             (dict(run_dir=run_dir, run=0, step=300, source="export"), "no policy export at env step 300"),
+             (dict(run_dir=run_dir, run=0, step="best", source="checkpoint"), "'best' names a policy export"),
+             (dict(run_dir=run_dir, run=0, source="disk"), "source must be one of")]
     for kw, msg in cases:
         with pytest.raises(ConfigError, match=msg) as e:
             load_policy(**kw)
@@ -200,7 +203,7 @@ def test_evaluate_cli_bad_input_exits_2(run_dir, tmp_path, capsys, argv, msg):
 
 
 # --- policy-only exports ---------------------------------------------------------
-def test_exports_keep_newest_and_best(tmp_path, run_dir):
+def test_exports_keep_newest_and_best(tmp_path):
     labels = [{"method": "sac", "seed": 0}, {"method": "foda", "seed": 0, "eta0": 10.0}]
     cfg = Config(env="pendulum", hidden=(16, 16))
     actor = networks.Actor(cfg.hidden, 1)
@@ -230,8 +233,6 @@ def test_exports_keep_newest_and_best(tmp_path, run_dir):
         load_policy(d, run=0)
     with pytest.raises(policy_export.PolicyError, match="no policy export at env step 300; it has 200, 400, 500"):
         load_policy(d, run=0, step=300)
-    with pytest.raises(ConfigError, match="policy export"):
-        load_policy(run_dir, run=0, step="best")
 
 
 def test_the_loop_exports_at_each_evaluation(run_dir):
@@ -257,7 +258,7 @@ def test_the_loop_exports_at_each_evaluation(run_dir):
 def test_export_of_a_trained_run_acts_like_its_checkpoint(run_dir, tmp_path):
     r = checkpoint.load(str(run_dir))
     d = tmp_path / "copy"
-    policy_export.write(str(d), r.spec.cfg, r.spec.labels, r.state.actor.params, r.step, [0.0, 1.0])
+    policy_export.write(str(d), r.run_spec.cfg, r.run_spec.labels, r.state.actor.params, r.step, [0.0, 1.0])
     obs = np.random.default_rng(1).normal(size=(7, 3)).astype(np.float32)
     for run in ("sac-seed0", "foda-seed0"):
         np.testing.assert_array_equal(np.asarray(load_policy(d, run=run)(obs)),
