@@ -23,8 +23,6 @@ from typing import Callable, List, Optional, Union
 
 import jax
 import jax.numpy as jnp
-import numpy as np
-import orbax.checkpoint as ocp
 
 from foda_jax import networks
 from foda_jax.runner import checkpoint, names, policy_export
@@ -105,41 +103,11 @@ def _actor_from_checkpoint(run_dir: str, run, step: Step):
     """(cfg, labels, r, env_step, actor params of run r) read from a checkpoint."""
     if step == "best":
         raise ConfigError("step 'best' names a policy export; checkpoints are chosen by env step")
-    mgr = checkpoint.open_run(run_dir)
-    have = sorted(mgr.all_steps())
-    if step is not None and int(step) not in have:
-        raise checkpoint.CheckpointError(f"{run_dir} has no checkpoint at env step {step}; "
-                                         f"it has {', '.join(map(str, have))}")
-    step = have[-1] if step is None else int(step)
-    meta = checkpoint.read_meta(mgr, step)
+    meta, step, stacked = checkpoint.read_actor(run_dir, step)
     cfg = checkpoint.config_from_dict(meta["config"])
     labels = list(meta["labels"])
     r = names.select_run(labels, run)
-    stacked = read_actor(run_dir, step, meta)
     return cfg, labels, r, step, jax.tree_util.tree_map(lambda a: a[r], stacked)
-
-
-def read_actor(run_dir: str, step: int, meta: dict) -> dict:
-    """The run-stacked actor params of checkpoint ``step`` (only these arrays are read), verified."""
-    where = f"checkpoint {step} in {checkpoint.checkpoint_dir(run_dir)}"
-    path = os.path.join(checkpoint.checkpoint_dir(run_dir), str(step), "state")
-    ckptr = ocp.PyTreeCheckpointer()
-    try:
-        with checkpoint._quiet():
-            tree = ckptr.metadata(path).item_metadata.tree
-            like = {"actor": {"params": jax.tree_util.tree_map(
-                lambda m: np.zeros(m.shape, m.dtype), tree["actor"]["params"])}}
-            args = ocp.args.PyTreeRestore(item=like, partial_restore=True, restore_args=jax.tree_util.tree_map(
-                lambda _: ocp.RestoreArgs(restore_type=np.ndarray), like))
-            params = ckptr.restore(path, args=args)["actor"]["params"]
-    except Exception as e:  # orbax raises many types; any of them means unreadable
-        raise checkpoint.CheckpointError(f"{where}: the actor cannot be read ({checkpoint._first_line(e)})") from None
-    sums = checkpoint.leaf_checksums(params)
-    want = meta["checksums"]
-    bad = [k for k in sums if want.get(".actor.params" + k) != sums[k]]
-    if bad:
-        raise checkpoint.CheckpointError(f"{where} is corrupt: .actor.params{bad[0]} fails its checksum")
-    return params
 
 
 def _actor_from_export(run_dir: str, run, step: Step):

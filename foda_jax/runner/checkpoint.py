@@ -273,6 +273,39 @@ def read_state(mgr: ocp.CheckpointManager, step: int, meta: dict, abstract):
     return host
 
 
+def read_actor(run_dir: str, step: Optional[int] = None):
+    """(metadata, env step, run-stacked actor params [R, ...]) of checkpoint ``step`` (default: newest).
+
+    Only the actor's arrays are read (an orbax partial restore: never the
+    replay buffer), each checked against the checkpoint's CRC32. Raises
+    CheckpointError (one line) for a missing, foreign or corrupt checkpoint.
+    """
+    mgr = open_run(run_dir)
+    have = sorted(mgr.all_steps())
+    if step is not None and int(step) not in have:
+        raise CheckpointError(f"{run_dir} has no checkpoint at env step {step}; it has {', '.join(map(str, have))}")
+    step = have[-1] if step is None else int(step)
+    meta = read_meta(mgr, step)
+    where = f"checkpoint {step} in {mgr.directory}"
+    path = os.path.join(checkpoint_dir(run_dir), str(step), "state")
+    ckptr = ocp.PyTreeCheckpointer()
+    try:
+        with _quiet():
+            tree = ckptr.metadata(path).item_metadata.tree
+            like = {"actor": {"params": jax.tree_util.tree_map(
+                lambda m: np.zeros(m.shape, m.dtype), tree["actor"]["params"])}}
+            args = ocp.args.PyTreeRestore(item=like, partial_restore=True, restore_args=jax.tree_util.tree_map(
+                lambda _: ocp.RestoreArgs(restore_type=np.ndarray), like))
+            params = ckptr.restore(path, args=args)["actor"]["params"]
+    except Exception as e:  # orbax raises many types; any of them means unreadable
+        raise CheckpointError(f"{where}: the actor cannot be read ({_first_line(e)})") from None
+    sums, want = leaf_checksums(params), meta["checksums"]
+    bad = [k for k in sums if want.get(".actor.params" + k) != sums[k]]
+    if bad:
+        raise CheckpointError(f"{where} is corrupt: .actor.params{bad[0]} fails its checksum")
+    return meta, step, params
+
+
 def load(run_dir: str, step: Optional[int] = None, check_memory: bool = True) -> Restored:
     """Read and verify checkpoint ``step`` (default: newest) of ``run_dir``; modifies nothing.
 
