@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from foda_jax import tabular as tb
+from experiments.maze import tabular as tb
 from experiments.maze import analysis as an
 
 

@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from foda_jax import tabular as tb
+from experiments.maze import tabular as tb
 
 # Distributions compared with d_post, in table order.
 DISTRIBUTIONS = ("buffer", "on_policy", "foda", "foda_paper_eta",

@@ -28,7 +28,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from foda_jax import tabular as tb
+from experiments.maze import tabular as tb
 
 LEARNERS = ("buffer", "on_policy", "post_update", "foda")
 

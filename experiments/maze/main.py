@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from foda_jax import tabular as tb
+from experiments.maze import tabular as tb
 from experiments.maze import analysis as an
 from experiments.maze import plots
 from experiments.maze import report

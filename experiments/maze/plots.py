@@ -8,7 +8,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from foda_jax import tabular as tb  # noqa: E402
+from experiments.maze import tabular as tb  # noqa: E402
 
 LABELS = {
     "buffer": "buffer distribution",
