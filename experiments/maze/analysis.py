@@ -10,17 +10,16 @@ exact counterparts replace counts by expected counts sum_{t<H} d_t.
 
 from __future__ import annotations
 
-import functools
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from experiments.maze import tabular as tb
+from experiments.maze import variants as vr
 
-# Distributions compared with d_post, in table order.
-DISTRIBUTIONS = ("buffer", "on_policy", "foda", "foda_paper_eta",
-                 "foda_practical")
+# Distributions compared with d_post, in table order: the buffer, on-policy
+# and every FoDA variant of ``variants.VARIANTS``.
+DISTRIBUTIONS = ("buffer", "on_policy") + tuple(vr.VARIANTS)
 
 
 def _state_dist(counts_sa) -> np.ndarray:
@@ -28,92 +27,50 @@ def _state_dist(counts_sa) -> np.ndarray:
     return tb.normalise(np.asarray(counts_sa, np.float64).sum(-1))
 
 
-def sampled_distributions(maze, horizon, kappa, log_pi, Q, buffer, key,
-                          n_eval):
-    """State distributions by counting from rollouts.
-
-    Args: log_pi, Q [S, A] (pi_k, Q_k), buffer [S, A] step counts, a key,
-    n_eval episodes per rollout set.  Returns dict name -> [S] float64 with
-    ``post`` (rollouts of pi_{k+1}), ``on_policy_2`` (a second, independent
-    set of pi_k rollouts: TV(on_policy, on_policy_2) is the sampling-noise
-    floor) and every name in ``DISTRIBUTIONS``;
-    the FoDA variants reweight the pi_k rollouts:
-      foda:           max(0, 1 + delta / kappa), delta = sum_{i<=t} A_k;
-      foda_paper_eta: max(0, 1 + (1 - gamma) / kappa * delta) (Eq. 10 literal);
-      foda_practical: max(0, 1 + delta~ / kappa), delta~ = C_t + V_k(s_{t+1})
-                      - V_k(s_0), V_k = E_{pi_k} Q_k (Algorithm 1).
-    """
-    counts = _sampled_counts(maze, horizon, n_eval, jnp.float32(kappa),
-                             jnp.asarray(log_pi, jnp.float32),
-                             jnp.asarray(Q, jnp.float32), key)
-    dists = {name: _state_dist(c) for name, c in counts.items()}
-    dists["buffer"] = _state_dist(buffer)
-    return dists
-
-
-@functools.partial(jax.jit, static_argnames=("maze", "horizon", "n_eval"))
-def _sampled_counts(maze, horizon, n_eval, kappa, log_pi, Q, key):
-    """The jitted rollouts and (weighted) [S, A] counts of
-    ``sampled_distributions``; returns dict name -> counts."""
-    n_s, n_a = Q.shape
-    log_post = tb.kl_update_log(log_pi, Q, kappa)
-
-    def roll(k, lp):
-        return tb.rollout(k, maze.trans_ext(), lp, maze.start, n_eval, horizon)
-
-    # One vmapped rollout (a single compiled scan) for the three sets.
-    sets = jax.vmap(roll)(jax.random.split(key, 3),
-                          jnp.stack([log_pi, log_pi, log_post]))
-    on, on2, post = (jax.tree.map(lambda x, i=i: x[i], sets)
-                     for i in range(3))
-    pi = jnp.exp(log_pi)
-    delta = tb.trajectory_delta(on, tb.advantage(Q, pi))
-    delta_prac = tb.practical_delta(on, maze.R, tb.state_values(Q, pi))
-    eta = (1 - maze.gamma) / kappa
-
-    def counts(traj, w=None):
-        return tb.visitation_counts(traj, n_s, n_a, w)
-
-    return dict(
-        post=counts(post), on_policy_2=counts(on2), on_policy=counts(on),
-        foda=counts(on, tb.foda_weights(delta, kappa)),
-        foda_paper_eta=counts(on, tb.foda_weights(delta, kappa, eta=eta)),
-        foda_practical=counts(on, tb.foda_weights(delta_prac, kappa)))
-
-
-def exact_distributions(maze, horizon, kappa, log_pi_hist, Q, k,
-                        n_episodes_hist=None):
-    """Exact (expected-count) counterparts of ``sampled_distributions``.
-
-    Args: log_pi_hist [K, S, A] the run's policies pi_0 .. pi_{K-1}; Q [S, A]
-    is Q_k; k the snapshot iteration; n_episodes_hist [K] optional episode
-    counts per iteration (default equal).  The buffer is the mixture of
-    pi_0 .. pi_k's expected step counts; FoDA is the first-order prediction
-    sum_{t<H} (d_t + m_t / kappa) (clipped at 0, normalised); there is no
-    exact analogue of the sampled ``foda_practical``.  Returns dict name ->
-    [S] float64 with ``post`` and the names of ``DISTRIBUTIONS`` but that one.
-    """
+def _policies(log_pi_hist) -> np.ndarray:
+    """[K, S, A] log-policies -> float64 policies, renormalised."""
     pis = np.exp(np.asarray(log_pi_hist, np.float64))
-    pis /= pis.sum(-1, keepdims=True)
-    pi, Q = pis[k], np.asarray(Q, np.float64)
-    A = tb.advantage(Q, pi)
-    d_t, m_t = tb.timestep_masses(maze, pi, A, horizon)
-    post = tb.expected_counts(maze, tb.kl_update(pi, Q, kappa), horizon)
-    n_ep = (np.ones(k + 1) if n_episodes_hist is None
-            else n_episodes_hist[:k + 1])
-    past = tb.expected_counts(maze, pis[:k + 1], horizon)
-    buffer = np.einsum("j,jsa->sa", np.asarray(n_ep, np.float64), past)
-    ones = np.ones(horizon)
+    return pis / pis.sum(-1, keepdims=True)
 
-    def clipped(x):
-        return _state_dist(np.maximum(x, 0.0))
 
-    return dict(
-        post=_state_dist(post), buffer=_state_dist(buffer),
-        on_policy=_state_dist(d_t.sum(0)),
-        foda=clipped(tb.time_weighted_prediction(d_t, m_t, ones, kappa)),
-        foda_paper_eta=clipped(tb.time_weighted_prediction(
-            d_t, m_t, ones, kappa / (1 - maze.gamma))))
+def snapshot(maze, horizon, kappa, hist_seed, k, key, n_eval, n_replay):
+    """Every training distribution at iteration k of one run, vs d_post.
+
+    Args: hist_seed: one seed's learner history (``log_pi`` [K, S, A],
+    ``Q`` [K, S, A], ``V`` [K, S], ``buffer`` [K, S, A]); k the snapshot;
+    a key; n_eval episodes per rollout set; n_replay replay episodes for the
+    in-batch scales.  The post-update policy is the pseudo-update of Eq. 7/8,
+    pi_{k+1} = pi_k exp(Q_k / kappa).  Returns dict with
+      sampled: name -> [S] state shares by counting rollouts: ``post``,
+        ``on_policy``, ``on_policy_2`` (an independent set: TV(on_policy,
+        on_policy_2) is the sampling-noise floor), the learner's ``buffer``
+        and every variant (the pi_k rollouts reweighted);
+      exact: name -> [S] expected-count counterparts: ``post``, ``buffer``
+        (the mixture of pi_0 .. pi_k), ``on_policy`` and the linear variants;
+      eta: variant name -> [eta, b, size]: the scale it used, the affine
+        scale's per-step intercept (else 0) and the size mean |f - 1| of the
+        reweighting on the pi_k samples.
+    """
+    pis = _policies(hist_seed["log_pi"][:k + 1])
+    pi = pis[k]
+    Q = np.asarray(hist_seed["Q"][k], np.float64)
+    log_post = tb.kl_update_log(np.log(pi), Q, kappa)
+    tables = vr.increment_tables(maze, pi, Q, hist_seed["V"][k], kappa)
+    rng = np.random.default_rng(np.asarray(jax.random.key_data(key)).ravel())
+    replay = np.log(pis[rng.integers(0, k + 1, n_replay)])
+    counts, etas = vr.sampled_counts(
+        maze, horizon, n_eval, jnp.float32(kappa), jnp.asarray(np.log(pi),
+        jnp.float32), jnp.asarray(log_post, jnp.float32), tables,
+        jnp.asarray(replay, jnp.float32), key)
+    sampled = {name: _state_dist(c) for name, c in counts.items()}
+    sampled["buffer"] = _state_dist(hist_seed["buffer"][k])
+    etas = {name: [float(x) for x in e] for name, e in etas.items()}
+    past = tb.expected_counts(maze, pis, horizon)
+    exact = dict(
+        post=_state_dist(tb.expected_counts(maze, np.exp(log_post), horizon)),
+        buffer=_state_dist(past.sum(0)), on_policy=_state_dist(past[k]),
+        **vr.exact_variants(maze, horizon, pi, tables, etas))
+    return dict(sampled=sampled, exact=exact, eta=etas)
 
 
 def tv_to_post(dists: dict) -> dict:

@@ -16,6 +16,11 @@ One iteration k of every learner (all in JAX, ``lax.scan`` over iterations,
    (``tabular.weighted_bellman_regression``);
 4. pi_{k+1} = pi_k exp(Q_{k+1} / kappa) (Eq. 8).
 
+Alongside, every learner fits a state-value table V by TD(0) on its replay
+buffer with the same budget (``tabular.td_value_fit``), as the deep-RL FoDA
+code trains its value net on replay batches; the maze study evaluates the
+practical Delta~ and the TD-prefix Delta with this learned V.
+
 The maze is deterministic, so a sampled transition's target
 r + gamma (1 - term) V_Q(s') equals the model-based B^{pi_k} Q(s, a); the fit
 uses the latter, restricted by d to the sampled pairs.
@@ -94,19 +99,22 @@ def make_train(maze: tb.Maze, cfg: LearnerConfig):
     ``Q`` [.., S, A] (Q_k), ``buffer`` [.., S, A] (buffer step counts after
     adding iteration k's episodes), ``steps`` [..] (environment steps of
     pi_k's episodes) and ``d`` [.., S, A] (the normalised training
-    distribution of iteration k).
+    distribution of iteration k) and ``V`` [.., S] (the value table learned
+    by TD(0) on the buffer, after iteration k's episodes were added).
     """
     P = jnp.asarray(maze.P, jnp.float32)
     R = jnp.asarray(maze.R, jnp.float32)
     n_s, n_a = maze.n_states, maze.n_actions
 
     def iteration(learner, hyper, carry, key):
-        log_pi, Q, buffer = carry
+        log_pi, Q, buffer, V = carry
         k_on, k_post = jax.random.split(key)
         traj = tb.rollout(k_on, maze.trans_ext(), log_pi, maze.start,
                           cfg.n_episodes, cfg.horizon)
         c_on = tb.visitation_counts(traj, n_s, n_a)
         buffer = buffer + c_on
+        V = tb.td_value_fit(P, R, maze.gamma, V, buffer, hyper["n_updates"],
+                            hyper["lr"])
         branches = _training_counts(k_post, maze, cfg, hyper, log_pi, Q, traj,
                                     buffer)
         d = tb.normalise(jax.lax.switch(learner, branches))
@@ -114,12 +122,14 @@ def make_train(maze: tb.Maze, cfg: LearnerConfig):
             P, R, maze.gamma, Q, jnp.exp(log_pi), d, cfg.n_sweeps,
             hyper["n_updates"], hyper["lr"])
         log_pi_new = tb.kl_update_log(log_pi, Q_new, hyper["kappa"])
-        out = dict(log_pi=log_pi, Q=Q, buffer=buffer, steps=c_on.sum(), d=d)
-        return (log_pi_new, Q_new, buffer), out
+        out = dict(log_pi=log_pi, Q=Q, buffer=buffer, steps=c_on.sum(), d=d,
+                   V=V)
+        return (log_pi_new, Q_new, buffer, V), out
 
     def train_one(key, learner, hyper):
         log_pi = jnp.full((n_s, n_a), -jnp.log(n_a), jnp.float32)
-        init = (log_pi, jnp.zeros((n_s, n_a)), jnp.zeros((n_s, n_a)))
+        init = (log_pi, jnp.zeros((n_s, n_a)), jnp.zeros((n_s, n_a)),
+                jnp.zeros((n_s,)))
         keys = jax.random.split(key, cfg.n_iterations)
         _, hist = jax.lax.scan(lambda c, k: iteration(learner, hyper, c, k),
                                init, keys)

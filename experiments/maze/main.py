@@ -6,6 +6,7 @@ Writes into DIR (default ``results/maze``):
   fig4_sampled.png         Figure 4 heatmaps, visitation by counting rollouts
   fig4_exact.png           Figure 4 heatmaps, exact expected counts
   kappa_sweep.png          exact Theorem 5.2 check: TV vs kappa, log-log
+  tv_curves.png            TV to d_post over iterations, FoDA weight variants
   results.md               all tables (returns, TV distances, slopes)
   results.json             the same numbers, machine-readable
 """
@@ -37,7 +38,10 @@ class RunConfig:
     seeds: runs per learner for Figure 2 and Figure 4 (seed s uses
     PRNGKey(s)).  snapshots: Figure 4 iterations (the paper's 20, 80);
     extra_snapshots: further iterations reported as extras.  n_eval: episodes
-    per rollout set when counting visitation.  snapshot_learner: whose run
+    per rollout set when counting visitation; n_replay: replay episodes (of
+    pi_j, j uniform in 0..k) for the in-batch scales.  curve_iterations: the
+    iterations of the TV-over-iterations curves, with curve_n_eval and
+    curve_n_replay episodes.  snapshot_learner: whose run
     Figure 4 and the kappa sweep look at.  kappas: exact-mode kappa grid.
     sensitivity: (kappa, n_updates) pairs re-run with sens_seeds seeds.
     """
@@ -47,6 +51,10 @@ class RunConfig:
     snapshots: tuple = (20, 80)
     extra_snapshots: tuple = (40,)
     n_eval: int = 50000
+    n_replay: int = 5000
+    curve_iterations: tuple = tuple(range(0, 100, 5)) + (99,)
+    curve_n_eval: int = 5000
+    curve_n_replay: int = 1000
     snapshot_learner: str = "foda"
     kappas: tuple = tuple(np.logspace(0.0, 2.0, 9))
     sweep_snapshots: tuple = (20, 40)
@@ -56,7 +64,9 @@ class RunConfig:
     sens_seeds: int = 30
 
 
-QUICK = RunConfig(seeds=2, n_eval=2000, kappas=tuple(np.logspace(0, 2, 5)),
+QUICK = RunConfig(seeds=2, n_eval=2000, n_replay=500,
+                  curve_iterations=(0, 20, 40, 60, 80, 99), curve_n_eval=1000,
+                  curve_n_replay=300, kappas=tuple(np.logspace(0, 2, 5)),
                   extra_snapshots=(), sweep_snapshots=(20,), sensitivity=())
 
 
@@ -83,23 +93,47 @@ def run_learners(maze, lcfg, train, n_seeds, seed0=0):
     return hists, curves
 
 
-def figure4(maze, lcfg, hist, iterations, n_eval, n_seeds):
+def figure4(maze, lcfg, hist, iterations, n_eval, n_replay, n_seeds):
     """Snapshots of one learner's runs: iteration -> version -> list over
-    seeds of dict(dists=..., tv=...), version in ('sampled', 'exact')."""
+    seeds of dict(dists=..., tv=..., eta=...), version in ('sampled',
+    'exact'); eta is the variants' [eta, b, size] (``analysis.snapshot``)."""
     out = {}
     for k in iterations:
         out[k] = {"sampled": [], "exact": []}
         for s in range(n_seeds):
             key = jax.random.fold_in(jax.random.PRNGKey(10_000 + s), k)
-            dists = an.sampled_distributions(
-                maze, lcfg.horizon, lcfg.kappa, hist["log_pi"][s, k],
-                hist["Q"][s, k], hist["buffer"][s, k], key, n_eval)
-            out[k]["sampled"].append(dict(dists=dists,
-                                          tv=an.tv_to_post(dists)))
-            dists = an.exact_distributions(maze, lcfg.horizon, lcfg.kappa,
-                                           hist["log_pi"][s], hist["Q"][s, k],
-                                           k)
-            out[k]["exact"].append(dict(dists=dists, tv=an.tv_to_post(dists)))
+            snap = an.snapshot(maze, lcfg.horizon, lcfg.kappa,
+                               _seed(hist, s), k, key, n_eval, n_replay)
+            for version in ("sampled", "exact"):
+                out[k][version].append(dict(
+                    dists=snap[version], tv=an.tv_to_post(snap[version]),
+                    eta=snap["eta"]))
+    return out
+
+
+def _seed(hist, s) -> dict:
+    """One seed's slice of a learner history."""
+    return {name: v[s] for name, v in hist.items()}
+
+
+def tv_curves(maze, lcfg, hist, iterations, n_eval, n_replay, n_seeds):
+    """TV to d_post at every iteration of ``iterations``, for every seed.
+
+    Returns version -> name -> [n_seeds, len(iterations)] float64 (names as
+    ``analysis.tv_to_post``), from snapshots with fewer rollouts than
+    Figure 4's (the exact version is exact but for the in-batch scales).
+    """
+    out = {"sampled": {}, "exact": {}}
+    for s in range(n_seeds):
+        for j, k in enumerate(iterations):
+            key = jax.random.fold_in(jax.random.PRNGKey(20_000 + s), k)
+            snap = an.snapshot(maze, lcfg.horizon, lcfg.kappa,
+                               _seed(hist, s), k, key, n_eval, n_replay)
+            for version in ("sampled", "exact"):
+                for name, tv in an.tv_to_post(snap[version]).items():
+                    arr = out[version].setdefault(
+                        name, np.full((n_seeds, len(iterations)), np.nan))
+                    arr[s, j] = tv
     return out
 
 
@@ -146,7 +180,10 @@ def run(rcfg: RunConfig, out: pathlib.Path, quick: bool) -> dict:
     hists, curves = run_learners(maze, lcfg, train, rcfg.seeds)
     hist = hists[rcfg.snapshot_learner]
     iterations = tuple(sorted(set(rcfg.snapshots) | set(rcfg.extra_snapshots)))
-    fig4 = figure4(maze, lcfg, hist, iterations, rcfg.n_eval, rcfg.seeds)
+    fig4 = figure4(maze, lcfg, hist, iterations, rcfg.n_eval, rcfg.n_replay,
+                   rcfg.seeds)
+    curves_tv = tv_curves(maze, lcfg, hist, rcfg.curve_iterations,
+                          rcfg.curve_n_eval, rcfg.curve_n_replay, rcfg.seeds)
     sweeps = exact_mode(maze, hist, rcfg.sweep_snapshots, rcfg.kappas)
     sens = sensitivity(maze, lcfg, train, rcfg.sensitivity, rcfg.sens_seeds)
 
@@ -161,9 +198,11 @@ def run(rcfg: RunConfig, out: pathlib.Path, quick: bool) -> dict:
             f"Figure 4 analogue ({version}; seed 0 of the "
             f"{rcfg.snapshot_learner} learner)")
     plots.plot_kappa_sweep(sweeps, lcfg.kappa, out / "kappa_sweep.png")
+    plots.plot_tv_curves(curves_tv, rcfg.curve_iterations, rcfg.seeds,
+                         out / "tv_curves.png")
 
     summary = report.summarise(maze, rcfg, curves, fig4, sweeps, sens,
-                               optimum, quick, time.time() - t0)
+                               optimum, quick, time.time() - t0, curves_tv)
     (out / "results.md").write_text(report.markdown(summary))
     (out / "results.json").write_text(json.dumps(summary, indent=1))
     return summary

@@ -148,3 +148,59 @@ def plot_kappa_sweep(sweeps: dict, kappa_learner: float, path):
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+# The panels of the TV-over-iterations figure: (title, version, names).
+CURVE_PANELS = (
+    ("(a) deployed weights, exact", "exact",
+     ("foda", "exact_paper", "tilde_learned_paper", "tilde_true_paper")),
+    ("(b) the authors' code form, sampled", "sampled",
+     ("tilde_learned_code", "tilde_true_code", "noise_floor")),
+    ("(c) corrected candidates, exact", "exact",
+     ("td_learned_kappa", "td_true_kappa", "td_learned_affine", "exact_fit",
+      "logratio_unit")),
+)
+_REFERENCE = {"buffer": ("buffer", "tab:blue", "--"),
+              "on_policy": ("on-policy", "k", "-"),
+              "noise_floor": ("noise floor TV(on, on')", "0.5", ":")}
+
+
+def plot_tv_curves(curves_tv: dict, iterations, n_seeds: int, path):
+    """TV(d, d_post) over iterations, one panel per group of FoDA weights.
+
+    curves_tv: version -> name -> [n_seeds, len(iterations)].  Lines are seed
+    means, bands the range over seeds; log y axis (a TV of 0 is not drawn).
+    """
+    from experiments.maze.variants import LABELS
+
+    x = np.asarray(iterations)
+    fig, axes = plt.subplots(1, len(CURVE_PANELS), figsize=(16, 4.8),
+                             sharey=True, layout="constrained")
+    colours = plt.get_cmap("tab10").colors[1:]
+    for ax, (title, version, names) in zip(axes, CURVE_PANELS):
+        data = curves_tv[version]
+        for name in ("buffer", "on_policy"):
+            label, c, ls = _REFERENCE[name]
+            ax.plot(x, np.nanmean(data[name], 0), color=c, linestyle=ls,
+                    linewidth=1.2, label=label)
+        for name, c in zip(names, colours):
+            if name in _REFERENCE:
+                label, c, ls = _REFERENCE[name]
+            else:
+                label, ls = LABELS[name], "-"
+            a = data[name]
+            ax.plot(x, np.nanmean(a, 0), color=c, linestyle=ls, marker=".",
+                    markersize=4, label=label)
+            ax.fill_between(x, np.nanmin(a, 0), np.nanmax(a, 0), color=c,
+                            alpha=0.15, linewidth=0)
+        ax.set_yscale("log")
+        ax.set_xlabel("iteration k")
+        ax.set_title(title, fontsize=10)
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=7, loc="lower left")
+    axes[0].set_ylabel("TV(d, $d_{post}$), state visitation")
+    fig.suptitle("Distance of each training distribution to the post-update "
+                 f"distribution ({n_seeds} seeds: line = mean, band = range "
+                 "over seeds; FoDA learner's runs)")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

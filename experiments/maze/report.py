@@ -7,13 +7,16 @@ import dataclasses
 import numpy as np
 
 from experiments.maze.learners import LEARNERS
+from experiments.maze.variants import LABELS, VARIANTS
 
 # Section 6.1: FoDA's TV distance is this much below (c) on-policy and (b)
 # buffer after 20 and 80 iterations.
 PAPER_REDUCTION = {20: dict(vs_on=0.75, vs_buffer=0.96),
                    80: dict(vs_on=0.486, vs_buffer=0.873)}
-TV_NAMES = ("buffer", "on_policy", "foda", "foda_paper_eta",
-            "foda_practical", "noise_floor")
+TV_NAMES = ("buffer", "on_policy") + tuple(VARIANTS) + ("noise_floor",)
+# A variant "stays at or below on-policy" at an iteration when its seed-mean
+# TV exceeds on-policy's by at most this (float round-off of exact TVs).
+TIE = 1e-7
 CURVE_POINTS = (10, 20, 40, 60, 80, 99)
 # Below this TV there is no distribution shift left to correct.
 NO_SHIFT = 1e-9
@@ -50,6 +53,11 @@ def _fig4(fig4) -> tuple:
             stats.setdefault(version, {})[str(k)] = {
                 n: dict(mean=_mean_std(v)[0], std=_mean_std(v)[1],
                         seed0=v[0]) for n, v in tv.items()}
+            stats[version][str(k)]["scale"] = {
+                n: dict(eta=float(np.mean([r["eta"][n][0] for r in runs])),
+                        b=float(np.mean([r["eta"][n][1] for r in runs])),
+                        size=float(np.mean([r["eta"][n][2] for r in runs])))
+                for n in VARIANTS}
             m = {n: float(np.mean(v)) for n, v in tv.items()}
             red.setdefault(version, {})[str(k)] = dict(
                 vs_on=_reduction(m["foda"], m["on_policy"]),
@@ -72,8 +80,32 @@ def _sensitivity(sens) -> list:
     return rows
 
 
+def _curve_summary(curves_tv, iterations) -> dict:
+    """Per version and name: the seed-mean TV curve, its std, and the
+    criterion of docs/maze.md (iterations where the variant is above
+    on-policy, beyond TIE for exact and beyond the noise floor for sampled;
+    iterations k >= 1 where it is not below the buffer)."""
+    out = {}
+    for version, per_name in curves_tv.items():
+        mean = {n: np.nanmean(a, 0) for n, a in per_name.items()}
+        slack = (TIE if version == "exact"
+                 else mean.get("noise_floor", np.zeros(len(iterations))))
+        rows = {}
+        for name, m in mean.items():
+            above_on = m > mean["on_policy"] + slack
+            not_below_buf = (m >= mean["buffer"]) & (np.asarray(iterations) > 0)
+            rows[name] = dict(
+                mean=[float(x) for x in m],
+                std=[float(x) for x in np.nanstd(per_name[name], 0)],
+                above_on=[int(k) for k, a in zip(iterations, above_on) if a],
+                not_below_buffer=[int(k) for k, a in
+                                  zip(iterations, not_below_buf) if a])
+        out[version] = rows
+    return dict(iterations=[int(k) for k in iterations], **out)
+
+
 def summarise(maze, rcfg, curves, fig4, sweeps, sens, optimum, quick,
-              seconds) -> dict:
+              seconds, curves_tv) -> dict:
     """All reported numbers as a JSON-serialisable dict."""
     stats, red = _fig4(fig4)
     cfg = dataclasses.asdict(rcfg)
@@ -90,7 +122,8 @@ def summarise(maze, rcfg, curves, fig4, sweeps, sens, optimum, quick,
                             tv_on=[float(x) for x in s["tv_on"]],
                             slope_pred=s["slope_pred"], slope_on=s["slope_on"])
                 for label, s in sweeps.items()},
-        sensitivity=_sensitivity(sens))
+        sensitivity=_sensitivity(sens),
+        curves=_curve_summary(curves_tv, rcfg.curve_iterations))
 
 
 def _pct(x) -> str:
@@ -140,16 +173,34 @@ def _tv_table(s) -> list:
 
 
 def _variants_table(s) -> list:
-    """Markdown lines: the FoDA variants and the sampling-noise floor."""
-    lines = ["| iteration | version | FoDA (1 + Δ/κ) | paper-literal η: "
-             "1 + (1-γ)Δ/κ | practical Δ̃ = C_t + V(s_{t+1}) - V(s_0) | "
-             "noise floor TV(on, on') |", "|---" * 6 + "|"]
-    for version, per_k in s["tv"].items():
-        for k, st in per_k.items():
-            cells = [_num(st[n]["mean"]) if n in st else "–"
-                     for n in ("foda", "foda_paper_eta", "foda_practical",
-                               "noise_floor")]
-            lines.append(f"| {k} | {version} | " + " | ".join(cells) + " |")
+    """Markdown lines: TV(d, d_post) of every FoDA weight at iterations 20
+    and 80 (mean ± std over seeds), the size mean |f - 1| of its
+    reweighting, and the curve criterion."""
+    ks = [k for k in ("20", "80") if k in s["tv"]["exact"]]
+    head = ["d"]
+    for k in ks:
+        head += [f"k={k} exact", f"k={k} sampled", f"k={k} mean abs(f-1)"]
+    head += ["iterations above on-policy", "iterations not below buffer"]
+    lines = ["| " + " | ".join(head) + " |", "|---" * len(head) + "|"]
+    curves = s["curves"]
+    for name in ("buffer", "on_policy") + tuple(VARIANTS) + ("noise_floor",):
+        cells = [LABELS.get(name, name.replace("_", " "))]
+        for k in ks:
+            for version in ("exact", "sampled"):
+                st = s["tv"][version][k].get(name)
+                cells.append("–" if st is None else
+                             f"{_num(st['mean'])} ± {_num(st['std'])}")
+            sc = s["tv"]["sampled"][k]["scale"].get(name)
+            cells.append("–" if sc is None else _num(sc["size"]))
+        version = "exact" if name in curves["exact"] else "sampled"
+        row = curves[version].get(name)
+        if row is None or name in ("buffer", "on_policy", "noise_floor"):
+            cells += ["–", "–"]
+        else:
+            tag = "" if version == "exact" else " (sampled)"
+            cells += [(", ".join(map(str, row["above_on"])) or "none") + tag,
+                      ", ".join(map(str, row["not_below_buffer"])) or "none"]
+        lines.append("| " + " | ".join(cells) + " |")
     return lines
 
 
@@ -202,8 +253,11 @@ def markdown(s) -> str:
         "", *_returns_table(s), "",
         "## Figure 4: TV(d, d_post) of state visitation (mean ± std over "
         "seeds)", "", *_tv_table(s), "",
-        "### FoDA variants and the sampling-noise floor (mean TV to d_post)",
-        "", *_variants_table(s), "",
+        "### FoDA weight variants (TV to d_post, mean ± std over seeds)", "",
+        f"Curve criterion over iterations {s['curves']['iterations']}: "
+        "seed-mean TV above on-policy's (exact: by more than "
+        f"{TIE:g}; sampled: by more than the noise floor), and not below "
+        "the buffer's (k >= 1).", "", *_variants_table(s), "",
         "## Exact mode: Theorem 5.2 over kappa (discounted, state-action)", "",
         *_sweep_table(s), "",
         "## Sensitivity: mean return over all iterations ± standard error",

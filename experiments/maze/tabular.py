@@ -263,6 +263,32 @@ def weighted_bellman_regression(P, R, gamma, Q, pi, d, n_sweeps=1,
     return Q
 
 
+def td_value_fit(P, R, gamma, V, counts, n_updates=None, lr=0.5):
+    """One sweep of TD(0) for a state-value table on replay samples.
+
+    The target of a sample (s, a, s') is r + gamma V(s') (the exit: r only),
+    with V of the sweep's start (a frozen target copy); its expectation given
+    (s, a) is y(s, a) = R(s, a) + gamma sum_s' P(s'|s, a) V(s').  ``counts``
+    [S, A] are the buffer's step counts: samples of s carry the buffer's own
+    actions, so V(s) is pulled towards the buffer-weighted mean target
+    ybar(s) = sum_a counts(s, a) y(s, a) / counts(s) (the value of the
+    buffer's behaviour mixture, as TD(0) on replay samples learns, with no
+    importance correction).  As in ``weighted_bellman_regression`` the
+    ``n_updates`` stochastic-gradient steps of size ``lr`` are replaced by
+    their expected draws n_updates * d(s), d = counts / sum(counts):
+        V <- ybar + (1 - lr) ** (n_updates * d(s)) * (V - ybar).
+    Args: P [S, A, S], R [S, A], V [S], counts [S, A].  Returns V [S].
+    """
+    xp = _xp(V)
+    n_updates = float("inf") if n_updates is None else n_updates
+    y = R + gamma * (P @ V)
+    n_s = counts.sum(-1)
+    ybar = (counts * y).sum(-1) / xp.where(n_s > 0, n_s, 1.0)
+    d = normalise(n_s)
+    keep = (1.0 - lr) ** (xp.where(d > 0, n_updates, 0.0) * d)
+    return ybar + keep * (V - ybar)
+
+
 def normalise(p):
     """p / sum(p) (NumPy or JAX); an all-zero p is returned unchanged."""
     xp = _xp(p)
