@@ -149,8 +149,8 @@ def test_quick_run_writes_tables_and_plots(tmp_path):
 
     summary = main(["--quick", "--out", str(tmp_path)])
     for name in ("maze.png", "learning_curves.png", "fig4_sampled.png",
-                 "fig4_exact.png", "kappa_sweep.png", "results.md",
-                 "results.json"):
+                 "fig4_exact.png", "kappa_sweep.png", "tv_curves.png",
+                 "results.md", "results.json"):
         assert (tmp_path / name).stat().st_size > 0, name
     text = (tmp_path / "results.md").read_text()
     assert "| 20 | exact |" in text and "| 80 | sampled |" in text
@@ -166,3 +166,99 @@ def test_quick_run_writes_tables_and_plots(tmp_path):
                                    + s80["noise_floor"]["mean"])
     for sweep in summary["sweeps"].values():
         assert sweep["slope_pred"] <= -1.8
+    # The prefix log-ratio and the policy-fitted scale stay at or below
+    # on-policy on the whole (exact) curve and below the buffer; the
+    # deployed Delta~ with the paper's in-batch scale does not, even with
+    # the true V of pi_k.
+    curves = summary["curves"]["exact"]
+    for name in ("logratio_unit", "exact_fit"):
+        assert curves[name]["above_on"] == [], name
+        assert curves[name]["not_below_buffer"] == [], name
+    for name in ("tilde_true_paper", "tilde_learned_paper"):
+        assert 20 in curves[name]["above_on"], name
+
+
+def test_weight_functions_reference_values():
+    """Hand-computed values of the pure weight functions (weights.py)."""
+    from experiments.maze import weights as wt
+
+    delta = np.array([1.0, -2.0, 3.0])
+    assert wt.paper_eta(delta, np.array([1.0, 1.0, 0.0]), 10.0) == \
+        pytest.approx(1.0 / (10.0 * 1.5 + 1e-8))
+    assert wt.code_eta(delta, np.ones(3), 7.5, 3) == pytest.approx(
+        7.5 / (4.0 + 1e-5))
+    h = np.array([1.0, -0.5, 2.0])
+    assert wt.policy_fit_eta(0.5 * h, h, np.ones(3)) == pytest.approx(0.5)
+    eta, b = wt.policy_fit_affine(0.5 * h + 0.1, h, np.ones(3))
+    assert (eta, b) == (pytest.approx(0.5), pytest.approx(0.1))
+    # Episode r = (-0.1, -0.1, 1.0), V(s_0..s_2) = (-1, -0.5, 0.2), the last
+    # step terminal, gamma = 0.9: D = 0.45, 1.03, 1.83 by hand.
+    D = wt.td_prefix_delta(ret=np.array([-0.1, -0.2, 0.8]),
+                           terminated=np.array([False, False, True]),
+                           v_next=np.array([-0.5, 0.2, 5.0]),
+                           v_s0=np.full(3, -1.0),
+                           v_sum=np.array([0.0, -0.5, -0.3]), gamma=0.9)
+    np.testing.assert_allclose(D, [0.45, 1.03, 1.83])
+    np.testing.assert_allclose(wt.episode_prefix_sum(
+        np.array([1.0, 2.0, 3.0, 4.0, 5.0]),
+        np.array([True, False, True, False, False])), [1, 3, 3, 7, 12])
+    np.testing.assert_allclose(wt.clipped_factor(np.array([-20.0, 0, 1]),
+                                                 0.1), [0.0, 1.0, 1.1])
+    np.testing.assert_allclose(wt.code_factor(np.array([-1.0, 2.0]), 0.5),
+                               [1.0, 2.0])
+    np.testing.assert_allclose(wt.affine_factor(
+        np.ones(2), np.array([0.0, 1.0]), 0.5, 0.1), [1.6, 1.7])
+    jd = wt.clipped_factor(jnp.array([-20.0, 0.0]), 0.1)  # jax arrays too
+    np.testing.assert_allclose(np.asarray(jd), [0.0, 1.0])
+
+
+def test_delta_estimators_exact_and_sampled(maze):
+    """Delta~ telescopes; D = Delta~ - (1 - gamma) sum_{j=1}^{t+1} V(s_j);
+    the exact masses of a telescoped Delta match Monte Carlo (slip 0.1)."""
+    from experiments.maze import estimators as es
+    from experiments.maze import weights as wt
+
+    pi, V = _random_policy(maze, 8), np.random.default_rng(9).normal(
+        size=maze.n_states)
+    traj = tb.rollout(jax.random.PRNGKey(3), maze.trans_ext(),
+                      jnp.log(jnp.asarray(pi)), maze.start, 20000, 20)
+    tilde = np.asarray(es.trajectory_sums(
+        traj, es.value_increment(maze, V, 1.0)), np.float64)
+    np.testing.assert_allclose(
+        tilde, np.asarray(tb.practical_delta(traj, maze.R, V)), atol=1e-4)
+    D = np.asarray(es.trajectory_sums(
+        traj, es.value_increment(maze, V, maze.gamma)), np.float64)
+    s, s2 = np.asarray(traj.states), np.asarray(traj.next_states)
+    alive = np.asarray(traj.alive)
+    term = s2 == maze.n_states
+    v_next = np.where(term, 0.0, V[np.minimum(s2, maze.n_states - 1)])
+    v_sum = np.cumsum(np.where(alive, v_next, 0.0), axis=1) - v_next * alive
+    ret = tilde - v_next + V[s[:, :1]]  # C_t
+    np.testing.assert_allclose(wt.td_prefix_delta(
+        ret, term, v_next, V[s[:, :1]], v_sum, maze.gamma)[alive], D[alive],
+        atol=1e-4)
+    np.testing.assert_allclose(
+        (tilde - D)[alive],
+        ((1 - maze.gamma) * (v_sum + (1 - term) * v_next))[alive], atol=1e-4)
+    _, m_t = es.increment_masses(maze, pi, es.value_increment(maze, V, 1.0),
+                                 20)
+    a = np.asarray(traj.actions)
+    mc = np.zeros_like(m_t[0])
+    np.add.at(mc, (s[alive], a[alive]), tilde[alive])
+    exact = m_t.sum(0)
+    assert np.abs(mc / 20000 - exact).max() < 0.03 * np.abs(exact).max()
+
+
+def test_td_value_fit_reaches_v_pi(maze):
+    """TD(0) with an exact fit on pi-proportional counts converges to V^pi;
+    a finite budget moves V part of the way."""
+    pi = _random_policy(maze, 10)
+    counts = tb.state_visitation(maze, pi)[:, None] * pi
+    V = np.zeros(maze.n_states)
+    for _ in range(600):
+        V = tb.td_value_fit(maze.P, maze.R, maze.gamma, V, counts)
+    np.testing.assert_allclose(
+        V, tb.state_values(tb.q_values(maze, pi), pi), atol=1e-8)
+    part = tb.td_value_fit(maze.P, maze.R, maze.gamma, np.zeros_like(V),
+                           np.ones_like(pi), n_updates=maze.n_states * 1.0)
+    np.testing.assert_allclose(part, 0.5 * maze.R.mean(1))

@@ -64,8 +64,8 @@ class RunConfig:
     sens_seeds: int = 30
 
 
-QUICK = RunConfig(seeds=2, n_eval=2000, n_replay=500,
-                  curve_iterations=(0, 20, 40, 60, 80, 99), curve_n_eval=1000,
+QUICK = RunConfig(seeds=2, n_eval=2000, n_replay=300,
+                  curve_iterations=(0, 20, 80), curve_n_eval=2000,
                   curve_n_replay=300, kappas=tuple(np.logspace(0, 2, 5)),
                   extra_snapshots=(), sweep_snapshots=(20,), sensitivity=())
 

@@ -169,7 +169,9 @@ def plot_tv_curves(curves_tv: dict, iterations, n_seeds: int, path):
     """TV(d, d_post) over iterations, one panel per group of FoDA weights.
 
     curves_tv: version -> name -> [n_seeds, len(iterations)].  Lines are seed
-    means, bands the range over seeds; log y axis (a TV of 0 is not drawn).
+    means, bands the range over seeds; log y axis from 1e-7 (a TV of 0, e.g.
+    a seed whose policy has not changed yet, is not drawn and pulls a band
+    down to the axis).
     """
     from experiments.maze.variants import LABELS
 
@@ -194,6 +196,7 @@ def plot_tv_curves(curves_tv: dict, iterations, n_seeds: int, path):
             ax.fill_between(x, np.nanmin(a, 0), np.nanmax(a, 0), color=c,
                             alpha=0.15, linewidth=0)
         ax.set_yscale("log")
+        ax.set_ylim(1e-7, 2.0)
         ax.set_xlabel("iteration k")
         ax.set_title(title, fontsize=10)
         ax.grid(alpha=0.3, which="both")

@@ -73,6 +73,8 @@ VARIANTS = {
     # Corrected candidates.
     "td_learned_kappa": Variant("td", "learned", "kappa"),
     "td_true_kappa": Variant("td", "true", "kappa"),
+    "td_learned_fit": Variant("td", "learned", "fit"),
+    "td_true_fit": Variant("td", "true", "fit"),
     "td_learned_affine": Variant("td", "learned", "affine"),
     "exact_fit": Variant("advantage", None, "fit"),
     "logratio_unit": Variant("log_ratio", None, "unit"),
@@ -91,7 +93,9 @@ LABELS = {
     "td_true_paper": "TD prefix D, true V^πk, paper in-batch η",
     "td_learned_kappa": "TD prefix D, learned V, 1 + D/κ",
     "td_true_kappa": "TD prefix D, true V^πk, 1 + D/κ",
-    "td_learned_affine": "TD prefix D, learned V, fitted η, b",
+    "td_learned_fit": "TD prefix D, learned V, η fitted to the policy change",
+    "td_true_fit": "TD prefix D, true V^πk, η fitted to the policy change",
+    "td_learned_affine": "TD prefix D, learned V, fitted η and intercept b",
     "exact_fit": "exact Δ, η fitted to the policy change",
     "logratio_unit": "1 + Σ log(π_k+1/π_k) (prefix log-ratio)",
 }

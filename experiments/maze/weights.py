@@ -14,10 +14,15 @@ actually taken.
   log pi_{k+1}(a|s) - log pi_k(a|s) on the per-step increment of Delta;
 * ``td_prefix_delta``: the prefix sum of one-step TD errors under the current
   V from stored per-sample scalars;
-* ``clipped_factor`` / ``code_factor``: f from Delta and a scale.
+* ``clipped_factor`` / ``code_factor`` / ``affine_factor``: f from Delta
+  and a scale;
+* ``episode_prefix_sum``: running sums that restart at episode starts (for
+  prefix sums of per-step quantities under the current policy or critic).
 """
 
 from __future__ import annotations
+
+import numpy as np
 
 
 def _xp(x):
@@ -114,3 +119,19 @@ def affine_factor(delta, step, eta, b):
     """f = max(0, 1 + eta * Delta_t + b * (t + 1)); step = t, the index of the
     sample inside its episode (0 at the first step)."""
     return _xp(delta).maximum(0.0, 1.0 + eta * delta + b * (step + 1.0))
+
+
+def episode_prefix_sum(x, episode_start):
+    """Running sums of ``x`` that restart at every episode start.
+
+    x: [N] per-transition values in collection order; episode_start: [N]
+    bool, True at the first transition of each episode (x's first entry must
+    start one).  Returns [N], y_i = sum of x_j from the start of i's episode
+    through j = i.  NumPy (``np.maximum.accumulate``); the jax.numpy port
+    replaces it by ``jax.lax.cummax``.
+    """
+    x = np.asarray(x)
+    total = np.cumsum(x)
+    first = np.maximum.accumulate(
+        np.where(episode_start, np.arange(x.shape[0]), 0))
+    return total - total[first] + x[first]
