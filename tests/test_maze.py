@@ -202,6 +202,10 @@ def test_weight_functions_reference_values():
     np.testing.assert_allclose(wt.episode_prefix_sum(
         np.array([1.0, 2.0, 3.0, 4.0, 5.0]),
         np.array([True, False, True, False, False])), [1, 3, 3, 7, 12])
+    np.testing.assert_allclose(wt.log_ratio_factor(
+        np.array([0.1, -0.3, 0.2, 0.5, -2.0]),
+        np.array([True, False, True, False, True])),
+        [1.1, 0.8, 1.2, 1.7, 0.0])
     np.testing.assert_allclose(wt.clipped_factor(np.array([-20.0, 0, 1]),
                                                  0.1), [0.0, 1.0, 1.1])
     np.testing.assert_allclose(wt.code_factor(np.array([-1.0, 2.0]), 0.5),

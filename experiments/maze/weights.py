@@ -135,3 +135,16 @@ def episode_prefix_sum(x, episode_start):
     first = np.maximum.accumulate(
         np.where(episode_start, np.arange(x.shape[0]), 0))
     return total - total[first] + x[first]
+
+
+def log_ratio_factor(log_ratio, episode_start):
+    """The prefix log-ratio weight f_t = max(0, 1 + L_t) over a buffer.
+
+    log_ratio: [N] per-transition log pi_{k+1}(a|s) - log pi_k(a|s) in
+    collection order; episode_start: [N] bool (see ``episode_prefix_sum``).
+    L_t = sum_{j<=t} log_ratio_j over the steps of the transition's own
+    episode up to and including it: the first-order term of the
+    per-decision importance weight prod_{j<=t} pi_{k+1}(a_j|s_j) /
+    pi_k(a_j|s_j).  Returns [N].
+    """
+    return clipped_factor(episode_prefix_sum(log_ratio, episode_start), 1.0)
