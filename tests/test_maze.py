@@ -182,11 +182,8 @@ def test_weight_functions_reference_values():
     """Hand-computed values of the pure weight functions (weights.py)."""
     from experiments.maze import weights as wt
 
-    delta = np.array([1.0, -2.0, 3.0])
-    assert wt.paper_eta(delta, np.array([1.0, 1.0, 0.0]), 10.0) == \
-        pytest.approx(1.0 / (10.0 * 1.5 + 1e-8))
-    assert wt.code_eta(delta, np.ones(3), 7.5, 3) == pytest.approx(
-        7.5 / (4.0 + 1e-5))
+    assert wt.masked_mean(np.array([1.0, -2.0, 3.0]),
+                          np.array([1.0, 1.0, 0.0])) == pytest.approx(-0.5)
     h = np.array([1.0, -0.5, 2.0])
     assert wt.policy_fit_eta(0.5 * h, h, np.ones(3)) == pytest.approx(0.5)
     eta, b = wt.policy_fit_affine(0.5 * h + 0.1, h, np.ones(3))

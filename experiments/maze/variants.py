@@ -43,7 +43,7 @@ from experiments.maze import weights as wt
 
 ETA0_PAPER = 10.0
 ETA0_CODE = 7.5
-CODE_BATCH = 256  # the deep-RL batch size, for the in-batch scales
+BATCH = 256  # the deep-RL batch size, for the in-batch scales
 N_POOL = 4096  # replay batches drawn for the in-batch scales
 
 
@@ -128,19 +128,19 @@ def _batch_pool(key, mask, shape, n_pool):
     """Random replay batches for the in-batch scales.
 
     mask: [E_rep, H] the replay steps taken.  Returns (idx [n_pool,
-    CODE_BATCH - 1] flat indices of replay steps drawn uniformly from the
+    BATCH - 1] flat indices of replay steps drawn uniformly from the
     taken ones, pick [shape] the pool batch each fresh sample joins).
     """
     k_pool, k_pick = jax.random.split(key)
     cum = jnp.cumsum(mask.ravel())
-    u = jax.random.uniform(k_pool, (n_pool, CODE_BATCH - 1)) * cum[-1]
+    u = jax.random.uniform(k_pool, (n_pool, BATCH - 1)) * cum[-1]
     idx = jnp.minimum(jnp.searchsorted(cum, u, side="right"), cum.shape[0] - 1)
     return idx, jax.random.randint(k_pick, shape, 0, n_pool)
 
 
 def _rest_of_batch(values, pool):
     """For each fresh sample: the sum of replay ``values`` [E_rep, H] over
-    the other CODE_BATCH - 1 members of its batch (``_batch_pool``)."""
+    the other BATCH - 1 members of its batch (``_batch_pool``)."""
     idx, pick = pool
     return values.ravel()[idx].sum(-1)[pick]
 
@@ -152,7 +152,7 @@ def _scale(variant, kappa, gamma, d_on, replay, fresh, pool):
     d_on: Delta on the pi_k episodes (each one stands for an omega-weighted
     replay sample); replay = (Delta, mask) on the replay episodes: the other
     members of a sample's batch, for the in-batch scales ``paper`` and
-    ``code``, which therefore see the sample itself plus CODE_BATCH - 1
+    ``code``, which therefore see the sample itself plus BATCH - 1
     replay steps, as in a uniform replay batch; fresh = (increment,
     log-ratio, mask) on the pi_k episodes (the omega-weighted batch), for the
     policy fits.
@@ -163,7 +163,7 @@ def _scale(variant, kappa, gamma, d_on, replay, fresh, pool):
     delta_rep, mask_rep = replay
     if variant.scale == "paper":
         rest = _rest_of_batch(jnp.abs(delta_rep) * mask_rep, pool)
-        mean_abs = (jnp.abs(d_on) + rest) / CODE_BATCH
+        mean_abs = (jnp.abs(d_on) + rest) / BATCH
         return 1.0 / (ETA0_PAPER * mean_abs + 1e-8), 0.0
     if variant.scale == "code":
         rest = _rest_of_batch(jnp.maximum(delta_rep, 0.0) * mask_rep, pool)

@@ -2,13 +2,12 @@
 
 Written for NumPy or jax.numpy arrays alike (the array module is taken from
 the input), so each ports to a batch of N transitions of the deep-RL code
-unchanged: there ``mask`` is all ones and every array is [N].  In the maze the
+unchanged: there ``mask`` is all ones and every array is [N].  (The in-batch
+scales of Algorithm 1 and of the authors' code are computed per replay batch
+in ``variants``.)  In the maze the
 arrays are [E, H] step tables of sampled episodes and ``mask`` marks the steps
 actually taken.
 
-* ``paper_eta`` / ``code_eta``: the in-batch scales of Algorithm 1 and of
-  the authors' code, eta = 1 / (eta0 mean|Delta|) and
-  eta0 / (N mean max(Delta, 0));
 * ``policy_fit_eta``: a scale that follows the policy's actual change, the
   least-squares slope of the per-step log importance ratio
   log pi_{k+1}(a|s) - log pi_k(a|s) on the per-step increment of Delta;
@@ -34,24 +33,6 @@ def masked_mean(x, mask):
     """sum(mask * x) / sum(mask): the batch mean over the samples taken."""
     xp = _xp(x)
     return xp.sum(mask * x) / xp.maximum(xp.sum(mask), 1.0)
-
-
-def paper_eta(delta, mask, eta0):
-    """Algorithm 1's in-batch scale eta = 1 / (eta0 mean_j |Delta_j| + 1e-8).
-
-    delta, mask: per-sample arrays of one shape; eta0 > 0.  Returns a scalar.
-    """
-    return 1.0 / (eta0 * masked_mean(_xp(delta).abs(delta), mask) + 1e-8)
-
-
-def code_eta(delta, mask, eta0, batch_size):
-    """The authors' code's scale eta0 / (sum_j max(Delta_j, 0) + 1e-5) for a
-    batch of ``batch_size`` samples, its sum written as batch_size times the
-    mean over ``delta`` (so a large evaluation sample stands for the expected
-    batch).  Returns a scalar."""
-    xp = _xp(delta)
-    adv = xp.maximum(delta, 0.0)
-    return eta0 / (batch_size * masked_mean(adv, mask) + 1e-5)
 
 
 def policy_fit_eta(log_ratio, increment, mask):
