@@ -165,13 +165,21 @@ _REFERENCE = {"buffer": ("buffer", "tab:blue", "--"),
               "noise_floor": ("noise floor TV(on, on')", "0.5", ":")}
 
 
+def _positive_stats(a):
+    """(mean, min, max) over seeds (axis 0) of a [n_seeds, n] array, NaN
+    where any seed's value is 0 or below (not drawable on a log axis)."""
+    a = np.asarray(a, np.float64)
+    drawable = (a > 0).all(0)
+    out = (a.mean(0), a.min(0), a.max(0))
+    return tuple(np.where(drawable, v, np.nan) for v in out)
+
+
 def plot_tv_curves(curves_tv: dict, iterations, n_seeds: int, path):
     """TV(d, d_post) over iterations, one panel per group of FoDA weights.
 
     curves_tv: version -> name -> [n_seeds, len(iterations)].  Lines are seed
-    means, bands the range over seeds; log y axis from 1e-7 (a TV of 0, e.g.
-    a seed whose policy has not changed yet, is not drawn and pulls a band
-    down to the axis).
+    means, bands the range over seeds; log y axis from 1e-7, where a TV of 0
+    (at k = 0 the policy has not changed yet) is left out.
     """
     from experiments.maze.variants import LABELS
 
@@ -183,18 +191,17 @@ def plot_tv_curves(curves_tv: dict, iterations, n_seeds: int, path):
         data = curves_tv[version]
         for name in ("buffer", "on_policy"):
             label, c, ls = _REFERENCE[name]
-            ax.plot(x, np.nanmean(data[name], 0), color=c, linestyle=ls,
+            ax.plot(x, _positive_stats(data[name])[0], color=c, linestyle=ls,
                     linewidth=1.2, label=label)
         for name, c in zip(names, colours):
             if name in _REFERENCE:
                 label, c, ls = _REFERENCE[name]
             else:
                 label, ls = LABELS[name], "-"
-            a = data[name]
-            ax.plot(x, np.nanmean(a, 0), color=c, linestyle=ls, marker=".",
+            mean, lo, hi = _positive_stats(data[name])
+            ax.plot(x, mean, color=c, linestyle=ls, marker=".",
                     markersize=4, label=label)
-            ax.fill_between(x, np.nanmin(a, 0), np.nanmax(a, 0), color=c,
-                            alpha=0.15, linewidth=0)
+            ax.fill_between(x, lo, hi, color=c, alpha=0.15, linewidth=0)
         ax.set_yscale("log")
         ax.set_ylim(1e-7, 2.0)
         ax.set_xlabel("iteration k")
