@@ -276,10 +276,9 @@ def learner_name(method: str, hidden, seeds: Optional[int] = None, variant: str 
 def one_update_program(agent: Agent, seeds: Optional[int]) -> Callable:
     """jit of ONE ``learn`` step (vmapped over runs if ``seeds``), no loop: what the flop count reads.
 
-    XLA's cost analysis counts a ``while`` body once whatever its trip count
-    (checked on the CPU, jax 0.10.2: a 1-update and a 10-update scan both
-    count 0.59 GFLOP for SAC), so the timed scan's count would be wrong by its
-    length; a loop-free program's count is exact. It costs one more compile
+    XLA's cost analysis counts a ``while`` body once whatever its trip count,
+    so the timed scan's count would be wrong by its length; a loop-free
+    program's count is exact. It costs one more compile
     per learner row (of one update: seconds), outside the timed calls.
     """
     def one(st):

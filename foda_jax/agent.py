@@ -45,9 +45,8 @@ def adam(lr: float, flat: bool) -> optax.GradientTransformation:
     Adam is elementwise, so raveling changes only float rounding (XLA fuses
     the two programs differently; tests/test_sac.py checks one update agrees
     to 1e-7); it turns one small update per parameter leaf into one update
-    per network: fewer kernels (2-core CPU, jax 0.10.2, ``Config(method='foda')``:
-    343 instead of 380 ``fusion(`` instructions in the compiled learn step;
-    the GPU effect is what ``experiments.bench``'s ``flat-adam`` row measures).
+    per network: fewer kernels (``experiments.kernel_count`` counts them;
+    ``experiments.bench``'s ``flat-adam`` rows time them).
     """
     tx = optax.adam(lr)
     return optax.flatten(tx) if flat else tx

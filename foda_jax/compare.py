@@ -38,7 +38,7 @@ import jax
 from foda_jax import flags
 from foda_jax.agent import build
 from foda_jax.config import Config, ConfigError
-from foda_jax.runner import checkpoint, compile_cache, sharding
+from foda_jax.runner import checkpoint, compile_cache, logs, sharding
 from foda_jax.runner.logs import NonFiniteError
 from foda_jax.runner.memory import check_memory
 from foda_jax.runner.spec import variant_name
@@ -390,7 +390,7 @@ class TimedProgram:
         cfg = dataclasses.replace(task_config(args, task, methods), warmup_steps=0)
         run_spec = flags.grid(args, cfg, methods, variants=True)
         self.name, self.runs, self.learners = "+".join(methods), run_spec.num_runs, sorted(cfg.active_learners)
-        chunk_iters = max(1, cfg.chunk_steps // cfg.num_envs)
+        chunk_iters = logs.chunk_iters(cfg)
         self.updates = chunk_iters * cfg.updates_per_iter  # per run and chunk
         progs = Programs(build(cfg), chunk_iters, cfg.eval_episodes)
         self.chunk = progs.chunk

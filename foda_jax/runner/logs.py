@@ -20,9 +20,7 @@ from foda_jax import train
 from foda_jax.config import Config
 
 
-def iters_total(cfg: Config) -> int:
-    """Scan iterations of a whole run (one iteration = ``num_envs`` env steps), at least 1."""
-    return max(1, cfg.total_steps // cfg.num_envs)
+iters_total = train.iters_total  # a run's scan iterations: defined with the scan it counts
 
 
 def chunk_iters(cfg: Config) -> int:

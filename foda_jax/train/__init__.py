@@ -272,7 +272,7 @@ def act_step(agent: Agent, state: TrainState, obs: Array) -> Tuple[TrainState, A
     """Split the run's key and pick actions [E, act] for obs [E, obs] as :func:`update` does
     (the host loop's acting half of an iteration, for envs stepped outside the program)."""
     key, k_act = jax.random.split(state.key)
-    explore = state.step * agent.cfg.num_envs < agent.cfg.warmup_steps
+    explore = warming_up(agent.cfg, state.step)
     return state.replace(key=key), act(agent, state.actor.params, obs, k_act, explore)
 
 
@@ -330,7 +330,7 @@ def learn_many(agent: Agent, state: TrainState, running_t: Array, run_axis: Opti
     skip = lambda s: (s, jax.tree_util.tree_map(lambda x: jnp.full(x.shape, jnp.nan, x.dtype), shape))  # noqa: E731
     if phase == "warmup":
         return skip(state)
-    ready = state.step * cfg.num_envs >= cfg.warmup_steps
+    ready = jnp.logical_not(warming_up(cfg, state.step))
     if run_axis is None:
         return jax.lax.cond(ready, run, skip, state)
     # under the run vmap a per-run predicate is batched (the cond would become
@@ -353,7 +353,7 @@ def update(agent: Agent, state: TrainState, run_axis: Optional[str] = None,
     cfg = agent.cfg
     _check_phase(phase)
     key, k_act = jax.random.split(state.key)
-    explore = {"warmup": True, "learning": False}.get(phase, state.step * cfg.num_envs < cfg.warmup_steps)
+    explore = {"warmup": True, "learning": False}.get(phase, warming_up(cfg, state.step))
     actions = act(agent, state.actor.params, state.env.obs, k_act, explore)
     env, trans = wrapper.batch_step(agent.spec, state.env, actions, run_axis)
     state = state.replace(env=env, key=key, replay=insert(agent, state.replay, trans))
@@ -396,10 +396,21 @@ def make_chunk(agent: Agent, length: int, run_axis: Optional[str] = None, phase:
     return chunk
 
 
+def warming_up(cfg: Config, step):
+    """The warm-up test: whether scan iteration ``step`` (int32 [], traced or not) is before
+    ``cfg.warmup_steps`` env steps (it acts uniformly at random and does not learn)."""
+    return step * cfg.num_envs < cfg.warmup_steps
+
+
 def first_learning_iter(cfg: Config) -> int:
-    """Index of the first scan iteration that learns (iteration i learns iff
-    i * num_envs >= warmup_steps): ceil(warmup_steps / num_envs)."""
+    """Index of the first scan iteration that learns (the first for which :func:`warming_up`
+    is false): ceil(warmup_steps / num_envs)."""
     return -(-cfg.warmup_steps // cfg.num_envs)
+
+
+def iters_total(cfg: Config) -> int:
+    """Scan iterations of a whole run (one iteration = ``num_envs`` env steps), at least 1."""
+    return max(1, cfg.total_steps // cfg.num_envs)
 
 
 def chunk_phase(cfg: Config, it: int, n: int) -> str:
@@ -424,7 +435,7 @@ def make_train(cfg: Config, agent: Optional[Agent] = None, run_axis: Optional[st
     DM Control tasks).
     """
     agent = agent if agent is not None else build(cfg)
-    iters = max(1, cfg.total_steps // cfg.num_envs)
+    iters = iters_total(cfg)
 
     def train(key, hyper):
         return make_chunk(agent, iters, run_axis)(init_state(agent, key, hyper))
