@@ -18,8 +18,8 @@ reset (evaluation uses it: each env plays exactly one episode).
 ``batch_step`` (many envs) computes the resets only on steps where some
 episode ended, behind a ``lax.cond``: a Playground DM Control reset settles
 the model for many physics steps (cheetah-run: 200), so resetting every env
-at every step and selecting with ``where`` made stepping ~190x slower on a
-CPU (see docs/performance.md).
+at every step and selecting with ``where`` would make stepping far slower
+(docs/performance.md).
 """
 from __future__ import annotations
 
@@ -64,6 +64,19 @@ class Transition:
     t: Array
     ret: Array
     s0: Array
+
+
+# The dtype every Transition field is stored with (the replay buffer, the host loop's arrays).
+TRANSITION_DTYPES = dict(obs=jnp.float32, action=jnp.float32, reward=jnp.float32, next_obs=jnp.float32,
+                         terminated=jnp.bool_, truncated=jnp.bool_, t=jnp.int32, ret=jnp.float32,
+                         s0=jnp.float32)
+
+
+def example_transition(env_spec: EnvSpec) -> Transition:
+    """A zero transition of one env with the stored dtypes and shapes (obs [obs_dim], action [act_dim])."""
+    shapes = dict(obs=(env_spec.obs_dim,), action=(env_spec.act_dim,), next_obs=(env_spec.obs_dim,),
+                  s0=(env_spec.obs_dim,))
+    return Transition(**{f: jnp.zeros(shapes.get(f, ()), dt) for f, dt in TRANSITION_DTYPES.items()})
 
 
 def reset(spec: EnvSpec, key: Array) -> EnvState:
