@@ -59,7 +59,7 @@ SUITES = {
     "dmc": Suite(("walker-run", "fish-swim", "hopper-hop", "hopper-stand", "cheetah-run",
                   "humanoid-stand"), ("foda", "lfiw", "sac", "remert"), 2_000_000),
     "mujoco": Suite(("humanoid", "ant", "halfcheetah", "hopper", "walker2d"),
-                    ("foda", "lfiw", "sac", "remert"), 1_000_000),
+                    ("foda", "lfiw", "sac", "remert"), 2_000_000),
     "metaworld": Suite(("stick-push", "pick-place", "basketball", "peg-insert-side", "sweep",
                         "hammer"), ("foda", "lfiw", "sac", "remern"), 1_500_000),
     "builtin": Suite(("pendulum",), ("foda", "lfiw", "sac", "remert"), 20_000),
@@ -80,7 +80,7 @@ def add_compare_flags(p: argparse.ArgumentParser) -> None:
     a("--max-minutes", type=float, default=None,
       help="stop cleanly at the first chunk boundary after this many minutes (saved; exit 75)")
     a("--bootstrap-reps", type=int, default=2000, help="stratified bootstrap replicates for the IQM CI")
-    a("--no-plots", action="store_true", help="skip PNG/table/IQM (run experiments.plot later)")
+    a("--no-plots", action="store_true", help="skip PNG/table/IQM (run foda-plot later)")
 
 
 def parser() -> argparse.ArgumentParser:
@@ -91,6 +91,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--measure-cost", action="store_true",
                    help="only time each method alone vs the shared program (first task) and exit")
     add_compare_flags(p)
+    p.set_defaults(num_seeds=5)  # a comparison is over seeds: the paper's five
     return p
 
 
@@ -346,7 +347,7 @@ def run_suite(args, sweep_eta0: bool = False):
             paused = f"{task} at env step {p.args[0]}"
             break
     if not args.no_plots:
-        from experiments import plot
+        from foda_jax.analysis import plot
 
         try:
             for path in plot.redraw(args.run_dir, reps=args.bootstrap_reps):

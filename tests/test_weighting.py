@@ -22,7 +22,7 @@ def test_omega_matches_reference():
 def test_omega_finite_where_every_sigmoid_underflows():
     # f/T below about -104: float32 sigmoid is 0 for every sample, the plain ratio is 0/0
     logits = jnp.asarray([-600.0, -700.0, -650.0, -800.0], jnp.float32)
-    w = np.asarray(W.omega(logits, 5.0))
+    w = np.asarray(weighting.omega(logits, 5.0))
     assert np.all(np.isfinite(w))
     x = np.asarray(logits, np.float64) / 5.0  # sigmoid(x) ~ exp(x) there
     np.testing.assert_allclose(w, np.exp(x - x.max()) / np.exp(x - x.max()).mean(), rtol=1e-4)
@@ -33,12 +33,12 @@ def test_factor_stats_matches_reference():
     f = RNG.uniform(0, 2, N).astype(np.float32)
     delta = RNG.normal(size=N).astype(np.float32)
     t = RNG.integers(0, 1000, N).astype(np.int32)
-    s = {k: float(v) for k, v in W.factor_stats(jnp.asarray(f), jnp.asarray(delta), jnp.asarray(t)).items()}
+    s = {k: float(v) for k, v in weighting.factor_stats(jnp.asarray(f), jnp.asarray(delta), jnp.asarray(t)).items()}
     q = np.quantile(f, [0.1, 0.5, 0.9])
     np.testing.assert_allclose([s["f_q10"], s["f_median"], s["f_q90"]], q, rtol=1e-5)
     assert s["f_below1"] == np.mean(f < 1) and s["delta_neg"] == np.mean(delta < 0)
     np.testing.assert_allclose(s["f_t_corr"], np.corrcoef(f, t)[0, 1], rtol=1e-4)
-    const = W.factor_stats(jnp.ones(N), jnp.asarray(delta), jnp.asarray(t))  # f = 1 (lfiw runs)
+    const = weighting.factor_stats(jnp.ones(N), jnp.asarray(delta), jnp.asarray(t))  # f = 1 (lfiw runs)
     assert float(const["f_t_corr"]) == 0.0 and float(const["f_below1"]) == 0.0
 
 

@@ -156,7 +156,7 @@ def compute_weights(agent: Agent, state: TrainState, batch: Transition, idx: Arr
         factor = weighting.foda_factor_paper if cfg.foda_norm == "paper" else weighting.foda_factor_code
         f, eta = factor(delta, h.inv_eta0)
         w = w * f
-        m.update(delta_mean=jnp.mean(delta), eta=eta, f_min=jnp.min(f), **W.factor_stats(f, delta, batch.t))
+        m.update(delta_mean=jnp.mean(delta), eta=eta, f_min=jnp.min(f), **weighting.factor_stats(f, delta, batch.t))
     if "remert" in L:
         hsteps = replay.steps_to_end(state.replay, idx, running_t)
         tau = weighting.remert_tau(hsteps, h.remert_k, h.remert_b, h.remert_lo, h.remert_hi)
