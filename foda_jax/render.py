@@ -28,7 +28,8 @@ from foda_jax.config import ConfigError
 from foda_jax.envs import sim_names, wrapper
 
 VIDEO_SUFFIXES = (".mp4", ".gif")
-_GL_PROBE = """
+# The program check_gl runs in a fresh interpreter: exit 0 iff mujoco renders one frame.
+GL_PROBE = """
 import os
 try:
     import mujoco
@@ -118,7 +119,7 @@ def check_gl() -> None:
     """
     gl = os.environ.get("MUJOCO_GL")
     try:
-        out = subprocess.run([sys.executable, "-c", _GL_PROBE], capture_output=True, text=True, timeout=120)
+        out = subprocess.run([sys.executable, "-c", GL_PROBE], capture_output=True, text=True, timeout=120)
         ok = out.returncode == 0
         why = (out.stdout.strip().splitlines() or out.stderr.strip().splitlines() or ["no output"])[-1]
     except subprocess.TimeoutExpired:

@@ -318,7 +318,7 @@ def test_video_without_gl_names_mujoco_gl(brax_dir, tmp_path, monkeypatch, capsy
 def test_video_with_egl(brax_dir, tmp_path):
     """Where MUJOCO_GL=egl gives a context (also on some CPU machines), a GIF is written."""
     env = dict(_no_gl_env(), MUJOCO_GL="egl")
-    probe = subprocess.run([sys.executable, "-c", render._GL_PROBE], env=env, capture_output=True)
+    probe = subprocess.run([sys.executable, "-c", render.GL_PROBE], env=env, capture_output=True)
     if probe.returncode != 0:
         pytest.skip("MUJOCO_GL=egl gives no OpenGL context here")
     out = tmp_path / "episode.gif"
