@@ -9,7 +9,7 @@ draws from the policy) on the run's own task, from ``--seed`` (independent
 of the training and evaluation keys of the run); each episode counts its
 rewards up to its termination or time limit. MetaWorld also reports the
 success rate. ``--html`` writes one episode of a Brax task as an interactive
-page; ``--video`` renders one with mujoco (docs: :mod:`foda_jax.render`).
+page; ``--video`` renders one with mujoco (docs/policies.md).
 Exit codes: 0 done, 2 bad input (run directory, run, checkpoint, task).
 """
 from __future__ import annotations
