@@ -110,6 +110,22 @@ def test_actor_is_the_checkpoints(run_dir):
                 np.testing.assert_array_equal(np.asarray(a), np.asarray(b)[r])
 
 
+def test_a_damaged_actor_checksum_is_refused(run_dir, tmp_path):
+    """The actor read alone is checked against the checkpoint's CRC32s (here: a recorded one altered)."""
+    import shutil
+
+    d = tmp_path / "copy"
+    shutil.copytree(run_dir, d)
+    path = d / "checkpoints" / "400" / "meta" / "metadata"
+    meta = json.loads(path.read_text())
+    leaf = next(k for k in meta["checksums"] if k.startswith(".actor.params"))
+    meta["checksums"][leaf] ^= 1
+    path.write_text(json.dumps(meta))
+    with pytest.raises(checkpoint.CheckpointError, match=r"checkpoint 400 .* is corrupt: \.actor\.params.* fails"):
+        load_policy(d, run=0, source="checkpoint")
+    assert load_policy(d, run=0, step=200).env_step == 200  # the earlier checkpoint still loads
+
+
 def test_sampling_policy(run_dir):
     pi = load_policy(run_dir, run=1, deterministic=False)
     mean = load_policy(run_dir, run=1)
