@@ -31,7 +31,7 @@ def parser() -> argparse.ArgumentParser:
     """The CLI's argument parser (``--help`` documents every flag)."""
     p = argparse.ArgumentParser(prog="python -m foda_jax.train", description=__doc__,
                                 formatter_class=flags.HelpFormatter)
-    p.add_argument("--env", default="pendulum", help="task name (docs/environments.md)")
+    p.add_argument("--env", default="pendulum", type=flags.task_name, help="task name: " + flags.TASK_NAME_HELP)
     flags.add_run_flags(p, method_default="foda", steps_default="20000 on builtin tasks, 1M otherwise",
                         run_dir_default="runs/<env>-<method>-<time>")
     p.add_argument("--resume", default=None, metavar="RUN_DIR",

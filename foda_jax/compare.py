@@ -73,7 +73,8 @@ class Paused(Exception):
 def add_compare_flags(p: argparse.ArgumentParser) -> None:
     """The run flags of :mod:`foda_jax.flags` plus those only a suite of tasks has."""
     a = p.add_argument
-    a("--tasks", type=flags.csv_list(str), default=None, help="comma list of tasks (default: the suite's)")
+    a("--tasks", type=flags.csv_list(flags.task_name), default=None,
+      help="comma list of tasks, each " + flags.TASK_NAME_HELP + " (default: the suite's)")
     flags.add_run_flags(p, method_default="the suite's", steps_default="the suite's",
                         run_dir_default="results/<suite>")
     a("--resume", action="store_true", help="continue the runs saved in --run-dir (finished tasks are skipped)")
@@ -114,11 +115,11 @@ def resolve(args, sweep_eta0: bool = False):
     suite = SUITES[args.suite]
     tasks = list(args.tasks or suite.tasks)
     methods = flags.methods_of(args, default=suite.methods)
-    from foda_jax.envs import valid_names
+    from foda_jax.envs import registry
 
-    unknown = [t for t in tasks if t not in valid_names()]
-    if unknown:
-        raise ConfigError(f"unknown task(s) {unknown}")
+    for task in tasks:
+        if registry.lookup(task) is None:
+            raise ConfigError(f"--tasks: {registry.unknown_message(task)}")
     flags.check_args(args)
     if len(args.lfiw_temp) != 1:
         raise ConfigError(f"--lfiw-temp takes one value here (per-run files are named by method and eta0), "

@@ -14,7 +14,6 @@ from typing import List, Optional, Sequence
 from foda_jax.agent import resolve_config
 from foda_jax.config import (LEARNERS, MATMUL_DTYPES, METHODS, RESUMABLE_FIELDS, Config, ConfigError,
                              check_limits, default_eta0)
-from foda_jax.envs import sim_names
 from foda_jax.runner import sharding
 from foda_jax.runner.spec import RunSpec, labels, run_spec
 
@@ -52,6 +51,19 @@ class HelpFormatter(argparse.RawDescriptionHelpFormatter):
         if isinstance(default, (list, tuple)):
             default = ",".join(map(str, default))
         return f"{text} (default: {str(default).replace('%', '%%')})"
+
+
+def task_name(text: str) -> str:
+    """argparse type of a task name: ours for any accepted spelling (``CheetahRun`` ->
+    ``cheetah-run``, ``reach-v3`` -> ``reach``); an unknown name is kept, to be refused
+    with the registry's one-line message when the Config is built."""
+    from foda_jax.envs import registry
+
+    return registry.lookup(text) or text
+
+
+TASK_NAME_HELP = ("our name or the simulator's own (MuJoCo Playground's CheetahRun, MetaWorld's reach-v3); "
+                  "configs, run directories and tables store ours (docs/environments.md)")
 
 
 def csv_list(kind):
@@ -169,9 +181,10 @@ def config_from_args(args, env: str, methods: Sequence[str], default_steps: Opti
     """
     from foda_jax.envs import registry
 
-    names = registry.valid_names()
-    if env not in names:
-        raise ConfigError(f"unknown env {env!r}; valid names: {', '.join(names)}")
+    try:
+        env = registry.canonical(env)  # the simulators' own spellings become ours
+    except registry.UnknownEnvError as e:
+        raise ConfigError(str(e)) from None
     builtin = env in BUILTIN_TASKS
     preset = dict(PRESETS[args.preset or ("cpu" if builtin else "paper")])
     over = dict(hidden=tuple(args.hidden) if args.hidden else None, batch_size=args.batch_size,
@@ -216,4 +229,6 @@ def checkpoint_every(args, cfg: Config) -> int:
 
 def is_host_task(env: str) -> bool:
     """True for tasks stepped on the host (MetaWorld): they run in :mod:`foda_jax.runner.host_loop`."""
-    return env in sim_names.METAWORLD
+    from foda_jax.envs import registry
+
+    return registry.family_of(env) == "host"

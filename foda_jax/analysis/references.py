@@ -6,6 +6,9 @@ compared, so two methods at the random level score near 0 whatever the noise
 between them (a min-max over the compared runs would stretch that noise to
 [0, 1]).
 
+Task names may be in any spelling :mod:`foda_jax.envs.registry` accepts
+(``cheetah-run`` or ``CheetahRun``); they are looked up under ours.
+
 * DM Control tasks (``foda_jax.envs.sim_names.DMC``): rewards are in [0, 1]
   per step over 1000-step episodes, so the score is return / 1000
   (random 0, reference 1000).
@@ -29,7 +32,8 @@ from typing import Dict, NamedTuple, Optional
 
 import numpy as np
 
-from foda_jax.envs.sim_names import DMC, METAWORLD
+from foda_jax.envs import registry
+from foda_jax.envs.sim_names import DMC
 
 
 class Reference(NamedTuple):
@@ -77,7 +81,7 @@ def load_refs(path: str) -> Dict[str, Reference]:
             lo, hi = float(lo), float(hi)
             if hi == lo:
                 raise ValueError(f"task {task!r}: reference {hi} must differ from random {lo}")
-            out[str(task)] = Reference(lo, hi, f"--refs {path}")
+            out[our_name(str(task))] = Reference(lo, hi, f"--refs {path}")
         return out
     except (KeyError, TypeError, ValueError, json.JSONDecodeError) as e:
         raise ValueError(f"--refs {path}: expected task -> (random, reference) as JSON or a CSV with "
@@ -100,12 +104,20 @@ def _csv_rows(text: str):
         yield row["task"], row["random"], row["reference"]
 
 
+def our_name(task: str) -> str:
+    """Our name of ``task`` when it is a known task in any accepted spelling (``CheetahRun``
+    -> ``cheetah-run``), else ``task`` unchanged (a refs file may name tasks of its own)."""
+    return registry.lookup(task) or task
+
+
 def reference_for(task: str, metric: str, refs: Optional[Dict[str, Reference]] = None) -> Reference:
     """The (random, reference) pair that normalises ``task``'s final ``metric``.
 
-    ``refs`` (from :func:`load_refs`) wins over the built-in rules; a task with
-    no pair raises ValueError naming the task and the ``--refs`` flag.
+    ``task`` in any spelling the registry accepts. ``refs`` (from
+    :func:`load_refs`) wins over the built-in rules; a task with no pair raises
+    ValueError naming the task and the ``--refs`` flag.
     """
+    task = our_name(task)
     if refs and task in refs:
         return refs[task]
     if metric == "eval_success":
@@ -115,7 +127,8 @@ def reference_for(task: str, metric: str, refs: Optional[Dict[str, Reference]] =
             return Reference(0.0, DMC_MAX_RETURN, "DM Control: return / 1000")
         if task in REFERENCES:
             return REFERENCES[task]
-    kind = "a MetaWorld task's return" if task in METAWORLD and metric == "eval_return" else repr(metric)
+    metaworld = registry.family_of(task) == "host"
+    kind = "a MetaWorld task's return" if metaworld and metric == "eval_return" else repr(metric)
     raise ValueError(f"no reference scores for task {task!r} ({kind}): pass --refs FILE with its "
                      "random and reference scores (JSON {\"task\": [random, reference]} or CSV task,random,reference)")
 

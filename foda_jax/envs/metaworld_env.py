@@ -23,7 +23,7 @@ from typing import Callable, Dict, Optional, Tuple
 import numpy as np
 
 from foda_jax.envs.base import EnvSpec
-from foda_jax.envs.sim_names import METAWORLD
+from foda_jax.envs.sim_names import METAWORLD_SUFFIX, metaworld_tasks
 
 # The fields of foda_jax.envs.wrapper.Transition, in order.
 TRANSITION_FIELDS = ("obs", "action", "reward", "next_obs", "terminated", "truncated",
@@ -31,10 +31,15 @@ TRANSITION_FIELDS = ("obs", "action", "reward", "next_obs", "terminated", "trunc
 
 
 def metaworld_name(name: str) -> str:
-    """Our name (``"stick-push"``) -> MetaWorld v3's (``"stick-push-v3"``)."""
-    if name not in METAWORLD:
-        raise ValueError(f"unknown MetaWorld task {name!r}; valid: {', '.join(METAWORLD)}")
-    return f"{name}-v3"
+    """Our name (``"stick-push"``) or MetaWorld's (``"stick-push-v3"``) -> MetaWorld's.
+
+    Any MT1 task of the installed metaworld (:func:`sim_names.metaworld_tasks`).
+    """
+    _metaworld()  # a missing package is an ImportError, not an unknown task
+    ours = name[:-len(METAWORLD_SUFFIX)] if name.endswith(METAWORLD_SUFFIX) else name
+    if ours not in metaworld_tasks():
+        raise ValueError(f"unknown MetaWorld task {name!r}; valid: {', '.join(metaworld_tasks())}")
+    return ours + METAWORLD_SUFFIX
 
 
 def _metaworld():
@@ -156,7 +161,8 @@ def make(name: str, episode_length: int = 500) -> EnvSpec:
     obs_dim = int(np.prod(env.observation_space.shape))
     act_dim = int(np.prod(env.action_space.shape))
     env.close()
-    return EnvSpec(name=name, obs_dim=obs_dim, act_dim=act_dim, episode_length=int(episode_length),
+    ours = metaworld_name(name)[:-len(METAWORLD_SUFFIX)]
+    return EnvSpec(name=ours, obs_dim=obs_dim, act_dim=act_dim, episode_length=int(episode_length),
                    reset=_not_jittable, step=_not_jittable, family="host")
 
 

@@ -1,4 +1,11 @@
-"""Names of the simulator-backed tasks (kept import-free so listing is cheap)."""
+"""Names of the simulator-backed tasks (kept import-free so listing is cheap).
+
+Our names are the ones stored in configs, run directories and result tables;
+the simulators' own spellings (MuJoCo Playground's ``CheetahRun``, MetaWorld's
+``reach-v3``) are accepted as aliases by :mod:`foda_jax.envs.registry`.
+"""
+import functools
+from typing import Dict, Tuple
 
 BRAX = ("ant", "halfcheetah", "hopper", "humanoid", "humanoidstandup",
         "inverted_pendulum", "inverted_double_pendulum", "pusher", "reacher", "walker2d")
@@ -19,7 +26,23 @@ DMC_TO_PLAYGROUND = {
     "walker-stand": "WalkerStand", "walker-walk": "WalkerWalk",
 }
 DMC = tuple(DMC_TO_PLAYGROUND)
+PLAYGROUND_TO_DMC: Dict[str, str] = {pg: ours for ours, pg in DMC_TO_PLAYGROUND.items()}
 
-# MetaWorld v3 names of the paper's six tasks (plus a cheap one for tests).
-METAWORLD = ("stick-push", "pick-place", "basketball", "peg-insert-side", "sweep",
-             "hammer", "reach")
+# MetaWorld: our name is MetaWorld's without its version suffix (reach <-> reach-v3).
+METAWORLD_SUFFIX = "-v3"
+
+
+@functools.lru_cache(maxsize=None)
+def metaworld_tasks() -> Tuple[str, ...]:
+    """Our names of every MT1 task of the installed metaworld, in MetaWorld's order.
+
+    Read from ``metaworld.MT1.ENV_NAMES`` (50 names in metaworld 3.0.0) with
+    :data:`METAWORLD_SUFFIX` dropped; () when metaworld is not installed. The
+    first call imports metaworld (about a second) but builds no MuJoCo model.
+    """
+    try:
+        import metaworld
+    except ImportError:
+        return ()
+    return tuple(name[:-len(METAWORLD_SUFFIX)] for name in metaworld.MT1.ENV_NAMES
+                 if name.endswith(METAWORLD_SUFFIX))
