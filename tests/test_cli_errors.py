@@ -56,7 +56,7 @@ def subprocess_cases(run_dir, tmp):
     plain, _ = dirs(tmp)
     fresh = ["--steps", "200", "--no-progress", "--run-dir", str(tmp / "never")]
     return [
-        ("env", ["--env=nope"] + fresh, "unknown env 'nope'; did you mean hopper? built-in: pendulum"),
+        ("env", ["--env=nope"] + fresh, "built-in: pendulum, pointmass; Brax: ant"),
         ("method", ["--method=nope"] + fresh, "unknown method 'nope'; valid: sac, lfiw, foda"),
         ("batch0", ["--batch-size=0"] + fresh, "batch_size must be positive, got 0"),
         ("batch>buffer", ["--batch-size=2000", "--buffer-size=1000"] + fresh,
