@@ -131,3 +131,62 @@ def test_metaworld_spec_refuses_jit():
     assert (spec.family, spec.obs_dim, spec.act_dim, spec.episode_length) == ("host", 39, 4, 500)
     with pytest.raises(RuntimeError, match="HostVecEnv"):
         jax.jit(spec.reset)(jax.random.PRNGKey(0))
+
+
+def _hand_stepped_metaworld(name, num_envs, seed, episode_length, policy, steps):
+    """The raw MetaWorld envs of HostVecEnv(name, num_envs, seed) stepped one by one, no vector env:
+    per step (obs, reward, success, next_obs, truncated), each [num_envs, ...]."""
+    import metaworld
+
+    bench = metaworld.MT1(f"{name}-v3", seed=seed)
+    tasks, raw = list(bench.train_tasks), [bench.train_classes[f"{name}-v3"]() for _ in range(num_envs)]
+    rngs = [np.random.default_rng([seed, i]) for i in range(num_envs)]
+
+    def reset(i):
+        raw[i].set_task(tasks[int(rngs[i].integers(len(tasks)))])
+        raw[i].seed(int(rngs[i].integers(2**31 - 1)))
+        return np.asarray(raw[i].reset()[0], np.float32)
+
+    for env in raw:
+        env.max_path_length = episode_length
+    obs, t, out = np.stack([reset(i) for i in range(num_envs)]), np.zeros(num_envs, int), []
+    for _ in range(steps):
+        action = np.clip(np.stack([policy.get_action(o) for o in obs]).astype(np.float32), -1, 1)
+        step = [raw[i].step(action[i]) for i in range(num_envs)]
+        next_obs = np.stack([np.asarray(s[0], np.float32) for s in step])
+        t += 1
+        row = (obs, np.array([s[1] for s in step], np.float32), np.array([s[4]["success"] > 0.5 for s in step]),
+               next_obs, t >= episode_length)
+        out.append(row)
+        obs = np.stack([reset(i) if t[i] >= episode_length else next_obs[i] for i in range(num_envs)])
+        t[t >= episode_length] = 0
+    return out
+
+
+def test_metaworld_vector_env_matches_the_raw_envs_across_episode_ends():
+    """HostVecEnv (gymnasium SyncVectorEnv, same-step autoreset) == the raw envs stepped by hand, with
+    MetaWorld's scripted reach policy: success also on an episode's last step (info["final_info"])."""
+    pytest.importorskip("metaworld")
+    import warnings
+
+    from metaworld.policies import SawyerReachV3Policy
+
+    from foda_jax.envs.metaworld_env import HostVecEnv
+
+    warnings.filterwarnings("ignore", message="Constant", category=UserWarning)
+    policy, length, steps = SawyerReachV3Policy(), 60, 130
+    expect = _hand_stepped_metaworld("reach", 2, 0, length, policy, steps)
+    env = HostVecEnv("reach", 2, seed=0, episode_length=length)
+    obs = env.reset()
+    final_success = []
+    for obs_want, reward, success, next_obs, truncated in expect:
+        np.testing.assert_array_equal(obs, obs_want)
+        obs, tr = env.step(np.stack([policy.get_action(o) for o in obs]))
+        np.testing.assert_array_equal(tr["reward"], reward)
+        np.testing.assert_array_equal(tr["info"]["success"], success)
+        np.testing.assert_array_equal(tr["next_obs"], next_obs)
+        np.testing.assert_array_equal(tr["truncated"], truncated)
+        final_success.extend(success[truncated])
+    assert any(final_success), "no episode succeeded on its last step: the final_info path went untested"
+    assert np.all(env.episodes == 2)
+    env.close()

@@ -18,6 +18,7 @@ MetaWorld's per-step success flag. Actions are in [-1, 1]^4.
 """
 from __future__ import annotations
 
+import functools
 from typing import Callable, Dict, Optional, Tuple
 
 import numpy as np
@@ -52,8 +53,41 @@ def _metaworld():
     return metaworld
 
 
+def _random_task_env(env_cls, tasks, rng: np.random.Generator, episode_length: int):
+    """One MetaWorld env for a gymnasium vector env: every reset draws one of ``tasks`` and a
+    fresh env seed from ``rng``; MetaWorld's own ``max_path_length`` is ``episode_length``."""
+    import gymnasium
+
+    class RandomTaskEpisodes(gymnasium.Wrapper):
+        """Each reset: ``set_task`` (a random MT1 task), ``seed`` (fresh), then MetaWorld's reset."""
+
+        def reset(self, *, seed=None, options=None):
+            """Start an episode of a random task; ``seed`` / ``options`` are unused (own stream)."""
+            raw = self.env.unwrapped
+            raw.set_task(tasks[int(rng.integers(len(tasks)))])
+            raw.seed(int(rng.integers(2**31 - 1)))
+            return self.env.reset()
+
+    env = env_cls()
+    env.max_path_length = int(episode_length)
+    return RandomTaskEpisodes(env)
+
+
+def _step_success(info: Dict[str, object], done: np.ndarray) -> np.ndarray:
+    """MetaWorld's success flag of every env's step, bool [num_envs]: a same-step autoreset
+    moves an ended episode's step info to ``info["final_info"]``."""
+    zeros = np.zeros(done.shape, np.float64)
+    now = np.asarray(info.get("success", zeros), np.float64)
+    final = np.asarray((info.get("final_info") or {}).get("success", zeros), np.float64)
+    return np.where(done, final, now) > 0.5
+
+
 class HostVecEnv:
     """``num_envs`` MetaWorld envs stepped on the host, with FoDA's bookkeeping.
+
+    The envs are one gymnasium ``SyncVectorEnv`` with same-step autoreset
+    (``info["final_obs"]`` is an ended episode's true last observation);
+    this class adds t, C_t, s0 and the Transition fields.
 
     Attributes:
       obs_dim, act_dim, episode_length, num_envs: sizes (39, 4, 500 by default).
@@ -66,45 +100,38 @@ class HostVecEnv:
 
     def __init__(self, name: str, num_envs: int, seed: int, episode_length: int = 500,
                  task_seed: Optional[int] = None):
-        """Build ``num_envs`` copies of task ``name`` sharing one MT1 task set.
+        """Build ``num_envs`` copies of task ``name`` (ours or MetaWorld's spelling) sharing one
+        MT1 task set.
 
         ``task_seed`` (default ``seed``) seeds MT1's 50 goals; ``seed`` seeds the
         per-env episode streams (env i uses ``default_rng([seed, i])``). An
         evaluation env can share the training goals with the same ``task_seed``
         and a different ``seed``.
         """
+        from gymnasium.vector import AutoresetMode, SyncVectorEnv
+
         mw = _metaworld()
         mw_name = metaworld_name(name)
         bench = mw.MT1(mw_name, seed=int(seed if task_seed is None else task_seed))
-        self._tasks = list(bench.train_tasks)
-        cls = bench.train_classes[mw_name]
-        self._envs = [cls() for _ in range(num_envs)]
-        for env in self._envs:
-            env.max_path_length = int(episode_length)  # only our wrapper truncates
-        self._rngs = [np.random.default_rng([int(seed), i]) for i in range(num_envs)]
-        self.name, self.num_envs, self.episode_length = name, int(num_envs), int(episode_length)
-        self.obs_dim = int(np.prod(self._envs[0].observation_space.shape))
-        self.act_dim = int(np.prod(self._envs[0].action_space.shape))
+        tasks, cls = list(bench.train_tasks), bench.train_classes[mw_name]
+        rngs = [np.random.default_rng([int(seed), i]) for i in range(num_envs)]
+        self._vec = SyncVectorEnv([functools.partial(_random_task_env, cls, tasks, rng, episode_length)
+                                   for rng in rngs], copy=False, autoreset_mode=AutoresetMode.SAME_STEP)
+        self.name = mw_name[:-len(METAWORLD_SUFFIX)]
+        self.num_envs, self.episode_length = int(num_envs), int(episode_length)
+        self.obs_dim = int(np.prod(self._vec.single_observation_space.shape))
+        self.act_dim = int(np.prod(self._vec.single_action_space.shape))
         self.obs = np.zeros((num_envs, self.obs_dim), np.float32)
         self.s0 = np.zeros_like(self.obs)
         self.t = np.zeros(num_envs, np.int32)
         self.ret = np.zeros(num_envs, np.float32)
         self.episodes = np.zeros(num_envs, np.int32)
 
-    def _reset_one(self, i: int) -> np.ndarray:
-        """Start a new episode in env ``i`` (random MT1 task, fresh seed); obs [obs_dim]."""
-        rng, env = self._rngs[i], self._envs[i]
-        env.set_task(self._tasks[int(rng.integers(len(self._tasks)))])
-        env.seed(int(rng.integers(2**31 - 1)))
-        obs, _ = env.reset()
-        obs = np.asarray(obs, np.float32)
-        self.obs[i], self.s0[i], self.t[i], self.ret[i] = obs, obs, 0, 0.0
-        return obs
-
     def reset(self) -> np.ndarray:
-        """Reset every env; returns obs [num_envs, obs_dim] float32 (t=0, C=0, s0=obs)."""
-        for i in range(self.num_envs):
-            self._reset_one(i)
+        """Reset every env (random MT1 task, fresh seed); obs [num_envs, obs_dim] float32 (t=0, C=0, s0=obs)."""
+        obs, _ = self._vec.reset()
+        self.obs = np.asarray(obs, np.float32).reshape(self.num_envs, self.obs_dim)
+        self.s0, self.t[:], self.ret[:] = self.obs.copy(), 0, 0.0
         return self.obs.copy()
 
     def step(self, actions: np.ndarray) -> Tuple[np.ndarray, Dict[str, np.ndarray]]:
@@ -115,33 +142,35 @@ class HostVecEnv:
         :data:`TRANSITION_FIELDS` as numpy arrays with the wrapper's dtypes (obs,
         action, next_obs, s0, reward, ret float32; t int32; terminated, truncated
         bool; ``next_obs`` is the true final obs at an episode end) plus
-        ``trans["info"] = {"success": bool [num_envs]}``.
+        ``trans["info"] = {"success": bool [num_envs]}``. ``terminated`` is
+        MetaWorld's (never set); ``truncated`` is the time limit at
+        ``episode_length``.
         """
         actions = np.clip(np.asarray(actions, np.float32).reshape(self.num_envs, self.act_dim),
                           -1.0, 1.0)
-        next_obs = np.zeros_like(self.obs)
-        reward = np.zeros(self.num_envs, np.float32)
-        terminated = np.zeros(self.num_envs, bool)
-        success = np.zeros(self.num_envs, bool)
-        for i, env in enumerate(self._envs):
-            o, r, term, _, info = env.step(actions[i])
-            next_obs[i], reward[i], terminated[i] = o, r, bool(term)
-            success[i] = bool(info.get("success", 0.0) > 0.5)
-        truncated = ~terminated & (self.t + 1 >= self.episode_length)
+        obs, reward, terminated, truncated, info = self._vec.step(actions)
+        obs = np.asarray(obs, np.float32).reshape(self.num_envs, self.obs_dim)
+        terminated, truncated = np.asarray(terminated, bool), np.asarray(truncated, bool)
+        done = terminated | truncated
+        if not np.array_equal(truncated, ~terminated & (self.t + 1 >= self.episode_length)):
+            raise RuntimeError(f"MetaWorld {self.name}: time limit out of step with t={self.t.tolist()}")
+        next_obs = obs.copy()
+        for i in np.flatnonzero(done):
+            next_obs[i] = info["final_obs"][i]
+        reward = np.asarray(reward, np.float32)
         ret = self.ret + reward
-        trans = dict(obs=self.obs.copy(), action=actions, reward=reward, next_obs=next_obs.copy(),
-                     terminated=terminated, truncated=truncated, t=self.t.copy(), ret=ret.copy(),
-                     s0=self.s0.copy(), info={"success": success})
-        self.obs, self.t, self.ret = next_obs, self.t + 1, ret
-        for i in np.flatnonzero(terminated | truncated):
-            self._reset_one(int(i))
-            self.episodes[i] += 1
+        trans = dict(obs=self.obs, action=actions, reward=reward, next_obs=next_obs,
+                     terminated=terminated, truncated=truncated, t=self.t.copy(), ret=ret,
+                     s0=self.s0.copy(), info={"success": _step_success(info, done)})
+        self.s0[done] = obs[done]
+        self.obs, self.t = obs, np.where(done, 0, self.t + 1).astype(np.int32)
+        self.ret = np.where(done, 0.0, ret).astype(np.float32)
+        self.episodes += done
         return self.obs.copy(), trans
 
     def close(self) -> None:
         """Release the MuJoCo resources of every env."""
-        for env in self._envs:
-            env.close()
+        self._vec.close()
 
 
 def _not_jittable(*_args, **_kwargs):
