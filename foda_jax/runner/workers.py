@@ -14,8 +14,11 @@ interchangeable groups of envs:
   every worker its envs' actions, then collects the replies, so the workers
   step at the same time.
 
-Both give the same numbers: each env keeps its own random streams, and a
-worker runs exactly the calls the parent would have run. A worker's error
+gymnasium's ``AsyncVectorEnv`` would run one process per env, R x (training
++ evaluation envs) of them; this pool bounds them to the worker count
+(``docs/environments.md``). Both groups give the same numbers: each env
+keeps its own random streams, and a worker runs exactly the calls the parent
+would have run. A worker's error
 comes back as a RuntimeError naming the env and the worker's message.
 """
 from __future__ import annotations
