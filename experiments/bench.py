@@ -48,7 +48,7 @@ from foda_jax.agent import Agent, build
 from foda_jax.config import METHODS, Config, hyper_for
 from foda_jax.envs import wrapper
 from foda_jax.envs.base import EnvSpec
-from foda_jax.flags import HelpFormatter
+from foda_jax.flags import HelpFormatter, task_name
 from foda_jax.runner import compile_cache
 from foda_jax.runner.programs import Programs
 from foda_jax.runner.spec import stack_hypers
@@ -879,7 +879,7 @@ def sizes_for(args: argparse.Namespace) -> Sizes:
     if args.env_counts:
         sz = dataclasses.replace(sz, env_counts=args.env_counts, e2e_counts=args.env_counts)
     if args.envs:
-        envs = tuple(e for e in args.envs.split(",") if e)
+        envs = tuple(task_name(e) for e in args.envs.split(",") if e)  # either spelling; ours from here on
         bad = [e for e in envs if e not in sz.envs]
         if bad or not envs:
             raise ValueError(f"unknown --envs {','.join(bad) or args.envs!r}; valid: {', '.join(sz.envs)}")

@@ -31,7 +31,7 @@ import jax
 from experiments import bench
 from foda_jax.agent import build
 from foda_jax.config import METHODS, hyper_for
-from foda_jax.flags import HelpFormatter
+from foda_jax.flags import HelpFormatter, task_name
 from foda_jax.runner.programs import Programs
 from foda_jax.runner.spec import stack_hypers
 
@@ -40,7 +40,7 @@ def parser() -> argparse.ArgumentParser:
     """The CLI flags."""
     p = argparse.ArgumentParser(prog="python -m experiments.profile_chunk", description=__doc__.split("\n")[0],
                                 formatter_class=HelpFormatter)
-    p.add_argument("--env", default="humanoid", help="task of the e2e row")
+    p.add_argument("--env", default="humanoid", type=task_name, help="task of the e2e row (either spelling)")
     p.add_argument("--num-envs", type=int, default=16, help="parallel envs of the run")
     p.add_argument("--ratio", choices=["1", "low"], default="1",
                    help="1 update per env step, or one per iteration ('low')")
