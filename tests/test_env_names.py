@@ -147,3 +147,21 @@ def test_every_metaworld_task_resets_and_steps(task, two_goals):
         assert not tr["terminated"].any() and not tr["truncated"].any() and int(env.t[0]) == 1
     finally:
         env.close()
+
+
+def test_cli_trains_a_metaworld_task_under_its_own_name(tmp_path, monkeypatch, capsys):
+    """``--env door-open-v3`` (not one of the paper's tasks): trains, and the default run directory,
+    run_info.json and metrics.csv say ``door-open``."""
+    pytest.importorskip("metaworld")
+    import pandas as pd
+
+    monkeypatch.chdir(tmp_path)
+    rc = cli.main(["--env=door-open-v3", "--method=sac", "--num-envs=1", "--hidden=16,16", "--batch-size=16",
+                   "--buffer-size=1000", "--steps=40", "--warmup=20", "--chunk-steps=20", "--eval-episodes=1",
+                   "--host-workers=0", "--no-progress"])
+    assert rc == 0, capsys.readouterr().err[-2000:]
+    (run_dir,) = (tmp_path / "runs").iterdir()
+    assert run_dir.name.startswith("door-open-sac-")
+    assert json.loads((run_dir / "run_info.json").read_text())["config"]["env"] == "door-open"
+    df = pd.read_csv(run_dir / "metrics.csv")
+    assert list(df["env_steps"]) == [20, 40] and df["eval_success"].iloc[-1] in (0.0, 1.0)
