@@ -4,17 +4,21 @@ MetaWorld steps ``mujoco`` in Python, so it cannot be jitted. :class:`HostVecEnv
 is a host-side vectorised env that does the SAME bookkeeping as
 :mod:`foda_jax.envs.wrapper` (auto-reset with fresh randomness per episode,
 true final ``next_obs``, t, C_t, s0, terminated vs truncated) and returns numpy
-arrays with the fields of :class:`foda_jax.envs.wrapper.Transition`.
+arrays with the fields of :class:`foda_jax.envs.wrapper.Transition`. Its envs
+are one gymnasium ``SyncVectorEnv`` with same-step autoreset.
 
-Tasks follow MetaWorld's MT1 benchmark: ``metaworld.MT1(env_name, seed)``
-pre-samples 50 goal / object configurations ("tasks", goal visible in the 39-d
-observation); every episode of every env draws one of them at random
-(``set_task`` before ``reset``), like MetaWorld's own ``Meta-World/MT1``
-gymnasium env (its RandomTaskSelectWrapper). MetaWorld never reports
-``terminated`` (success does not end an episode); its own limit
-``max_path_length`` (500, after which ``step`` raises) is raised to our
-``episode_length`` so only our wrapper truncates. ``info['success']`` is
-MetaWorld's per-step success flag. Actions are in [-1, 1]^4.
+Every MT1 task of the installed metaworld is available
+(:func:`foda_jax.envs.sim_names.metaworld_tasks`), as ours (``reach``) or
+MetaWorld's name (``reach-v3``). Tasks follow MetaWorld's MT1 benchmark:
+``metaworld.MT1(env_name, seed)`` pre-samples 50 goal / object
+configurations ("tasks", goal visible in the 39-d observation); every
+episode of every env draws one of them at random (``set_task`` before
+``reset``), like MetaWorld's own ``Meta-World/MT1`` gymnasium env (its
+RandomTaskSelectWrapper). MetaWorld never reports ``terminated`` (success
+does not end an episode); its own limit ``max_path_length`` (500) is set to
+our ``episode_length``, so MetaWorld reports ``truncated`` on that step.
+``info['success']`` is MetaWorld's per-step success flag. Actions are in
+[-1, 1]^4.
 """
 from __future__ import annotations
 
