@@ -6,9 +6,10 @@ sweep over them (eta0, T, or the method coefficients) is a ``jax.vmap``.
 
 A method is a point in ``Hyper``: the critic weight is
 
-    w = omega^{omega_on} * f_foda(inv_eta0) * tau^{remert_on} * e^{remern_on}
+    w = omega^{omega_on} * f_foda(inv_eta0) * f_lr^{lr_on} * tau^{remert_on} * e^{remern_on}
 
-with ``inv_eta0 = 1/eta0`` (0 switches FoDA off, i.e. eta0 = inf). Methods
+with ``inv_eta0 = 1/eta0`` (0 switches FoDA off, i.e. eta0 = inf) and
+``f_lr = max(0, 1 + L)`` foda-lr's prefix log-ratio factor. Methods
 that differ only in these coefficients share one program (``experiments``).
 """
 from __future__ import annotations
@@ -19,7 +20,7 @@ from typing import Tuple
 import jax.numpy as jnp
 from flax import struct
 
-METHODS = ("sac", "lfiw", "foda", "remert", "remern", "per")
+METHODS = ("sac", "lfiw", "foda", "foda-lr", "remert", "remern", "per")
 FODA_NORMS = ("paper", "code")
 MATMUL_DTYPES = ("float32", "bfloat16")
 # Which auxiliary learners each method needs (static: decides what is built).
@@ -27,6 +28,7 @@ LEARNERS = {
     "sac": frozenset(),
     "lfiw": frozenset({"disc"}),
     "foda": frozenset({"disc", "value"}),
+    "foda-lr": frozenset({"disc", "logratio"}),  # logratio: the buffer's L and the actor snapshot
     "remert": frozenset({"disc", "remert"}),
     "remern": frozenset({"disc", "errnet"}),
     "per": frozenset({"per"}),
@@ -73,6 +75,11 @@ class Config:
     # (bf16 matmuls; parameters, optimiser states and losses stay float32).
     # Changes results at bf16 rounding, so a resume may not change it.
     matmul_dtype: str = "float32"
+    # foda-lr: env steps (summed over envs) between refreshes of the buffer's
+    # prefix log-ratio L (docs/methods.md, "foda-lr"; a refresh is two actor
+    # forwards over the whole buffer), and the rows per block of that forward
+    lr_refresh_steps: int = 5_000
+    lr_block: int = 4_096
     # env steps per jitted chunk of the scan loop
     chunk_steps: int = 1_000
     eval_episodes: int = 5
@@ -87,6 +94,11 @@ class Config:
         return self.learners if self.learners is not None else LEARNERS[self.method]
 
     @property
+    def lr_refresh_iters(self) -> int:
+        """Scan iterations between foda-lr refreshes: lr_refresh_steps / num_envs, at least 1."""
+        return max(1, self.lr_refresh_steps // self.num_envs)
+
+    @property
     def updates_per_iter(self) -> int:
         """Gradient updates per scan iteration (one iteration = num_envs env steps)."""
         return max(0, int(round(self.updates_per_step * self.num_envs)))
@@ -97,7 +109,8 @@ class Config:
             raise ConfigError(f"unknown method {self.method!r}; valid: {', '.join(METHODS)}")
         if self.foda_norm not in FODA_NORMS:
             raise ConfigError(f"foda_norm must be one of {FODA_NORMS}, got {self.foda_norm!r}")
-        for f in ("total_steps", "num_envs", "batch_size", "buffer_size", "fast_size", "chunk_steps"):
+        for f in ("total_steps", "num_envs", "batch_size", "buffer_size", "fast_size", "chunk_steps",
+                  "lr_refresh_steps", "lr_block"):
             if getattr(self, f) <= 0:
                 raise ConfigError(f"{f} must be positive, got {getattr(self, f)}")
         if not self.hidden or min(self.hidden) <= 0:
@@ -132,6 +145,7 @@ class Hyper:
     remert_lo: jnp.ndarray = 0.6
     remert_hi: jnp.ndarray = 1.5
     remern_on: jnp.ndarray = 0.0
+    lr_on: jnp.ndarray = 0.0  # 1: multiply w by foda-lr's f_lr = max(0, 1 + L)
     per_alpha: jnp.ndarray = 0.6  # PER priority exponent
     per_beta: jnp.ndarray = 0.4  # PER importance-correction exponent
 
@@ -152,11 +166,12 @@ def hyper_for(method: str, eta0: float | None = None, lfiw_temp: float = 5.0,
     if not lfiw_temp > 0:
         raise ConfigError(f"lfiw temperature T must be positive, got {lfiw_temp}")
     h = Hyper(
-        omega_on=float(method in ("lfiw", "foda", "remert", "remern")),
+        omega_on=float(method in ("lfiw", "foda", "foda-lr", "remert", "remern")),
         inv_eta0=(1.0 / eta0) if method == "foda" else 0.0,
         lfiw_temp=float(lfiw_temp),
         remert_on=float(method == "remert"),
         remern_on=float(method == "remern"),
+        lr_on=float(method == "foda-lr"),
     )
     h = h.replace(**{k: float(v) for k, v in extra.items()})
     return jax_floats(h)

@@ -109,3 +109,22 @@ def sample_action(mean, log_std, key):
     logp_u = -0.5 * (((u - mean) / std) ** 2 + 2 * log_std + jnp.log(2 * jnp.pi))
     log_det = 2.0 * (jnp.log(2.0) - u - nn.softplus(-2.0 * u))
     return jnp.tanh(u), jnp.sum(logp_u - log_det, axis=-1)
+
+
+ATANH_EPS = 1e-6  # stored actions are clipped to [-1 + eps, 1 - eps] before atanh
+
+
+def action_log_prob(mean, log_std, action):
+    """log pi(a|s) of a GIVEN action under the tanh-Gaussian head (the inverse of :func:`sample_action`).
+
+    mean, log_std, action: [..., act], action in [-1, 1] (a stored one:
+    clipped to [-1 + ATANH_EPS, 1 - ATANH_EPS] first, as tanh of a float32
+    sample can round to +-1). u = atanh(a); returns log pi [...] =
+    sum_k [log N(u_k; mean_k, std_k) - log(1 - tanh(u_k)^2)], the same
+    density :func:`sample_action` reports for its own samples.
+    """
+    a = jnp.clip(action, -1.0 + ATANH_EPS, 1.0 - ATANH_EPS)
+    u = jnp.arctanh(a)
+    logp_u = -0.5 * (((u - mean) / jnp.exp(log_std)) ** 2 + 2 * log_std + jnp.log(2 * jnp.pi))
+    log_det = 2.0 * (jnp.log(2.0) - u - nn.softplus(-2.0 * u))
+    return jnp.sum(logp_u - log_det, axis=-1)

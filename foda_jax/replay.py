@@ -9,12 +9,17 @@ env ``e``'s transition of insertion round ``n`` sits at slot
 * ``sample_recent`` draws from the most recent ``k`` insertions (the LFIW
   fast buffer: a window of the same arrays, no second copy);
 * ``close_episodes`` fills in each finished episode's length, from which
-  ReMERT's steps-to-end h is computed; ``steps_to_end`` reads it.
+  ReMERT's steps-to-end h is computed; ``steps_to_end`` reads it;
+* ``log_ratio`` (only when foda-lr is compiled in) holds each slot's prefix
+  log-ratio L, written by :func:`foda_jax.logratio.refresh`; ``add`` sets
+  it to 0 on the slots it writes (f = 1 until the next refresh).
 
 Samplers return indices; ``gather`` turns indices into a batch. No sampler
 ever returns an unwritten slot.
 """
 from __future__ import annotations
+
+from typing import Optional
 
 import jax
 import jax.numpy as jnp
@@ -40,10 +45,12 @@ class ReplayState:
     priority: Array  # float32 [capacity] (PER; 0 on unwritten slots)
     pos: Array  # int32 []
     count: Array  # int32 []
+    log_ratio: Optional[Array] = None  # float32 [capacity] (foda-lr's L; None when not compiled in)
 
 
-def init(example: Transition, capacity: int) -> ReplayState:
-    """Empty buffer shaped like one unbatched ``example`` transition."""
+def init(example: Transition, capacity: int, log_ratio: bool = False) -> ReplayState:
+    """Empty buffer shaped like one unbatched ``example`` transition (with a zero
+    ``log_ratio`` [capacity] if ``log_ratio``)."""
     data = jax.tree_util.tree_map(
         lambda x: jnp.zeros((capacity,) + jnp.shape(x), jnp.asarray(x).dtype), example
     )
@@ -54,6 +61,7 @@ def init(example: Transition, capacity: int) -> ReplayState:
         priority=jnp.zeros((capacity,), jnp.float32),
         pos=jnp.zeros((), jnp.int32),
         count=jnp.zeros((), jnp.int32),
+        log_ratio=jnp.zeros((capacity,), jnp.float32) if log_ratio else None,
     )
 
 
@@ -81,6 +89,8 @@ def add(state: ReplayState, batch: Transition, prioritized: bool = False) -> Rep
         idx, batch, env_id = _scatter_rows(idx, batch, env_id, cap)
     put = lambda buf, x: buf.at[idx].set(x, mode="drop")  # noqa: E731
     pmax = jnp.maximum(jnp.max(state.priority), 1.0) if prioritized else jnp.float32(1.0)
+    if state.log_ratio is not None:
+        state = state.replace(log_ratio=put(state.log_ratio, jnp.zeros(idx.shape, jnp.float32)))
     return state.replace(
         data=jax.tree_util.tree_map(put, state.data, batch),
         env_id=put(state.env_id, env_id),
@@ -183,9 +193,9 @@ def gather(state: ReplayState, idx: Array) -> Transition:
     return jax.tree_util.tree_map(lambda buf: buf[idx], state.data)
 
 
-def nbytes(example: Transition, capacity_: int) -> int:
-    """Bytes the buffer will take for ``capacity_`` slots of ``example``."""
+def nbytes(example: Transition, capacity_: int, log_ratio: bool = False) -> int:
+    """Bytes the buffer will take for ``capacity_`` slots of ``example`` (and a ``log_ratio``)."""
     leaves = jax.tree_util.tree_leaves(example)
     per = sum(jnp.asarray(x).size * jnp.asarray(x).dtype.itemsize for x in leaves)
-    return int(capacity_ * (per + 4 + 4 + 4))
+    return int(capacity_ * (per + 4 + 4 + 4 + (4 if log_ratio else 0)))
 

@@ -7,6 +7,7 @@ selected by the traced coefficients of :class:`foda_jax.config.Hyper`:
     sac    w = 1
     lfiw   w = omega
     foda   w = omega * f,   f = max(0, 1 + eta * Delta)   (or the code's form)
+    foda-lr w = omega * f_lr, f_lr = max(0, 1 + L), L the prefix log-ratio
     remert w = omega * tau_temporal
     remern w = omega * e_err
     per    w = importance correction of prioritized sampling
@@ -76,6 +77,23 @@ def foda_factor_code(delta: Array, inv_eta0: Array):
     return 1.0 + eta * adv, eta
 
 
+def factor_stats(f: Array, delta: Array, t: Array) -> dict:
+    """What FoDA's factor does to a batch: f [N], Delta [N], episode step t [N].
+
+    Returns scalars: the 10/50/90% quantiles of f, the fraction of f < 1
+    (down-weighted) and of Delta < 0, and the Pearson correlation of f with
+    t (positive: late-episode transitions are up-weighted; 0 when f is
+    constant).
+    """
+    q = jnp.quantile(f, jnp.asarray([0.1, 0.5, 0.9], f.dtype))
+    tf = t.astype(f.dtype)
+    fc, tc = f - jnp.mean(f), tf - jnp.mean(tf)
+    denom = jnp.sqrt(jnp.mean(fc**2) * jnp.mean(tc**2))
+    corr = jnp.where(denom > 0, jnp.mean(fc * tc) / jnp.where(denom > 0, denom, 1.0), 0.0)
+    return dict(f_q10=q[0], f_median=q[1], f_q90=q[2], f_below1=jnp.mean(f < 1.0),
+                delta_neg=jnp.mean(delta < 0.0), f_t_corr=corr)
+
+
 def value_target(reward: Array, terminated: Array, v_targ_next: Array, gamma: float) -> Array:
     """TD(0) target of FoDA's value net: r + gamma (1 - term) V_targ(s'), [N]."""
     return reward + gamma * (1.0 - terminated.astype(jnp.float32)) * v_targ_next
@@ -109,6 +127,27 @@ def per_weight(prob: Array, buffer_size: Array, beta: Array) -> Array:
     """Importance correction (size * P(i))^-beta, normalised by its batch max, [N]."""
     w = (buffer_size * prob) ** (-beta)
     return w / jnp.max(w)
+
+
+# --- foda-lr ---------------------------------------------------------------
+def logratio_factor(prefix: Array) -> Array:
+    """foda-lr's factor f = max(0, 1 + L) of prefix log-ratios L [N] (foda_jax.logratio), [N].
+
+    1 + L is the first-order term of the per-decision importance weight
+    prod_{j<=t} pi_new(a_j|s_j) / pi_old(a_j|s_j) of the sample's episode
+    prefix; L = 0 (no policy change, or a slot written since the last
+    refresh) gives f = 1 exactly.
+    """
+    return jnp.maximum(0.0, 1.0 + prefix)
+
+
+def logratio_stats(f: Array, prefix: Array, t: Array) -> dict:
+    """:func:`factor_stats` of foda-lr's f [N], L [N] and step t [N], named ``lr_*``:
+    lr_f_q10/median/q90, lr_f_below1, lr_L_neg (fraction L < 0), lr_f_t_corr;
+    and lr_L_absmean, the batch mean of |L|."""
+    out = {"lr_" + k.replace("delta_neg", "L_neg"): v for k, v in factor_stats(f, prefix, t).items()}
+    out["lr_L_absmean"] = jnp.mean(jnp.abs(prefix))
+    return out
 
 
 # --- combination ---------------------------------------------------------

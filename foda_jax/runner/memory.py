@@ -15,7 +15,7 @@ def check_memory(cfg: Config, num_runs: int, env_spec: EnvSpec) -> int:
     ``env_spec``) times ``num_runs``, against
     :func:`foda_jax.runner.runinfo.device_memory_bytes`.
     """
-    per_run = replay.nbytes(example_transition(env_spec), cfg.buffer_size)
+    per_run = replay.nbytes(example_transition(env_spec), cfg.buffer_size, "logratio" in cfg.active_learners)
     need = per_run * num_runs
     have, where = runinfo.device_memory_bytes()
     if have is not None and need > have:

@@ -11,13 +11,13 @@
 """
 from __future__ import annotations
 
-from typing import Callable, Dict, Optional, Tuple
+from typing import Any, Callable, Dict, Optional, Tuple
 
 import jax
 import jax.numpy as jnp
 from flax import struct
 
-from foda_jax import replay, sac
+from foda_jax import logratio, replay, sac
 from foda_jax import weighting
 from foda_jax.agent import Agent, build  # noqa: F401  (build re-exported)
 from foda_jax.config import Config, Hyper
@@ -39,6 +39,7 @@ class TrainState:
     disc: Optional[sac.Learner]
     value: Optional[sac.Learner]
     errnet: Optional[sac.Learner]
+    actor_old: Optional[Any]  # foda-lr: the actor's params at the last refresh (pi_old); None if not compiled in
     remern_temp: Array  # float32 [] running mean of the error net's output
     replay: replay.ReplayState
     env: Optional[EnvState]
@@ -62,15 +63,17 @@ def init_state(agent: Agent, key: Array, hyper: Hyper) -> TrainState:
     obs = jnp.zeros((1, spec.obs_dim), jnp.float32)
     act = jnp.zeros((1, spec.act_dim), jnp.float32)
     env_state = None if spec.family == "host" else wrapper.batch_reset(spec, keys[5], cfg.num_envs)
+    actor = sac.make_learner(agent.actor.init(keys[0], obs), agent.actor_tx, False)
     return TrainState(
-        actor=sac.make_learner(agent.actor.init(keys[0], obs), agent.actor_tx, False),
+        actor=actor,
         critic=sac.make_learner(agent.critic.init(keys[1], obs, act), agent.critic_tx, True),
         log_alpha=sac.make_learner(jnp.zeros((), jnp.float32), agent.actor_tx, False),
         disc=_aux_learner(agent, agent.disc, keys[2], obs, act, target=False),
         value=_aux_learner(agent, agent.value, keys[3], obs, target=True),
         errnet=_aux_learner(agent, agent.errnet, keys[4], obs, act, target=True),
+        actor_old=actor.params if "logratio" in cfg.active_learners else None,
         remern_temp=jnp.asarray(10.0, jnp.float32),
-        replay=replay.init(example_transition(spec), cfg.buffer_size),
+        replay=replay.init(example_transition(spec), cfg.buffer_size, "logratio" in cfg.active_learners),
         env=env_state,
         key=keys[6],
         step=jnp.zeros((), jnp.int32),
@@ -157,6 +160,11 @@ def compute_weights(agent: Agent, state: TrainState, batch: Transition, idx: Arr
         f, eta = factor(delta, h.inv_eta0)
         w = w * f
         m.update(delta_mean=jnp.mean(delta), eta=eta, f_min=jnp.min(f))
+    if "logratio" in L:
+        prefix = state.replay.log_ratio[idx]
+        f_lr = weighting.logratio_factor(prefix)
+        w = w * weighting.select(h.lr_on, f_lr)
+        m.update(weighting.logratio_stats(f_lr, prefix, batch.t))
     if "remert" in L:
         hsteps = replay.steps_to_end(state.replay, idx, running_t)
         tau = weighting.remert_tau(hsteps, h.remert_k, h.remert_b, h.remert_lo, h.remert_hi)
@@ -231,6 +239,47 @@ def _nonfinite_bits(metrics: Dict[str, Array], w: Array) -> Array:
     return bits
 
 
+def refresh_log_ratio(agent: Agent, state: TrainState) -> Tuple[Array, Any]:
+    """foda-lr's refresh: (every slot's prefix log-ratio L [capacity] between the actor
+    snapshot ``actor_old`` and the current actor, the new snapshot = current actor params).
+
+    See :mod:`foda_jax.logratio` (segments, truncation, blocks).
+    """
+    cfg = agent.cfg
+    buf = logratio.refresh(agent.actor, state.actor.params, state.actor_old, state.replay,
+                           cfg.num_envs, cfg.lr_block)
+    return buf.log_ratio, state.actor.params
+
+
+def maybe_refresh(agent: Agent, state: TrainState, run_axis: Optional[str] = None,
+                  phase: str = "any") -> TrainState:
+    """Run :func:`refresh_log_ratio` on the iterations that are due, else return ``state``.
+
+    Due: foda-lr compiled in, warm-up over, and ``step`` a multiple of
+    ``cfg.lr_refresh_iters`` (the same iterations for every run of a
+    program: they share the step counter). ``run_axis`` / ``phase`` as in
+    :func:`learn_many`: under the run vmap the test is a real branch on
+    "some run is due", then a per-run select of the two refreshed fields.
+    """
+    cfg = agent.cfg
+    if "logratio" not in cfg.active_learners or phase == "warmup":
+        return state
+    due = state.step % cfg.lr_refresh_iters == 0
+    if phase != "learning":
+        due = due & (state.step * cfg.num_envs >= cfg.warmup_steps)
+
+    def fields(s):
+        return s.replay.log_ratio, s.actor_old
+
+    def refreshed(s):
+        if run_axis is None:
+            return refresh_log_ratio(agent, s)
+        return jax.tree_util.tree_map(lambda a, b: jnp.where(due, a, b), refresh_log_ratio(agent, s), fields(s))
+    pred = due if run_axis is None else wrapper.any_over_runs(due, run_axis)
+    log_ratio, actor_old = jax.lax.cond(pred, refreshed, fields, state)
+    return state.replace(replay=state.replay.replace(log_ratio=log_ratio), actor_old=actor_old)
+
+
 def learn(agent: Agent, state: TrainState, running_t: Array, check: bool = True) -> Tuple[TrainState, Dict[str, Array]]:
     """One gradient update of every learner from a fresh sample of the buffer.
 
@@ -278,13 +327,15 @@ def act_step(agent: Agent, state: TrainState, obs: Array) -> Tuple[TrainState, A
 
 def host_step(agent: Agent, state: TrainState, trans: Transition, running_t: Array, next_obs: Array,
               run_axis: Optional[str] = None):
-    """One iteration of a host-stepped env: insert ``trans`` [E], learn, count the step, act on
+    """One iteration of a host-stepped env: insert ``trans`` [E], refresh if due
+    (:func:`maybe_refresh`), learn, count the step, act on
     ``next_obs`` [E, obs]. Returns (state, next actions [E, act], learn metrics).
 
     With :func:`act_step` before the first call, the key splits and step
     counts are those of :func:`update`. ``run_axis`` as in :func:`update`.
     """
     state = state.replace(replay=insert(agent, state.replay, trans))
+    state = maybe_refresh(agent, state, run_axis)
     state, m = learn_many(agent, state, running_t, run_axis)
     state = state.replace(step=state.step + 1)
     state, actions = act_step(agent, state, next_obs)
@@ -343,7 +394,8 @@ def learn_many(agent: Agent, state: TrainState, running_t: Array, run_axis: Opti
 
 def update(agent: Agent, state: TrainState, run_axis: Optional[str] = None,
            phase: str = "any") -> Tuple[TrainState, Dict[str, Array]]:
-    """One iteration: every env takes one step, the batch is stored, then learn.
+    """One iteration: every env takes one step, the batch is stored, foda-lr's
+    buffer refresh runs if due (:func:`maybe_refresh`), then learn.
 
     ``run_axis``: the ``axis_name`` of an enclosing ``jax.vmap`` over runs,
     if any; the env resets are then computed only on steps where some episode
@@ -357,6 +409,7 @@ def update(agent: Agent, state: TrainState, run_axis: Optional[str] = None,
     actions = act(agent, state.actor.params, state.env.obs, k_act, explore)
     env, trans = wrapper.batch_step(agent.spec, state.env, actions, run_axis)
     state = state.replace(env=env, key=key, replay=insert(agent, state.replay, trans))
+    state = maybe_refresh(agent, state, run_axis, phase)
     state, m = learn_many(agent, state, env.t, run_axis, phase)
     done = (trans.terminated | trans.truncated).astype(jnp.float32)
     m.update(reward=jnp.mean(trans.reward), episodes_done=jnp.sum(done),
