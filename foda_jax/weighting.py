@@ -28,10 +28,14 @@ def omega(logits: Array, temp: Array) -> Array:
     """LFIW on-policy weight, self-normalised over the batch.
 
     logits [N] are the discriminator's f(s,a); omega_i = sigmoid(f_i/T) /
-    mean_j sigmoid(f_j/T). Returns float32 [N] with mean 1.
+    mean_j sigmoid(f_j/T). Returns float32 [N] with mean 1. Computed in log
+    space (log-sigmoid, then a log-mean-exp over the batch) so it stays
+    finite where every sigmoid(f_j/T) underflows to 0 in float32 (f/T below
+    about -104), which the plain ratio turns into 0/0.
     """
-    p = jax.nn.sigmoid(logits / temp)
-    return p / jnp.mean(p)
+    log_p = jax.nn.log_sigmoid(logits / temp)
+    log_mean = jax.nn.logsumexp(log_p) - jnp.log(jnp.asarray(log_p.shape[0], log_p.dtype))
+    return jnp.exp(log_p - log_mean)
 
 
 def discriminator_loss(fast_logits: Array, slow_logits: Array):
