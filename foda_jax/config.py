@@ -75,10 +75,13 @@ class Config:
     # (bf16 matmuls; parameters, optimiser states and losses stay float32).
     # Changes results at bf16 rounding, so a resume may not change it.
     matmul_dtype: str = "float32"
-    # foda-lr: env steps (summed over envs) between refreshes of the buffer's
-    # prefix log-ratio L (docs/methods.md, "foda-lr"; a refresh is two actor
-    # forwards over the whole buffer), and the rows per block of that forward
+    # foda-lr (docs/methods.md, "foda-lr"): env steps (summed over envs)
+    # between refreshes of the buffer's prefix log-ratio L (a refresh is two
+    # actor forwards over the whole buffer); env steps before each refresh at
+    # which pi_old is snapshotted (the policy change L measures; at most
+    # lr_refresh_steps); rows per block of the refresh's forward
     lr_refresh_steps: int = 5_000
+    lr_gap_steps: int = 1
     lr_block: int = 4_096
     # env steps per jitted chunk of the scan loop
     chunk_steps: int = 1_000
@@ -99,6 +102,12 @@ class Config:
         return max(1, self.lr_refresh_steps // self.num_envs)
 
     @property
+    def lr_gap_iters(self) -> int:
+        """Scan iterations from foda-lr's pi_old snapshot to the refresh: lr_gap_steps / num_envs,
+        in [1, lr_refresh_iters]."""
+        return min(self.lr_refresh_iters, max(1, self.lr_gap_steps // self.num_envs))
+
+    @property
     def updates_per_iter(self) -> int:
         """Gradient updates per scan iteration (one iteration = num_envs env steps)."""
         return max(0, int(round(self.updates_per_step * self.num_envs)))
@@ -110,7 +119,7 @@ class Config:
         if self.foda_norm not in FODA_NORMS:
             raise ConfigError(f"foda_norm must be one of {FODA_NORMS}, got {self.foda_norm!r}")
         for f in ("total_steps", "num_envs", "batch_size", "buffer_size", "fast_size", "chunk_steps",
-                  "lr_refresh_steps", "lr_block"):
+                  "lr_refresh_steps", "lr_gap_steps", "lr_block"):
             if getattr(self, f) <= 0:
                 raise ConfigError(f"{f} must be positive, got {getattr(self, f)}")
         if not self.hidden or min(self.hidden) <= 0:
@@ -121,6 +130,8 @@ class Config:
             raise ConfigError(f"fast_size {self.fast_size} exceeds buffer_size {self.buffer_size}")
         if self.buffer_size % self.num_envs:
             raise ConfigError(f"buffer_size {self.buffer_size} must be a multiple of num_envs {self.num_envs}")
+        if self.lr_gap_steps > self.lr_refresh_steps:
+            raise ConfigError(f"lr_gap_steps {self.lr_gap_steps} exceeds lr_refresh_steps {self.lr_refresh_steps}")
         if self.updates_per_step < 0:
             raise ConfigError(f"updates_per_step must be >= 0, got {self.updates_per_step}")
         if not 0.0 < self.gamma < 1.0 or not 0.0 < self.tau <= 1.0:

@@ -94,6 +94,8 @@ def add_run_flags(p: argparse.ArgumentParser, method_default: str, steps_default
     a("--foda-norm", choices=["paper", "code"], default="paper", help="FoDA eta normalisation")
     a("--lr-refresh-steps", type=int, default=Config.lr_refresh_steps,
       help="foda-lr: env steps between refreshes of the buffer's prefix log-ratio (docs/methods.md)")
+    a("--lr-gap-steps", type=int, default=Config.lr_gap_steps,
+      help="foda-lr: env steps between the pi_old snapshot and the refresh (the policy change measured)")
     a("--backend", default="mjx", help="Brax backend (mjx, generalized, positional, spring)")
     a("--flat-adam", action=argparse.BooleanOptionalAction, default=None,
       help="Adam over raveled parameters (same maths, fewer kernels); unset: on where JAX's backend is "
@@ -188,7 +190,9 @@ def config_from_args(args, env: str, methods: Sequence[str], default_steps: Opti
     episodes = args.eval_episodes if args.eval_episodes is not None else (5 if builtin else 10)
     cfg = Config(env=env, method=methods[0], total_steps=steps, num_envs=args.num_envs,
                  updates_per_step=args.updates_per_step, gamma=args.gamma, tau=args.tau,
-                 foda_norm=args.foda_norm, lr_refresh_steps=args.lr_refresh_steps, learners=frozenset().union(*(LEARNERS[m] for m in methods)),
+                 foda_norm=args.foda_norm, lr_refresh_steps=args.lr_refresh_steps,
+                 lr_gap_steps=args.lr_gap_steps,
+                 learners=frozenset().union(*(LEARNERS[m] for m in methods)),
                  chunk_steps=chunk, eval_episodes=episodes, brax_backend=args.backend,
                  flat_adam=args.flat_adam, matmul_dtype=args.matmul_dtype,
                  debug_nan_at_step=args.debug_nan_at_step, **preset)

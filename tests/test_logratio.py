@@ -190,34 +190,41 @@ def test_no_policy_change_gives_f_one_and_the_lfiw_weights_exactly():
                                   np.asarray(w_lfiw))
 
 
-def test_refresh_runs_on_due_iterations_under_the_run_vmap():
-    """lr_refresh_steps 40, warm-up 50: refreshes at iterations 80 and 120 (not 40: warm-up);
-    the run-vmapped chunk (a real branch) snapshots the actor there and nowhere else."""
-    cfg = tiny(method="foda-lr", learners=frozenset({"disc", "logratio"}), warmup_steps=50, lr_refresh_steps=40)
+def _same(tree_a, tree_b) -> bool:
+    return all(jax.tree_util.tree_leaves(jax.tree_util.tree_map(lambda x, y: bool(jnp.all(x == y)), tree_a, tree_b)))
+
+
+@pytest.mark.parametrize("gap", [1, 40])
+def test_snapshot_and_refresh_run_on_due_iterations_under_the_run_vmap(gap):
+    """lr_refresh_steps 40, warm-up 50: the refresh at iteration 40 is skipped (warm-up), the one at
+    80 measures the change since the snapshot at 80 - gap (gap 40: since the start, no earlier
+    refresh); the run-vmapped chunk (real branches) does exactly that in every run."""
+    cfg = tiny(method="foda-lr", learners=frozenset({"disc", "logratio"}), warmup_steps=50,
+               lr_refresh_steps=40, lr_gap_steps=gap)
     ag = build(cfg)
     hypers = jax.tree_util.tree_map(lambda *x: jnp.stack(x), hyper_for("foda-lr"), hyper_for("lfiw"))
     st = jax.vmap(lambda k, h: train.init_state(ag, k, h))(jax.random.split(jax.random.PRNGKey(0), 2), hypers)
     chunk = lambda n: jax.jit(jax.vmap(train.make_chunk(ag, n, train.RUN_AXIS), axis_name=train.RUN_AXIS))  # noqa: E731
     init_actor = st.actor.params
-    st, _ = chunk(80)(st)  # iterations 0..79: no refresh yet (40 is in warm-up)
-    same = jax.tree_util.tree_map(lambda a, b: bool(jnp.all(a == b)), st.actor_old, init_actor)
-    assert all(jax.tree_util.tree_leaves(same))
-    np.testing.assert_array_equal(np.asarray(st.replay.log_ratio), 0.0)
-    before = st
-    st, _ = chunk(1)(st)  # iteration 80: insert, refresh, learn
-    same = jax.tree_util.tree_map(lambda a, b: bool(jnp.all(a == b)), st.actor_old, before.actor.params)
-    assert all(jax.tree_util.tree_leaves(same))
+    snap_state, _ = chunk(80 - gap)(st)  # iterations 0 .. 79 - gap
+    st80, _ = chunk(gap)(snap_state)  # .. 79: the snapshot at 80 - gap, no refresh yet
+    assert _same(st80.actor_old, snap_state.actor.params if gap < 40 else init_actor)
+    np.testing.assert_array_equal(np.asarray(st80.replay.log_ratio), 0.0)
+    st81, _ = chunk(1)(st80)  # iteration 80: insert, refresh, learn
+    assert _same(st81.actor_old, st80.actor.params)
     for r in range(2):  # each run's L is its own refresh, on the buffer after the insert
         run = lambda tree: jax.tree_util.tree_map(lambda a: a[r], tree)  # noqa: E731
-        want = logratio.refresh(ag.actor, run(before.actor.params), run(before.actor_old), run(st.replay),
+        want = logratio.refresh(ag.actor, run(st80.actor.params), run(st80.actor_old), run(st81.replay),
                                 cfg.num_envs, cfg.lr_block).log_ratio
-        np.testing.assert_array_equal(np.asarray(st.replay.log_ratio[r]), np.asarray(want))
+        np.testing.assert_array_equal(np.asarray(st81.replay.log_ratio[r]), np.asarray(want))
         assert float(jnp.max(jnp.abs(want))) > 0
 
 
-def test_config_refuses_a_non_positive_refresh_interval():
+def test_config_refuses_bad_refresh_settings():
     with pytest.raises(ConfigError, match="lr_refresh_steps must be positive"):
         Config(method="foda-lr", lr_refresh_steps=0).validate()
+    with pytest.raises(ConfigError, match="lr_gap_steps 200 exceeds lr_refresh_steps 100"):
+        Config(method="foda-lr", lr_refresh_steps=100, lr_gap_steps=200).validate()
 
 
 def test_cli_runs_sac_and_foda_lr_in_one_program(tmp_path):

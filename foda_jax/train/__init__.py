@@ -251,32 +251,46 @@ def refresh_log_ratio(agent: Agent, state: TrainState) -> Tuple[Array, Any]:
     return buf.log_ratio, state.actor.params
 
 
+def _branch(due: Array, run_axis: Optional[str], when_due: Callable, otherwise: Callable, state):
+    """``when_due(state)`` where ``due`` [] (per run) holds, else ``otherwise(state)``: one
+    ``lax.cond``, kept a real branch under the run vmap by testing "some run is due" and
+    selecting per run inside it (as :func:`learn_many` does for warm-up)."""
+    if run_axis is None:
+        return jax.lax.cond(due, when_due, otherwise, state)
+
+    def per_run(s):
+        return jax.tree_util.tree_map(lambda a, b: jnp.where(due, a, b), when_due(s), otherwise(s))
+    return jax.lax.cond(wrapper.any_over_runs(due, run_axis), per_run, otherwise, state)
+
+
 def maybe_refresh(agent: Agent, state: TrainState, run_axis: Optional[str] = None,
                   phase: str = "any") -> TrainState:
-    """Run :func:`refresh_log_ratio` on the iterations that are due, else return ``state``.
+    """foda-lr's schedule: snapshot pi_old, and refresh the buffer's L, on the due iterations.
 
-    Due: foda-lr compiled in, warm-up over, and ``step`` a multiple of
-    ``cfg.lr_refresh_iters`` (the same iterations for every run of a
-    program: they share the step counter). ``run_axis`` / ``phase`` as in
-    :func:`learn_many`: under the run vmap the test is a real branch on
-    "some run is due", then a per-run select of the two refreshed fields.
+    With R = ``cfg.lr_refresh_iters`` and G = ``cfg.lr_gap_iters`` (G <= R):
+    the actor is snapshotted (``actor_old``) at iterations with
+    ``(step + G) % R == 0`` and the buffer refreshed (:func:`refresh_log_ratio`,
+    which also snapshots) at ``step % R == 0`` once warm-up is over, so each
+    refresh measures the policy's change over the last G iterations (all of
+    them if G = R). Every run of a program shares the step counter, so the
+    same iterations are due in every run. ``run_axis`` / ``phase`` as in
+    :func:`learn_many` (real branches under the run vmap, none in "warmup",
+    where the actor does not change).
     """
     cfg = agent.cfg
     if "logratio" not in cfg.active_learners or phase == "warmup":
         return state
-    due = state.step % cfg.lr_refresh_iters == 0
+    refresh_due = state.step % cfg.lr_refresh_iters == 0
     if phase != "learning":
-        due = due & (state.step * cfg.num_envs >= cfg.warmup_steps)
+        refresh_due = refresh_due & (state.step * cfg.num_envs >= cfg.warmup_steps)
+    snap_due = (state.step + cfg.lr_gap_iters) % cfg.lr_refresh_iters == 0
 
     def fields(s):
         return s.replay.log_ratio, s.actor_old
-
-    def refreshed(s):
-        if run_axis is None:
-            return refresh_log_ratio(agent, s)
-        return jax.tree_util.tree_map(lambda a, b: jnp.where(due, a, b), refresh_log_ratio(agent, s), fields(s))
-    pred = due if run_axis is None else wrapper.any_over_runs(due, run_axis)
-    log_ratio, actor_old = jax.lax.cond(pred, refreshed, fields, state)
+    log_ratio, actor_old = _branch(refresh_due, run_axis, lambda s: refresh_log_ratio(agent, s), fields, state)
+    if cfg.lr_gap_iters < cfg.lr_refresh_iters:  # else the refresh's own snapshot is the one
+        actor_old = _branch(snap_due, run_axis, lambda s: s.actor.params, lambda s: s.actor_old,
+                            state.replace(actor_old=actor_old))
     return state.replace(replay=state.replay.replace(log_ratio=log_ratio), actor_old=actor_old)
 
 
