@@ -103,18 +103,24 @@ class JaxHostEnv:
         return np.asarray(self.state.obs), {k: np.asarray(v) for k, v in vars(tr).items()}
 
 
-def test_host_loop_matches_scan(tmp_path):
-    """pendulum via the host loop == the scan loop (same keys, same env episodes)."""
-    cfg = Config(env="pendulum", method="sac", total_steps=200, warmup_steps=100, chunk_steps=100, **SMALL)
-    spec = _spec(cfg, ["sac"], [3])
+@pytest.mark.parametrize("method", ["sac", "foda-lr"])
+def test_host_loop_matches_scan(tmp_path, method):
+    """pendulum via the host loop == the scan loop (same keys, same env episodes); foda-lr with
+    refreshes of its prefix log-ratio at iterations 100 and 150."""
+    cfg = Config(env="pendulum", method=method, total_steps=200, warmup_steps=100, chunk_steps=100,
+                 lr_refresh_steps=50, **SMALL)
+    spec = _spec(cfg, [method], [3])
     penv = make("pendulum")
     a = loop.run(spec, str(tmp_path / "scan"), eval_every=10**9, progress=False, log=lambda *_: None)
     b = host_loop.run(spec, str(tmp_path / "host"), eval_every=10**9, progress=False, log=lambda *_: None,
                       env_factory=lambda r, lab, n, L: JaxHostEnv(penv, n, spec.keys[r]),
                       eval_env_factory=lambda r, lab, n, L: JaxHostEnv(penv, n, spec.keys[r]))
     da, db = (pd.read_csv(os.path.join(tmp_path, d, "metrics.csv")) for d in ("scan", "host"))
-    for c in ("critic_loss", "actor_loss", "alpha", "q_mean", "reward"):
+    extra = ("lr_L_absmean",) if method != "sac" else ()
+    for c in ("critic_loss", "actor_loss", "alpha", "q_mean", "reward") + extra:
         np.testing.assert_allclose(db[c], da[c], rtol=1e-4, atol=1e-6, err_msg=c)
+    if method != "sac":
+        assert da["lr_L_absmean"].iloc[-1] > 0
     for x, y in zip(jax.tree_util.tree_leaves(a["state"].actor.params), jax.tree_util.tree_leaves(b["state"].actor.params)):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-6)
 
