@@ -73,7 +73,8 @@ class Paused(Exception):
 def add_compare_flags(p: argparse.ArgumentParser) -> None:
     """The run flags of :mod:`foda_jax.flags` plus those only a suite of tasks has."""
     a = p.add_argument
-    a("--tasks", type=flags.csv_list(str), default=None, help="comma list of tasks (default: the suite's)")
+    a("--tasks", type=flags.csv_list(flags.task_name), default=None,
+      help="comma list of tasks, each " + flags.TASK_NAME_HELP + " (default: the suite's)")
     flags.add_run_flags(p, method_default="the suite's", steps_default="the suite's",
                         run_dir_default="results/<suite>")
     a("--resume", action="store_true", help="continue the runs saved in --run-dir (finished tasks are skipped)")
@@ -114,11 +115,11 @@ def resolve(args, sweep_eta0: bool = False):
     suite = SUITES[args.suite]
     tasks = list(args.tasks or suite.tasks)
     methods = flags.methods_of(args, default=suite.methods)
-    from foda_jax.envs import valid_names
+    from foda_jax.envs import registry
 
-    unknown = [t for t in tasks if t not in valid_names()]
-    if unknown:
-        raise ConfigError(f"unknown task(s) {unknown}")
+    for task in tasks:
+        if registry.lookup(task) is None:
+            raise ConfigError(f"--tasks: {registry.unknown_message(task)}")
     flags.check_args(args)
     if len(args.lfiw_temp) != 1:
         raise ConfigError(f"--lfiw-temp takes one value here (per-run files are named by method and eta0), "
@@ -224,6 +225,7 @@ def _clear_logs(task_dir: str) -> None:
         if os.path.exists(p):
             os.remove(p)
     shutil.rmtree(os.path.join(task_dir, "tb"), ignore_errors=True)
+    shutil.rmtree(os.path.join(task_dir, "policies"), ignore_errors=True)
 
 
 def saved_config(task_dir: str) -> Optional[Config]:
@@ -238,7 +240,7 @@ def saved_config(task_dir: str) -> Optional[Config]:
 
 def run_task(args, task: str, methods, sweep_eta0: bool, deadline: Optional[float]) -> dict:
     """Train every method x seed of ``task`` in one program; write its CSVs. May raise Paused."""
-    from foda_jax.runner import host_loop, loop
+    from foda_jax.runner import host_loop, loop, runinfo, tracking
 
     task_dir = os.path.join(args.run_dir, task)
     cfg = task_config(args, task, methods, like=saved_config(task_dir) if args.resume else None)
@@ -267,8 +269,11 @@ def run_task(args, task: str, methods, sweep_eta0: bool, deadline: Optional[floa
     else:
         run = functools.partial(loop.run, devices=args.devices)
     try:
+        tracker = tracking.open_tracker(args.track, task_dir, run_spec.labels, runinfo.config_dict(cfg),
+                                        args.wandb_project, args.wandb_entity)
         out = run(run_spec, task_dir, eval_every=eval_every, progress=not args.no_progress,
-                  ckpt=BudgetCheckpointer(ckpt, deadline), state=state, agent=agent)
+                  ckpt=BudgetCheckpointer(ckpt, deadline), state=state, agent=agent,
+                  keep_policies=args.keep_policies, tracker=tracker)
     finally:
         ckpt.close()
         export_runs(task_dir, task)

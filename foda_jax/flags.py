@@ -14,7 +14,6 @@ from typing import List, Optional, Sequence
 from foda_jax.agent import resolve_config
 from foda_jax.config import (LEARNERS, MATMUL_DTYPES, METHODS, RESUMABLE_FIELDS, Config, ConfigError,
                              check_limits, default_eta0)
-from foda_jax.envs import sim_names
 from foda_jax.runner import sharding
 from foda_jax.runner.spec import RunSpec, labels, run_spec
 
@@ -37,7 +36,8 @@ PRESETS = {
 RESUMABLE_FLAGS = {("steps" if field == "total_steps" else field): field for field in RESUMABLE_FIELDS}
 # Flags a --resume may give besides those: where and how the run continues, not what it computes.
 RESUME_OPTIONS = ("resume", "resume_step", "run_dir", "eval_every", "checkpoint_every", "keep", "devices",
-                  "no_progress", "compile_cache", "host_workers")
+                  "no_progress", "compile_cache", "host_workers", "keep_policies", "track", "wandb_project",
+                  "wandb_entity")
 
 
 class HelpFormatter(argparse.RawDescriptionHelpFormatter):
@@ -52,6 +52,19 @@ class HelpFormatter(argparse.RawDescriptionHelpFormatter):
         if isinstance(default, (list, tuple)):
             default = ",".join(map(str, default))
         return f"{text} (default: {str(default).replace('%', '%%')})"
+
+
+def task_name(text: str) -> str:
+    """argparse type of a task name: ours for any accepted spelling (``CheetahRun`` ->
+    ``cheetah-run``, ``reach-v3`` -> ``reach``); an unknown name is kept, to be refused
+    with the registry's one-line message when the Config is built."""
+    from foda_jax.envs import registry
+
+    return registry.lookup(text) or text
+
+
+TASK_NAME_HELP = ("our name or the simulator's own (MuJoCo Playground's CheetahRun, MetaWorld's reach-v3); "
+                  "configs, run directories and tables store ours (docs/environments.md)")
 
 
 def csv_list(kind):
@@ -110,6 +123,12 @@ def add_run_flags(p: argparse.ArgumentParser, method_default: str, steps_default
     a("--checkpoint-every", type=int, default=None,
       help=f"env steps between checkpoints (default: {CHECKPOINT_CHUNKS} chunks; 0: only at the end)")
     a("--keep", type=int, default=3, help="checkpoints kept")
+    a("--keep-policies", type=int, default=3, metavar="K",
+      help="policy-only exports kept per run at RUN_DIR/policies/ besides its best by eval return "
+           "(0: none; docs/policies.md)")
+    a("--track", action="store_true", help="log to Weights & Biases too (needs the wandb package; docs/logs.md)")
+    a("--wandb-project", default="foda_jax", help="with --track: the W&B project")
+    a("--wandb-entity", default=None, help="with --track: the W&B entity (team or user; default: wandb's)")
     a("--no-progress", action="store_true", help="no progress bar")
     a("--compile-cache", default=None, metavar="DIR",
       help="XLA compilation cache ('off' to disable; default: $JAX_COMPILATION_CACHE_DIR or ~/.cache/foda_jax/xla)")
@@ -156,6 +175,12 @@ def check_args(args) -> None:
         raise ConfigError(f"--checkpoint-every must be >= 0, got {args.checkpoint_every}")
     if args.keep < 1:
         raise ConfigError(f"--keep must be >= 1, got {args.keep}")
+    if args.keep_policies < 0:
+        raise ConfigError(f"--keep-policies must be >= 0, got {args.keep_policies}")
+    if args.track:
+        from foda_jax.runner import tracking
+
+        tracking.require_wandb()  # before anything runs
     if args.host_workers is not None and args.host_workers < 0:
         raise ConfigError(f"--host-workers must be >= 0, got {args.host_workers}")
 
@@ -173,9 +198,10 @@ def config_from_args(args, env: str, methods: Sequence[str], default_steps: Opti
     """
     from foda_jax.envs import registry
 
-    names = registry.valid_names()
-    if env not in names:
-        raise ConfigError(f"unknown env {env!r}; valid names: {', '.join(names)}")
+    try:
+        env = registry.canonical(env)  # the simulators' own spellings become ours
+    except registry.UnknownEnvError as e:
+        raise ConfigError(str(e)) from None
     builtin = env in BUILTIN_TASKS
     preset = dict(PRESETS[args.preset or ("cpu" if builtin else "paper")])
     over = dict(hidden=tuple(args.hidden) if args.hidden else None, batch_size=args.batch_size,
@@ -222,4 +248,6 @@ def checkpoint_every(args, cfg: Config) -> int:
 
 def is_host_task(env: str) -> bool:
     """True for tasks stepped on the host (MetaWorld): they run in :mod:`foda_jax.runner.host_loop`."""
-    return env in sim_names.METAWORLD
+    from foda_jax.envs import registry
+
+    return registry.family_of(env) == "host"

@@ -104,17 +104,21 @@ class JaxHostEnv:
 
 
 @pytest.mark.parametrize("method", ["sac", "foda-lr"])
-def test_host_loop_matches_scan(tmp_path, method):
-    """pendulum via the host loop == the scan loop (same keys, same env episodes); foda-lr with
-    refreshes of its prefix log-ratio at iterations 100 and 150."""
-    cfg = Config(env="pendulum", method=method, total_steps=200, warmup_steps=100, chunk_steps=100,
+def test_host_loop_matches_scan(tmp_path, capsys, method):
+    """pendulum via the host loop == the scan loop (same keys, same env episodes; foda-lr with
+    refreshes of its prefix log-ratio every 50 iterations after warm-up); the host loop
+    shows a progress bar with one rate and the time left, and exports the policy at its evaluation."""
+    cfg = Config(env="pendulum", method=method, total_steps=300, warmup_steps=100, chunk_steps=100,
                  lr_refresh_steps=50, **SMALL)
     spec = _spec(cfg, [method], [3])
     penv = make("pendulum")
     a = loop.run(spec, str(tmp_path / "scan"), eval_every=10**9, progress=False, log=lambda *_: None)
-    b = host_loop.run(spec, str(tmp_path / "host"), eval_every=10**9, progress=False, log=lambda *_: None,
+    b = host_loop.run(spec, str(tmp_path / "host"), eval_every=10**9, progress=True, log=lambda *_: None,
                       env_factory=lambda r, lab, n, L: JaxHostEnv(penv, n, spec.keys[r]),
                       eval_env_factory=lambda r, lab, n, L: JaxHostEnv(penv, n, spec.keys[r]))
+    bar = capsys.readouterr().err.replace("\r", "\n").strip().splitlines()[-1]
+    assert "300/300 env steps per run" in bar and bar.count("env-steps/s") == 1 and "left" in bar
+    assert sorted(os.listdir(tmp_path / "host" / "policies" / f"{method}-seed3")) == ["300", "best.json"]
     da, db = (pd.read_csv(os.path.join(tmp_path, d, "metrics.csv")) for d in ("scan", "host"))
     extra = ("lr_L_absmean",) if method != "sac" else ()
     for c in ("critic_loss", "actor_loss", "alpha", "q_mean", "reward") + extra:
