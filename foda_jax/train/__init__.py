@@ -39,7 +39,7 @@ class TrainState:
     disc: Optional[sac.Learner]
     value: Optional[sac.Learner]
     errnet: Optional[sac.Learner]
-    actor_old: Optional[Any]  # foda-lr: the actor's params at the last refresh (pi_old); None if not compiled in
+    actor_old: Optional[Any]  # foda-lr: pi_old, the actor params of the last snapshot; None if not compiled in
     remern_temp: Array  # float32 [] running mean of the error net's output
     replay: replay.ReplayState
     env: Optional[EnvState]
