@@ -1,0 +1,45 @@
+"""foda_jax.flag_types: bad flag values are one line naming the flag and the expected form."""
+from __future__ import annotations
+
+import argparse
+
+import pytest
+
+from foda_jax import flag_types as F
+
+
+def parse(argv):
+    p = F.OneLineParser(prog="x")
+    p.add_argument("--steps", type=F.integer)
+    p.add_argument("--gamma", type=F.number)
+    p.add_argument("--lr", type=F.positive)
+    p.add_argument("--ups", type=F.nonnegative)
+    p.add_argument("--eta0", type=F.positive_list)
+    p.add_argument("--hidden", type=F.integer_list)
+    return p.parse_args(argv)
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["--steps", "abc"], ["argument --steps: expected an integer, got 'abc'"]),
+    (["--gamma", "nan"], ["--gamma", "expected a finite number, got 'nan'"]),
+    (["--lr=-1e-3"], ["--lr", "> 0", "'-1e-3'"]),
+    (["--ups", "inf"], ["--ups", "finite", "'inf'"]),
+    (["--eta0", ",,"], ["--eta0", "',,'"]),
+    (["--eta0", "5,inf"], ["--eta0", "finite"]),
+    (["--eta0", "5,5.0"], ["--eta0", "lists 5 twice"]),
+    (["--hidden", "16,"], ["--hidden", "integers", "'16,'"]),
+])
+def test_bad_values_are_one_line(capsys, argv, words):
+    with pytest.raises(SystemExit) as e:
+        parse(argv)
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("error: ")
+    for w in words:
+        assert w in err
+
+
+def test_good_values():
+    a = parse(["--steps", "5", "--gamma", "0.9", "--lr", "3e-4", "--ups", "0", "--eta0", "5, 10", "--hidden", "8,4"])
+    assert (a.steps, a.gamma, a.lr, a.ups, a.eta0, a.hidden) == (5, 0.9, 3e-4, 0.0, [5.0, 10.0], (8, 4))
+    assert isinstance(F.OneLineParser(), argparse.ArgumentParser)
