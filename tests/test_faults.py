@@ -223,9 +223,9 @@ def test_killed_before_first_checkpoint_restarts_from_zero(runs, tmp_path):
 
 
 # --- signals -----------------------------------------------------------------------------------
-def _signal_mid_run(d, signum, times=1):
+def _signal_mid_run(d, signum, times=1, *flags):
     """Start a long run in ``d``, send ``signum`` ``times`` once it has logged a chunk; (rc, out, err)."""
-    p = start(BASE + ["--steps", 4 * STEPS, "--run-dir", d])
+    p = start(BASE + ["--steps", 4 * STEPS, "--run-dir", d, *flags])
     deadline = time.time() + TIMEOUT
     while not (d / "metrics.csv").exists():
         assert p.poll() is None and time.time() < deadline, "the run ended before the signal"
@@ -235,16 +235,22 @@ def _signal_mid_run(d, signum, times=1):
     return finish(p)
 
 
-@pytest.mark.parametrize("signum, code", [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
-def test_signal_saves_then_resume_is_bit_identical(runs, tmp_path, signum, code):
+@pytest.mark.parametrize("signum, code, save_after", [(signal.SIGTERM, 143, 0), (signal.SIGINT, 130, 600)])
+def test_signal_stops_then_resume_is_bit_identical(runs, tmp_path, signum, code, save_after):
+    """The run stops at the end of its chunk; with --save-on-stop-after 0 it always saves there, with
+    600 s it keeps a checkpoint younger than that instead. Either way the resume loses nothing."""
     ref, _ = runs
     d = tmp_path / "run"
-    rc, _, err = _signal_mid_run(d, signum)
+    rc, _, err = _signal_mid_run(d, signum, 1, "--save-on-stop-after", save_after)
     name = signal.Signals(signum).name
     line = one_line(err, rc, code, f"stopped by {name} after env step", "continue with --resume")
     at = int(line.split("after env step ")[1].split(";")[0])
-    assert f"saved a checkpoint at env step {at}" in line and at in steps_of(d)
     assert at < STEPS, "stopped too late for this test"
+    if save_after == 0 or "saved a checkpoint" in line:
+        assert f"saved a checkpoint at env step {at}" in line and steps_of(d)[-1] == at
+    else:
+        kept = int(line.split("kept the recent checkpoint at env step ")[1].split(",")[0])
+        assert kept < at and steps_of(d)[-1] == kept
     assert not (d / "writer.lock").exists()
     rc, _, err = cli("--resume", d, "--steps", STEPS, "--no-progress")
     assert rc == 0, err[-3000:]
@@ -252,10 +258,23 @@ def test_signal_saves_then_resume_is_bit_identical(runs, tmp_path, signum, code)
 
 
 def test_second_signal_exits_at_once(tmp_path):
+    """The first SIGTERM is acknowledged on stdout; a second one, sent then, ends the process at once."""
     d = tmp_path / "run"
-    rc, _, err = _signal_mid_run(d, signal.SIGTERM, times=2)
+    p = start(BASE + ["--steps", 4 * STEPS, "--run-dir", d, "--save-on-stop-after", 0])
+    deadline = time.time() + TIMEOUT
+    while not (d / "metrics.csv").exists():
+        assert p.poll() is None and time.time() < deadline, "the run ended before the signal"
+        time.sleep(0.02)
+    p.send_signal(signal.SIGTERM)
+    seen = ""
+    while "SIGTERM: stopping after this chunk" not in seen:
+        line = p.stdout.readline()
+        assert line, "no acknowledgement of the first signal"
+        seen += line
+    p.send_signal(signal.SIGTERM)
+    rc, _, err = finish(p)
     one_line(err, rc, 143, "SIGTERM again: exited at once, nothing saved")
-    assert not (d / "writer.lock").exists()
+    assert not (d / "writer.lock").exists(), "the lock outlived its run"
 
 
 # --- the machine refuses ------------------------------------------------------------------------
@@ -267,8 +286,12 @@ def test_file_size_limit_during_a_save(runs, tmp_path):
     """The save at STEPS hits a file-size limit: one line, exit 4, no tmp dir, earlier checkpoints intact."""
     ref, half = runs
     d = copy(half, tmp_path)
-    kept = {k: v for k, v in snapshot(d / "checkpoints").items()}
-    rc, _, err = cli("--resume", d, "--steps", STEPS, "--no-progress", preexec=_file_size_limit(20_000))
+    kept = snapshot(d / "checkpoints")
+    # its own copy of the compilation cache: JAX's cache writes are not atomic, and under the limit
+    # they leave truncated entries that would make later runs warn and compile again
+    cache = shutil.copytree(ENV["JAX_COMPILATION_CACHE_DIR"], tmp_path / "xla")
+    rc, _, err = cli("--resume", d, "--steps", STEPS, "--no-progress", "--compile-cache", cache,
+                     preexec=_file_size_limit(20_000))
     one_line(err, rc, 4, f"checkpoint {STEPS}", "file too large")
     assert snapshot(d / "checkpoints") == kept, "a failed save left or changed files in checkpoints/"
     assert not (d / "writer.lock").exists()

@@ -17,6 +17,7 @@ def test_second_writer_is_refused_then_admitted_after_release(tmp_path):
     assert owner["pid"] == os.getpid() and owner["argv"] == ["first"]
     with pytest.raises(lock.LockError, match=f"is being written by pid {os.getpid()} on host"):
         lock.acquire(str(tmp_path))
+    lock.refuse_if_held(str(tmp_path))  # this process's own lock is no obstacle to it
     first.release()
     assert not (tmp_path / lock.FILENAME).exists()
     first.release()  # idempotent
@@ -65,3 +66,11 @@ def test_release_leaves_a_lock_that_is_no_longer_ours(tmp_path):
     (tmp_path / lock.FILENAME).write_text(json.dumps({**held.record, "pid": 1}))
     held.release()
     assert (tmp_path / lock.FILENAME).exists()
+
+
+def test_refuse_if_held_names_a_live_owner(tmp_path):
+    parent = os.getppid()  # alive while this test runs
+    owner = {**lock.owner_record(["other"]), "pid": parent, "process_start": lock.process_start(parent)}
+    (tmp_path / lock.FILENAME).write_text(json.dumps(owner))
+    with pytest.raises(lock.LockError, match=f"is being written by pid {parent} on host"):
+        lock.refuse_if_held(str(tmp_path))

@@ -7,10 +7,12 @@ the CLI's exit code with one line of text. Anything else is not classified.
 """
 from __future__ import annotations
 
+import contextlib
 import errno
 import os
 import re
 import shutil
+import sys
 from typing import Optional, Tuple
 
 EXIT_WRITE = 4  # could not write: disk full, file-size limit, quota, read-only or failing disk
@@ -73,6 +75,18 @@ def classify(e: BaseException, doing: str) -> Optional[MachineError]:
         return MachineError(f"{doing}: out of memory ({first}); the memory check counts only the replay "
                             f"buffers: use fewer --num-seeds or a smaller --buffer-size", EXIT_MEMORY)
     return None
+
+
+@contextlib.contextmanager
+def background_errors_hidden():
+    """Hide exceptions raised in background threads' callbacks (``sys.unraisablehook``) while the
+    block runs, and for good if it fails. A failed orbax save makes its writer threads report the
+    same failure hundreds of times into a closed event loop; the process reports it once, then
+    exits."""
+    before = sys.unraisablehook
+    sys.unraisablehook = lambda unraisable: None
+    yield  # on an exception the quiet hook stays
+    sys.unraisablehook = before
 
 
 def remove_unfinished_saves(checkpoint_dir: str) -> list:

@@ -112,6 +112,18 @@ class RunLock:
         self.release()
 
 
+def refuse_if_held(run_dir: str) -> None:
+    """LockError (one line) if another live process holds ``run_dir``'s lock; reads only."""
+    path = path_of(run_dir)
+    if not os.path.exists(path):
+        return
+    owner = _read_settled(path)
+    mine = isinstance(owner, dict) and owner.get("pid") == os.getpid() and owner.get("host") == socket.gethostname()
+    if isinstance(owner, dict) and not mine and is_alive(owner):
+        raise LockError(f"{run_dir} is being written by {describe(owner)}; one writer per run "
+                        f"directory: wait for it to finish or stop it")
+
+
 def acquire(run_dir: str, argv=None, note: Callable[[str], None] = lambda s: print(s, file=sys.stderr)) -> RunLock:
     """Take ``RUN_DIR/writer.lock`` (the directory must exist) or raise LockError (one line).
 

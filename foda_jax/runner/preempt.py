@@ -2,10 +2,11 @@
 
 Cluster schedulers send SIGTERM some time before they kill a job, and Ctrl-C
 sends SIGINT. While a :class:`StopOnSignal` is active, the first of either
-only records the request: the training loop finishes the chunk it is in,
-writes a checkpoint (unless a recent one exists) and stops. A second signal
-exits at once (exit code 128 + signal number) after ``on_second`` (which
-releases the run directory's lock); nothing is saved then.
+only records the request (and says so on stdout): the training loop
+finishes the chunk it is in, writes a checkpoint (unless a recent one
+exists) and stops with :class:`Stopped`. A second signal exits at once
+(exit code 128 + signal number) after ``on_second`` (which releases the run
+directory's lock); nothing is saved then.
 """
 from __future__ import annotations
 
@@ -19,10 +20,13 @@ EXIT_CODES = {signal.SIGTERM: 143, signal.SIGINT: 130}  # 128 + signal number, a
 
 
 class Stopped(Exception):
-    """Training stopped on a signal; ``signum`` and the newest checkpoint's env step (None if none)."""
+    """Training stopped on a signal after ``env_steps``; ``checkpoint``: the newest one's env step
+    (None if none), ``saved``: whether it holds the state at ``env_steps``, ``age_s``: else its age."""
 
-    def __init__(self, signum: int, env_steps: int, checkpoint: Optional[int], saved: bool):
-        self.signum, self.env_steps, self.checkpoint, self.saved = signum, env_steps, checkpoint, saved
+    def __init__(self, signum: int, env_steps: int, checkpoint: Optional[int], saved: bool,
+                 age_s: Optional[float] = None):
+        self.signum, self.env_steps, self.checkpoint, self.saved, self.age_s = (
+            signum, env_steps, checkpoint, saved, age_s)
         super().__init__(self.message())
 
     @property
@@ -38,8 +42,21 @@ class Stopped(Exception):
         elif self.saved:
             kept = f"saved a checkpoint at env step {self.checkpoint}"
         else:
-            kept = f"the newest checkpoint (env step {self.checkpoint}) is recent, none saved"
+            age = "" if self.age_s is None else f", {self.age_s:.0f} s old"
+            kept = (f"kept the recent checkpoint at env step {self.checkpoint}{age} (see --save-on-stop-after); "
+                    f"the steps after it are redone")
         return f"stopped by {name} after env step {self.env_steps}; {kept}; continue with --resume"
+
+
+def stop(signum: int, ckpt, env_steps: int, state, save_after_s: float) -> Stopped:
+    """Save ``state`` at ``env_steps`` through ``ckpt`` (a checkpoint Manager, or None) unless its
+    newest checkpoint is at that step or younger than ``save_after_s``; the Stopped to raise."""
+    latest = None if ckpt is None else ckpt.latest_step()
+    age = None if latest is None else ckpt.age_s()
+    if ckpt is not None and latest != env_steps and (latest is None or age is None or age >= save_after_s):
+        ckpt.save(env_steps, state)
+        latest = env_steps
+    return Stopped(signum, env_steps, latest, latest == env_steps, age)
 
 
 class StopOnSignal:
@@ -47,12 +64,13 @@ class StopOnSignal:
 
     Only the main thread can install signal handlers; elsewhere it does
     nothing and the default behaviour stays. ``on_second`` runs before a
-    second signal ends the process.
+    second signal ends the process; ``save_after_s`` is what the loop passes
+    to :func:`stop`.
     """
 
-    def __init__(self, on_second: Callable[[], None] = lambda: None):
+    def __init__(self, on_second: Callable[[], None] = lambda: None, save_after_s: float = 60.0):
         self.signum: Optional[int] = None
-        self.on_second = on_second
+        self.on_second, self.save_after_s = on_second, save_after_s
         self._old = {}
 
     @property
@@ -60,12 +78,19 @@ class StopOnSignal:
         """Whether a stop was asked for."""
         return self.signum is not None
 
+    def check(self, ckpt, env_steps: int, state) -> None:
+        """At a chunk boundary: raise :func:`stop`'s Stopped if a signal came, else nothing."""
+        if self.signum is not None:
+            raise stop(self.signum, ckpt, env_steps, state, self.save_after_s)
+
     def _handle(self, signum, frame) -> None:
-        if self.signum is None:
-            self.signum = signum  # the loop reports it, in one line, when it stops
-            return
+        name = signal.Signals(signum).name
         # os.write, not print: the handler may interrupt a print in progress
-        os.write(2, f"error: {signal.Signals(signum).name} again: exited at once, nothing saved\n".encode())
+        if self.signum is None:
+            self.signum = signum  # the loop reports it on stderr, in one line, when it stops
+            os.write(1, f"{name}: stopping after this chunk (send it again to exit at once, unsaved)\n".encode())
+            return
+        os.write(2, f"error: {name} again: exited at once, nothing saved\n".encode())
         try:
             self.on_second()
         finally:
