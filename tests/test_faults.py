@@ -134,6 +134,20 @@ def test_edited_metadata_is_refused_and_earlier_checkpoint_offered(runs, tmp_pat
     assert_same_run(d, ref)
 
 
+def test_changed_metrics_csv_is_refused(runs, tmp_path):
+    """A byte of metrics.csv changed before the length the checkpoint recorded: refused, not cut."""
+    _, half = runs
+    d = copy(half, tmp_path)
+    data = bytearray((d / "metrics.csv").read_bytes())
+    i = data.index(b"\n") + 1  # the first data row starts with its run index, 0
+    data[i:i + 1] = b"7"
+    (d / "metrics.csv").write_bytes(bytes(data))
+    before = snapshot(d)
+    rc, _, err = cli("--resume", d, "--steps", STEPS, "--no-progress")
+    one_line(err, rc, 2, f"metrics.csv differs from what checkpoint {HALF} recorded")
+    assert snapshot(d) == before
+
+
 def test_one_writer_per_run_dir(runs, tmp_path):
     """A second fresh run and a --resume are refused while a run writes; the first is not disturbed."""
     ref, _ = runs
