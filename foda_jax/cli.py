@@ -4,41 +4,52 @@
 Comma lists in ``--method``, ``--eta0`` and ``--lfiw-temp`` build a grid of
 runs (x seeds) that all share ONE compiled program (a vmap over Hyper).
 ``--resume RUN_DIR`` continues a run from its newest checkpoint
-(docs/runs.md). Exit codes: 0 done, 2 bad input (flags, run directory,
-checkpoint), 3 stopped on a non-finite loss, 130 interrupted.
+(docs/runs.md). One process writes a run directory at a time (its
+``writer.lock``). SIGTERM and SIGINT stop the run at the end of its chunk
+with a checkpoint; a second signal exits at once.
+
+Exit codes (docs/runs.md): 0 done, 2 bad input (flags, run directory,
+checkpoint; nothing was written), 3 stopped on a non-finite loss, 4 could
+not write (disk full, file-size limit), 5 out of memory, 130 stopped by
+SIGINT, 143 stopped by SIGTERM.
 """
 from __future__ import annotations
 
 import argparse
 import dataclasses
 import functools
+import json
 import os
 import sys
 import time
 from typing import List, Optional
 
-from foda_jax import flags
+from foda_jax import flag_types, flags
 from foda_jax.agent import build
 from foda_jax.config import RESUMABLE_FIELDS, Config, ConfigError, changed_fields, check_limits
-from foda_jax.runner import compile_cache, sharding
+from foda_jax.runner import compile_cache, failures, lock, preempt, repair, sharding
 from foda_jax.runner.logs import NonFiniteError
 from foda_jax.runner.memory import check_memory
 
 EXIT_OK, EXIT_BAD_INPUT, EXIT_NONFINITE, EXIT_INTERRUPTED = 0, 2, 3, 130
+EXIT_WRITE, EXIT_MEMORY = failures.EXIT_WRITE, failures.EXIT_MEMORY  # 4, 5; 143: SIGTERM
 
 
 def parser() -> argparse.ArgumentParser:
     """The CLI's argument parser (``--help`` documents every flag)."""
-    p = argparse.ArgumentParser(prog="python -m foda_jax.train", description=__doc__,
-                                formatter_class=flags.HelpFormatter)
+    p = flag_types.OneLineParser(prog="python -m foda_jax.train", description=__doc__,
+                                 formatter_class=flags.HelpFormatter)
     p.add_argument("--env", default="pendulum", help="task name (docs/environments.md)")
     flags.add_run_flags(p, method_default="foda", steps_default="20000 on builtin tasks, 1M otherwise",
                         run_dir_default="runs/<env>-<method>-<time>")
     p.add_argument("--resume", default=None, metavar="RUN_DIR",
                    help="continue the run saved in RUN_DIR (docs/runs.md)")
-    p.add_argument("--resume-step", type=int, default=None, metavar="ENV_STEP",
+    p.add_argument("--resume-step", type=flag_types.integer, default=None, metavar="ENV_STEP",
                    help="with --resume: continue from this checkpoint instead of the newest "
                         "(newer ones are moved to RUN_DIR/discarded/)")
+    p.add_argument("--save-on-stop-after", type=flag_types.nonnegative, default=flags.SAVE_ON_STOP_AFTER_S,
+                   metavar="SECONDS", help="on SIGTERM or SIGINT the run stops after its current chunk and "
+                   "saves a checkpoint, unless the newest one is younger than this (docs/runs.md)")
     return p
 
 
@@ -56,7 +67,7 @@ def config_from_args(args, like: Optional[Config] = None) -> Config:
 
 
 def main(argv: Optional[List[str]] = None) -> int:
-    """Parse flags, run (or resume), print; one-line errors: exit 2 bad input, 3 non-finite."""
+    """Parse flags, run (or resume), print; one-line errors with the exit codes of the module doc."""
     argv = sys.argv[1:] if argv is None else list(argv)
     args = parser().parse_args(argv)
     try:
@@ -68,14 +79,29 @@ def main(argv: Optional[List[str]] = None) -> int:
             raise ConfigError("--resume-step needs --resume RUN_DIR")
         return _fresh(args, argv)
     except NonFiniteError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return EXIT_NONFINITE
-    except (ConfigError, ValueError, FileNotFoundError, ImportError) as e:
-        print(f"error: {_one_line(e)}", file=sys.stderr)
-        return EXIT_BAD_INPUT
-    except KeyboardInterrupt:
+        return _fail(e, EXIT_NONFINITE)
+    except preempt.Stopped as e:
+        return _fail(e, e.exit_code)
+    except (ConfigError, lock.LockError) as e:
+        return _fail(e, EXIT_BAD_INPUT)
+    except failures.MachineError as e:
+        return _fail(e, e.exit_code)
+    except KeyboardInterrupt:  # before the run directory is locked (then SIGINT stops the run)
         print("interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
+    except Exception as e:
+        machine = failures.classify(e, "training")
+        if machine is not None:
+            return _fail(machine, machine.exit_code)
+        if isinstance(e, (ValueError, FileNotFoundError, ImportError)):
+            return _fail(e, EXIT_BAD_INPUT)
+        raise
+
+
+def _fail(e: BaseException, code: int) -> int:
+    """Print ``error: <first line of e>`` on stderr; return ``code``."""
+    print(f"error: {_one_line(e)}", file=sys.stderr)
+    return code
 
 
 def _one_line(e: BaseException) -> str:
@@ -84,44 +110,99 @@ def _one_line(e: BaseException) -> str:
 
 
 def _fresh(args, argv: List[str]) -> int:
-    """A new run: validate everything, then write run_info.json, train, checkpoint."""
-    from foda_jax.runner import runinfo
+    """A new run: validate everything, lock the run directory, write run_info.json, train."""
+    plan = _plan_fresh(args)
+    held = _lock(_make_run_dir(plan["run_dir"]))
+    with held:
+        _refuse_existing(plan["run_dir"])  # again, under the lock: another writer may have started
+        return _start(plan, args, argv, held)
 
-    cfg = config_from_args(args)
+
+def _plan_fresh(args, like: Optional[Config] = None, existing_ok: bool = False) -> dict:
+    """Everything a fresh run needs, validated; nothing is written (ConfigError, one line).
+
+    ``like``: see :func:`config_from_args`; ``existing_ok``: the run directory
+    may hold a run (a restart, which sets its files aside first).
+    """
+    cfg = config_from_args(args, like=like)
     methods = flags.methods_of(args)
     every_run = flags.grid(args, cfg, methods)
     host = sharding.host_slice(every_run.num_runs)  # several hosts: this one's runs (docs/scaling.md)
     devs = sharding.resolve_devices(args.devices, len(host))
     run_dir = sharding.host_run_dir(args.run_dir or os.path.join(
         "runs", f"{args.env}-{'+'.join(methods)}-{time.strftime('%Y%m%d-%H%M%S')}"), host)
-    _refuse_existing(run_dir)
+    _check_run_dir(run_dir)
+    if not existing_ok:
+        _refuse_existing(run_dir)
     agent = build(cfg)  # builds the env: once per run
     check_memory(cfg, len(host) // len(devs), agent.spec)
-    run_spec = sharding.host_spec(every_run, host)
     options = {"eval_every": flags.eval_every(args, cfg), "checkpoint_every": flags.checkpoint_every(args, cfg),
                "keep": args.keep}
-    print(f"{cfg.env}: {run_spec.num_runs} run(s) [{','.join(methods)}] x {cfg.total_steps} env steps, "
+    return {"cfg": cfg, "methods": methods, "run_spec": sharding.host_spec(every_run, host), "devices": devs,
+            "run_dir": run_dir, "agent": agent, "options": options}
+
+
+def _start(plan: dict, args, argv: List[str], held, **info_extra) -> int:
+    """Write run_info.json into the locked, empty run directory of ``plan`` and train from env step 0."""
+    from foda_jax.runner import checkpoint, runinfo  # imports orbax: only once the input is known to be good
+
+    cfg, run_spec, devs, run_dir, options = (plan[k] for k in ("cfg", "run_spec", "devices", "run_dir", "options"))
+    print(f"{cfg.env}: {run_spec.num_runs} run(s) [{','.join(plan['methods'])}] x {cfg.total_steps} env steps, "
           f"hidden {cfg.hidden}, batch {cfg.batch_size}, {len(devs)} {devs[0].platform} device(s); "
           f"logs in {run_dir}")
-    from foda_jax.runner import checkpoint  # imports orbax: only once the input is known to be good
-
-    os.makedirs(run_dir, exist_ok=True)
-    runinfo.write(run_dir, cfg, run_spec.labels, argv=[sys.argv[0]] + argv, options=options)
+    runinfo.write(run_dir, cfg, run_spec.labels, argv=[sys.argv[0]] + argv, options=options, **info_extra)
     ckpt = checkpoint.Manager(run_dir, run_spec, options["checkpoint_every"], options["keep"],
                               meta={"options": options, "argv": argv})
-    return _train(run_spec, agent, run_dir, options, args, ckpt)
+    return _train(run_spec, plan["agent"], run_dir, options, args, ckpt, held)
+
+
+def _check_run_dir(run_dir: str) -> None:
+    """Refuse a --run-dir that is a file, lies under a file, or cannot be created or written."""
+    path = os.path.abspath(run_dir)
+    if os.path.exists(path) and not os.path.isdir(path):
+        raise ConfigError(f"--run-dir {run_dir} is a file, not a directory")
+    parent = path
+    while not os.path.exists(parent):
+        parent = os.path.dirname(parent)
+    if not os.path.isdir(parent):
+        raise ConfigError(f"--run-dir {run_dir} lies under {parent}, which is a file")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise ConfigError(f"--run-dir {run_dir}: cannot write {parent} (permission denied)")
+
+
+def _make_run_dir(run_dir: str) -> str:
+    """Create ``run_dir`` (and parents); a one-line ConfigError if the file system refuses."""
+    try:
+        os.makedirs(run_dir, exist_ok=True)
+    except OSError as e:
+        raise ConfigError(f"--run-dir {run_dir}: cannot create it ({e.strerror})") from None
+    return run_dir
+
+
+def _lock(run_dir: str) -> lock.RunLock:
+    """Take the run directory's writer lock (LockError, one line, if another process holds it)."""
+    try:
+        return lock.acquire(run_dir, note=print)
+    except PermissionError as e:
+        raise ConfigError(f"{run_dir}: cannot write its lock file ({e.strerror})") from None
 
 
 def _refuse_existing(run_dir: str) -> None:
-    """A fresh run never writes into a directory that already holds a run."""
+    """A fresh run never writes into a directory that already holds a run (or is being written)."""
+    lock.refuse_if_held(run_dir)
     for name in ("checkpoints", "metrics.csv"):
         if os.path.exists(os.path.join(run_dir, name)):
             raise ConfigError(f"{run_dir} already holds a run ({name}); continue it with "
                               f"--resume {run_dir} or choose another --run-dir")
 
 
-def _train(run_spec, agent, run_dir: str, options: dict, args, ckpt, state=None) -> int:
-    """Run the scan loop (or, for MetaWorld, the host loop) with checkpoints; print the result."""
+def _train(run_spec, agent, run_dir: str, options: dict, args, ckpt, held, state=None) -> int:
+    """Run the scan loop (or, for MetaWorld, the host loop) with checkpoints; print the result.
+
+    SIGTERM / SIGINT while it runs stop it at the next chunk boundary with a
+    checkpoint (:mod:`foda_jax.runner.preempt`); a second one exits at once,
+    releasing ``held`` (the run directory's lock).
+    """
     from foda_jax.runner import loop
 
     run = functools.partial(loop.run, devices=args.devices)
@@ -129,8 +210,9 @@ def _train(run_spec, agent, run_dir: str, options: dict, args, ckpt, state=None)
         from foda_jax.runner import host_loop
         run = functools.partial(host_loop.run, workers=args.host_workers, devices=args.devices)
     try:
-        out = run(run_spec, run_dir, eval_every=options["eval_every"], progress=not args.no_progress,
-                  ckpt=ckpt, state=state, agent=agent)
+        with preempt.StopOnSignal(on_second=held.release, save_after_s=args.save_on_stop_after) as stop:
+            out = run(run_spec, run_dir, eval_every=options["eval_every"], progress=not args.no_progress,
+                      ckpt=ckpt, state=state, agent=agent, stop=stop)
     finally:
         ckpt.close()
     steady = out.get("steady_env_steps_per_s")
@@ -141,13 +223,39 @@ def _train(run_spec, agent, run_dir: str, options: dict, args, ckpt, state=None)
 
 
 def _resume(args, argv: List[str]) -> int:
-    """Continue RUN_DIR from a verified checkpoint; refuses (exit 2) before touching anything."""
-    from foda_jax.runner import checkpoint, runinfo
+    """Continue RUN_DIR from a verified checkpoint, under its lock; refuses (exit 2) before writing.
+
+    A directory killed before its first checkpoint starts again from env step 0.
+    """
+    from foda_jax.runner import checkpoint
 
     given = given_flags(argv)
     if "run_dir" in given and os.path.abspath(args.run_dir) != os.path.abspath(args.resume):
         raise ConfigError("--run-dir cannot be given with --resume (the run continues in RUN_DIR)")
-    args.resume = sharding.host_run_dir(args.resume)  # this host's part of a multi-host run
+    top, args.resume = args.resume, sharding.host_run_dir(args.resume)  # this host's part of a multi-host run
+    if not _restartable(args.resume):
+        checkpoint.open_run(args.resume).close()  # a missing or non-run directory: refused before the lock
+    with _lock(args.resume) as held:
+        if _restartable(args.resume):
+            return _restart(args, argv, given, held, top)
+        return _continue(args, argv, given, held)
+
+
+def _restartable(run_dir: str) -> bool:
+    """Whether ``run_dir`` holds a run with no finished checkpoint (its first process was killed early)."""
+    from foda_jax.runner import checkpoint
+
+    if not os.path.isdir(run_dir) or not any(os.path.exists(os.path.join(run_dir, n))
+                                             for n in (repair.RUN_INFO, repair.METRICS)):
+        return False
+    d = checkpoint.checkpoint_dir(run_dir)
+    return not (os.path.isdir(d) and any(n.isdigit() for n in os.listdir(d)))
+
+
+def _continue(args, argv: List[str], given: dict, held) -> int:
+    """Resume from the chosen checkpoint: every check first, then repair, cut metrics.csv, train."""
+    from foda_jax.runner import checkpoint, runinfo
+
     meta = checkpoint.peek(args.resume, step=args.resume_step)  # flags are checked before the state is read
     step, saved = meta["env_steps"], checkpoint.config_from_dict(meta["config"])
     cfg, options = resumed_config(meta, saved, given), resumed_options(meta, given)
@@ -155,13 +263,15 @@ def _resume(args, argv: List[str]) -> int:
         raise ConfigError(f"--steps {cfg.total_steps} is below the checkpoint's env step {step}")
     if cfg.chunk_steps != saved.chunk_steps and step % cfg.chunk_steps:
         raise ConfigError(f"--chunk-steps {cfg.chunk_steps} does not divide the checkpoint's env step {step}")
+    sharding.resolve_devices(args.devices, len(meta["labels"]))
     restored = checkpoint.load(args.resume, step=step)  # verifies the state
-    if step == cfg.total_steps:
-        print(f"{args.resume}: complete at env step {step} of {cfg.total_steps}; nothing to do "
-              f"(pass --steps to extend it)")
-        return EXIT_OK
     checkpoint.check_metrics(args.resume, meta)
     # --- every check passed: from here on the run directory is modified ---
+    problem = repair.check_run_info(args.resume)
+    if problem:
+        print(repair.rebuild_run_info(args.resume, meta, step, problem))
+    if step == cfg.total_steps:
+        return _complete(args.resume, meta, cfg)
     moved = checkpoint.discard_after(args.resume, restored.step)
     dropped = checkpoint.truncate_metrics(args.resume, restored.meta)
     runinfo.record_resume(args.resume, restored.step, argv=[sys.argv[0]] + argv, options=options,
@@ -173,7 +283,58 @@ def _resume(args, argv: List[str]) -> int:
     meta = {"options": options, **({"argv": restored.meta["argv"]} if "argv" in restored.meta else {})}
     ckpt = checkpoint.Manager(args.resume, run_spec, options["checkpoint_every"], options["keep"], meta=meta)
     agent = restored.agent._replace(cfg=cfg)  # only resumable (host-side) fields differ
-    return _train(run_spec, agent, args.resume, options, args, ckpt, state=restored.state)
+    return _train(run_spec, agent, args.resume, options, args, ckpt, held, state=restored.state)
+
+
+def _complete(run_dir: str, meta: dict, cfg: Config) -> int:
+    """A run whose newest checkpoint is its last step: write summary.json if a kill prevented it."""
+    step = meta["env_steps"]
+    if os.path.exists(os.path.join(run_dir, repair.SUMMARY)):
+        print(f"{run_dir}: complete at env step {step} of {cfg.total_steps}; nothing to do "
+              f"(pass --steps to extend it)")
+        return EXIT_OK
+    try:
+        summary = repair.summary_from_metrics(run_dir, meta["labels"], step)
+    except (KeyError, ValueError) as e:
+        raise ConfigError(f"{run_dir}: complete, but summary.json is missing and metrics.csv cannot "
+                          f"rebuild it ({_one_line(e)})") from None
+    repair.write_summary(run_dir, summary)
+    print(f"{run_dir}: complete at env step {step} of {cfg.total_steps}; wrote the missing summary.json "
+          f"(final eval returns from metrics.csv)")
+    return EXIT_OK
+
+
+def _restart(args, argv: List[str], given: dict, held, top: str) -> int:
+    """A run killed before its first checkpoint: start its saved command line again from env step 0.
+
+    Its files (metrics.csv, run_info.json, ...) are moved to ``discarded/<time>/``
+    first; the new run is what the first one would have computed. ``top``:
+    the --resume directory as given (``args.resume`` is this host's part).
+    """
+    from foda_jax.runner import checkpoint
+
+    extra = sorted(k for k in given if k not in ("resume", "no_progress", "compile_cache", "devices",
+                                                   "host_workers", "save_on_stop_after"))
+    if extra:
+        raise ConfigError(f"{args.resume} has no checkpoint yet, so --resume starts its saved command line "
+                          f"again; --{extra[0].replace('_', '-')} cannot be given then")
+    problem = repair.check_run_info(args.resume)
+    if problem:
+        raise ConfigError(f"{args.resume} has no checkpoint and its run_info.json {problem}: nothing to restart "
+                          f"from; start a fresh run with another --run-dir")
+    with open(os.path.join(args.resume, repair.RUN_INFO)) as f:
+        info = json.load(f)
+    saved_argv = list(info.get("argv") or [])[1:]
+    base = parser().parse_args(saved_argv)
+    for k, v in given.items():
+        setattr(base, k, v)
+    base.run_dir, base.resume = top, None
+    flags.check_args(base)
+    saved = checkpoint.config_from_dict(info["config"])  # fields its backend decided stay as they were
+    plan = _plan_fresh(base, like=saved, existing_ok=True)
+    moved = repair.set_aside(args.resume)
+    print(f"{args.resume}: no checkpoint yet; restarting from env step 0 (its files moved to {moved}/)")
+    return _start(plan, base, saved_argv, held, restarted_from=moved)
 
 
 def resumed_config(meta: dict, saved: Config, given: dict) -> Config:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 from typing import List, Optional, Sequence
 
+from foda_jax import flag_types as types
 from foda_jax.agent import resolve_config
 from foda_jax.config import (LEARNERS, MATMUL_DTYPES, METHODS, RESUMABLE_FIELDS, Config, ConfigError,
                              check_limits, default_eta0)
@@ -37,7 +38,9 @@ PRESETS = {
 RESUMABLE_FLAGS = {("steps" if field == "total_steps" else field): field for field in RESUMABLE_FIELDS}
 # Flags a --resume may give besides those: where and how the run continues, not what it computes.
 RESUME_OPTIONS = ("resume", "resume_step", "run_dir", "eval_every", "checkpoint_every", "keep", "devices",
-                  "no_progress", "compile_cache", "host_workers")
+                  "no_progress", "compile_cache", "host_workers", "save_on_stop_after")
+SAVE_ON_STOP_AFTER_S = 60.0  # default --save-on-stop-after
+INT32 = (-2 ** 31, 2 ** 31 - 1)  # seeds become int32 PRNG seeds
 
 
 class HelpFormatter(argparse.RawDescriptionHelpFormatter):
@@ -72,25 +75,25 @@ def add_run_flags(p: argparse.ArgumentParser, method_default: str, steps_default
     a = p.add_argument
     a("--method", type=csv_list(str), default=None,
       help=f"comma list of {','.join(METHODS)}; all share one program (default: {method_default})")
-    a("--steps", type=int, default=None, help=f"env steps per run (default: {steps_default})")
-    a("--num-seeds", type=int, default=1, help="seeds per grid point, vmapped in one program")
-    a("--seed", type=int, default=0, help="first seed")
-    a("--num-envs", type=int, default=1, help="parallel envs per run")
-    a("--updates-per-step", type=float, default=1.0, help="gradient updates per env step")
+    a("--steps", type=types.integer, default=None, help=f"env steps per run (default: {steps_default})")
+    a("--num-seeds", type=types.integer, default=1, help="seeds per grid point, vmapped in one program")
+    a("--seed", type=types.integer, default=0, help="first seed")
+    a("--num-envs", type=types.integer, default=1, help="parallel envs per run")
+    a("--updates-per-step", type=types.nonnegative, default=1.0, help="gradient updates per env step")
     a("--preset", choices=sorted(PRESETS), default=None,
       help="size preset (default: cpu for builtin tasks, paper for simulators)")
-    a("--hidden", type=csv_list(int), default=None, help="hidden sizes, e.g. 256,256 (default: the preset's)")
-    a("--batch-size", type=int, default=None, help="minibatch size N (default: the preset's)")
-    a("--buffer-size", type=int, default=None, help="replay buffer capacity (default: the preset's)")
-    a("--fast-size", type=int, default=None, help="LFIW fast window K (default: buffer size / 100)")
-    a("--warmup", type=int, default=None, help="random-action env steps before learning (default: the preset's)")
-    a("--actor-lr", type=float, default=None, help="actor and temperature learning rate (default: the preset's)")
-    a("--critic-lr", type=float, default=None, help="critic and auxiliary nets' learning rate (default: the preset's)")
-    a("--gamma", type=float, default=0.99, help="discount factor")
-    a("--tau", type=float, default=0.005, help="target network Polyak rate")
-    a("--eta0", type=csv_list(float), default=None,
+    a("--hidden", type=types.integer_list, default=None, help="hidden sizes, e.g. 256,256 (default: the preset's)")
+    a("--batch-size", type=types.integer, default=None, help="minibatch size N (default: the preset's)")
+    a("--buffer-size", type=types.integer, default=None, help="replay buffer capacity (default: the preset's)")
+    a("--fast-size", type=types.integer, default=None, help="LFIW fast window K (default: buffer size / 100)")
+    a("--warmup", type=types.integer, default=None, help="random-action env steps before learning (default: the preset's)")
+    a("--actor-lr", type=types.positive, default=None, help="actor and temperature learning rate (default: the preset's)")
+    a("--critic-lr", type=types.positive, default=None, help="critic and auxiliary nets' learning rate (default: the preset's)")
+    a("--gamma", type=types.number, default=0.99, help="discount factor")
+    a("--tau", type=types.number, default=0.005, help="target network Polyak rate")
+    a("--eta0", type=types.positive_list, default=None,
       help="FoDA eta0, a comma list sweeps it in one program (default: 10; 7.5 with --foda-norm=code)")
-    a("--lfiw-temp", type=csv_list(float), default=[5.0], help="LFIW temperature T, a comma list sweeps it")
+    a("--lfiw-temp", type=types.positive_list, default=[5.0], help="LFIW temperature T, a comma list sweeps it")
     a("--foda-norm", choices=["paper", "code"], default="paper", help="FoDA eta normalisation")
     a("--backend", default="mjx", help="Brax backend (mjx, generalized, positional, spring)")
     a("--flat-adam", action=argparse.BooleanOptionalAction, default=None,
@@ -98,24 +101,24 @@ def add_run_flags(p: argparse.ArgumentParser, method_default: str, steps_default
            "a GPU, off on the CPU (docs/performance.md)")
     a("--matmul-dtype", choices=list(MATMUL_DTYPES), default="float32",
       help="dtype of the networks' matmuls (bfloat16: bf16 matmuls, float32 parameters and losses)")
-    a("--chunk-steps", type=int, default=None,
+    a("--chunk-steps", type=types.integer, default=None,
       help="env steps per jitted chunk (default: 1000 on builtin tasks, 10000 otherwise, at most --steps)")
-    a("--eval-every", type=int, default=None, help="env steps between evaluations (default: steps/20, at least a chunk)")
-    a("--eval-episodes", type=int, default=None, help="episodes per evaluation (default: 5 on builtin tasks, 10 otherwise)")
+    a("--eval-every", type=types.integer, default=None, help="env steps between evaluations (default: steps/20, at least a chunk)")
+    a("--eval-episodes", type=types.integer, default=None, help="episodes per evaluation (default: 5 on builtin tasks, 10 otherwise)")
     a("--run-dir", default=None, help=f"output directory (default: {run_dir_default})")
-    a("--checkpoint-every", type=int, default=None,
+    a("--checkpoint-every", type=types.integer, default=None,
       help=f"env steps between checkpoints (default: {CHECKPOINT_CHUNKS} chunks; 0: only at the end)")
-    a("--keep", type=int, default=3, help="checkpoints kept")
+    a("--keep", type=types.integer, default=3, help="checkpoints kept")
     a("--no-progress", action="store_true", help="no progress bar")
     a("--compile-cache", default=None, metavar="DIR",
       help="XLA compilation cache ('off' to disable; default: $JAX_COMPILATION_CACHE_DIR or ~/.cache/foda_jax/xla)")
-    a("--host-workers", type=int, default=None, metavar="N",
+    a("--host-workers", type=types.integer, default=None, metavar="N",
       help="MetaWorld: step the runs' envs in N worker processes (default: one per run up to the CPU count; "
            "0: in this process; same results)")
     a("--devices", type=sharding.parse_devices, default="all",
       help="shard the runs over 'all' local devices (as many as divide the runs) or the first N (docs/scaling.md)")
     # test hook (docs/runs.md): NaN rewards from this env step on
-    a("--debug-nan-at-step", type=int, default=-1, help=argparse.SUPPRESS)
+    a("--debug-nan-at-step", type=types.integer, default=-1, help=argparse.SUPPRESS)
 
 
 def methods_of(args, default: Sequence[str] = ("foda",)) -> List[str]:
@@ -144,6 +147,10 @@ def check_args(args) -> None:
     """Refuse non-positive counts among the flags that are not Config fields (ConfigError, one line)."""
     if args.num_seeds <= 0:
         raise ConfigError(f"--num-seeds must be positive, got {args.num_seeds}")
+    last = args.seed + args.num_seeds - 1
+    if args.seed < INT32[0] or last > INT32[1]:
+        raise ConfigError(f"--seed {args.seed} is out of range: the seeds ({args.seed}..{last}) must lie in "
+                          f"{INT32[0]}..{INT32[1]}")
     for name in ("eval_every", "eval_episodes", "chunk_steps"):
         value = getattr(args, name)
         if value is not None and value <= 0:

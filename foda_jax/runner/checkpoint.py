@@ -7,14 +7,19 @@
   Hyper), saved from a host copy;
 * ``meta``: JSON with a format name and version, the Config, the RunSpec
   labels and keys, the loop options (eval/checkpoint interval, keep), the
-  CLI's arguments, the length of ``metrics.csv`` at that moment, and a CRC32
-  of every state leaf (orbax does not checksum data; we verify on load).
+  CLI's arguments, the length and CRC32 of ``metrics.csv`` at that moment,
+  a CRC32 of every state leaf (orbax does not checksum data; we verify on
+  load), and a SHA-256 over all of it (:mod:`foda_jax.runner.integrity`), so
+  nothing a resume trusts can change unnoticed.
 
 Orbax writes each step into ``<step>.orbax-checkpoint-tmp-*`` and renames it
 when complete, and deletes checkpoints beyond the newest ``keep`` only after
 that rename, so a kill mid-save leaves the previous checkpoints intact; an
 unfinished temporary directory is never listed as a step (and is cleaned up
-when a writable :class:`Manager` opens the directory on resume).
+when a writable :class:`Manager` opens the directory on resume). A save
+that fails for want of disk space or a file-size limit removes its
+temporary directory and raises a one-line
+:class:`foda_jax.runner.failures.MachineError`.
 
 :func:`load` only reads: a failed load leaves the run directory untouched.
 """
@@ -38,12 +43,13 @@ import orbax.checkpoint as ocp
 from foda_jax import train
 from foda_jax.agent import Agent, build
 from foda_jax.config import Config, ConfigError, Hyper
+from foda_jax.runner import failures, integrity
 from foda_jax.runner.memory import check_memory as check_replay_memory
 from foda_jax.runner.runinfo import config_dict
 from foda_jax.runner.spec import RunSpec
 
 FORMAT = "foda_jax.checkpoint"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: the metadata is sealed by a SHA-256 (runner.integrity)
 SUBDIR = "checkpoints"
 DISCARDED = "discarded"  # where --resume-step moves the checkpoints after the chosen one
 METRICS = "metrics.csv"
@@ -62,11 +68,11 @@ def checkpoint_dir(run_dir: str) -> str:
 
 
 @contextlib.contextmanager
-def _quiet():
-    """Hide orbax's absl INFO/WARNING chatter (errors still show) for one call."""
+def _quiet(level_shown: int = logging.ERROR):
+    """Hide orbax's absl chatter below ``level_shown`` (default: errors still show) for one call."""
     log = logging.getLogger("absl")
     level = log.level
-    log.setLevel(logging.ERROR)
+    log.setLevel(level_shown)
     try:
         yield
     finally:
@@ -140,8 +146,8 @@ def metrics_length(run_dir: str) -> Dict[str, int]:
     if not os.path.exists(path):
         return {"bytes": 0, "rows": 0}
     with open(path, "rb") as f:
-        lines = f.read().count(b"\n")
-    return {"bytes": os.path.getsize(path), "rows": max(0, lines - 1)}
+        data = f.read()
+    return {"bytes": len(data), "rows": max(0, data.count(b"\n") - 1), "crc32": zlib.crc32(data)}
 
 
 # --- writing ---------------------------------------------------------------
@@ -161,6 +167,7 @@ class Manager:
         self.dir = checkpoint_dir(run_dir)
         self._mgr = _orbax(self.dir, keep=self.keep)
         self._last = self.latest_step() or 0
+        self.saved_at: Optional[float] = None  # time.time() of this process's newest save
 
     def all_steps(self) -> List[int]:
         """Env steps of the finished checkpoints, ascending."""
@@ -188,11 +195,31 @@ class Manager:
                 "keys": keys_to_list(self.run_spec.keys), "metrics": metrics_length(self.run_dir),
                 "checksums": leaf_checksums(host), "saved_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
                 **self.extra}
+        meta = integrity.seal(meta)
         args = ocp.args.Composite(state=ocp.args.StandardSave(_storable(host)), meta=ocp.args.JsonSave(meta))
-        with _quiet():
-            self._mgr.save(int(env_steps), args=args, force=True)
-            self._mgr.wait_until_finished()
-        self._last = int(env_steps)
+        try:  # a failure is reported once, below, not as orbax's log records and threads' tracebacks
+            with _quiet(logging.CRITICAL), failures.background_errors_hidden():
+                self._mgr.save(int(env_steps), args=args, force=True)
+                self._mgr.wait_until_finished()
+        except Exception as e:
+            failures.remove_unfinished_saves(self.dir)
+            machine = failures.classify(e, f"saving checkpoint {env_steps} in {self.dir}")
+            if machine is None:
+                raise
+            raise machine from None
+        self._last, self.saved_at = int(env_steps), time.time()
+
+    def age_s(self) -> Optional[float]:
+        """Seconds since the newest finished checkpoint was written (None if there is none)."""
+        if self.saved_at is not None:
+            return time.time() - self.saved_at
+        step = self.latest_step()
+        if step is None:
+            return None
+        try:
+            return time.time() - os.path.getmtime(os.path.join(self.dir, str(step)))
+        except OSError:
+            return None
 
     def close(self) -> None:
         """Release orbax's resources."""
@@ -240,6 +267,9 @@ def read_meta(mgr: ocp.CheckpointManager, step: int) -> dict:
     if meta.get("version") != FORMAT_VERSION:
         raise CheckpointError(f"{where} has format version {meta.get('version')}; "
                               f"this foda_jax reads version {FORMAT_VERSION}")
+    problem = integrity.verify(meta)
+    if problem:
+        raise CheckpointError(f"{where} has metadata that {problem}")
     for k in ("env_steps", "config", "labels", "keys", "metrics", "checksums"):
         if k not in meta:
             raise CheckpointError(f"{where} metadata lacks {k!r} (corrupt)")
@@ -344,10 +374,14 @@ def _first_line(e: BaseException) -> str:
 def check_metrics(run_dir: str, meta: dict) -> None:
     """Refuse a resume whose metrics.csv is shorter than when the checkpoint was taken."""
     want = int(meta["metrics"]["bytes"])
+    path = os.path.join(run_dir, METRICS)
     have = metrics_length(run_dir)["bytes"]
     if have < want:
-        raise CheckpointError(f"{os.path.join(run_dir, METRICS)} has {have} bytes, fewer than the "
+        raise CheckpointError(f"{path} has {have} bytes, fewer than the "
                               f"{want} it had at checkpoint {meta['env_steps']}; it was modified")
+    if integrity.prefix_crc(path, want) != meta["metrics"]["crc32"]:
+        raise CheckpointError(f"{path} differs from what checkpoint {meta['env_steps']} recorded (its first "
+                              f"{want} bytes changed); it was modified")
 
 
 def truncate_metrics(run_dir: str, meta: dict) -> int:

@@ -10,6 +10,7 @@ is never used; results do not change.
 from __future__ import annotations
 
 import os
+import warnings
 from typing import Optional
 
 OFF = ("off", "none", "")
@@ -37,4 +38,7 @@ def enable(path: Optional[str]) -> Optional[str]:
     except OSError as e:
         raise ValueError(f"--compile-cache {path}: cannot create it ({e.strerror})") from None
     jax.config.update("jax_compilation_cache_dir", path)
+    # A cache entry that cannot be written (disk full, file-size limit) costs one compile later; the
+    # run reports the failure itself if it cannot write its own files, so JAX's warning is left out.
+    warnings.filterwarnings("ignore", message="Error writing persistent compilation cache entry")
     return path

@@ -184,7 +184,7 @@ def _chunk(progs: Programs, runs: HostRuns, state, actions, iters: int):
 def run(run_spec: RunSpec, run_dir: str, eval_every: int = 5_000, progress: bool = True,
         ckpt=None, state=None, log=print, env_factory: Optional[EnvFactory] = None,
         eval_env_factory: Optional[EnvFactory] = None, workers: Optional[int] = None,
-        devices=None, agent=None) -> Dict[str, object]:
+        devices=None, agent=None, stop=None) -> Dict[str, object]:
     """Train every run of ``run_spec`` on host envs; same contract as :func:`foda_jax.runner.loop.run`.
 
     ``env_factory(r, label, num_envs, episode_length)`` builds run r's host
@@ -194,7 +194,8 @@ def run(run_spec: RunSpec, run_dir: str, eval_every: int = 5_000, progress: bool
     envs are stepped in ``workers`` processes (None: one per run up to the
     CPU count; 0: in this process; the numbers are the same). ``devices``
     (None = all, or an int): the learner's run axis is split over that many
-    local devices. ``agent``: the built agent (None: built here). Writes
+    local devices. ``agent``: the built agent (None: built here). ``stop``:
+    as in :func:`foda_jax.runner.loop.run`. Writes
     ``metrics.csv`` (adds ``train_success`` / ``eval_success``),
     ``timing.csv`` (chunk, evaluation and save seconds per chunk) and
     ``summary.json``.
@@ -218,6 +219,8 @@ def run(run_spec: RunSpec, run_dir: str, eval_every: int = 5_000, progress: bool
     t0, it0, evals, curve, steady = time.time(), it, None, ([], []), SteadyRate()
     try:
         while it < total:
+            if stop is not None:
+                stop.check(ckpt, it * cfg.num_envs, state)
             n = logs.chunk_length(it, chunk, total)
             t1 = time.time()
             state, actions, summary = _chunk(progs, runs, state, actions, n)

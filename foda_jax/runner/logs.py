@@ -8,7 +8,6 @@ log alike.
 from __future__ import annotations
 
 import csv
-import json
 import os
 import warnings
 from typing import Dict, List, Optional, Sequence
@@ -18,6 +17,7 @@ import numpy as np
 
 from foda_jax import train
 from foda_jax.config import Config
+from foda_jax.runner import atomic
 
 
 iters_total = train.iters_total  # a run's scan iterations: defined with the scan it counts
@@ -187,8 +187,7 @@ def write_summary(run_dir: str, run_labels, evals: Optional[np.ndarray], wall_s:
     """
     summary = {"final_eval": [float(x) for x in evals] if evals is not None else None, "wall_s": wall_s,
                "env_steps_per_s": env_steps / max(wall_s, 1e-9), "steady_env_steps_per_s": steady}
-    with open(os.path.join(run_dir, "summary.json"), "w") as f:
-        json.dump({"labels": run_labels, **summary}, f, indent=1, default=str)
+    atomic.write_json(os.path.join(run_dir, "summary.json"), {"labels": run_labels, **summary})
     return summary
 
 

@@ -48,7 +48,8 @@ def run_phase(cfg: Config, it: int, n: int, chunk_iters: int) -> str:
 
 
 def run(run_spec: RunSpec, run_dir: str, eval_every: int = 5_000, progress: bool = True,
-        ckpt=None, state=None, log=print, devices=None, agent: Optional[Agent] = None) -> Dict[str, object]:
+        ckpt=None, state=None, log=print, devices=None, agent: Optional[Agent] = None,
+        stop=None) -> Dict[str, object]:
     """Train every run of ``run_spec`` to cfg.total_steps env steps per run.
 
     Chunks end on multiples of ``cfg.chunk_steps`` (and at the end), so a
@@ -62,6 +63,9 @@ def run(run_spec: RunSpec, run_dir: str, eval_every: int = 5_000, progress: bool
     divide R). ``agent``: the built agent of ``cfg`` (its env built once by
     the caller, which has checked the replay memory); None builds it here
     and, for a fresh run, checks the memory (ConfigError if it cannot fit).
+    ``stop`` (a :class:`foda_jax.runner.preempt.StopOnSignal` or None) is
+    checked before every chunk: after SIGTERM/SIGINT the loop saves and
+    raises :class:`foda_jax.runner.preempt.Stopped`.
     """
     cfg = run_spec.cfg
     mesh = sharding.run_mesh(sharding.resolve_devices(devices, run_spec.num_runs))
@@ -83,6 +87,8 @@ def run(run_spec: RunSpec, run_dir: str, eval_every: int = 5_000, progress: bool
         loop.log = bar.write
     try:
         while loop.it < total:
+            if stop is not None:
+                stop.check(ckpt, loop.it * cfg.num_envs, state)
             state = loop.step(state, total, logger, ckpt)
             _advance(bar, loop.last_n * cfg.num_envs, loop.rate())
     finally:

@@ -19,6 +19,8 @@ import sys
 import time
 from typing import Dict, List, Optional, Tuple
 
+from foda_jax.runner import atomic
+
 FILENAME = "run_info.json"
 # Distribution names whose versions are recorded (absent ones are skipped).
 PACKAGES = ("jax", "jaxlib", "flax", "optax", "orbax-checkpoint", "chex", "numpy", "brax",
@@ -118,28 +120,22 @@ def environment(argv: Optional[List[str]] = None) -> dict:
 def write(run_dir: str, cfg, labels, argv: Optional[List[str]] = None, **extra) -> dict:
     """Write ``run_dir/run_info.json`` for a fresh run; returns what was written."""
     info = {"config": config_dict(cfg), "labels": labels, **environment(argv), **extra, "resumes": []}
-    _dump(os.path.join(run_dir, FILENAME), info)
+    atomic.write_json(os.path.join(run_dir, FILENAME), info)
     return info
 
 
 def record_resume(run_dir: str, from_step: int, argv: Optional[List[str]] = None, **extra) -> None:
-    """Append a resume entry to ``run_info.json`` (created if it is missing)."""
+    """Append a resume entry to ``run_info.json``.
+
+    The file must be readable (OSError / ValueError otherwise: a damaged one
+    is repaired first, :mod:`foda_jax.runner.repair`); it is replaced
+    atomically, so a kill leaves the old or the new file, never a part.
+    """
     path = os.path.join(run_dir, FILENAME)
-    try:
-        with open(path) as f:
-            info = json.load(f)
-    except (OSError, ValueError):
-        info = {}
+    with open(path) as f:
+        info = json.load(f)
     info.setdefault("resumes", []).append({"from_env_step": from_step, **environment(argv), **extra})
-    _dump(path, info)
-
-
-def _dump(path: str, obj) -> None:
-    """Write JSON to a temporary file, then rename it over ``path`` (never half-written)."""
-    tmp = f"{path}.tmp{os.getpid()}"
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=1, default=str)
-    os.replace(tmp, path)
+    atomic.write_json(path, info)
 
 
 def device_memory_bytes() -> Tuple[Optional[int], str]:

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import signal
 from typing import Any, Callable, List, Optional, Sequence, Tuple
 
 import numpy as np
@@ -55,7 +56,14 @@ class LocalEnvs:
 
 
 def _serve(conn, recipes: Sequence[Recipe]) -> None:
-    """A worker's loop: build its envs, then answer reset / step / close until told to stop."""
+    """A worker's loop: build its envs, then answer reset / step / close until told to stop.
+
+    SIGINT and SIGTERM (a Ctrl-C or a scheduler reaches the whole process
+    group) are ignored: the parent stops the run at a chunk boundary and
+    closes its workers; a parent that dies ends them through EOF.
+    """
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     try:
         group = LocalEnvs([ctor(*args) for ctor, args in recipes])
         conn.send(("ok", group.num_envs))
