@@ -3,7 +3,7 @@ itself back through another.
 
 * Importing each core module (``__main__`` entry points aside) in a fresh interpreter leaves no host-side
   module (``foda_jax.runner``, ``foda_jax.cli``, ``foda_jax.flags``,
-  ``foda_jax.compare``) in ``sys.modules``.
+  ``foda_jax.flag_types``, ``foda_jax.compare``) in ``sys.modules``.
 * Statically (the ``import`` statements of every ``foda_jax`` source file,
   those inside functions included), the module graph has no cycle and no core
   module names a host-side one.
@@ -21,7 +21,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PACKAGE = os.path.join(ROOT, "foda_jax")
 CORE = ("foda_jax.config", "foda_jax.networks", "foda_jax.sac", "foda_jax.weighting", "foda_jax.replay",
         "foda_jax.agent", "foda_jax.train", "foda_jax.envs")
-HOST_SIDE = ("foda_jax.runner", "foda_jax.cli", "foda_jax.flags", "foda_jax.compare")
+HOST_SIDE = ("foda_jax.runner", "foda_jax.cli", "foda_jax.flags", "foda_jax.flag_types", "foda_jax.compare")
 
 
 def _under(name: str, prefixes) -> bool:
