@@ -314,6 +314,16 @@ def test_file_size_limit_during_a_save(runs, tmp_path):
     assert_same_run(d, ref)
 
 
+def test_file_size_limit_outside_a_save(tmp_path):
+    """run_info.json cannot be written: one line, exit 4, no half-written file left behind."""
+    d = tmp_path / "run"
+    cache = shutil.copytree(ENV["JAX_COMPILATION_CACHE_DIR"], tmp_path / "xla")
+    rc, _, err = cli(*BASE, "--steps", STEPS, "--run-dir", d, "--compile-cache", cache,
+                     preexec=_file_size_limit(1_000))
+    one_line(err, rc, 4, "file too large")
+    assert os.listdir(d) == [], os.listdir(d)
+
+
 def test_address_space_limit_is_refused_before_allocating(tmp_path):
     """Buffers that fit physical RAM but not ``ulimit -v`` (with a save's host copy) are refused up front."""
     limit = 4 << 30
