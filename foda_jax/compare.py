@@ -35,7 +35,7 @@ from typing import Dict, List, Optional, Sequence
 
 import jax
 
-from foda_jax import flags
+from foda_jax import flag_types, flags
 from foda_jax.agent import build
 from foda_jax.config import Config, ConfigError
 from foda_jax.runner import checkpoint, compile_cache, logs, sharding
@@ -85,8 +85,8 @@ def add_compare_flags(p: argparse.ArgumentParser) -> None:
 
 def parser() -> argparse.ArgumentParser:
     """Argument parser of ``python -m experiments.compare``."""
-    p = argparse.ArgumentParser(prog="python -m experiments.compare", description=__doc__,
-                                formatter_class=flags.HelpFormatter)
+    p = flag_types.OneLineParser(prog="python -m experiments.compare", description=__doc__,
+                                 formatter_class=flags.HelpFormatter)
     p.add_argument("--suite", choices=sorted(SUITES), default="builtin", help="task suite")
     p.add_argument("--measure-cost", action="store_true",
                    help="only time each method alone vs the shared program (first task) and exit")
