@@ -141,10 +141,10 @@ def leaf_checksums(tree) -> Dict[str, int]:
 
 
 def metrics_length(run_dir: str) -> Dict[str, int]:
-    """Bytes and data rows of ``RUN_DIR/metrics.csv`` (0 if absent)."""
+    """Bytes, data rows and CRC32 of ``RUN_DIR/metrics.csv`` (those of an empty file if absent)."""
     path = os.path.join(run_dir, METRICS)
     if not os.path.exists(path):
-        return {"bytes": 0, "rows": 0}
+        return {"bytes": 0, "rows": 0, "crc32": zlib.crc32(b"")}
     with open(path, "rb") as f:
         data = f.read()
     return {"bytes": len(data), "rows": max(0, data.count(b"\n") - 1), "crc32": zlib.crc32(data)}
@@ -372,7 +372,8 @@ def _first_line(e: BaseException) -> str:
 
 # --- preparing a run directory for a resume ----------------------------------
 def check_metrics(run_dir: str, meta: dict) -> None:
-    """Refuse a resume whose metrics.csv is shorter than when the checkpoint was taken."""
+    """Refuse a resume whose metrics.csv is shorter than when the checkpoint was taken, or whose
+    first bytes (the rows the checkpoint vouches for) changed since."""
     want = int(meta["metrics"]["bytes"])
     path = os.path.join(run_dir, METRICS)
     have = metrics_length(run_dir)["bytes"]

@@ -74,7 +74,7 @@ def _serve(conn, recipes: Sequence[Recipe]) -> None:
                 conn.send(("ok", None))
                 return
             conn.send(("ok", group.reset() if cmd == "reset" else group.step(data)))
-    except (EOFError, KeyboardInterrupt):  # the parent went away, or Ctrl-C reached the whole group
+    except EOFError:  # the parent went away
         return
     except Exception as e:  # noqa: BLE001 - sent back to the parent, which raises it
         conn.send(("error", f"{type(e).__name__}: {e}"))
