@@ -37,7 +37,7 @@ def test_remove_unfinished_saves(tmp_path):
     (tmp_path / "200").mkdir()
     (tmp_path / "400.orbax-checkpoint-tmp-7").mkdir()
     (tmp_path / "400.orbax-checkpoint-tmp-7" / "f").write_text("x")
-    assert failures.remove_unfinished_saves(str(tmp_path)) == ["400.orbax-checkpoint-tmp-7"]
+    assert failures.remove_unfinished_saves(str(tmp_path), settle_s=0.1) == ["400.orbax-checkpoint-tmp-7"]
     assert os.listdir(tmp_path) == ["200"]
 
 

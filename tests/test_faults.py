@@ -307,7 +307,9 @@ def test_file_size_limit_during_a_save(runs, tmp_path):
     rc, _, err = cli("--resume", d, "--steps", STEPS, "--no-progress", "--compile-cache", cache,
                      preexec=_file_size_limit(20_000))
     one_line(err, rc, 4, f"checkpoint {STEPS}", "file too large")
-    assert snapshot(d / "checkpoints") == kept, "a failed save left or changed files in checkpoints/"
+    after = snapshot(d / "checkpoints")
+    assert after == kept, ("a failed save left or changed files in checkpoints/",
+                           sorted(set(after) ^ set(kept)), [k for k in kept if after.get(k) != kept[k]])
     assert not (d / "writer.lock").exists()
     rc, _, err = cli("--resume", d, "--steps", STEPS, "--no-progress")
     assert rc == 0, err[-3000:]

@@ -13,6 +13,7 @@ import os
 import re
 import shutil
 import sys
+import time
 from typing import Optional, Tuple
 
 EXIT_WRITE = 4  # could not write: disk full, file-size limit, quota, read-only or failing disk
@@ -89,16 +90,27 @@ def background_errors_hidden():
     sys.unraisablehook = before
 
 
-def remove_unfinished_saves(checkpoint_dir: str) -> list:
+def remove_unfinished_saves(checkpoint_dir: str, settle_s: float = 0.5, timeout_s: float = 10.0) -> list:
     """Delete orbax's temporary ``<step>.orbax-checkpoint-tmp*`` directories (a failed save's
-    leftovers; never a finished checkpoint); returns the names removed."""
-    try:
-        names = [n for n in os.listdir(checkpoint_dir) if _TMP_MARK in n]
-    except OSError:
-        return []
-    for n in names:
-        shutil.rmtree(os.path.join(checkpoint_dir, n), ignore_errors=True)
-    return names
+    leftovers; never a finished checkpoint); returns the names removed.
+
+    The writer threads of a failed save may still create files for a moment,
+    so this repeats until no temporary directory has appeared for ``settle_s``
+    (at most ``timeout_s``).
+    """
+    removed, deadline, quiet_since = set(), time.time() + timeout_s, time.time()
+    while time.time() < deadline and time.time() - quiet_since < settle_s:
+        try:
+            names = [n for n in os.listdir(checkpoint_dir) if _TMP_MARK in n]
+        except OSError:
+            break
+        for n in names:
+            shutil.rmtree(os.path.join(checkpoint_dir, n), ignore_errors=True)
+        if names:
+            removed.update(names)
+            quiet_since = time.time()
+        time.sleep(0.05)
+    return sorted(removed)
 
 
 def _chain(e: BaseException):
