@@ -39,7 +39,7 @@ def parser() -> argparse.ArgumentParser:
     """The CLI's argument parser (``--help`` documents every flag)."""
     p = flag_types.OneLineParser(prog="python -m foda_jax.train", description=__doc__,
                                  formatter_class=flags.HelpFormatter)
-    p.add_argument("--env", default="pendulum", help="task name (docs/environments.md)")
+    p.add_argument("--env", default="pendulum", type=flags.task_name, help="task name: " + flags.TASK_NAME_HELP)
     flags.add_run_flags(p, method_default="foda", steps_default="20000 on builtin tasks, 1M otherwise",
                         run_dir_default="runs/<env>-<method>-<time>")
     p.add_argument("--resume", default=None, metavar="RUN_DIR",
@@ -137,7 +137,7 @@ def _plan_fresh(args, like: Optional[Config] = None, existing_ok: bool = False) 
     agent = build(cfg)  # builds the env: once per run
     check_memory(cfg, len(host) // len(devs), agent.spec)
     options = {"eval_every": flags.eval_every(args, cfg), "checkpoint_every": flags.checkpoint_every(args, cfg),
-               "keep": args.keep}
+               "keep": args.keep, "keep_policies": args.keep_policies}
     return {"cfg": cfg, "methods": methods, "run_spec": sharding.host_spec(every_run, host), "devices": devs,
             "run_dir": run_dir, "agent": agent, "options": options}
 
@@ -203,16 +203,19 @@ def _train(run_spec, agent, run_dir: str, options: dict, args, ckpt, held, state
     checkpoint (:mod:`foda_jax.runner.preempt`); a second one exits at once,
     releasing ``held`` (the run directory's lock).
     """
-    from foda_jax.runner import loop
+    from foda_jax.runner import loop, runinfo, tracking
 
     run = functools.partial(loop.run, devices=args.devices)
     if flags.is_host_task(run_spec.cfg.env):  # MetaWorld steps on the host CPU: same learning step
         from foda_jax.runner import host_loop
         run = functools.partial(host_loop.run, workers=args.host_workers, devices=args.devices)
     try:
+        tracker = tracking.open_tracker(args.track, run_dir, run_spec.labels, runinfo.config_dict(run_spec.cfg),
+                                        args.wandb_project, args.wandb_entity)
         with preempt.StopOnSignal(on_second=held.release, save_after_s=args.save_on_stop_after) as stop:
             out = run(run_spec, run_dir, eval_every=options["eval_every"], progress=not args.no_progress,
-                      ckpt=ckpt, state=state, agent=agent, stop=stop)
+                      ckpt=ckpt, state=state, agent=agent, keep_policies=options["keep_policies"],
+                      tracker=tracker, stop=stop)
     finally:
         ckpt.close()
     steady = out.get("steady_env_steps_per_s")
@@ -370,9 +373,9 @@ def resumed_config(meta: dict, saved: Config, given: dict) -> Config:
 
 
 def resumed_options(meta: dict, given: dict) -> dict:
-    """eval_every, checkpoint_every and keep of a resumed run: given, else the saved ones."""
+    """eval_every, checkpoint_every, keep and keep_policies of a resumed run: given, else the saved ones."""
     saved = dict(meta.get("options") or {})
     cfg = meta["config"]
     defaults = {"eval_every": flags.default_eval_every(cfg["chunk_steps"], cfg["total_steps"]),
-                "checkpoint_every": flags.CHECKPOINT_CHUNKS * cfg["chunk_steps"], "keep": 3}
+                "checkpoint_every": flags.CHECKPOINT_CHUNKS * cfg["chunk_steps"], "keep": 3, "keep_policies": 3}
     return {k: given[k] if k in given else saved.get(k, defaults[k]) for k in defaults}
