@@ -111,8 +111,11 @@ def test_actor_is_the_checkpoints(run_dir):
 
 
 def test_a_damaged_actor_checksum_is_refused(run_dir, tmp_path):
-    """The actor read alone is checked against the checkpoint's CRC32s (here: a recorded one altered)."""
+    """The actor read alone is checked against the checkpoint's CRC32s (here: a recorded one altered,
+    and the metadata's own SHA-256 recomputed so that only the leaf's CRC disagrees)."""
     import shutil
+
+    from foda_jax.runner import integrity
 
     d = tmp_path / "copy"
     shutil.copytree(run_dir, d)
@@ -120,7 +123,7 @@ def test_a_damaged_actor_checksum_is_refused(run_dir, tmp_path):
     meta = json.loads(path.read_text())
     leaf = next(k for k in meta["checksums"] if k.startswith(".actor.params"))
     meta["checksums"][leaf] ^= 1
-    path.write_text(json.dumps(meta))
+    path.write_text(json.dumps(integrity.seal(meta)))
     with pytest.raises(checkpoint.CheckpointError, match=r"checkpoint 400 .* is corrupt: \.actor\.params.* fails"):
         load_policy(d, run=0, source="checkpoint")
     assert load_policy(d, run=0, step=200).env_step == 200  # the earlier checkpoint still loads
