@@ -7,6 +7,7 @@ selected by the traced coefficients of :class:`foda_jax.config.Hyper`:
     sac    w = 1
     lfiw   w = omega
     foda   w = omega * f,   f = max(0, 1 + eta * Delta)   (or the code's form)
+    foda-lr w = omega * f_lr, f_lr = max(0, 1 + L), L the prefix log-ratio
     remert w = omega * tau_temporal
     remern w = omega * e_err
     per    w = importance correction of prioritized sampling
@@ -130,6 +131,27 @@ def per_weight(prob: Array, buffer_size: Array, beta: Array) -> Array:
     """Importance correction (size * P(i))^-beta, normalised by its batch max, [N]."""
     w = (buffer_size * prob) ** (-beta)
     return w / jnp.max(w)
+
+
+# --- foda-lr ---------------------------------------------------------------
+def logratio_factor(prefix: Array) -> Array:
+    """foda-lr's factor f = max(0, 1 + L) of prefix log-ratios L [N] (foda_jax.logratio), [N].
+
+    1 + L is the first-order term of the per-decision importance weight
+    prod_{j<=t} pi_new(a_j|s_j) / pi_old(a_j|s_j) of the sample's episode
+    prefix; L = 0 (no policy change, or a slot written since the last
+    refresh) gives f = 1 exactly.
+    """
+    return jnp.maximum(0.0, 1.0 + prefix)
+
+
+def logratio_stats(f: Array, prefix: Array, t: Array) -> dict:
+    """:func:`factor_stats` of foda-lr's f [N], L [N] and step t [N], named ``lr_*``:
+    lr_f_q10/median/q90, lr_f_below1, lr_L_neg (fraction L < 0), lr_f_t_corr;
+    and lr_L_absmean, the batch mean of |L|."""
+    out = {"lr_" + k.replace("delta_neg", "L_neg"): v for k, v in factor_stats(f, prefix, t).items()}
+    out["lr_L_absmean"] = jnp.mean(jnp.abs(prefix))
+    return out
 
 
 # --- combination ---------------------------------------------------------

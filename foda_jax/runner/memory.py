@@ -30,7 +30,7 @@ def check_memory(cfg: Config, num_runs: int, env_spec: EnvSpec) -> int:
     """
     import jax
 
-    per_run = replay.nbytes(example_transition(env_spec), cfg.buffer_size)
+    per_run = replay.nbytes(example_transition(env_spec), cfg.buffer_size, "logratio" in cfg.active_learners)
     cpu = jax.default_backend() == "cpu"
     need = per_run * num_runs * (2 if cpu else 1)
     have, where = available(cpu)
