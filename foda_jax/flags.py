@@ -108,9 +108,9 @@ def add_run_flags(p: argparse.ArgumentParser, method_default: str, steps_default
       help="FoDA eta0, a comma list sweeps it in one program (default: 10; 7.5 with --foda-norm=code)")
     a("--lfiw-temp", type=types.positive_list, default=[5.0], help="LFIW temperature T, a comma list sweeps it")
     a("--foda-norm", choices=["paper", "code"], default="paper", help="FoDA eta normalisation")
-    a("--lr-refresh-steps", type=int, default=Config.lr_refresh_steps,
+    a("--lr-refresh-steps", type=types.integer, default=Config.lr_refresh_steps,
       help="foda-lr: env steps between refreshes of the buffer's prefix log-ratio (docs/methods.md)")
-    a("--lr-gap-steps", type=int, default=Config.lr_gap_steps,
+    a("--lr-gap-steps", type=types.integer, default=Config.lr_gap_steps,
       help="foda-lr: env steps between the pi_old snapshot and the refresh (the policy change measured)")
     a("--backend", default="mjx", help="Brax backend (mjx, generalized, positional, spring)")
     a("--flat-adam", action=argparse.BooleanOptionalAction, default=None,
