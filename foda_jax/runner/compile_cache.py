@@ -38,10 +38,10 @@ def enable(path: Optional[str]) -> Optional[str]:
     except OSError as e:
         raise ValueError(f"--compile-cache {path}: cannot create it ({e.strerror})") from None
     jax.config.update("jax_compilation_cache_dir", path)
-    # An entry that cannot be written (disk full, file-size limit) or read back (JAX writes entries in
-    # place, so a process killed mid-write, or a copy taken meanwhile, leaves a truncated one) costs
-    # one compile, after which the entry is written again; the run reports failures to write its own
-    # files itself, so JAX's multi-line warnings are left out.
+    # An entry that cannot be written (disk full, file-size limit) or read back (a failed or
+    # interrupted write can leave it truncated) costs one compile, after which the entry is written
+    # again; the run reports failures to write its own files itself, so JAX's multi-line warnings
+    # are left out.
     warnings.filterwarnings("ignore", message="Error writing persistent compilation cache entry")
     warnings.filterwarnings("ignore", message="Error reading persistent compilation cache entry")
     return path
