@@ -184,7 +184,7 @@ def _chunk(progs: Programs, runs: HostRuns, state, actions, iters: int):
 def run(run_spec: RunSpec, run_dir: str, eval_every: int = 5_000, progress: bool = True,
         ckpt=None, state=None, log=print, env_factory: Optional[EnvFactory] = None,
         eval_env_factory: Optional[EnvFactory] = None, workers: Optional[int] = None,
-        devices=None, agent=None, keep_policies: int = 3, tracker=None) -> Dict[str, object]:
+        devices=None, agent=None, keep_policies: int = 3, tracker=None, stop=None) -> Dict[str, object]:
     """Train every run of ``run_spec`` on host envs; same contract as :func:`foda_jax.runner.loop.run`.
 
     ``env_factory(r, label, num_envs, episode_length)`` builds run r's host
@@ -195,7 +195,7 @@ def run(run_spec: RunSpec, run_dir: str, eval_every: int = 5_000, progress: bool
     CPU count; 0: in this process; the numbers are the same). ``devices``
     (None = all, or an int): the learner's run axis is split over that many
     local devices. ``agent``: the built agent (None: built here).
-    ``keep_policies`` and ``tracker`` as in the scan loop. Writes
+    ``keep_policies``, ``tracker`` and ``stop`` as in the scan loop. Writes
     ``metrics.csv`` (adds ``train_success`` / ``eval_success``),
     ``timing.csv`` (chunk, evaluation and save seconds per chunk), the
     TensorBoard events, the policy exports and ``summary.json``; a progress
@@ -224,6 +224,8 @@ def run(run_spec: RunSpec, run_dir: str, eval_every: int = 5_000, progress: bool
         log = bar.write
     try:
         while it < total:
+            if stop is not None:
+                stop.check(ckpt, it * cfg.num_envs, state)
             n = logs.chunk_length(it, chunk, total)
             t1 = time.time()
             state, actions, summary = _chunk(progs, runs, state, actions, n)

@@ -15,7 +15,6 @@ log alike.
 from __future__ import annotations
 
 import csv
-import json
 import os
 import sys
 import warnings
@@ -26,7 +25,7 @@ import numpy as np
 
 from foda_jax import train
 from foda_jax.config import Config
-from foda_jax.runner import names
+from foda_jax.runner import atomic, names
 from foda_jax.runner.runinfo import config_dict
 from foda_jax.runner.tensorboard import RunWriters
 
@@ -307,8 +306,7 @@ def write_summary(run_dir: str, run_labels, evals: Optional[np.ndarray], wall_s:
     """
     summary = {"final_eval": [float(x) for x in evals] if evals is not None else None, "wall_s": wall_s,
                "env_steps_per_s": env_steps / max(wall_s, 1e-9), "steady_env_steps_per_s": steady}
-    with open(os.path.join(run_dir, "summary.json"), "w") as f:
-        json.dump({"labels": run_labels, **summary}, f, indent=1, default=str)
+    atomic.write_json(os.path.join(run_dir, "summary.json"), {"labels": run_labels, **summary})
     return summary
 
 

@@ -50,7 +50,7 @@ def run_phase(cfg: Config, it: int, n: int, chunk_iters: int) -> str:
 
 def run(run_spec: RunSpec, run_dir: str, eval_every: int = 5_000, progress: bool = True,
         ckpt=None, state=None, log=print, devices=None, agent: Optional[Agent] = None,
-        keep_policies: int = 3, tracker=None) -> Dict[str, object]:
+        keep_policies: int = 3, tracker=None, stop=None) -> Dict[str, object]:
     """Train every run of ``run_spec`` to cfg.total_steps env steps per run.
 
     Chunks end on multiples of ``cfg.chunk_steps`` (and at the end), so a
@@ -67,6 +67,9 @@ def run(run_spec: RunSpec, run_dir: str, eval_every: int = 5_000, progress: bool
     ``keep_policies``: policy exports kept per run besides its best (0:
     none; :mod:`foda_jax.runner.policy_export`); ``tracker``: a
     :class:`foda_jax.runner.tracking.WandbTracker` (closed at the end) or None.
+    ``stop`` (a :class:`foda_jax.runner.preempt.StopOnSignal` or None) is
+    checked before every chunk: after SIGTERM/SIGINT the loop saves and
+    raises :class:`foda_jax.runner.preempt.Stopped`.
     """
     cfg = run_spec.cfg
     mesh = sharding.run_mesh(sharding.resolve_devices(devices, run_spec.num_runs))
@@ -88,6 +91,8 @@ def run(run_spec: RunSpec, run_dir: str, eval_every: int = 5_000, progress: bool
         loop.log = bar.write
     try:
         while loop.it < total:
+            if stop is not None:
+                stop.check(ckpt, loop.it * cfg.num_envs, state)
             state = loop.step(state, total, logger, ckpt)
             logs.advance(bar, loop.last_n * cfg.num_envs, loop.rate())
     finally:

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import signal
 from typing import Any, Callable, List, Optional, Sequence, Tuple
 
 import numpy as np
@@ -58,7 +59,14 @@ class LocalEnvs:
 
 
 def _serve(conn, recipes: Sequence[Recipe]) -> None:
-    """A worker's loop: build its envs, then answer reset / step / close until told to stop."""
+    """A worker's loop: build its envs, then answer reset / step / close until told to stop.
+
+    SIGINT and SIGTERM (a Ctrl-C or a scheduler reaches the whole process
+    group) are ignored: the parent stops the run at a chunk boundary and
+    closes its workers; a parent that dies ends them through EOF.
+    """
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     try:
         group = LocalEnvs([ctor(*args) for ctor, args in recipes])
         conn.send(("ok", group.num_envs))
@@ -69,7 +77,7 @@ def _serve(conn, recipes: Sequence[Recipe]) -> None:
                 conn.send(("ok", None))
                 return
             conn.send(("ok", group.reset() if cmd == "reset" else group.step(data)))
-    except (EOFError, KeyboardInterrupt):  # the parent went away, or Ctrl-C reached the whole group
+    except EOFError:  # the parent went away
         return
     except Exception as e:  # noqa: BLE001 - sent back to the parent, which raises it
         conn.send(("error", f"{type(e).__name__}: {e}"))
