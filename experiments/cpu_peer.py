@@ -1,0 +1,106 @@
+"""Our SAC, our FoDA and Brax's SAC on Brax ``inverted_pendulum`` (MJX) in one process.
+
+``python -m experiments.cpu_peer [--rounds R] [--iters N] [--methods sac,foda] [--no-peer]``
+
+The settings of the CPU comparison in docs/performance.md: 16 envs, one
+gradient update per env step (16 per iteration of all envs), batch 256,
+256x256 networks, a 200,000-transition buffer. Ours: the scan loop's
+learning-phase chunk (``Programs.chunk_of(n, "learning")``, one run, vmapped
+as in training) of ``--iters`` iterations, after one warm-up-only chunk;
+each method's chunk is compiled once, then the methods' chunks are called in
+turn ``--rounds`` times (interleaved, so a load change on a shared machine
+hits every method alike) and the median and the range of env-steps/s are
+printed. Brax: ``brax.training.agents.sac.train`` with the bench's
+single-device shim (``experiments.bench.bench_peer``), run between the first
+and second halves of our rounds; its per-epoch ``training/sps`` after the
+first (compiling) epoch.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import statistics
+import time
+from typing import Dict, List
+
+import jax
+
+from experiments import bench
+from foda_jax.agent import build
+from foda_jax.config import Config, hyper_for
+from foda_jax.runner.programs import Programs
+from foda_jax.runner.spec import stack_hypers
+
+ENV, NUM_ENVS, BATCH, BUFFER, HIDDEN = "inverted_pendulum", 16, 256, 200_000, (256, 256)
+
+
+def our_chunk(method: str, iters: int, spec=None):
+    """(learning chunk, state after the warm-up chunk, spec) for ``method`` at the comparison's settings."""
+    cfg = Config(env=ENV, method=method, num_envs=NUM_ENVS, updates_per_step=1.0, warmup_steps=NUM_ENVS * iters,
+                 batch_size=BATCH, buffer_size=BUFFER, hidden=HIDDEN, chunk_steps=NUM_ENVS * iters)
+    agent = build(cfg, spec)
+    progs = Programs(agent, iters, eval_episodes=1)
+    state = progs.init(jax.random.PRNGKey(0)[None], stack_hypers([hyper_for(method)]))
+    state = jax.block_until_ready(progs.chunk_of(iters, "warmup")(state))[0]
+    chunk = progs.chunk_of(iters, "learning")
+    state = jax.block_until_ready(chunk(state))[0]  # compiles
+    return chunk, state, agent.spec
+
+
+def time_ours(progs: Dict[str, list], iters: int, rounds: int, rates: Dict[str, List[float]]) -> None:
+    """``rounds`` interleaved timed calls of every method's chunk; env-steps/s appended to ``rates``."""
+    for _ in range(rounds):
+        for m, entry in progs.items():
+            t0 = time.perf_counter()
+            entry[1] = jax.block_until_ready(entry[0](entry[1]))[0]
+            rates[m].append(iters * NUM_ENVS / (time.perf_counter() - t0))
+
+
+def peer_rates(epochs: int, steps_per_epoch: int) -> List[float]:
+    """Brax SAC's env-steps/s of each timed epoch at the comparison's settings."""
+    sz = dataclasses.replace(bench.FULL, peer_env=ENV, peer_envs=NUM_ENVS, peer_steps_per_epoch=steps_per_epoch,
+                             peer_epochs=epochs + 1, batch=BATCH, buffer=BUFFER, e2e_hidden=HIDDEN)
+    row = bench.bench_peer(sz, epochs)
+    per_epoch = steps_per_epoch * NUM_ENVS
+    return [per_epoch / t for t in row["times_s"]]
+
+
+def line(name: str, xs: List[float]) -> str:
+    """'name: median (min-max, n calls)'."""
+    return f"{name:10s} {statistics.median(xs):7.1f} env-steps/s  (range {min(xs):.1f}-{max(xs):.1f}, {len(xs)} calls)"
+
+
+def main(argv=None) -> int:
+    """Print the three env-steps/s (median and range) of one run."""
+    p = argparse.ArgumentParser(prog="python -m experiments.cpu_peer", description=__doc__.split("\n")[0])
+    p.add_argument("--rounds", type=int, default=6, help="timed calls of each of our chunks (interleaved)")
+    p.add_argument("--iters", type=int, default=32, help="iterations (16 env steps, 16 updates) per chunk")
+    p.add_argument("--methods", default="sac,foda", help="our methods, comma separated")
+    p.add_argument("--peer-epochs", type=int, default=4, help="Brax's timed epochs (one more compiles)")
+    p.add_argument("--peer-steps", type=int, default=32, help="Brax training steps (16 env steps each) per epoch")
+    p.add_argument("--no-peer", action="store_true", help="skip Brax")
+    args = p.parse_args(argv)
+    if args.rounds < 1 or args.iters < 1 or args.peer_epochs < 1 or args.peer_steps < 1:
+        p.error("--rounds, --iters, --peer-epochs and --peer-steps must be >= 1")
+    methods = [m for m in args.methods.split(",") if m]
+    progs, spec = {}, None
+    for m in methods:
+        chunk, state, spec = our_chunk(m, args.iters, spec)
+        progs[m] = [chunk, state]
+    rates = {m: [] for m in methods}
+    time_ours(progs, args.iters, (args.rounds + 1) // 2, rates)
+    peer = [] if args.no_peer else peer_rates(args.peer_epochs, args.peer_steps)
+    time_ours(progs, args.iters, args.rounds // 2, rates)
+    print(f"{jax.devices()[0].device_kind}; {ENV} (mjx), {NUM_ENVS} envs, 1 update per env step, "
+          f"batch {BATCH}, {'x'.join(map(str, HIDDEN))}, buffer {BUFFER}")
+    for m in methods:
+        print(line(f"ours {m}", rates[m]))
+    if peer:
+        print(line("brax sac", peer))
+        for m in methods:
+            print(f"ours {m} / brax sac = {statistics.median(rates[m]) / statistics.median(peer):.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
