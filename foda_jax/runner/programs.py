@@ -19,6 +19,21 @@ from foda_jax.agent import Agent
 from foda_jax.runner import sharding
 
 
+def over_runs(batched: Callable, single: Callable) -> Callable:
+    """``fn(tree [R, ...])``: ``batched`` (the run-vmapped program) when R > 1, ``single`` (the
+    same program of one run, no vmap) on the squeezed tree when R == 1 (R is static when traced).
+
+    The results are the same; a vmap over one run costs time on a CPU (its batched dots and
+    slices: 8 % of SAC's chunk on the 2-core CPU, docs/performance.md).
+    """
+    def fn(tree):
+        if jax.tree_util.tree_leaves(tree)[0].shape[0] != 1:
+            return batched(tree)
+        out = single(jax.tree_util.tree_map(lambda x: x[0], tree))
+        return jax.tree_util.tree_map(lambda x: x[None], out)
+    return fn
+
+
 class Programs:
     """The programs of ``agent``, each compiled on first use.
 
@@ -69,7 +84,8 @@ class Programs:
         if (n, phase) not in self._chunks:
             # each device vmaps over its own runs, so the "did any episode end" reduction over
             # train.RUN_AXIS stays on the device: resets are computed only when a local run needs one
-            fn = jax.vmap(train.make_chunk(self.agent, n, train.RUN_AXIS, phase), axis_name=train.RUN_AXIS)
+            fn = over_runs(jax.vmap(train.make_chunk(self.agent, n, train.RUN_AXIS, phase), axis_name=train.RUN_AXIS),
+                           train.make_chunk(self.agent, n, None, phase))
             self._chunks[n, phase] = self._jit(fn, donate=True, local=True)
         return self._chunks[n, phase]
 
