@@ -431,10 +431,11 @@ def e2e_plan(sz: Sizes, method: str = "sac", variant: str = "") -> List[Dict[str
     envs; the same as the first at one env, so not repeated). The peer's
     setting also gets a ``steady`` row (the plain chunk compiled without the
     warm-up test, ``train.make_chunk``'s "learning" phase, which the scan
-    loop runs when warm-up ends at a chunk boundary) and an ``unbatched``
-    row: the same chunk compiled without the run vmap (one run), which
-    prices the vmap over a run axis of size 1. Run order: the peer's
-    setting plain, steady, unbatched, then the rest.
+    loop runs when warm-up ends at a chunk boundary) and a ``run-vmap``
+    row: the same chunk compiled through the run vmap (as a program of many
+    runs is; the scan loop runs one run without it), which prices the vmap
+    over a run axis of size 1. Run order: the peer's setting plain, steady,
+    run-vmap, then the rest.
     """
     plan = []
     for env in sz.envs:
@@ -443,18 +444,18 @@ def e2e_plan(sz: Sizes, method: str = "sac", variant: str = "") -> List[Dict[str
             plan.append(plain)
             if env == sz.peer_env and n == sz.peer_envs:
                 plan.append(dict(plain, steady=True))  # no warm-up test compiled
-                plan.append(dict(plain, unbatched=True))  # the same chunk without the run vmap
+                plan.append(dict(plain, vmapped=True))  # the same chunk through the run vmap
             if n > 1:
                 plan.append(dict(env=env, num_envs=n, ratio=f"1/{n}", ups=1.0 / n, method=method, variant=variant))
     return sorted(plan, key=lambda p: (_e2e_tier(p, sz), sz.envs.index(p["env"]), p["num_envs"]))
 
 
 def _e2e_tier(p: Dict[str, Any], sz: Sizes) -> int:
-    """Run order of an e2e row: 0 = the peer comparison's, then its steady and unbatched
+    """Run order of an e2e row: 0 = the peer comparison's, then its steady and run-vmap
     rows (1, 2), then many envs at the low ratio, ..."""
     n, one = p["num_envs"], p["ratio"] == "1"
     if p["env"] == sz.peer_env and n == sz.peer_envs and one:
-        return 2 if p.get("unbatched") else int(bool(p.get("steady")))
+        return 2 if p.get("vmapped") else int(bool(p.get("steady")))
     big, small = max(sz.e2e_counts), min(sz.e2e_counts)
     if n == big and not one:
         return 6
@@ -486,21 +487,18 @@ def e2e_name(p: Dict[str, Any]) -> str:
     """The row name of an e2e plan entry, e.g. ``humanoid n=16 ups=1 steady``."""
     return (f"{p['env']} n={p['num_envs']} ups={p['ratio']}" + (" steady" if p.get("steady") else "")
             + (f" {p['variant']}" if p.get("variant") else "")
-            + (" unbatched" if p.get("unbatched") else ""))
+            + (" run-vmap" if p.get("vmapped") else ""))
 
 
-def unbatched_chunk(agent: Agent, iters: int) -> Callable:
-    """The scan loop's chunk for one run compiled without the run vmap.
+def vmapped_chunk(agent: Agent, iters: int) -> Callable:
+    """The scan loop's chunk for one run compiled through the run vmap (as a program of many
+    runs is; ``Programs`` runs a single run without it).
 
     Takes and returns the scan loop's run-stacked state (leading axis of 1), so
     it times against ``Programs.chunk`` on the same state; donated.
     """
-    inner = train.make_chunk(agent, iters, None)
-
-    def chunk(st):
-        st, ms = inner(jax.tree_util.tree_map(lambda x: x[0], st))
-        return jax.tree_util.tree_map(lambda x: x[None], (st, ms))
-    return jax.jit(chunk, donate_argnums=0)
+    fn = jax.vmap(train.make_chunk(agent, iters, train.RUN_AXIS), axis_name=train.RUN_AXIS)
+    return jax.jit(fn, donate_argnums=0)
 
 
 def bench_e2e(p: Dict[str, Any], sz: Sizes, repeats: int, specs: SpecCache) -> Dict[str, Any]:
@@ -514,7 +512,7 @@ def bench_e2e(p: Dict[str, Any], sz: Sizes, repeats: int, specs: SpecCache) -> D
     cfg, iters = e2e_config(p, sz)
     agent = build(cfg, specs.get(cfg.env))
     progs = Programs(agent, iters, eval_episodes=1)
-    chunk = (unbatched_chunk(agent, iters) if p.get("unbatched") else
+    chunk = (vmapped_chunk(agent, iters) if p.get("vmapped") else
              progs.chunk_of(iters, "learning") if p.get("steady") else progs.chunk)
     keys = jax.random.PRNGKey(0)[None]
     hypers = stack_hypers([hyper_for(cfg.method)])
@@ -535,7 +533,7 @@ def bench_e2e(p: Dict[str, Any], sz: Sizes, repeats: int, specs: SpecCache) -> D
     settings = dict(env=cfg.env, method=cfg.method, num_envs=cfg.num_envs, updates_per_step=p["ratio"],
                     updates_per_iter=cfg.updates_per_iter, hidden=_dims(cfg.hidden), batch=cfg.batch_size,
                     buffer=cfg.buffer_size, warmup_steps=cfg.warmup_steps, iters_per_chunk=iters,
-                    env_steps_per_chunk=steps, runs=1, run_vmap=not p.get("unbatched", False),
+                    env_steps_per_chunk=steps, runs=1, run_vmap=bool(p.get("vmapped", False)),
                     matmul_dtype=cfg.matmul_dtype, flat_adam=cfg.flat_adam,
                     chunk_phase="learning" if p.get("steady") else "any")
     name = e2e_name(p)
@@ -817,7 +815,7 @@ def compare_peer(rows: Sequence[Dict[str, Any]], sz: Sizes, method: str) -> Dict
     ours = [r for r in rows if r["section"] == "e2e" and r["status"].startswith("ok")
             and r["settings"]["env"] == sz.peer_env and r["settings"]["num_envs"] == sz.peer_envs
             and r["settings"]["updates_per_step"] == "1" and r["settings"]["method"] == method
-            and r["settings"].get("run_vmap", True)
+            and not r["settings"].get("run_vmap", False)
             and r["settings"].get("chunk_phase", "any") == "any"
             and r["settings"].get("matmul_dtype", "float32") == "float32" and not r["settings"].get("flat_adam")]
     peer = [r for r in rows if r["section"] == "peer" and r["status"].startswith("ok")]

@@ -154,8 +154,8 @@ print(jax.devices(), jax.devices()[0].device_kind)"
     ;;
   profile)
     step profile 190 $py -m experiments.profile_chunk --env humanoid --num-envs 16 --top 60 --out "$work/profile/res"
-    step profile_unbatched 190 $py -m experiments.profile_chunk --env humanoid --num-envs 16 --unbatched --top 60 \
-      --out "$work/profile_unbatched/res"
+    step profile_run_vmap 190 $py -m experiments.profile_chunk --env humanoid --num-envs 16 --run-vmap --top 60 \
+      --out "$work/profile_run_vmap/res"
     step profile_wide 170 $py -m experiments.profile_chunk --env cheetah-run --num-envs 1024 --ratio low \
       --out "$work/profile_wide/res"
     ;;

@@ -4,7 +4,7 @@
     python -m experiments.profile_chunk --env pendulum --num-envs 4 --quick --out OUT   # CPU check
 
 Builds the chunk of one ``experiments.bench`` e2e row (same Config, the
-scan loop's jitted, run-vmapped chunk; ``--unbatched`` for the chunk without the
+scan loop's jitted, run-vmapped chunk; ``--run-vmap`` for the chunk through the
 run vmap), runs it twice untimed, then traces ``--calls`` calls with
 ``jax.profiler`` (a Perfetto trace). It then sums the trace's complete events
 by name, per device/host thread, and writes the top kernels, their counts
@@ -45,7 +45,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--ratio", choices=["1", "low"], default="1",
                    help="1 update per env step, or one per iteration ('low')")
     p.add_argument("--method", choices=METHODS, default="sac", help="method of the run")
-    p.add_argument("--unbatched", action="store_true", help="the chunk without the run vmap")
+    p.add_argument("--run-vmap", action="store_true", help="the chunk through the run vmap (as many runs compile it)")
     p.add_argument("--calls", type=int, default=3, help="traced chunk calls")
     p.add_argument("--top", type=int, default=25, help="rows in the table")
     p.add_argument("--quick", action="store_true", help="tiny sizes (CPU check)")
@@ -58,12 +58,12 @@ def build_row(args) -> Dict[str, Any]:
     sz = bench.QUICK if args.quick else bench.FULL
     n = args.num_envs
     p = dict(env=args.env, num_envs=n, ratio="1" if args.ratio == "1" else f"1/{n}",
-             ups=1.0 if args.ratio == "1" else 1.0 / n, method=args.method, unbatched=args.unbatched)
+             ups=1.0 if args.ratio == "1" else 1.0 / n, method=args.method, vmapped=args.run_vmap)
     cfg, iters = bench.e2e_config(p, sz)
     agent = build(cfg)
     progs = Programs(agent, iters, eval_episodes=1)
     state = progs.init(jax.random.PRNGKey(0)[None], stack_hypers([hyper_for(cfg.method)]))
-    chunk = bench.unbatched_chunk(agent, iters) if args.unbatched else progs.chunk
+    chunk = bench.vmapped_chunk(agent, iters) if args.run_vmap else progs.chunk
     return dict(chunk=chunk, state=state, iters=iters, cfg=cfg, name=bench.e2e_name(p))
 
 

@@ -99,11 +99,11 @@ def test_e2e_plan_leads_with_peer_row_and_low_ratio_is_one_update_per_iteration(
     plan = bench.e2e_plan(bench.FULL)
     first = plan[0]
     assert (first["env"], first["num_envs"], first["ratio"]) == ("humanoid", 16, "1")
-    assert not first.get("unbatched") and not first.get("steady")
+    assert not first.get("vmapped") and not first.get("steady")
     # then the same setting without the warm-up test (as the scan loop runs it after warm-up),
-    # then without the run vmap
+    # then through the run vmap
     assert plan[1] == dict(first, steady=True) and bench.e2e_name(plan[1]) == "humanoid n=16 ups=1 steady"
-    assert plan[2] == dict(first, unbatched=True)
+    assert plan[2] == dict(first, vmapped=True) and bench.e2e_name(plan[2]).endswith(" run-vmap")
     assert len(plan) == 2 * (3 + 2) + 2  # 2 envs x (3 ratio-1 rows + 2 low-ratio rows; none at 1 env) + 2 variants
     for p in plan:
         cfg, iters = bench.e2e_config(p, bench.FULL)
@@ -128,7 +128,7 @@ def test_e2e_variant_rows_and_the_peer_ratio_reads_only_the_plain_row():
     def row(value, **settings):
         return dict(section="e2e", status="ok", name=str(settings), value=value, settings={**base, **settings})
     peer = dict(section="peer", status="ok", name="brax-sac", value=1000.0)
-    rows = [row(5000.0, matmul_dtype="bfloat16"), row(4000.0, run_vmap=False),
+    rows = [row(5000.0, matmul_dtype="bfloat16"), row(4000.0, run_vmap=True),
             row(3000.0, chunk_phase="learning"), row(1500.0, flat_adam=True), row(2000.0), peer]
     assert bench.compare_peer(rows, bench.FULL, "sac")["ratio"] == 2.0
     assert bench.compare_peer(rows[:4] + [peer], bench.FULL, "sac")["status"].startswith("not available")
@@ -137,8 +137,8 @@ def test_e2e_variant_rows_and_the_peer_ratio_reads_only_the_plain_row():
     assert e.value.code == 2
 
 
-def test_unbatched_chunk_matches_the_vmapped_chunk():
-    """The e2e ``unbatched`` row times the same computation as the scan loop's vmapped chunk."""
+def test_one_run_chunk_without_the_run_vmap_matches_the_vmapped_chunk():
+    """The scan loop's one-run chunk (no run vmap) computes what the ``run-vmap`` row's chunk does."""
     import jax
     import numpy as np
 
@@ -153,7 +153,7 @@ def test_unbatched_chunk_matches_the_vmapped_chunk():
     progs = Programs(ag, 8, eval_episodes=1)
     init = lambda: progs.init(jax.random.PRNGKey(3)[None], stack_hypers([hyper_for("sac")]))  # noqa: E731
     a, ma = progs.chunk(init())
-    b, mb = bench.unbatched_chunk(ag, 8)(init())
+    b, mb = bench.vmapped_chunk(ag, 8)(init())
     la, lb = jax.tree_util.tree_leaves((a, ma)), jax.tree_util.tree_leaves((b, mb))
     assert len(la) == len(lb)
     for x, y in zip(la, lb):
