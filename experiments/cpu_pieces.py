@@ -95,7 +95,7 @@ def our_learner(iters: int):
     def run(s):
         body = lambda s, _: (train.learn_many(agent, s, s.env.t, None, "learning")[0], None)  # noqa: E731
         return jax.lax.scan(body, s, None, length=iters)[0]
-    return jax.jit(run, donate_argnums=0), st
+    return jax.jit(run, donate_argnums=0), jax.tree_util.tree_map(lambda x: x.copy(), st)  # no shared buffers
 
 
 def env_steppers(iters: int, spec):
