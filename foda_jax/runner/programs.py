@@ -24,7 +24,7 @@ def over_runs(batched: Callable, single: Callable) -> Callable:
     same program of one run, no vmap) on the squeezed tree when R == 1 (R is static when traced).
 
     The results are the same; a vmap over one run costs time on a CPU (its batched dots and
-    slices: 8 % of SAC's chunk on the 2-core CPU, docs/performance.md).
+    slices: about 7 % of SAC's one-run chunk on the 2-core CPU, docs/performance.md).
     """
     def fn(tree):
         if jax.tree_util.tree_leaves(tree)[0].shape[0] != 1:
