@@ -13,7 +13,6 @@ The promises tested here are listed in docs/runs.md ("Faults").
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import resource
@@ -24,6 +23,7 @@ import sys
 import time
 
 import pytest
+from test_cli_errors import snapshot
 
 STEPS, HALF = 600, 400  # checkpoints every 200 env steps: the half run has 200 and 400
 # The configuration of tests/test_checkpoint.py: the same programs, compiled once (conftest's cache).
@@ -60,17 +60,6 @@ def one_line(err: str, rc: int, want_rc: int, *words: str) -> str:
     for w in words:
         assert w in lines[0], (w, lines[0])
     return lines[0]
-
-
-def snapshot(root) -> dict:
-    """relative path -> sha256 (None for a directory) of everything under ``root``."""
-    out = {}
-    for d, dirs, files in os.walk(root):
-        out.update({os.path.relpath(os.path.join(d, n), root): None for n in dirs})
-        for n in files:
-            with open(os.path.join(d, n), "rb") as f:
-                out[os.path.relpath(os.path.join(d, n), root)] = hashlib.sha256(f.read()).hexdigest()
-    return out
 
 
 def meta(run_dir, step: int) -> dict:

@@ -109,7 +109,7 @@ class RunWriters:
 
 
 def _write_hparams(writer, hparams: Dict[str, object]) -> None:
-    """The run's hparams session (HPARAMS tab; its metric is ``eval/eval_return``) in ``writer``'s events."""
+    """The run's hparams record (HPARAMS tab; its metric is ``eval/eval_return``) in ``writer``'s events."""
     from tensorboardX.summary import hparams as hparams_summary
 
     for summary in hparams_summary(hparams, {tag("eval_return"): 0.0}):
