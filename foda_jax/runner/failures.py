@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import logging
 import os
 import re
 import shutil
@@ -82,11 +83,16 @@ def classify(e: BaseException, doing: str) -> Optional[MachineError]:
 def background_errors_hidden():
     """Hide exceptions raised in background threads' callbacks (``sys.unraisablehook``) while the
     block runs, and for good if it fails. A failed orbax save makes its writer threads report the
-    same failure hundreds of times into a closed event loop; the process reports it once, then
-    exits."""
+    same failure hundreds of times into a closed event loop, and its abandoned asyncio tasks log
+    "Task exception was never retrieved" whenever they are garbage-collected; the process reports
+    the failure once, then exits, so on failure asyncio's log records are hidden for good too."""
     before = sys.unraisablehook
     sys.unraisablehook = lambda unraisable: None
-    yield  # on an exception the quiet hook stays
+    try:
+        yield
+    except BaseException:
+        logging.getLogger("asyncio").setLevel(logging.CRITICAL + 1)  # the quiet hook stays too
+        raise
     sys.unraisablehook = before
 
 
