@@ -7,6 +7,7 @@ benchmark runs here.
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 import tarfile
 
@@ -54,8 +55,8 @@ def test_list_names_every_stage_and_no_work_process_words(tmp_path):
     listed = [line.split()[0] for line in proc.stdout.splitlines()[1:] if line and not line.startswith(" ")]
     assert tuple(listed) == STAGES
     text = open(SCRIPT).read().lower()
-    for word in ("priority", "session", "device call", "ahead", "unroll"):
-        assert word not in text, word
+    for pattern in (r"priority", r"session", r"device\s+call", r"ahead", r"unroll"):
+        assert not re.search(pattern, text), pattern
 
 
 def test_unknown_stage_and_bad_steps_exit_2_with_a_message(tmp_path):
