@@ -37,7 +37,8 @@ ENV, NUM_ENVS, BATCH, BUFFER, HIDDEN = "inverted_pendulum", 16, 256, 200_000, (2
 def our_chunk(method: str, iters: int, spec=None):
     """(learning chunk, state after the warm-up chunk, spec) for ``method`` at the comparison's settings."""
     cfg = Config(env=ENV, method=method, num_envs=NUM_ENVS, updates_per_step=1.0, warmup_steps=NUM_ENVS * iters,
-                 batch_size=BATCH, buffer_size=BUFFER, hidden=HIDDEN, chunk_steps=NUM_ENVS * iters)
+                 batch_size=BATCH, buffer_size=BUFFER, hidden=HIDDEN, chunk_steps=NUM_ENVS * iters,
+                 critics_apart=None)  # as the CLI: decided by the backend
     agent = build(cfg, spec)
     progs = Programs(agent, iters, eval_episodes=1)
     state = progs.init(jax.random.PRNGKey(0)[None], stack_hypers([hyper_for(method)]))

@@ -58,13 +58,26 @@ def default_flat_adam() -> bool:
     return jax.default_backend() == "gpu"
 
 
+def default_critics_apart() -> bool:
+    """The twin critics' default layout (``Config.critics_apart``): two networks on a CPU
+    (their independent matmuls run on two cores at once), one member-axis ensemble
+    elsewhere (one batched matmul per layer: fewer kernels on a GPU)."""
+    return jax.default_backend() == "cpu"
+
+
+BACKEND_FIELDS = {"flat_adam": default_flat_adam, "critics_apart": default_critics_apart}
+
+
 def resolve_config(cfg: Config, like: Optional[Config] = None) -> Config:
-    """``cfg`` with the fields left to the backend (``flat_adam`` None) decided: as in ``like``
-    (a resumed run keeps its saved value) or, without ``like``, by :func:`default_flat_adam`."""
-    if cfg.flat_adam is not None:
-        return cfg
-    flat = like.flat_adam if like is not None and like.flat_adam is not None else default_flat_adam()
-    return dataclasses.replace(cfg, flat_adam=flat)
+    """``cfg`` with the fields left to the backend (None in :data:`BACKEND_FIELDS`) decided:
+    as in ``like`` (a resumed run keeps its saved value) or, without ``like``, by the
+    backend's default."""
+    decided = {}
+    for name, default in BACKEND_FIELDS.items():
+        if getattr(cfg, name) is None:
+            saved = getattr(like, name) if like is not None else None
+            decided[name] = saved if saved is not None else default()
+    return dataclasses.replace(cfg, **decided) if decided else cfg
 
 
 def build(cfg: Config, env_spec: Optional[EnvSpec] = None) -> Agent:
@@ -75,7 +88,7 @@ def build(cfg: Config, env_spec: Optional[EnvSpec] = None) -> Agent:
     learners = cfg.active_learners
     dt = jnp.dtype(cfg.matmul_dtype)
     actor = networks.Actor(cfg.hidden, spec.act_dim, dtype=dt)
-    critic = networks.Critic(cfg.hidden, dtype=dt)
+    critic = networks.Critic(cfg.hidden, dtype=dt, apart=cfg.critics_apart)
     return Agent(
         cfg=cfg,
         spec=spec,

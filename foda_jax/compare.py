@@ -235,7 +235,9 @@ def saved_config(task_dir: str) -> Optional[Config]:
     if not os.path.exists(meta):
         return None
     with open(meta) as f:
-        return Config(flat_adam=bool(json.load(f)["config"].get("flat_adam", False)))
+        saved = json.load(f)["config"]
+    return Config(flat_adam=bool(saved.get("flat_adam", False)),
+                  critics_apart=bool(saved.get("critics_apart", False)))
 
 
 def run_task(args, task: str, methods, sweep_eta0: bool, deadline: Optional[float]) -> dict:

@@ -71,6 +71,13 @@ class Config:
     # rounding), fewer kernels. None: decided by the backend when the agent
     # is built (foda_jax.agent.resolve_config: on on a GPU).
     flat_adam: bool | None = False
+    # The twin critics as two networks with their own parameters (their
+    # matmuls are independent, and XLA's CPU backend runs them on its cores at
+    # once), or as one ensemble with a leading member axis (one batched matmul
+    # per layer: fewer kernels). The parameter trees (and the init draws)
+    # differ, so a resume keeps the saved value. None: decided by the backend
+    # when the agent is built (foda_jax.agent.resolve_config: on on a CPU).
+    critics_apart: bool | None = False
     # dtype the networks' dense layers compute in: "float32", or "bfloat16"
     # (bf16 matmuls; parameters, optimiser states and losses stay float32).
     # Changes results at bf16 rounding, so a resume may not change it.

@@ -59,14 +59,24 @@ class QNet(nn.Module):
 
 
 class Critic(nn.Module):
-    """Ensemble of ``n`` critics: (obs, act) -> Q [n, ...], params axis 0 = member."""
+    """Ensemble of ``n`` critics: (obs, act) -> Q [n, ...].
+
+    ``apart`` False: one module whose parameters carry a leading member axis
+    (``VmapQNet_0``), so each layer is one batched matmul (fewer kernels,
+    what a GPU wants). True: ``n`` separate networks (``QNet_0``...), whose
+    independent matmuls and optimiser updates XLA's CPU backend runs on
+    separate cores at once. Same function, different parameter trees.
+    """
 
     hidden: Sequence[int]
     n: int = 2
     dtype: Any = jnp.float32
+    apart: bool = False
 
     @nn.compact
     def __call__(self, obs, act):
+        if self.apart:
+            return jnp.stack([QNet(self.hidden, self.dtype)(obs, act) for _ in range(self.n)])
         ens = nn.vmap(
             QNet, variable_axes={"params": 0}, split_rngs={"params": True},
             in_axes=None, out_axes=0, axis_size=self.n,

@@ -161,3 +161,51 @@ def test_bf16_matmuls_keep_float32_state_and_track_float32():
         assert "matmul_dtype" in str(e)
     else:
         raise AssertionError("float16 accepted")
+
+
+def test_critics_apart_are_two_networks_computing_the_same_function():
+    # apart=True: two QNets with their own parameters; stacking them into the
+    # member axis gives the batched ensemble the same parameters, and the same Q
+    obs = jax.random.normal(jax.random.PRNGKey(1), (7, 3))
+    act = jax.random.uniform(jax.random.PRNGKey(2), (7, 2), minval=-1.0, maxval=1.0)
+    batched, apart = networks.Critic((8, 8)), networks.Critic((8, 8), apart=True)
+    pa = apart.init(jax.random.PRNGKey(0), obs, act)
+    assert sorted(pa["params"]) == ["QNet_0", "QNet_1"]
+    members = [pa["params"][f"QNet_{i}"] for i in range(2)]
+    assert not np.allclose(members[0]["MLP_0"]["Dense_0"]["kernel"], members[1]["MLP_0"]["Dense_0"]["kernel"])
+    stacked = {"params": {"VmapQNet_0": jax.tree_util.tree_map(lambda *x: jnp.stack(x), *members)}}
+    q = apart.apply(pa, obs, act)
+    assert q.shape == (2, 7)
+    np.testing.assert_allclose(np.asarray(q), _critic_np(stacked, np.asarray(obs), np.asarray(act)),
+                               rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(q), np.asarray(batched.apply(stacked, obs, act)), rtol=1e-6, atol=1e-7)
+
+
+def test_the_actor_step_reads_the_critic_before_its_update():
+    # _sac_step takes every gradient at the step's starting parameters: the actor's
+    # new parameters are one Adam step on grad L_pi(actor, critic_before), not critic_after
+    from experiments import bench
+    from foda_jax import replay, train
+    from foda_jax.agent import build
+    from foda_jax.config import Config, hyper_for
+
+    ag = build(Config(env="pendulum", method="sac", hidden=(16, 16), batch_size=32, buffer_size=256, fast_size=32,
+                      warmup_steps=0, num_envs=1))
+    st = train.init_state(ag, jax.random.PRNGKey(0), hyper_for("sac"))
+    st = st.replace(replay=bench.fill_replay(st.replay, jax.random.PRNGKey(1), 200))
+    batch = replay.gather(st.replay, jnp.arange(32))
+    keys = jax.random.split(jax.random.PRNGKey(3))
+    step = jax.jit(lambda s: train._sac_step(ag, s, batch, jnp.ones((32,)), keys)[0])
+    for _ in range(3):  # Adam's first step is about lr * sign(g): give it a history first
+        st = step(st)
+    new = step(st)
+    alpha = jnp.exp(st.log_alpha.params)
+
+    def actor_after(critic_params):
+        g = jax.grad(lambda a: ag.losses.actor(a, critic_params, alpha, batch.obs, keys[1])[0])(st.actor.params)
+        return sac.apply_grads(st.actor, g, ag.actor_tx).params
+    gap = lambda a, b: max(float(jnp.max(jnp.abs(x - y)))  # noqa: E731
+                           for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
+    assert gap(new.actor.params, actor_after(st.critic.params)) < 1e-7
+    # the critic really moved, so the test tells the two orders apart
+    assert gap(new.actor.params, actor_after(new.critic.params)) > 1e-7

@@ -184,7 +184,13 @@ def compute_weights(agent: Agent, state: TrainState, batch: Transition, idx: Arr
 
 
 def _sac_step(agent: Agent, state: TrainState, batch: Transition, w: Array, keys):
-    """Critic, actor and temperature updates. Returns (state, losses, abs_td)."""
+    """Critic, actor and temperature updates. Returns (state, losses, abs_td).
+
+    Every gradient is taken at the parameters the step starts from (the actor's
+    loss reads the critic before this step's critic update, as in the original
+    SAC code and Brax's), so the critic's and the actor's updates do not
+    depend on each other.
+    """
     cfg, ls = agent.cfg, agent.losses
     alpha = jnp.exp(state.log_alpha.params)
     y = ls.target(state.critic.target, state.actor.params, alpha, batch, keys[0], cfg.gamma)
@@ -192,7 +198,7 @@ def _sac_step(agent: Agent, state: TrainState, batch: Transition, w: Array, keys
         state.critic.params, batch.obs, batch.action, y, w)
     critic = sac.apply_grads(state.critic, g, agent.critic_tx)
     (a_loss, logp), g = jax.value_and_grad(ls.actor, has_aux=True)(
-        state.actor.params, critic.params, alpha, batch.obs, keys[1])
+        state.actor.params, state.critic.params, alpha, batch.obs, keys[1])
     actor = sac.apply_grads(state.actor, g, agent.actor_tx)
     al_loss, g = jax.value_and_grad(ls.alpha)(state.log_alpha.params, logp)
     log_alpha = sac.apply_grads(state.log_alpha, g, agent.actor_tx)
