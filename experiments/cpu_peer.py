@@ -1,6 +1,6 @@
 """Our SAC, our FoDA and Brax's SAC on Brax ``inverted_pendulum`` (MJX) in one process.
 
-``python -m experiments.cpu_peer [--rounds R] [--iters N] [--methods sac,foda] [--no-peer]``
+``python -m experiments.cpu_peer [--rounds R] [--iters N] [--methods sac,foda] [--critics cli] [--no-peer]``
 
 The settings of the CPU comparison in docs/performance.md: 16 envs, one
 gradient update per env step (16 per iteration of all envs), batch 256,
@@ -13,7 +13,9 @@ hits every method alike) and the median and the range of env-steps/s are
 printed. Brax: ``brax.training.agents.sac.train`` with the bench's
 single-device shim (``experiments.bench.bench_peer``), run between the first
 and second halves of our rounds; its per-epoch ``training/sps`` after the
-first (compiling) epoch.
+first (compiling) epoch. ``--critics apart,batched`` times each method's
+chunk with both critic layouts (``Config.critics_apart``) instead of the
+CLI's choice.
 """
 from __future__ import annotations
 
@@ -34,11 +36,15 @@ from foda_jax.runner.spec import stack_hypers
 ENV, NUM_ENVS, BATCH, BUFFER, HIDDEN = "inverted_pendulum", 16, 256, 200_000, (256, 256)
 
 
-def our_chunk(method: str, iters: int, spec=None):
-    """(learning chunk, state after the warm-up chunk, spec) for ``method`` at the comparison's settings."""
+CRITICS = {"cli": None, "apart": True, "batched": False}  # --critics: Config.critics_apart
+
+
+def our_chunk(method: str, iters: int, spec=None, critics_apart=None):
+    """(learning chunk, state after the warm-up chunk, spec) for ``method`` at the comparison's settings;
+    ``critics_apart`` None decides the critic layout as the CLI does (by the backend)."""
     cfg = Config(env=ENV, method=method, num_envs=NUM_ENVS, updates_per_step=1.0, warmup_steps=NUM_ENVS * iters,
                  batch_size=BATCH, buffer_size=BUFFER, hidden=HIDDEN, chunk_steps=NUM_ENVS * iters,
-                 critics_apart=None)  # as the CLI: decided by the backend
+                 critics_apart=critics_apart)
     agent = build(cfg, spec)
     progs = Programs(agent, iters, eval_episodes=1)
     state = progs.init(jax.random.PRNGKey(0)[None], stack_hypers([hyper_for(method)]))
@@ -79,15 +85,22 @@ def main(argv=None) -> int:
     p.add_argument("--methods", default="sac,foda", help="our methods, comma separated")
     p.add_argument("--peer-epochs", type=int, default=4, help="Brax's timed epochs (one more compiles)")
     p.add_argument("--peer-steps", type=int, default=32, help="Brax training steps (16 env steps each) per epoch")
+    p.add_argument("--critics", default="cli",
+                   help="critic layouts of our chunks, comma separated: cli (as the CLI builds it), apart "
+                        "(two networks), batched (one member-axis ensemble)")
     p.add_argument("--no-peer", action="store_true", help="skip Brax")
     args = p.parse_args(argv)
     if args.rounds < 1 or args.iters < 1 or args.peer_epochs < 1 or args.peer_steps < 1:
         p.error("--rounds, --iters, --peer-epochs and --peer-steps must be >= 1")
-    methods = [m for m in args.methods.split(",") if m]
+    layouts = [c for c in args.critics.split(",") if c]
+    if not layouts or any(c not in CRITICS for c in layouts):
+        p.error(f"--critics: a comma-separated list of {', '.join(CRITICS)}, got {args.critics!r}")
     progs, spec = {}, None
-    for m in methods:
-        chunk, state, spec = our_chunk(m, args.iters, spec)
-        progs[m] = [chunk, state]
+    for m in [m for m in args.methods.split(",") if m]:
+        for c in layouts:
+            chunk, state, spec = our_chunk(m, args.iters, spec, CRITICS[c])
+            progs[m if layouts == ["cli"] else f"{m} {c}"] = [chunk, state]
+    methods = list(progs)
     rates = {m: [] for m in methods}
     time_ours(progs, args.iters, (args.rounds + 1) // 2, rates)
     peer = [] if args.no_peer else peer_rates(args.peer_epochs, args.peer_steps)
