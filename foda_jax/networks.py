@@ -1,7 +1,8 @@
 """Flax modules: actor, critic ensemble, value net, discriminator, error net.
 
-All are MLPs over flat float32 inputs. The twin critics are ONE module whose
-parameters carry a leading ensemble axis (``nn.vmap``), not two copies.
+All are MLPs over flat float32 inputs. The twin critics are one ``Critic``
+module: either one network whose parameters carry a leading member axis
+(``nn.vmap``, the GPU's layout) or two networks (``apart``, the CPU's).
 
 ``dtype`` (every module) is the dtype the dense layers compute in:
 float32 (the default), or bfloat16 for bf16 matmuls (``Config.matmul_dtype``).
