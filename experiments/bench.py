@@ -192,7 +192,7 @@ def learner_config(method: str, hidden, sz: Sizes, buffer: int, variant: str = "
     """The Config of a learner-only row (one env: the buffer is filled directly)."""
     return Config(env="synthetic", method=method, hidden=tuple(hidden), batch_size=sz.batch,
                   buffer_size=buffer, fast_size=min(sz.fast, buffer), num_envs=1, warmup_steps=0,
-                  **LEARNER_VARIANTS[variant])
+                  critics_apart=None, **LEARNER_VARIANTS[variant])  # critic layout: the backend's, as the CLI
 
 
 def learner_programs(agent: Agent, n_updates: int, seeds: Optional[int], jit_init: bool = True):
@@ -258,7 +258,7 @@ def bench_learner(section: str, method: str, hidden, sz: Sizes, repeats: int,
     settings = dict(method=method, hidden=_dims(hidden), batch=sz.batch, buffer=buffer,
                     obs_act=f"{SYNTH_OBS}/{SYNTH_ACT} (synthetic, cheetah-run dims)",
                     updates_per_call=n, seeds=runs, vmapped=seeds is not None, flat_adam=cfg.flat_adam,
-                    matmul_dtype=cfg.matmul_dtype)
+                    critics_apart=agent.cfg.critics_apart, matmul_dtype=cfg.matmul_dtype)
     row = rate_row(section, learner_name(method, hidden, seeds, variant), settings, n * runs, "updates/s", first, times, run)
     row["per_seed"] = row["value"] / runs
     if flops is not None and row.get("value"):
@@ -479,7 +479,7 @@ def e2e_config(p: Dict[str, Any], sz: Sizes) -> Tuple[Config, int]:
     cfg = Config(env=p["env"], method=p["method"], num_envs=n, updates_per_step=p["ups"],
                  warmup_steps=warmup, batch_size=sz.batch, buffer_size=sz.buffer,
                  fast_size=min(sz.fast, sz.buffer), hidden=tuple(sz.e2e_hidden), chunk_steps=iters * n,
-                 **LEARNER_VARIANTS[p.get("variant", "")])
+                 critics_apart=None, **LEARNER_VARIANTS[p.get("variant", "")])
     return cfg, iters
 
 
@@ -535,7 +535,7 @@ def bench_e2e(p: Dict[str, Any], sz: Sizes, repeats: int, specs: SpecCache) -> D
                     buffer=cfg.buffer_size, warmup_steps=cfg.warmup_steps, iters_per_chunk=iters,
                     env_steps_per_chunk=steps, runs=1, run_vmap=bool(p.get("vmapped", False)),
                     matmul_dtype=cfg.matmul_dtype, flat_adam=cfg.flat_adam,
-                    chunk_phase="learning" if p.get("steady") else "any")
+                    critics_apart=agent.cfg.critics_apart, chunk_phase="learning" if p.get("steady") else "any")
     name = e2e_name(p)
     row = rate_row("e2e", name, settings, steps, "env-steps/s", first, times, chunk,
                    learning_in_timed_window=bool(learning), timed_from_env_step=timed_from, **extra)
