@@ -182,3 +182,26 @@ def test_compile_cache_flag(tmp_path):
         assert d == str(tmp_path / "xla") and os.path.isdir(d) and jax.config.jax_compilation_cache_dir == d
     finally:
         jax.config.update("jax_compilation_cache_dir", before)
+
+
+@pytest.mark.parametrize("backend, flags, apart", [("cpu", [], True), ("cpu", ["--no-critics-apart"], False),
+                                                    ("gpu", [], False), ("gpu", ["--critics-apart"], True)])
+def test_critics_apart_is_on_by_default_on_the_cpu_only(monkeypatch, backend, flags, apart):
+    import jax
+
+    monkeypatch.setattr(jax, "default_backend", lambda: backend)
+    assert cli.config_from_args(cli.parser().parse_args(BASE + flags)).critics_apart is apart
+
+
+def test_resume_on_a_gpu_keeps_the_saved_critic_layout(run_dir, capsys, monkeypatch):
+    """A run made on the CPU (two critic networks) resumes on a GPU with them, and refuses
+    --no-critics-apart (its parameter tree is the saved one)."""
+    before = snapshot(run_dir)
+    import jax
+
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    assert cli.main(["--resume", str(run_dir), "--no-progress"]) == 0
+    assert "nothing to do" in capsys.readouterr().out
+    check("apart-resume", cli.main(["--resume", str(run_dir), "--no-critics-apart", "--no-progress"]),
+          capsys.readouterr().err, "cannot change critics_apart (saved True, given False)")
+    assert snapshot(run_dir) == before
