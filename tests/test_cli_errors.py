@@ -147,13 +147,16 @@ def test_complete_run_resumes_to_nothing(run_dir, capsys):
     assert snapshot(run_dir) == before
 
 
-@pytest.mark.parametrize("backend, flags, flat", [("gpu", [], True), ("gpu", ["--no-flat-adam"], False),
-                                                   ("cpu", [], False), ("cpu", ["--flat-adam"], True)])
-def test_flat_adam_is_on_by_default_on_a_gpu_only(monkeypatch, backend, flags, flat):
+@pytest.mark.parametrize("backend, flags, field, value", [
+    ("gpu", [], "flat_adam", True), ("gpu", ["--no-flat-adam"], "flat_adam", False),
+    ("cpu", [], "flat_adam", False), ("cpu", ["--flat-adam"], "flat_adam", True),
+    ("cpu", [], "critics_apart", True), ("cpu", ["--no-critics-apart"], "critics_apart", False),
+    ("gpu", [], "critics_apart", False), ("gpu", ["--critics-apart"], "critics_apart", True)])
+def test_backend_defaults_flat_adam_on_a_gpu_critics_apart_on_the_cpu(monkeypatch, backend, flags, field, value):
     import jax
 
     monkeypatch.setattr(jax, "default_backend", lambda: backend)
-    assert cli.config_from_args(cli.parser().parse_args(BASE + flags)).flat_adam is flat
+    assert getattr(cli.config_from_args(cli.parser().parse_args(BASE + flags)), field) is value
 
 
 def test_resume_on_a_gpu_keeps_the_saved_flat_adam(run_dir, capsys, monkeypatch):
@@ -182,15 +185,6 @@ def test_compile_cache_flag(tmp_path):
         assert d == str(tmp_path / "xla") and os.path.isdir(d) and jax.config.jax_compilation_cache_dir == d
     finally:
         jax.config.update("jax_compilation_cache_dir", before)
-
-
-@pytest.mark.parametrize("backend, flags, apart", [("cpu", [], True), ("cpu", ["--no-critics-apart"], False),
-                                                    ("gpu", [], False), ("gpu", ["--critics-apart"], True)])
-def test_critics_apart_is_on_by_default_on_the_cpu_only(monkeypatch, backend, flags, apart):
-    import jax
-
-    monkeypatch.setattr(jax, "default_backend", lambda: backend)
-    assert cli.config_from_args(cli.parser().parse_args(BASE + flags)).critics_apart is apart
 
 
 def test_resume_on_a_gpu_keeps_the_saved_critic_layout(run_dir, capsys, monkeypatch):
