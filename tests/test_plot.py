@@ -135,3 +135,34 @@ def test_experiments_plot_shim_and_no_experiments_import(results):
             "m in ('foda_jax.cli', 'foda_jax.runner', 'foda_jax.driver')]; print(bad); sys.exit(bool(bad))")
     r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_run_auc_is_the_trapezoid_mean_over_the_span():
+    # steps 0, 1000, 3000; values 0, 100, 100: areas 50 * 1000 + 100 * 2000 = 250,000 over 3000 steps
+    assert plot.run_auc([0, 1000, 3000], [0.0, 100.0, 100.0]) == pytest.approx(250_000 / 3000)
+    assert plot.run_auc([5000], [7.0]) == 7.0
+    with pytest.raises(ValueError):
+        plot.run_auc([0, 0], [1.0, 2.0])
+    with pytest.raises(ValueError):
+        plot.run_auc([0, 1000], [1.0])
+
+
+def test_auc_cuts_every_run_at_the_common_last_evaluation(results):
+    """A run with an extra evaluation beyond the others is cut at the task's common last step;
+    the areas, their table and their probability of improvement are written."""
+    write_run(results, "cheetah-run", "foda", 3, [0.0, 300.0])  # this seed reached step 2000 only
+    df = plot.load_runs(results)
+    auc = plot.auc_scores(df, "eval_return")
+    # every cheetah-run run is cut at 2000: sac (0 + 50) / 2 = 25; foda (0 + 300) / 2 = 150
+    np.testing.assert_allclose(auc["cheetah-run"]["sac"], [25.0] * 5)
+    np.testing.assert_allclose(auc["cheetah-run"]["foda"], [150.0] * 4)
+    # pendulum keeps all three points: sac ((-1500 - 1400) / 2 + (-1400 + random) / 2) / 2
+    r = REFERENCES["pendulum"].random
+    np.testing.assert_allclose(auc["pendulum"]["sac"], [((-1500 - 1400) / 2 + (-1400 + r) / 2) / 2] * 5)
+    assert plot.main([results, "--reps", "50"]) == 0
+    out = json.load(open(os.path.join(results, "auc.json")))
+    assert out["upto_steps"] == {"cheetah-run": 2000, "pendulum": 3000}
+    (pair,) = out["pairs"]
+    assert (pair["x"], pair["y"], pair["poi"]) == ("foda", "sac", 1.0)
+    text = open(os.path.join(results, "auc.md")).read()
+    assert "| cheetah-run | 2000 | 150 ± 0 (4) | 25.0 ± 0.0 (5) |" in text

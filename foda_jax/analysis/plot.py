@@ -18,7 +18,11 @@ by ``experiments.compare`` / ``experiments.sensitivity`` and writes:
 * ``profiles.png``, ``profiles.json``: performance profiles (fraction of runs
   whose normalised final score exceeds tau) with 95% stratified-bootstrap bands;
 * ``poi.md``, ``poi.json``, ``poi.png``: the probability of improvement
-  P(X > Y) for each pair of methods, with 95% stratified-bootstrap CIs.
+  P(X > Y) for each pair of methods, with 95% stratified-bootstrap CIs;
+* ``auc.md``, ``auc.json``: each run's area under its evaluation curve, as the
+  step-weighted mean of the metric (trapezoid rule over env steps, divided by
+  the span) up to the latest evaluation every run of the task reached, its mean
+  +- std over seeds, and the probability of improvement on these areas.
 
 Final scores are normalised by fixed per-task (random, reference) scores
 (``foda_jax.analysis.references``: DM Control return / 1000, MetaWorld success
@@ -136,6 +140,46 @@ def last_eval_steps(df, metric: str) -> Dict[str, int]:
     return {t: int(g.min()) for t, g in per_run.groupby(level=0)}
 
 
+def run_auc(steps, values) -> float:
+    """Area under one run's evaluation curve over its span, divided by the span: the
+    trapezoid-rule mean of ``values`` [E] over ``steps`` [E] (increasing). One point: its value."""
+    steps, values = np.asarray(steps, dtype=float), np.asarray(values, dtype=float)
+    if steps.ndim != 1 or steps.shape != values.shape or not len(steps):
+        raise ValueError(f"steps and values must be equal-length 1-D arrays, got {steps.shape}, {values.shape}")
+    if len(steps) == 1:
+        return float(values[0])
+    if np.any(np.diff(steps) <= 0):
+        raise ValueError("steps must increase")
+    return float(np.sum(np.diff(steps) * (values[1:] + values[:-1]) / 2) / (steps[-1] - steps[0]))
+
+
+def auc_scores(df, metric: str) -> Dict[str, Dict[str, np.ndarray]]:
+    """{task: {variant: per-seed :func:`run_auc`}}, each run cut at the latest evaluation
+    every run of its task reached (:func:`last_eval_steps`), so all runs cover one span."""
+    upto = last_eval_steps(df, metric)
+    d = df[np.isfinite(df[metric].to_numpy(dtype=float))].sort_values("env_steps")
+    out: Dict[str, Dict[str, np.ndarray]] = {}
+    for (task, variant), g in d[d["env_steps"] <= d["task"].map(upto)].groupby(["task", "variant"], sort=False):
+        out.setdefault(task, {})[variant] = np.array(
+            [run_auc(r["env_steps"], r[metric]) for _, r in g.groupby("seed")])
+    return out
+
+
+def write_auc(df, tasks, variants, metric, refs, reps, seed, j) -> List[str]:
+    """``auc.md`` and ``auc.json``: the per-run curve areas of :func:`auc_scores` and their
+    probabilities of improvement (normalised by the same references as the final scores)."""
+    auc = {t: a for t, a in auc_scores(df, metric).items() if t in tasks}
+    normed, _ = aggregate.normalise_final(auc, metric, refs)
+    pairs = aggregate.improvement_pairs(normed, variants, reps, seed=seed)
+    text = tables.final_markdown(auc, last_eval_steps(df, metric), tasks, variants, metric, what="auc")
+    text += "\n" + tables.poi_markdown(pairs, variants, metric, reps, what="area under the curve of the")
+    runs = {t: {v: x.tolist() for v, x in a.items()} for t, a in auc.items()}
+    return [_write(j("auc.md"), text),
+            _write(j("auc.json"), json.dumps({"metric": metric, "upto_steps": last_eval_steps(df, metric),
+                                              "runs": runs, "reps": reps, "confidence": 0.95, "pairs": pairs},
+                                             indent=1))]
+
+
 def _write(path: str, text: str) -> str:
     with open(path, "w") as f:
         f.write(text)
@@ -173,7 +217,8 @@ def redraw(results_dir: str, metric: Optional[str] = None, reps: int = 2000, see
         paths.append(figures.plot_curves(cur, tasks, variants, m, BANDS[band], j(name)))
         table += tables.final_markdown(final_scores(df, m), last_eval_steps(df, m), tasks, variants, m) + "\n"
     paths.append(_write(j("final_scores.md"), table))
-    return paths + write_aggregates(final_scores(df, metric), tasks, variants, metric, refs, reps, seed, j)
+    paths += write_aggregates(final_scores(df, metric), tasks, variants, metric, refs, reps, seed, j)
+    return paths + write_auc(df, tasks, variants, metric, refs, reps, seed, j)
 
 
 def write_aggregates(final, tasks, variants, metric, refs, reps, seed, j) -> List[str]:

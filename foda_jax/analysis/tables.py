@@ -18,9 +18,16 @@ def fmt_mean_std(x) -> str:
     return f"{m:.{d}f} ± {s:.{d}f}"
 
 
-def final_markdown(final, steps: Dict[str, int], tasks: List[str], variants: List[str], metric: str) -> str:
-    """Markdown table: one row per task, "mean ± std (n)" of the final scores per variant."""
-    lines = [f"Final {YLABEL.get(metric, metric)} (last evaluation; mean ± std over seeds, n seeds)", "",
+TITLES = {"final": "Final {} (last evaluation; mean ± std over seeds, n seeds)",
+          "auc": "Area under the curve of the {} (trapezoid mean over env steps up to the task's env steps; "
+                 "mean ± std over seeds, n seeds)"}
+
+
+def final_markdown(final, steps: Dict[str, int], tasks: List[str], variants: List[str], metric: str,
+                   what: str = "final") -> str:
+    """Markdown table: one row per task, "mean ± std (n)" of the per-run scores per variant
+    (``what``: "final" for last evaluations, "auc" for curve areas, which sets the title)."""
+    lines = [TITLES[what].format(YLABEL.get(metric, metric)), "",
              "| task | env steps | " + " | ".join(variants) + " |",
              "|---|---|" + "---|" * len(variants)]
     for t in tasks:
@@ -54,13 +61,14 @@ def aggregate_markdown(agg: Dict[str, dict], variants: List[str], metric: str, r
     return "\n".join(lines) + "\n\n" + references_markdown(used, metric)
 
 
-def poi_markdown(pairs: List[dict], variants: List[str], metric: str, reps: int) -> str:
-    """Matrix of P(row > column) with 95% CIs, from the pairs of :func:`aggregate.improvement_pairs`."""
+def poi_markdown(pairs: List[dict], variants: List[str], metric: str, reps: int, what: str = "final") -> str:
+    """Matrix of P(row > column) with 95% CIs, from the pairs of :func:`aggregate.improvement_pairs`
+    (``what`` names the per-run score in the title: "final", or "area under the curve of the")."""
     cell = {}
     for p in pairs:
         cell[p["x"], p["y"]] = f"{p['poi']:.2f} [{p['ci_low']:.2f}, {p['ci_high']:.2f}]"
         cell[p["y"], p["x"]] = f"{1 - p['poi']:.2f} [{1 - p['ci_high']:.2f}, {1 - p['ci_low']:.2f}]"
-    lines = [f"Probability of improvement P(row > column) of the normalised final {YLABEL.get(metric, metric)}: "
+    lines = [f"Probability of improvement P(row > column) of the normalised {what} {YLABEL.get(metric, metric)}: "
              "per task the fraction of (row run, column run) pairs where the row's run scores higher, ties "
              f"1/2, averaged over the tasks both ran; 95% stratified-bootstrap CIs ({reps} replicates)", "",
              "| P(row > column) | " + " | ".join(variants) + " |", "|---|" + "---|" * len(variants)]
