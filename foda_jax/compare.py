@@ -172,6 +172,7 @@ def restore_checkpoint(task_dir: str, run_spec):
     if [dict(lab) for lab in restored.run_spec.labels] != run_spec.labels:
         raise ConfigError(f"--resume: the checkpoint in {task_dir} holds other runs; rerun the same command")
     dropped = checkpoint.truncate_metrics(task_dir, restored.meta)
+    checkpoint.discard_after(task_dir, restored.step)  # exports made after it
     print(f"{os.path.basename(task_dir)}: resuming at env step {restored.step} (dropped {dropped} metrics "
           "rows logged after that checkpoint)")
     return restored

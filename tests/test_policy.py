@@ -254,6 +254,41 @@ def test_exports_keep_newest_and_best(tmp_path):
         load_policy(d, run=0, step=300)
 
 
+def test_exports_after_a_resume_point_are_moved_and_the_best_repointed(tmp_path):
+    """discard_after(step 200): exports at 300 and 400 move to dest/policies/<name>/ (kept,
+    not deleted); a best at 300 is repointed to the best export left (200 over 100)."""
+    labels = [{"method": "sac", "seed": 0}]
+    cfg = Config(env="pendulum", hidden=(16, 16))
+    actor = networks.Actor(cfg.hidden, 1)
+    d, dest = str(tmp_path / "run"), str(tmp_path / "run" / "discarded" / "x")
+    for s, ret in ((100, 1.0), (200, 2.0), (300, 9.0), (400, 3.0)):
+        params = jax.vmap(lambda k: actor.init(k, jnp.zeros((1, 3))))(jax.random.split(jax.random.PRNGKey(s), 1))
+        policy_export.write(d, cfg, labels, params, s, [ret], keep=10)
+    assert policy_export.best(d, "sac-seed0")["env_step"] == 300
+    assert policy_export.discard_after(d, 200, dest) == ["sac-seed0/300", "sac-seed0/400"]
+    assert policy_export.steps(d, "sac-seed0") == [100, 200]
+    assert policy_export.best(d, "sac-seed0") == {"env_step": 200, "eval_return": 2.0}
+    assert sorted(os.listdir(os.path.join(dest, "policies", "sac-seed0"))) == ["300", "400"]
+    assert policy_export.discard_after(d, 200, dest) == []  # nothing newer is left
+    assert policy_export.discard_after(d, 50, dest) == ["sac-seed0/100", "sac-seed0/200"]
+    assert policy_export.best(d, "sac-seed0") is None  # no export left to be the best
+
+
+def test_resume_step_moves_the_later_exports_aside(run_dir, tmp_path):
+    """--resume-step 200 of a finished run: the exports at 400 go to discarded/ with the
+    checkpoint at 400, and the resumed run exports 400 again."""
+    import shutil
+
+    d = tmp_path / "copy"
+    shutil.copytree(run_dir, d)
+    assert cli.main(["--resume", str(d), "--resume-step", "200", "--no-progress"]) == 0
+    (stamp,) = os.listdir(d / "discarded")
+    for name in ("sac-seed0", "foda-eta0_10-seed0"):
+        assert os.listdir(d / "discarded" / stamp / "policies" / name) == ["400"]
+        assert 400 in policy_export.steps(str(d), name)  # written again by the resumed training
+    assert "400" in os.listdir(d / "discarded" / stamp)  # the checkpoint
+
+
 def test_the_loop_exports_at_each_evaluation(run_dir):
     """--keep-policies 1: each run keeps its newest export and its best by eval return."""
     import pandas as pd

@@ -43,7 +43,7 @@ import orbax.checkpoint as ocp
 from foda_jax import train
 from foda_jax.agent import Agent, build
 from foda_jax.config import Config, ConfigError, Hyper
-from foda_jax.runner import failures, integrity
+from foda_jax.runner import failures, integrity, policy_export
 from foda_jax.runner.memory import check_memory as check_replay_memory
 from foda_jax.runner.runinfo import config_dict
 from foda_jax.runner.spec import RunSpec
@@ -429,12 +429,14 @@ def truncate_metrics(run_dir: str, meta: dict) -> int:
 
 
 def discard_after(run_dir: str, step: int) -> List[int]:
-    """Move checkpoints newer than ``step`` to ``RUN_DIR/discarded/<stamp>/`` (never deletes)."""
+    """Move checkpoints newer than ``step`` to ``RUN_DIR/discarded/<stamp>/``, and policy
+    exports newer than it to ``RUN_DIR/discarded/<stamp>/policies/`` (never deletes);
+    returns the checkpoint steps moved."""
     d = checkpoint_dir(run_dir)
     newer = sorted(int(n) for n in os.listdir(d) if n.isdigit() and int(n) > step)
-    if newer:
-        dest = os.path.join(os.path.abspath(run_dir), DISCARDED, time.strftime("%Y%m%d-%H%M%S"))
+    dest = os.path.join(os.path.abspath(run_dir), DISCARDED, time.strftime("%Y%m%d-%H%M%S"))
+    for s in newer:
         os.makedirs(dest, exist_ok=True)
-        for s in newer:
-            shutil.move(os.path.join(d, str(s)), os.path.join(dest, str(s)))
+        shutil.move(os.path.join(d, str(s)), os.path.join(dest, str(s)))
+    policy_export.discard_after(run_dir, step, dest)
     return newer

@@ -174,6 +174,45 @@ def _prune(run_dir: str, name: str, keep: int) -> None:
             shutil.rmtree(os.path.join(policies_dir(run_dir), name, str(s)), ignore_errors=True)
 
 
+def discard_after(run_dir: str, step: int, dest: str) -> List[str]:
+    """Move every run's exports newer than env step ``step`` to ``dest/policies/<run name>/``
+    (never deletes) and point each run's best.json at its best remaining export (removed if
+    none is left); returns the moved exports as ``<run name>/<env_step>``.
+
+    A resume from a checkpoint at ``step`` calls it, so no export outlives the training
+    that the resume throws away."""
+    root = policies_dir(run_dir)
+    if not os.path.isdir(root):
+        return []
+    moved = []
+    for name in sorted(n for n in os.listdir(root) if os.path.isdir(os.path.join(root, n))):
+        newer = [s for s in steps(run_dir, name) if s > step]
+        for s in newer:
+            os.makedirs(os.path.join(dest, SUBDIR, name), exist_ok=True)
+            shutil.move(os.path.join(root, name, str(s)), os.path.join(dest, SUBDIR, name, str(s)))
+            moved.append(f"{name}/{s}")
+        top = best(run_dir, name)
+        if newer and top is not None and top["env_step"] > step:
+            _repoint_best(run_dir, name)
+    return moved
+
+
+def _repoint_best(run_dir: str, name: str) -> None:
+    """Rewrite run ``name``'s best.json from its remaining exports' eval returns (or remove it)."""
+    scored = []
+    for s in steps(run_dir, name):
+        with open(os.path.join(policies_dir(run_dir), name, str(s), META_FILE)) as f:
+            ret = json.load(f).get("eval_return")
+        if ret is not None:
+            scored.append((float(ret), s))
+    path = os.path.join(policies_dir(run_dir), name, BEST_FILE)
+    if scored:
+        ret, s = max(scored, key=lambda x: (x[0], -x[1]))
+        _atomic_json(path, {"env_step": int(s), "eval_return": ret})
+    else:
+        os.remove(path)
+
+
 def read_runs(run_dir: str) -> Optional[List[dict]]:
     """The run labels of ``policies/runs.json``, or None if there are no exports."""
     path = os.path.join(policies_dir(run_dir), RUNS_FILE)
