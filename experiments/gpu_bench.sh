@@ -39,6 +39,10 @@ rho      cheetah-run, sac/lfiw/remert/remern/foda x 1 seed in one program, paper
 compare  TASKS (cheetah-run) x METHOD (sac,lfiw,remert,foda) x NUM_SEEDS (3) in one program per task,
          STEPS env steps, NUM_ENVS (1) envs per run, SUITE (dmc), BUFFER (STEPS + 50000),
          CHUNK_STEPS (STEPS/20), MAX_MINUTES (8.6), LIMIT (560 s), NAME (compare), EXTRA (more flags)
+dmc20    the paper's DMC comparison as far as one job goes: TASKS (cheetah-run) x METHOD
+         (sac,lfiw,remert,foda,foda-lr) x 5 seeds in one program, 16 envs per run, one update per env step,
+         small preset, buffer BUFFER (400000), warm-up = chunk = 10000 steps (two chunk programs compile),
+         eval every 20000 steps, STEPS (400000) or until MAX_MINUTES (7.6), LIMIT (540 s)
 maze     the Maze MDP checks (experiments.maze, CPU-sized; MAZE_QUICK=1 for its quick mode)
 quick    the benchmark's CPU quick mode (python -m experiments.bench --quick)"
 
@@ -180,6 +184,13 @@ print(jax.devices(), jax.devices()[0].device_kind)"
       --num-envs="${NUM_ENVS:-1}" --preset=small --buffer-size="${BUFFER:-$((steps + 50000))}" --fast-size=10000 \
       --checkpoint-every=100000000 --chunk-steps="${CHUNK_STEPS:-$((steps / 20))}" --eval-every=$((steps / 10)) \
       --eval-episodes=5 --max-minutes="${MAX_MINUTES:-8.6}" --no-progress --run-dir "$work/$name/res" ${EXTRA:-}
+    ;;
+  dmc20)
+    step dmc20 "${LIMIT:-540}" $py -m experiments.compare --suite=dmc --tasks="${TASKS:-cheetah-run}" \
+      --method="${METHOD:-sac,lfiw,remert,foda,foda-lr}" --num-seeds=5 --steps="${3:-400000}" --num-envs=16 \
+      --preset=small --buffer-size="${BUFFER:-400000}" --fast-size=10000 --warmup=10000 --chunk-steps=10000 \
+      --eval-every=20000 --eval-episodes=5 --checkpoint-every=100000000 --max-minutes="${MAX_MINUTES:-7.6}" \
+      --no-progress --no-plots --run-dir "$work/dmc20/res"
     ;;
   maze)
     step maze 560 $py -m experiments.maze ${MAZE_QUICK:+--quick} --out "$work/maze/res"

@@ -27,7 +27,7 @@ echo "stub ran $#"
 """
 
 STAGES = ("train", "learner", "seeds", "sim", "e2e", "wide", "peer", "cmdbuf", "kernels", "profile", "resume",
-          "rho", "compare", "maze", "quick")
+          "rho", "compare", "dmc20", "maze", "quick")
 
 
 def _run(tmp_path, *args, stub=STUB, **extra_env):
@@ -122,6 +122,15 @@ def test_compare_stage_uses_the_shared_flag_names_from_env_vars(tmp_path):
     log = _stages_log(tmp_path / "default")
     assert proc.returncode == 0 and "--method=sac,lfiw,remert,foda --num-seeds=3 --steps=100000" in log
     assert "--buffer-size=150000" in log
+
+
+def test_dmc20_stage_runs_the_five_methods_with_warmup_equal_to_the_chunk(tmp_path):
+    proc = _run(tmp_path, "dmc20", str(tmp_path / "out"), TASKS="walker-run")
+    assert proc.returncode == 0, proc.stderr
+    line = [x for x in _stages_log(tmp_path).splitlines() if "start dmc20" in x][0]
+    for flag in ("--tasks=walker-run", "--method=sac,lfiw,remert,foda,foda-lr", "--num-seeds=5", "--steps=400000",
+                 "--num-envs=16", "--warmup=10000", "--chunk-steps=10000", "--max-minutes=7.6", "(limit 540s)"):
+        assert flag in line, flag
 
 
 def test_every_stage_runs_to_the_end_with_the_stub(tmp_path):
