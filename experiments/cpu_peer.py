@@ -1,6 +1,7 @@
 """Our SAC, our FoDA and Brax's SAC on Brax ``inverted_pendulum`` (MJX) in one process.
 
-``python -m experiments.cpu_peer [--rounds R] [--iters N] [--methods sac,foda] [--critics cli] [--no-peer]``
+``python -m experiments.cpu_peer [--rounds R] [--iters N] [--methods sac,foda] [--critics cli]
+[--train-metrics mean] [--no-peer]``
 
 The settings of the CPU comparison in docs/performance.md: 16 envs, one
 gradient update per env step (16 per iteration of all envs), batch 256,
@@ -15,7 +16,9 @@ single-device shim (``experiments.bench.bench_peer``), run between the first
 and second halves of our rounds; its per-epoch ``training/sps`` after the
 first (compiling) epoch. ``--critics apart,batched`` times each method's
 chunk with both critic layouts (``Config.critics_apart``) instead of the
-CLI's choice.
+CLI's choice; ``--train-metrics mean,last`` times each with both
+``Config.train_metrics`` (the iteration's metrics averaged over its 16
+updates, or its last update's only).
 """
 from __future__ import annotations
 
@@ -29,7 +32,7 @@ import jax
 
 from experiments import bench
 from foda_jax.agent import build
-from foda_jax.config import Config, hyper_for
+from foda_jax.config import TRAIN_METRICS, Config, hyper_for
 from foda_jax.runner.programs import Programs
 from foda_jax.runner.spec import stack_hypers
 
@@ -39,12 +42,12 @@ ENV, NUM_ENVS, BATCH, BUFFER, HIDDEN = "inverted_pendulum", 16, 256, 200_000, (2
 CRITICS = {"cli": None, "apart": True, "batched": False}  # --critics: Config.critics_apart
 
 
-def our_chunk(method: str, iters: int, spec=None, critics_apart=None):
+def our_chunk(method: str, iters: int, spec=None, critics_apart=None, train_metrics: str = "mean"):
     """(learning chunk, state after the warm-up chunk, spec) for ``method`` at the comparison's settings;
     ``critics_apart`` None decides the critic layout as the CLI does (by the backend)."""
     cfg = Config(env=ENV, method=method, num_envs=NUM_ENVS, updates_per_step=1.0, warmup_steps=NUM_ENVS * iters,
                  batch_size=BATCH, buffer_size=BUFFER, hidden=HIDDEN, chunk_steps=NUM_ENVS * iters,
-                 critics_apart=critics_apart)
+                 critics_apart=critics_apart, train_metrics=train_metrics)
     agent = build(cfg, spec)
     progs = Programs(agent, iters, eval_episodes=1)
     state = progs.init(jax.random.PRNGKey(0)[None], stack_hypers([hyper_for(method)]))
@@ -88,6 +91,8 @@ def main(argv=None) -> int:
     p.add_argument("--critics", default="cli",
                    help="critic layouts of our chunks, comma separated: cli (as the CLI builds it), apart "
                         "(two networks), batched (one member-axis ensemble)")
+    p.add_argument("--train-metrics", default="mean",
+                   help="Config.train_metrics of our chunks, comma separated: mean, last")
     p.add_argument("--no-peer", action="store_true", help="skip Brax")
     args = p.parse_args(argv)
     if args.rounds < 1 or args.iters < 1 or args.peer_epochs < 1 or args.peer_steps < 1:
@@ -95,11 +100,16 @@ def main(argv=None) -> int:
     layouts = [c for c in args.critics.split(",") if c]
     if not layouts or any(c not in CRITICS for c in layouts):
         p.error(f"--critics: a comma-separated list of {', '.join(CRITICS)}, got {args.critics!r}")
+    metric_modes = [t for t in args.train_metrics.split(",") if t]
+    if not metric_modes or any(t not in TRAIN_METRICS for t in metric_modes):
+        p.error(f"--train-metrics: a comma-separated list of {', '.join(TRAIN_METRICS)}, got {args.train_metrics!r}")
     progs, spec = {}, None
     for m in [m for m in args.methods.split(",") if m]:
         for c in layouts:
-            chunk, state, spec = our_chunk(m, args.iters, spec, CRITICS[c])
-            progs[m if layouts == ["cli"] else f"{m} {c}"] = [chunk, state]
+            for t in metric_modes:
+                chunk, state, spec = our_chunk(m, args.iters, spec, CRITICS[c], t)
+                name = " ".join([m] + ([c] if layouts != ["cli"] else []) + ([t] if metric_modes != ["mean"] else []))
+                progs[name] = [chunk, state]
     methods = list(progs)
     rates = {m: [] for m in methods}
     time_ours(progs, args.iters, (args.rounds + 1) // 2, rates)

@@ -23,6 +23,7 @@ from flax import struct
 METHODS = ("sac", "lfiw", "foda", "foda-lr", "remert", "remern", "per")
 FODA_NORMS = ("paper", "code")
 MATMUL_DTYPES = ("float32", "bfloat16")
+TRAIN_METRICS = ("mean", "last")  # Config.train_metrics
 # Which auxiliary learners each method needs (static: decides what is built).
 LEARNERS = {
     "sac": frozenset(),
@@ -82,6 +83,12 @@ class Config:
     # (bf16 matmuls; parameters, optimiser states and losses stay float32).
     # Changes results at bf16 rounding, so a resume may not change it.
     matmul_dtype: str = "float32"
+    # the training metrics of an iteration of several updates: "mean" over
+    # its updates, or those of its "last" update only (the others' metric
+    # reductions are then dead code: fewer kernels per update, one more copy
+    # of the update body to compile). The new state is the same either way;
+    # the non-finite check then reads the last update's losses and weights.
+    train_metrics: str = "mean"
     # foda-lr (docs/methods.md, "foda-lr"): env steps (summed over envs)
     # between refreshes of the buffer's prefix log-ratio L (a refresh is two
     # actor forwards over the whole buffer); env steps before each refresh at
@@ -147,6 +154,8 @@ class Config:
             raise ConfigError(f"warmup_steps must be >= 0, got {self.warmup_steps}")
         if self.matmul_dtype not in MATMUL_DTYPES:
             raise ConfigError(f"matmul_dtype must be one of {', '.join(MATMUL_DTYPES)}, got {self.matmul_dtype!r}")
+        if self.train_metrics not in TRAIN_METRICS:
+            raise ConfigError(f"train_metrics must be one of {', '.join(TRAIN_METRICS)}, got {self.train_metrics!r}")
         return self
 
 
@@ -204,7 +213,7 @@ def jax_floats(h: Hyper) -> Hyper:
 
 INT32_MAX = 2**31 - 1
 # Config fields a resumed run may change (docs/runs.md); every other field is fixed.
-RESUMABLE_FIELDS = ("total_steps", "chunk_steps", "eval_episodes", "debug_nan_at_step")
+RESUMABLE_FIELDS = ("total_steps", "chunk_steps", "eval_episodes", "debug_nan_at_step", "train_metrics")
 
 
 def check_limits(cfg: Config) -> Config:

@@ -13,7 +13,7 @@ from typing import List, Optional, Sequence
 
 from foda_jax import flag_types as types
 from foda_jax.agent import resolve_config
-from foda_jax.config import (LEARNERS, MATMUL_DTYPES, METHODS, RESUMABLE_FIELDS, Config, ConfigError,
+from foda_jax.config import (LEARNERS, MATMUL_DTYPES, METHODS, RESUMABLE_FIELDS, TRAIN_METRICS, Config, ConfigError,
                              check_limits, default_eta0)
 from foda_jax.runner import sharding
 from foda_jax.runner.spec import RunSpec, labels, run_spec
@@ -121,6 +121,9 @@ def add_run_flags(p: argparse.ArgumentParser, method_default: str, steps_default
            "(fewer kernels); unset: on where JAX's backend is the CPU (docs/performance.md)")
     a("--matmul-dtype", choices=list(MATMUL_DTYPES), default="float32",
       help="dtype of the networks' matmuls (bfloat16: bf16 matmuls, float32 parameters and losses)")
+    a("--train-metrics", choices=list(TRAIN_METRICS), default="mean",
+      help="training metrics of an iteration of several updates: the mean over its updates, or its last "
+           "update's (fewer kernels; the training itself is the same)")
     a("--chunk-steps", type=types.integer, default=None,
       help="env steps per jitted chunk (default: 1000 on builtin tasks, 10000 otherwise, at most --steps)")
     a("--eval-every", type=types.integer, default=None, help="env steps between evaluations (default: steps/20, at least a chunk)")
@@ -231,7 +234,7 @@ def config_from_args(args, env: str, methods: Sequence[str], default_steps: Opti
                  learners=frozenset().union(*(LEARNERS[m] for m in methods)),
                  chunk_steps=chunk, eval_episodes=episodes, brax_backend=args.backend,
                  flat_adam=args.flat_adam, critics_apart=args.critics_apart,
-                 matmul_dtype=args.matmul_dtype,
+                 matmul_dtype=args.matmul_dtype, train_metrics=args.train_metrics,
                  debug_nan_at_step=args.debug_nan_at_step, **preset)
     return check_limits(resolve_config(cfg, like))
 

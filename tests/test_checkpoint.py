@@ -106,11 +106,13 @@ def test_extend_then_resume_equals_uninterrupted(reference, tmp_path):
     # same seed and config, run twice: the first half is the reference's first half
     half = read(d / "metrics.csv")
     assert read(reference / "metrics.csv").startswith(half)
-    assert cli.main(["--resume", str(d), "--steps", str(STEPS), "--no-progress"]) == 0
+    # --train-metrics may change on resume (with one update per iteration it changes nothing)
+    assert cli.main(["--resume", str(d), "--steps", str(STEPS), "--train-metrics", "last", "--no-progress"]) == 0
     assert read(d / "metrics.csv") == read(reference / "metrics.csv")
     assert_same_state(checkpoint.load(d).state, checkpoint.load(reference).state)
     info = json.loads(read(d / runinfo.FILENAME))
     assert [e["from_env_step"] for e in info["resumes"]] == [STEPS // 2]
+    assert checkpoint.peek(d)["config"]["train_metrics"] == "last"
 
 
 def _wait_and_kill(proc, ckdir, timeout=240.0) -> bool:

@@ -140,6 +140,32 @@ def test_several_updates_set_the_nonfinite_bits_each_would(poison):
     assert "critic_loss" in names, names
 
 
+def test_last_update_metrics_train_the_same_and_report_the_last_update():
+    """train_metrics "last": the same new state as "mean" (to float rounding: the programs fuse
+    differently), metrics
+    equal to the last of the updates' own, and the non-finite bits read from that update."""
+    import dataclasses
+
+    cfg = tiny(method="foda", num_envs=4, updates_per_step=1.0, buffer_size=400, fast_size=40, warmup_steps=0)
+    ag_mean, ag_last = build(cfg), build(dataclasses.replace(cfg, train_metrics="last"))
+    st = train.init_state(ag_mean, jax.random.PRNGKey(3), hyper_for("foda"))
+    st = jax.jit(lambda s: jax.lax.scan(lambda c, _: (train.update(ag_mean, c)[0], None), s, None, length=20)[0])(st)
+    many = lambda ag: jax.jit(lambda s: train.learn_many(ag, s, s.env.t, phase="learning"))  # noqa: E731
+    (a, ma), (b, mb) = many(ag_mean)(st), many(ag_last)(st)
+    for x, y in zip(_leaves(a), _leaves(b)):
+        np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
+    _, stacked = jax.jit(lambda s: train.learn_steps(ag_mean, s, s.env.t, cfg.updates_per_iter))(st)
+    assert set(mb) == set(ma)
+    for k in mb:
+        np.testing.assert_allclose(np.asarray(mb[k]), np.asarray(stacked[k])[-1], rtol=1e-6, atol=1e-7, err_msg=k)
+        np.testing.assert_allclose(np.asarray(ma[k]), np.asarray(stacked[k]).mean(0), rtol=1e-5, atol=1e-6,
+                                   err_msg=k)
+    assert any(not np.allclose(np.asarray(ma[k]), np.asarray(mb[k])) for k in ma)
+    poisoned = st.replace(replay=st.replay.replace(data=st.replay.data.replace(
+        reward=st.replay.data.reward.at[:].set(jnp.nan))))
+    assert int(many(ag_last)(poisoned)[0].nonfinite) == int(many(ag_mean)(poisoned)[0].nonfinite) != 0
+
+
 def test_phase_chunks_give_the_same_training_as_the_warmup_test():
     """make_chunk's "warmup"/"learning" phases (no warm-up test compiled) match "any" chunk by chunk."""
     from foda_jax.runner.programs import Programs

@@ -337,6 +337,13 @@ def learn_steps(agent: Agent, state: TrainState, running_t: Array, n: int,
     return jax.lax.scan(lambda s, _: learn(agent, s, running_t, check), state, None, length=n)
 
 
+def learn_quietly(agent: Agent, state: TrainState, running_t: Array, n: int) -> TrainState:
+    """``n`` :func:`learn` steps in one ``lax.scan`` with no metrics and no non-finite
+    check: the new state only (the metrics' reductions are dead code and compile away)."""
+    return jax.lax.scan(lambda s, _: (learn(agent, s, running_t, check=False)[0], None),
+                        state, None, length=n)[0]
+
+
 def act_step(agent: Agent, state: TrainState, obs: Array) -> Tuple[TrainState, Array]:
     """Split the run's key and pick actions [E, act] for obs [E, obs] as :func:`update` does
     (the host loop's acting half of an iteration, for envs stepped outside the program)."""
@@ -373,9 +380,11 @@ def _check_phase(phase: str) -> None:
 
 def learn_many(agent: Agent, state: TrainState, running_t: Array, run_axis: Optional[str] = None,
                phase: str = "any"):
-    """``cfg.updates_per_iter`` learn steps after warm-up (metrics averaged).
+    """``cfg.updates_per_iter`` learn steps after warm-up.
 
-    Several updates are :func:`learn_steps`.
+    Several updates are :func:`learn_steps` with their metrics averaged
+    (``cfg.train_metrics`` "mean"), or :func:`learn_quietly` then one
+    :func:`learn` whose metrics are the iteration's ("last").
 
     ``run_axis`` as in :func:`update`: with it, the warm-up test is a real
     branch under the run vmap (no learning computed while no run is ready).
@@ -389,6 +398,8 @@ def learn_many(agent: Agent, state: TrainState, running_t: Array, run_axis: Opti
     def run(s):
         if n == 1:  # no inner scan: smaller program, faster compile
             return learn(agent, s, running_t)
+        if cfg.train_metrics == "last":
+            return learn(agent, learn_quietly(agent, s, running_t, n - 1), running_t)
         s, ms = learn_steps(agent, s, running_t, n, check=False)
         m = jax.tree_util.tree_map(lambda x: jnp.mean(x, 0), ms)
         # a mean over the n updates is non-finite iff one of its terms is
