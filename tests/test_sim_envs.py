@@ -88,6 +88,30 @@ def test_playground_cartpole_balance():
     assert np.all(np.asarray(transitions[-1].t) == 4)
 
 
+def test_traced_once_traces_the_simulator_once_for_several_programs():
+    """adapters.traced_once: two programs (a vmap, and a vmap inside a scan) trace the step once, and
+    compute what the plain functions compute; the Playground and Brax specs are built with it."""
+    from foda_jax.envs import adapters
+
+    traces = []
+
+    def step(x, a):
+        traces.append(1)
+        return jnp.sin(x) * a
+
+    reset, jstep = adapters.traced_once(lambda k: k, step)
+    x = jnp.arange(4.0)
+    f = jax.jit(jax.vmap(lambda y: jstep(y, 1.5)))
+    g = jax.jit(lambda c: jax.lax.scan(lambda c, _: (jax.vmap(lambda y: jstep(y, 0.5))(c), None), c, None,
+                                       length=3)[0])
+    np.testing.assert_allclose(f(x), np.sin(np.arange(4.0)) * 1.5, rtol=1e-6)
+    np.testing.assert_allclose(g(x), jax.jit(lambda c: jnp.sin(jnp.sin(jnp.sin(c) * 0.5) * 0.5) * 0.5)(x), rtol=1e-6)
+    assert len(traces) == 1, traces
+    pytest.importorskip("mujoco_playground")
+    spec = envs.make("cartpole-balance")
+    assert hasattr(spec.step, "lower") and hasattr(spec.reset, "lower")
+
+
 def test_playground_action_repeat_changes_limit():
     """action_repeat=k divides the agent-step limit (construction only)."""
     pytest.importorskip("mujoco_playground")

@@ -2,7 +2,8 @@
 
 Strong typing of env-state leaves (:func:`strong`, :func:`strong_like`), the
 flat float32 observation (:func:`flat_obs`, :func:`obs_dim_of`), the
-non-finite guard on reward and termination (:func:`finite_reward_and_done`)
+non-finite guard on reward and termination (:func:`finite_reward_and_done`),
+the jitted reset/step pair every program traces once (:func:`traced_once`)
 and the ``jnp.clip`` keyword shim for the simulators' modules
 (:func:`patch_clip_kwargs`). Imports no simulator.
 """
@@ -115,3 +116,17 @@ def obs_dim_of(reset_fn) -> int:
     abstract_key = jax.ShapeDtypeStruct((2,), jnp.uint32)  # a raw PRNG key, shape only
     shapes = jax.eval_shape(reset_fn, abstract_key).obs
     return int(sum(int(np.prod(s.shape)) for s in jax.tree_util.tree_leaves(shapes)))
+
+
+def traced_once(reset_fn, step_fn):
+    """``(jax.jit(reset_fn), jax.jit(step_fn))``: the same functions, traced once per input shapes.
+
+    A simulator's step and reset are most of a training chunk's trace.
+    Inside another ``jit`` (and under ``vmap``) a jitted function's traced
+    program is cached, so the warm-up chunk, the learning chunk and the
+    evaluation reuse it instead of tracing the simulator again (a 25-run
+    cheetah-run learning chunk: 17.5 s of trace and lowering down to 3.7 s
+    on the 2-core CPU, docs/performance.md); XLA inlines the call, so the
+    compiled programs compute the same.
+    """
+    return jax.jit(reset_fn), jax.jit(step_fn)

@@ -24,7 +24,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from foda_jax.envs.adapters import (finite_reward_and_done, flat_obs, obs_dim_of, patch_clip_kwargs,
+from foda_jax.envs.adapters import (finite_reward_and_done, flat_obs, obs_dim_of, patch_clip_kwargs, traced_once,
                                     strong, strong_like)
 from foda_jax.envs.base import EnvSpec
 
@@ -94,5 +94,6 @@ def make(name: str, backend: str = "mjx", episode_length: int = 1000, **env_kwar
         reward, terminated = finite_reward_and_done(nxt.reward, nxt.done, nxt.obs)
         return nxt, flat_obs(nxt.obs), reward, terminated
 
+    reset, step = traced_once(reset, step)
     return EnvSpec(name=name, obs_dim=obs_dim_of(env.reset), act_dim=int(env.action_size),
                    episode_length=int(episode_length), reset=reset, step=step, family="brax")

@@ -38,7 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from foda_jax.envs.base import EnvSpec
-from foda_jax.envs.adapters import (finite_reward_and_done, flat_obs, obs_dim_of, patch_clip_kwargs,
+from foda_jax.envs.adapters import (finite_reward_and_done, flat_obs, obs_dim_of, patch_clip_kwargs, traced_once,
                                     strong, strong_like)
 from foda_jax.envs.sim_names import DMC_TO_PLAYGROUND
 
@@ -144,6 +144,7 @@ def make(name: str, action_repeat: int = 1, impl: Optional[str] = None,
         state, reward, terminated = _repeat_step(env, state, ctrl, int(action_repeat))
         return state, flat_obs(state.obs), reward, terminated
 
+    reset, step = traced_once(reset, step)
     return EnvSpec(name=name, obs_dim=obs_dim_of(env.reset), act_dim=int(env.action_size),
                    episode_length=math.ceil(control_steps / int(action_repeat)),
                    reset=reset, step=step, family="playground")
