@@ -40,9 +40,15 @@ compare  TASKS (cheetah-run) x METHOD (sac,lfiw,remert,foda) x NUM_SEEDS (3) in 
          STEPS env steps, NUM_ENVS (1) envs per run, SUITE (dmc), BUFFER (STEPS + 50000),
          CHUNK_STEPS (STEPS/20), MAX_MINUTES (8.6), LIMIT (560 s), NAME (compare), EXTRA (more flags)
 dmc20    the paper's DMC comparison as far as one job goes: TASKS (cheetah-run) x METHOD
-         (sac,lfiw,remert,foda,foda-lr) x 5 seeds in one program, 16 envs per run, one update per env step,
-         small preset, buffer BUFFER (400000), warm-up = chunk = 10000 steps (two chunk programs compile),
-         eval every 20000 steps, STEPS (400000) or until MAX_MINUTES (7.6), LIMIT (540 s)
+         (sac,lfiw,remert,foda,foda-lr) x 5 seeds in one program per task, 16 envs per run, one update per
+         env step, small preset, buffer BUFFER (400000), warm-up = chunk = 10000 steps (two chunk programs
+         compile), eval every 20000 steps, STEPS (400000) or until MAX_MINUTES (7.6), LIMIT (540 s);
+         several comma-separated TASKS run as processes side by side (their compiles overlap; each gets
+         0.9/N of the GPU's memory), steps dmc20_TASK
+rate20   the 20-run union program's rate: cheetah-run, sac,lfiw,remert,foda x 5 seeds, 16 envs per run, one
+         update per env step, small preset, buffer 1M, STEPS (24000) per run, warm-up = chunk = 4000; one
+         process per VARIANTS entry DTYPE:METRICS (float32:mean float32:last bfloat16:last), RATE_LIMIT
+         (170 s) each; timing.csv has each chunk's env-steps/s summed over the runs
 maze     the Maze MDP checks (experiments.maze, CPU-sized; MAZE_QUICK=1 for its quick mode)
 quick    the benchmark's CPU quick mode (python -m experiments.bench --quick)"
 
@@ -69,13 +75,15 @@ log() { echo "$(date +%T) $*" | tee -a "$out/stages.log"; }
 
 pack_cache() {  # the newest cache entries up to $XLA_PACK_MB MB into OUT/xla_cache.tgz
   local dir=$JAX_COMPILATION_CACHE_DIR cap=$((${XLA_PACK_MB:-20} * 1048576)) total=0 f s
+  local tag=$BASHPID  # steps side by side pack under their own names, then rename
+  local list=$work/_cache_list.$tag
   [ -d "$dir" ] || return 0
   (cd "$dir" && find . -type f -printf '%T@ %s %P\n' | sort -rn) | while read -r _ s f; do
     [ $((total + s)) -gt "$cap" ] && continue
     total=$((total + s)); echo "$f"
-  done > "$work/_cache_list"
-  [ -s "$work/_cache_list" ] || return 0
-  tar czf "$out/xla_cache.tgz" -C "$dir" -T "$work/_cache_list"
+  done > "$list"
+  [ -s "$list" ] || return 0
+  tar czf "$out/.xla_cache.$tag.tgz" -C "$dir" -T "$list" && mv -f "$out/.xla_cache.$tag.tgz" "$out/xla_cache.tgz"
 }
 
 step() {  # step NAME TIMEOUT_S CMD...: run CMD under a timeout, then pack its outputs
@@ -90,7 +98,9 @@ step() {  # step NAME TIMEOUT_S CMD...: run CMD under a timeout, then pack its o
   (cd "$work/$name" && find . -path '*/checkpoints' -prune -o -path '*/tb' -prune -o -type f -size -8M -print |
      while read -r f; do f=${f#./}; mkdir -p "$pack/$name/$(dirname "$f")"; cp "$f" "$pack/$name/$f"; done)
   tr '\r' '\n' < "$pack/$name/log.txt" | grep -v '^ *$' | tail -n 4 | sed 's/^/    /' | tee -a "$out/stages.log"
-  cp "$out/stages.log" "$pack/stages.log" && tar czf "$out/bundle.tgz" -C "$pack" .
+  # steps side by side each pack everything so far: write aside, then rename (atomic)
+  cp "$out/stages.log" "$pack/stages.log" && tar czf "$out/.bundle.$BASHPID.tgz" -C "$pack" . &&
+    mv -f "$out/.bundle.$BASHPID.tgz" "$out/bundle.tgz"
   pack_cache
 }
 
@@ -186,11 +196,27 @@ print(jax.devices(), jax.devices()[0].device_kind)"
       --eval-episodes=5 --max-minutes="${MAX_MINUTES:-8.6}" --no-progress --run-dir "$work/$name/res" ${EXTRA:-}
     ;;
   dmc20)
-    step dmc20 "${LIMIT:-540}" $py -m experiments.compare --suite=dmc --tasks="${TASKS:-cheetah-run}" \
-      --method="${METHOD:-sac,lfiw,remert,foda,foda-lr}" --num-seeds=5 --steps="${3:-400000}" --num-envs=16 \
-      --preset=small --buffer-size="${BUFFER:-400000}" --fast-size=10000 --warmup=10000 --chunk-steps=10000 \
-      --eval-every=20000 --eval-episodes=5 --checkpoint-every=100000000 --max-minutes="${MAX_MINUTES:-7.6}" \
-      --no-progress --no-plots --run-dir "$work/dmc20/res"
+    IFS=, read -r -a tasks <<< "${TASKS:-cheetah-run}"
+    frac=$(awk -v n=${#tasks[@]} 'BEGIN { printf "%.2f", 0.9 / n }')
+    for t in "${tasks[@]}"; do
+      name=dmc20; [ ${#tasks[@]} -gt 1 ] && name=dmc20_$t
+      step "$name" "${LIMIT:-540}" env XLA_PYTHON_CLIENT_MEM_FRACTION="$frac" $py -m experiments.compare \
+        --suite=dmc --tasks="$t" --method="${METHOD:-sac,lfiw,remert,foda,foda-lr}" --num-seeds=5 \
+        --steps="${3:-400000}" --num-envs=16 --preset=small --buffer-size="${BUFFER:-400000}" --fast-size=10000 \
+        --warmup=10000 --chunk-steps=10000 --eval-every=20000 --eval-episodes=5 --checkpoint-every=100000000 \
+        --max-minutes="${MAX_MINUTES:-7.6}" --no-progress --no-plots --run-dir "$work/$name/res" &
+    done
+    wait
+    ;;
+  rate20)
+    for v in ${VARIANTS:-float32:mean float32:last bfloat16:last}; do
+      dt=${v%%:*}; tm=${v#*:}
+      step "rate20_${dt}_$tm" "${RATE_LIMIT:-170}" $py -m experiments.compare --suite=dmc --tasks=cheetah-run \
+        --method=sac,lfiw,remert,foda --num-seeds=5 --steps="${3:-24000}" --num-envs=16 --preset=small \
+        --buffer-size=1000000 --fast-size=10000 --warmup=4000 --chunk-steps=4000 --eval-every=100000000 \
+        --eval-episodes=1 --checkpoint-every=100000000 --matmul-dtype="$dt" --train-metrics="$tm" \
+        --no-progress --no-plots --run-dir "$work/rate20_${dt}_$tm/res"
+    done
     ;;
   maze)
     step maze 560 $py -m experiments.maze ${MAZE_QUICK:+--quick} --out "$work/maze/res"

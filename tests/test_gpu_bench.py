@@ -27,7 +27,7 @@ echo "stub ran $#"
 """
 
 STAGES = ("train", "learner", "seeds", "sim", "e2e", "wide", "peer", "cmdbuf", "kernels", "profile", "resume",
-          "rho", "compare", "dmc20", "maze", "quick")
+          "rho", "compare", "dmc20", "rate20", "maze", "quick")
 
 
 def _run(tmp_path, *args, stub=STUB, **extra_env):
@@ -131,6 +131,33 @@ def test_dmc20_stage_runs_the_five_methods_with_warmup_equal_to_the_chunk(tmp_pa
     for flag in ("--tasks=walker-run", "--method=sac,lfiw,remert,foda,foda-lr", "--num-seeds=5", "--steps=400000",
                  "--num-envs=16", "--warmup=10000", "--chunk-steps=10000", "--max-minutes=7.6", "(limit 540s)"):
         assert flag in line, flag
+
+
+def test_dmc20_stage_runs_several_tasks_side_by_side(tmp_path):
+    proc = _run(tmp_path, "dmc20", str(tmp_path / "out"), TASKS="cheetah-run,walker-run")
+    assert proc.returncode == 0, proc.stderr
+    log = _stages_log(tmp_path)
+    for task in ("cheetah-run", "walker-run"):
+        line = [x for x in log.splitlines() if f"start dmc20_{task}" in x][0]
+        assert f"--tasks={task} " in line and "XLA_PYTHON_CLIENT_MEM_FRACTION=0.45" in line, line
+        assert f"end   dmc20_{task} rc=0" in log
+    with tarfile.open(tmp_path / "out" / "bundle.tgz") as tar:
+        names = tar.getnames()
+    assert {"./dmc20_cheetah-run/res/task/runs.csv", "./dmc20_walker-run/res/task/runs.csv"} <= set(names), names
+    assert not [n for n in os.listdir(tmp_path / "out") if n.startswith(".bundle")]
+
+
+def test_rate20_stage_runs_one_process_per_variant(tmp_path):
+    proc = _run(tmp_path, "rate20", str(tmp_path / "out"), VARIANTS="float32:mean bfloat16:last")
+    assert proc.returncode == 0, proc.stderr
+    log = _stages_log(tmp_path)
+    starts = [x for x in log.splitlines() if "start rate20_" in x]
+    assert len(starts) == 2 and "rate20_float32_mean (limit 170s)" in starts[0], starts
+    assert "--matmul-dtype=float32 --train-metrics=mean" in starts[0]
+    assert "--matmul-dtype=bfloat16 --train-metrics=last" in starts[1]
+    for flag in ("--method=sac,lfiw,remert,foda", "--num-seeds=5", "--steps=24000", "--buffer-size=1000000",
+                 "--warmup=4000", "--chunk-steps=4000"):
+        assert flag in starts[1], flag
 
 
 def test_every_stage_runs_to_the_end_with_the_stub(tmp_path):
