@@ -214,3 +214,26 @@ def test_resume_keeps_the_saved_flat_adam_whatever_the_backend(shared, tmp_path,
     assert compare.main(argv + ["--flat-adam"]) == 2
     cap = capsys.readouterr()
     assert "differs in: flat_adam" in cap.out + cap.err
+
+
+def test_resume_sets_aside_policy_exports_newer_than_the_checkpoint(alone, tmp_path):
+    """A task killed after its last export but before its last checkpoint (made here by
+    removing the final checkpoint and done.json of a finished copy): --resume restarts at 200,
+    moves the exports at 400 to discarded/, and training exports 400 again."""
+    import shutil
+
+    from foda_jax.runner import policy_export
+
+    out = tmp_path / "copy"
+    shutil.copytree(alone["out"], out)
+    task = out / "pendulum"
+    shutil.rmtree(task / "checkpoints" / "400")
+    (task / "done.json").unlink()
+    names = sorted(n for n in os.listdir(task / "policies") if os.path.isdir(task / "policies" / n))
+    assert names and all(400 in policy_export.steps(str(task), n) for n in names)
+    code, log = _cli(TINY + ["--method=sac", f"--run-dir={out}", "--resume", "--no-plots"])
+    assert code == 0 and "resuming at env step 200" in log, log[-3000:]
+    (stamp,) = os.listdir(task / "discarded")
+    for name in names:
+        assert os.listdir(task / "discarded" / stamp / "policies" / name) == ["400"], name
+        assert 400 in policy_export.steps(str(task), name)  # written again by the resumed training
