@@ -1,7 +1,7 @@
 """Our SAC, our FoDA and Brax's SAC on Brax ``inverted_pendulum`` (MJX) in one process.
 
 ``python -m experiments.cpu_peer [--rounds R] [--iters N] [--methods sac,foda] [--critics cli]
-[--train-metrics mean] [--no-peer]``
+[--train-metrics mean] [--xla-options none] [--no-peer]``
 
 The settings of the CPU comparison in docs/performance.md: 16 envs, one
 gradient update per env step (16 per iteration of all envs), batch 256,
@@ -18,15 +18,18 @@ first (compiling) epoch. ``--critics apart,batched`` times each method's
 chunk with both critic layouts (``Config.critics_apart``) instead of the
 CLI's choice; ``--train-metrics mean,last`` times each with both
 ``Config.train_metrics`` (the iteration's metrics averaged over its 16
-updates, or its last update's only).
+updates, or its last update's only); ``--xla-options`` times each
+compiled with XLA compiler options (``none;NAME=VALUE,NAME=VALUE;...``,
+each ``;``-separated entry one variant, ``none`` the default compile).
 """
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import itertools
 import statistics
 import time
-from typing import Dict, List
+from typing import Dict, List, Optional
 
 import jax
 
@@ -42,14 +45,53 @@ ENV, NUM_ENVS, BATCH, BUFFER, HIDDEN = "inverted_pendulum", 16, 256, 200_000, (2
 CRITICS = {"cli": None, "apart": True, "batched": False}  # --critics: Config.critics_apart
 
 
-def our_chunk(method: str, iters: int, spec=None, critics_apart=None, train_metrics: str = "mean"):
+class _CompiledWith(Programs):
+    """:class:`Programs` of one device whose programs compile with XLA ``compiler_options``."""
+
+    def __init__(self, agent, chunk_iters, compiler_options):
+        super().__init__(agent, chunk_iters, eval_episodes=1)
+        self.compiler_options = compiler_options
+
+    def _jit(self, fn, donate=False, local=False):
+        return jax.jit(fn, donate_argnums=0 if donate else (), compiler_options=self.compiler_options)
+
+
+def xla_variants(text: str) -> Dict[str, Optional[dict]]:
+    """``--xla-options``' variants: {entry: compiler options or None}; ValueError (one line) if malformed.
+
+    ``"none;xla_cpu_multi_thread_eigen=false"`` -> ``{"none": None,
+    "xla_cpu_multi_thread_eigen=false": {"xla_cpu_multi_thread_eigen": False}}``
+    (true/false become bools, integers ints, anything else stays a string).
+    """
+    out: Dict[str, Optional[dict]] = {}
+    for entry in [e.strip() for e in text.split(";") if e.strip()]:
+        if entry == "none":
+            out[entry] = None
+            continue
+        opts = {}
+        for pair in entry.split(","):
+            name, eq, value = pair.partition("=")
+            if not eq or not name.strip():
+                raise ValueError(f"--xla-options: expected NAME=VALUE, got {pair!r}")
+            v = value.strip()
+            opts[name.strip()] = {"true": True, "false": False}.get(v.lower(), int(v) if v.lstrip("-").isdigit() else v)
+        out[entry] = opts
+    if not out:
+        raise ValueError("--xla-options: no variant given")
+    return out
+
+
+def our_chunk(method: str, iters: int, spec=None, critics_apart=None, train_metrics: str = "mean",
+              compiler_options: Optional[dict] = None):
     """(learning chunk, state after the warm-up chunk, spec) for ``method`` at the comparison's settings;
-    ``critics_apart`` None decides the critic layout as the CLI does (by the backend)."""
+    ``critics_apart`` None decides the critic layout as the CLI does (by the backend);
+    ``compiler_options``: XLA options every program compiles with (None: the default compile)."""
     cfg = Config(env=ENV, method=method, num_envs=NUM_ENVS, updates_per_step=1.0, warmup_steps=NUM_ENVS * iters,
                  batch_size=BATCH, buffer_size=BUFFER, hidden=HIDDEN, chunk_steps=NUM_ENVS * iters,
                  critics_apart=critics_apart, train_metrics=train_metrics)
     agent = build(cfg, spec)
-    progs = Programs(agent, iters, eval_episodes=1)
+    progs = Programs(agent, iters, eval_episodes=1) if compiler_options is None else \
+        _CompiledWith(agent, iters, compiler_options)
     state = progs.init(jax.random.PRNGKey(0)[None], stack_hypers([hyper_for(method)]))
     state = jax.block_until_ready(progs.chunk_of(iters, "warmup")(state))[0]
     chunk = progs.chunk_of(iters, "learning")
@@ -93,6 +135,9 @@ def main(argv=None) -> int:
                         "(two networks), batched (one member-axis ensemble)")
     p.add_argument("--train-metrics", default="mean",
                    help="Config.train_metrics of our chunks, comma separated: mean, last")
+    p.add_argument("--xla-options", default="none",
+                   help="XLA compiler options of our chunks: ';'-separated variants, each 'none' or "
+                        "NAME=VALUE[,NAME=VALUE]")
     p.add_argument("--no-peer", action="store_true", help="skip Brax")
     args = p.parse_args(argv)
     if args.rounds < 1 or args.iters < 1 or args.peer_epochs < 1 or args.peer_steps < 1:
@@ -103,13 +148,16 @@ def main(argv=None) -> int:
     metric_modes = [t for t in args.train_metrics.split(",") if t]
     if not metric_modes or any(t not in TRAIN_METRICS for t in metric_modes):
         p.error(f"--train-metrics: a comma-separated list of {', '.join(TRAIN_METRICS)}, got {args.train_metrics!r}")
+    try:
+        options = xla_variants(args.xla_options)
+    except ValueError as e:
+        p.error(str(e))
     progs, spec = {}, None
-    for m in [m for m in args.methods.split(",") if m]:
-        for c in layouts:
-            for t in metric_modes:
-                chunk, state, spec = our_chunk(m, args.iters, spec, CRITICS[c], t)
-                name = " ".join([m] + ([c] if layouts != ["cli"] else []) + ([t] if metric_modes != ["mean"] else []))
-                progs[name] = [chunk, state]
+    for m, c, t, x in itertools.product([m for m in args.methods.split(",") if m], layouts, metric_modes, options):
+        chunk, state, spec = our_chunk(m, args.iters, spec, CRITICS[c], t, options[x])
+        name = " ".join([m] + ([c] if layouts != ["cli"] else []) + ([t] if metric_modes != ["mean"] else [])
+                        + ([x] if list(options) != ["none"] else []))
+        progs[name] = [chunk, state]
     methods = list(progs)
     rates = {m: [] for m in methods}
     time_ours(progs, args.iters, (args.rounds + 1) // 2, rates)

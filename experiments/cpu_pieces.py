@@ -40,15 +40,16 @@ from foda_jax.envs import wrapper
 OBS, ACT, UPDATES = 4, 1, cpu_peer.NUM_ENVS
 
 
-def brax_learner(iters: int):
-    """(jitted run(carry) -> carry, carry): ``iters`` iterations of Brax's SAC step."""
+def brax_sac_step(obs_dim: int, act_dim: int, hidden=cpu_peer.HIDDEN):
+    """(sgd(carry, rows) -> (carry, None), carry): one Brax SAC update (alpha, critic, actor
+    and Polyak, as its trainer runs them) built from its public pieces, on ``rows`` (a Brax
+    ``Transition`` of one batch); carry = (networks' and optimisers' state, key)."""
     from brax.training import gradients
     from brax.training.agents.sac import losses as sac_losses
     from brax.training.agents.sac import networks as sac_networks
-    from brax.training.types import Transition
 
-    net = sac_networks.make_sac_networks(OBS, ACT, hidden_layer_sizes=cpu_peer.HIDDEN)
-    alpha_loss, critic_loss, actor_loss = sac_losses.make_losses(net, 1.0, 0.99, ACT)
+    net = sac_networks.make_sac_networks(obs_dim, act_dim, hidden_layer_sizes=tuple(hidden))
+    alpha_loss, critic_loss, actor_loss = sac_losses.make_losses(net, 1.0, 0.99, act_dim)
     opt = optax.adam(3e-4)
     alpha_up, critic_up, actor_up = (gradients.gradient_update_fn(f, opt, pmap_axis_name=None)
                                      for f in (alpha_loss, critic_loss, actor_loss))
@@ -56,12 +57,6 @@ def brax_learner(iters: int):
     pp, qp = net.policy_network.init(key), net.q_network.init(key)
     la = jnp.zeros(())
     params = dict(pp=pp, qp=qp, tq=qp, la=la, po=opt.init(pp), qo=opt.init(qp), ao=opt.init(la))
-    ks = jax.random.split(key, 4)
-    n = cpu_peer.BUFFER
-    buf = Transition(observation=jax.random.normal(ks[0], (n, OBS)), action=jax.random.uniform(ks[1], (n, ACT)),
-                     reward=jax.random.normal(ks[2], (n,)), discount=jnp.ones((n,)),
-                     next_observation=jax.random.normal(ks[3], (n, OBS)),
-                     extras={"state_extras": {"truncation": jnp.zeros((n,))}, "policy_extras": {}})
 
     def sgd(carry, t):
         s, key = carry
@@ -72,6 +67,24 @@ def brax_learner(iters: int):
         _, pp, po = actor_up(s["pp"], None, s["qp"], alpha, t, kp, optimizer_state=s["po"])
         tq = jax.tree_util.tree_map(lambda x, y: x * 0.995 + y * 0.005, s["tq"], qp)
         return (dict(pp=pp, qp=qp, tq=tq, la=la, po=po, qo=qo, ao=ao), key), None
+    return sgd, (params, key)
+
+
+def brax_transitions(n: int, obs_dim: int, act_dim: int, key):
+    """A Brax ``Transition`` of ``n`` random rows (the replay data of Brax's pieces)."""
+    from brax.training.types import Transition
+    ks = jax.random.split(key, 4)
+    return Transition(observation=jax.random.normal(ks[0], (n, obs_dim)),
+                      action=jax.random.uniform(ks[1], (n, act_dim)), reward=jax.random.normal(ks[2], (n,)),
+                      discount=jnp.ones((n,)), next_observation=jax.random.normal(ks[3], (n, obs_dim)),
+                      extras={"state_extras": {"truncation": jnp.zeros((n,))}, "policy_extras": {}})
+
+
+def brax_learner(iters: int):
+    """(jitted run(carry) -> carry, carry): ``iters`` iterations of Brax's SAC step."""
+    sgd, carry = brax_sac_step(OBS, ACT)
+    n = cpu_peer.BUFFER
+    buf = brax_transitions(n, OBS, ACT, carry[1])
 
     def iteration(carry, _):
         s, key = carry
@@ -80,7 +93,7 @@ def brax_learner(iters: int):
         rows = jax.tree_util.tree_map(lambda x: x[idx].reshape((UPDATES, cpu_peer.BATCH) + x.shape[1:]), buf)
         return jax.lax.scan(sgd, (s, key), rows)[0], None
 
-    return jax.jit(lambda c: jax.lax.scan(iteration, c, None, length=iters)[0]), (params, key)
+    return jax.jit(lambda c: jax.lax.scan(iteration, c, None, length=iters)[0]), carry
 
 
 def our_learner(iters: int):

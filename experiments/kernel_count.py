@@ -1,9 +1,9 @@
 """Count the kernels of one compiled learn step, and what its bookkeeping costs.
 
-    python -m experiments.kernel_count [--methods sac,foda] [--hidden 256,256] [--out OUT]
+    python -m experiments.kernel_count [--methods sac,foda] [--hidden 256,256] [--peer] [--out OUT]
 
 For each method this compiles ``train.learn`` (batch 256, one unbatched run,
-on whatever device JAX has) three ways and counts, in the optimised HLO,
+on whatever device JAX has) in several ways and counts, in the optimised HLO,
 the instructions that become kernels or library calls: ``fusion``,
 ``custom-call`` (cuBLAS on a GPU), ``dot`` (a matmul left unfused) and
 ``reduce``:
@@ -11,7 +11,14 @@ the instructions that become kernels or library calls: ``fusion``,
 * ``full``: the step as the trainer runs it (new state and metrics);
 * ``state``: the new state only (the metrics' reductions are dead code);
 * ``bare``: the new state without the ``nonfinite`` bits as well;
-* ``flat``: ``full`` with ``flat_adam`` (the CLI's GPU default).
+* ``flat``: ``full`` with ``flat_adam`` (the CLI's GPU default);
+* ``apart``: ``full`` with the twin critics as two networks (``critics_apart``,
+  the CLI's CPU default; the other variants batch them as one ensemble).
+
+``--peer`` adds a ``brax`` row: one update of Brax's SAC
+(``experiments.cpu_pieces.brax_sac_step``: its alpha, critic and actor
+updates and Polyak step, losses returned) at the same sizes and task dims,
+so the two learners' compiled programs can be compared op for op.
 
 At one seed and 16 envs the GPU is bound by launches (docs/performance.md),
 so these counts, not the flops, price the update. Writes ``OUT/kernels.md``
@@ -34,7 +41,7 @@ from foda_jax.config import METHODS, Config, hyper_for
 from foda_jax.flags import HelpFormatter
 
 OPS = ("fusion", "custom-call", "dot", "reduce")
-VARIANTS = ("full", "state", "bare", "flat")
+VARIANTS = ("full", "state", "bare", "flat", "apart")
 
 
 def count_ops(hlo_text: str) -> Dict[str, int]:
@@ -47,7 +54,7 @@ def learn_variant(agent, variant: str):
     """``state -> outputs`` of one learn step, for a :data:`VARIANTS` entry."""
     def f(st):
         new, metrics = train.learn(agent, st, jnp.zeros((agent.cfg.num_envs,), jnp.int32))
-        if variant in ("full", "flat"):
+        if variant in ("full", "flat", "apart"):
             return new, metrics
         if variant == "state":
             return new
@@ -60,11 +67,22 @@ def count_method(method: str, hidden: Sequence[int], batch: int = 256) -> Dict[s
     out = {}
     for v in VARIANTS:
         cfg = Config(method=method, env="pendulum", num_envs=1, warmup_steps=0, buffer_size=4 * batch,
-                     batch_size=batch, fast_size=batch, hidden=tuple(hidden), flat_adam=v == "flat")
+                     batch_size=batch, fast_size=batch, hidden=tuple(hidden), flat_adam=v == "flat",
+                     critics_apart=v == "apart")
         agent = build(cfg)
         st = train.init_state(agent, jax.random.PRNGKey(0), hyper_for(method))
         out[v] = count_ops(jax.jit(learn_variant(agent, v)).lower(st).compile().as_text())
     return out
+
+
+def count_peer(hidden: Sequence[int], batch: int = 256) -> Dict[str, int]:
+    """Op counts of one compiled update of Brax's SAC on batch ``batch``, the dims of
+    :func:`count_method`'s task (pendulum)."""
+    from experiments import cpu_pieces
+    spec = build(Config(method="sac", env="pendulum")).spec
+    sgd, carry = cpu_pieces.brax_sac_step(spec.obs_dim, spec.act_dim, hidden)
+    rows = cpu_pieces.brax_transitions(batch, spec.obs_dim, spec.act_dim, carry[1])
+    return count_ops(jax.jit(lambda c, t: sgd(c, t)[0]).lower(carry, rows).compile().as_text())
 
 
 def report(counts: Dict[str, Dict[str, Dict[str, int]]], hidden: Sequence[int]) -> str:
@@ -84,6 +102,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                                 formatter_class=HelpFormatter)
     p.add_argument("--methods", default="sac,foda", help="comma list of methods to count")
     p.add_argument("--hidden", default="256,256", help="hidden sizes of the networks")
+    p.add_argument("--peer", action="store_true", help="also count one update of Brax's SAC (row brax)")
     p.add_argument("--out", default=None, help="also write OUT/kernels.json and OUT/kernels.md")
     args = p.parse_args(argv)
     methods: List[str] = [m for m in args.methods.split(",") if m]
@@ -93,6 +112,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         return 2
     hidden = [int(h) for h in args.hidden.split(",")]
     counts = {m: count_method(m, hidden) for m in methods}
+    if args.peer:
+        counts["brax sac"] = {"peer": count_peer(hidden)}
     text = report(counts, hidden)
     print(text)
     if args.out:

@@ -9,6 +9,7 @@ import importlib.util
 import json
 import os
 
+import numpy as np
 import pytest
 
 from experiments import bench
@@ -221,7 +222,7 @@ def test_profile_gaps_are_summed_by_the_work_that_ends_them():
 
 def test_kernel_count_prices_the_bookkeeping(tmp_path):
     """experiments.kernel_count: dropping the metrics, then the nonfinite bits, never adds kernels;
-    the hand-made HLO line counts as one fusion."""
+    the hand-made HLO line counts as one fusion; --peer adds Brax's SAC update as a row."""
     from experiments import kernel_count
 
     assert kernel_count.count_ops("  %f = f32[] fusion(%a), kind=kLoop\n  %d = f32[2] dot(%x, %y)") == dict(
@@ -229,10 +230,13 @@ def test_kernel_count_prices_the_bookkeeping(tmp_path):
     per = kernel_count.count_method("sac", (16, 16), batch=8)
     assert per["full"]["fusion"] > per["state"]["fusion"] >= per["bare"]["fusion"] > 0
     assert 0 < per["flat"]["fusion"] < per["full"]["fusion"]  # one Adam per network, not per leaf
+    assert per["apart"]["dot"] > per["full"]["dot"]  # two critic networks: each layer's matmul twice
     out = str(tmp_path / "k")
-    assert kernel_count.main(["--methods", "sac", "--hidden", "8", "--out", out]) == 0
+    assert kernel_count.main(["--methods", "sac", "--hidden", "8", "--peer", "--out", out]) == 0
     with open(os.path.join(out, "kernels.json")) as f:
-        assert set(json.load(f)["counts"]["sac"]) == set(kernel_count.VARIANTS)
+        counts = json.load(f)["counts"]
+    assert set(counts["sac"]) == set(kernel_count.VARIANTS)
+    assert counts["brax sac"]["peer"]["dot"] > 0 and counts["brax sac"]["peer"]["fusion"] > 0
     assert kernel_count.main(["--methods", "nope"]) == 2
 
 
@@ -255,3 +259,29 @@ def test_steady_e2e_row_times_the_learning_only_chunk():
     assert row["status"] == "ok" and row["name"] == "pendulum n=4 ups=1 steady", row
     assert row["settings"]["chunk_phase"] == "learning" and row["learning_in_timed_window"]
     assert row["warmup_chunk_s"] > 0 and row["value"] > 0
+
+
+def test_cpu_peer_xla_variants_parse_and_compile_the_same_program():
+    """experiments.cpu_peer's --xla-options: entries parse to typed options, malformed ones are
+    one-line errors, and a program compiled with options computes what the default compile does."""
+    import jax
+    from experiments.cpu_peer import _CompiledWith, xla_variants
+    from foda_jax.agent import build
+    from foda_jax.config import Config, hyper_for
+    from foda_jax.runner.programs import Programs
+    from foda_jax.runner.spec import stack_hypers
+
+    assert xla_variants("none; a=true,b=3 ;c=x") == {"none": None, "a=true,b=3": {"a": True, "b": 3},
+                                                    "c=x": {"c": "x"}}
+    with pytest.raises(ValueError, match="NAME=VALUE"):
+        xla_variants("a")
+    with pytest.raises(ValueError, match="no variant"):
+        xla_variants(" ; ")
+    agent = build(Config(env="pendulum", method="sac", num_envs=2, hidden=(8,), batch_size=4, buffer_size=64, fast_size=16,
+                         warmup_steps=0, chunk_steps=4))
+    states = []
+    for progs in (Programs(agent, 2), _CompiledWith(agent, 2, {"xla_cpu_enable_fast_math": False})):
+        s = progs.init(jax.random.PRNGKey(0)[None], stack_hypers([hyper_for("sac")]))
+        states.append(progs.chunk_of(2, "learning")(s)[0])
+    for a, b in zip(jax.tree_util.tree_leaves(states[0]), jax.tree_util.tree_leaves(states[1])):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
