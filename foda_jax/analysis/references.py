@@ -55,8 +55,8 @@ REFERENCES: Dict[str, Reference] = {
     # builtin tasks: measured on foda_jax.envs.builtin, 10,000 episodes each
     "pendulum": Reference(-1226.7, -150.0,
                           "random: uniform actions, mean return -1226.7 (standard error 2.9); reference: "
-                          "the solved task, every method's final evaluation in the builtin pendulum "
-                          "comparison of docs/results.md averages -149 to -150"),
+                          "the solved task, about where the builtin pendulum comparison of docs/results.md "
+                          "ends (its four methods' final means: -139 to -149)"),
     "pointmass": Reference(-85.6, 7.09,
                            "random: uniform actions, mean return -85.6 (standard error 0.4); reference: "
                            "a controller moving straight to the origin at full speed, mean return 7.09"),
