@@ -15,7 +15,7 @@ the instructions that become kernels or library calls: ``fusion``,
 * ``apart``: ``full`` with the twin critics as two networks (``critics_apart``,
   the CLI's CPU default; the other variants batch them as one ensemble).
 
-``--peer`` adds a ``brax`` row: one update of Brax's SAC
+``--peer`` adds a row ``brax sac`` (variant ``peer``): one update of Brax's SAC
 (``experiments.cpu_pieces.brax_sac_step``: its alpha, critic and actor
 updates and Polyak step, losses returned) at the same sizes and task dims,
 so the two learners' compiled programs can be compared op for op.
@@ -102,7 +102,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                                 formatter_class=HelpFormatter)
     p.add_argument("--methods", default="sac,foda", help="comma list of methods to count")
     p.add_argument("--hidden", default="256,256", help="hidden sizes of the networks")
-    p.add_argument("--peer", action="store_true", help="also count one update of Brax's SAC (row brax)")
+    p.add_argument("--peer", action="store_true",
+                   help="also count one update of Brax's SAC (row 'brax sac', variant peer)")
     p.add_argument("--out", default=None, help="also write OUT/kernels.json and OUT/kernels.md")
     args = p.parse_args(argv)
     methods: List[str] = [m for m in args.methods.split(",") if m]

@@ -277,8 +277,8 @@ def test_cpu_peer_xla_variants_parse_and_compile_the_same_program():
         xla_variants("a")
     with pytest.raises(ValueError, match="no variant"):
         xla_variants(" ; ")
-    agent = build(Config(env="pendulum", method="sac", num_envs=2, hidden=(8,), batch_size=4, buffer_size=64, fast_size=16,
-                         warmup_steps=0, chunk_steps=4))
+    agent = build(Config(env="pendulum", method="sac", num_envs=2, hidden=(8,), batch_size=4, buffer_size=64,
+                         fast_size=16, warmup_steps=0, chunk_steps=4))
     states = []
     for progs in (Programs(agent, 2), _CompiledWith(agent, 2, {"xla_cpu_enable_fast_math": False})):
         s = progs.init(jax.random.PRNGKey(0)[None], stack_hypers([hyper_for("sac")]))
