@@ -6,11 +6,13 @@
 #
 # Each stage fits a 10-minute limit. Every step has its own timeout (a step that
 # fails or runs out of time does not stop the rest) and writes under
-# $WORK/<step>/ (default /tmp/foda_work). After every step, everything but
-# checkpoints and TensorBoard events is copied to $WORK/_out/<step>/ and packed
-# into OUT_DIR/bundle.tgz (unpack with `tar xzf bundle.tgz`), so a stage stopped
-# early still leaves what it measured; start/end times and each step's last log
-# lines go to OUT_DIR/stages.log.
+# $WORK/<step>/ (default: a new /tmp/foda_work.XXXXXX per invocation, so a second
+# stage on the same machine starts clean). After every step, everything but
+# checkpoints, policy parameters and TensorBoard events (the policies' JSON stays)
+# is copied to $WORK/_out/<step>/ and packed into OUT_DIR/bundle.tgz (unpack with
+# `tar xzf bundle.tgz`), so a stage stopped early still leaves what it measured;
+# stages.log warns when the bundle passes BUNDLE_WARN_MB (15); start/end times and
+# each step's last log lines go to OUT_DIR/stages.log.
 #
 # The XLA compilation cache is seeded from $XLA_SEED (default .xla_cache) and the
 # newest entries, up to $XLA_PACK_MB (20) MB, are packed back into
@@ -47,8 +49,9 @@ dmc20    the paper's DMC comparison as far as one job goes: TASKS (cheetah-run) 
          0.9/N of the GPU's memory), steps dmc20_TASK
 rate20   the 20-run union program's rate: cheetah-run, sac,lfiw,remert,foda x 5 seeds, 16 envs per run, one
          update per env step, small preset, buffer 1M, STEPS (24000) per run, warm-up = chunk = 4000; one
-         process per VARIANTS entry DTYPE:METRICS (float32:mean float32:last bfloat16:last), RATE_LIMIT
-         (170 s) each; timing.csv has each chunk's env-steps/s summed over the runs
+         process per VARIANTS entry DTYPE:METRICS (float32:mean float32:last), RATE_LIMIT (250 s) each
+         (its two chunk programs compile in about 100-110 s); timing.csv has each chunk's env-steps/s
+         summed over the runs
 maze     the Maze MDP checks (experiments.maze, CPU-sized; MAZE_QUICK=1 for its quick mode)
 quick    the benchmark's CPU quick mode (python -m experiments.bench --quick)"
 
@@ -66,7 +69,7 @@ out=${2:?gpu_bench.sh: OUT_DIR missing (bash experiments/gpu_bench.sh STAGE OUT_
 steps=${3:-100000}
 case $steps in ''|*[!0-9]*) echo "gpu_bench.sh: STEPS must be a positive integer, got '$steps'" >&2; exit 2 ;; esac
 
-work=${WORK:-/tmp/foda_work}
+work=${WORK:-$(mktemp -d /tmp/foda_work.XXXXXX)}
 pack=$work/_out
 py=${PY:-python3}
 mkdir -p "$out" "$work" "$pack"
@@ -95,12 +98,15 @@ step() {  # step NAME TIMEOUT_S CMD...: run CMD under a timeout, then pack its o
   timeout --signal=INT --kill-after=15 "$limit" "$@" >"$pack/$name/log.txt" 2>&1
   local rc=$?
   log "end   $name rc=$rc in $((SECONDS - t0))s"
-  (cd "$work/$name" && find . -path '*/checkpoints' -prune -o -path '*/tb' -prune -o -type f -size -8M -print |
+  (cd "$work/$name" && find . -path '*/checkpoints' -prune -o -path '*/tb' -prune -o \
+     \( -path '*/policies/*' -type f ! -name '*.json' \) -prune -o -type f -size -8M -print |
      while read -r f; do f=${f#./}; mkdir -p "$pack/$name/$(dirname "$f")"; cp "$f" "$pack/$name/$f"; done)
   tr '\r' '\n' < "$pack/$name/log.txt" | grep -v '^ *$' | tail -n 4 | sed 's/^/    /' | tee -a "$out/stages.log"
   # steps side by side each pack everything so far: write aside, then rename (atomic)
   cp "$out/stages.log" "$pack/stages.log" && tar czf "$out/.bundle.$BASHPID.tgz" -C "$pack" . &&
     mv -f "$out/.bundle.$BASHPID.tgz" "$out/bundle.tgz"
+  local mb=$(( $(stat -c %s "$out/bundle.tgz" 2>/dev/null || echo 0) / 1048576 ))
+  [ "$mb" -ge "${BUNDLE_WARN_MB:-15}" ] && log "warning: bundle.tgz is $mb MB"
   pack_cache
 }
 
@@ -209,9 +215,9 @@ print(jax.devices(), jax.devices()[0].device_kind)"
     wait
     ;;
   rate20)
-    for v in ${VARIANTS:-float32:mean float32:last bfloat16:last}; do
+    for v in ${VARIANTS:-float32:mean float32:last}; do
       dt=${v%%:*}; tm=${v#*:}
-      step "rate20_${dt}_$tm" "${RATE_LIMIT:-170}" $py -m experiments.compare --suite=dmc --tasks=cheetah-run \
+      step "rate20_${dt}_$tm" "${RATE_LIMIT:-250}" $py -m experiments.compare --suite=dmc --tasks=cheetah-run \
         --method=sac,lfiw,remert,foda --num-seeds=5 --steps="${3:-24000}" --num-envs=16 --preset=small \
         --buffer-size=1000000 --fast-size=10000 --warmup=4000 --chunk-steps=4000 --eval-every=100000000 \
         --eval-episodes=1 --checkpoint-every=100000000 --matmul-dtype="$dt" --train-metrics="$tm" \

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 import re
+import shutil
 import subprocess
 import tarfile
 
@@ -15,11 +16,13 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCRIPT = os.path.join(ROOT, "experiments", "gpu_bench.sh")
 
 STUB = """#!/bin/bash
-# writes what a run writes: a nested CSV and a checkpoint under --out or --run-dir
+# writes what a run writes: a nested CSV, a checkpoint and a policy export under --out or --run-dir
 prev=""
 for a in "$@"; do
   if [ "$prev" = "--out" ] || [ "$prev" = "--run-dir" ]; then
     mkdir -p "$a/task/checkpoints/10"; echo 1,2 > "$a/task/runs.csv"; echo big > "$a/task/checkpoints/10/state"
+    mkdir -p "$a/task/policies/sac-seed0/10"; echo '{}' > "$a/task/policies/sac-seed0/best.json"
+    echo '{}' > "$a/task/policies/sac-seed0/10/policy.json"; echo big > "$a/task/policies/sac-seed0/10/actor.npz"
   fi
   prev=$a
 done
@@ -77,7 +80,22 @@ def test_outputs_are_packed_without_checkpoints(tmp_path):
         names = {n.lstrip("./") for n in t.getnames()}
     assert {"resume/log.txt", "resume/res/task/runs.csv", "stages.log"} <= names
     assert not any("checkpoints" in n for n in names)
+    policies = "resume/res/task/policies/sac-seed0/"
+    assert {policies + "best.json", policies + "10/policy.json"} <= names and policies + "10/actor.npz" not in names
     assert "end   resume rc=0" in _stages_log(tmp_path) and "stage resume done" in _stages_log(tmp_path)
+
+
+def test_each_invocation_gets_its_own_work_dir_by_default(tmp_path):
+    """Without WORK, a second stage on the same machine does not find the first one's run dirs."""
+    dirs = []
+    for k in (1, 2):
+        proc = _run(tmp_path, "resume", str(tmp_path / f"out{k}"), WORK="")
+        assert proc.returncode == 0, proc.stderr
+        start = next(x for x in (tmp_path / f"out{k}" / "stages.log").read_text().splitlines() if "start resume" in x)
+        dirs.append(re.search(r"--out (\S+)/resume/res", start).group(1))
+    for d in dirs:
+        shutil.rmtree(d, ignore_errors=True)
+    assert dirs[0] != dirs[1] and all(d.startswith("/tmp/foda_work.") for d in dirs), dirs
 
 
 def test_a_step_past_its_timeout_still_leaves_its_outputs(tmp_path):
@@ -152,7 +170,7 @@ def test_rate20_stage_runs_one_process_per_variant(tmp_path):
     assert proc.returncode == 0, proc.stderr
     log = _stages_log(tmp_path)
     starts = [x for x in log.splitlines() if "start rate20_" in x]
-    assert len(starts) == 2 and "rate20_float32_mean (limit 170s)" in starts[0], starts
+    assert len(starts) == 2 and "rate20_float32_mean (limit 250s)" in starts[0], starts
     assert "--matmul-dtype=float32 --train-metrics=mean" in starts[0]
     assert "--matmul-dtype=bfloat16 --train-metrics=last" in starts[1]
     for flag in ("--method=sac,lfiw,remert,foda", "--num-seeds=5", "--steps=24000", "--buffer-size=1000000",
