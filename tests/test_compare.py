@@ -86,6 +86,9 @@ def test_pause_and_resume(shared):
     assert shared["rows_paused"] == 4  # 4 runs x the first chunk
     df = pd.read_csv(os.path.join(shared["out"], "pendulum", "metrics.csv"))
     assert len(df) == 4 * 4 and not df.duplicated(["run", "env_steps"]).any()
+    timing = pd.read_csv(os.path.join(shared["out"], "pendulum", "timing.csv"))
+    assert list(timing["env_steps"]) == [100, 200, 300, 400]  # the paused chunk keeps its row
+    assert timing["save_s"].iloc[0] > 0  # the pause saved
 
 
 def test_every_output_written(shared):

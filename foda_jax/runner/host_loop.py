@@ -237,9 +237,8 @@ def run(run_spec: RunSpec, run_dir: str, eval_every: int = 5_000, progress: bool
             if evals is not None:
                 export(env_steps, state.actor.params, evals)
             t3 = time.time()
-            saved = ckpt is not None and ckpt.maybe_save(env_steps, state, force=it >= total)
-            steps, save_s = n * cfg.num_envs * run_spec.num_runs, time.time() - t3 if saved else 0.0
-            logger.timing(env_steps, steps, t2 - t1, t3 - t2, save_s)
+            steps = n * cfg.num_envs * run_spec.num_runs
+            save_s = logger.save_and_time(ckpt, env_steps, state, it >= total, steps, t2 - t1, t3 - t2)
             # one jitted step per iteration whatever the chunk's length: only the first chunk compiles
             steady.add("host", steps, t2 - t1, t3 - t2, save_s, evaluated=evals is not None)
             logs.advance(bar, n * cfg.num_envs, steady.rate())

@@ -17,6 +17,7 @@ from __future__ import annotations
 import csv
 import os
 import sys
+import time
 import warnings
 from typing import Dict, List, Mapping, Optional, Sequence, Tuple
 
@@ -170,6 +171,22 @@ class Logger:
         for sink in self.sinks:
             sink.speed(env_steps, {"env_steps_per_s": rate, "chunk_s": chunk_s, "eval_s": eval_s,
                                    "save_s": save_s})
+
+    def save_and_time(self, ckpt, env_steps: int, state, force: bool, steps: int, chunk_s: float,
+                      eval_s: float) -> float:
+        """Checkpoint if due (``ckpt.maybe_save``), then append the chunk's timing row; returns save_s.
+
+        The row is written also when the save raises (a ``--max-minutes`` pause
+        saves, then raises Paused), so the last chunk of a paused run keeps its
+        timing. save_s is 0 when nothing was saved.
+        """
+        t0, saved = time.time(), None
+        try:
+            saved = ckpt is not None and ckpt.maybe_save(env_steps, state, force=force)
+        finally:  # saved is None only when maybe_save raised, after its save
+            save_s = time.time() - t0 if saved is not False else 0.0
+            self.timing(env_steps, steps, chunk_s, eval_s, save_s)
+        return save_s
 
     def close(self):
         """Flush and close the TensorBoard writers and the tracker."""

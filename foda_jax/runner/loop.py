@@ -153,10 +153,8 @@ class _Loop:
         self.evals = self._evaluate(state, env_steps) if final or logs.eval_due(prev, env_steps, self.eval_every) else None
         t2 = time.time()
         logger.write(env_steps, summary, self.evals)
-        saved = ckpt is not None and ckpt.maybe_save(env_steps, state, force=final)
-        t3 = time.time()
-        steps, save_s = n * cfg.num_envs * self.run_spec.num_runs, t3 - t2 if saved else 0.0
-        logger.timing(env_steps, steps, t1 - t0, t2 - t1, save_s)
+        steps = n * cfg.num_envs * self.run_spec.num_runs
+        save_s = logger.save_and_time(ckpt, env_steps, state, final, steps, t1 - t0, t2 - t1)
         self.steady.add((n, phase), steps, t1 - t0, t2 - t1, save_s, evaluated=self.evals is not None)
         return state
 
