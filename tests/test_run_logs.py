@@ -169,3 +169,47 @@ def test_track_flag_parses_and_needs_wandb(tmp_path, monkeypatch, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--track needs the wandb package" in err[0]
     assert not d.exists()  # refused before anything ran
+
+
+class FakeWandb:
+    """Stands in for the wandb module: records init's arguments, every log call and finish."""
+
+    def __init__(self):
+        self.inits, self.logs, self.finished = [], [], 0
+
+    def init(self, **kwargs):
+        self.inits.append(kwargs)
+        return self
+
+    def log(self, row, step):
+        self.logs.append((step, dict(row)))
+
+    def finish(self):
+        self.finished += 1
+
+
+def test_track_logs_every_run_under_its_name(tmp_path, monkeypatch):
+    """--track with a stand-in wandb: one W&B run per program, each run's metrics under its name, at their env
+    steps, with metrics.csv's values; finished at the end."""
+    fake = FakeWandb()
+    monkeypatch.setitem(sys.modules, "wandb", fake)
+    d = tmp_path / "run"
+    assert cli.main(GRID + ["--run-dir", str(d), "--track", "--wandb-project", "p", "--wandb-entity", "me"]) == 0
+    assert len(fake.inits) == 1 and fake.finished == 1
+    init = fake.inits[0]
+    assert (init["project"], init["entity"], init["name"], init["dir"]) == ("p", "me", "run", str(d))
+    runs = ["sac-seed0", "foda-eta0_5-seed0", "foda-eta0_10-seed0"]
+    assert list(init["config"]["runs"]) == runs and init["config"]["config"]["hidden"] in ([16, 16], (16, 16))
+    evals = {(step, k): v for step, row in fake.logs for k, v in row.items() if k.endswith("/eval/eval_return")}
+    import pandas as pd
+
+    df = pd.read_csv(d / "metrics.csv")
+    for r, name in enumerate(runs):
+        for step in (100, 200):
+            want = df[(df["run"] == r) & (df["env_steps"] == step)]["eval_return"].item()
+            assert evals[(step, f"{name}/eval/eval_return")] == pytest.approx(want)
+    keys = {k for _, row in fake.logs for k in row}
+    assert "foda-eta0_5-seed0/weights/f_median" in keys and "speed/env_steps_per_s" in keys
+    assert all(row["env_steps"] == step for step, row in fake.logs)
+    assert not any(k.startswith("sac-seed0/") and k.endswith("critic_loss") for s, row in fake.logs if s == 100
+                   for k in row)  # NaN during warm-up: not logged
