@@ -44,7 +44,8 @@ compare  TASKS (cheetah-run) x METHOD (sac,lfiw,remert,foda) x NUM_SEEDS (3) in 
 dmc20    the paper's DMC comparison as far as one job goes: TASKS (cheetah-run) x METHOD
          (sac,lfiw,remert,foda,foda-lr) x 5 seeds in one program per task, 16 envs per run, one update per
          env step, small preset, buffer BUFFER (400000), warm-up = chunk = 10000 steps (two chunk programs
-         compile), eval every 20000 steps, STEPS (400000) or until MAX_MINUTES (7.6), LIMIT (540 s);
+         compile), eval every 20000 steps, STEPS (400000) or until MAX_MINUTES (7.6), LIMIT (540 s),
+         EXTRA (more flags, e.g. --train-metrics=last);
          several comma-separated TASKS run as processes side by side (their compiles overlap; each gets
          0.9/N of the GPU's memory), steps dmc20_TASK
 rate20   the 20-run union program's rate: cheetah-run, sac,lfiw,remert,foda x 5 seeds, 16 envs per run, one
@@ -202,6 +203,8 @@ print(jax.devices(), jax.devices()[0].device_kind)"
       --eval-episodes=5 --max-minutes="${MAX_MINUTES:-8.6}" --no-progress --run-dir "$work/$name/res" ${EXTRA:-}
     ;;
   dmc20)
+    # EXTRA is word-split on purpose, as in compare
+    # shellcheck disable=SC2086
     IFS=, read -r -a tasks <<< "${TASKS:-cheetah-run}"
     frac=$(awk -v n=${#tasks[@]} 'BEGIN { printf "%.2f", 0.9 / n }')
     for t in "${tasks[@]}"; do
@@ -210,7 +213,7 @@ print(jax.devices(), jax.devices()[0].device_kind)"
         --suite=dmc --tasks="$t" --method="${METHOD:-sac,lfiw,remert,foda,foda-lr}" --num-seeds=5 \
         --steps="${3:-400000}" --num-envs=16 --preset=small --buffer-size="${BUFFER:-400000}" --fast-size=10000 \
         --warmup=10000 --chunk-steps=10000 --eval-every=20000 --eval-episodes=5 --checkpoint-every=100000000 \
-        --max-minutes="${MAX_MINUTES:-7.6}" --no-progress --no-plots --run-dir "$work/$name/res" &
+        --max-minutes="${MAX_MINUTES:-7.6}" --no-progress --no-plots --run-dir "$work/$name/res" ${EXTRA:-} &
     done
     wait
     ;;

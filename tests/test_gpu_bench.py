@@ -143,11 +143,12 @@ def test_compare_stage_uses_the_shared_flag_names_from_env_vars(tmp_path):
 
 
 def test_dmc20_stage_runs_the_five_methods_with_warmup_equal_to_the_chunk(tmp_path):
-    proc = _run(tmp_path, "dmc20", str(tmp_path / "out"), TASKS="walker-run")
+    proc = _run(tmp_path, "dmc20", str(tmp_path / "out"), TASKS="walker-run", EXTRA="--train-metrics=last")
     assert proc.returncode == 0, proc.stderr
     line = [x for x in _stages_log(tmp_path).splitlines() if "start dmc20" in x][0]
     for flag in ("--tasks=walker-run", "--method=sac,lfiw,remert,foda,foda-lr", "--num-seeds=5", "--steps=400000",
-                 "--num-envs=16", "--warmup=10000", "--chunk-steps=10000", "--max-minutes=7.6", "(limit 540s)"):
+                 "--num-envs=16", "--warmup=10000", "--chunk-steps=10000", "--max-minutes=7.6", "(limit 540s)",
+                 "--train-metrics=last"):
         assert flag in line, flag
 
 
