@@ -15,8 +15,8 @@
 # each step's last log lines go to OUT_DIR/stages.log.
 #
 # The XLA compilation cache is seeded from $XLA_SEED (default .xla_cache) and the
-# newest entries, up to $XLA_PACK_MB (20) MB, are packed back into
-# OUT_DIR/xla_cache.tgz after every step: unpack it into .xla_cache/ and the next
+# newest entries, up to $XLA_PACK_MB (14) MB (which keeps the archive under 16 MiB),
+# are packed back into OUT_DIR/xla_cache.tgz after every step: unpack it into .xla_cache/ and the next
 # machine loads, rather than compiles, every unchanged program.
 # PY picks the interpreter (default python3); STEP_LIMIT (seconds) caps every
 # step's timeout.
@@ -78,7 +78,7 @@ mkdir -p "$out" "$work" "$pack"
 log() { echo "$(date +%T) $*" | tee -a "$out/stages.log"; }
 
 pack_cache() {  # the newest cache entries up to $XLA_PACK_MB MB into OUT/xla_cache.tgz
-  local dir=$JAX_COMPILATION_CACHE_DIR cap=$((${XLA_PACK_MB:-20} * 1048576)) total=0 f s
+  local dir=$JAX_COMPILATION_CACHE_DIR cap=$((${XLA_PACK_MB:-14} * 1048576)) total=0 f s
   local tag=$BASHPID  # steps side by side pack under their own names, then rename
   local list=$work/_cache_list.$tag
   [ -d "$dir" ] || return 0
