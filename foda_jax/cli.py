@@ -205,7 +205,7 @@ def _train(run_spec, agent, run_dir: str, options: dict, args, ckpt, held, state
     """
     from foda_jax.runner import loop, runinfo, tracking
 
-    run = functools.partial(loop.run, devices=args.devices)
+    run = functools.partial(loop.run, devices=args.devices, precompile=args.precompile)
     if flags.is_host_task(run_spec.cfg.env):  # MetaWorld steps on the host CPU: same learning step
         from foda_jax.runner import host_loop
         run = functools.partial(host_loop.run, workers=args.host_workers, devices=args.devices)
@@ -316,8 +316,8 @@ def _restart(args, argv: List[str], given: dict, held, top: str) -> int:
     """
     from foda_jax.runner import checkpoint
 
-    extra = sorted(k for k in given if k not in ("resume", "no_progress", "compile_cache", "devices",
-                                                   "host_workers", "save_on_stop_after"))
+    extra = sorted(k for k in given if k not in ("resume", "no_progress", "compile_cache", "precompile",
+                                                   "devices", "host_workers", "save_on_stop_after"))
     if extra:
         raise ConfigError(f"{args.resume} has no checkpoint yet, so --resume starts its saved command line "
                           f"again; --{extra[0].replace('_', '-')} cannot be given then")

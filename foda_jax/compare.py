@@ -270,7 +270,7 @@ def run_task(args, task: str, methods, sweep_eta0: bool, deadline: Optional[floa
     if flags.is_host_task(task):
         run = functools.partial(host_loop.run, workers=args.host_workers, devices=args.devices)
     else:
-        run = functools.partial(loop.run, devices=args.devices)
+        run = functools.partial(loop.run, devices=args.devices, precompile=args.precompile)
     try:
         tracker = tracking.open_tracker(args.track, task_dir, run_spec.labels, runinfo.config_dict(cfg),
                                         args.wandb_project, args.wandb_entity)

@@ -37,8 +37,8 @@ PRESETS = {
 RESUMABLE_FLAGS = {("steps" if field == "total_steps" else field): field for field in RESUMABLE_FIELDS}
 # Flags a --resume may give besides those: where and how the run continues, not what it computes.
 RESUME_OPTIONS = ("resume", "resume_step", "run_dir", "eval_every", "checkpoint_every", "keep", "devices",
-                  "no_progress", "compile_cache", "host_workers", "keep_policies", "track", "wandb_project",
-                  "wandb_entity", "save_on_stop_after")
+                  "no_progress", "compile_cache", "precompile", "host_workers", "keep_policies", "track",
+                  "wandb_project", "wandb_entity", "save_on_stop_after")
 SAVE_ON_STOP_AFTER_S = 60.0  # default --save-on-stop-after
 INT32 = (-2 ** 31, 2 ** 31 - 1)  # seeds become int32 PRNG seeds
 
@@ -141,6 +141,9 @@ def add_run_flags(p: argparse.ArgumentParser, method_default: str, steps_default
     a("--no-progress", action="store_true", help="no progress bar")
     a("--compile-cache", default=None, metavar="DIR",
       help="XLA compilation cache ('off' to disable; default: $JAX_COMPILATION_CACHE_DIR or ~/.cache/foda_jax/xla)")
+    a("--precompile", action="store_true",
+      help="compile the learning chunk and the evaluation in background threads while the first chunk runs, "
+           "instead of each when first used (same training; slower on a 2-core CPU; docs/performance.md)")
     a("--host-workers", type=types.integer, default=None, metavar="N",
       help="MetaWorld: step the runs' envs in N worker processes (default: one per run up to the CPU count; "
            "0: in this process; same results)")

@@ -234,3 +234,41 @@ def test_one_env_learning_chunk_copies_no_buffer():
         assert any(shape.search(line) for line in hlo.splitlines())  # the pattern finds the buffer
         copies = [line for line in hlo.splitlines() if " copy(" in line and shape.search(line.split("=")[1])]
         assert not copies, (phase, copies[:2])
+
+
+def test_planned_chunks_are_the_programs_the_loop_runs():
+    """loop.planned_chunks: the warm-up and learning programs in order of first use, a resumed
+    run's partial first chunk, and no shorter last chunk."""
+    from foda_jax.runner.loop import planned_chunks
+
+    cfg = tiny(num_envs=4, warmup_steps=40, buffer_size=400)  # iteration 10 is the first to learn
+    assert planned_chunks(cfg, 0, 23, 5) == [(5, "warmup"), (5, "learning")]  # the 3-iteration tail left out
+    assert planned_chunks(cfg, 0, 24, 8) == [(8, "warmup"), (8, "any")]
+    assert planned_chunks(cfg, 12, 30, 5) == [(3, "learning"), (5, "learning")]  # resumed off a boundary
+    assert planned_chunks(cfg, 0, 3, 5) == [(3, "warmup")]  # one short chunk is the first chunk
+    assert planned_chunks(cfg, 30, 30, 5) == []
+
+
+def test_precompiled_programs_train_the_same_and_compile_once(tmp_path):
+    """loop.run with precompile against without (the default): identical metrics.csv and final
+    state, and no program compiled twice (XLA backend compiles counted by jax.monitoring)."""
+    import pandas as pd
+    from foda_jax.runner import loop, spec
+
+    compiles = []
+    jax.monitoring.register_event_duration_secs_listener(
+        lambda name, secs, **kw: compiles.append(name) if name.endswith("backend_compile_duration") else None)
+    cfg = tiny(method="foda", num_envs=2, total_steps=240, warmup_steps=80, chunk_steps=40, buffer_size=400)
+    run_spec = spec.run_spec(cfg, spec.labels(["sac", "foda"], [10.0], [5.0], [0]))
+    outs, counts = {}, {}
+    for pre in (False, True):
+        jax.clear_caches()
+        start = len(compiles)
+        out = loop.run(run_spec, str(tmp_path / str(pre)), eval_every=120, progress=False,
+                       log=lambda *a: None, precompile=pre)
+        counts[pre], outs[pre] = len(compiles) - start, out
+    a, b = (pd.read_csv(tmp_path / str(p) / "metrics.csv") for p in (False, True))
+    pd.testing.assert_frame_equal(a, b)
+    for x, y in zip(_leaves(outs[False]["state"]), _leaves(outs[True]["state"])):
+        np.testing.assert_array_equal(x, y)
+    assert counts[True] == counts[False] > 0, counts

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import os
 import time
-from typing import Dict, Optional
+from typing import Dict, List, Optional, Tuple
 
 import jax
 import jax.numpy as jnp
@@ -48,9 +48,36 @@ def run_phase(cfg: Config, it: int, n: int, chunk_iters: int) -> str:
     return phase
 
 
+def _precompile(progs: Programs, state, chunks, eval_keys) -> None:
+    """Compile the first chunk's program here, then the other chunks' and the evaluation's in
+    background threads while the first chunk runs (:meth:`Programs.precompile`)."""
+    if not chunks:
+        return
+    progs.precompile(state, chunks[:1], eval_keys, evaluate=False)
+    progs.chunk_of(*chunks[0])  # waits for its compile
+    keys = jax.vmap(lambda k: jax.random.fold_in(k, 0))(eval_keys)  # the shape evaluate is called with
+    progs.precompile(state, chunks[1:], keys)
+
+
+def planned_chunks(cfg: Config, it: int, total: int, chunk_iters: int) -> List[Tuple[int, str]]:
+    """The distinct (iterations, phase) chunk programs iterations ``[it, total)`` run, in order of
+    first use: the first chunk's and every full-length chunk's (a shorter last chunk is left
+    to compile when it comes, as a run stopped early never needs it)."""
+    out: List[Tuple[int, str]] = []
+    while it < total:
+        n = logs.chunk_length(it, chunk_iters, total)
+        key = (n, run_phase(cfg, it, n, chunk_iters))
+        if key in out and key[1] != "warmup":
+            break  # past warm-up every full chunk runs this program
+        if key not in out and (not out or n == chunk_iters):
+            out.append(key)
+        it += n
+    return out
+
+
 def run(run_spec: RunSpec, run_dir: str, eval_every: int = 5_000, progress: bool = True,
         ckpt=None, state=None, log=print, devices=None, agent: Optional[Agent] = None,
-        keep_policies: int = 3, tracker=None, stop=None) -> Dict[str, object]:
+        keep_policies: int = 3, tracker=None, stop=None, precompile: bool = False) -> Dict[str, object]:
     """Train every run of ``run_spec`` to cfg.total_steps env steps per run.
 
     Chunks end on multiples of ``cfg.chunk_steps`` (and at the end), so a
@@ -69,7 +96,11 @@ def run(run_spec: RunSpec, run_dir: str, eval_every: int = 5_000, progress: bool
     :class:`foda_jax.runner.tracking.WandbTracker` (closed at the end) or None.
     ``stop`` (a :class:`foda_jax.runner.preempt.StopOnSignal` or None) is
     checked before every chunk: after SIGTERM/SIGINT the loop saves and
-    raises :class:`foda_jax.runner.preempt.Stopped`.
+    raises :class:`foda_jax.runner.preempt.Stopped`. ``precompile``: the
+    first chunk's program compiles before the loop, then the other
+    full-length chunk programs and the evaluation compile in background
+    threads while it runs (:meth:`Programs.precompile`); the training is
+    the same.
     """
     cfg = run_spec.cfg
     mesh = sharding.run_mesh(sharding.resolve_devices(devices, run_spec.num_runs))
@@ -86,6 +117,8 @@ def run(run_spec: RunSpec, run_dir: str, eval_every: int = 5_000, progress: bool
     it = int(np.asarray(state.step).reshape(-1)[0])
     loop = _Loop(run_spec, progs, eval_every, it, log, Exporter(run_dir, cfg, run_spec.labels, keep_policies))
     _notes(cfg, it, total, progs.chunk_iters, log)
+    if precompile:
+        _precompile(progs, state, planned_chunks(cfg, it, total, progs.chunk_iters), loop.eval_keys)
     bar = logs.progress_bar(progress, total * cfg.num_envs, it * cfg.num_envs, run_spec.num_runs)
     if bar is not None and log is print:
         loop.log = bar.write

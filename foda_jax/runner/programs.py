@@ -8,7 +8,8 @@ every program is a plain ``jax.jit``.
 """
 from __future__ import annotations
 
-from typing import Callable, Optional
+from concurrent.futures import Future, ThreadPoolExecutor
+from typing import Callable, Dict, Optional, Sequence, Tuple
 
 import jax
 import jax.numpy as jnp
@@ -49,6 +50,7 @@ class Programs:
         self.agent, self.chunk_iters, self.eval_episodes, self.mesh = agent, chunk_iters, eval_episodes, mesh
         self.num_devices = 1 if mesh is None else mesh.devices.size
         self._chunks, self._cache = {}, {}
+        self._pending: Dict[object, Future] = {}  # programs compiling in the background (precompile)
 
     def _jit(self, fn: Callable, donate: bool = False, local: bool = False):
         """``jax.jit`` of run-vmapped ``fn`` (first argument donated if ``donate``); on a mesh
@@ -80,7 +82,11 @@ class Programs:
 
     def chunk_of(self, n: int, phase: str = "any"):
         """``chunk(state) -> (state, metrics [R, n])``: ``n`` iterations in ``phase``
-        (:func:`train.make_chunk`); the state is donated."""
+        (:func:`train.make_chunk`); the state is donated. Waits for its background compile, if any."""
+        self._wait((n, phase))
+        return self._chunk_jit(n, phase)
+
+    def _chunk_jit(self, n: int, phase: str):
         if (n, phase) not in self._chunks:
             # each device vmaps over its own runs, so the "did any episode end" reduction over
             # train.RUN_AXIS stays on the device: resets are computed only when a local run needs one
@@ -92,7 +98,41 @@ class Programs:
     @property
     def evaluate(self):
         """``evaluate(actor_params [R], keys [R]) -> mean eval return [R]`` (:func:`train.make_eval`)."""
+        self._wait("evaluate")
+        return self._evaluate_jit()
+
+    def _evaluate_jit(self):
         return self._once("evaluate", lambda: self._jit(jax.vmap(train.make_eval(self.agent, self.eval_episodes))))
+
+    # --- compiling ahead -------------------------------------------------------
+    def precompile(self, state, chunks: Sequence[Tuple[int, str]], eval_keys, evaluate: bool = True) -> None:
+        """Start compiling the chunk programs ``chunks`` ([(n, phase), ...]) and (if ``evaluate``)
+        ``evaluate``, one background thread each, from the shapes of ``state`` (run-stacked) and
+        ``eval_keys`` [R].
+
+        :meth:`chunk_of` and :attr:`evaluate` wait for their own program only, so the first
+        chunk runs while the others still compile; XLA compiles outside Python's lock, so the
+        compiles overlap each other and the running chunk. The executables land in JAX's
+        compilation cache, so the calls that follow compile nothing (tests/test_train.py). A
+        compile error is raised by the call that waits for it.
+        """
+        specs = _abstract(state)
+        jobs = {key: (lambda k=key: self._chunk_jit(*k).lower(specs).compile()) for key in chunks}
+        if evaluate:
+            params, keys = _abstract(state.actor.params), _abstract(eval_keys)
+            jobs["evaluate"] = lambda: self._evaluate_jit().lower(params, keys).compile()
+        jobs = {k: job for k, job in jobs.items() if k not in self._pending}
+        if not jobs:
+            return
+        pool = ThreadPoolExecutor(max_workers=len(jobs), thread_name_prefix="precompile")
+        self._pending.update({k: pool.submit(job) for k, job in jobs.items()})
+        pool.shutdown(wait=False)
+
+    def _wait(self, key) -> None:
+        """Block until ``key``'s background compile is done (re-raising its error); no-op if none."""
+        fut = self._pending.pop(key, None)
+        if fut is not None:
+            fut.result()
 
     # --- the host loop ---------------------------------------------------------
     @property
@@ -128,3 +168,13 @@ class Programs:
         agent = self.agent
         fn = jax.vmap(lambda p, o: jnp.tanh(agent.actor.apply(p, o)[0]))
         return self._once("mean_action", lambda: self._jit(fn, local=True))
+
+
+def _abstract(tree):
+    """``tree``'s arrays as ShapeDtypeStructs with their shardings and weak types (what a jit call keys on)."""
+    def one(x):
+        if isinstance(x, jax.Array):
+            return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding, weak_type=x.aval.weak_type)
+        x = jnp.asarray(x)
+        return jax.ShapeDtypeStruct(x.shape, x.dtype)
+    return jax.tree_util.tree_map(one, tree)

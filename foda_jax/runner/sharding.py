@@ -172,7 +172,12 @@ class ShardedFunction:
         return self.jitted(*shard_runs(args, self.mesh))
 
     def lower(self, *args):
-        """``jax.jit(...).lower`` on the sharded arguments (for HLO inspection)."""
+        """``jax.jit(...).lower`` on the sharded arguments (HLO inspection, compiling ahead);
+        ``jax.ShapeDtypeStruct`` leaves are lowered as if placed on the mesh (nothing is moved)."""
+        if any(isinstance(x, jax.ShapeDtypeStruct) for x in jax.tree_util.tree_leaves(args)):
+            s = run_sharding(self.mesh)
+            return self.jitted.lower(*jax.tree_util.tree_map(
+                lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s, weak_type=x.weak_type), args))
         return self.jitted.lower(*shard_runs(args, self.mesh))
 
 
