@@ -16,8 +16,8 @@
 #
 # The XLA compilation cache is seeded from $XLA_SEED (default .xla_cache) and the
 # newest entries, up to $XLA_PACK_MB (14) MB (which keeps the archive under 16 MiB),
-# are packed back into OUT_DIR/xla_cache.tgz after every step: unpack it into .xla_cache/ and the next
-# machine loads, rather than compiles, every unchanged program.
+# are packed back into OUT_DIR/xla_cache.tgz after every step: unpack it into
+# .xla_cache/ and the next machine loads, rather than compiles, every unchanged program.
 # PY picks the interpreter (default python3); STEP_LIMIT (seconds) caps every
 # step's timeout.
 set -u

@@ -36,7 +36,7 @@ def over_runs(batched: Callable, single: Callable) -> Callable:
 
 
 class Programs:
-    """The programs of ``agent``, each compiled on first use.
+    """The programs of ``agent``, each compiled on first use (or ahead: :meth:`precompile`).
 
     Scan loop (envs inside the program): ``init(keys, hypers)``,
     ``chunk_of(n, phase)(state)`` (``n`` iterations in a :data:`train.PHASES`
