@@ -51,7 +51,7 @@ dmc20    the paper's DMC comparison as far as one job goes: TASKS (cheetah-run) 
 rate20   the 20-run union program's rate: cheetah-run, sac,lfiw,remert,foda x 5 seeds, 16 envs per run, one
          update per env step, small preset, buffer 1M, STEPS (24000) per run, warm-up = chunk = 4000; one
          process per VARIANTS entry DTYPE:METRICS (float32:mean float32:last), RATE_LIMIT (250 s) each
-         (its two chunk programs compile in about 100-110 s); timing.csv has each chunk's env-steps/s
+         (its two chunk programs compile in about 95-110 s); timing.csv has each chunk's env-steps/s
          summed over the runs
 maze     the Maze MDP checks (experiments.maze, CPU-sized; MAZE_QUICK=1 for its quick mode)
 quick    the benchmark's CPU quick mode (python -m experiments.bench --quick)"
