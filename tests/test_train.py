@@ -255,18 +255,22 @@ def test_precompiled_programs_train_the_same_and_compile_once(tmp_path):
     import pandas as pd
     from foda_jax.runner import loop, spec
 
-    compiles = []
+    compiles, live = [], [True]  # jax.monitoring has no public unregister: the listener goes quiet after the test
     jax.monitoring.register_event_duration_secs_listener(
-        lambda name, secs, **kw: compiles.append(name) if name.endswith("backend_compile_duration") else None)
+        lambda name, secs, **kw: compiles.append(name) if live[0] and name.endswith("backend_compile_duration")
+        else None)
     cfg = tiny(method="foda", num_envs=2, total_steps=240, warmup_steps=80, chunk_steps=40, buffer_size=400)
     run_spec = spec.run_spec(cfg, spec.labels(["sac", "foda"], [10.0], [5.0], [0]))
     outs, counts = {}, {}
-    for pre in (False, True):
-        jax.clear_caches()
-        start = len(compiles)
-        out = loop.run(run_spec, str(tmp_path / str(pre)), eval_every=120, progress=False,
-                       log=lambda *a: None, precompile=pre)
-        counts[pre], outs[pre] = len(compiles) - start, out
+    try:
+        for pre in (False, True):
+            jax.clear_caches()
+            start = len(compiles)
+            out = loop.run(run_spec, str(tmp_path / str(pre)), eval_every=120, progress=False,
+                           log=lambda *a: None, precompile=pre)
+            counts[pre], outs[pre] = len(compiles) - start, out
+    finally:
+        live[0] = False
     a, b = (pd.read_csv(tmp_path / str(p) / "metrics.csv") for p in (False, True))
     pd.testing.assert_frame_equal(a, b)
     for x, y in zip(_leaves(outs[False]["state"]), _leaves(outs[True]["state"])):
