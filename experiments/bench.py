@@ -185,7 +185,9 @@ def fill_replay(rs: replay.ReplayState, key: jax.Array, episode_length: int) -> 
 
 # learner-row variants: row-name suffix -> Config overrides (the same maths, other kernels)
 LEARNER_VARIANTS = {"": {}, "flat-adam": {"flat_adam": True}, "bf16": {"matmul_dtype": "bfloat16"},
-                    "bf16 flat-adam": {"matmul_dtype": "bfloat16", "flat_adam": True}}
+                    "bf16 flat-adam": {"matmul_dtype": "bfloat16", "flat_adam": True},
+                    "last": {"train_metrics": "last"}, "bf16 last": {"matmul_dtype": "bfloat16", "train_metrics": "last"}}
+SEED_VARIANTS = ("bf16", "bf16 flat-adam")  # the seeds section's variant rows, at its largest count
 
 
 def learner_config(method: str, hidden, sz: Sizes, buffer: int, variant: str = "") -> Config:
@@ -199,7 +201,9 @@ def learner_programs(agent: Agent, n_updates: int, seeds: Optional[int], jit_ini
     """(init, run): prefilled-state init (jitted if ``jit_init``) and a jitted scan of learn steps.
 
     ``seeds=None``: one unbatched run; else both are vmapped over ``seeds`` runs.
-    ``run(state) -> (state, mean metrics)`` runs ``n_updates`` steps and donates its input.
+    ``run(state) -> (state, metrics)`` runs ``n_updates`` steps and donates its input;
+    its metrics are their mean, or the last step's where ``cfg.train_metrics`` is
+    "last" (the steps before it then compute none, as in ``train.learn_many``).
     """
     def init(key):
         k1, k2 = jax.random.split(key)
@@ -207,6 +211,8 @@ def learner_programs(agent: Agent, n_updates: int, seeds: Optional[int], jit_ini
         return st.replace(replay=fill_replay(st.replay, k2, agent.spec.episode_length))
 
     def run(st):
+        if agent.cfg.train_metrics == "last":
+            return train.learn(agent, train.learn_quietly(agent, st, st.env.t, n_updates - 1), st.env.t)
         st, ms = train.learn_steps(agent, st, st.env.t, n_updates)
         return st, jax.tree_util.tree_map(lambda x: jnp.mean(x, 0), ms)
 
@@ -736,6 +742,7 @@ class Ctx:
     report: Report
     specs: SpecCache
     e2e_variant: str = ""
+    seed_variants: Tuple[str, ...] = SEED_VARIANTS
 
 
 def run_rows(ctx: Ctx, section: str, items: Sequence[Tuple[str, Callable[[], Dict[str, Any]]]]) -> None:
@@ -766,8 +773,8 @@ def learner_items(ctx: Ctx, section: str) -> List[Tuple[str, Callable[[], Dict[s
 
     updates: per width, each method, then FoDA's (or the last method's)
     variants: flat-adam at the first width, bf16 at every width. seeds:
-    each seed method x seed count, then the first method's bf16 and bf16
-    flat-adam rows at the largest count.
+    each seed method x seed count, then the first method's ``ctx.seed_variants``
+    rows (default bf16 and bf16 flat-adam) at the largest count.
     """
     sz, rep = ctx.sz, ctx.repeats
 
@@ -777,7 +784,7 @@ def learner_items(ctx: Ctx, section: str) -> List[Tuple[str, Callable[[], Dict[s
     if section == "seeds":
         h, top = sz.hiddens[0], max(sz.seed_counts)
         return [item(m, h, n) for m in sz.seed_methods for n in sz.seed_counts] + [
-            item(sz.seed_methods[0], h, top, v) for v in ("bf16", "bf16 flat-adam")]
+            item(sz.seed_methods[0], h, top, v) for v in ctx.seed_variants]
     m = ctx.methods[-1] if "foda" not in ctx.methods else "foda"
     rows = []
     for i, h in enumerate(sz.hiddens):
@@ -847,6 +854,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--e2e-method", default="sac", help="method of the e2e rows")
     p.add_argument("--e2e-variant", default="", choices=list(LEARNER_VARIANTS),
                    help="learner variant of every e2e row (e.g. 'bf16 flat-adam')")
+    p.add_argument("--seed-variants", type=_variants, default=SEED_VARIANTS,
+                   help=f"learner variants of the seeds section's extra rows at its largest count, comma "
+                        f"separated, '' for none (any of {', '.join(v for v in LEARNER_VARIANTS if v)})")
     p.add_argument("--seed-counts", type=_ints, default=None, help="seed counts of the seeds section, e.g. 1,8")
     p.add_argument("--env-counts", type=_ints, default=None, help="env counts of the sim and e2e rows, e.g. 16,1024")
     p.add_argument("--envs", default=None,
@@ -856,6 +866,16 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--compile-cache", default=None, metavar="DIR",
                    help="persistent XLA compilation cache (speeds up a rerun; '1st call s' then shrinks)")
     return p
+
+
+def _variants(text: str) -> Tuple[str, ...]:
+    """'bf16,last' -> ('bf16', 'last'); each a key of LEARNER_VARIANTS."""
+    vals = tuple(v.strip() for v in text.split(",") if v.strip())
+    bad = [v for v in vals if v not in LEARNER_VARIANTS]
+    if bad:
+        raise argparse.ArgumentTypeError(f"unknown variant(s) {', '.join(bad)}; valid: "
+                                         f"{', '.join(v for v in LEARNER_VARIANTS if v)}")
+    return vals
 
 
 def _ints(text: str) -> Tuple[int, ...]:
@@ -968,7 +988,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
           f"{'QUICK (tiny sizes)' if args.quick else 'full sizes'}; sections {', '.join(sections)}", flush=True)
     budget = Budget(budgets, limit, {} if args.quick else FIRST_ROW_ESTIMATE)
     ctx = Ctx(sz, args.repeats, args.quick, methods, args.e2e_method, budget, Report(args.out, meta), SpecCache(),
-              args.e2e_variant)
+              args.e2e_variant, args.seed_variants)
     only = [t for t in (args.only or "").split(",") if t]
     items = {s: section_items(ctx, s) for s in sections}
     unknown = sorted(set(only) - {name for its in items.values() for name, _ in its})

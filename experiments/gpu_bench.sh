@@ -35,6 +35,12 @@ cmdbuf   the humanoid n=16 e2e row as is, then with XLA command buffers for loop
 kernels  the compiled learn step's kernel counts (experiments.kernel_count, sac and foda)
 profile  jax.profiler summaries of one humanoid chunk (16 envs) with and without the run vmap, and one
          cheetah-run chunk at 1024 envs and one update per iteration
+prof20   jax.profiler summaries of the 20-run program's parts: the FoDA learner alone vmapped over 20 runs
+         (metrics of every update, then of the last only), and the rate20 program's learning chunk (16
+         iterations per call, --train-metrics last); kernels by kind
+xla20    the FoDA learner vmapped over 20 runs (metrics of the last update), one process per XLA_SETS entry
+         (';'-separated; each entry is env assignments, e.g. XLA_FLAGS=--xla_gpu_triton_gemm_any=true, or
+         'default'), steps xla20_<k> (k = the entry's position), XLA_LIMIT (60 s) each
 resume   straight run against half + resume, pendulum FoDA (bit-identical final state expected)
 rho      cheetah-run, sac/lfiw/remert/remern/foda x 1 seed in one program, paper preset, 1 env,
          RHO_STEPS (20000): the timing.csv behind docs/scaling.md's rho_shared(5)
@@ -179,6 +185,29 @@ print(jax.devices(), jax.devices()[0].device_kind)"
       --out "$work/profile_run_vmap/res"
     step profile_wide 170 $py -m experiments.profile_chunk --env cheetah-run --num-envs 1024 --ratio low \
       --out "$work/profile_wide/res"
+    ;;
+  prof20)
+    for v in "" last; do
+      step "prof20_learner${v:+_$v}" 120 $py -m experiments.profile_chunk --learner-runs 20 --method foda \
+        ${v:+--variant $v} --calls 10 --top 40 --out "$work/prof20_learner${v:+_$v}/res"
+    done
+    step prof20_program 240 $py -m experiments.profile_chunk --calls 3 --iters 16 --top 40 \
+      --compare="--suite=dmc --tasks=cheetah-run --method=sac,lfiw,remert,foda --num-seeds=5 --num-envs=16 \
+--preset=small --buffer-size=1000000 --fast-size=10000 --warmup=4000 --train-metrics=last" \
+      --out "$work/prof20_program/res"
+    ;;
+  xla20)
+    IFS=';' read -r -a sets <<< "${XLA_SETS:-default}"
+    k=0
+    for s in "${sets[@]}"; do
+      k=$((k + 1))
+      echo "$k $s" >> "$pack/xla20_sets.txt"
+      # the entry is word-split on purpose: several VAR=VALUE assignments
+      # shellcheck disable=SC2086
+      step "xla20_$k" "${XLA_LIMIT:-60}" env ${s/#default/} $py -m experiments.bench --out "$work/xla20_$k/res" \
+        --sections seeds --seed-counts 20 --seed-variants last --only "foda 256x256 x20 seeds last" \
+        --budget seeds=$(( ${XLA_LIMIT:-60} - 5 )) --max-seconds $(( ${XLA_LIMIT:-60} - 3 ))
+    done
     ;;
   resume)  # pendulum: three short CLI processes that compile in seconds
     step resume 120 $py -m experiments.resume_check --out "$work/resume/res" -- --env=pendulum --method=foda \

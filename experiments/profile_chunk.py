@@ -2,6 +2,9 @@
 
     python -m experiments.profile_chunk --env humanoid --num-envs 16 --out OUT
     python -m experiments.profile_chunk --env pendulum --num-envs 4 --quick --out OUT   # CPU check
+    python -m experiments.profile_chunk --learner-runs 20 --method foda --variant last --out OUT
+    python -m experiments.profile_chunk --compare="--tasks=cheetah-run --method=sac,lfiw,remert,foda --num-envs=16 \
+        --preset=small --buffer-size=1000000 --warmup=4000" --iters 16 --out OUT
 
 Builds the chunk of one ``experiments.bench`` e2e row (same Config, the
 scan loop's jitted, run-vmapped chunk; ``--run-vmap`` for the chunk through the
@@ -10,7 +13,17 @@ run vmap), runs it twice untimed, then traces ``--calls`` calls with
 by name, per device/host thread, and writes the top kernels, their counts
 per chunk iteration and their share of the traced time to
 ``OUT/profile.md`` and ``OUT/profile.json`` (Python-frame events left
-out). On a GPU the device threads' events are the kernels (and memcpys); on
+out), with the busiest device thread's time summed by kernel kind
+(:func:`kernel_kind`: matmul, reduction, elementwise fusion, ...).
+
+``--learner-runs N`` profiles the learner alone instead: ``experiments.bench``'s
+``seeds`` row (``--updates`` learn steps per call over a pre-filled buffer,
+vmapped over N runs, synthetic cheetah-run dims, 256x256, batch 256), with a
+``--variant`` of ``bench.LEARNER_VARIANTS``; counts are then per update.
+``--compare="FLAGS"`` profiles a many-run program as ``experiments.compare FLAGS``
+builds it (one task; its union of learners; ``--num-seeds`` 5 unless given):
+its warm-up chunk runs once untimed, then ``--iters`` learning iterations
+per traced call. On a GPU the device threads' events are the kernels (and memcpys); on
 a CPU they are XLA's thunks. The raw trace stays under
 ``OUT/trace`` (open it in Perfetto or TensorBoard).
 """
@@ -29,8 +42,9 @@ from typing import Any, Dict, List, Optional, Sequence
 import jax
 
 from experiments import bench
+from foda_jax import train
 from foda_jax.agent import build
-from foda_jax.config import METHODS, hyper_for
+from foda_jax.config import METHODS, ConfigError, hyper_for
 from foda_jax.flags import HelpFormatter, task_name
 from foda_jax.runner.programs import Programs
 from foda_jax.runner.spec import stack_hypers
@@ -46,6 +60,14 @@ def parser() -> argparse.ArgumentParser:
                    help="1 update per env step, or one per iteration ('low')")
     p.add_argument("--method", choices=METHODS, default="sac", help="method of the run")
     p.add_argument("--run-vmap", action="store_true", help="the chunk through the run vmap (as many runs compile it)")
+    p.add_argument("--learner-runs", type=int, default=0,
+                   help="profile the learner alone, vmapped over this many runs (0: the e2e chunk)")
+    p.add_argument("--variant", default="", choices=list(bench.LEARNER_VARIANTS),
+                   help="learner variant of --learner-runs (e.g. 'last', 'bf16')")
+    p.add_argument("--updates", type=int, default=16, help="learn steps per call of --learner-runs")
+    p.add_argument("--compare", default=None, metavar="FLAGS",
+                   help="profile the program `experiments.compare FLAGS` builds (one task), its learning chunk")
+    p.add_argument("--iters", type=int, default=16, help="learning iterations per traced call of --compare")
     p.add_argument("--calls", type=int, default=3, help="traced chunk calls")
     p.add_argument("--top", type=int, default=25, help="rows in the table")
     p.add_argument("--quick", action="store_true", help="tiny sizes (CPU check)")
@@ -54,8 +76,13 @@ def parser() -> argparse.ArgumentParser:
 
 
 def build_row(args) -> Dict[str, Any]:
-    """(chunk fn, state, iterations per chunk, Config) of the requested e2e row."""
+    """(chunk fn, state, iterations per chunk, work per iteration and its unit, Config, name) of
+    the requested e2e row, or of the learner row with ``--learner-runs``."""
     sz = bench.QUICK if args.quick else bench.FULL
+    if args.learner_runs:
+        return build_learner(args, sz)
+    if args.compare is not None:
+        return build_compare(args)
     n = args.num_envs
     p = dict(env=args.env, num_envs=n, ratio="1" if args.ratio == "1" else f"1/{n}",
              ups=1.0 if args.ratio == "1" else 1.0 / n, method=args.method, vmapped=args.run_vmap)
@@ -64,7 +91,42 @@ def build_row(args) -> Dict[str, Any]:
     progs = Programs(agent, iters, eval_episodes=1)
     state = progs.init(jax.random.PRNGKey(0)[None], stack_hypers([hyper_for(cfg.method)]))
     chunk = bench.vmapped_chunk(agent, iters) if args.run_vmap else progs.chunk
-    return dict(chunk=chunk, state=state, iters=iters, cfg=cfg, name=bench.e2e_name(p))
+    return dict(chunk=chunk, state=state, iters=iters, per_iter=n, unit="env steps", cfg=cfg,
+                name=bench.e2e_name(p))
+
+
+def build_learner(args, sz) -> Dict[str, Any]:
+    """The ``--learner-runs`` row: ``--updates`` learn steps per call, vmapped over the runs."""
+    h, runs = sz.hiddens[0], args.learner_runs
+    cfg = bench.learner_config(args.method, h, sz, sz.seed_buffer, args.variant)
+    agent = build(cfg, bench.synthetic_spec())
+    init, run = bench.learner_programs(agent, args.updates, runs, sz.jit_init)
+    state = init(jax.random.split(jax.random.PRNGKey(0), runs))
+    return dict(chunk=run, state=state, iters=args.updates, per_iter=runs, unit="run-updates", cfg=cfg,
+                name=f"learner {bench.learner_name(args.method, h, runs, args.variant)}, {args.updates} updates per call")
+
+
+def build_compare(args) -> Dict[str, Any]:
+    """The ``--compare`` row: the program of ``experiments.compare FLAGS`` (one task), its state
+    past warm-up (the warm-up chunk run once), and its learning-only chunk of ``--iters`` iterations."""
+    import shlex
+
+    from foda_jax import compare, flags
+
+    cargs = compare.parser().parse_args(shlex.split(args.compare))
+    tasks, methods, sweep = compare.resolve(cargs)
+    if len(tasks) != 1:
+        raise ValueError(f"--compare takes one task, got {', '.join(tasks)}")
+    cfg = compare.task_config(cargs, tasks[0], methods)
+    rs = flags.grid(cargs, cfg, methods, variants=True, sweep_eta0=sweep)
+    progs = Programs(build(cfg), args.iters, eval_episodes=1)
+    state = progs.init(rs.keys, rs.hypers)
+    warm = train.first_learning_iter(cfg)
+    if warm:
+        state = jax.block_until_ready(progs.chunk_of(warm, "warmup")(state)[0])
+    name = f"{tasks[0]} {'/'.join(methods)} x{cargs.num_seeds} seeds ({rs.num_runs} runs), n={cfg.num_envs} per run"
+    return dict(chunk=progs.chunk_of(args.iters, "learning"), state=state, iters=args.iters,
+                per_iter=cfg.num_envs * rs.num_runs, unit="env steps", cfg=cfg, name=name)
 
 
 def trace_calls(chunk, state, calls: int, trace_dir: str):
@@ -152,6 +214,46 @@ def device_gaps(events: Sequence[Dict[str, Any]], top: int, min_us: float = 5.0)
                 by_host=[dict(name=n, idle_ms=v / 1e3) for n, v in by_host.most_common(top)])
 
 
+KINDS = (  # (kind, substrings of a kernel's name), first match wins
+    ("matmul", ("gemm", "xmma", "cutlass", "cublas", "dot")),
+    ("memcpy/memset", ("memcpy", "memset")),
+    ("reduction", ("reduce", "reduction")),
+    ("gather/scatter/slice", ("gather", "scatter", "dynamic", "slice")),
+    ("copy/transpose", ("copy", "transpose", "concatenate")),
+    ("rng", ("threefry", "rng", "random")),
+    ("elementwise fusion", ("fusion", "loop_", "multiply", "add", "select")),
+)
+
+
+def kernel_kind(name: str) -> str:
+    """The kind of a device event from its name (XLA's fusion names say what they end in;
+    cuBLAS and Triton matmuls carry gemm/xmma/cutlass/dot), or "other"."""
+    low = name.lower()
+    return next((k for k, subs in KINDS if any(x in low for x in subs)), "other")
+
+
+def by_kind(events: Sequence[Dict[str, Any]], calls: int, iters: int) -> Dict[str, Any]:
+    """The busiest device thread's (else the busiest thread's) events summed by :func:`kernel_kind`:
+    per kind the count per iteration, the time per iteration (us) and the share of the thread."""
+    busy = collections.Counter()
+    for e in events:
+        busy[e["where"]] += e["dur_us"]
+    if not busy:
+        return {}
+    dev = [w for w in busy if "device" in w.lower() or "gpu" in w.lower()]
+    thread = max(dev or list(busy), key=busy.__getitem__)
+    per = collections.defaultdict(lambda: [0, 0.0])
+    for e in events:
+        if e["where"] == thread:
+            k = per[kernel_kind(e["name"])]
+            k[0] += 1
+            k[1] += e["dur_us"]
+    n = calls * iters
+    rows = [dict(kind=k, per_iter=c / n, us_per_iter=d / n, share=d / busy[thread]) for k, (c, d) in per.items()]
+    rows.sort(key=lambda r: -r["us_per_iter"])
+    return dict(thread=thread, rows=rows)
+
+
 def summarise(events: Sequence[Dict[str, Any]], calls: int, iters: int, top: int) -> Dict[str, Any]:
     """Per (thread, name): count, total ms, per-iteration count, share of its thread's busy time."""
     per = collections.defaultdict(lambda: [0, 0.0])
@@ -174,13 +276,19 @@ def write_report(out: str, meta: Dict[str, Any], summary: Dict[str, Any]) -> str
     with open(os.path.join(out, "profile.json"), "w") as f:
         json.dump(dict(meta, **summary), f, indent=1)
     lines = [f"# Profile: {meta['row']}", "", f"{meta['device']}, jax {meta['jax']}; {meta['calls']} traced calls x "
-             f"{meta['iters']} iterations ({meta['env_steps_per_call']} env steps per call), "
-             f"{meta['wall_s']:.3f} s wall traced ({meta['env_steps_per_s']:,.0f} env-steps/s).", "",
+             f"{meta['iters']} iterations ({meta['work_per_call']} {meta['unit']} per call), "
+             f"{meta['wall_s']:.3f} s wall traced ({meta['work_per_s']:,.0f} {meta['unit']}/s).", "",
              "| thread | busy ms | events |", "|---|---|---|"]
     lines += [f"| {t['where']} | {t['busy_ms']:.1f} | {t['events']} |" for t in summary["threads"]]
     lines += ["", "| thread | event | count | per iteration | total ms | share of thread |", "|---|---|---|---|---|---|"]
     lines += [f"| {r['where']} | `{r['name'][:80]}` | {r['count']} | {r['per_iter']:.2f} | {r['total_ms']:.2f} | "
               f"{100 * r['share']:.1f}% |" for r in summary["top"]]
+    k = summary.get("kinds") or {}
+    if k:
+        lines += ["", f"By kind, on `{k['thread']}`:", "", "| kind | kernels per iteration | us per iteration | share |",
+                  "|---|---|---|---|"]
+        lines += [f"| {r['kind']} | {r['per_iter']:.1f} | {r['us_per_iter']:.1f} | {100 * r['share']:.1f}% |"
+                  for r in k["rows"]]
     g = summary.get("gaps") or {}
     if g:
         lines += ["", f"Device idle on `{g['thread']}`: {g['idle_ms']:.1f} ms of a {g['span_ms']:.1f} ms span in "
@@ -198,22 +306,25 @@ def write_report(out: str, meta: Dict[str, Any], summary: Dict[str, Any]) -> str
 def main(argv: Optional[Sequence[str]] = None) -> int:
     """Entry point: build, trace, summarise; exit 2 on a bad flag or unknown env."""
     args = parser().parse_args(argv)
-    if args.num_envs < 1 or args.calls < 1:
-        print("error: --num-envs and --calls must be positive", file=sys.stderr)
+    if args.num_envs < 1 or args.calls < 1 or args.learner_runs < 0 or args.updates < 2:
+        print("error: --num-envs and --calls must be positive, --learner-runs not negative, --updates >= 2",
+              file=sys.stderr)
         return 2
     os.makedirs(args.out, exist_ok=True)
     try:
         row = build_row(args)
-    except ValueError as e:  # unknown env, bad sizes
+    except (ValueError, ConfigError) as e:  # unknown env, bad sizes
         print(f"error: {e}", file=sys.stderr)
         return 2
     trace_dir = os.path.join(args.out, "trace")
     _, wall = trace_calls(row["chunk"], row["state"], args.calls, trace_dir)
-    steps = row["iters"] * row["cfg"].num_envs
+    work = row["iters"] * row["per_iter"]
     meta = dict(row=row["name"], device=jax.devices()[0].device_kind, jax=jax.__version__, calls=args.calls,
-                iters=row["iters"], env_steps_per_call=steps, wall_s=wall, env_steps_per_s=args.calls * steps / wall)
+                iters=row["iters"], unit=row["unit"], work_per_call=work, wall_s=wall,
+                work_per_s=args.calls * work / wall)
     events = load_events(trace_dir)
-    summary = dict(summarise(events, args.calls, row["iters"], args.top), gaps=device_gaps(events, args.top))
+    summary = dict(summarise(events, args.calls, row["iters"], args.top), kinds=by_kind(events, args.calls, row["iters"]),
+                   gaps=device_gaps(events, args.top))
     print(write_report(args.out, meta, summary))
     return 0
 

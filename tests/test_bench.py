@@ -12,8 +12,11 @@ import os
 import numpy as np
 import pytest
 
+import jax
+
 from experiments import bench
 from foda_jax import train
+from foda_jax.agent import build
 
 
 # Quick mode, trimmed to one row per learner program (sac; 2 seeds; 1 env) so the
@@ -44,6 +47,8 @@ def test_quick_mode_writes_table_and_json(tmp_path, capsys):
     assert by_section["seeds"][-2]["name"].endswith(" bf16")
     assert by_section["seeds"][-1]["name"].endswith(" bf16 flat-adam")
     assert [r["settings"]["flat_adam"] for r in by_section["seeds"][-2:]] == [False, True]
+    assert bench.parser().parse_args(["--seed-variants", "last,bf16 last"]).seed_variants == ("last", "bf16 last")
+    assert bench.parser().parse_args(["--seed-variants", ""]).seed_variants == ()
     for r in by_section["updates"] + by_section["seeds"]:  # XLA's flop count and the rate it implies
         assert r["gflop_per_update"] > 0 and r["tflop_per_s"] > 0, r["name"]
     # + a uniform-action row and an adapter-only row per env at the most envs
@@ -199,6 +204,59 @@ def test_profile_chunk_writes_its_report(tmp_path):
     assert all(r["count"] > 0 and r["total_ms"] >= 0 and not r["name"].startswith("$") for r in rep["top"])
     assert os.path.exists(os.path.join(out, "profile.md"))
     assert profile_chunk.main(["--env", "nope", "--quick", "--out", out]) == 2
+
+
+def test_profile_learner_mode_counts_per_update_and_sums_kinds(tmp_path):
+    """--learner-runs: the learner alone over 2 vmapped runs (metrics of the last update);
+    the report's units are run-updates, and its kind rows add up to the busiest thread's time."""
+    from experiments import profile_chunk
+
+    out = str(tmp_path / "learner")
+    assert profile_chunk.main(["--learner-runs", "2", "--method", "sac", "--variant", "last", "--updates", "3",
+                               "--quick", "--calls", "1", "--out", out]) == 0
+    rep = json.load(open(os.path.join(out, "profile.json")))
+    assert rep["row"] == "learner sac 16x16 x2 seeds last, 3 updates per call"
+    assert rep["unit"] == "run-updates" and rep["work_per_call"] == 6 and rep["iters"] == 3
+    kinds = rep["kinds"]["rows"]
+    assert kinds and sum(r["share"] for r in kinds) == pytest.approx(1.0)
+    assert "run-updates/s" in open(os.path.join(out, "profile.md")).read()
+    assert profile_chunk.main(["--learner-runs", "2", "--updates", "1", "--quick", "--out", out]) == 2
+
+
+def test_learner_rows_last_variant_trains_as_the_mean_one():
+    """bench.learner_programs with train_metrics "last": the same new state as "mean" to float
+    rounding, and the last update's metrics (the mean's differ from them)."""
+    sz = bench.QUICK
+    runs = []
+    for variant in ("", "last"):
+        agent = build(bench.learner_config("sac", (16, 16), sz, 1024, variant), bench.synthetic_spec())
+        init, run = bench.learner_programs(agent, 3, 2, jit_init=True)
+        runs.append(run(init(jax.random.split(jax.random.PRNGKey(0), 2))))
+    (a, ma), (b, mb) = runs
+    for x, y in zip(jax.tree_util.tree_leaves(a.actor.params), jax.tree_util.tree_leaves(b.actor.params)):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-5)
+    assert ma["critic_loss"].shape == mb["critic_loss"].shape == (2,)
+    assert not np.allclose(np.asarray(ma["critic_loss"]), np.asarray(mb["critic_loss"]))
+
+
+def test_kernel_kinds_from_names():
+    from experiments.profile_chunk import by_kind, kernel_kind
+
+    assert kernel_kind("sm90_xmma_gemm_f32f32_tf32f32_f32_tn_n") == "matmul"
+    assert kernel_kind("triton_gemm_dot_12") == "matmul"
+    assert kernel_kind("input_reduce_fusion_3") == "reduction"
+    assert kernel_kind("loop_add_fusion_7") == "elementwise fusion"
+    assert kernel_kind("Memcpy HtoD") == "memcpy/memset"
+    assert kernel_kind("wrapped_transpose") == "copy/transpose"
+    assert kernel_kind("zzz") == "other"
+    gpu = "/device:GPU:0 / Stream #1"
+    ev = [dict(name="loop_add_fusion", dur_us=3.0, where=gpu, ts=0.0), dict(name="cutlass_gemm", dur_us=9.0, where=gpu,
+          ts=5.0), dict(name="loop_mul_fusion", dur_us=3.0, where=gpu, ts=20.0),
+          dict(name="ExecuteProgram", dur_us=50.0, where="/host:CPU / python", ts=0.0)]
+    k = by_kind(ev, calls=1, iters=2)  # the device thread, though the host's is busier
+    assert k["thread"] == gpu
+    assert k["rows"] == [dict(kind="matmul", per_iter=0.5, us_per_iter=4.5, share=0.6),
+                         dict(kind="elementwise fusion", per_iter=1.0, us_per_iter=3.0, share=0.4)]
 
 
 def test_profile_gaps_are_summed_by_the_work_that_ends_them():

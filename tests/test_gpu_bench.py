@@ -29,7 +29,8 @@ done
 echo "stub ran $#"
 """
 
-STAGES = ("train", "learner", "seeds", "sim", "e2e", "wide", "peer", "cmdbuf", "kernels", "profile", "resume",
+STAGES = ("train", "learner", "seeds", "sim", "e2e", "wide", "peer", "cmdbuf", "kernels", "profile", "prof20",
+          "xla20", "resume",
           "rho", "compare", "dmc20", "rate20", "maze", "quick")
 
 
@@ -177,6 +178,38 @@ def test_rate20_stage_runs_one_process_per_variant(tmp_path):
     for flag in ("--method=sac,lfiw,remert,foda", "--num-seeds=5", "--steps=24000", "--buffer-size=1000000",
                  "--warmup=4000", "--chunk-steps=4000"):
         assert flag in starts[1], flag
+
+
+ENV_STUB = STUB.replace('echo "stub ran $#"', 'echo "flags=${XLA_FLAGS:-none} prng=${JAX_DEFAULT_PRNG_IMPL:-none}"')
+
+
+def test_xla20_stage_runs_one_process_per_set_with_its_env(tmp_path):
+    sets = "default;XLA_FLAGS=--xla_gpu_triton_gemm_any=true;XLA_FLAGS=--a=1 JAX_DEFAULT_PRNG_IMPL=rbg"
+    proc = _run(tmp_path, "xla20", str(tmp_path / "out"), stub=ENV_STUB, XLA_SETS=sets, XLA_LIMIT="50",
+                XLA_FLAGS="")
+    assert proc.returncode == 0, proc.stderr
+    starts = [x for x in _stages_log(tmp_path).splitlines() if "start xla20_" in x]
+    assert [x.split("start ")[1].split()[0] for x in starts] == ["xla20_1", "xla20_2", "xla20_3"]
+    assert all("(limit 50s)" in x and "--only foda 256x256 x20 seeds last" in x and "--seed-variants last" in x
+               for x in starts), starts
+    with tarfile.open(tmp_path / "out" / "bundle.tgz") as t:
+        logs = {k: t.extractfile(f"./xla20_{k}/log.txt").read().decode() for k in (1, 2, 3)}
+        listed = t.extractfile("./xla20_sets.txt").read().decode().splitlines()
+    assert "flags=none prng=none" in logs[1]
+    assert "flags=--xla_gpu_triton_gemm_any=true prng=none" in logs[2]
+    assert "flags=--a=1 prng=rbg" in logs[3]
+    assert listed == ["1 default", "2 XLA_FLAGS=--xla_gpu_triton_gemm_any=true",
+                      "3 XLA_FLAGS=--a=1 JAX_DEFAULT_PRNG_IMPL=rbg"]
+
+
+def test_prof20_stage_profiles_the_learner_twice_and_the_program(tmp_path):
+    proc = _run(tmp_path, "prof20", str(tmp_path / "out"))
+    assert proc.returncode == 0, proc.stderr
+    starts = [x for x in _stages_log(tmp_path).splitlines() if "start prof20_" in x]
+    assert len(starts) == 3 and "--learner-runs 20 --method foda --calls" in starts[0]
+    assert "--variant last" in starts[1] and "--variant" not in starts[0]
+    assert "--compare=--suite=dmc --tasks=cheetah-run --method=sac,lfiw,remert,foda --num-seeds=5" in starts[2]
+    assert "--train-metrics=last" in starts[2]
 
 
 def test_every_stage_runs_to_the_end_with_the_stub(tmp_path):
