@@ -71,7 +71,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--calls", type=int, default=3, help="traced chunk calls")
     p.add_argument("--top", type=int, default=25, help="rows in the table")
     p.add_argument("--quick", action="store_true", help="tiny sizes (CPU check)")
-    p.add_argument("--out", required=True, help="writes OUT/profile.md, OUT/profile.json and OUT/trace")
+    p.add_argument("--resummarise", default=None, metavar="OUT",
+                   help="rewrite OUT/profile.md and profile.json from OUT/trace (a profile written earlier)")
+    p.add_argument("--out", default=None, help="writes OUT/profile.md, OUT/profile.json and OUT/trace")
     return p
 
 
@@ -232,9 +234,10 @@ def kernel_kind(name: str) -> str:
     return next((k for k, subs in KINDS if any(x in low for x in subs)), "other")
 
 
-def by_kind(events: Sequence[Dict[str, Any]], calls: int, iters: int) -> Dict[str, Any]:
-    """The busiest device thread's (else the busiest thread's) events summed by :func:`kernel_kind`:
-    per kind the count per iteration, the time per iteration (us) and the share of the thread."""
+def by_kind(events: Sequence[Dict[str, Any]], calls: int, iters: int, top: int = 25) -> Dict[str, Any]:
+    """The busiest device thread's (else the busiest thread's) events summed by :func:`kernel_kind`
+    (per kind: count per iteration, time per iteration in us, share of the thread), and its
+    ``top`` kernels by time (per kernel also its kind and mean duration)."""
     busy = collections.Counter()
     for e in events:
         busy[e["where"]] += e["dur_us"]
@@ -242,16 +245,20 @@ def by_kind(events: Sequence[Dict[str, Any]], calls: int, iters: int) -> Dict[st
         return {}
     dev = [w for w in busy if "device" in w.lower() or "gpu" in w.lower()]
     thread = max(dev or list(busy), key=busy.__getitem__)
-    per = collections.defaultdict(lambda: [0, 0.0])
+    kinds, kernels = collections.defaultdict(lambda: [0, 0.0]), collections.defaultdict(lambda: [0, 0.0])
     for e in events:
         if e["where"] == thread:
-            k = per[kernel_kind(e["name"])]
-            k[0] += 1
-            k[1] += e["dur_us"]
+            for acc in (kinds[kernel_kind(e["name"])], kernels[e["name"]]):
+                acc[0] += 1
+                acc[1] += e["dur_us"]
     n = calls * iters
-    rows = [dict(kind=k, per_iter=c / n, us_per_iter=d / n, share=d / busy[thread]) for k, (c, d) in per.items()]
+    rows = [dict(kind=k, per_iter=c / n, us_per_iter=d / n, share=d / busy[thread]) for k, (c, d) in kinds.items()]
     rows.sort(key=lambda r: -r["us_per_iter"])
-    return dict(thread=thread, rows=rows)
+    kern = [dict(name=k, kind=kernel_kind(k), per_iter=c / n, us_per_iter=d / n, us_each=d / c)
+            for k, (c, d) in kernels.items()]
+    kern.sort(key=lambda r: -r["us_per_iter"])
+    return dict(thread=thread, us_per_iter=busy[thread] / n, kernels_per_iter=sum(r["per_iter"] for r in rows),
+                rows=rows, kernels=kern[:top])
 
 
 def summarise(events: Sequence[Dict[str, Any]], calls: int, iters: int, top: int) -> Dict[str, Any]:
@@ -285,10 +292,14 @@ def write_report(out: str, meta: Dict[str, Any], summary: Dict[str, Any]) -> str
               f"{100 * r['share']:.1f}% |" for r in summary["top"]]
     k = summary.get("kinds") or {}
     if k:
-        lines += ["", f"By kind, on `{k['thread']}`:", "", "| kind | kernels per iteration | us per iteration | share |",
+        lines += ["", f"By kind, on `{k['thread']}` ({k['us_per_iter']:,.1f} us busy and {k['kernels_per_iter']:,.1f} "
+                  f"events per iteration):", "", "| kind | kernels per iteration | us per iteration | share |",
                   "|---|---|---|---|"]
         lines += [f"| {r['kind']} | {r['per_iter']:.1f} | {r['us_per_iter']:.1f} | {100 * r['share']:.1f}% |"
                   for r in k["rows"]]
+        lines += ["", "| kernel | kind | per iteration | us per iteration | us each |", "|---|---|---|---|---|"]
+        lines += [f"| `{r['name'][:80]}` | {r['kind']} | {r['per_iter']:.2f} | {r['us_per_iter']:.1f} | "
+                  f"{r['us_each']:.1f} |" for r in k["kernels"]]
     g = summary.get("gaps") or {}
     if g:
         lines += ["", f"Device idle on `{g['thread']}`: {g['idle_ms']:.1f} ms of a {g['span_ms']:.1f} ms span in "
@@ -306,9 +317,14 @@ def write_report(out: str, meta: Dict[str, Any], summary: Dict[str, Any]) -> str
 def main(argv: Optional[Sequence[str]] = None) -> int:
     """Entry point: build, trace, summarise; exit 2 on a bad flag or unknown env."""
     args = parser().parse_args(argv)
+    if args.resummarise:
+        return resummarise(args.resummarise, args.top)
     if args.num_envs < 1 or args.calls < 1 or args.learner_runs < 0 or args.updates < 2:
         print("error: --num-envs and --calls must be positive, --learner-runs not negative, --updates >= 2",
               file=sys.stderr)
+        return 2
+    if not args.out:
+        print("error: --out is required (or --resummarise OUT)", file=sys.stderr)
         return 2
     os.makedirs(args.out, exist_ok=True)
     try:
@@ -322,10 +338,32 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     meta = dict(row=row["name"], device=jax.devices()[0].device_kind, jax=jax.__version__, calls=args.calls,
                 iters=row["iters"], unit=row["unit"], work_per_call=work, wall_s=wall,
                 work_per_s=args.calls * work / wall)
-    events = load_events(trace_dir)
-    summary = dict(summarise(events, args.calls, row["iters"], args.top), kinds=by_kind(events, args.calls, row["iters"]),
-                   gaps=device_gaps(events, args.top))
-    print(write_report(args.out, meta, summary))
+    print(report(args.out, meta, args.top))
+    return 0
+
+
+META_KEYS = ("row", "device", "jax", "calls", "iters", "unit", "work_per_call", "wall_s", "work_per_s")
+
+
+def report(out: str, meta: Dict[str, Any], top: int) -> str:
+    """Summarise the trace under ``out/trace`` into ``out/profile.md`` and ``profile.json``."""
+    events = load_events(os.path.join(out, "trace"))
+    calls, iters = meta["calls"], meta["iters"]
+    summary = dict(summarise(events, calls, iters, top), kinds=by_kind(events, calls, iters, top),
+                   gaps=device_gaps(events, top))
+    return write_report(out, meta, summary)
+
+
+def resummarise(out: str, top: int) -> int:
+    """``--resummarise OUT``: the report of a profile written earlier (its trace and
+    profile.json's header), rewritten by this version of the summary."""
+    try:
+        with open(os.path.join(out, "profile.json")) as f:
+            meta = {k: v for k, v in json.load(f).items() if k in META_KEYS}
+        print(report(out, meta, top))
+    except (OSError, KeyError, ValueError) as e:
+        print(f"error: cannot re-read the profile in {out}: {e}", file=sys.stderr)
+        return 2
     return 0
 
 

@@ -220,6 +220,13 @@ def test_profile_learner_mode_counts_per_update_and_sums_kinds(tmp_path):
     kinds = rep["kinds"]["rows"]
     assert kinds and sum(r["share"] for r in kinds) == pytest.approx(1.0)
     assert "run-updates/s" in open(os.path.join(out, "profile.md")).read()
+    assert rep["kinds"]["kernels"] and rep["kinds"]["us_per_iter"] > 0
+    os.remove(os.path.join(out, "profile.md"))  # --resummarise: the report again, from the trace
+    assert profile_chunk.main(["--resummarise", out]) == 0
+    again = json.load(open(os.path.join(out, "profile.json")))
+    assert again["kinds"] == rep["kinds"] and os.path.exists(os.path.join(out, "profile.md"))
+    assert profile_chunk.main(["--resummarise", str(tmp_path / "none")]) == 2
+    assert profile_chunk.main(["--learner-runs", "2", "--quick"]) == 2  # no --out
     assert profile_chunk.main(["--learner-runs", "2", "--updates", "1", "--quick", "--out", out]) == 2
 
 
@@ -237,6 +244,20 @@ def test_learner_rows_last_variant_trains_as_the_mean_one():
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-5)
     assert ma["critic_loss"].shape == mb["critic_loss"].shape == (2,)
     assert not np.allclose(np.asarray(ma["critic_loss"]), np.asarray(mb["critic_loss"]))
+
+
+def test_profile_compare_mode_profiles_the_programs_learning_chunk(tmp_path):
+    """--compare: the program experiments.compare builds (union learner, 2 runs), past warm-up."""
+    from experiments import profile_chunk
+
+    out = str(tmp_path / "cmp")
+    flags = ("--tasks=pendulum --method=sac,foda --num-seeds=1 --num-envs=2 --preset=cpu --hidden=8,8 "
+             "--batch-size=8 --buffer-size=256 --fast-size=32 --warmup=8 --steps=100")
+    assert profile_chunk.main(["--compare=" + flags, "--iters", "2", "--calls", "1", "--out", out]) == 0
+    rep = json.load(open(os.path.join(out, "profile.json")))
+    assert rep["row"] == "pendulum sac/foda x1 seeds (2 runs), n=2 per run"
+    assert rep["work_per_call"] == 2 * 2 * 2 and rep["unit"] == "env steps"
+    assert profile_chunk.main(["--compare=--tasks=pendulum,cartpole-balance", "--out", out]) == 2
 
 
 def test_kernel_kinds_from_names():
@@ -257,6 +278,9 @@ def test_kernel_kinds_from_names():
     assert k["thread"] == gpu
     assert k["rows"] == [dict(kind="matmul", per_iter=0.5, us_per_iter=4.5, share=0.6),
                          dict(kind="elementwise fusion", per_iter=1.0, us_per_iter=3.0, share=0.4)]
+    assert k["us_per_iter"] == 7.5 and k["kernels_per_iter"] == 1.5
+    assert [(r["name"], r["us_each"]) for r in k["kernels"]] == [
+        ("cutlass_gemm", 9.0), ("loop_add_fusion", 3.0), ("loop_mul_fusion", 3.0)]
 
 
 def test_profile_gaps_are_summed_by_the_work_that_ends_them():
