@@ -51,7 +51,7 @@ dmc20    the paper's DMC comparison as far as one job goes: TASKS (cheetah-run) 
          (sac,lfiw,remert,foda,foda-lr) x 5 seeds in one program per task, 16 envs per run, one update per
          env step, small preset, buffer BUFFER (400000), warm-up = chunk = 10000 steps (two chunk programs
          compile), eval every 20000 steps, STEPS (400000) or until MAX_MINUTES (7.6), LIMIT (540 s),
-         EXTRA (more flags, e.g. --train-metrics=last);
+         EXTRA (more flags, e.g. --train-metrics=last --precompile);
          several comma-separated TASKS run as processes side by side (their compiles overlap; each gets
          0.9/N of the GPU's memory), steps dmc20_TASK
 rate20   the 20-run union program's rate: cheetah-run, sac,lfiw,remert,foda x 5 seeds, 16 envs per run, one

@@ -143,7 +143,8 @@ def add_run_flags(p: argparse.ArgumentParser, method_default: str, steps_default
       help="XLA compilation cache ('off' to disable; default: $JAX_COMPILATION_CACHE_DIR or ~/.cache/foda_jax/xla)")
     a("--precompile", action="store_true",
       help="compile the learning chunk and the evaluation in background threads while the first chunk runs, "
-           "instead of each when first used (same training; slower on a 2-core CPU; docs/performance.md)")
+           "instead of each when first used (same training; faster on a GPU host, slower on a 2-core CPU; "
+           "docs/performance.md)")
     a("--host-workers", type=types.integer, default=None, metavar="N",
       help="MetaWorld: step the runs' envs in N worker processes (default: one per run up to the CPU count; "
            "0: in this process; same results)")
