@@ -124,20 +124,27 @@ def core_modules() -> List[str]:
     return sorted(m for m in source_modules() if _is_core(m))
 
 
-def test_core_modules_load_no_host_side_module():
-    code = ("import importlib, json, sys; importlib.import_module(sys.argv[1]); "
+def _loaded_by(names: List[str]) -> List[str]:
+    """The foda_jax modules a fresh interpreter holds after importing ``names``."""
+    code = ("import importlib, json, sys; [importlib.import_module(n) for n in sys.argv[1:]]; "
             "print(json.dumps(sorted(m for m in sys.modules if m.startswith('foda_jax'))))")
     env = dict(os.environ, PYTHONPATH=ROOT, JAX_PLATFORMS="cpu")
+    proc = subprocess.run([sys.executable, "-c", code, *names], cwd=ROOT, env=env, text=True,
+                          capture_output=True, timeout=300)
+    assert proc.returncode == 0, (names, proc.stderr[-2000:])
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def test_core_modules_load_no_host_side_module():
     names = core_modules()
     assert "foda_jax.train" in names and "foda_jax.envs.metaworld_env" in names
-    # one fresh interpreter per module (started together): nothing another import loaded counts
-    procs = {n: subprocess.Popen([sys.executable, "-c", code, n], cwd=ROOT, env=env, text=True,
-                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE) for n in names}
-    for name, proc in procs.items():
-        out, err = proc.communicate(timeout=300)
-        assert proc.returncode == 0, (name, err[-2000:])
-        bad = [m for m in json.loads(out.strip().splitlines()[-1]) if _under(m, HOST_SIDE)]
-        assert not bad, f"importing {name} loads {bad}"
+    # one fresh interpreter imports every core module: if none loads a host-side module, the
+    # union holds none; if it does, a fresh interpreter per module names the culprits
+    if not [m for m in _loaded_by(names) if _under(m, HOST_SIDE)]:
+        return
+    bad = {n: [m for m in _loaded_by([n]) if _under(m, HOST_SIDE)] for n in names}
+    assert False, "core modules load host-side modules: " + "; ".join(
+        f"{n} loads {b}" for n, b in bad.items() if b)
 
 
 def test_no_import_cycle_and_the_core_names_no_host_module():

@@ -39,7 +39,7 @@ def test_segmented_cumsum_keeps_float32_precision_on_a_long_stream():
     x[: n // 2] = 1e3
     start = np.zeros(n, bool)
     start[0] = start[n // 2] = True
-    got = np.asarray(logratio.segmented_cumsum(jnp.asarray(x), jnp.asarray(start)))
+    got = np.asarray(jax.jit(logratio.segmented_cumsum)(jnp.asarray(x), jnp.asarray(start)))  # as in a program
     want = np.cumsum(x[n // 2:].astype(np.float64))
     np.testing.assert_allclose(got[n // 2:], want, rtol=1e-4)
 
@@ -171,22 +171,23 @@ def test_no_policy_change_gives_f_one_and_the_lfiw_weights_exactly():
     cfg = tiny(method="foda-lr", warmup_steps=50, lr_refresh_steps=40)
     ag, st = _learning_state(cfg, 130)
     assert float(jnp.max(jnp.abs(st.replay.log_ratio))) > 0  # a refresh after learning moved pi
-    # refresh right after a snapshot: pi_old == pi_new
-    log_ratio, snap = train.refresh_log_ratio(ag, st.replace(actor_old=st.actor.params))
+    # refresh right after a snapshot: pi_old == pi_new (each piece jitted, as in a program)
+    log_ratio, snap = jax.jit(lambda s: train.refresh_log_ratio(ag, s))(st.replace(actor_old=st.actor.params))
+    weights = jax.jit(lambda s, b, i, t, k: train.compute_weights(ag, s, b, i, t, k))
     np.testing.assert_array_equal(np.asarray(log_ratio), 0.0)
     st0 = st.replace(replay=st.replay.replace(log_ratio=log_ratio))
     idx = replay.sample(st0.replay, jax.random.PRNGKey(3), cfg.batch_size)
     batch, key = replay.gather(st0.replay, idx), jax.random.PRNGKey(4)
-    w_lr, m = train.compute_weights(ag, st0, batch, idx, st0.env.t, key)
-    w_lfiw, _ = train.compute_weights(ag, st0.replace(hyper=hyper_for("lfiw")), batch, idx, st0.env.t, key)
+    w_lr, m = weights(st0, batch, idx, st0.env.t, key)
+    w_lfiw, _ = weights(st0.replace(hyper=hyper_for("lfiw")), batch, idx, st0.env.t, key)
     np.testing.assert_array_equal(np.asarray(w_lr), np.asarray(w_lfiw))
     assert float(m["lr_f_below1"]) == 0.0 and float(m["lr_f_median"]) == 1.0
     # with the stored (nonzero) L, w = omega * max(0, 1 + L[idx])
-    w_nz, _ = train.compute_weights(ag, st, batch, idx, st.env.t, key)
+    w_nz, _ = weights(st, batch, idx, st.env.t, key)
     f = np.maximum(0.0, 1.0 + np.asarray(st.replay.log_ratio)[np.asarray(idx)])
     np.testing.assert_allclose(np.asarray(w_nz), np.asarray(w_lfiw) * f, rtol=1e-6)
     lr_off = st.replace(hyper=hyper_for("foda-lr", lr_on=0.0))
-    np.testing.assert_array_equal(np.asarray(train.compute_weights(ag, lr_off, batch, idx, st.env.t, key)[0]),
+    np.testing.assert_array_equal(np.asarray(weights(lr_off, batch, idx, st.env.t, key)[0]),
                                   np.asarray(w_lfiw))
 
 

@@ -201,6 +201,7 @@ def test_the_actor_step_reads_the_critic_before_its_update():
     new = step(st)
     alpha = jnp.exp(st.log_alpha.params)
 
+    @jax.jit
     def actor_after(critic_params):
         g = jax.grad(lambda a: ag.losses.actor(a, critic_params, alpha, batch.obs, keys[1])[0])(st.actor.params)
         return sac.apply_grads(st.actor, g, ag.actor_tx).params
