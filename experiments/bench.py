@@ -186,7 +186,8 @@ def fill_replay(rs: replay.ReplayState, key: jax.Array, episode_length: int) -> 
 # learner-row variants: row-name suffix -> Config overrides (the same maths, other kernels)
 LEARNER_VARIANTS = {"": {}, "flat-adam": {"flat_adam": True}, "bf16": {"matmul_dtype": "bfloat16"},
                     "bf16 flat-adam": {"matmul_dtype": "bfloat16", "flat_adam": True},
-                    "last": {"train_metrics": "last"}, "bf16 last": {"matmul_dtype": "bfloat16", "train_metrics": "last"}}
+                    "last": {"train_metrics": "last"},
+                    "bf16 last": {"matmul_dtype": "bfloat16", "train_metrics": "last"}}
 SEED_VARIANTS = ("bf16", "bf16 flat-adam")  # the seeds section's variant rows, at its largest count
 
 

@@ -79,7 +79,7 @@ def parser() -> argparse.ArgumentParser:
 
 def build_row(args) -> Dict[str, Any]:
     """(chunk fn, state, iterations per chunk, work per iteration and its unit, Config, name) of
-    the requested e2e row, or of the learner row with ``--learner-runs``."""
+    the requested e2e row, the learner row (``--learner-runs``) or the program (``--compare``)."""
     sz = bench.QUICK if args.quick else bench.FULL
     if args.learner_runs:
         return build_learner(args, sz)
@@ -105,7 +105,8 @@ def build_learner(args, sz) -> Dict[str, Any]:
     init, run = bench.learner_programs(agent, args.updates, runs, sz.jit_init)
     state = init(jax.random.split(jax.random.PRNGKey(0), runs))
     return dict(chunk=run, state=state, iters=args.updates, per_iter=runs, unit="run-updates", cfg=cfg,
-                name=f"learner {bench.learner_name(args.method, h, runs, args.variant)}, {args.updates} updates per call")
+                name=f"learner {bench.learner_name(args.method, h, runs, args.variant)}, "
+                     f"{args.updates} updates per call")
 
 
 def build_compare(args) -> Dict[str, Any]:
