@@ -35,6 +35,7 @@ import glob
 import gzip
 import json
 import os
+import shlex
 import sys
 import time
 from typing import Any, Dict, List, Optional, Sequence
@@ -112,9 +113,7 @@ def build_learner(args, sz) -> Dict[str, Any]:
 def build_compare(args) -> Dict[str, Any]:
     """The ``--compare`` row: the program of ``experiments.compare FLAGS`` (one task), its state
     past warm-up (the warm-up chunk run once), and its learning-only chunk of ``--iters`` iterations."""
-    import shlex
-
-    from foda_jax import compare, flags
+    from foda_jax import compare, flags  # the comparison's CLI: only this mode needs it
 
     cargs = compare.parser().parse_args(shlex.split(args.compare))
     tasks, methods, sweep = compare.resolve(cargs)

@@ -17,6 +17,8 @@ import subprocess
 import sys
 from typing import Dict, List, Set
 
+import pytest
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PACKAGE = os.path.join(ROOT, "foda_jax")
 CORE = ("foda_jax.config", "foda_jax.networks", "foda_jax.sac", "foda_jax.weighting", "foda_jax.logratio",
@@ -143,8 +145,7 @@ def test_core_modules_load_no_host_side_module():
     if not [m for m in _loaded_by(names) if _under(m, HOST_SIDE)]:
         return
     bad = {n: [m for m in _loaded_by([n]) if _under(m, HOST_SIDE)] for n in names}
-    assert False, "core modules load host-side modules: " + "; ".join(
-        f"{n} loads {b}" for n, b in bad.items() if b)
+    pytest.fail("core modules load host-side modules: " + "; ".join(f"{n} loads {b}" for n, b in bad.items() if b))
 
 
 def test_no_import_cycle_and_the_core_names_no_host_module():
