@@ -54,11 +54,11 @@ dmc20    the paper's DMC comparison as far as one job goes: TASKS (cheetah-run) 
          EXTRA (more flags, e.g. --train-metrics=last --precompile);
          several comma-separated TASKS run as processes side by side (their compiles overlap; each gets
          0.9/N of the GPU's memory), steps dmc20_TASK
-rate20   the 20-run union program's rate: cheetah-run, sac,lfiw,remert,foda x 5 seeds, 16 envs per run, one
-         update per env step, small preset, buffer 1M, STEPS (24000) per run, warm-up = chunk = 4000; one
-         process per VARIANTS entry DTYPE:METRICS (float32:mean float32:last), RATE_LIMIT (250 s) each
-         (its two chunk programs compile in about 95-110 s); timing.csv has each chunk's env-steps/s
-         summed over the runs
+rate20   the 20-run union program's rate: cheetah-run, sac,lfiw,remert,foda x 5 seeds, NUM_ENVS (16) envs per
+         run, one update per env step, small preset, buffer 1M, STEPS (24000) per run, warm-up = chunk = 4000;
+         one process per VARIANTS entry DTYPE:METRICS (float32:mean float32:last), RATE_LIMIT (250 s) each
+         (its two chunk programs compile in about 95-110 s), EXTRA (more flags); timing.csv has each
+         chunk's env-steps/s summed over the runs
 maze     the Maze MDP checks (experiments.maze, CPU-sized; MAZE_QUICK=1 for its quick mode)
 quick    the benchmark's CPU quick mode (python -m experiments.bench --quick)"
 
@@ -249,11 +249,13 @@ print(jax.devices(), jax.devices()[0].device_kind)"
   rate20)
     for v in ${VARIANTS:-float32:mean float32:last}; do
       dt=${v%%:*}; tm=${v#*:}
+      # EXTRA is word-split on purpose, as in compare
+      # shellcheck disable=SC2086
       step "rate20_${dt}_$tm" "${RATE_LIMIT:-250}" $py -m experiments.compare --suite=dmc --tasks=cheetah-run \
-        --method=sac,lfiw,remert,foda --num-seeds=5 --steps="${3:-24000}" --num-envs=16 --preset=small \
-        --buffer-size=1000000 --fast-size=10000 --warmup=4000 --chunk-steps=4000 --eval-every=100000000 \
-        --eval-episodes=1 --checkpoint-every=100000000 --matmul-dtype="$dt" --train-metrics="$tm" \
-        --no-progress --no-plots --run-dir "$work/rate20_${dt}_$tm/res"
+        --method=sac,lfiw,remert,foda --num-seeds=5 --steps="${3:-24000}" --num-envs="${NUM_ENVS:-16}" \
+        --preset=small --buffer-size=1000000 --fast-size=10000 --warmup=4000 --chunk-steps=4000 \
+        --eval-every=100000000 --eval-episodes=1 --checkpoint-every=100000000 --matmul-dtype="$dt" \
+        --train-metrics="$tm" --no-progress --no-plots --run-dir "$work/rate20_${dt}_$tm/res" ${EXTRA:-}
     done
     ;;
   maze)

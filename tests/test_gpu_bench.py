@@ -176,8 +176,16 @@ def test_rate20_stage_runs_one_process_per_variant(tmp_path):
     assert "--matmul-dtype=float32 --train-metrics=mean" in starts[0]
     assert "--matmul-dtype=bfloat16 --train-metrics=last" in starts[1]
     for flag in ("--method=sac,lfiw,remert,foda", "--num-seeds=5", "--steps=24000", "--buffer-size=1000000",
-                 "--warmup=4000", "--chunk-steps=4000"):
+                 "--warmup=4000", "--chunk-steps=4000", "--num-envs=16"):
         assert flag in starts[1], flag
+
+
+def test_rate20_stage_takes_the_envs_per_run_and_extra_flags(tmp_path):
+    proc = _run(tmp_path, "rate20", str(tmp_path / "out"), VARIANTS="float32:last", NUM_ENVS="32",
+                EXTRA="--precompile --seed=3")
+    assert proc.returncode == 0, proc.stderr
+    start = [x for x in _stages_log(tmp_path).splitlines() if "start rate20_" in x]
+    assert len(start) == 1 and "--num-envs=32 " in start[0] and start[0].endswith("--precompile --seed=3"), start
 
 
 ENV_STUB = STUB.replace('echo "stub ran $#"', 'echo "flags=${XLA_FLAGS:-none} prng=${JAX_DEFAULT_PRNG_IMPL:-none}"')
