@@ -159,7 +159,8 @@ def load_events(trace_dir: str) -> List[Dict[str, Any]]:
     for e in events:
         if e.get("ph") == "X" and "dur" in e and not str(e.get("name", "")).startswith("$"):  # "$": Python frames
             where = f"{names.get((e.get('pid'), None), e.get('pid'))} / {names.get((e.get('pid'), e.get('tid')), e.get('tid'))}"
-            out.append(dict(name=e.get("name", "?"), dur_us=float(e["dur"]), where=where, ts=float(e.get("ts", 0.0))))
+            out.append(dict(name=e.get("name", "?"), dur_us=float(e["dur"]), where=where, ts=float(e.get("ts", 0.0)),
+                            launch=(e.get("args") or {}).get("kernel_details", "")))  # GPU: grid, block, occupancy
     return out
 
 
@@ -246,15 +247,17 @@ def by_kind(events: Sequence[Dict[str, Any]], calls: int, iters: int, top: int =
     dev = [w for w in busy if "device" in w.lower() or "gpu" in w.lower()]
     thread = max(dev or list(busy), key=busy.__getitem__)
     kinds, kernels = collections.defaultdict(lambda: [0, 0.0]), collections.defaultdict(lambda: [0, 0.0])
+    launch: Dict[str, str] = {}
     for e in events:
         if e["where"] == thread:
             for acc in (kinds[kernel_kind(e["name"])], kernels[e["name"]]):
                 acc[0] += 1
                 acc[1] += e["dur_us"]
+            launch.setdefault(e["name"], e.get("launch", ""))
     n = calls * iters
     rows = [dict(kind=k, per_iter=c / n, us_per_iter=d / n, share=d / busy[thread]) for k, (c, d) in kinds.items()]
     rows.sort(key=lambda r: -r["us_per_iter"])
-    kern = [dict(name=k, kind=kernel_kind(k), per_iter=c / n, us_per_iter=d / n, us_each=d / c)
+    kern = [dict(name=k, kind=kernel_kind(k), per_iter=c / n, us_per_iter=d / n, us_each=d / c, launch=launch[k])
             for k, (c, d) in kernels.items()]
     kern.sort(key=lambda r: -r["us_per_iter"])
     return dict(thread=thread, us_per_iter=busy[thread] / n, kernels_per_iter=sum(r["per_iter"] for r in rows),
@@ -278,6 +281,15 @@ def summarise(events: Sequence[Dict[str, Any]], calls: int, iters: int, top: int
     return dict(threads=threads, top=rows[:top])
 
 
+def _launch(details: str) -> str:
+    """'regs:222 ... grid:640,1,1 block:64,1,1 occ_pct:6.25' -> 'grid 640, block 64, occupancy 6.25%'."""
+    f = dict(x.split(":", 1) for x in details.split() if ":" in x)
+    if not {"grid", "block"} <= set(f):
+        return ""
+    occ = f", occupancy {f['occ_pct']}%" if "occ_pct" in f else ""
+    return f"grid {f['grid'].split(',')[0]}, block {f['block'].split(',')[0]}{occ}"
+
+
 def write_report(out: str, meta: Dict[str, Any], summary: Dict[str, Any]) -> str:
     """OUT/profile.json and OUT/profile.md; returns the Markdown text."""
     with open(os.path.join(out, "profile.json"), "w") as f:
@@ -297,9 +309,10 @@ def write_report(out: str, meta: Dict[str, Any], summary: Dict[str, Any]) -> str
                   "|---|---|---|---|"]
         lines += [f"| {r['kind']} | {r['per_iter']:.1f} | {r['us_per_iter']:.1f} | {100 * r['share']:.1f}% |"
                   for r in k["rows"]]
-        lines += ["", "| kernel | kind | per iteration | us per iteration | us each |", "|---|---|---|---|---|"]
+        lines += ["", "| kernel | kind | per iteration | us per iteration | us each | launch (GPU) |",
+                  "|---|---|---|---|---|---|"]
         lines += [f"| `{r['name'][:80]}` | {r['kind']} | {r['per_iter']:.2f} | {r['us_per_iter']:.1f} | "
-                  f"{r['us_each']:.1f} |" for r in k["kernels"]]
+                  f"{r['us_each']:.1f} | {_launch(r.get('launch', ''))} |" for r in k["kernels"]]
     g = summary.get("gaps") or {}
     if g:
         lines += ["", f"Device idle on `{g['thread']}`: {g['idle_ms']:.1f} ms of a {g['span_ms']:.1f} ms span in "

@@ -261,6 +261,7 @@ def test_profile_compare_mode_profiles_the_programs_learning_chunk(tmp_path):
 
 
 def test_kernel_kinds_from_names():
+    from experiments import profile_chunk
     from experiments.profile_chunk import by_kind, kernel_kind
 
     assert kernel_kind("sm90_xmma_gemm_f32f32_tf32f32_f32_tn_n") == "matmul"
@@ -272,7 +273,8 @@ def test_kernel_kinds_from_names():
     assert kernel_kind("zzz") == "other"
     gpu = "/device:GPU:0 / Stream #1"
     ev = [dict(name="loop_add_fusion", dur_us=3.0, where=gpu, ts=0.0), dict(name="cutlass_gemm", dur_us=9.0, where=gpu,
-          ts=5.0), dict(name="loop_mul_fusion", dur_us=3.0, where=gpu, ts=20.0),
+          ts=5.0, launch="regs:222 grid:640,1,1 block:64,1,1 occ_pct:6.25"),
+          dict(name="loop_mul_fusion", dur_us=3.0, where=gpu, ts=20.0),
           dict(name="ExecuteProgram", dur_us=50.0, where="/host:CPU / python", ts=0.0)]
     k = by_kind(ev, calls=1, iters=2)  # the device thread, though the host's is busier
     assert k["thread"] == gpu
@@ -281,6 +283,8 @@ def test_kernel_kinds_from_names():
     assert k["us_per_iter"] == 7.5 and k["kernels_per_iter"] == 1.5
     assert [(r["name"], r["us_each"]) for r in k["kernels"]] == [
         ("cutlass_gemm", 9.0), ("loop_add_fusion", 3.0), ("loop_mul_fusion", 3.0)]
+    assert profile_chunk._launch(k["kernels"][0]["launch"]) == "grid 640, block 64, occupancy 6.25%"
+    assert profile_chunk._launch(k["kernels"][1]["launch"]) == ""
 
 
 def test_profile_gaps_are_summed_by_the_work_that_ends_them():
