@@ -166,3 +166,34 @@ def test_auc_cuts_every_run_at_the_common_last_evaluation(results):
     assert (pair["x"], pair["y"], pair["poi"]) == ("foda", "sac", 1.0)
     text = open(os.path.join(results, "auc.md")).read()
     assert "| cheetah-run | 2000 | 150 ± 0 (4) | 25.0 ± 0.0 (5) |" in text
+
+
+def test_weight_summary_medians_per_run_then_over_seeds(tmp_path):
+    """Each run's median over its learning chunks (all, and the last quarter of its steps), then the
+    median and range over seeds; the factor's columns only where the factor is switched on."""
+    from foda_jax.analysis import weights
+
+    steps = np.array([1000, 2000, 3000, 4000, 5000])
+    rows = []
+    for seed, ess in enumerate(([np.nan, 0.9, 0.8, 0.7, 0.6], [np.nan, 0.5, 0.5, 0.4, 0.2],
+                                [np.nan, 1.0, 0.9, 0.9, 0.9])):
+        rows.append(pd.DataFrame({"task": "cheetah-run", "variant": "foda", "seed": seed, "env_steps": steps,
+                                  "critic_loss": [np.nan, 1.0, 1.0, 1.0, 1.0], "ess": ess,
+                                  "f_median": [np.nan, 1.1, 1.2, 1.3, 1.4 + seed],
+                                  "f_q10": 1.0, "f_q90": 2.0}))
+        rows.append(pd.DataFrame({"task": "cheetah-run", "variant": "sac", "seed": seed, "env_steps": steps,
+                                  "critic_loss": [np.nan, 2.0, 2.0, 2.0, 2.0], "ess": 1.0,
+                                  "f_median": 1.0, "f_q10": 1.0, "f_q90": 1.0}))
+    got = {(r["variant"], r["window"], r["column"]): r for r in weights.weight_summary(pd.concat(rows))}
+    # foda ess, all learning chunks (the first row logs no critic loss): per-run medians 0.75, 0.45, 0.9
+    r = got["foda", "all", "ess"]
+    assert (r["median"], r["lo"], r["hi"], r["seeds"], r["chunks"]) == pytest.approx((0.75, 0.45, 0.9, 3, 4))
+    # late = env steps >= 2000 + 0.75 * 3000 = 4250: the last row alone -> 0.6, 0.2, 0.9
+    r = got["foda", "late", "ess"]
+    assert (r["median"], r["lo"], r["hi"], r["chunks"]) == pytest.approx((0.6, 0.2, 0.9, 1))
+    assert got["foda", "late", "f_median"]["median"] == pytest.approx(2.4)  # 1.4, 2.4, 3.4
+    assert got["sac", "all", "ess"]["median"] == 1.0
+    assert ("sac", "all", "f_median") not in got  # sac's factor is 1 in every row: switched off
+    text = weights.weights_markdown(list(got.values()), ["sac", "foda"])
+    assert "| effective sample size of w / batch (`ess`) | 1 [1, 1] | 0.75 [0.45, 0.9] |" in text
+    assert "| median of FoDA's factor f (`f_median`) | – | 1.25 [1.25, 1.25] |" in text.split("window `late`")[0]

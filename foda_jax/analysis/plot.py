@@ -22,7 +22,12 @@ by ``experiments.compare`` / ``experiments.sensitivity`` and writes:
 * ``auc.md``, ``auc.json``: each run's area under its evaluation curve, as the
   step-weighted mean of the metric (trapezoid rule over env steps, divided by
   the span) up to the latest evaluation every run of the task reached, its mean
-  +- std over seeds, and the probability of improvement on these areas.
+  +- std over seeds, and the probability of improvement on these areas;
+* ``weights.md``: what each method's critic weight did, from the logged
+  learning chunks (FoDA's factor: its quantiles and correlation with the
+  episode step; every method's effective sample size, largest weight and
+  critic loss), per run over the whole run and its last quarter, then the
+  median and range over seeds (``foda_jax.analysis.weights``).
 
 Final scores are normalised by fixed per-task (random, reference) scores
 (``foda_jax.analysis.references``: DM Control return / 1000, MetaWorld success
@@ -42,7 +47,7 @@ from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 
-from foda_jax.analysis import aggregate, figures, tables
+from foda_jax.analysis import aggregate, figures, tables, weights
 from foda_jax.analysis.references import load_refs
 from foda_jax.analysis.stats import seed_mean_band
 
@@ -217,6 +222,9 @@ def redraw(results_dir: str, metric: Optional[str] = None, reps: int = 2000, see
         paths.append(figures.plot_curves(cur, tasks, variants, m, BANDS[band], j(name)))
         table += tables.final_markdown(final_scores(df, m), last_eval_steps(df, m), tasks, variants, m) + "\n"
     paths.append(_write(j("final_scores.md"), table))
+    rows = weights.weight_summary(df)
+    if rows:
+        paths.append(_write(j("weights.md"), weights.weights_markdown(rows, variants)))
     paths += write_aggregates(final_scores(df, metric), tasks, variants, metric, refs, reps, seed, j)
     return paths + write_auc(df, tasks, variants, metric, refs, reps, seed, j)
 
