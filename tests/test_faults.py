@@ -366,8 +366,16 @@ def test_bad_inputs(runs, tmp_path):
     assert not (tmp_path / "never").exists(), "a refused fresh run created its run directory"
 
 
-@pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-only directories")
 def test_unwritable_run_dir(tmp_path):
+    """A run dir that cannot be created: one line, exit 2. In a read-only directory; as root,
+    who writes into those, under sysfs, where nobody may create a directory."""
+    if os.geteuid() == 0:
+        if not os.path.isdir("/sys/kernel"):
+            pytest.skip("root writes into read-only directories, and there is no sysfs")
+        rc, _, err = cli(*BASE, "--steps", STEPS, "--run-dir", "/sys/foda_jax_unwritable/run")
+        one_line(err, rc, 2, "--run-dir", "cannot create it")
+        assert not os.path.exists("/sys/foda_jax_unwritable")
+        return
     ro = tmp_path / "ro"
     ro.mkdir()
     ro.chmod(0o555)
