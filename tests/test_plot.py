@@ -168,7 +168,7 @@ def test_auc_cuts_every_run_at_the_common_last_evaluation(results):
     assert "| cheetah-run | 2000 | 150 ± 0 (4) | 25.0 ± 0.0 (5) |" in text
 
 
-def test_weight_summary_medians_per_run_then_over_seeds(tmp_path):
+def test_weight_summary_medians_per_run_then_over_seeds():
     """Each run's median over its learning chunks (all, and the last quarter of its steps), then the
     median and range over seeds; the factor's columns only where the factor is switched on."""
     from foda_jax.analysis import weights

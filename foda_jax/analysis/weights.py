@@ -1,7 +1,9 @@
 """What each method's deployed critic weight did over a run, from its logged metrics.
 
-Every chunk's row of a run's CSV holds that chunk's mean of the per-update
-weight diagnostics (``foda_jax.train.compute_weights``): FoDA's factor f
+Every chunk's row of a run's CSV holds the mean, over the chunk's
+iterations, of the logged updates' weight diagnostics (every update's, or
+each iteration's last with ``--train-metrics last``;
+``foda_jax.train.compute_weights``): FoDA's factor f
 (quantiles ``f_q10``, ``f_median``, ``f_q90`` and its correlation with the
 episode step, ``f_t_corr``), and for every method the weight w itself
 (``ess``, the effective sample size as a fraction of the batch; ``w_max``)
