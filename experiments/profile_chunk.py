@@ -218,7 +218,8 @@ def device_gaps(events: Sequence[Dict[str, Any]], top: int, min_us: float = 5.0)
 
 
 KINDS = (  # (kind, substrings of a kernel's name), first match wins
-    ("matmul", ("gemm", "xmma", "cutlass", "cublas", "dot")),
+    # (XLA's CPU backend hands its dots to YNNPACK / XNNPACK as "ynn_fusion" / "xnn_fusion" thunks)
+    ("matmul", ("gemm", "xmma", "cutlass", "cublas", "dot", "ynn_fusion", "xnn_fusion")),
     ("memcpy/memset", ("memcpy", "memset")),
     ("reduction", ("reduce", "reduction")),
     ("gather/scatter/slice", ("gather", "scatter", "dynamic", "slice")),
@@ -230,7 +231,8 @@ KINDS = (  # (kind, substrings of a kernel's name), first match wins
 
 def kernel_kind(name: str) -> str:
     """The kind of a device event from its name (XLA's fusion names say what they end in;
-    cuBLAS and Triton matmuls carry gemm/xmma/cutlass/dot), or "other"."""
+    cuBLAS and Triton matmuls carry gemm/xmma/cutlass/dot, the CPU's library dots ynn_/xnn_fusion),
+    or "other"."""
     low = name.lower()
     return next((k for k, subs in KINDS if any(x in low for x in subs)), "other")
 

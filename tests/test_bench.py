@@ -266,6 +266,7 @@ def test_kernel_kinds_from_names():
 
     assert kernel_kind("sm90_xmma_gemm_f32f32_tf32f32_f32_tn_n") == "matmul"
     assert kernel_kind("triton_gemm_dot_12") == "matmul"
+    assert kernel_kind("ynn_fusion.5") == "matmul"  # the CPU's library dots
     assert kernel_kind("input_reduce_fusion_3") == "reduction"
     assert kernel_kind("loop_add_fusion_7") == "elementwise fusion"
     assert kernel_kind("Memcpy HtoD") == "memcpy/memset"
