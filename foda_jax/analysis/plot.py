@@ -47,7 +47,7 @@ from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 
-from foda_jax.analysis import aggregate, figures, tables, weights
+from foda_jax.analysis import aggregate, figures, stability, tables, weights
 from foda_jax.analysis.references import load_refs
 from foda_jax.analysis.stats import seed_mean_band
 
@@ -225,6 +225,8 @@ def redraw(results_dir: str, metric: Optional[str] = None, reps: int = 2000, see
     rows = weights.weight_summary(df)
     if rows:
         paths.append(_write(j("weights.md"), weights.weights_markdown(rows, variants)))
+    paths.append(_write(j("stability.md"), stability.stability_markdown(stability.stability_summary(df, metric),
+                                                                        variants, metric)))
     paths += write_aggregates(final_scores(df, metric), tasks, variants, metric, refs, reps, seed, j)
     return paths + write_auc(df, tasks, variants, metric, refs, reps, seed, j)
 

@@ -1,0 +1,98 @@
+"""Collapses: how far each run's evaluations fell below its own best, and its weights meanwhile.
+
+A run can lose its policy for an evaluation or two and recover; final
+scores and mean curves hide that. For every run this looks at its
+evaluations in the second half of its evaluated span (steps above the
+midpoint of its first and last evaluation):
+
+* ``lowest``: the lowest of those evaluations;
+* ``drops``: how many of them fall below ``frac`` (default 0.5) of the best
+  evaluation the run had reached up to and including that step.
+
+and at its logged learning chunks in the same half (each row the mean over
+the chunk's logged updates, ``foda_jax.analysis.weights``): the largest
+``w_max`` and the smallest ``ess`` of any chunk. :func:`stability_summary`
+reduces the runs of each (task, variant); :func:`stability_markdown` writes
+the table ``experiments.plot`` saves as ``stability.md``.
+"""
+from __future__ import annotations
+
+from typing import List, Sequence
+
+import numpy as np
+
+
+def run_drops(steps, values, frac: float = 0.5) -> tuple:
+    """(lowest, drops) of one run's evaluations ``values`` [E] at increasing ``steps`` [E]
+    over the second half of its span (see the module docstring); (nan, 0) without evaluations."""
+    steps, values = np.asarray(steps, dtype=float), np.asarray(values, dtype=float)
+    if steps.shape != values.shape or steps.ndim != 1:
+        raise ValueError(f"steps and values must be equal-length 1-D arrays, got {steps.shape}, {values.shape}")
+    if not len(steps):
+        return float("nan"), 0
+    best = np.maximum.accumulate(values)
+    half = steps > (steps[0] + steps[-1]) / 2 if len(steps) > 1 else np.ones(1, bool)
+    low = values[half] < frac * best[half]
+    return float(values[half].min()), int(low.sum())
+
+
+def _half_extreme(chunks, col: str, span_mid: float, pick) -> float:
+    """``pick`` (np.max or np.min) of a run's finite ``col`` over its chunks after ``span_mid``; nan if none."""
+    if col not in chunks:
+        return float("nan")
+    x = chunks.loc[chunks["env_steps"] > span_mid, col].to_numpy(dtype=float)
+    x = x[np.isfinite(x)]
+    return float(pick(x)) if x.size else float("nan")
+
+
+def stability_summary(df, metric: str = "eval_return", frac: float = 0.5) -> List[dict]:
+    """Per (task, variant): runs, runs with a drop, drops, the lowest evaluation (min and
+    median over runs), and over the same half of each run the largest chunk ``w_max`` and
+    the smallest chunk ``ess`` (max / min and median over runs). ``df``: rows of per-run CSVs."""
+    out: List[dict] = []
+    d = df[np.isfinite(df[metric].to_numpy(dtype=float))]
+    learning = df[np.isfinite(df["critic_loss"].to_numpy(dtype=float))] if "critic_loss" in df else df.iloc[:0]
+    chunks = {k: c for k, c in learning.groupby(["task", "variant", "seed"])}
+    for (task, variant), g in d.groupby(["task", "variant"], sort=False):
+        lows, drops, wmax, ess = [], [], [], []
+        for s, r in g.sort_values("env_steps").groupby("seed"):
+            low, n = run_drops(r["env_steps"], r[metric], frac)
+            lows.append(low)
+            drops.append(n)
+            mid = (r["env_steps"].iloc[0] + r["env_steps"].iloc[-1]) / 2
+            ch = chunks.get((task, variant, s), learning.iloc[:0])
+            wmax.append(_half_extreme(ch, "w_max", mid, np.max))
+            ess.append(_half_extreme(ch, "ess", mid, np.min))
+        wmax, ess = np.asarray(wmax), np.asarray(ess)
+        out.append(dict(task=task, variant=variant, runs=len(lows), runs_dropped=int(np.sum(np.asarray(drops) > 0)),
+                        drops=int(np.sum(drops)), lowest=float(np.min(lows)), lowest_median=float(np.median(lows)),
+                        w_max=float(np.nanmax(wmax)) if np.isfinite(wmax).any() else float("nan"),
+                        w_max_median=float(np.nanmedian(wmax)) if np.isfinite(wmax).any() else float("nan"),
+                        ess_min=float(np.nanmin(ess)) if np.isfinite(ess).any() else float("nan"),
+                        ess_median=float(np.nanmedian(ess)) if np.isfinite(ess).any() else float("nan")))
+    return out
+
+
+def _g(x: float) -> str:
+    return "–" if not np.isfinite(x) else f"{x:.3g}"
+
+
+def stability_markdown(rows: List[dict], variants: Sequence[str], metric: str = "eval_return",
+                       frac: float = 0.5) -> str:
+    """The rows of :func:`stability_summary` as one markdown table per task, variants in order."""
+    lines = [f"Collapses of `{metric}` over the second half of each run's evaluated span: a drop is an "
+             f"evaluation below {frac:g} x the run's best so far. Weights over the same half, from the "
+             "learning chunks' rows (each the mean over the chunk's logged updates): the largest `w_max` "
+             "and the smallest `ess` of any chunk.", ""]
+    for task in dict.fromkeys(r["task"] for r in rows):
+        by = {r["variant"]: r for r in rows if r["task"] == task}
+        lines += [task, "", "| variant | runs | runs with a drop | drops | lowest evaluation: min (median over runs) "
+                  "| largest chunk `w_max`: max (median) | smallest chunk `ess`: min (median) |",
+                  "|---|---|---|---|---|---|---|"]
+        for v in [v for v in variants if v in by]:
+            r = by[v]
+            lines.append(f"| {v} | {r['runs']} | {r['runs_dropped']} | {r['drops']} | {_g(r['lowest'])} "
+                         f"({_g(r['lowest_median'])}) | {_g(r['w_max'])} ({_g(r['w_max_median'])}) "
+                         f"| {_g(r['ess_min'])} ({_g(r['ess_median'])}) |")
+        lines.append("")
+    return "\n".join(lines)

@@ -1,0 +1,45 @@
+"""foda_jax.analysis.stability: drops below a run's best, on hand-made runs."""
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from foda_jax.analysis import stability
+
+
+def test_run_drops_counts_the_second_half_only():
+    # midpoint 3: the evaluations at 4 and 5 count; 25 < 0.5 * 60 is a drop, 20 at step 3 is not counted
+    assert stability.run_drops([1, 2, 3, 4, 5], [10.0, 50, 20, 60, 25]) == (25.0, 1)
+    assert stability.run_drops([1, 2, 3, 4, 5], [10.0, 50, 20, 60, 25], frac=0.3) == (25.0, 0)
+    assert stability.run_drops([7], [3.0]) == (3.0, 0)
+    low, n = stability.run_drops([], [])
+    assert np.isnan(low) and n == 0
+    with pytest.raises(ValueError):
+        stability.run_drops([1, 2], [1.0])
+
+
+def _rows(variant, seed, evals, w_max, ess):
+    """A run's CSV rows: evaluation rows at 100..500 and learning-chunk rows at 150..450."""
+    ev = pd.DataFrame({"task": "t", "variant": variant, "seed": seed, "env_steps": [100, 200, 300, 400, 500],
+                       "eval_return": evals, "critic_loss": np.nan, "w_max": np.nan, "ess": np.nan})
+    ch = pd.DataFrame({"task": "t", "variant": variant, "seed": seed, "env_steps": [150, 250, 350, 450],
+                       "eval_return": np.nan, "critic_loss": 0.1, "w_max": w_max, "ess": ess})
+    return [ev, ch]
+
+
+def test_summary_and_table():
+    df = pd.concat(_rows("sac", 0, [1.0, 5, 6, 7, 8], [1.0] * 4, [1.0] * 4)
+                   + _rows("lfiw", 0, [1.0, 5, 6, 2, 8], [2.0, 9.0, 3.0, 4.0], [0.9, 0.1, 0.5, 0.4])
+                   + _rows("lfiw", 1, [1.0, 5, 6, 7, 1], [2.0, 2.0, 30.0, 5.0], [0.9, 0.9, 0.2, 0.3]),
+                   ignore_index=True)
+    rows = {r["variant"]: r for r in stability.stability_summary(df)}
+    assert (rows["sac"]["drops"], rows["sac"]["lowest"], rows["sac"]["w_max"]) == (0, 7.0, 1.0)
+    lf = rows["lfiw"]
+    # seed 0: second half (steps > 300) holds 2 (< 0.5 * 6, a drop) and 8; seed 1: 7 and 1 (a drop)
+    assert (lf["runs"], lf["runs_dropped"], lf["drops"], lf["lowest"], lf["lowest_median"]) == (2, 2, 2, 1.0, 1.5)
+    # chunks after step 300: seed 0 w_max 3, 4 / ess .5, .4; seed 1 w_max 30, 5 / ess .2, .3 (the 9.0 is earlier)
+    assert (lf["w_max"], lf["w_max_median"]) == (30.0, 17.0)
+    assert (lf["ess_min"], lf["ess_median"]) == pytest.approx((0.2, 0.3))
+    md = stability.stability_markdown(list(rows.values()), ["lfiw", "sac"])
+    assert md.index("| lfiw | 2 | 2 | 2 | 1 (1.5) | 30 (17) | 0.2 (0.3) |") < md.index("| sac |")
