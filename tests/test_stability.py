@@ -43,3 +43,27 @@ def test_summary_and_table():
     assert (lf["ess_min"], lf["ess_median"]) == pytest.approx((0.2, 0.3))
     md = stability.stability_markdown(list(rows.values()), ["lfiw", "sac"])
     assert md.index("| lfiw | 2 | 2 | 2 | 1 (1.5) | 30 (17) | 0.2 (0.3) |") < md.index("| sac |")
+
+
+def test_a_window_replaces_the_second_half():
+    # window (1, 3]: the evaluations at 2 and 3; 20 < 0.5 * 50 is a drop
+    assert stability.run_drops([1, 2, 3, 4, 5], [10.0, 50, 20, 60, 25], window=(1, 3)) == (20.0, 1)
+    low, n = stability.run_drops([1, 2], [1.0, 2.0], window=(5, 9))
+    assert np.isnan(low) and n == 0
+    df = pd.concat(_rows("lfiw", 0, [1.0, 5, 6, 2, 8], [2.0, 9.0, 3.0, 4.0], [0.9, 0.1, 0.5, 0.4]), ignore_index=True)
+    (r,) = stability.stability_summary(df, window=(100, 300))
+    assert (r["drops"], r["lowest"], r["w_max"], r["ess_min"]) == (0, 5.0, 9.0, pytest.approx(0.1))
+    assert "env steps in (100, 300]" in stability.stability_markdown([r], ["lfiw"], window=(100, 300))
+
+
+def test_cli(tmp_path, capsys):
+    from tests.test_plot import write_run
+
+    d = str(tmp_path / "r")
+    write_run(d, "cheetah-run", "sac", 0, [1.0, 5.0, 2.0])
+    assert stability.main([d]) == 0
+    assert "| sac | 1 | 1 | 1 | 2 (2) | – (–) | – (–) |" in capsys.readouterr().out
+    assert stability.main([d, "--from", "5"]) == 2
+    assert stability.main([str(tmp_path / "none")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 2 and "error: no per-run CSVs" in err

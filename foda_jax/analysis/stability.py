@@ -17,38 +17,52 @@ the table ``experiments.plot`` saves as ``stability.md``.
 """
 from __future__ import annotations
 
-from typing import List, Sequence
+from typing import List, Optional, Sequence, Tuple
 
 import numpy as np
 
 
-def run_drops(steps, values, frac: float = 0.5) -> tuple:
+Window = Optional[Tuple[float, float]]
+
+
+def _in(steps: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    return (steps > lo) & (steps <= hi)
+
+
+def run_drops(steps, values, frac: float = 0.5, window: Window = None) -> tuple:
     """(lowest, drops) of one run's evaluations ``values`` [E] at increasing ``steps`` [E]
-    over the second half of its span (see the module docstring); (nan, 0) without evaluations."""
+    over the second half of its span, or over ``window`` = (lo, hi] in env steps if given
+    (the best so far still counts every earlier evaluation); (nan, 0) with none in it."""
     steps, values = np.asarray(steps, dtype=float), np.asarray(values, dtype=float)
     if steps.shape != values.shape or steps.ndim != 1:
         raise ValueError(f"steps and values must be equal-length 1-D arrays, got {steps.shape}, {values.shape}")
     if not len(steps):
         return float("nan"), 0
     best = np.maximum.accumulate(values)
-    half = steps > (steps[0] + steps[-1]) / 2 if len(steps) > 1 else np.ones(1, bool)
+    if window is not None:
+        half = _in(steps, *window)
+    else:
+        half = steps > (steps[0] + steps[-1]) / 2 if len(steps) > 1 else np.ones(1, bool)
+    if not half.any():
+        return float("nan"), 0
     low = values[half] < frac * best[half]
     return float(values[half].min()), int(low.sum())
 
 
-def _half_extreme(chunks, col: str, span_mid: float, pick) -> float:
-    """``pick`` (np.max or np.min) of a run's finite ``col`` over its chunks after ``span_mid``; nan if none."""
+def _extreme(chunks, col: str, lo: float, hi: float, pick) -> float:
+    """``pick`` (np.max or np.min) of a run's finite ``col`` over its chunks in (lo, hi]; nan if none."""
     if col not in chunks:
         return float("nan")
-    x = chunks.loc[chunks["env_steps"] > span_mid, col].to_numpy(dtype=float)
+    x = chunks.loc[_in(chunks["env_steps"].to_numpy(dtype=float), lo, hi), col].to_numpy(dtype=float)
     x = x[np.isfinite(x)]
     return float(pick(x)) if x.size else float("nan")
 
 
-def stability_summary(df, metric: str = "eval_return", frac: float = 0.5) -> List[dict]:
+def stability_summary(df, metric: str = "eval_return", frac: float = 0.5, window: Window = None) -> List[dict]:
     """Per (task, variant): runs, runs with a drop, drops, the lowest evaluation (min and
-    median over runs), and over the same half of each run the largest chunk ``w_max`` and
-    the smallest chunk ``ess`` (max / min and median over runs). ``df``: rows of per-run CSVs."""
+    median over runs), and over the same span of each run (its second half, or ``window``)
+    the largest chunk ``w_max`` and the smallest chunk ``ess`` (max / min and median over
+    runs). ``df``: rows of per-run CSVs."""
     out: List[dict] = []
     d = df[np.isfinite(df[metric].to_numpy(dtype=float))]
     learning = df[np.isfinite(df["critic_loss"].to_numpy(dtype=float))] if "critic_loss" in df else df.iloc[:0]
@@ -56,21 +70,25 @@ def stability_summary(df, metric: str = "eval_return", frac: float = 0.5) -> Lis
     for (task, variant), g in d.groupby(["task", "variant"], sort=False):
         lows, drops, wmax, ess = [], [], [], []
         for s, r in g.sort_values("env_steps").groupby("seed"):
-            low, n = run_drops(r["env_steps"], r[metric], frac)
+            low, n = run_drops(r["env_steps"], r[metric], frac, window)
             lows.append(low)
             drops.append(n)
-            mid = (r["env_steps"].iloc[0] + r["env_steps"].iloc[-1]) / 2
+            lo, hi = window or ((r["env_steps"].iloc[0] + r["env_steps"].iloc[-1]) / 2, np.inf)
             ch = chunks.get((task, variant, s), learning.iloc[:0])
-            wmax.append(_half_extreme(ch, "w_max", mid, np.max))
-            ess.append(_half_extreme(ch, "ess", mid, np.min))
+            wmax.append(_extreme(ch, "w_max", lo, hi, np.max))
+            ess.append(_extreme(ch, "ess", lo, hi, np.min))
         wmax, ess = np.asarray(wmax), np.asarray(ess)
         out.append(dict(task=task, variant=variant, runs=len(lows), runs_dropped=int(np.sum(np.asarray(drops) > 0)),
-                        drops=int(np.sum(drops)), lowest=float(np.min(lows)), lowest_median=float(np.median(lows)),
-                        w_max=float(np.nanmax(wmax)) if np.isfinite(wmax).any() else float("nan"),
-                        w_max_median=float(np.nanmedian(wmax)) if np.isfinite(wmax).any() else float("nan"),
-                        ess_min=float(np.nanmin(ess)) if np.isfinite(ess).any() else float("nan"),
-                        ess_median=float(np.nanmedian(ess)) if np.isfinite(ess).any() else float("nan")))
+                        drops=int(np.sum(drops)), lowest=_nan_or(np.nanmin, lows), lowest_median=_nan_or(np.nanmedian, lows),
+                        w_max=_nan_or(np.nanmax, wmax), w_max_median=_nan_or(np.nanmedian, wmax),
+                        ess_min=_nan_or(np.nanmin, ess), ess_median=_nan_or(np.nanmedian, ess)))
     return out
+
+
+def _nan_or(f, x) -> float:
+    """``f`` (a nan-ignoring reduction) of ``x``, or nan where no value is finite."""
+    x = np.asarray(x, dtype=float)
+    return float(f(x)) if np.isfinite(x).any() else float("nan")
 
 
 def _g(x: float) -> str:
@@ -78,10 +96,12 @@ def _g(x: float) -> str:
 
 
 def stability_markdown(rows: List[dict], variants: Sequence[str], metric: str = "eval_return",
-                       frac: float = 0.5) -> str:
+                       frac: float = 0.5, window: Window = None) -> str:
     """The rows of :func:`stability_summary` as one markdown table per task, variants in order."""
-    lines = [f"Collapses of `{metric}` over the second half of each run's evaluated span: a drop is an "
-             f"evaluation below {frac:g} x the run's best so far. Weights over the same half, from the "
+    span = (f"env steps in ({window[0]:,.0f}, {window[1]:,.0f}]" if window is not None
+            else "the second half of each run's evaluated span")
+    lines = [f"Collapses of `{metric}` over {span}: a drop is an "
+             f"evaluation below {frac:g} x the run's best so far. Weights over the same span, from the "
              "learning chunks' rows (each the mean over the chunk's logged updates): the largest `w_max` "
              "and the smallest `ess` of any chunk.", ""]
     for task in dict.fromkeys(r["task"] for r in rows):
@@ -96,3 +116,37 @@ def stability_markdown(rows: List[dict], variants: Sequence[str], metric: str = 
                          f"| {_g(r['ess_min'])} ({_g(r['ess_median'])}) |")
         lines.append("")
     return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    """CLI: print the stability table of a results folder, over a window of env steps if given."""
+    import argparse
+    import sys
+
+    from foda_jax.analysis.plot import load_runs, variant_order
+
+    ap = argparse.ArgumentParser(prog="python -m experiments.stability", description=__doc__.split("\n")[0])
+    ap.add_argument("results_dir")
+    ap.add_argument("--from", dest="lo", type=float, default=None, help="window start, env steps (exclusive)")
+    ap.add_argument("--to", dest="hi", type=float, default=None, help="window end, env steps (inclusive)")
+    ap.add_argument("--metric", default="eval_return")
+    ap.add_argument("--frac", type=float, default=0.5, help="a drop: below frac x the run's best so far")
+    args = ap.parse_args(argv)
+    if (args.lo is None) != (args.hi is None) or (args.lo is not None and args.hi <= args.lo):
+        print("error: give both --from and --to, with --to above --from", file=sys.stderr)
+        return 2
+    window = None if args.lo is None else (args.lo, args.hi)
+    try:
+        df = load_runs(args.results_dir)
+        if args.metric not in df:
+            raise ValueError(f"no column {args.metric!r} in {args.results_dir}")
+        rows = stability_summary(df, args.metric, args.frac, window)
+    except (FileNotFoundError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(stability_markdown(rows, variant_order(df["variant"].unique()), args.metric, args.frac, window))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
