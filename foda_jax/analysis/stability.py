@@ -13,7 +13,10 @@ and at its logged learning chunks in the same half (each row the mean over
 the chunk's logged updates, ``foda_jax.analysis.weights``): the largest
 ``w_max`` and the smallest ``ess`` of any chunk. :func:`stability_summary`
 reduces the runs of each (task, variant); :func:`stability_markdown` writes
-the table ``experiments.plot`` saves as ``stability.md``.
+the table ``experiments.plot`` saves as ``stability.md``. A window of env
+steps (lo, hi] can replace the second half, e.g. to compare two folders
+over the span both ran:
+``python -m experiments.stability RESULTS_DIR --from 500000 --to 1000000``.
 """
 from __future__ import annotations
 
@@ -79,7 +82,8 @@ def stability_summary(df, metric: str = "eval_return", frac: float = 0.5, window
             ess.append(_extreme(ch, "ess", lo, hi, np.min))
         wmax, ess = np.asarray(wmax), np.asarray(ess)
         out.append(dict(task=task, variant=variant, runs=len(lows), runs_dropped=int(np.sum(np.asarray(drops) > 0)),
-                        drops=int(np.sum(drops)), lowest=_nan_or(np.nanmin, lows), lowest_median=_nan_or(np.nanmedian, lows),
+                        drops=int(np.sum(drops)), lowest=_nan_or(np.nanmin, lows),
+                        lowest_median=_nan_or(np.nanmedian, lows),
                         w_max=_nan_or(np.nanmax, wmax), w_max_median=_nan_or(np.nanmedian, wmax),
                         ess_min=_nan_or(np.nanmin, ess), ess_median=_nan_or(np.nanmedian, ess)))
     return out
