@@ -57,13 +57,14 @@ def test_a_window_replaces_the_second_half():
 
 
 def test_cli(tmp_path, capsys):
+    from experiments.stability import main
     from tests.test_plot import write_run
 
     d = str(tmp_path / "r")
     write_run(d, "cheetah-run", "sac", 0, [1.0, 5.0, 2.0])
-    assert stability.main([d]) == 0
+    assert main([d]) == 0
     assert "| sac | 1 | 1 | 1 | 2 (2) | – (–) | – (–) |" in capsys.readouterr().out
-    assert stability.main([d, "--from", "5"]) == 2
-    assert stability.main([str(tmp_path / "none")]) == 2
+    assert main([d, "--from", "5"]) == 2
+    assert main([str(tmp_path / "none")]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 2 and "error: no per-run CSVs" in err
