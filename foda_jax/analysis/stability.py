@@ -120,4 +120,3 @@ def stability_markdown(rows: List[dict], variants: Sequence[str], metric: str = 
                          f"| {_g(r['ess_min'])} ({_g(r['ess_median'])}) |")
         lines.append("")
     return "\n".join(lines)
-
