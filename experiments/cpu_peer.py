@@ -61,7 +61,8 @@ def xla_variants(text: str) -> Dict[str, Optional[dict]]:
 
     ``"none;xla_cpu_multi_thread_eigen=false"`` -> ``{"none": None,
     "xla_cpu_multi_thread_eigen=false": {"xla_cpu_multi_thread_eigen": False}}``
-    (true/false become bools, integers ints, anything else stays a string).
+    (true/false become bools, integers ints, anything else stays a string). An option XLA
+    does not know, or a value it rejects, is a ValueError too.
     """
     out: Dict[str, Optional[dict]] = {}
     for entry in [e.strip() for e in text.split(";") if e.strip()]:
@@ -78,6 +79,12 @@ def xla_variants(text: str) -> Dict[str, Optional[dict]]:
         out[entry] = opts
     if not out:
         raise ValueError("--xla-options: no variant given")
+    for entry, opts in out.items():
+        if opts is not None:
+            try:  # XLA knows its option names only at compile time: try them on a tiny program
+                jax.jit(lambda x: x + 1, compiler_options=opts).lower(1.0).compile()
+            except Exception as e:  # noqa: BLE001 (jaxlib's error types differ between versions)
+                raise ValueError(f"--xla-options {entry!r}: {str(e).splitlines()[0]}") from None
     return out
 
 

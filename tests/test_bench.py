@@ -358,8 +358,13 @@ def test_cpu_peer_xla_variants_parse_and_compile_the_same_program():
     from foda_jax.runner.programs import Programs
     from foda_jax.runner.spec import stack_hypers
 
-    assert xla_variants("none; a=true,b=3 ;c=x") == {"none": None, "a=true,b=3": {"a": True, "b": 3},
-                                                    "c=x": {"c": "x"}}
+    assert xla_variants("none; xla_cpu_enable_fast_math=false,xla_cpu_parallel_codegen_split_count=3") == {
+        "none": None, "xla_cpu_enable_fast_math=false,xla_cpu_parallel_codegen_split_count=3":
+            {"xla_cpu_enable_fast_math": False, "xla_cpu_parallel_codegen_split_count": 3}}
+    assert xla_variants("xla_cpu_max_isa=AVX2") == {"xla_cpu_max_isa=AVX2": {"xla_cpu_max_isa": "AVX2"}}
+    with pytest.raises(ValueError, match="No such compile option") as e:
+        xla_variants("none;not_an_xla_option=x")
+    assert "\n" not in str(e.value)
     with pytest.raises(ValueError, match="NAME=VALUE"):
         xla_variants("a")
     with pytest.raises(ValueError, match="no variant"):
