@@ -23,25 +23,21 @@ from typing import Dict, List, Optional, Sequence
 import numpy as np
 
 from foda_jax.analysis import stats
-from foda_jax.analysis.plot import load_runs, variant_order
+from foda_jax.analysis.plot import final_scores, last_eval_steps, load_runs, variant_order
 
 
 def common_step(frames: Sequence, metric: str) -> int:
     """The latest evaluation step that every run of every frame has reached."""
-    ends = []
-    for df in frames:
-        d = df[np.isfinite(df[metric].to_numpy(dtype=float))]
-        if not len(d):
-            raise ValueError(f"no finite {metric!r} in a results folder")
-        ends.append(int(d.groupby(["task", "variant", "seed"])["env_steps"].max().min()))
-    return min(ends)
+    ends = [last_eval_steps(df, metric) for df in frames]
+    if not all(ends):
+        raise ValueError(f"no finite {metric!r} in a results folder")
+    return min(min(e.values()) for e in ends)
 
 
 def scores_at(df, metric: str, at: int) -> Dict[tuple, np.ndarray]:
     """{(task, variant): [n] each seed's ``metric`` at its latest evaluation step <= ``at``}."""
-    d = df[np.isfinite(df[metric].to_numpy(dtype=float)) & (df["env_steps"] <= at)].sort_values("env_steps")
-    return {key: g.groupby("seed")[metric].last().to_numpy(dtype=float)
-            for key, g in d.groupby(["task", "variant"], sort=False)}
+    final = final_scores(df[df["env_steps"] <= at], metric)
+    return {(task, variant): x for task, by in final.items() for variant, x in by.items()}
 
 
 def welch(a: np.ndarray, b: np.ndarray) -> tuple:
