@@ -1,7 +1,7 @@
 """Our SAC, our FoDA and Brax's SAC on Brax ``inverted_pendulum`` (MJX) in one process.
 
 ``python -m experiments.cpu_peer [--rounds R] [--iters N] [--methods sac,foda] [--critics cli]
-[--train-metrics mean] [--xla-options none] [--no-peer]``
+[--train-metrics mean] [--merge-rows cli] [--xla-options none] [--no-peer]``
 
 The settings of the CPU comparison in docs/performance.md: 16 envs, one
 gradient update per env step (16 per iteration of all envs), batch 256,
@@ -18,7 +18,9 @@ first (compiling) epoch. ``--critics apart,batched`` times each method's
 chunk with both critic layouts (``Config.critics_apart``) instead of the
 CLI's choice; ``--train-metrics mean,last`` times each with both
 ``Config.train_metrics`` (the iteration's metrics averaged over its 16
-updates, or its last update's only); ``--xla-options`` times each
+updates, or its last update's only); ``--merge-rows cli,off,on`` times each
+with the CLI's choice, without and with merged forwards
+(``Config.merge_rows``); ``--xla-options`` times each
 compiled with XLA compiler options (``none;NAME=VALUE,NAME=VALUE;...``,
 each ``;``-separated entry one variant, ``none`` the default compile).
 """
@@ -43,6 +45,7 @@ ENV, NUM_ENVS, BATCH, BUFFER, HIDDEN = "inverted_pendulum", 16, 256, 200_000, (2
 
 
 CRITICS = {"cli": None, "apart": True, "batched": False}  # --critics: Config.critics_apart
+MERGE = {"cli": None, "off": False, "on": True}  # --merge-rows: Config.merge_rows
 
 
 class _CompiledWith(Programs):
@@ -89,13 +92,14 @@ def xla_variants(text: str) -> Dict[str, Optional[dict]]:
 
 
 def our_chunk(method: str, iters: int, spec=None, critics_apart=None, train_metrics: str = "mean",
-              compiler_options: Optional[dict] = None):
+              compiler_options: Optional[dict] = None, merge_rows=None):
     """(learning chunk, state after the warm-up chunk, spec) for ``method`` at the comparison's settings;
-    ``critics_apart`` None decides the critic layout as the CLI does (by the backend);
+    ``critics_apart`` and ``merge_rows`` None decide the critic layout and the merged forwards as the
+    CLI does (by the backend);
     ``compiler_options``: XLA options every program compiles with (None: the default compile)."""
     cfg = Config(env=ENV, method=method, num_envs=NUM_ENVS, updates_per_step=1.0, warmup_steps=NUM_ENVS * iters,
                  batch_size=BATCH, buffer_size=BUFFER, hidden=HIDDEN, chunk_steps=NUM_ENVS * iters,
-                 critics_apart=critics_apart, train_metrics=train_metrics)
+                 critics_apart=critics_apart, train_metrics=train_metrics, merge_rows=merge_rows)
     agent = build(cfg, spec)
     progs = Programs(agent, iters, eval_episodes=1) if compiler_options is None else \
         _CompiledWith(agent, iters, compiler_options)
@@ -142,6 +146,9 @@ def main(argv=None) -> int:
                         "(two networks), batched (one member-axis ensemble)")
     p.add_argument("--train-metrics", default="mean",
                    help="Config.train_metrics of our chunks, comma separated: mean, last")
+    p.add_argument("--merge-rows", default="cli",
+                   help="merged forwards of our chunks (Config.merge_rows), comma separated: cli (as the CLI "
+                        "decides), off, on")
     p.add_argument("--xla-options", default="none",
                    help="XLA compiler options of our chunks: ';'-separated variants, each 'none' or "
                         "NAME=VALUE[,NAME=VALUE]")
@@ -155,15 +162,19 @@ def main(argv=None) -> int:
     metric_modes = [t for t in args.train_metrics.split(",") if t]
     if not metric_modes or any(t not in TRAIN_METRICS for t in metric_modes):
         p.error(f"--train-metrics: a comma-separated list of {', '.join(TRAIN_METRICS)}, got {args.train_metrics!r}")
+    merges = [r for r in args.merge_rows.split(",") if r]
+    if not merges or any(r not in MERGE for r in merges):
+        p.error(f"--merge-rows: a comma-separated list of {', '.join(MERGE)}, got {args.merge_rows!r}")
     try:
         options = xla_variants(args.xla_options)
     except ValueError as e:
         p.error(str(e))
     progs, spec = {}, None
-    for m, c, t, x in itertools.product([m for m in args.methods.split(",") if m], layouts, metric_modes, options):
-        chunk, state, spec = our_chunk(m, args.iters, spec, CRITICS[c], t, options[x])
+    for m, c, t, r, x in itertools.product([m for m in args.methods.split(",") if m], layouts, metric_modes,
+                                           merges, options):
+        chunk, state, spec = our_chunk(m, args.iters, spec, CRITICS[c], t, options[x], MERGE[r])
         name = " ".join([m] + ([c] if layouts != ["cli"] else []) + ([t] if metric_modes != ["mean"] else [])
-                        + ([x] if list(options) != ["none"] else []))
+                        + ([f"rows-{r}"] if merges != ["cli"] else []) + ([x] if list(options) != ["none"] else []))
         progs[name] = [chunk, state]
     methods = list(progs)
     rates = {m: [] for m in methods}

@@ -65,7 +65,15 @@ def default_critics_apart() -> bool:
     return jax.default_backend() == "cpu"
 
 
-BACKEND_FIELDS = {"flat_adam": default_flat_adam, "critics_apart": default_critics_apart}
+def default_merge_rows() -> bool:
+    """Merged forwards' default (``Config.merge_rows``): on where JAX's default backend is a GPU
+    (one batched matmul per layer instead of two), off elsewhere (on a CPU the merged
+    backward's extra rows cost FLOPs)."""
+    return jax.default_backend() == "gpu"
+
+
+BACKEND_FIELDS = {"flat_adam": default_flat_adam, "critics_apart": default_critics_apart,
+                  "merge_rows": default_merge_rows}
 
 
 def resolve_config(cfg: Config, like: Optional[Config] = None) -> Config:

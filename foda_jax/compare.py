@@ -238,7 +238,8 @@ def saved_config(task_dir: str) -> Optional[Config]:
     with open(meta) as f:
         saved = json.load(f)["config"]
     return Config(flat_adam=bool(saved.get("flat_adam", False)),
-                  critics_apart=bool(saved.get("critics_apart", False)))
+                  critics_apart=bool(saved.get("critics_apart", False)),
+                  merge_rows=bool(saved.get("merge_rows", False)))
 
 
 def run_task(args, task: str, methods, sweep_eta0: bool, deadline: Optional[float]) -> dict:

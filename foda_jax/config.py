@@ -79,6 +79,13 @@ class Config:
     # differ, so a resume keeps the saved value. None: decided by the backend
     # when the agent is built (foda_jax.agent.resolve_config: on on a CPU).
     critics_apart: bool | None = False
+    # One forward per network over rows that share its parameters: the actor
+    # over [s; s'], the critic over [(s, a); (s, a~)], the value net over
+    # [s; s'; s0], with each parameter gradient taken from the rows its own
+    # loss differentiates (foda_jax.networks' grad_rows). The same gradients
+    # (to float rounding), one matmul per layer fewer per pair. None: decided
+    # by the backend when the agent is built (foda_jax.agent.resolve_config).
+    merge_rows: bool | None = False
     # dtype the networks' dense layers compute in: "float32", or "bfloat16"
     # (bf16 matmuls; parameters, optimiser states and losses stay float32).
     # Changes results at bf16 rounding, so a resume may not change it.

@@ -54,10 +54,42 @@ class SACLosses(NamedTuple):
     critic: Callable  # (critic_params, obs, act, y, w) -> (loss, (q [K,B], abs_td [B]))
     actor: Callable  # (actor_params, critic_params, alpha, obs, key) -> (loss, log_pi)
     alpha: Callable  # (log_alpha, log_pi) -> loss
+    joint: Callable  # (critic_params, actor_params, critic_targ, alpha, batch, w, keys, gamma) -> see make_losses
+
+
+def soft_target(batch, gamma, alpha, q2, logp2):
+    """Clipped double-Q soft target y = r + g (1-term)(q2 - alpha log pi(a'|s')), stop-gradient.
+
+    q2 [B]: min_k Qt_k(s', a') for a' ~ pi(.|s'); logp2 [B]: its log pi."""
+    y = batch.reward + gamma * (1.0 - batch.terminated.astype(jnp.float32)) * (q2 - alpha * logp2)
+    return jax.lax.stop_gradient(y)
+
+
+def weighted_td(q, y, w):
+    """Critic loss sum_k mean_i w_i (q_ki - y_i)^2 (w stop-gradient) of q [K, B], y, w [B];
+    and mean_k |q_ki - y_i| [B]."""
+    chex.assert_rank([y, w], 1)
+    w = jax.lax.stop_gradient(w)
+    loss = jnp.sum(jnp.mean(w[None, :] * (q - y[None, :]) ** 2, axis=1))
+    return loss, jnp.mean(jnp.abs(q - y[None, :]), axis=0)
+
+
+def actor_objective(alpha, logp, q_pi):
+    """Actor loss mean_i alpha log pi(a_i|s_i) - min_k Q_k(s_i, a_i); q_pi [K, B], logp [B]."""
+    return jnp.mean(alpha * logp - jnp.min(q_pi, axis=0))
 
 
 def make_losses(actor: networks.Actor, critic: networks.Critic, act_dim: int) -> SACLosses:
-    """Build SAC's loss closures for the given modules; target entropy -|A|."""
+    """Build SAC's loss closures for the given modules; target entropy -|A|.
+
+    ``joint`` is ``critic`` + ``actor`` (and ``target``) from one actor forward
+    over [s; s'] and one critic forward over [(s, a); (s, a~)] (see
+    :mod:`foda_jax.networks`' ``grad_rows``): its gradient w.r.t. the critic's
+    parameters is ``critic``'s, w.r.t. the actor's ``actor``'s, with the same
+    random draws (``keys[0]`` for a' ~ pi(.|s'), ``keys[1]`` for a~ ~ pi(.|s)).
+    It returns (critic loss + actor loss, (critic loss, actor loss, q [K,B],
+    abs_td [B], log_pi [B])).
+    """
     target_entropy = -float(act_dim)
 
     def policy(actor_params, obs, key):
@@ -65,28 +97,34 @@ def make_losses(actor: networks.Actor, critic: networks.Critic, act_dim: int) ->
         return networks.sample_action(mean, log_std, key)
 
     def target(critic_targ, actor_params, alpha, batch, key, gamma):
-        """Clipped double-Q soft target y = r + g (1-term)(min_k Qt_k(s',a') - alpha log pi)."""
         a2, logp2 = policy(actor_params, batch.next_obs, key)
         q2 = jnp.min(critic.apply(critic_targ, batch.next_obs, a2), axis=0)
-        y = batch.reward + gamma * (1.0 - batch.terminated.astype(jnp.float32)) * (q2 - alpha * logp2)
-        return jax.lax.stop_gradient(y)
+        return soft_target(batch, gamma, alpha, q2, logp2)
 
     def critic_loss(critic_params, obs, act, y, w):
-        """L_Q = sum_k mean_i w_i (Q_k(s_i,a_i) - y_i)^2, the same w for every critic."""
-        chex.assert_rank([y, w], 1)
         q = critic.apply(critic_params, obs, act)  # [K, B]
-        w = jax.lax.stop_gradient(w)
-        loss = jnp.sum(jnp.mean(w[None, :] * (q - y[None, :]) ** 2, axis=1))
-        return loss, (q, jnp.mean(jnp.abs(q - y[None, :]), axis=0))
+        loss, abs_td = weighted_td(q, y, w)
+        return loss, (q, abs_td)
 
     def actor_loss(actor_params, critic_params, alpha, obs, key):
-        """mean_i alpha log pi(a_i|s_i) - min_k Q_k(s_i, a_i), a_i ~ pi (unweighted)."""
         a, logp = policy(actor_params, obs, key)
-        q = jnp.min(critic.apply(critic_params, obs, a), axis=0)
-        return jnp.mean(alpha * logp - q), logp
+        return actor_objective(alpha, logp, critic.apply(critic_params, obs, a)), logp
 
     def alpha_loss(log_alpha, log_pi):
         """Temperature loss -log_alpha * (log pi + target_entropy), mean over batch."""
         return -jnp.mean(log_alpha * jax.lax.stop_gradient(log_pi + target_entropy))
 
-    return SACLosses(policy, target, critic_loss, actor_loss, alpha_loss)
+    def joint(critic_params, actor_params, critic_targ, alpha, batch, w, keys, gamma):
+        n = batch.reward.shape[0]
+        mean, log_std = actor.clone(grad_rows=n).apply(actor_params, jnp.concatenate([batch.obs, batch.next_obs]))
+        a_pi, logp = networks.sample_action(mean[:n], log_std[:n], keys[1])
+        a2, logp2 = networks.sample_action(mean[n:], log_std[n:], keys[0])
+        q2 = jnp.min(critic.apply(critic_targ, batch.next_obs, a2), axis=0)
+        y = soft_target(batch, gamma, alpha, q2, logp2)
+        q = critic.clone(grad_rows=n).apply(critic_params, jnp.concatenate([batch.obs, batch.obs]),
+                                            jnp.concatenate([batch.action, a_pi]))  # [K, 2B]
+        c_loss, abs_td = weighted_td(q[:, :n], y, w)
+        a_loss = actor_objective(alpha, logp, q[:, n:])
+        return c_loss + a_loss, (c_loss, a_loss, q[:, :n], abs_td, logp)
+
+    return SACLosses(policy, target, critic_loss, actor_loss, alpha_loss, joint)

@@ -151,7 +151,9 @@ def test_complete_run_resumes_to_nothing(run_dir, capsys):
     ("gpu", [], "flat_adam", True), ("gpu", ["--no-flat-adam"], "flat_adam", False),
     ("cpu", [], "flat_adam", False), ("cpu", ["--flat-adam"], "flat_adam", True),
     ("cpu", [], "critics_apart", True), ("cpu", ["--no-critics-apart"], "critics_apart", False),
-    ("gpu", [], "critics_apart", False), ("gpu", ["--critics-apart"], "critics_apart", True)])
+    ("gpu", [], "critics_apart", False), ("gpu", ["--critics-apart"], "critics_apart", True),
+    ("gpu", [], "merge_rows", True), ("gpu", ["--no-merge-rows"], "merge_rows", False),
+    ("cpu", [], "merge_rows", False), ("cpu", ["--merge-rows"], "merge_rows", True)])
 def test_backend_defaults_flat_adam_on_a_gpu_critics_apart_on_the_cpu(monkeypatch, backend, flags, field, value):
     import jax
 

@@ -134,14 +134,16 @@ def _disc_step(agent: Agent, state: TrainState, batch: Transition, fast: Transit
 
 
 def compute_weights(agent: Agent, state: TrainState, batch: Transition, idx: Array, running_t: Array,
-                    key: Array, slow_logits: Optional[Array] = None) -> Tuple[Array, Dict[str, Array]]:
+                    key: Array, slow_logits: Optional[Array] = None,
+                    v_pair: Optional[Array] = None) -> Tuple[Array, Dict[str, Array]]:
     """The critic weights w [N] for this batch and their diagnostics.
 
     Each factor is computed only if its learner is compiled in, and applied
     only where its Hyper coefficient switches it on (see foda_jax.weighting).
     ``slow_logits`` [N] are the discriminator's logits of ``batch`` under
     ``state.disc.params`` (``learn`` passes those of :func:`_disc_step`); None
-    computes them here.
+    computes them here. Likewise ``v_pair`` [2N], [V(s'); V(s0)] under
+    ``state.value.params`` (from :func:`_value_step`).
     """
     cfg, h = agent.cfg, state.hyper
     L = cfg.active_learners
@@ -154,7 +156,8 @@ def compute_weights(agent: Agent, state: TrainState, batch: Transition, idx: Arr
         w = w * weighting.select(h.omega_on, weighting.omega(slow_logits, h.lfiw_temp))
     if "value" in L:
         # V(s') and V(s0): one forward over the 2N rows [next_obs; s0]
-        v = agent.value.apply(state.value.params, jnp.concatenate([batch.next_obs, batch.s0]))
+        v = v_pair if v_pair is not None else agent.value.apply(
+            state.value.params, jnp.concatenate([batch.next_obs, batch.s0]))
         delta = weighting.foda_delta(batch.ret, batch.terminated, v[:n], v[n:])
         factor = weighting.foda_factor_paper if cfg.foda_norm == "paper" else weighting.foda_factor_code
         f, eta = factor(delta, h.inv_eta0)
@@ -183,6 +186,23 @@ def compute_weights(agent: Agent, state: TrainState, batch: Transition, idx: Arr
     return w, m
 
 
+def _sac_grads(agent: Agent, state: TrainState, batch: Transition, w: Array, alpha: Array, keys):
+    """(critic loss, actor loss, q [K,N], abs_td [N], log_pi [N], critic grads, actor grads), both
+    gradients at the step's starting parameters: from the separate losses, or (``cfg.merge_rows``)
+    from :func:`foda_jax.sac.make_losses`' ``joint`` (the same gradients from merged forwards)."""
+    cfg, ls = agent.cfg, agent.losses
+    if cfg.merge_rows:
+        (_, (c_loss, a_loss, q, abs_td, logp)), (g_c, g_a) = jax.value_and_grad(ls.joint, (0, 1), has_aux=True)(
+            state.critic.params, state.actor.params, state.critic.target, alpha, batch, w, keys, cfg.gamma)
+        return c_loss, a_loss, q, abs_td, logp, g_c, g_a
+    y = ls.target(state.critic.target, state.actor.params, alpha, batch, keys[0], cfg.gamma)
+    (c_loss, (q, abs_td)), g_c = jax.value_and_grad(ls.critic, has_aux=True)(
+        state.critic.params, batch.obs, batch.action, y, w)
+    (a_loss, logp), g_a = jax.value_and_grad(ls.actor, has_aux=True)(
+        state.actor.params, state.critic.params, alpha, batch.obs, keys[1])
+    return c_loss, a_loss, q, abs_td, logp, g_c, g_a
+
+
 def _sac_step(agent: Agent, state: TrainState, batch: Transition, w: Array, keys):
     """Critic, actor and temperature updates. Returns (state, losses, abs_td).
 
@@ -193,13 +213,9 @@ def _sac_step(agent: Agent, state: TrainState, batch: Transition, w: Array, keys
     """
     cfg, ls = agent.cfg, agent.losses
     alpha = jnp.exp(state.log_alpha.params)
-    y = ls.target(state.critic.target, state.actor.params, alpha, batch, keys[0], cfg.gamma)
-    (c_loss, (q, abs_td)), g = jax.value_and_grad(ls.critic, has_aux=True)(
-        state.critic.params, batch.obs, batch.action, y, w)
-    critic = sac.apply_grads(state.critic, g, agent.critic_tx)
-    (a_loss, logp), g = jax.value_and_grad(ls.actor, has_aux=True)(
-        state.actor.params, state.critic.params, alpha, batch.obs, keys[1])
-    actor = sac.apply_grads(state.actor, g, agent.actor_tx)
+    c_loss, a_loss, q, abs_td, logp, g_c, g_a = _sac_grads(agent, state, batch, w, alpha, keys)
+    critic = sac.apply_grads(state.critic, g_c, agent.critic_tx)
+    actor = sac.apply_grads(state.actor, g_a, agent.actor_tx)
     al_loss, g = jax.value_and_grad(ls.alpha)(state.log_alpha.params, logp)
     log_alpha = sac.apply_grads(state.log_alpha, g, agent.actor_tx)
     critic = sac.polyak(critic, cfg.tau)
@@ -209,19 +225,41 @@ def _sac_step(agent: Agent, state: TrainState, batch: Transition, w: Array, keys
     return state, out, abs_td
 
 
-def _aux_step(agent: Agent, state: TrainState, batch: Transition, abs_td: Array, weight_metrics: Dict[str, Array]):
-    """Value-net and error-net updates (batch [N]). Returns (state, losses).
+def _value_step(agent: Agent, state: TrainState, batch: Transition):
+    """FoDA's value-net update, and [V(s'); V(s0)] [2N] under the params BEFORE it (Delta's inputs).
 
-    (The discriminator's update is :func:`_disc_step`.)
+    V(s) is regressed on r + g (1-term) V_targ(s'). The forwards under the
+    params: [s'; s0] in one and s in another, or (``cfg.merge_rows``) all 3N
+    rows [s; s'; s0] in one with the parameter gradient from the s rows only.
+    Returns (updated value Learner, [V(s'); V(s0)] stop-gradient, losses), or
+    (None, None, {}) when no value net is compiled in.
+    """
+    if agent.value is None:
+        return None, None, {}
+    cfg, n = agent.cfg, batch.reward.shape[0]
+    y = weighting.value_target(batch.reward, batch.terminated,
+                               agent.value.apply(state.value.target, batch.next_obs), cfg.gamma)
+    if cfg.merge_rows:
+        def v_loss(p):
+            v = agent.value.clone(grad_rows=n).apply(p, jnp.concatenate([batch.obs, batch.next_obs, batch.s0]))
+            return jnp.mean((v[:n] - y) ** 2), v[n:]
+    else:
+        v_pair = agent.value.apply(state.value.params, jnp.concatenate([batch.next_obs, batch.s0]))
+
+        def v_loss(p):
+            return jnp.mean((agent.value.apply(p, batch.obs) - y) ** 2), v_pair
+    (loss, v_pair), g = jax.value_and_grad(v_loss, has_aux=True)(state.value.params)
+    value = sac.polyak(sac.apply_grads(state.value, g, agent.critic_tx), cfg.tau)
+    return value, jax.lax.stop_gradient(v_pair), dict(v_loss=loss)
+
+
+def _aux_step(agent: Agent, state: TrainState, batch: Transition, abs_td: Array, weight_metrics: Dict[str, Array]):
+    """The error net's update (batch [N]). Returns (state, losses).
+
+    (The discriminator's and the value net's updates are :func:`_disc_step`
+    and :func:`_value_step`.)
     """
     cfg, tx, out = agent.cfg, agent.critic_tx, {}
-    if agent.value is not None:
-        y = weighting.value_target(batch.reward, batch.terminated,
-                           agent.value.apply(state.value.target, batch.next_obs), cfg.gamma)
-        v_loss = lambda p: jnp.mean((agent.value.apply(p, batch.obs) - y) ** 2)  # noqa: E731
-        loss, g = jax.value_and_grad(v_loss)(state.value.params)
-        state = state.replace(value=sac.polyak(sac.apply_grads(state.value, g, tx), cfg.tau))
-        out["v_loss"] = loss
     if agent.errnet is not None:
         y = weighting.errnet_target(abs_td, batch.terminated, weight_metrics["err_next"], cfg.gamma)
         def e_loss(p):
@@ -314,11 +352,13 @@ def learn(agent: Agent, state: TrainState, running_t: Array, check: bool = True)
     idx, fidx = _sample(agent, state, k_s)
     batch, fast = replay.gather(state.replay, idx), replay.gather(state.replay, fidx)
     disc, slow_logits, disc_metrics = _disc_step(agent, state, batch, fast)
-    w, weight_metrics = compute_weights(agent, state, batch, idx, running_t, k_w, slow_logits)
-    state = state.replace(disc=disc)  # the SAC step never reads the discriminator
+    value, v_pair, value_metrics = _value_step(agent, state, batch)
+    w, weight_metrics = compute_weights(agent, state, batch, idx, running_t, k_w, slow_logits, v_pair)
+    state = state.replace(disc=disc, value=value)  # the SAC step reads neither
     state, m, abs_td = _sac_step(agent, state, batch, w, (k_t, k_a))
     state, aux_metrics = _aux_step(agent, state, batch, abs_td, weight_metrics)
     m.update(disc_metrics)
+    m.update(value_metrics)
     m.update(aux_metrics)
     if "per" in agent.cfg.active_learners:
         state = state.replace(replay=replay.set_priority(state.replay, idx, abs_td + 1e-6))
