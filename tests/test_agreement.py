@@ -53,3 +53,8 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: no per-run CSVs") and "\n" not in err
     assert agreement.main([a, a, "--metric", "nope"]) == 2
+    capsys.readouterr()
+    _, b = _folders(tmp_path)
+    assert agreement.main([a, b, "--at", "3000"]) == 2  # B's seed 2 was last evaluated at 2000
+    err = capsys.readouterr().err.strip()
+    assert "past the last evaluation of some run (2,000)" in err and "\n" not in err

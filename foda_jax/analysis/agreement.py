@@ -7,7 +7,8 @@ updates per env step, bf16 matmuls, another card) is run as its own results
 folder and compared with the reference folder here. For every (task,
 variant) that both folders ran, each run contributes its evaluation at the
 latest step at or before ``--at`` (default: the latest step that every run
-of both folders reached), and the table reports both groups' means and
+of both folders reached; an ``--at`` past it is refused, as a run that
+stopped before it would be scored at an earlier step), and the table reports both groups' means and
 standard deviations, the difference B - A, Welch's t-test (unequal
 variances) and the probability that a run of B scores above a run of A,
 with its 95% bootstrap interval (:func:`foda_jax.analysis.stats.poi_ci`).
@@ -54,8 +55,13 @@ def welch(a: np.ndarray, b: np.ndarray) -> tuple:
 def compare(df_a, df_b, metric: str = "eval_return", at: Optional[int] = None, reps: int = 2000,
             seed: int = 0) -> List[dict]:
     """One row per (task, variant) both frames ran: counts, means, population stds, B - A,
-    Welch's t and p, and P(B > A) with its 95% bootstrap interval."""
-    at = common_step([df_a, df_b], metric) if at is None else int(at)
+    Welch's t and p, and P(B > A) with its 95% bootstrap interval. ``at`` (default: the latest
+    step every run was evaluated at) may not pass that step (ValueError)."""
+    common = common_step([df_a, df_b], metric)
+    at = common if at is None else int(at)
+    if at > common:
+        raise ValueError(f"--at {at:,} is past the last evaluation of some run ({common:,}): "
+                         f"that run would be scored at an earlier step")
     sa, sb = scores_at(df_a, metric, at), scores_at(df_b, metric, at)
     order = variant_order([v for _, v in sa])
     rows = []
