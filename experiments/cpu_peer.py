@@ -1,7 +1,7 @@
 """Our SAC, our FoDA and Brax's SAC on Brax ``inverted_pendulum`` (MJX) in one process.
 
 ``python -m experiments.cpu_peer [--rounds R] [--iters N] [--methods sac,foda] [--critics cli]
-[--train-metrics mean] [--merge-rows cli] [--xla-options none] [--no-peer]``
+[--train-metrics mean] [--merge-rows cli] [--updates-per-step 1] [--xla-options none] [--no-peer]``
 
 The settings of the CPU comparison in docs/performance.md: 16 envs, one
 gradient update per env step (16 per iteration of all envs), batch 256,
@@ -20,7 +20,10 @@ CLI's choice; ``--train-metrics mean,last`` times each with both
 ``Config.train_metrics`` (the iteration's metrics averaged over its 16
 updates, or its last update's only); ``--merge-rows cli,off,on`` times each
 with the CLI's choice, without and with merged forwards
-(``Config.merge_rows``); ``--xla-options`` times each
+(``Config.merge_rows``); ``--updates-per-step 1,0`` times each with one
+gradient update per env step and with none (the env step, acting and the
+buffer insert alone: what the chunk spends besides its learner);
+``--xla-options`` times each
 compiled with XLA compiler options (``none;NAME=VALUE,NAME=VALUE;...``,
 each ``;``-separated entry one variant, ``none`` the default compile).
 """
@@ -92,12 +95,13 @@ def xla_variants(text: str) -> Dict[str, Optional[dict]]:
 
 
 def our_chunk(method: str, iters: int, spec=None, critics_apart=None, train_metrics: str = "mean",
-              compiler_options: Optional[dict] = None, merge_rows=None):
+              compiler_options: Optional[dict] = None, merge_rows=None, updates_per_step: float = 1.0):
     """(learning chunk, state after the warm-up chunk, spec) for ``method`` at the comparison's settings;
     ``critics_apart`` and ``merge_rows`` None decide the critic layout and the merged forwards as the
-    CLI does (by the backend);
+    CLI does (by the backend); ``updates_per_step``: gradient updates per env step (0: none);
     ``compiler_options``: XLA options every program compiles with (None: the default compile)."""
-    cfg = Config(env=ENV, method=method, num_envs=NUM_ENVS, updates_per_step=1.0, warmup_steps=NUM_ENVS * iters,
+    cfg = Config(env=ENV, method=method, num_envs=NUM_ENVS, updates_per_step=updates_per_step,
+                 warmup_steps=NUM_ENVS * iters,
                  batch_size=BATCH, buffer_size=BUFFER, hidden=HIDDEN, chunk_steps=NUM_ENVS * iters,
                  critics_apart=critics_apart, train_metrics=train_metrics, merge_rows=merge_rows)
     agent = build(cfg, spec)
@@ -149,6 +153,9 @@ def main(argv=None) -> int:
     p.add_argument("--merge-rows", default="cli",
                    help="merged forwards of our chunks (Config.merge_rows), comma separated: cli (as the CLI "
                         "decides), off, on")
+    p.add_argument("--updates-per-step", default="1",
+                   help="gradient updates per env step of our chunks, comma separated numbers >= 0 "
+                        "(0: the env step, acting and the buffer insert alone)")
     p.add_argument("--xla-options", default="none",
                    help="XLA compiler options of our chunks: ';'-separated variants, each 'none' or "
                         "NAME=VALUE[,NAME=VALUE]")
@@ -166,15 +173,22 @@ def main(argv=None) -> int:
     if not merges or any(r not in MERGE for r in merges):
         p.error(f"--merge-rows: a comma-separated list of {', '.join(MERGE)}, got {args.merge_rows!r}")
     try:
+        ratios = [float(u) for u in args.updates_per_step.split(",") if u.strip()]
+    except ValueError:
+        ratios = []
+    if not ratios or any(not u >= 0 for u in ratios):
+        p.error(f"--updates-per-step: a comma-separated list of numbers >= 0, got {args.updates_per_step!r}")
+    try:
         options = xla_variants(args.xla_options)
     except ValueError as e:
         p.error(str(e))
     progs, spec = {}, None
-    for m, c, t, r, x in itertools.product([m for m in args.methods.split(",") if m], layouts, metric_modes,
-                                           merges, options):
-        chunk, state, spec = our_chunk(m, args.iters, spec, CRITICS[c], t, options[x], MERGE[r])
+    for m, c, t, r, u, x in itertools.product([m for m in args.methods.split(",") if m], layouts, metric_modes,
+                                              merges, ratios, options):
+        chunk, state, spec = our_chunk(m, args.iters, spec, CRITICS[c], t, options[x], MERGE[r], u)
         name = " ".join([m] + ([c] if layouts != ["cli"] else []) + ([t] if metric_modes != ["mean"] else [])
-                        + ([f"rows-{r}"] if merges != ["cli"] else []) + ([x] if list(options) != ["none"] else []))
+                        + ([f"rows-{r}"] if merges != ["cli"] else []) + ([f"ups={u:g}"] if ratios != [1.0] else [])
+                        + ([x] if list(options) != ["none"] else []))
         progs[name] = [chunk, state]
     methods = list(progs)
     rates = {m: [] for m in methods}

@@ -380,11 +380,15 @@ def test_cpu_peer_xla_variants_parse_and_compile_the_same_program():
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
 
 
-def test_cpu_peer_refuses_an_unknown_merge_rows_entry(capsys):
-    """experiments.cpu_peer --merge-rows takes cli, off, on: anything else is a usage error (exit 2)
-    before any chunk compiles."""
+def test_cpu_peer_refuses_bad_merge_rows_and_updates_per_step(capsys):
+    """experiments.cpu_peer --merge-rows takes cli, off, on, --updates-per-step numbers >= 0: anything
+    else is a usage error (exit 2) before any chunk compiles."""
     from experiments import cpu_peer
 
     with pytest.raises(SystemExit) as e:
         cpu_peer.main(["--merge-rows", "off,maybe", "--no-peer"])
     assert e.value.code == 2 and "--merge-rows" in capsys.readouterr().err
+    for bad in ("1,-1", "one", ""):
+        with pytest.raises(SystemExit) as e:
+            cpu_peer.main(["--updates-per-step", bad, "--no-peer"])
+        assert e.value.code == 2 and "--updates-per-step" in capsys.readouterr().err
