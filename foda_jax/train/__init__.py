@@ -133,6 +133,11 @@ def _disc_step(agent: Agent, state: TrainState, batch: Transition, fast: Transit
     return disc, jax.lax.stop_gradient(slow_logits), dict(disc_loss=loss, disc_acc=acc)
 
 
+def _v_next_s0(agent: Agent, value_params, batch: Transition) -> Array:
+    """[V(s'); V(s0)] [2N]: Delta's two value-net inputs, one forward over the rows [next_obs; s0]."""
+    return agent.value.apply(value_params, jnp.concatenate([batch.next_obs, batch.s0]))
+
+
 def compute_weights(agent: Agent, state: TrainState, batch: Transition, idx: Array, running_t: Array,
                     key: Array, slow_logits: Optional[Array] = None,
                     v_pair: Optional[Array] = None) -> Tuple[Array, Dict[str, Array]]:
@@ -155,9 +160,7 @@ def compute_weights(agent: Agent, state: TrainState, batch: Transition, idx: Arr
             slow_logits = agent.disc.apply(state.disc.params, batch.obs, batch.action)
         w = w * weighting.select(h.omega_on, weighting.omega(slow_logits, h.lfiw_temp))
     if "value" in L:
-        # V(s') and V(s0): one forward over the 2N rows [next_obs; s0]
-        v = v_pair if v_pair is not None else agent.value.apply(
-            state.value.params, jnp.concatenate([batch.next_obs, batch.s0]))
+        v = v_pair if v_pair is not None else _v_next_s0(agent, state.value.params, batch)
         delta = weighting.foda_delta(batch.ret, batch.terminated, v[:n], v[n:])
         factor = weighting.foda_factor_paper if cfg.foda_norm == "paper" else weighting.foda_factor_code
         f, eta = factor(delta, h.inv_eta0)
@@ -244,7 +247,7 @@ def _value_step(agent: Agent, state: TrainState, batch: Transition):
             v = agent.value.clone(grad_rows=n).apply(p, jnp.concatenate([batch.obs, batch.next_obs, batch.s0]))
             return jnp.mean((v[:n] - y) ** 2), v[n:]
     else:
-        v_pair = agent.value.apply(state.value.params, jnp.concatenate([batch.next_obs, batch.s0]))
+        v_pair = _v_next_s0(agent, state.value.params, batch)
 
         def v_loss(p):
             return jnp.mean((agent.value.apply(p, batch.obs) - y) ** 2), v_pair
