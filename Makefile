@@ -4,6 +4,9 @@ PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+# test processes (pytest-xdist): the suite is mostly XLA compiles, which two
+# processes overlap on a 2-core machine; TEST_WORKERS=0 runs it in this process
+TEST_WORKERS ?= 2
 
 .PHONY: train test venv bench clean
 
@@ -19,7 +22,7 @@ train: $(STAMP)
 	$(BIN)/python -m foda_jax.train
 
 test: $(STAMP)
-	$(BIN)/python -m pytest -x
+	$(BIN)/python -m pytest -x -n $(TEST_WORKERS) --dist loadfile
 
 bench: $(STAMP)
 	$(BIN)/python -m experiments.bench --quick
