@@ -5,7 +5,8 @@ jits ``steps`` wrapped ``batch_step`` calls of ``num_envs`` envs in a scan
 (uniform random actions in [-1, 1] from a carried key: the ``uniform`` sim
 row of ``experiments.bench``), runs that one executable ``--repeats`` times
 from the same reset state and key, and compares every leaf of each final
-state (and the summed reward) with the first call's, bit for bit. On a GPU
+state (and the summed reward) with the first call's: bit for bit, or equal
+in value with NaNs in the same places (``compare_states``). On a GPU
 compare a process with ``XLA_FLAGS=--xla_gpu_deterministic_ops=true`` against
 one without: the flag asks XLA for deterministic kernels, and the seconds
 per call say what it costs. Prints one line per call; ``--out DIR`` also

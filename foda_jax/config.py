@@ -83,7 +83,8 @@ class Config:
     # over [s; s'], the critic over [(s, a); (s, a~)], the value net over
     # [s; s'; s0], with each parameter gradient taken from the rows its own
     # loss differentiates (foda_jax.networks' grad_rows). The same gradients
-    # (to float rounding), one matmul per layer fewer per pair. None: decided
+    # (to float rounding), one traced matmul per layer fewer per pair (on a
+    # GPU XLA merges those pairs itself: docs/performance.md). None: decided
     # by the backend when the agent is built (foda_jax.agent.resolve_config).
     merge_rows: bool | None = False
     # dtype the networks' dense layers compute in: "float32", or "bfloat16"

@@ -120,7 +120,7 @@ def add_run_flags(p: argparse.ArgumentParser, method_default: str, steps_default
       help="the twin critics as two networks (faster on a CPU) rather than one member-axis ensemble "
            "(fewer kernels); unset: on where JAX's backend is the CPU (docs/performance.md)")
     a("--merge-rows", action=argparse.BooleanOptionalAction, default=None,
-      help="one forward per network over the rows its uses share (the same gradients, fewer matmuls); "
+      help="one forward per network over the rows its uses share (the same gradients, fewer traced matmuls); "
            "unset: on where JAX's backend is a GPU (docs/performance.md)")
     a("--matmul-dtype", choices=list(MATMUL_DTYPES), default="float32",
       help="dtype of the networks' matmuls (bfloat16: bf16 matmuls, float32 parameters and losses)")

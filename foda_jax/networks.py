@@ -16,7 +16,8 @@ the first ``grad_rows`` rows only (:func:`dense_rows`), as if the other rows
 had gone through a stop-gradient copy of the parameters; gradients still
 flow to the inputs of every row. Same parameter tree either way, so
 ``module.clone(grad_rows=n)`` applies a module's own parameters
-(``Config.merge_rows``: one matmul per layer instead of two, for a GPU).
+(``Config.merge_rows``: one matmul per layer instead of two in the traced
+program; XLA's GPU compiler already merges such pairs itself, the CPU's does not).
 """
 from __future__ import annotations
 
