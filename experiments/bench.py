@@ -590,11 +590,14 @@ def peer_settings(sz: Sizes, repeats: int) -> Dict[str, Any]:
                 max_replay_size=sz.buffer, grad_updates_per_step=sz.peer_envs, deterministic_eval=True)
 
 
-def bench_peer(sz: Sizes, repeats: int) -> Dict[str, Any]:
+def bench_peer(sz: Sizes, repeats: int, after_epoch: Optional[Callable[[], None]] = None) -> Dict[str, Any]:
     """The ``peer`` row: Brax SAC's env-steps/s (its per-epoch ``training/sps``).
 
     The first training epoch compiles and is dropped; the others are the
     timed repeats. Brax's sps excludes its evaluations and the prefill.
+    ``after_epoch()``, if given, runs after each training epoch and its
+    evaluation (from Brax's progress callback, outside its timing), the
+    compiling epoch's included.
     """
     from brax import envs as brax_envs
     from brax.training.agents.sac import networks as sac_networks
@@ -611,6 +614,8 @@ def bench_peer(sz: Sizes, repeats: int) -> Dict[str, Any]:
     def progress(step, metrics):
         if "training/sps" in metrics:
             sps.append(float(metrics["training/sps"]))
+            if after_epoch is not None:
+                after_epoch()
 
     factory = functools.partial(sac_networks.make_sac_networks, hidden_layer_sizes=tuple(sz.e2e_hidden))
     brax_sac.train(environment=env, network_factory=factory, progress_fn=progress, **kw)

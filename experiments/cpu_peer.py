@@ -1,7 +1,7 @@
 """Our SAC, our FoDA and Brax's SAC on Brax ``inverted_pendulum`` (MJX) in one process.
 
 ``python -m experiments.cpu_peer [--rounds R] [--iters N] [--methods sac,foda] [--critics cli]
-[--train-metrics mean] [--merge-rows cli] [--updates-per-step 1] [--xla-options none] [--no-peer]``
+[--train-metrics mean] [--merge-rows cli] [--updates-per-step 1] [--xla-options none] [--paired] [--no-peer]``
 
 The settings of the CPU comparison in docs/performance.md: 16 envs, one
 gradient update per env step (16 per iteration of all envs), batch 256,
@@ -26,6 +26,10 @@ buffer insert alone: what the chunk spends besides its learner);
 ``--xla-options`` times each
 compiled with XLA compiler options (``none;NAME=VALUE,NAME=VALUE;...``,
 each ``;``-separated entry one variant, ``none`` the default compile).
+``--paired`` calls each of our chunks once after each of Brax's timed
+epochs instead (from Brax's progress callback, outside its timing), so a
+drift of the machine's speed hits both sides of every pair alike, and also
+prints the median and range of the per-pair ratios.
 """
 from __future__ import annotations
 
@@ -34,7 +38,7 @@ import dataclasses
 import itertools
 import statistics
 import time
-from typing import Dict, List, Optional
+from typing import Callable, Dict, List, Optional
 
 import jax
 
@@ -123,13 +127,38 @@ def time_ours(progs: Dict[str, list], iters: int, rounds: int, rates: Dict[str, 
             rates[m].append(iters * NUM_ENVS / (time.perf_counter() - t0))
 
 
-def peer_rates(epochs: int, steps_per_epoch: int) -> List[float]:
-    """Brax SAC's env-steps/s of each timed epoch at the comparison's settings."""
+def peer_rates(epochs: int, steps_per_epoch: int, after_epoch: Optional[Callable[[], None]] = None) -> List[float]:
+    """Brax SAC's env-steps/s of each timed epoch at the comparison's settings; ``after_epoch`` as in
+    :func:`experiments.bench.bench_peer` (run after every epoch, the compiling one included)."""
     sz = dataclasses.replace(bench.FULL, peer_env=ENV, peer_envs=NUM_ENVS, peer_steps_per_epoch=steps_per_epoch,
                              peer_epochs=epochs + 1, batch=BATCH, buffer=BUFFER, e2e_hidden=HIDDEN)
-    row = bench.bench_peer(sz, epochs)
+    row = bench.bench_peer(sz, epochs, after_epoch)
     per_epoch = steps_per_epoch * NUM_ENVS
     return [per_epoch / t for t in row["times_s"]]
+
+
+def time_paired(progs: Dict[str, list], iters: int, epochs: int, steps_per_epoch: int,
+                rates: Dict[str, List[float]]) -> List[float]:
+    """Brax's epochs with one call of each of our chunks after each timed one (``--paired``).
+
+    Returns Brax's per-epoch rates; ``rates[m][k]`` is then the call that ran
+    right after Brax's k-th timed epoch, so the two can be compared pair by
+    pair. After the compiling epoch nothing is timed.
+    """
+    seen = [0]
+
+    def after_epoch():
+        seen[0] += 1
+        if seen[0] > 1:
+            time_ours(progs, iters, 1, rates)
+    return peer_rates(epochs, steps_per_epoch, after_epoch)
+
+
+def paired_line(name: str, ours: List[float], peer: List[float]) -> str:
+    """'name / brax sac, paired = median (min-max, n pairs)' of the per-pair ratios."""
+    r = [a / b for a, b in zip(ours, peer)]
+    return (f"{name} / brax sac, paired = {statistics.median(r):.2f} "
+            f"(range {min(r):.2f}-{max(r):.2f}, {len(r)} pairs)")
 
 
 def line(name: str, xs: List[float]) -> str:
@@ -137,8 +166,8 @@ def line(name: str, xs: List[float]) -> str:
     return f"{name:10s} {statistics.median(xs):7.1f} env-steps/s  (range {min(xs):.1f}-{max(xs):.1f}, {len(xs)} calls)"
 
 
-def main(argv=None) -> int:
-    """Print the three env-steps/s (median and range) of one run."""
+def _parser() -> argparse.ArgumentParser:
+    """The command line of :func:`main`."""
     p = argparse.ArgumentParser(prog="python -m experiments.cpu_peer", description=__doc__.split("\n")[0])
     p.add_argument("--rounds", type=int, default=6, help="timed calls of each of our chunks (interleaved)")
     p.add_argument("--iters", type=int, default=32, help="iterations (16 env steps, 16 updates) per chunk")
@@ -159,10 +188,21 @@ def main(argv=None) -> int:
     p.add_argument("--xla-options", default="none",
                    help="XLA compiler options of our chunks: ';'-separated variants, each 'none' or "
                         "NAME=VALUE[,NAME=VALUE]")
+    p.add_argument("--paired", action="store_true",
+                   help="call each of our chunks once after each of Brax's timed epochs (--rounds is then "
+                        "ignored) and also print the median of the per-pair ratios")
     p.add_argument("--no-peer", action="store_true", help="skip Brax")
-    args = p.parse_args(argv)
+    return p
+
+
+def _variants(p: argparse.ArgumentParser, args) -> List[dict]:
+    """The chunks to time, one dict per variant: method ``m``, critic layout ``c``, train metrics
+    ``t``, merge ``r``, updates per env step ``u``, XLA entry ``x`` (of ``options``) and its printed
+    ``name``; a usage error (exit 2) for a bad list."""
     if args.rounds < 1 or args.iters < 1 or args.peer_epochs < 1 or args.peer_steps < 1:
         p.error("--rounds, --iters, --peer-epochs and --peer-steps must be >= 1")
+    if args.paired and args.no_peer:
+        p.error("--paired needs Brax: drop --no-peer")
     layouts = [c for c in args.critics.split(",") if c]
     if not layouts or any(c not in CRITICS for c in layouts):
         p.error(f"--critics: a comma-separated list of {', '.join(CRITICS)}, got {args.critics!r}")
@@ -182,19 +222,32 @@ def main(argv=None) -> int:
         options = xla_variants(args.xla_options)
     except ValueError as e:
         p.error(str(e))
+    return [dict(m=m, c=c, t=t, r=r, u=u, x=x, options=options,
+                 name=" ".join([m] + ([c] if layouts != ["cli"] else []) + ([t] if metric_modes != ["mean"] else [])
+                               + ([f"rows-{r}"] if merges != ["cli"] else [])
+                               + ([f"ups={u:g}"] if ratios != [1.0] else [])
+                               + ([x] if list(options) != ["none"] else [])))
+            for m, c, t, r, u, x in itertools.product([m for m in args.methods.split(",") if m], layouts,
+                                                      metric_modes, merges, ratios, options)]
+
+
+def main(argv=None) -> int:
+    """Print the three env-steps/s (median and range) of one run."""
+    p = _parser()
+    args = p.parse_args(argv)
     progs, spec = {}, None
-    for m, c, t, r, u, x in itertools.product([m for m in args.methods.split(",") if m], layouts, metric_modes,
-                                              merges, ratios, options):
-        chunk, state, spec = our_chunk(m, args.iters, spec, CRITICS[c], t, options[x], MERGE[r], u)
-        name = " ".join([m] + ([c] if layouts != ["cli"] else []) + ([t] if metric_modes != ["mean"] else [])
-                        + ([f"rows-{r}"] if merges != ["cli"] else []) + ([f"ups={u:g}"] if ratios != [1.0] else [])
-                        + ([x] if list(options) != ["none"] else []))
-        progs[name] = [chunk, state]
+    for v in _variants(p, args):
+        chunk, state, spec = our_chunk(v["m"], args.iters, spec, CRITICS[v["c"]], v["t"], v["options"][v["x"]],
+                                       MERGE[v["r"]], v["u"])
+        progs[v["name"]] = [chunk, state]
     methods = list(progs)
     rates = {m: [] for m in methods}
-    time_ours(progs, args.iters, (args.rounds + 1) // 2, rates)
-    peer = [] if args.no_peer else peer_rates(args.peer_epochs, args.peer_steps)
-    time_ours(progs, args.iters, args.rounds // 2, rates)
+    if args.paired:
+        peer = time_paired(progs, args.iters, args.peer_epochs, args.peer_steps, rates)
+    else:
+        time_ours(progs, args.iters, (args.rounds + 1) // 2, rates)
+        peer = [] if args.no_peer else peer_rates(args.peer_epochs, args.peer_steps)
+        time_ours(progs, args.iters, args.rounds // 2, rates)
     print(f"{jax.devices()[0].device_kind}; {ENV} (mjx), {NUM_ENVS} envs, 1 update per env step, "
           f"batch {BATCH}, {'x'.join(map(str, HIDDEN))}, buffer {BUFFER}")
     for m in methods:
@@ -203,6 +256,8 @@ def main(argv=None) -> int:
         print(line("brax sac", peer))
         for m in methods:
             print(f"ours {m} / brax sac = {statistics.median(rates[m]) / statistics.median(peer):.2f}")
+            if args.paired:
+                print(paired_line(f"ours {m}", rates[m], peer))
     return 0
 
 

@@ -392,3 +392,32 @@ def test_cpu_peer_refuses_bad_merge_rows_and_updates_per_step(capsys):
         with pytest.raises(SystemExit) as e:
             cpu_peer.main(["--updates-per-step", bad, "--no-peer"])
         assert e.value.code == 2 and "--updates-per-step" in capsys.readouterr().err
+
+
+def test_cpu_peer_paired_times_one_call_after_each_timed_brax_epoch(monkeypatch, capsys):
+    """experiments.cpu_peer --paired: each of our chunks is called once after each of Brax's timed
+    epochs (none after the compiling one), and the per-pair ratios are printed; --paired without
+    Brax is a usage error."""
+    from experiments import bench, cpu_peer
+
+    for name, value in dict(ENV="pendulum", NUM_ENVS=2, BATCH=8, BUFFER=2048, HIDDEN=(8,)).items():
+        monkeypatch.setattr(cpu_peer, name, value)
+    calls = []
+    monkeypatch.setattr(cpu_peer, "time_ours", lambda progs, iters, rounds, rates: (
+        calls.append(rounds), [rates[m].append(50.0 * (len(calls) + 1)) for m in progs]))
+
+    def fake_peer(sz, repeats, after_epoch=None):  # rates 100, 200, 300 for the timed epochs
+        for _ in range(repeats + 1):
+            after_epoch()
+        return {"times_s": [sz.peer_steps_per_epoch * sz.peer_envs / (100.0 * k) for k in range(1, repeats + 1)]}
+    monkeypatch.setattr(bench, "bench_peer", fake_peer)
+    assert cpu_peer.main(["--paired", "--methods", "sac", "--iters", "2", "--peer-epochs", "3",
+                          "--peer-steps", "2", "--rounds", "9"]) == 0
+    out = capsys.readouterr().out
+    assert calls == [1, 1, 1]  # one round after each timed epoch; --rounds ignored
+    assert "3 calls" in out and "brax sac" in out
+    # pairs (100, 100), (150, 200), (200, 300): ratios 1.0, 0.75, 0.67
+    assert "ours sac / brax sac, paired = 0.75 (range 0.67-1.00, 3 pairs)" in out
+    with pytest.raises(SystemExit) as e:
+        cpu_peer.main(["--paired", "--no-peer"])
+    assert e.value.code == 2 and "--paired" in capsys.readouterr().err
