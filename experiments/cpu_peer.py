@@ -155,10 +155,12 @@ def time_paired(progs: Dict[str, list], iters: int, epochs: int, steps_per_epoch
 
 
 def paired_line(name: str, ours: List[float], peer: List[float]) -> str:
-    """'name / brax sac, paired = median (min-max, n pairs)' of the per-pair ratios."""
+    """'name / brax sac, paired = median (min-max, n pairs; ours faster in k): r1 r2 ...', the
+    per-pair ratios ours / Brax in the order they ran."""
     r = [a / b for a, b in zip(ours, peer)]
     return (f"{name} / brax sac, paired = {statistics.median(r):.2f} "
-            f"(range {min(r):.2f}-{max(r):.2f}, {len(r)} pairs)")
+            f"(range {min(r):.2f}-{max(r):.2f}, {len(r)} pairs; ours faster in {sum(x > 1 for x in r)}): "
+            + " ".join(f"{x:.3f}" for x in r))
 
 
 def line(name: str, xs: List[float]) -> str:

@@ -417,7 +417,7 @@ def test_cpu_peer_paired_times_one_call_after_each_timed_brax_epoch(monkeypatch,
     assert calls == [1, 1, 1]  # one round after each timed epoch; --rounds ignored
     assert "3 calls" in out and "brax sac" in out
     # pairs (100, 100), (150, 200), (200, 300): ratios 1.0, 0.75, 0.67
-    assert "ours sac / brax sac, paired = 0.75 (range 0.67-1.00, 3 pairs)" in out
+    assert "ours sac / brax sac, paired = 0.75 (range 0.67-1.00, 3 pairs; ours faster in 0): 1.000 0.750 0.667" in out
     with pytest.raises(SystemExit) as e:
         cpu_peer.main(["--paired", "--no-peer"])
     assert e.value.code == 2 and "--paired" in capsys.readouterr().err
