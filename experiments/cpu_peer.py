@@ -28,8 +28,8 @@ compiled with XLA compiler options (``none;NAME=VALUE,NAME=VALUE;...``,
 each ``;``-separated entry one variant, ``none`` the default compile).
 ``--paired`` calls each of our chunks once after each of Brax's timed
 epochs instead (from Brax's progress callback, outside its timing), so a
-drift of the machine's speed hits both sides of every pair alike, and also
-prints the median and range of the per-pair ratios.
+drift of the machine's speed hits both sides of every pair alike, and
+prints every pair's ratio ours / Brax with their median and range.
 """
 from __future__ import annotations
 
@@ -192,7 +192,7 @@ def _parser() -> argparse.ArgumentParser:
                         "NAME=VALUE[,NAME=VALUE]")
     p.add_argument("--paired", action="store_true",
                    help="call each of our chunks once after each of Brax's timed epochs (--rounds is then "
-                        "ignored) and also print the median of the per-pair ratios")
+                        "ignored) and print every pair's ratio ours / Brax with their median")
     p.add_argument("--no-peer", action="store_true", help="skip Brax")
     return p
 
