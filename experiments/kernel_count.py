@@ -1,6 +1,6 @@
 """Count the kernels of one compiled learn step, and what its bookkeeping costs.
 
-    python -m experiments.kernel_count [--methods sac,foda] [--hidden 256,256] [--peer] [--out OUT]
+    python -m experiments.kernel_count [--methods sac,foda] [--hidden 256,256] [--peer] [--loop] [--out OUT]
 
 For each method this compiles ``train.learn`` (batch 256, one unbatched run,
 on whatever device JAX has) in several ways and counts, in the optimised HLO,
@@ -22,6 +22,14 @@ the instructions that become kernels or library calls: ``fusion``,
 updates and Polyak step, losses returned) at the same sizes and task dims,
 so the two learners' compiled programs can be compared op for op.
 
+``--loop`` counts what one update costs inside an iteration of 16 (the
+pieces ``ours learner`` and ``brax learner`` of ``experiments.cpu_pieces``,
+pendulum's dims, 200,000-slot buffer): the body of each program's update
+loop, every instruction that runs (``ops``: all but parameters, tuples,
+their elements, constants and bitcasts), and of those the fusions, dots
+and copies. Work done once per iteration (Brax's one sample of 16 x 256
+rows, our presampled draws) is outside the body.
+
 At one seed and 16 envs the GPU is bound by launches (docs/performance.md),
 so these counts, not the flops, price the update. Writes ``OUT/kernels.md``
 and ``OUT/kernels.json``.
@@ -31,6 +39,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import sys
 from typing import Dict, List, Optional, Sequence
 
@@ -43,6 +52,7 @@ from foda_jax.config import METHODS, Config, hyper_for
 from foda_jax.flags import HelpFormatter
 
 OPS = ("fusion", "custom-call", "dot", "reduce")
+FREE = ("parameter", "get-tuple-element", "tuple", "constant", "bitcast")  # no work when the program runs
 VARIANTS = ("full", "state", "bare", "flat", "apart", "rows", "flat-rows")
 
 
@@ -50,6 +60,56 @@ def count_ops(hlo_text: str) -> Dict[str, int]:
     """Number of instructions of each kind in :data:`OPS` in an HLO module's text."""
     lines = hlo_text.splitlines()
     return {op: sum(f" {op}(" in line for line in lines) for op in OPS}
+
+
+def computations(hlo_text: str) -> Dict[str, List[str]]:
+    """{computation name: its instruction lines} of an HLO module's text."""
+    comps: Dict[str, List[str]] = {}
+    cur: Optional[List[str]] = None
+    for line in hlo_text.splitlines():
+        head = re.match(r"^(?:ENTRY )?%?([\w.\-]+) .*\{$", line)
+        if head:
+            cur = comps.setdefault(head.group(1), [])
+        elif cur is not None and line.startswith("  "):
+            cur.append(line)
+    return comps
+
+
+def loop_body_ops(hlo_text: str) -> Dict[str, int]:
+    """Op counts of one trip of the module's update loop: the body of the ``while`` whose
+    body holds the most dots. ``ops``: its instructions but :data:`FREE` ones; then its
+    ``fusion``, ``dot`` and ``copy`` instructions."""
+    comps = computations(hlo_text)
+    bodies = [m.group(1) for lines in comps.values() for line in lines if " while(" in line
+              for m in [re.search(r"body=%?([\w.\-]+)", line)] if m]
+    if not bodies:
+        raise ValueError("no while loop in the module")
+    body = max(bodies, key=lambda b: sum(" dot(" in line for line in comps.get(b, [])))
+    ops = [m.group(1) for line in comps[body] for m in [re.search(r"= \S+ ([\w\-]+)\(", line)] if m]
+    return dict(ops=sum(op not in FREE for op in ops), fusion=ops.count("fusion"), dot=ops.count("dot"),
+                copy=ops.count("copy"))
+
+
+def count_loops(peer: bool) -> Dict[str, Dict[str, int]]:
+    """{learner: :func:`loop_body_ops`} of ``experiments.cpu_pieces``' 16-update learners
+    (one iteration per call): ours, and with ``peer`` Brax's."""
+    from experiments import cpu_pieces
+    pieces = {"ours sac": cpu_pieces.our_learner}
+    if peer:
+        pieces["brax sac"] = cpu_pieces.brax_learner
+    out = {}
+    for name, make in pieces.items():
+        f, state = make(1)
+        out[name] = loop_body_ops(f.lower(state).compile().as_text())
+    return out
+
+
+def loop_report(loops: Dict[str, Dict[str, int]]) -> str:
+    """The Markdown table of :func:`count_loops`' counts."""
+    lines = ["", "One update inside an iteration of 16 (the update loop's body):", "",
+             "| learner | ops | fusion | dot | copy |", "|---|---|---|---|---|"]
+    lines += [f"| {n} | {c['ops']} | {c['fusion']} | {c['dot']} | {c['copy']} |" for n, c in loops.items()]
+    return "\n".join(lines) + "\n"
 
 
 def learn_variant(agent, variant: str):
@@ -106,6 +166,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     p.add_argument("--hidden", default="256,256", help="hidden sizes of the networks")
     p.add_argument("--peer", action="store_true",
                    help="also count one update of Brax's SAC (row 'brax sac', variant peer)")
+    p.add_argument("--loop", action="store_true",
+                   help="also count one update inside an iteration of 16 updates (ours; with --peer, Brax's)")
     p.add_argument("--out", default=None, help="also write OUT/kernels.json and OUT/kernels.md")
     args = p.parse_args(argv)
     methods: List[str] = [m for m in args.methods.split(",") if m]
@@ -117,7 +179,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     counts = {m: count_method(m, hidden) for m in methods}
     if args.peer:
         counts["brax sac"] = {"peer": count_peer(hidden)}
-    text = report(counts, hidden)
+    loops = count_loops(args.peer) if args.loop else {}
+    text = report(counts, hidden) + (loop_report(loops) if loops else "")
     print(text)
     if args.out:
         os.makedirs(args.out, exist_ok=True)
@@ -125,7 +188,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             f.write(text)
         with open(os.path.join(args.out, "kernels.json"), "w") as f:
             json.dump(dict(device=jax.devices()[0].device_kind, jax=jax.__version__, hidden=hidden,
-                           counts=counts), f, indent=1)
+                           counts=counts, loops=loops), f, indent=1)
     return 0
 
 

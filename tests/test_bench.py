@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 import jax
+import jax.numpy as jnp
 
 from experiments import bench
 from foda_jax import train
@@ -326,6 +327,37 @@ def test_kernel_count_prices_the_bookkeeping(tmp_path):
     assert set(counts["sac"]) == set(kernel_count.VARIANTS)
     assert counts["brax sac"]["peer"]["dot"] > 0 and counts["brax sac"]["peer"]["fusion"] > 0
     assert kernel_count.main(["--methods", "nope"]) == 2
+
+
+def test_loop_body_ops_counts_one_trip_of_the_update_loop():
+    """kernel_count.loop_body_ops picks the while loop whose body holds the most dots and counts
+    the instructions that run in it (parameters, tuples, constants and bitcasts are free)."""
+    from experiments import kernel_count
+
+    def f(x, w):
+        small = jax.lax.scan(lambda c, _: (c + 1.0, None), x, None, length=3)[0]  # a loop with no dot
+        return jax.lax.scan(lambda c, _: (jnp.tanh(c @ w) @ w, None), small, None, length=5)[0]
+    x = jnp.ones((8, 8))
+    text = jax.jit(f).lower(x, x).compile().as_text()
+    ops = kernel_count.loop_body_ops(text)
+    assert 2 <= ops["dot"] + ops["fusion"] and ops["ops"] >= ops["dot"] + ops["fusion"] + ops["copy"]
+    hand = """HloModule m
+
+%body (p: (s32[], f32[2])) -> (s32[], f32[2]) {
+  %p = (s32[], f32[2]) parameter(0)
+  %g = f32[2]{0} get-tuple-element(%p), index=1
+  %d = f32[2]{0} dot(%g, %g)
+  %c = f32[2]{0} copy(%d)
+  ROOT %t = (s32[], f32[2]) tuple(%i, %c)
+}
+
+ENTRY %main (a: f32[2]) -> f32[2] {
+  %w = (s32[], f32[2]) while(%init), condition=%cond, body=%body
+}
+"""
+    assert kernel_count.loop_body_ops(hand) == dict(ops=2, fusion=0, dot=1, copy=1)
+    with pytest.raises(ValueError, match="no while"):
+        kernel_count.loop_body_ops("ENTRY %main () -> f32[] {\n  %c = f32[] constant(0)\n}\n")
 
 
 def test_only_runs_the_rows_whose_name_matches(tmp_path):
