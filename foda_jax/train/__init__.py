@@ -383,9 +383,8 @@ def presample(agent: Agent, state: TrainState, n: int) -> Tuple[Array, Optional[
     def chain(key, _):
         key, *ks = _split_update_key(key)
         return key, tuple(ks)
-    key, (k_s, k_w, k_t, k_a) = jax.lax.scan(chain, state.key, None, length=n)
-    idx, fidx = jax.vmap(lambda k: _sample(agent, state, k))(k_s)
-    return key, Draw(idx, fidx, replay.gather(state.replay, idx), replay.gather(state.replay, fidx), k_w, k_t, k_a)
+    key, keys = jax.lax.scan(chain, state.key, None, length=n)
+    return key, jax.vmap(lambda *ks: _draw(agent, state, *ks))(*keys)
 
 
 def learn(agent: Agent, state: TrainState, running_t: Array, check: bool = True,
