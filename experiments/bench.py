@@ -44,7 +44,7 @@ import jax
 import jax.numpy as jnp
 
 from foda_jax import replay, train
-from foda_jax.agent import Agent, build
+from foda_jax.agent import Agent, build, compiler_options
 from foda_jax.config import METHODS, Config, hyper_for
 from foda_jax.envs import wrapper
 from foda_jax.envs.base import EnvSpec
@@ -188,7 +188,9 @@ LEARNER_VARIANTS = {"": {}, "flat-adam": {"flat_adam": True}, "bf16": {"matmul_d
                     "bf16 flat-adam": {"matmul_dtype": "bfloat16", "flat_adam": True},
                     "last": {"train_metrics": "last"},
                     "bf16 last": {"matmul_dtype": "bfloat16", "train_metrics": "last"},
-                    "rows": {"merge_rows": True}, "rows last": {"merge_rows": True, "train_metrics": "last"}}
+                    "rows": {"merge_rows": True}, "rows last": {"merge_rows": True, "train_metrics": "last"},
+                    "serial last": {"concurrent_kernels": False, "train_metrics": "last"},
+                    "apart last": {"critics_apart": True, "train_metrics": "last"}}
 SEED_VARIANTS = ("bf16", "bf16 flat-adam")  # the seeds section's variant rows, at its largest count
 
 
@@ -196,7 +198,8 @@ def learner_config(method: str, hidden, sz: Sizes, buffer: int, variant: str = "
     """The Config of a learner-only row (one env: the buffer is filled directly)."""
     return Config(env="synthetic", method=method, hidden=tuple(hidden), batch_size=sz.batch,
                   buffer_size=buffer, fast_size=min(sz.fast, buffer), num_envs=1, warmup_steps=0,
-                  critics_apart=None, **LEARNER_VARIANTS[variant])  # critic layout: the backend's, as the CLI
+                  **{"critics_apart": None, "concurrent_kernels": None,  # the backend's, as the CLI's
+                     **LEARNER_VARIANTS[variant]})
 
 
 def learner_programs(agent: Agent, n_updates: int, seeds: Optional[int], jit_init: bool = True):
@@ -218,9 +221,10 @@ def learner_programs(agent: Agent, n_updates: int, seeds: Optional[int], jit_ini
         st, ms = train.learn_steps(agent, st, st.env.t, n_updates)
         return st, jax.tree_util.tree_map(lambda x: jnp.mean(x, 0), ms)
 
+    options = compiler_options(agent.cfg)
     if seeds is None:
-        return (jax.jit(init) if jit_init else eager(init)), jax.jit(run, donate_argnums=0)
-    run = jax.jit(jax.vmap(run), donate_argnums=0)
+        return (jax.jit(init) if jit_init else eager(init)), jax.jit(run, donate_argnums=0, compiler_options=options)
+    run = jax.jit(jax.vmap(run), donate_argnums=0, compiler_options=options)
     if jit_init:
         return jax.jit(jax.vmap(init)), run
     return (lambda keys: stack_runs(eager(init)(keys[0]), keys)), run
@@ -266,7 +270,8 @@ def bench_learner(section: str, method: str, hidden, sz: Sizes, repeats: int,
     settings = dict(method=method, hidden=_dims(hidden), batch=sz.batch, buffer=buffer,
                     obs_act=f"{SYNTH_OBS}/{SYNTH_ACT} (synthetic, cheetah-run dims)",
                     updates_per_call=n, seeds=runs, vmapped=seeds is not None, flat_adam=cfg.flat_adam,
-                    critics_apart=agent.cfg.critics_apart, merge_rows=cfg.merge_rows, matmul_dtype=cfg.matmul_dtype)
+                    critics_apart=agent.cfg.critics_apart, merge_rows=cfg.merge_rows, matmul_dtype=cfg.matmul_dtype,
+                    concurrent_kernels=agent.cfg.concurrent_kernels)
     row = rate_row(section, learner_name(method, hidden, seeds, variant), settings, n * runs, "updates/s", first, times, run)
     row["per_seed"] = row["value"] / runs
     if flops is not None and row.get("value"):
@@ -487,7 +492,8 @@ def e2e_config(p: Dict[str, Any], sz: Sizes) -> Tuple[Config, int]:
     cfg = Config(env=p["env"], method=p["method"], num_envs=n, updates_per_step=p["ups"],
                  warmup_steps=warmup, batch_size=sz.batch, buffer_size=sz.buffer,
                  fast_size=min(sz.fast, sz.buffer), hidden=tuple(sz.e2e_hidden), chunk_steps=iters * n,
-                 critics_apart=None, **LEARNER_VARIANTS[p.get("variant", "")])
+                 **{"critics_apart": None, "concurrent_kernels": None,  # the backend's, as the CLI's
+                    **LEARNER_VARIANTS[p.get("variant", "")]})
     return cfg, iters
 
 

@@ -12,14 +12,18 @@ buffer of random transitions) it times, ``--iters`` iterations per call:
   16 x 256 rows per iteration, then a scan of 16 alpha, critic, actor and
   Polyak updates, as its trainer runs them;
 * ``ours learner``: ``train.learn_many`` (16 updates, learning phase) in a scan;
+* ``brax learner again``: a second compile of Brax's learner, timed as the
+  others: its ratio to the first is the comparison's noise floor;
 * ``ours chunk`` and ``ours chunk run-vmap``: the scan loop's learning-only
   chunk of one run (env step, insert, 16 updates) without and through the
   run vmap (``bench.vmapped_chunk``);
 * ``ours env`` and ``brax env``: 16 envs stepped with zero actions, our
   wrapper's ``batch_step`` and Brax's training-wrapped ``env.step``.
 
-Prints the median and range of each one's rate and its median ratio to
-Brax's learner (updates/s; env rows: env-steps/s).
+The pieces are called in turn, every other round in reverse order (so no
+piece always follows the same one). Prints the median and range of each
+one's rate and its median ratio to Brax's learner (updates/s; env rows:
+env-steps/s).
 """
 from __future__ import annotations
 
@@ -144,13 +148,15 @@ def main(argv=None) -> int:
     vchunk = bench.vmapped_chunk(build(cfg, spec), args.iters)
     first = lambda f: lambda s: f(s)[0]  # noqa: E731  (drop the metrics)
     pieces = {"brax learner": brax_learner(args.iters), "ours learner": our_learner(args.iters),
+              "brax learner again": brax_learner(args.iters),  # a control: Brax's against itself
               "ours chunk": (first(chunk), cstate), "ours chunk run-vmap": (first(vchunk), vstate)}
     (oe, os_), (be, bs) = env_steppers(args.iters, spec)
     pieces.update({"ours env": (oe, os_), "brax env": (be, bs)})
     state = {k: jax.block_until_ready(f(s)) for k, (f, s) in pieces.items()}  # compiles
     times = {k: [] for k in pieces}
-    for _ in range(args.rounds):
-        for k, (f, _) in pieces.items():
+    for r in range(args.rounds):
+        for k in (list(pieces) if r % 2 == 0 else list(pieces)[::-1]):  # every other round reversed
+            f = pieces[k][0]
             t0 = time.perf_counter()
             state[k] = jax.block_until_ready(f(state[k]))
             times[k].append(time.perf_counter() - t0)

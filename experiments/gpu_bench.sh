@@ -40,7 +40,9 @@ prof20   jax.profiler summaries of the 20-run program's parts: the FoDA learner 
          iterations per call, --train-metrics last); kernels by kind
 xla20    the FoDA learner vmapped over 20 runs (metrics of the last update), one process per XLA_SETS entry
          (';'-separated; each entry is env assignments, e.g. XLA_FLAGS=--xla_gpu_triton_gemm_any=true, or
-         'default'), steps xla20_<k> (k = the entry's position), XLA_LIMIT (60 s) each
+         'default': the programs' own options), steps xla20_<k> (k = the entry's position), XLA_LIMIT (60 s) each
+sched    XLA's command-buffer modes, serial against concurrent, on that learner in one process
+         (experiments.schedule_check: updates/s, temporary memory, bit-for-bit repeats), SCHED_LIMIT (240 s)
 resume   straight run against half + resume, pendulum FoDA (bit-identical final state expected)
 rho      cheetah-run, sac/lfiw/remert/remern/foda x 1 seed in one program, paper preset, 1 env,
          RHO_STEPS (20000): the timing.csv behind docs/scaling.md's rho_shared(5)
@@ -180,6 +182,9 @@ print(jax.devices(), jax.devices()[0].device_kind)"
       --budget e2e=110 --max-seconds 155
     step e2e_cmdbuf 170 env XLA_FLAGS="$cb" $py -m experiments.bench --out "$work/e2e_cmdbuf/res" --sections e2e \
       --env-counts 16 --envs humanoid --only "humanoid n=16 ups=1" --budget e2e=110 --max-seconds 155
+    ;;
+  sched)
+    step sched "${SCHED_LIMIT:-240}" $py -m experiments.schedule_check --seeds 20 --repeats 5 --calls 2
     ;;
   kernels)
     step kernels 120 $py -m experiments.kernel_count --methods sac,foda --out "$work/kernels/res"

@@ -72,8 +72,24 @@ def default_merge_rows() -> bool:
     return jax.default_backend() == "gpu"
 
 
+def default_concurrent_kernels() -> bool:
+    """Concurrent command buffers' default (``Config.concurrent_kernels``): on where JAX's default
+    backend is a GPU (an update's small independent kernels overlap: docs/performance.md), off
+    elsewhere (the option only concerns GPU programs)."""
+    return jax.default_backend() == "gpu"
+
+
 BACKEND_FIELDS = {"flat_adam": default_flat_adam, "critics_apart": default_critics_apart,
-                  "merge_rows": default_merge_rows}
+                  "merge_rows": default_merge_rows, "concurrent_kernels": default_concurrent_kernels}
+
+# the XLA option Config.concurrent_kernels sets, and its value
+SCHEDULING_OPTION = ("xla_gpu_command_buffer_scheduling_mode", "CONCURRENT")
+
+
+def compiler_options(cfg: Config) -> Optional[dict]:
+    """The XLA compile options of ``cfg``'s programs (``jax.jit(..., compiler_options=...)``):
+    the concurrent command-buffer mode if ``cfg.concurrent_kernels``, else None (XLA's default)."""
+    return dict([SCHEDULING_OPTION]) if cfg.concurrent_kernels else None
 
 
 def resolve_config(cfg: Config, like: Optional[Config] = None) -> Config:

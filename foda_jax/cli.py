@@ -25,7 +25,7 @@ import time
 from typing import List, Optional
 
 from foda_jax import flag_types, flags
-from foda_jax.agent import build
+from foda_jax.agent import build, resolve_config
 from foda_jax.config import RESUMABLE_FIELDS, Config, ConfigError, changed_fields, check_limits
 from foda_jax.runner import compile_cache, failures, lock, preempt, repair, sharding
 from foda_jax.runner.logs import NonFiniteError
@@ -347,7 +347,8 @@ def resumed_config(meta: dict, saved: Config, given: dict) -> Config:
     and without it: if it changes a Config field that may not change (shapes,
     method, learners, env, optimiser, ...) or the set of runs, it is refused
     with a message naming the field; if it changes nothing it is accepted.
-    Fields the saved run left to its backend keep the saved value.
+    Fields the saved run left to its backend keep the saved value, but for
+    ``concurrent_kernels`` (it changes no result): the flag's, else this backend's.
     """
     others = sorted(k for k in given if k not in flags.RESUME_OPTIONS and k not in flags.RESUMABLE_FLAGS)
     if others and "argv" not in meta:
@@ -369,7 +370,8 @@ def resumed_config(meta: dict, saved: Config, given: dict) -> Config:
             raise ConfigError("--resume: cannot change the set of runs (--method, --num-seeds, --seed, "
                               "--eta0, --lfiw-temp); a resumed run keeps its runs")
     updates = {field: given[flag] for flag, field in flags.RESUMABLE_FLAGS.items() if flag in given}
-    return check_limits(dataclasses.replace(saved, **updates))
+    updates.setdefault("concurrent_kernels", None)  # None: decided again (resolve_config)
+    return check_limits(resolve_config(dataclasses.replace(saved, **updates)))
 
 
 def resumed_options(meta: dict, given: dict) -> dict:

@@ -187,14 +187,19 @@ def task_identity(cfg: Config, run_labels) -> dict:
     return {"config": c, "labels": run_labels}
 
 
+# Config fields --resume does not compare: how XLA schedules the kernels, not what they compute
+NOT_COMPARED = ("concurrent_kernels",)
+
+
 def comparable_identity(identity: dict) -> dict:
     """``identity`` as --resume compares it: fields added to Config since it was saved filled
     in at their defaults, removed ones dropped where they hold the value that ran as now
-    (older results dirs resume as long as what they ran is unchanged)."""
+    (older results dirs resume as long as what they ran is unchanged), :data:`NOT_COMPARED`
+    ones dropped."""
     defaults = json.loads(json.dumps(task_identity(Config(), None)["config"]))
     removed = checkpoint.REMOVED_FIELDS
     config = {k: v for k, v in {**defaults, **identity["config"]}.items()
-              if k not in removed or v != removed[k]}
+              if (k not in removed or v != removed[k]) and k not in NOT_COMPARED}
     return {**identity, "config": config}
 
 
@@ -207,9 +212,10 @@ def prepare_task_dir(task_dir: str, identity: dict, resume: bool) -> str:
                               "them, or choose another --run-dir")
         with open(meta) as f:
             old = comparable_identity(json.load(f))
-        if old != comparable_identity(identity):
-            diff = sorted(k for k in set(old["config"]) | set(identity["config"])
-                          if old["config"].get(k) != identity["config"].get(k))
+        new = comparable_identity(identity)
+        if old != new:
+            diff = sorted(k for k in set(old["config"]) | set(new["config"])
+                          if old["config"].get(k) != new["config"].get(k))
             raise ConfigError(f"--resume: {task_dir} was made with other settings "
                               f"(differs in: {', '.join(diff) or 'runs/labels'}); rerun the same command")
         return "done" if os.path.exists(os.path.join(task_dir, "done.json")) else "resume"
@@ -230,8 +236,8 @@ def _clear_logs(task_dir: str) -> None:
 
 
 def saved_config(task_dir: str) -> Optional[Config]:
-    """The Config fields a resume keeps from ``task_dir/task.json`` (those the backend decided),
-    or None without one."""
+    """The Config fields a resume keeps from ``task_dir/task.json`` (those the backend decided and
+    that change results; ``concurrent_kernels`` None: decided again), or None without one."""
     meta = os.path.join(task_dir, "task.json")
     if not os.path.exists(meta):
         return None
@@ -239,7 +245,7 @@ def saved_config(task_dir: str) -> Optional[Config]:
         saved = json.load(f)["config"]
     return Config(flat_adam=bool(saved.get("flat_adam", False)),
                   critics_apart=bool(saved.get("critics_apart", False)),
-                  merge_rows=bool(saved.get("merge_rows", False)))
+                  merge_rows=bool(saved.get("merge_rows", False)), concurrent_kernels=None)
 
 
 def run_task(args, task: str, methods, sweep_eta0: bool, deadline: Optional[float]) -> dict:

@@ -87,6 +87,13 @@ class Config:
     # GPU XLA merges those pairs itself: docs/performance.md). None: decided
     # by the backend when the agent is built (foda_jax.agent.resolve_config).
     merge_rows: bool | None = False
+    # Compile the programs with XLA's GPU command buffers in CONCURRENT mode
+    # (xla_gpu_command_buffer_scheduling_mode): independent kernels of an
+    # update run side by side inside its CUDA graph instead of one after
+    # another. The same kernels and maths; no effect off a GPU. Not kept by a
+    # resume (it changes no result). None: decided by the backend when the
+    # agent is built (foda_jax.agent.resolve_config: on on a GPU).
+    concurrent_kernels: bool | None = False
     # dtype the networks' dense layers compute in: "float32", or "bfloat16"
     # (bf16 matmuls; parameters, optimiser states and losses stay float32).
     # Changes results at bf16 rounding, so a resume may not change it.
@@ -221,7 +228,8 @@ def jax_floats(h: Hyper) -> Hyper:
 
 INT32_MAX = 2**31 - 1
 # Config fields a resumed run may change (docs/runs.md); every other field is fixed.
-RESUMABLE_FIELDS = ("total_steps", "chunk_steps", "eval_episodes", "debug_nan_at_step", "train_metrics")
+RESUMABLE_FIELDS = ("total_steps", "chunk_steps", "eval_episodes", "debug_nan_at_step", "train_metrics",
+                    "concurrent_kernels")
 
 
 def check_limits(cfg: Config) -> Config:

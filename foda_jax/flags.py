@@ -122,6 +122,9 @@ def add_run_flags(p: argparse.ArgumentParser, method_default: str, steps_default
     a("--merge-rows", action=argparse.BooleanOptionalAction, default=None,
       help="one forward per network over the rows its uses share (the same gradients, fewer traced matmuls); "
            "unset: on where JAX's backend is a GPU (docs/performance.md)")
+    a("--concurrent-kernels", action=argparse.BooleanOptionalAction, default=None,
+      help="compile with XLA's concurrent GPU command buffers (an update's independent kernels overlap; "
+           "the same maths); unset: on where JAX's backend is a GPU (docs/performance.md)")
     a("--matmul-dtype", choices=list(MATMUL_DTYPES), default="float32",
       help="dtype of the networks' matmuls (bfloat16: bf16 matmuls, float32 parameters and losses)")
     a("--train-metrics", choices=list(TRAIN_METRICS), default="mean",
@@ -212,8 +215,9 @@ def config_from_args(args, env: str, methods: Sequence[str], default_steps: Opti
     Sizes come from ``--preset`` (default: cpu on builtin tasks, paper
     otherwise) with the size flags on top. ``--steps`` defaults to
     ``default_steps``, else 20000 on builtin tasks and 1M otherwise.
-    Fields left to the backend (``--flat-adam``, ``--critics-apart``, ``--merge-rows`` unset) take ``like``'s value
-    when given (a resumed run's), else the backend's
+    Fields left to the backend (``--flat-adam``, ``--critics-apart``, ``--merge-rows``,
+    ``--concurrent-kernels`` unset) take ``like``'s value where it holds one
+    (a resumed run's), else the backend's
     (:func:`foda_jax.agent.resolve_config`).
     """
     from foda_jax.envs import registry
@@ -241,6 +245,7 @@ def config_from_args(args, env: str, methods: Sequence[str], default_steps: Opti
                  learners=frozenset().union(*(LEARNERS[m] for m in methods)),
                  chunk_steps=chunk, eval_episodes=episodes, brax_backend=args.backend,
                  flat_adam=args.flat_adam, critics_apart=args.critics_apart, merge_rows=args.merge_rows,
+                 concurrent_kernels=args.concurrent_kernels,
                  matmul_dtype=args.matmul_dtype, train_metrics=args.train_metrics,
                  debug_nan_at_step=args.debug_nan_at_step, **preset)
     return check_limits(resolve_config(cfg, like))

@@ -153,7 +153,9 @@ def test_complete_run_resumes_to_nothing(run_dir, capsys):
     ("cpu", [], "critics_apart", True), ("cpu", ["--no-critics-apart"], "critics_apart", False),
     ("gpu", [], "critics_apart", False), ("gpu", ["--critics-apart"], "critics_apart", True),
     ("gpu", [], "merge_rows", True), ("gpu", ["--no-merge-rows"], "merge_rows", False),
-    ("cpu", [], "merge_rows", False), ("cpu", ["--merge-rows"], "merge_rows", True)])
+    ("cpu", [], "merge_rows", False), ("cpu", ["--merge-rows"], "merge_rows", True),
+    ("gpu", [], "concurrent_kernels", True), ("gpu", ["--no-concurrent-kernels"], "concurrent_kernels", False),
+    ("cpu", [], "concurrent_kernels", False), ("cpu", ["--concurrent-kernels"], "concurrent_kernels", True)])
 def test_backend_defaults_flat_adam_on_a_gpu_critics_apart_on_the_cpu(monkeypatch, backend, flags, field, value):
     import jax
 
@@ -173,6 +175,19 @@ def test_resume_on_a_gpu_keeps_the_saved_flat_adam(run_dir, capsys, monkeypatch)
     check("flat-resume", cli.main(["--resume", str(run_dir), "--flat-adam", "--no-progress"]),
           capsys.readouterr().err, "cannot change flat_adam (saved False, given True)")
     assert snapshot(run_dir) == before
+
+
+def test_resume_decides_concurrent_kernels_again(monkeypatch):
+    """A run saved on the CPU (off) resumes on a GPU with the GPU's default, or the flag given."""
+    import jax
+
+    saved = cli.config_from_args(cli.parser().parse_args(BASE))
+    assert saved.concurrent_kernels is False
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    meta = {"argv": BASE}
+    assert cli.resumed_config(meta, saved, {}).concurrent_kernels is True
+    assert cli.resumed_config(meta, saved, {"concurrent_kernels": False}).concurrent_kernels is False
+    assert cli.resumed_config(meta, saved, {}).flat_adam is False  # the fields that change results: kept
 
 
 def test_compile_cache_flag(tmp_path):

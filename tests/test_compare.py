@@ -212,8 +212,10 @@ def test_resume_keeps_the_saved_flat_adam_whatever_the_backend(shared, tmp_path,
     shutil.copytree(shared["out"], out)
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
     argv = TINY + ["--method=sac,foda", f"--run-dir={out}", "--resume", "--no-plots"]
-    assert compare.main(argv) == 0
+    assert compare.main(argv) == 0  # concurrent_kernels: on for the GPU, off in task.json, not compared
     assert "finished earlier; skipped" in capsys.readouterr().out
+    assert compare.main(argv + ["--no-concurrent-kernels"]) == 0
+    capsys.readouterr()
     assert compare.main(argv + ["--flat-adam"]) == 2
     cap = capsys.readouterr()
     assert "differs in: flat_adam" in cap.out + cap.err

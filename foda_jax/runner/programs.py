@@ -16,7 +16,7 @@ import jax.numpy as jnp
 from jax.sharding import Mesh, PartitionSpec
 
 from foda_jax import train
-from foda_jax.agent import Agent
+from foda_jax.agent import Agent, compiler_options
 from foda_jax.runner import sharding
 
 
@@ -53,15 +53,17 @@ class Programs:
         self._pending: Dict[object, Future] = {}  # programs compiling in the background (precompile)
 
     def _jit(self, fn: Callable, donate: bool = False, local: bool = False):
-        """``jax.jit`` of run-vmapped ``fn`` (first argument donated if ``donate``); on a mesh
-        split over the run axis, inside a ``shard_map`` when ``local`` (per-device run vmap)."""
+        """``jax.jit`` of run-vmapped ``fn`` (first argument donated if ``donate``) with the agent's
+        XLA options (:func:`foda_jax.agent.compiler_options`); on a mesh split over the run axis,
+        inside a ``shard_map`` when ``local`` (per-device run vmap)."""
         donate_argnums = 0 if donate else ()
+        options = compiler_options(self.agent.cfg)
         if self.mesh is None:
-            return jax.jit(fn, donate_argnums=donate_argnums)
+            return jax.jit(fn, donate_argnums=donate_argnums, compiler_options=options)
         if local:
             runs = PartitionSpec(sharding.AXIS)  # a prefix of every argument and of the output
             fn = jax.shard_map(fn, mesh=self.mesh, in_specs=runs, out_specs=runs, check_vma=False)
-        return sharding.sharded_jit(fn, self.mesh, donate_argnums=donate_argnums)
+        return sharding.sharded_jit(fn, self.mesh, donate_argnums=donate_argnums, compiler_options=options)
 
     def _once(self, name: str, make: Callable):
         if name not in self._cache:

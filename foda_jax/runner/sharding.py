@@ -163,10 +163,12 @@ class ShardedFunction:
     (:func:`shard_runs`; a no-op for arguments already placed).
     """
 
-    def __init__(self, fn: Callable, mesh: Mesh, donate_argnums: Union[int, Sequence[int]] = ()):
+    def __init__(self, fn: Callable, mesh: Mesh, donate_argnums: Union[int, Sequence[int]] = (),
+                 compiler_options: Optional[dict] = None):
         self.mesh = mesh
         s = run_sharding(mesh)
-        self.jitted = jax.jit(fn, in_shardings=s, out_shardings=s, donate_argnums=donate_argnums)
+        self.jitted = jax.jit(fn, in_shardings=s, out_shardings=s, donate_argnums=donate_argnums,
+                              compiler_options=compiler_options)
 
     def __call__(self, *args):
         return self.jitted(*shard_runs(args, self.mesh))
@@ -181,10 +183,11 @@ class ShardedFunction:
         return self.jitted.lower(*shard_runs(args, self.mesh))
 
 
-def sharded_jit(fn: Callable, mesh: Mesh, donate_argnums: Union[int, Sequence[int]] = ()) -> ShardedFunction:
+def sharded_jit(fn: Callable, mesh: Mesh, donate_argnums: Union[int, Sequence[int]] = (),
+                compiler_options: Optional[dict] = None) -> ShardedFunction:
     """``jax.jit`` of a run-vmapped ``fn`` whose arguments and results all lead with the run axis,
-    split over ``mesh``."""
-    return ShardedFunction(fn, mesh, donate_argnums)
+    split over ``mesh`` (``compiler_options``: XLA options, as ``jax.jit``'s)."""
+    return ShardedFunction(fn, mesh, donate_argnums, compiler_options)
 
 
 # --- several hosts ---------------------------------------------------------------

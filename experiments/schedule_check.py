@@ -1,0 +1,106 @@
+"""XLA's GPU command-buffer scheduling, serial against concurrent, on the many-run learner.
+
+``python -m experiments.schedule_check [--method foda] [--seeds 20] [--repeats 5] [--calls 2]``
+
+Builds the learner of ``--seeds`` vmapped runs (256x256, batch 256, a
+prefilled buffer of 2^17 slots per run, the last update's metrics; the
+benchmark's ``seeds`` rows) twice: with XLA's default command-buffer mode,
+and with ``Config.concurrent_kernels`` (``xla_gpu_command_buffer_scheduling_mode
+= CONCURRENT``: independent kernels of an update overlap inside its CUDA
+graph). For each it prints
+
+* updates/s summed over the runs (median and range of ``--repeats`` timed
+  calls of 200 updates, after two untimed ones);
+* the compiled program's temporary memory (XLA's memory analysis);
+* a digest of the state after ``--calls`` calls from the same initial state,
+  twice, so a reader sees whether each mode repeats itself bit for bit and
+  whether the two modes compute the same bits.
+
+On a CPU the option changes nothing (no command buffers): both modes must
+agree bit for bit there, which the test suite checks.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import statistics
+import sys
+from typing import Dict, List
+
+import jax
+import numpy as np
+
+from experiments import bench
+from foda_jax.agent import build
+from foda_jax.config import METHODS
+
+MODES = {"serial": False, "concurrent": True}  # row name -> Config.concurrent_kernels
+
+
+def digest(tree) -> str:
+    """A short hex digest of every leaf's bytes of ``tree`` (gathered to the host), in tree order."""
+    h = hashlib.sha256()
+    for x in jax.tree_util.tree_leaves(jax.device_get(tree)):
+        a = np.asarray(jax.random.key_data(x) if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key) else x)
+        h.update(a.tobytes())
+    return h.hexdigest()[:16]
+
+
+def check_mode(method: str, seeds: int, concurrent: bool, sz: bench.Sizes, repeats: int, calls: int) -> Dict:
+    """One mode's row: {'rate', 'range', 'temp_mib', 'digests'} (see the module docstring)."""
+    cfg = dataclasses.replace(bench.learner_config(method, sz.e2e_hidden, sz, sz.seed_buffer, "last"),
+                              concurrent_kernels=concurrent)
+    agent = build(cfg, bench.synthetic_spec())
+    init, run = bench.learner_programs(agent, sz.seed_updates_per_call, seeds)
+    keys = jax.random.split(jax.random.PRNGKey(0), seeds)
+    run = run.lower(init(keys)).compile()  # compiled once: its memory analysis, then every call
+    mem = run.memory_analysis()
+    temp_mib = None if mem is None else mem.temp_size_in_bytes / 2**20
+    digests: List[str] = []
+    for _ in range(2):  # the same initial state twice: does the mode repeat itself?
+        state = init(keys)
+        for _ in range(calls):
+            state = run(state)[0]
+        digests.append(digest(state))
+    _, _, times = bench.measure(run, init(keys), repeats)
+    rates = [sz.seed_updates_per_call * seeds / t for t in times]
+    return dict(rate=statistics.median(rates), range=(min(rates), max(rates)), temp_mib=temp_mib, digests=digests)
+
+
+def report(rows: Dict[str, Dict], method: str, seeds: int) -> str:
+    """The Markdown table of :func:`check_mode`'s rows and the bit-for-bit verdicts."""
+    lines = [f"{method}, {seeds} runs vmapped, {jax.devices()[0].device_kind} (jax {jax.__version__})", "",
+             "| mode | updates/s | range | temp MiB | state digests |", "|---|---|---|---|---|"]
+    for name, r in rows.items():
+        temp = "n/a" if r["temp_mib"] is None else f"{r['temp_mib']:.1f}"
+        lines.append(f"| {name} | {r['rate']:,.0f} | {r['range'][0]:,.0f}..{r['range'][1]:,.0f} | {temp} | "
+                     f"{' '.join(r['digests'])} |")
+    lines.append("")
+    for name, r in rows.items():
+        lines.append(f"{name} repeats itself bit for bit: {'yes' if len(set(r['digests'])) == 1 else 'no'}")
+    if len(rows) == 2:
+        a, b = rows.values()
+        lines.append(f"the two modes agree bit for bit: {'yes' if a['digests'][0] == b['digests'][0] else 'no'}")
+        lines.append(f"concurrent / serial: {b['rate'] / a['rate']:.2f}x")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--method", choices=METHODS, default="foda")
+    p.add_argument("--seeds", type=int, default=20, help="runs vmapped in the learner")
+    p.add_argument("--repeats", type=int, default=5, help="timed calls per mode")
+    p.add_argument("--calls", type=int, default=2, help="calls (200 updates each) before each digest")
+    p.add_argument("--quick", action="store_true", help="the benchmark's quick sizes (tiny nets; CPU tests)")
+    args = p.parse_args(argv)
+    if min(args.seeds, args.repeats, args.calls) < 1:
+        p.error("--seeds, --repeats and --calls must be >= 1")
+    sz = bench.QUICK if args.quick else bench.FULL
+    rows = {name: check_mode(args.method, args.seeds, on, sz, args.repeats, args.calls) for name, on in MODES.items()}
+    sys.stdout.write(report(rows, args.method, args.seeds))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

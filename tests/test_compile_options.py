@@ -1,0 +1,63 @@
+"""Config.concurrent_kernels: the XLA option it sets, that the option reaches XLA through every
+jit the programs use, and that it changes no bit off a GPU."""
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from experiments import bench, schedule_check
+from foda_jax import agent as agent_mod
+from foda_jax.agent import build, compiler_options, resolve_config
+from foda_jax.runner import sharding
+from foda_jax.runner.programs import Programs
+from tests.conftest import tiny
+
+BOGUS = ("xla_gpu_command_buffer_scheduling_mode", "NOT_A_MODE")
+
+
+def test_options_follow_the_field_and_the_backend(monkeypatch):
+    assert compiler_options(tiny(concurrent_kernels=False)) is None
+    assert compiler_options(tiny(concurrent_kernels=True)) == {
+        "xla_gpu_command_buffer_scheduling_mode": "CONCURRENT"}
+    assert resolve_config(tiny(concurrent_kernels=None)).concurrent_kernels is False  # the CPU
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    assert resolve_config(tiny(concurrent_kernels=None)).concurrent_kernels is True
+
+
+@pytest.mark.parametrize("mesh", [False, True])
+def test_the_option_reaches_xla_through_the_programs(monkeypatch, mesh):
+    """With the option's value replaced by one XLA rejects, compiling a program fails: the
+    programs pass it on (with the field off they pass nothing, and compile)."""
+    ag = build(tiny(concurrent_kernels=True))
+    m = sharding.run_mesh(1) if mesh else None
+    f = Programs(ag, mesh=m)._jit(lambda x: x * 2.0)
+    x = jnp.ones((1, 3))
+    np.testing.assert_array_equal(f(x), 2.0 * np.ones((1, 3)))  # the real option: accepted on a CPU
+    monkeypatch.setattr(agent_mod, "SCHEDULING_OPTION", BOGUS)
+    with pytest.raises(Exception, match="NOT_A_MODE"):
+        Programs(ag, mesh=m)._jit(lambda x: x * 3.0)(x)
+    off = build(tiny(concurrent_kernels=False))
+    np.testing.assert_array_equal(Programs(off, mesh=m)._jit(lambda x: x * 3.0)(x), 3.0 * np.ones((1, 3)))
+
+
+def test_the_benchmark_learner_compiles_with_the_option(monkeypatch):
+    monkeypatch.setattr(agent_mod, "SCHEDULING_OPTION", BOGUS)
+    cfg = dataclasses.replace(bench.learner_config("sac", (8, 8), bench.QUICK, 256), concurrent_kernels=True)
+    init, run = bench.learner_programs(build(cfg, bench.synthetic_spec()), 2, seeds=1)
+    with pytest.raises(Exception, match="NOT_A_MODE"):
+        run(init(jax.random.split(jax.random.PRNGKey(0), 1)))
+
+
+def test_both_modes_compute_the_same_bits_on_a_cpu():
+    sz = dataclasses.replace(bench.QUICK, e2e_hidden=(8, 8), seed_buffer=256, seed_updates_per_call=4)
+    rows = {name: schedule_check.check_mode("foda", 2, on, sz, repeats=1, calls=2)
+            for name, on in schedule_check.MODES.items()}
+    digests = [d for r in rows.values() for d in r["digests"]]
+    assert len(set(digests)) == 1 and all(r["rate"] > 0 for r in rows.values())
+    text = schedule_check.report(rows, "foda", 2)
+    assert "the two modes agree bit for bit: yes" in text and "concurrent / serial" in text
+    # a digest sees a one-bit change
+    st = {"a": np.zeros(3, np.float32)}
+    assert schedule_check.digest(st) != schedule_check.digest({"a": np.array([0, 0, 1e-45], np.float32)})
