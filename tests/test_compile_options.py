@@ -10,6 +10,7 @@ import pytest
 from experiments import bench, schedule_check
 from foda_jax import agent as agent_mod
 from foda_jax.agent import build, compiler_options, resolve_config
+from foda_jax.config import hyper_for
 from foda_jax.runner import sharding
 from foda_jax.runner.programs import Programs
 from tests.conftest import tiny
@@ -40,6 +41,15 @@ def test_the_option_reaches_xla_through_the_programs(monkeypatch, mesh):
         Programs(ag, mesh=m)._jit(lambda x: x * 3.0)(x)
     off = build(tiny(concurrent_kernels=False))
     np.testing.assert_array_equal(Programs(off, mesh=m)._jit(lambda x: x * 3.0)(x), 3.0 * np.ones((1, 3)))
+
+
+def test_the_notebook_update_compiles_with_the_option(monkeypatch):
+    from foda_jax import train
+
+    monkeypatch.setattr(agent_mod, "SCHEDULING_OPTION", BOGUS)
+    init, _ = train.make_update(tiny(concurrent_kernels=True))
+    with pytest.raises(Exception, match="NOT_A_MODE"):
+        init(jax.random.PRNGKey(0), hyper_for("sac"))
 
 
 def test_the_benchmark_learner_compiles_with_the_option(monkeypatch):

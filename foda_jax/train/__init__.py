@@ -19,7 +19,7 @@ from flax import struct
 
 from foda_jax import logratio, replay, sac
 from foda_jax import weighting
-from foda_jax.agent import Agent, build  # noqa: F401  (build re-exported)
+from foda_jax.agent import Agent, build, compiler_options  # noqa: F401  (build re-exported)
 from foda_jax.config import Config, Hyper
 from foda_jax.envs import wrapper
 from foda_jax.envs.wrapper import EnvState, Transition, example_transition  # noqa: F401  (re-exported)
@@ -557,10 +557,13 @@ def update(agent: Agent, state: TrainState, run_axis: Optional[str] = None,
 def make_update(cfg: Config, agent: Optional[Agent] = None):
     """Notebook API: (init, update) for ``cfg``, both jitted.
 
-    ``init(key, hyper) -> TrainState``; ``update(state) -> (state, metrics)``.
+    ``init(key, hyper) -> TrainState``; ``update(state) -> (state, metrics)``; both compile
+    with the agent's XLA options (``cfg.concurrent_kernels``: :func:`foda_jax.agent.compiler_options`).
     """
     agent = agent if agent is not None else build(cfg)
-    return jax.jit(lambda k, h: init_state(agent, k, h)), jax.jit(lambda s: update(agent, s))
+    options = compiler_options(agent.cfg)
+    return (jax.jit(lambda k, h: init_state(agent, k, h), compiler_options=options),
+            jax.jit(lambda s: update(agent, s), compiler_options=options))
 
 
 RUN_AXIS = "run"  # axis_name of the runner's vmap over runs
