@@ -77,8 +77,10 @@ def computations(hlo_text: str) -> Dict[str, List[str]]:
 
 def loop_body_ops(hlo_text: str) -> Dict[str, int]:
     """Op counts of one trip of the module's update loop: the body of the ``while`` whose
-    body holds the most dots. ``ops``: its instructions but :data:`FREE` ones; then its
-    ``fusion``, ``dot`` and ``copy`` instructions."""
+    body holds the most dots. ``ops``: its instructions with a one-array result but
+    :data:`FREE` ones (nested loops and other tuple-valued instructions are not counted); then its
+    ``fusion``, ``dot`` and ``copy`` instructions; ``fusion_bytes``: the bytes every fusion of it
+    writes, tuple-valued ones included (their result shapes summed)."""
     comps = computations(hlo_text)
     bodies = [m.group(1) for lines in comps.values() for line in lines if " while(" in line
               for m in [re.search(r"body=%?([\w.\-]+)", line)] if m]
@@ -86,8 +88,24 @@ def loop_body_ops(hlo_text: str) -> Dict[str, int]:
         raise ValueError("no while loop in the module")
     body = max(bodies, key=lambda b: sum(" dot(" in line for line in comps.get(b, [])))
     ops = [m.group(1) for line in comps[body] for m in [re.search(r"= \S+ ([\w\-]+)\(", line)] if m]
+    shaped = [m.groups() for line in comps[body] for m in [re.search(r"= (.*?) ([\w\-]+)\(", line)] if m]
     return dict(ops=sum(op not in FREE for op in ops), fusion=ops.count("fusion"), dot=ops.count("dot"),
-                copy=ops.count("copy"))
+                copy=ops.count("copy"), fusion_bytes=sum(shape_bytes(s) for s, op in shaped if op == "fusion"))
+
+
+DTYPE_BYTES = {"pred": 1, "s8": 1, "u8": 1, "f16": 2, "bf16": 2, "s16": 2, "u16": 2, "f64": 8, "s64": 8, "u64": 8}
+
+
+def shape_bytes(shape: str) -> int:
+    """Bytes of an HLO result shape, e.g. ``"(f32[2,3]{1,0}, s32[])"`` -> 28 (4-byte types unless
+    :data:`DTYPE_BYTES` says otherwise)."""
+    total = 0
+    for dtype, dims in re.findall(r"\b([a-z]+\d*)\[([\d,]*)\]", shape):
+        n = 1
+        for d in filter(None, dims.split(",")):
+            n *= int(d)
+        total += n * DTYPE_BYTES.get(dtype, 4)
+    return total
 
 
 def count_loops(peer: bool) -> Dict[str, Dict[str, int]]:
@@ -107,8 +125,9 @@ def count_loops(peer: bool) -> Dict[str, Dict[str, int]]:
 def loop_report(loops: Dict[str, Dict[str, int]]) -> str:
     """The Markdown table of :func:`count_loops`' counts."""
     lines = ["", "One update inside an iteration of 16 (the update loop's body):", "",
-             "| learner | ops | fusion | dot | copy |", "|---|---|---|---|---|"]
-    lines += [f"| {n} | {c['ops']} | {c['fusion']} | {c['dot']} | {c['copy']} |" for n, c in loops.items()]
+             "| learner | ops | fusion | dot | copy | fusions write (MB) |", "|---|---|---|---|---|---|"]
+    lines += [f"| {n} | {c['ops']} | {c['fusion']} | {c['dot']} | {c['copy']} | {c['fusion_bytes'] / 1e6:.2f} |"
+              for n, c in loops.items()]
     return "\n".join(lines) + "\n"
 
 

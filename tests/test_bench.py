@@ -355,7 +355,11 @@ ENTRY %main (a: f32[2]) -> f32[2] {
   %w = (s32[], f32[2]) while(%init), condition=%cond, body=%body
 }
 """
-    assert kernel_count.loop_body_ops(hand) == dict(ops=2, fusion=0, dot=1, copy=1)
+    assert kernel_count.loop_body_ops(hand) == dict(ops=2, fusion=0, dot=1, copy=1, fusion_bytes=0)
+    fused = hand.replace("  %c = f32[2]{0} copy(%d)\n",
+                         "  %c = f32[2]{0} copy(%d)\n  %f = (f32[2,3]{1,0}, pred[4]) fusion(%c), kind=kLoop\n")
+    assert kernel_count.loop_body_ops(fused) == dict(ops=2, fusion=0, dot=1, copy=1, fusion_bytes=28)
+    assert kernel_count.shape_bytes("(f32[2,3]{1,0}, s32[], bf16[4])") == 24 + 4 + 8
     with pytest.raises(ValueError, match="no while"):
         kernel_count.loop_body_ops("ENTRY %main () -> f32[] {\n  %c = f32[] constant(0)\n}\n")
 
