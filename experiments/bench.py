@@ -194,12 +194,17 @@ LEARNER_VARIANTS = {"": {}, "flat-adam": {"flat_adam": True}, "bf16": {"matmul_d
 SEED_VARIANTS = ("bf16", "bf16 flat-adam")  # the seeds section's variant rows, at its largest count
 
 
+def variant_fields(variant: str) -> Dict[str, Any]:
+    """The Config fields of a :data:`LEARNER_VARIANTS` row: its overrides on top of the fields the
+    CLI leaves to the backend (critic layout, command-buffer mode)."""
+    return {"critics_apart": None, "concurrent_kernels": None, **LEARNER_VARIANTS[variant]}
+
+
 def learner_config(method: str, hidden, sz: Sizes, buffer: int, variant: str = "") -> Config:
     """The Config of a learner-only row (one env: the buffer is filled directly)."""
     return Config(env="synthetic", method=method, hidden=tuple(hidden), batch_size=sz.batch,
                   buffer_size=buffer, fast_size=min(sz.fast, buffer), num_envs=1, warmup_steps=0,
-                  **{"critics_apart": None, "concurrent_kernels": None,  # the backend's, as the CLI's
-                     **LEARNER_VARIANTS[variant]})
+                  **variant_fields(variant))
 
 
 def learner_programs(agent: Agent, n_updates: int, seeds: Optional[int], jit_init: bool = True):
@@ -492,8 +497,7 @@ def e2e_config(p: Dict[str, Any], sz: Sizes) -> Tuple[Config, int]:
     cfg = Config(env=p["env"], method=p["method"], num_envs=n, updates_per_step=p["ups"],
                  warmup_steps=warmup, batch_size=sz.batch, buffer_size=sz.buffer,
                  fast_size=min(sz.fast, sz.buffer), hidden=tuple(sz.e2e_hidden), chunk_steps=iters * n,
-                 **{"critics_apart": None, "concurrent_kernels": None,  # the backend's, as the CLI's
-                    **LEARNER_VARIANTS[p.get("variant", "")]})
+                 **variant_fields(p.get("variant", "")))
     return cfg, iters
 
 

@@ -12,9 +12,10 @@ graph). For each it prints
 * updates/s summed over the runs (median and range of ``--repeats`` timed
   calls of 200 updates, after two untimed ones);
 * the compiled program's temporary memory (XLA's memory analysis);
-* a digest of the state after ``--calls`` calls from the same initial state,
-  twice, so a reader sees whether each mode repeats itself bit for bit and
-  whether the two modes compute the same bits.
+* the state after ``--calls`` calls from the same initial state, twice,
+  compared (``experiments.determinism.compare_states``): does each mode
+  repeat itself bit for bit, and do the two modes compute the same bits
+  (else the largest difference).
 
 On a CPU the option changes nothing (no command buffers): both modes must
 agree bit for bit there, which the test suite checks.
@@ -23,33 +24,24 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import hashlib
 import statistics
 import sys
-from typing import Dict, List
+from typing import Any, Dict, List
 
 import jax
-import numpy as np
 
 from experiments import bench
+from experiments.determinism import compare_states
 from foda_jax.agent import build
 from foda_jax.config import METHODS
 
 MODES = {"serial": False, "concurrent": True}  # row name -> Config.concurrent_kernels
 
 
-def digest(tree) -> str:
-    """A short hex digest of every leaf's bytes of ``tree`` (gathered to the host), in tree order."""
-    h = hashlib.sha256()
-    for x in jax.tree_util.tree_leaves(jax.device_get(tree)):
-        a = np.asarray(jax.random.key_data(x) if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key) else x)
-        h.update(a.tobytes())
-    return h.hexdigest()[:16]
-
-
 def check_mode(method: str, seeds: int, concurrent: bool, sz: bench.Sizes, repeats: int, calls: int) -> Dict:
-    """One mode's row: {'rate', 'range', 'temp_mib', 'digests'} (see the module docstring)."""
-    cfg = dataclasses.replace(bench.learner_config(method, sz.e2e_hidden, sz, sz.seed_buffer, "last"),
+    """One mode's row: {'rate', 'range', 'temp_mib', 'finals'} (see the module docstring; ``finals``:
+    the two final states, host copies)."""
+    cfg = dataclasses.replace(bench.learner_config(method, sz.hiddens[0], sz, sz.seed_buffer, "last"),
                               concurrent_kernels=concurrent)
     agent = build(cfg, bench.synthetic_spec())
     init, run = bench.learner_programs(agent, sz.seed_updates_per_call, seeds)
@@ -57,31 +49,34 @@ def check_mode(method: str, seeds: int, concurrent: bool, sz: bench.Sizes, repea
     run = run.lower(init(keys)).compile()  # compiled once: its memory analysis, then every call
     mem = run.memory_analysis()
     temp_mib = None if mem is None else mem.temp_size_in_bytes / 2**20
-    digests: List[str] = []
+    finals: List[Any] = []
     for _ in range(2):  # the same initial state twice: does the mode repeat itself?
         state = init(keys)
         for _ in range(calls):
             state = run(state)[0]
-        digests.append(digest(state))
+        finals.append(jax.device_get(state))
     _, _, times = bench.measure(run, init(keys), repeats)
     rates = [sz.seed_updates_per_call * seeds / t for t in times]
-    return dict(rate=statistics.median(rates), range=(min(rates), max(rates)), temp_mib=temp_mib, digests=digests)
+    return dict(rate=statistics.median(rates), range=(min(rates), max(rates)), temp_mib=temp_mib, finals=finals)
 
 
 def report(rows: Dict[str, Dict], method: str, seeds: int) -> str:
     """The Markdown table of :func:`check_mode`'s rows and the bit-for-bit verdicts."""
     lines = [f"{method}, {seeds} runs vmapped, {jax.devices()[0].device_kind} (jax {jax.__version__})", "",
-             "| mode | updates/s | range | temp MiB | state digests |", "|---|---|---|---|---|"]
+             "| mode | updates/s | range | temp MiB |", "|---|---|---|---|"]
     for name, r in rows.items():
         temp = "n/a" if r["temp_mib"] is None else f"{r['temp_mib']:.1f}"
-        lines.append(f"| {name} | {r['rate']:,.0f} | {r['range'][0]:,.0f}..{r['range'][1]:,.0f} | {temp} | "
-                     f"{' '.join(r['digests'])} |")
+        lines.append(f"| {name} | {r['rate']:,.0f} | {r['range'][0]:,.0f}..{r['range'][1]:,.0f} | {temp} |")
     lines.append("")
-    for name, r in rows.items():
-        lines.append(f"{name} repeats itself bit for bit: {'yes' if len(set(r['digests'])) == 1 else 'no'}")
+    pairs = [(f"{name} repeats itself bit for bit", r["finals"][0], r["finals"][1]) for name, r in rows.items()]
     if len(rows) == 2:
         a, b = rows.values()
-        lines.append(f"the two modes agree bit for bit: {'yes' if a['digests'][0] == b['digests'][0] else 'no'}")
+        pairs.append(("the two modes agree bit for bit", a["finals"][0], b["finals"][0]))
+    for label, x, y in pairs:
+        c = compare_states(x, y)
+        lines.append(f"{label}: " + ("yes" if c["identical"] else
+                                     f"no ({c['leaves_differing']} leaves, max |diff| {c['max_abs_diff']:.3g})"))
+    if len(rows) == 2:
         lines.append(f"concurrent / serial: {b['rate'] / a['rate']:.2f}x")
     return "\n".join(lines) + "\n"
 

@@ -64,10 +64,15 @@ def test_both_modes_compute_the_same_bits_on_a_cpu():
     sz = dataclasses.replace(bench.QUICK, e2e_hidden=(8, 8), seed_buffer=256, seed_updates_per_call=4)
     rows = {name: schedule_check.check_mode("foda", 2, on, sz, repeats=1, calls=2)
             for name, on in schedule_check.MODES.items()}
-    digests = [d for r in rows.values() for d in r["digests"]]
-    assert len(set(digests)) == 1 and all(r["rate"] > 0 for r in rows.values())
+    assert all(r["rate"] > 0 for r in rows.values())
     text = schedule_check.report(rows, "foda", 2)
     assert "the two modes agree bit for bit: yes" in text and "concurrent / serial" in text
-    # a digest sees a one-bit change
-    st = {"a": np.zeros(3, np.float32)}
-    assert schedule_check.digest(st) != schedule_check.digest({"a": np.array([0, 0, 1e-45], np.float32)})
+    assert text.count("repeats itself bit for bit: yes") == 2
+    # the report sees a one-bit change of one leaf
+    first = rows["concurrent"]["finals"][0]
+    bumped = jax.tree_util.tree_map(np.array, first)  # writable host copies
+    leaf = jax.tree_util.tree_leaves(bumped.actor.params)[0]
+    leaf.reshape(-1)[0] = np.nextafter(leaf.reshape(-1)[0], np.float32(np.inf))
+    rows["concurrent"]["finals"][0] = bumped
+    text = schedule_check.report(rows, "foda", 2)
+    assert "the two modes agree bit for bit: no (1 leaves" in text and "concurrent repeats itself bit for bit: no" in text
