@@ -45,7 +45,7 @@ import jax.numpy as jnp
 
 from foda_jax import replay, train
 from foda_jax.agent import Agent, build, compiler_options
-from foda_jax.config import METHODS, Config, hyper_for
+from foda_jax.config import LEARNERS, METHODS, Config, hyper_for
 from foda_jax.envs import wrapper
 from foda_jax.envs.base import EnvSpec
 from foda_jax.flags import HelpFormatter, task_name
@@ -53,12 +53,12 @@ from foda_jax.runner import compile_cache
 from foda_jax.runner.programs import Programs
 from foda_jax.runner.spec import stack_hypers
 
-SECTIONS = ("updates", "seeds", "sim", "e2e", "peer", "host")
+SECTIONS = ("updates", "seeds", "groups", "sim", "e2e", "peer", "host")
 BENCH_METHODS = ("sac", "lfiw", "foda", "remert", "remern")
 # Seconds per section (full mode) and the first row's expected cost, used to
 # skip a row that would overrun before any row of that section has run.
-BUDGETS = {"updates": 90.0, "seeds": 60.0, "sim": 70.0, "e2e": 170.0, "peer": 120.0, "host": 40.0}
-FIRST_ROW_ESTIMATE = {"updates": 5.0, "seeds": 5.0, "sim": 10.0, "e2e": 20.0, "peer": 45.0, "host": 5.0}
+BUDGETS = {"updates": 90.0, "seeds": 60.0, "groups": 60.0, "sim": 70.0, "e2e": 170.0, "peer": 120.0, "host": 40.0}
+FIRST_ROW_ESTIMATE = {"updates": 5.0, "seeds": 5.0, "groups": 10.0, "sim": 10.0, "e2e": 20.0, "peer": 45.0, "host": 5.0}
 QUICK_BUDGETS = {s: 600.0 for s in SECTIONS}  # quick mode: never skip a row
 MAX_SECONDS = 510.0  # whole run (full mode): stops before 9 minutes
 SYNTH_OBS, SYNTH_ACT, SYNTH_EPISODE = 17, 6, 1000  # cheetah-run's dims
@@ -216,9 +216,7 @@ def learner_programs(agent: Agent, n_updates: int, seeds: Optional[int], jit_ini
     "last" (the steps before it then compute none, as in ``train.learn_many``).
     """
     def init(key):
-        k1, k2 = jax.random.split(key)
-        st = train.init_state(agent, k1, hyper_for(agent.cfg.method))
-        return st.replace(replay=fill_replay(st.replay, k2, agent.spec.episode_length))
+        return prefilled_state(agent, key, hyper_for(agent.cfg.method))
 
     def run(st):
         if agent.cfg.train_metrics == "last":
@@ -233,6 +231,87 @@ def learner_programs(agent: Agent, n_updates: int, seeds: Optional[int], jit_ini
     if jit_init:
         return jax.jit(jax.vmap(init)), run
     return (lambda keys: stack_runs(eager(init)(keys[0]), keys)), run
+
+
+def prefilled_state(agent: Agent, key: jax.Array, hyper) -> train.TrainState:
+    """One run's initial state (Hyper point ``hyper``) with its buffer filled by :func:`fill_replay`."""
+    k1, k2 = jax.random.split(key)
+    st = train.init_state(agent, k1, hyper)
+    return st.replace(replay=fill_replay(st.replay, k2, agent.spec.episode_length))
+
+
+# ----------------------------------------------------------------------------- groups section
+
+COMPARISON = ("sac", "lfiw", "remert", "foda")  # the paper's comparison: the union program's methods
+NETWORKS = frozenset({"disc", "value", "errnet"})  # the auxiliary learners that are networks
+
+
+def comparison_groups(methods: Sequence[str], grouped: bool) -> List[Tuple[frozenset, Tuple[str, ...]]]:
+    """[(learners, methods)]: how the comparison's runs share programs.
+
+    Not ``grouped``: one group, the union of every method's learners (as
+    ``experiments.compare`` compiles it). ``grouped``: one group per set of
+    auxiliary networks, its learners the union over its methods (ReMERT's
+    bookkeeping rides with LFIW's discriminator): sac | lfiw, remert | foda.
+    """
+    if not grouped:
+        return [(frozenset().union(*(LEARNERS[m] for m in methods)), tuple(methods))]
+    by_nets: Dict[frozenset, List[str]] = {}
+    for m in methods:
+        by_nets.setdefault(LEARNERS[m] & NETWORKS, []).append(m)
+    return [(frozenset().union(*(LEARNERS[m] for m in ms)), tuple(ms)) for ms in by_nets.values()]
+
+
+def group_programs(agents: Sequence[Agent], n_updates: int):
+    """(init, run) of several vmapped learners in ONE program, a tuple of states, one per agent.
+
+    ``init(keys, hypers)``: per group, keys [R_g] and a stacked Hyper [R_g].
+    ``run(states)`` runs ``n_updates`` learn steps of every group inside one
+    ``lax.scan`` body (so XLA may overlap the groups' independent kernels),
+    the last step with metrics (``train_metrics="last"``); donates its input.
+    """
+    def init(keys, hypers):
+        return tuple(jax.vmap(functools.partial(prefilled_state, a))(k, h) for a, k, h in zip(agents, keys, hypers))
+
+    def step(states, check):
+        return tuple(jax.vmap(lambda s, a=a: train.learn(a, s, s.env.t, check))(st) for a, st in zip(agents, states))
+
+    def run(states):
+        states = jax.lax.scan(lambda c, _: (tuple(s for s, _ in step(c, False)), None),
+                              states, None, length=n_updates - 1)[0]
+        out = step(states, True)
+        return tuple(s for s, _ in out), tuple(m for _, m in out)
+    return jax.jit(init), jax.jit(run, donate_argnums=0, compiler_options=compiler_options(agents[0].cfg))
+
+
+def groups_name(runs_per_method: int, grouped: bool) -> str:
+    """The groups section's row name, e.g. ``comparison x20 seeds grouped``."""
+    return f"comparison x{runs_per_method * len(COMPARISON)} seeds " + ("grouped" if grouped else "union")
+
+
+def bench_groups(sz: Sizes, repeats: int, runs_per_method: int, grouped: bool) -> Dict[str, Any]:
+    """updates/s summed over the comparison's runs (sac, lfiw, remert, foda x ``runs_per_method``):
+    the learner alone, 256x256-wide (``sz.hiddens[0]``), metrics of the last update, either as
+    one union program or grouped by auxiliary networks (:func:`comparison_groups`)."""
+    groups = comparison_groups(COMPARISON, grouped)
+    agents = [build(dataclasses.replace(learner_config(ms[-1], sz.hiddens[0], sz, sz.seed_buffer, "last"),
+                                        learners=ls), synthetic_spec()) for ls, ms in groups]
+    init, run = group_programs(agents, sz.seed_updates_per_call)
+    key = jax.random.PRNGKey(0)
+    keys = [jax.random.split(jax.random.fold_in(key, g), runs_per_method * len(ms)) for g, (_, ms) in enumerate(groups)]
+    hypers = [stack_hypers([hyper_for(m) for m in ms for _ in range(runs_per_method)]) for _, ms in groups]
+    states, first, times = measure(run, init(keys, hypers), repeats)
+    del states
+    runs = runs_per_method * len(COMPARISON)
+    settings = dict(groups=" | ".join(f"{','.join(ms)} x{runs_per_method * len(ms)} ({','.join(sorted(ls)) or '-'})"
+                                      for ls, ms in groups),
+                    hidden=_dims(sz.hiddens[0]), batch=sz.batch, buffer=sz.seed_buffer,
+                    updates_per_call=sz.seed_updates_per_call, seeds=runs,
+                    critics_apart=agents[0].cfg.critics_apart, concurrent_kernels=agents[0].cfg.concurrent_kernels)
+    row = rate_row("groups", groups_name(runs_per_method, grouped), settings, sz.seed_updates_per_call * runs,
+                   "updates/s", first, times, run)
+    row["per_seed"] = row["value"] / runs
+    return row
 
 
 def eager(fn: Callable) -> Callable:
@@ -730,7 +809,7 @@ def _extra(row: Dict[str, Any]) -> str:
         return ""
     flops = f"{row['gflop_per_update']:.3g} GFLOP/update, {row['tflop_per_s']:.3g} TFLOP/s" \
         if "tflop_per_s" in row else ""
-    if row["section"] == "seeds":
+    if row["section"] in ("seeds", "groups"):
         return f"per seed {row['per_seed']:,.0f} updates/s" + (f"; {flops}" if flops else "")
     if row["section"] == "updates":
         return flops
@@ -815,6 +894,9 @@ def section_items(ctx: Ctx, section: str) -> List[Tuple[str, Callable[[], Dict[s
     sz, rep = ctx.sz, ctx.repeats
     if section in ("updates", "seeds"):
         return learner_items(ctx, section)
+    if section == "groups":
+        per = max(1, max(sz.seed_counts) // len(COMPARISON))
+        return [(groups_name(per, g), functools.partial(bench_groups, sz, rep, per, g)) for g in (False, True)]
     if section == "sim":
         top = max(sz.env_counts)  # at the most envs also random actions and the adapter alone
         return [(sim_name(e, n, v), functools.partial(bench_sim, e, n, sz, rep, ctx.specs, v))

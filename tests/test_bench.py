@@ -52,6 +52,9 @@ def test_quick_mode_writes_table_and_json(tmp_path, capsys):
     assert bench.parser().parse_args(["--seed-variants", ""]).seed_variants == ()
     for r in by_section["updates"] + by_section["seeds"]:  # XLA's flop count and the rate it implies
         assert r["gflop_per_update"] > 0 and r["tflop_per_s"] > 0, r["name"]
+    # the comparison's learner as one union program and grouped by auxiliary networks
+    assert [r["name"] for r in by_section["groups"]] == [bench.groups_name(1, False), bench.groups_name(1, True)]
+    assert by_section["groups"][1]["settings"]["groups"].count(" | ") == 2
     # + a uniform-action row and an adapter-only row per env at the most envs
     assert len(by_section["sim"]) == len(sz.envs) * (len(sz.env_counts) + 2)
     assert sum(r["name"].endswith(" raw") for r in by_section["sim"]) == len(sz.envs)
@@ -81,6 +84,37 @@ def test_quick_mode_writes_table_and_json(tmp_path, capsys):
         assert f"| {r['section']} | {r['name']} |" in table
         assert f"| {r['section']} | {r['name']} |" in printed
     assert "ours/peer" in table
+
+
+def test_comparison_groups_split_by_networks():
+    """Grouped: sac alone, lfiw with remert (the same discriminator), foda; every group carries its
+    methods' learners. Union: one group with all of them, as experiments.compare compiles it."""
+    assert bench.comparison_groups(bench.COMPARISON, grouped=False) == [
+        (frozenset({"disc", "value", "remert"}), ("sac", "lfiw", "remert", "foda"))]
+    assert bench.comparison_groups(bench.COMPARISON, grouped=True) == [
+        (frozenset(), ("sac",)), (frozenset({"disc", "remert"}), ("lfiw", "remert")),
+        (frozenset({"disc", "value"}), ("foda",))]
+
+
+def test_group_programs_match_separate_learners():
+    """Two agents in one group program compute what each one's own vmapped learn steps compute."""
+    sz = bench.QUICK
+    agents = [build(bench.learner_config(m, sz.hiddens[0], sz, sz.seed_buffer, "last"), bench.synthetic_spec())
+              for m in ("sac", "foda")]
+    init, run = bench.group_programs(agents, 3)
+    keys = [jax.random.split(jax.random.PRNGKey(g), 2) for g in range(2)]
+    hypers = [bench.stack_hypers([bench.hyper_for(a.cfg.method)] * 2) for a in agents]
+    states = init(keys, hypers)
+    expect = []
+    for a, st in zip(agents, states):
+        one = jax.vmap(lambda s, a=a: train.learn(a, s, s.env.t, False)[0])
+        for _ in range(3):
+            st = one(st)
+        expect.append(st)
+    got, metrics = run(jax.tree_util.tree_map(jnp.copy, states))  # run donates its input
+    for e, g in zip(expect, got):
+        jax.tree_util.tree_map(lambda x, y: np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6), e, g)
+    assert all(np.all(np.isfinite(m["critic_loss"])) for m in metrics)
 
 
 def test_cli_rejects_unknown_section_budget_and_method(capsys):
