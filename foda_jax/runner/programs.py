@@ -17,6 +17,7 @@ from jax.sharding import Mesh, PartitionSpec
 
 from foda_jax import train
 from foda_jax.agent import Agent, compiler_options
+from foda_jax.runner import groups as run_groups
 from foda_jax.runner import sharding
 
 
@@ -43,11 +44,19 @@ class Programs:
     entry), ``chunk`` (= ``chunk_of(chunk_iters)``), ``evaluate(params, keys)``.
     Host loop (envs stepped outside): ``host_init``, ``act``, ``step``,
     ``mean_action`` (see :func:`train.act_step`, :func:`train.host_step`).
+
+    ``groups`` (:func:`foda_jax.runner.groups.run_groups`; on one device only):
+    the scan loop's chunks step each group of runs with its own learners
+    (:func:`foda_jax.runner.groups.grouped_chunk`); None: one vmap over all runs.
     """
 
     def __init__(self, agent: Agent, chunk_iters: int = 1, eval_episodes: int = 1,
-                 mesh: Optional[Mesh] = None):
+                 mesh: Optional[Mesh] = None, groups: Optional[run_groups.Groups] = None):
+        if groups is not None and mesh is not None and mesh.devices.size > 1:
+            raise ValueError("run groups need one device (no mesh over several)")
         self.agent, self.chunk_iters, self.eval_episodes, self.mesh = agent, chunk_iters, eval_episodes, mesh
+        self.groups = groups
+        self._group_agents = None if groups is None else run_groups.group_agents(agent, groups)
         self.num_devices = 1 if mesh is None else mesh.devices.size
         self._chunks, self._cache = {}, {}
         self._pending: Dict[object, Future] = {}  # programs compiling in the background (precompile)
@@ -89,6 +98,9 @@ class Programs:
         return self._chunk_jit(n, phase)
 
     def _chunk_jit(self, n: int, phase: str):
+        if (n, phase) not in self._chunks and self.groups is not None:
+            fn = run_groups.grouped_chunk(self._group_agents, self.groups, n, phase)
+            self._chunks[n, phase] = self._jit(fn, donate=True, local=True)
         if (n, phase) not in self._chunks:
             # each device vmaps over its own runs, so the "did any episode end" reduction over
             # train.RUN_AXIS stays on the device: resets are computed only when a local run needs one
