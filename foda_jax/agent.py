@@ -79,8 +79,16 @@ def default_concurrent_kernels() -> bool:
     return jax.default_backend() == "gpu"
 
 
+def default_group_runs() -> bool:
+    """Run groups' default (``Config.group_runs``): on where JAX's default backend is the CPU
+    (a SAC run skips the discriminator's and the value net's FLOPs: docs/performance.md), off
+    elsewhere (on a GPU the groups' kernels add to the union's; see docs/performance.md)."""
+    return jax.default_backend() == "cpu"
+
+
 BACKEND_FIELDS = {"flat_adam": default_flat_adam, "critics_apart": default_critics_apart,
-                  "merge_rows": default_merge_rows, "concurrent_kernels": default_concurrent_kernels}
+                  "merge_rows": default_merge_rows, "concurrent_kernels": default_concurrent_kernels,
+                  "group_runs": default_group_runs}
 
 # the XLA option Config.concurrent_kernels sets, and its value
 SCHEDULING_OPTION = ("xla_gpu_command_buffer_scheduling_mode", "CONCURRENT")

@@ -348,7 +348,8 @@ def resumed_config(meta: dict, saved: Config, given: dict) -> Config:
     method, learners, env, optimiser, ...) or the set of runs, it is refused
     with a message naming the field; if it changes nothing it is accepted.
     Fields the saved run left to its backend keep the saved value, but for
-    ``concurrent_kernels`` (it changes no result): the flag's, else this backend's.
+    ``concurrent_kernels`` and ``group_runs`` (they change no run's training): the flag's, else
+    this backend's.
     """
     others = sorted(k for k in given if k not in flags.RESUME_OPTIONS and k not in flags.RESUMABLE_FLAGS)
     if others and "argv" not in meta:
@@ -370,7 +371,8 @@ def resumed_config(meta: dict, saved: Config, given: dict) -> Config:
             raise ConfigError("--resume: cannot change the set of runs (--method, --num-seeds, --seed, "
                               "--eta0, --lfiw-temp); a resumed run keeps its runs")
     updates = {field: given[flag] for flag, field in flags.RESUMABLE_FLAGS.items() if flag in given}
-    updates.setdefault("concurrent_kernels", None)  # None: decided again (resolve_config)
+    for field in ("concurrent_kernels", "group_runs"):
+        updates.setdefault(field, None)  # None: decided again (resolve_config)
     return check_limits(resolve_config(dataclasses.replace(saved, **updates)))
 
 

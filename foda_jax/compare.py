@@ -187,8 +187,8 @@ def task_identity(cfg: Config, run_labels) -> dict:
     return {"config": c, "labels": run_labels}
 
 
-# Config fields --resume does not compare: how XLA schedules the kernels, not what they compute
-NOT_COMPARED = ("concurrent_kernels",)
+# Config fields --resume does not compare: how the programs are laid out, not what they compute
+NOT_COMPARED = ("concurrent_kernels", "group_runs")
 
 
 def comparable_identity(identity: dict) -> dict:
@@ -237,7 +237,7 @@ def _clear_logs(task_dir: str) -> None:
 
 def saved_config(task_dir: str) -> Optional[Config]:
     """The Config fields a resume keeps from ``task_dir/task.json`` (those the backend decided and
-    that change results; ``concurrent_kernels`` None: decided again), or None without one."""
+    that change results; ``concurrent_kernels`` and ``group_runs`` None: decided again), or None without one."""
     meta = os.path.join(task_dir, "task.json")
     if not os.path.exists(meta):
         return None
@@ -245,7 +245,8 @@ def saved_config(task_dir: str) -> Optional[Config]:
         saved = json.load(f)["config"]
     return Config(flat_adam=bool(saved.get("flat_adam", False)),
                   critics_apart=bool(saved.get("critics_apart", False)),
-                  merge_rows=bool(saved.get("merge_rows", False)), concurrent_kernels=None)
+                  merge_rows=bool(saved.get("merge_rows", False)), concurrent_kernels=None,
+                  group_runs=None)
 
 
 def run_task(args, task: str, methods, sweep_eta0: bool, deadline: Optional[float]) -> dict:
@@ -401,6 +402,7 @@ class TimedProgram:
     """The compiled chunk of ``methods`` x seeds on ``task``, past warm-up, ready to time."""
 
     def __init__(self, args, task: str, methods):
+        from foda_jax.runner.groups import run_groups
         from foda_jax.runner.programs import Programs
 
         cfg = dataclasses.replace(task_config(args, task, methods), warmup_steps=0)
@@ -408,7 +410,10 @@ class TimedProgram:
         self.name, self.runs, self.learners = "+".join(methods), run_spec.num_runs, sorted(cfg.active_learners)
         chunk_iters = logs.chunk_iters(cfg)
         self.updates = chunk_iters * cfg.updates_per_iter  # per run and chunk
-        progs = Programs(build(cfg), chunk_iters, cfg.eval_episodes)
+        agent = build(cfg)
+        groups = run_groups([lab["method"] for lab in run_spec.labels]) if agent.cfg.group_runs else None
+        self.grouped = groups is not None
+        progs = Programs(agent, chunk_iters, cfg.eval_episodes, groups=groups)
         self.chunk = progs.chunk
         self.state, m = self.chunk(progs.init(run_spec.keys, run_spec.hypers))  # compiles
         jax.block_until_ready(m)
@@ -449,7 +454,7 @@ def measure_cost(args, rounds: int = 3) -> int:
     print("|---|---|---|---|---|---|")
     for p in progs:
         r = p.per_run_rate()
-        print(f"| {p.name} | {p.runs} | {','.join(p.learners) or '-'} | {r:.3g} | {r * p.runs:.3g} | "
+        print(f"| {p.name}{' (grouped)' if p.grouped else ''} | {p.runs} | {','.join(p.learners) or '-'} | {r:.3g} | {r * p.runs:.3g} | "
               f"{r * p.runs / (shared.per_run_rate() * shared.runs):.2f}x |")
     return 0
 

@@ -94,6 +94,14 @@ class Config:
     # resume (it changes no result). None: decided by the backend when the
     # agent is built (foda_jax.agent.resolve_config: on on a GPU).
     concurrent_kernels: bool | None = False
+    # A program of several methods steps each group of runs that share a set
+    # of auxiliary networks with those learners only (foda_jax.runner.groups:
+    # sac | lfiw, remert | foda), instead of every run training the union's.
+    # Each run's updates are the union program's (to float rounding); a
+    # learner a run does not use stays untrained. Not kept by a resume (it
+    # changes no run's training). None: decided by the backend when the agent
+    # is built (foda_jax.agent.resolve_config: on on a CPU).
+    group_runs: bool | None = False
     # dtype the networks' dense layers compute in: "float32", or "bfloat16"
     # (bf16 matmuls; parameters, optimiser states and losses stay float32).
     # Changes results at bf16 rounding, so a resume may not change it.
@@ -229,7 +237,7 @@ def jax_floats(h: Hyper) -> Hyper:
 INT32_MAX = 2**31 - 1
 # Config fields a resumed run may change (docs/runs.md); every other field is fixed.
 RESUMABLE_FIELDS = ("total_steps", "chunk_steps", "eval_episodes", "debug_nan_at_step", "train_metrics",
-                    "concurrent_kernels")
+                    "concurrent_kernels", "group_runs")
 
 
 def check_limits(cfg: Config) -> Config:

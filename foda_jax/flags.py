@@ -125,6 +125,10 @@ def add_run_flags(p: argparse.ArgumentParser, method_default: str, steps_default
     a("--concurrent-kernels", action=argparse.BooleanOptionalAction, default=None,
       help="compile with XLA's concurrent GPU command buffers (an update's independent kernels overlap; "
            "the same maths); unset: on where JAX's backend is a GPU (docs/performance.md)")
+    a("--group-runs", action=argparse.BooleanOptionalAction, default=None,
+      help="in a program of several methods, train each group of runs with its methods' learners only "
+           "(sac | lfiw, remert | foda) rather than every run with all of them (the same updates); "
+           "unset: on where JAX's backend is the CPU (docs/performance.md)")
     a("--matmul-dtype", choices=list(MATMUL_DTYPES), default="float32",
       help="dtype of the networks' matmuls (bfloat16: bf16 matmuls, float32 parameters and losses)")
     a("--train-metrics", choices=list(TRAIN_METRICS), default="mean",
@@ -216,7 +220,7 @@ def config_from_args(args, env: str, methods: Sequence[str], default_steps: Opti
     otherwise) with the size flags on top. ``--steps`` defaults to
     ``default_steps``, else 20000 on builtin tasks and 1M otherwise.
     Fields left to the backend (``--flat-adam``, ``--critics-apart``, ``--merge-rows``,
-    ``--concurrent-kernels`` unset) take ``like``'s value where it holds one
+    ``--concurrent-kernels``, ``--group-runs`` unset) take ``like``'s value where it holds one
     (a resumed run's), else the backend's
     (:func:`foda_jax.agent.resolve_config`).
     """
@@ -245,7 +249,7 @@ def config_from_args(args, env: str, methods: Sequence[str], default_steps: Opti
                  learners=frozenset().union(*(LEARNERS[m] for m in methods)),
                  chunk_steps=chunk, eval_episodes=episodes, brax_backend=args.backend,
                  flat_adam=args.flat_adam, critics_apart=args.critics_apart, merge_rows=args.merge_rows,
-                 concurrent_kernels=args.concurrent_kernels,
+                 concurrent_kernels=args.concurrent_kernels, group_runs=args.group_runs,
                  matmul_dtype=args.matmul_dtype, train_metrics=args.train_metrics,
                  debug_nan_at_step=args.debug_nan_at_step, **preset)
     return check_limits(resolve_config(cfg, like))

@@ -155,7 +155,9 @@ def test_complete_run_resumes_to_nothing(run_dir, capsys):
     ("gpu", [], "merge_rows", True), ("gpu", ["--no-merge-rows"], "merge_rows", False),
     ("cpu", [], "merge_rows", False), ("cpu", ["--merge-rows"], "merge_rows", True),
     ("gpu", [], "concurrent_kernels", True), ("gpu", ["--no-concurrent-kernels"], "concurrent_kernels", False),
-    ("cpu", [], "concurrent_kernels", False), ("cpu", ["--concurrent-kernels"], "concurrent_kernels", True)])
+    ("cpu", [], "concurrent_kernels", False), ("cpu", ["--concurrent-kernels"], "concurrent_kernels", True),
+    ("cpu", [], "group_runs", True), ("cpu", ["--no-group-runs"], "group_runs", False),
+    ("gpu", [], "group_runs", False), ("gpu", ["--group-runs"], "group_runs", True)])
 def test_backend_defaults_flat_adam_on_a_gpu_critics_apart_on_the_cpu(monkeypatch, backend, flags, field, value):
     import jax
 
@@ -188,6 +190,9 @@ def test_resume_decides_concurrent_kernels_again(monkeypatch):
     assert cli.resumed_config(meta, saved, {}).concurrent_kernels is True
     assert cli.resumed_config(meta, saved, {"concurrent_kernels": False}).concurrent_kernels is False
     assert cli.resumed_config(meta, saved, {}).flat_adam is False  # the fields that change results: kept
+    assert saved.group_runs is True  # the CPU's; decided again on the GPU, or by the flag
+    assert cli.resumed_config(meta, saved, {}).group_runs is False
+    assert cli.resumed_config(meta, saved, {"group_runs": True}).group_runs is True
 
 
 def test_compile_cache_flag(tmp_path):

@@ -216,6 +216,8 @@ def test_resume_keeps_the_saved_flat_adam_whatever_the_backend(shared, tmp_path,
     assert "finished earlier; skipped" in capsys.readouterr().out
     assert compare.main(argv + ["--no-concurrent-kernels"]) == 0
     capsys.readouterr()
+    assert compare.main(argv + ["--group-runs"]) == 0  # group_runs: off for the GPU, on in task.json
+    capsys.readouterr()
     assert compare.main(argv + ["--flat-adam"]) == 2
     cap = capsys.readouterr()
     assert "differs in: flat_adam" in cap.out + cap.err

@@ -145,10 +145,13 @@ def test_a_grid_logs_each_run_and_group(tmp_path, capsys):
         tags = scalars(d / "tb" / name)
         assert [s for s, _ in tags["eval/eval_return"]] == [100, 200]
         assert [s for s, _ in tags["losses/critic_loss"]] == [200]  # NaN during warm-up: not written
-        for t in ("losses/actor_loss", "losses/disc_loss", "losses/v_loss", "weights/w_mean", "weights/ess",
-                  "weights/f_q10", "weights/f_median", "weights/delta_neg", "weights/f_t_corr",
+        for t in ("losses/actor_loss", "weights/w_mean", "weights/ess",
                   "train/reward", "speed/env_steps_per_s", "speed/chunk_s"):
             assert t in tags, (name, t)
+        foda_only = ("losses/disc_loss", "losses/v_loss", "weights/f_q10", "weights/f_median",
+                     "weights/delta_neg", "weights/f_t_corr")
+        for t in foda_only:  # sac's run trains no discriminator nor value net (run groups, on on the CPU)
+            assert (t in tags) == name.startswith("foda"), (name, t)
         assert {"_hparams_/experiment", "config/text_summary"} <= all_tags(d / "tb" / name)
     # each run's events hold its own numbers (metrics.csv's)
     import pandas as pd

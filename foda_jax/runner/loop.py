@@ -25,6 +25,7 @@ from foda_jax.runner import logs, sharding
 from foda_jax.runner.logs import Logger, NonFiniteError, SteadyRate
 from foda_jax.runner.memory import check_memory
 from foda_jax.runner.policy_export import Exporter
+from foda_jax.runner.groups import run_groups
 from foda_jax.runner.programs import Programs
 from foda_jax.runner.spec import RunSpec
 
@@ -108,7 +109,10 @@ def run(run_spec: RunSpec, run_dir: str, eval_every: int = 5_000, progress: bool
         agent = build(cfg)
         if state is None:
             check_memory(cfg, run_spec.num_runs // mesh.devices.size, agent.spec)
-    progs = Programs(agent, logs.chunk_iters(cfg), cfg.eval_episodes, mesh)
+    groups = None  # run groups (Config.group_runs) on one device only
+    if agent.cfg.group_runs and mesh.devices.size == 1:
+        groups = run_groups([lab["method"] for lab in run_spec.labels])
+    progs = Programs(agent, logs.chunk_iters(cfg), cfg.eval_episodes, mesh, groups)
     os.makedirs(run_dir, exist_ok=True)
     total = logs.iters_total(cfg)
     resumed = state is not None
