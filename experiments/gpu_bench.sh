@@ -43,6 +43,8 @@ xla20    the FoDA learner vmapped over 20 runs (metrics of the last update), one
          'default': the programs' own options), steps xla20_<k> (k = the entry's position), XLA_LIMIT (60 s) each
 sched    XLA's command-buffer modes, serial against concurrent, on that learner in one process
          (experiments.schedule_check: updates/s, temporary memory, bit-for-bit repeats), SCHED_LIMIT (240 s)
+groups   the paper's comparison's learner (sac, lfiw, remert, foda x 5 runs, metrics of the last update) as one
+         union program and grouped by auxiliary networks (bench --sections groups), GROUPS_LIMIT (150 s)
 resume   straight run against half + resume, pendulum FoDA (bit-identical final state expected)
 rho      cheetah-run, sac/lfiw/remert/remern/foda x 1 seed in one program, paper preset, 1 env,
          RHO_STEPS (20000): the timing.csv behind docs/scaling.md's rho_shared(5)
@@ -185,6 +187,10 @@ print(jax.devices(), jax.devices()[0].device_kind)"
     ;;
   sched)
     step sched "${SCHED_LIMIT:-240}" $py -m experiments.schedule_check --seeds 20 --repeats 5 --calls 2
+    ;;
+  groups)
+    lim=${GROUPS_LIMIT:-150}
+    bench groups "$lim" --sections groups --seed-counts 20 --budget groups=$((lim - 10)) --max-seconds $((lim - 5))
     ;;
   kernels)
     step kernels 120 $py -m experiments.kernel_count --methods sac,foda --out "$work/kernels/res"

@@ -30,7 +30,7 @@ echo "stub ran $#"
 """
 
 STAGES = ("train", "learner", "seeds", "sim", "e2e", "wide", "peer", "cmdbuf", "kernels", "profile", "prof20",
-          "xla20", "sched", "resume",
+          "xla20", "sched", "groups", "resume",
           "rho", "compare", "dmc20", "rate20", "rows80", "maze", "quick")
 
 
