@@ -240,7 +240,8 @@ def test_cli_runs_sac_and_foda_lr_in_one_program(tmp_path):
     assert {r["method"] for r in rows} == {"sac", "foda-lr"}
     last = [r for r in rows if int(r["env_steps"]) == 400]
     assert len(last) == 2 and all(np.isfinite(float(r["eval_return"])) for r in last)
-    for r in last:  # the factor's diagnostics are logged (for the sac run too: computed, not applied)
-        assert 0.0 <= float(r["lr_f_below1"]) <= 1.0 and np.isfinite(float(r["lr_f_t_corr"]))
     lr_run = [r for r in last if r["method"] == "foda-lr"][0]
+    assert 0.0 <= float(lr_run["lr_f_below1"]) <= 1.0 and np.isfinite(float(lr_run["lr_f_t_corr"]))
+    sac_run = [r for r in last if r["method"] == "sac"][0]  # its run group computes no log-ratio factor
+    assert np.isnan(float(sac_run["lr_f_below1"]))
     assert float(lr_run["lr_L_absmean"]) > 0  # refreshes after warm-up gave nonzero L
