@@ -50,6 +50,7 @@ from foda_jax.envs import wrapper
 from foda_jax.envs.base import EnvSpec
 from foda_jax.flags import HelpFormatter, task_name
 from foda_jax.runner import compile_cache
+from foda_jax.runner.groups import run_groups
 from foda_jax.runner.programs import Programs
 from foda_jax.runner.spec import stack_hypers
 
@@ -243,23 +244,22 @@ def prefilled_state(agent: Agent, key: jax.Array, hyper) -> train.TrainState:
 # ----------------------------------------------------------------------------- groups section
 
 COMPARISON = ("sac", "lfiw", "remert", "foda")  # the paper's comparison: the union program's methods
-NETWORKS = frozenset({"disc", "value", "errnet"})  # the auxiliary learners that are networks
 
 
-def comparison_groups(methods: Sequence[str], grouped: bool) -> List[Tuple[frozenset, Tuple[str, ...]]]:
-    """[(learners, methods)]: how the comparison's runs share programs.
-
-    Not ``grouped``: one group, the union of every method's learners (as
-    ``experiments.compare`` compiles it). ``grouped``: one group per set of
-    auxiliary networks, its learners the union over its methods (ReMERT's
-    bookkeeping rides with LFIW's discriminator): sac | lfiw, remert | foda.
-    """
-    if not grouped:
-        return [(frozenset().union(*(LEARNERS[m] for m in methods)), tuple(methods))]
-    by_nets: Dict[frozenset, List[str]] = {}
-    for m in methods:
-        by_nets.setdefault(LEARNERS[m] & NETWORKS, []).append(m)
-    return [(frozenset().union(*(LEARNERS[m] for m in ms)), tuple(ms)) for ms in by_nets.values()]
+def comparison_groups(runs_per_method: int, grouped: bool) -> List[Tuple[frozenset, List[str]]]:
+    """[(learners, its runs' methods)] in run order: the comparison's runs (``runs_per_method``
+    of each method) as one group with the union of the methods' learners (as ``experiments.compare``
+    compiles them without run groups), or (``grouped``) as :func:`foda_jax.runner.groups.run_groups`
+    splits them: sac | lfiw, remert | foda."""
+    runs = [m for m in COMPARISON for _ in range(runs_per_method)]
+    groups = run_groups(runs) if grouped else None
+    if groups is None:
+        return [(frozenset().union(*(LEARNERS[m] for m in COMPARISON)), runs)]
+    out, lo = [], 0
+    for learners, n in groups:
+        out.append((learners, runs[lo:lo + n]))
+        lo += n
+    return out
 
 
 def group_programs(agents: Sequence[Agent], n_updates: int):
@@ -293,17 +293,17 @@ def bench_groups(sz: Sizes, repeats: int, runs_per_method: int, grouped: bool) -
     """updates/s summed over the comparison's runs (sac, lfiw, remert, foda x ``runs_per_method``):
     the learner alone, 256x256-wide (``sz.hiddens[0]``), metrics of the last update, either as
     one union program or grouped by auxiliary networks (:func:`comparison_groups`)."""
-    groups = comparison_groups(COMPARISON, grouped)
+    groups = comparison_groups(runs_per_method, grouped)
     agents = [build(dataclasses.replace(learner_config(ms[-1], sz.hiddens[0], sz, sz.seed_buffer, "last"),
                                         learners=ls), synthetic_spec()) for ls, ms in groups]
     init, run = group_programs(agents, sz.seed_updates_per_call)
     key = jax.random.PRNGKey(0)
-    keys = [jax.random.split(jax.random.fold_in(key, g), runs_per_method * len(ms)) for g, (_, ms) in enumerate(groups)]
-    hypers = [stack_hypers([hyper_for(m) for m in ms for _ in range(runs_per_method)]) for _, ms in groups]
+    keys = [jax.random.split(jax.random.fold_in(key, g), len(ms)) for g, (_, ms) in enumerate(groups)]
+    hypers = [stack_hypers([hyper_for(m) for m in ms]) for _, ms in groups]
     states, first, times = measure(run, init(keys, hypers), repeats)
     del states
     runs = runs_per_method * len(COMPARISON)
-    settings = dict(groups=" | ".join(f"{','.join(ms)} x{runs_per_method * len(ms)} ({','.join(sorted(ls)) or '-'})"
+    settings = dict(groups=" | ".join(f"{','.join(dict.fromkeys(ms))} x{len(ms)} ({','.join(sorted(ls)) or '-'})"
                                       for ls, ms in groups),
                     hidden=_dims(sz.hiddens[0]), batch=sz.batch, buffer=sz.seed_buffer,
                     updates_per_call=sz.seed_updates_per_call, seeds=runs,

@@ -89,11 +89,11 @@ def test_quick_mode_writes_table_and_json(tmp_path, capsys):
 def test_comparison_groups_split_by_networks():
     """Grouped: sac alone, lfiw with remert (the same discriminator), foda; every group carries its
     methods' learners. Union: one group with all of them, as experiments.compare compiles it."""
-    assert bench.comparison_groups(bench.COMPARISON, grouped=False) == [
-        (frozenset({"disc", "value", "remert"}), ("sac", "lfiw", "remert", "foda"))]
-    assert bench.comparison_groups(bench.COMPARISON, grouped=True) == [
-        (frozenset(), ("sac",)), (frozenset({"disc", "remert"}), ("lfiw", "remert")),
-        (frozenset({"disc", "value"}), ("foda",))]
+    assert bench.comparison_groups(2, grouped=False) == [
+        (frozenset({"disc", "value", "remert"}), ["sac", "sac", "lfiw", "lfiw", "remert", "remert", "foda", "foda"])]
+    assert bench.comparison_groups(1, grouped=True) == [
+        (frozenset(), ["sac"]), (frozenset({"disc", "remert"}), ["lfiw", "remert"]),
+        (frozenset({"disc", "value"}), ["foda"])]
 
 
 def test_group_programs_match_separate_learners():
