@@ -26,8 +26,8 @@ def test_run_groups_split_consecutive_runs_by_networks():
 
 
 def _union_and_grouped():
-    cfg = tiny(method="foda", learners=frozenset({"disc", "value", "remert"}), warmup_steps=40,
-               chunk_steps=40, num_envs=2)
+    cfg = tiny(env="pointmass", method="foda", learners=frozenset({"disc", "value", "remert"}),
+               warmup_steps=40, chunk_steps=40, num_envs=2)  # pointmass: 100-step episodes
     agent = build(cfg)
     groups = rg.run_groups(METHODS)
     keys = jax.random.split(jax.random.PRNGKey(3), len(METHODS))
@@ -38,7 +38,7 @@ def _union_and_grouped():
         state = progs.init(keys, hypers)
         state0 = jax.device_get(state)
         state, _ = progs.chunk_of(20, "warmup")(state)
-        state, m = progs.chunk_of(20, "learning")(state)
+        state, m = progs.chunk_of(100, "learning")(state)  # episodes end: ReMERT's bookkeeping runs
         out.append((state0, jax.device_get(state), jax.device_get(m)))
     return out
 
@@ -54,9 +54,15 @@ def test_grouped_chunk_trains_each_run_as_the_union_program_does(union_and_group
     (_, union, mu), (init, grouped, mg) = union_and_grouped
     close = lambda a, b: jax.tree_util.tree_map(  # noqa: E731
         lambda x, y: np.testing.assert_allclose(x, y, rtol=2e-4, atol=2e-5), a, b)
-    for f in ("actor", "critic", "log_alpha", "replay", "env", "key", "step", "nonfinite"):
-        close(getattr(union, f), getattr(grouped, f))
     take = lambda t, i: jax.tree_util.tree_map(lambda x: x[i], t)  # noqa: E731
+    for f in ("actor", "critic", "log_alpha", "env", "key", "step", "nonfinite"):
+        close(getattr(union, f), getattr(grouped, f))
+    close(union.replay.replace(ep_len=None), grouped.replay.replace(ep_len=None))
+    # episode lengths (ReMERT's h) are recorded for the runs whose group has ReMERT: lfiw's and remert's
+    ended = union.replay.ep_len >= 0
+    assert ended[0].any() and ended[3].any()
+    np.testing.assert_array_equal(union.replay.ep_len[1:3], grouped.replay.ep_len[1:3])
+    assert (grouped.replay.ep_len[[0, 3]] == -1).all()
     close(take(union.disc, slice(1, 4)), take(grouped.disc, slice(1, 4)))  # lfiw, remert, foda
     close(take(union.value, 3), take(grouped.value, 3))  # foda
     # a learner a run does not use is not trained: sac's discriminator, the value net of all but foda

@@ -15,7 +15,9 @@ runs' slice with the learners it does not train set to None
 (:func:`to_group`), restored unchanged after the chunk (:func:`from_group`).
 Each run's weights, losses and updates are those of the union program (a
 switched-off factor is exactly 1 there); a learner a run does not use stays
-at its initial parameters, and its metrics are NaN for that run.
+at its initial parameters, and its metrics are NaN for that run. Likewise
+the buffer records episode lengths (ReMERT's h) only for the runs whose
+group has ReMERT.
 """
 from __future__ import annotations
 
