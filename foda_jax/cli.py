@@ -29,6 +29,7 @@ from foda_jax.agent import build, resolve_config
 from foda_jax.config import RESUMABLE_FIELDS, Config, ConfigError, changed_fields, check_limits
 from foda_jax.runner import compile_cache, failures, lock, preempt, repair, sharding
 from foda_jax.runner.logs import NonFiniteError
+from foda_jax.runner.groups import groups_of
 from foda_jax.runner.memory import check_memory
 
 EXIT_OK, EXIT_BAD_INPUT, EXIT_NONFINITE, EXIT_INTERRUPTED = 0, 2, 3, 130
@@ -135,7 +136,8 @@ def _plan_fresh(args, like: Optional[Config] = None, existing_ok: bool = False) 
     if not existing_ok:
         _refuse_existing(run_dir)
     agent = build(cfg)  # builds the env: once per run
-    check_memory(cfg, len(host) // len(devs), agent.spec)
+    grouped = len(devs) == 1 and groups_of(agent.cfg, every_run.labels[host.start:host.stop]) is not None
+    check_memory(cfg, len(host) // len(devs), agent.spec, grouped=grouped)
     options = {"eval_every": flags.eval_every(args, cfg), "checkpoint_every": flags.checkpoint_every(args, cfg),
                "keep": args.keep, "keep_policies": args.keep_policies}
     return {"cfg": cfg, "methods": methods, "run_spec": sharding.host_spec(every_run, host), "devices": devs,

@@ -40,6 +40,7 @@ from foda_jax.agent import build
 from foda_jax.config import Config, ConfigError
 from foda_jax.runner import checkpoint, compile_cache, logs, sharding
 from foda_jax.runner.logs import NonFiniteError
+from foda_jax.runner.groups import groups_of
 from foda_jax.runner.memory import check_memory
 from foda_jax.runner.spec import variant_name
 
@@ -266,8 +267,9 @@ def run_task(args, task: str, methods, sweep_eta0: bool, deadline: Optional[floa
     if restored is None:
         _clear_logs(task_dir)
         state, agent = None, build(cfg)  # builds the env: once per task
-        check_memory(cfg, run_spec.num_runs // len(sharding.resolve_devices(args.devices, run_spec.num_runs)),
-                     agent.spec)
+        devices = len(sharding.resolve_devices(args.devices, run_spec.num_runs))
+        check_memory(cfg, run_spec.num_runs // devices, agent.spec,
+                     grouped=devices == 1 and groups_of(agent.cfg, run_spec.labels) is not None)
     else:
         state, agent = restored.state, restored.agent._replace(cfg=cfg)
     ckpt = open_checkpoints(task_dir, run_spec, every, args.keep, eval_every)
@@ -402,7 +404,6 @@ class TimedProgram:
     """The compiled chunk of ``methods`` x seeds on ``task``, past warm-up, ready to time."""
 
     def __init__(self, args, task: str, methods):
-        from foda_jax.runner.groups import run_groups
         from foda_jax.runner.programs import Programs
 
         cfg = dataclasses.replace(task_config(args, task, methods), warmup_steps=0)
@@ -411,7 +412,7 @@ class TimedProgram:
         chunk_iters = logs.chunk_iters(cfg)
         self.updates = chunk_iters * cfg.updates_per_iter  # per run and chunk
         agent = build(cfg)
-        groups = run_groups([lab["method"] for lab in run_spec.labels]) if agent.cfg.group_runs else None
+        groups = groups_of(agent.cfg, run_spec.labels)
         self.grouped = groups is not None
         progs = Programs(agent, chunk_iters, cfg.eval_episodes, groups=groups)
         self.chunk = progs.chunk

@@ -270,3 +270,24 @@ def test_resume_check_tool(tmp_path):
     d = resume_check.leaf_diffs(st, bumped)
     assert not d[".critic.params"]["identical"] and abs(d[".critic.params"]["max_abs"] - 1e-3) < 1e-4
     assert d[".actor.params"]["identical"] and d[".actor.params"]["max_abs"] == 0
+
+
+def test_memory_estimate_counts_the_run_groups_copy_on_a_gpu(monkeypatch):
+    """On a GPU the buffers count once, twice with run groups (a chunk holds the groups' slices
+    beside the state); on the CPU twice either way (the state and a save's host copy)."""
+    import jax
+
+    from foda_jax.config import Config, ConfigError
+    from foda_jax.envs.base import EnvSpec
+    from foda_jax.runner import memory
+
+    spec = EnvSpec("small", 10, 1, 10, reset=None, step=None)
+    cfg = Config(buffer_size=1000, fast_size=10)
+    cpu = memory.check_memory(cfg, 2, spec)
+    assert memory.check_memory(cfg, 2, spec, grouped=True) == cpu
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    have = cpu * 3 // 4  # room for the buffers once, not twice
+    monkeypatch.setattr(memory, "available", lambda on_cpu: (have, "the GPU"))
+    assert memory.check_memory(cfg, 2, spec) == cpu // 2
+    with pytest.raises(ConfigError, match=r"x 2 \(the state and its run groups' copy\)"):
+        memory.check_memory(cfg, 2, spec, grouped=True)

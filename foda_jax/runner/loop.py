@@ -25,7 +25,7 @@ from foda_jax.runner import logs, sharding
 from foda_jax.runner.logs import Logger, NonFiniteError, SteadyRate
 from foda_jax.runner.memory import check_memory
 from foda_jax.runner.policy_export import Exporter
-from foda_jax.runner.groups import run_groups
+from foda_jax.runner.groups import groups_of
 from foda_jax.runner.programs import Programs
 from foda_jax.runner.spec import RunSpec
 
@@ -105,13 +105,11 @@ def run(run_spec: RunSpec, run_dir: str, eval_every: int = 5_000, progress: bool
     """
     cfg = run_spec.cfg
     mesh = sharding.run_mesh(sharding.resolve_devices(devices, run_spec.num_runs))
-    if agent is None:
-        agent = build(cfg)
-        if state is None:
-            check_memory(cfg, run_spec.num_runs // mesh.devices.size, agent.spec)
-    groups = None  # run groups (Config.group_runs) on one device only
-    if agent.cfg.group_runs and mesh.devices.size == 1:
-        groups = run_groups([lab["method"] for lab in run_spec.labels])
+    fresh = agent is None
+    agent = build(cfg) if fresh else agent
+    groups = groups_of(agent.cfg, run_spec.labels) if mesh.devices.size == 1 else None
+    if fresh and state is None:
+        check_memory(cfg, run_spec.num_runs // mesh.devices.size, agent.spec, grouped=groups is not None)
     progs = Programs(agent, logs.chunk_iters(cfg), cfg.eval_episodes, mesh, groups)
     os.makedirs(run_dir, exist_ok=True)
     total = logs.iters_total(cfg)

@@ -21,22 +21,24 @@ CGROUP_FILES = ("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory/memory.limit
 CGROUP_USED = ("/sys/fs/cgroup/memory.current", "/sys/fs/cgroup/memory/memory.usage_in_bytes")
 
 
-def check_memory(cfg: Config, num_runs: int, env_spec: EnvSpec) -> int:
+def check_memory(cfg: Config, num_runs: int, env_spec: EnvSpec, grouped: bool = False) -> int:
     """The bytes ``num_runs`` replay buffers need on one device; ConfigError if they cannot fit.
 
     ``replay.nbytes`` of one run's buffer (``cfg.buffer_size`` transitions of
-    ``env_spec``) times ``num_runs`` (times 2 on the CPU: the state and a
-    save's host copy), against :func:`available`.
+    ``env_spec``) times ``num_runs``, times 2 on the CPU (the state and a
+    save's host copy) or with run groups (``grouped``: a chunk holds the
+    groups' slices of the state beside it), against :func:`available`.
     """
     import jax
 
     per_run = replay.nbytes(example_transition(env_spec), cfg.buffer_size, "logratio" in cfg.active_learners)
     cpu = jax.default_backend() == "cpu"
-    need = per_run * num_runs * (2 if cpu else 1)
+    need = per_run * num_runs * (2 if cpu or grouped else 1)
     have, where = available(cpu)
     if have is not None and need > have:
         hb = runinfo.human_bytes
-        twice = " x 2 (the state and a checkpoint's host copy)" if cpu else ""
+        twice = (" x 2 (the state and a checkpoint's host copy)" if cpu else
+                 " x 2 (the state and its run groups' copy)" if grouped else "")
         raise ConfigError(f"replay buffers need {hb(need)} ({num_runs} run(s) x {cfg.buffer_size} slots x "
                           f"{per_run // cfg.buffer_size} B{twice}) but {where} has {hb(have)}; "
                           f"lower --buffer-size or the number of runs")
