@@ -18,7 +18,12 @@ buffer of random transitions) it times, ``--iters`` iterations per call:
   chunk of one run (env step, insert, 16 updates) without and through the
   run vmap (``bench.vmapped_chunk``);
 * ``ours env`` and ``brax env``: 16 envs stepped with zero actions, our
-  wrapper's ``batch_step`` and Brax's training-wrapped ``env.step``.
+  wrapper's ``batch_step`` and Brax's training-wrapped ``env.step``;
+* ``gemms alone``: one SAC update's 16 hidden-layer matmuls (256 rows,
+  256x256; the forward, weight-gradient and input-gradient forms, in the
+  update's dependency pattern) with only the adds that consume them
+  (:func:`gemm_floor`): the rate no implementation of the update in XLA
+  reaches on this machine, the floor under both learners.
 
 The pieces are called in turn, every other round in reverse order (so no
 piece always follows the same one). Prints the median and range of each
@@ -133,6 +138,47 @@ def env_steppers(iters: int, spec):
             (jax.jit(theirs), jax.jit(env.reset)(jax.random.split(jax.random.PRNGKey(0), n))))
 
 
+def gemm_update(w, rows):
+    """One SAC update's 16 hidden-layer matmuls: weights ``w`` -> (new weights, None).
+
+    ``rows`` = (h, h_next): the update's [B, H] hidden activations of (s, a) and of s' (the
+    sampled batch after the first layer); ``w["q"]``, ``w["qt"]`` [2, H, H] are the critics'
+    and their targets' hidden layers, ``w["pi"]`` [H, H] the actor's, ``w["b"]`` [H] stands in
+    for the first layers' parameters. Critic side: the actor on s' (1), the two target critics
+    on it (2), the two critics on (s, a) (2), each critic's weight and input gradients (4).
+    Actor side: the actor on s (1), both critics on its action (2) and their input gradients
+    (2), the actor's weight and input gradients (2). The adds, the Polyak step and the row
+    sums that consume the input gradients stand in for the losses' elementwise work.
+    """
+    h, hn = rows
+    a_next = hn @ w["pi"]
+    dz = [h @ w["q"][i] - a_next @ w["qt"][i] for i in range(2)]  # critic fwd minus target fwd
+    dw_q = jnp.stack([h.T @ dz[i] for i in range(2)])
+    dh = dz[0] @ w["q"][0].T + dz[1] @ w["q"][1].T
+    p = h @ w["pi"]
+    z = (p @ w["q"][0]) @ w["q"][0].T + (p @ w["q"][1]) @ w["q"][1].T  # the actor loss through each critic
+    dw_pi, dp = h.T @ z, z @ w["pi"].T
+    lr = 1e-6
+    q = w["q"] - lr * dw_q
+    return dict(q=q, qt=0.995 * w["qt"] + 0.005 * q, pi=w["pi"] - lr * dw_pi,
+                b=w["b"] - lr * (dh.sum(0) + dp.sum(0))), None
+
+
+def gemm_floor(iters: int, hidden: int = 256, rows: int = cpu_peer.BATCH):
+    """(jitted run(w) -> w, w): ``iters`` iterations of 16 x :func:`gemm_update` on fixed random
+    rows (the learners' 16 sampled batches, without the gather)."""
+    ks = jax.random.split(jax.random.PRNGKey(3), 5)
+    scale = hidden ** -0.5
+    w = dict(q=jax.random.normal(ks[0], (2, hidden, hidden)) * scale,
+             qt=jax.random.normal(ks[1], (2, hidden, hidden)) * scale,
+             pi=jax.random.normal(ks[2], (hidden, hidden)) * scale, b=jnp.zeros((hidden,)))
+    batches = tuple(jax.random.normal(k, (UPDATES, rows, hidden)) for k in ks[3:])
+
+    def iteration(w, _):
+        return jax.lax.scan(gemm_update, w, batches)[0], None
+    return jax.jit(lambda w: jax.lax.scan(iteration, w, None, length=iters)[0]), w
+
+
 def main(argv=None) -> int:
     """Time every piece, interleaved; print rates and ratios to Brax's learner."""
     p = argparse.ArgumentParser(prog="python -m experiments.cpu_pieces", description=__doc__.split("\n")[0])
@@ -151,7 +197,7 @@ def main(argv=None) -> int:
               "brax learner again": brax_learner(args.iters),  # a control: Brax's against itself
               "ours chunk": (first(chunk), cstate), "ours chunk run-vmap": (first(vchunk), vstate)}
     (oe, os_), (be, bs) = env_steppers(args.iters, spec)
-    pieces.update({"ours env": (oe, os_), "brax env": (be, bs)})
+    pieces.update({"ours env": (oe, os_), "brax env": (be, bs), "gemms alone": gemm_floor(args.iters)})
     state = {k: jax.block_until_ready(f(s)) for k, (f, s) in pieces.items()}  # compiles
     times = {k: [] for k in pieces}
     for r in range(args.rounds):

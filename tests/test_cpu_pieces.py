@@ -37,3 +37,14 @@ def test_brax_step_fits_a_fixed_batch():
     run = jax.jit(lambda c: jax.lax.scan(lambda c, _: sgd(c, rows), c, None, length=300)[0])
     after = run(carry)
     assert loss(after[0]) < 0.8 * loss(carry[0])
+
+
+def test_gemm_floor_is_sixteen_matmuls_per_update_and_stays_finite():
+    run, w = cpu_pieces.gemm_floor(3, hidden=16, rows=8)
+    rows = (jnp.ones((8, 16)), jnp.ones((8, 16)))
+    hlo = jax.jit(lambda w: cpu_pieces.gemm_update(w, rows)[0]).lower(w).as_text()
+    assert hlo.count("dot_general") == 16
+    out = run(w)
+    for name in ("q", "qt", "pi", "b"):
+        assert np.all(np.isfinite(np.asarray(out[name]))), name
+        assert not np.allclose(np.asarray(out[name]), np.asarray(w[name])), name  # every weight moves
