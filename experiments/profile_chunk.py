@@ -13,8 +13,10 @@ run vmap), runs it twice untimed, then traces ``--calls`` calls with
 by name, per device/host thread, and writes the top kernels, their counts
 per chunk iteration and their share of the traced time to
 ``OUT/profile.md`` and ``OUT/profile.json`` (Python-frame events left
-out), with the busiest device thread's time summed by kernel kind
-(:func:`kernel_kind`: matmul, reduction, elementwise fusion, ...).
+out), with the device threads' time summed by kernel kind
+(:func:`kernel_kind`: matmul, reduction, elementwise fusion, ...) over
+every GPU stream (concurrent command buffers spread one update over many)
+and how much of it overlaps (:func:`by_kind`).
 
 ``--learner-runs N`` profiles the learner alone instead: ``experiments.bench``'s
 ``seeds`` row (``--updates`` learn steps per call over a pre-filled buffer,
@@ -237,33 +239,53 @@ def kernel_kind(name: str) -> str:
     return next((k for k, subs in KINDS if any(x in low for x in subs)), "other")
 
 
+def _active_us(events: Sequence[Dict[str, Any]]) -> float:
+    """Microseconds during which at least one of ``events`` (with ``ts`` and ``dur_us``) runs."""
+    total, end = 0.0, float("-inf")
+    for e in sorted(events, key=lambda e: e["ts"]):
+        lo, hi = max(e["ts"], end), e["ts"] + e["dur_us"]
+        if hi > lo:
+            total += hi - lo
+        end = max(end, hi)
+    return total
+
+
 def by_kind(events: Sequence[Dict[str, Any]], calls: int, iters: int, top: int = 25) -> Dict[str, Any]:
-    """The busiest device thread's (else the busiest thread's) events summed by :func:`kernel_kind`
-    (per kind: count per iteration, time per iteration in us, share of the thread), and its
-    ``top`` kernels by time (per kernel also its kind and mean duration)."""
+    """The device threads' events (on a GPU every stream, since concurrent command buffers spread
+    one update over many; with no device thread the busiest thread's) summed by
+    :func:`kernel_kind`: per kind its count and time per iteration (us) and share of the summed
+    time; the ``top`` kernels by time (per kernel also its kind and mean duration); and
+    ``active_us_per_iter``, the time per iteration during which at least one of them runs, with
+    ``overlap`` = summed / active (1: one after another; both None on a host thread, whose
+    events nest)."""
     busy = collections.Counter()
     for e in events:
         busy[e["where"]] += e["dur_us"]
     if not busy:
         return {}
     dev = [w for w in busy if "device" in w.lower() or "gpu" in w.lower()]
-    thread = max(dev or list(busy), key=busy.__getitem__)
+    on_device = bool(dev)  # else a host thread, whose events nest: no overlap to measure
+    dev = dev or [max(busy, key=busy.__getitem__)]
+    mine = [e for e in events if e["where"] in set(dev)]
+    total = sum(busy[w] for w in dev)
     kinds, kernels = collections.defaultdict(lambda: [0, 0.0]), collections.defaultdict(lambda: [0, 0.0])
     launch: Dict[str, str] = {}
-    for e in events:
-        if e["where"] == thread:
-            for acc in (kinds[kernel_kind(e["name"])], kernels[e["name"]]):
-                acc[0] += 1
-                acc[1] += e["dur_us"]
-            launch.setdefault(e["name"], e.get("launch", ""))
+    for e in mine:
+        for acc in (kinds[kernel_kind(e["name"])], kernels[e["name"]]):
+            acc[0] += 1
+            acc[1] += e["dur_us"]
+        launch.setdefault(e["name"], e.get("launch", ""))
     n = calls * iters
-    rows = [dict(kind=k, per_iter=c / n, us_per_iter=d / n, share=d / busy[thread]) for k, (c, d) in kinds.items()]
+    rows = [dict(kind=k, per_iter=c / n, us_per_iter=d / n, share=d / total) for k, (c, d) in kinds.items()]
     rows.sort(key=lambda r: -r["us_per_iter"])
     kern = [dict(name=k, kind=kernel_kind(k), per_iter=c / n, us_per_iter=d / n, us_each=d / c, launch=launch[k])
             for k, (c, d) in kernels.items()]
     kern.sort(key=lambda r: -r["us_per_iter"])
-    return dict(thread=thread, us_per_iter=busy[thread] / n, kernels_per_iter=sum(r["per_iter"] for r in rows),
-                rows=rows, kernels=kern[:top])
+    active = _active_us(mine) if on_device else None
+    return dict(thread=dev[0] if len(dev) == 1 else f"{len(dev)} device threads", threads=len(dev),
+                us_per_iter=total / n, active_us_per_iter=None if active is None else active / n,
+                overlap=total / active if active else None,
+                kernels_per_iter=sum(r["per_iter"] for r in rows), rows=rows, kernels=kern[:top])
 
 
 def summarise(events: Sequence[Dict[str, Any]], calls: int, iters: int, top: int) -> Dict[str, Any]:
@@ -306,8 +328,10 @@ def write_report(out: str, meta: Dict[str, Any], summary: Dict[str, Any]) -> str
               f"{100 * r['share']:.1f}% |" for r in summary["top"]]
     k = summary.get("kinds") or {}
     if k:
-        lines += ["", f"By kind, on `{k['thread']}` ({k['us_per_iter']:,.1f} us busy and {k['kernels_per_iter']:,.1f} "
-                  f"events per iteration):", "", "| kind | kernels per iteration | us per iteration | share |",
+        overlap = "" if k.get("overlap") is None else (
+            f"; at least one running {k['active_us_per_iter']:,.1f} us per iteration, {k['overlap']:.2f}x overlap")
+        lines += ["", f"By kind, on `{k['thread']}` ({k['us_per_iter']:,.1f} us of events and {k['kernels_per_iter']:,.1f} "
+                  f"events per iteration{overlap}):", "", "| kind | kernels per iteration | us per iteration | share |",
                   "|---|---|---|---|"]
         lines += [f"| {r['kind']} | {r['per_iter']:.1f} | {r['us_per_iter']:.1f} | {100 * r['share']:.1f}% |"
                   for r in k["rows"]]

@@ -317,10 +317,30 @@ def test_kernel_kinds_from_names():
     assert k["rows"] == [dict(kind="matmul", per_iter=0.5, us_per_iter=4.5, share=0.6),
                          dict(kind="elementwise fusion", per_iter=1.0, us_per_iter=3.0, share=0.4)]
     assert k["us_per_iter"] == 7.5 and k["kernels_per_iter"] == 1.5
+    assert k["active_us_per_iter"] == 7.5 and k["overlap"] == 1.0 and k["threads"] == 1
+    host = by_kind([dict(ev[3], name="thunk", ts=0.0), dict(ev[3], name="inner", dur_us=20.0, ts=5.0)], calls=1, iters=1)
+    assert host["thread"] == "/host:CPU / python" and host["us_per_iter"] == 70.0  # nested events summed
+    assert host["overlap"] is None and host["active_us_per_iter"] is None
     assert [(r["name"], r["us_each"]) for r in k["kernels"]] == [
         ("cutlass_gemm", 9.0), ("loop_add_fusion", 3.0), ("loop_mul_fusion", 3.0)]
     assert profile_chunk._launch(k["kernels"][0]["launch"]) == "grid 640, block 64, occupancy 6.25%"
     assert profile_chunk._launch(k["kernels"][1]["launch"]) == ""
+
+
+def test_kinds_are_summed_over_every_device_stream_and_their_overlap_measured():
+    """Two GPU streams (concurrent command buffers): kinds summed over both; a 4 us matmul on one
+    stream under a 6 us fusion on the other, then a 2 us fusion alone: 12 us of kernels, 8 active."""
+    from experiments.profile_chunk import by_kind
+
+    s1, s2 = "/device:GPU:0 / Stream #1", "/device:GPU:0 / Stream #2"
+    ev = [dict(name="loop_add_fusion", dur_us=6.0, where=s1, ts=0.0), dict(name="gemm_fusion_dot", dur_us=4.0, where=s2, ts=1.0),
+          dict(name="loop_add_fusion", dur_us=2.0, where=s2, ts=10.0),
+          dict(name="ExecuteProgram", dur_us=50.0, where="/host:CPU / python", ts=0.0)]
+    k = by_kind(ev, calls=1, iters=1)
+    assert k["thread"] == "2 device threads" and k["threads"] == 2
+    assert k["us_per_iter"] == 12.0 and k["active_us_per_iter"] == 8.0 and k["overlap"] == 1.5
+    assert {r["kind"]: r["us_per_iter"] for r in k["rows"]} == {"elementwise fusion": 8.0, "matmul": 4.0}
+    assert k["kernels_per_iter"] == 3.0
 
 
 def test_profile_gaps_are_summed_by_the_work_that_ends_them():
