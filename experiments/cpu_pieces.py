@@ -22,8 +22,8 @@ buffer of random transitions) it times, ``--iters`` iterations per call:
 * ``gemms alone``: one SAC update's 16 hidden-layer matmuls (256 rows,
   256x256; the forward, weight-gradient and input-gradient forms, in the
   update's dependency pattern) with only the adds that consume them
-  (:func:`gemm_floor`): the rate no implementation of the update in XLA
-  reaches on this machine, the floor under both learners.
+  (:func:`gemm_floor`): a ceiling for both learners, which do these
+  matmuls and more.
 
 The pieces are called in turn, every other round in reverse order (so no
 piece always follows the same one). Prints the median and range of each
