@@ -42,7 +42,7 @@ from foda_jax.runner import checkpoint, compile_cache, logs, sharding
 from foda_jax.runner.logs import NonFiniteError
 from foda_jax.runner.groups import groups_of
 from foda_jax.runner.memory import check_memory
-from foda_jax.runner.spec import variant_name
+from foda_jax.runner.spec import method_eta0s, variant_name
 
 EXIT_PAUSED = 75  # stopped by --max-minutes after saving; rerun with --resume
 
@@ -333,7 +333,7 @@ def write_manifest(args, tasks, methods, sweep_eta0: bool) -> None:
         with open(path) as f:
             old = json.load(f)
     eta0s = flags.eta0s_of(args)
-    variants = [variant_name(m, e, sweep_eta0) for m in methods for e in (eta0s if m == "foda" else eta0s[:1])]
+    variants = [variant_name(m, e, sweep_eta0) for m in methods for e in method_eta0s(m, eta0s, args.foda_norm)]
     metaworld = any(flags.is_host_task(t) for t in tasks)
     man = {"suite": args.suite, "tasks": list(dict.fromkeys(old.get("tasks", []) + tasks)),
            "variants": list(dict.fromkeys(old.get("variants", []) + variants)),

@@ -9,8 +9,10 @@ A method is a point in ``Hyper``: the critic weight is
     w = omega^{omega_on} * f_foda(inv_eta0) * f_lr^{lr_on} * tau^{remert_on} * e^{remern_on}
 
 with ``inv_eta0 = 1/eta0`` (0 switches FoDA off, i.e. eta0 = inf) and
-``f_lr = max(0, 1 + L)`` foda-lr's prefix log-ratio factor. Methods
-that differ only in these coefficients share one program (``experiments``).
+``f_lr = max(0, 1 + L)`` foda-lr's prefix log-ratio factor. FoDA's
+``Delta = delta_c * C_t + delta_v * ((1 - term) V(s') - V(s0))``: both 1 for
+foda; foda-c (delta_v = 0) and foda-v (delta_c = 0) are its two ablations.
+Methods that differ only in these coefficients share one program (``experiments``).
 """
 from __future__ import annotations
 
@@ -20,7 +22,9 @@ from typing import Tuple
 import jax.numpy as jnp
 from flax import struct
 
-METHODS = ("sac", "lfiw", "foda", "foda-lr", "remert", "remern", "per")
+METHODS = ("sac", "lfiw", "foda", "foda-c", "foda-v", "foda-lr", "remert", "remern", "per")
+# FoDA and its two ablations of Delta: the methods whose weight uses eta0
+FODA_METHODS = ("foda", "foda-c", "foda-v")
 FODA_NORMS = ("paper", "code")
 MATMUL_DTYPES = ("float32", "bfloat16")
 TRAIN_METRICS = ("mean", "last")  # Config.train_metrics
@@ -29,6 +33,8 @@ LEARNERS = {
     "sac": frozenset(),
     "lfiw": frozenset({"disc"}),
     "foda": frozenset({"disc", "value"}),
+    "foda-c": frozenset({"disc", "value"}),  # the value net trains, unused by Delta: the same program as foda
+    "foda-v": frozenset({"disc", "value"}),
     "foda-lr": frozenset({"disc", "logratio"}),  # logratio: the buffer's L and the actor snapshot
     "remert": frozenset({"disc", "remert"}),
     "remern": frozenset({"disc", "errnet"}),
@@ -188,6 +194,8 @@ class Hyper:
 
     omega_on: jnp.ndarray = 0.0  # 1: multiply w by the LFIW omega
     inv_eta0: jnp.ndarray = 0.0  # 1/eta0 of FoDA; 0: FoDA off (eta0 = inf)
+    delta_c: jnp.ndarray = 1.0  # coefficient of C_t in Delta (0: foda-v)
+    delta_v: jnp.ndarray = 1.0  # coefficient of (1 - term) V(s') - V(s0) in Delta (0: foda-c)
     lfiw_temp: jnp.ndarray = 5.0  # LFIW temperature T
     remert_on: jnp.ndarray = 0.0
     remert_k: jnp.ndarray = 3.0
@@ -211,13 +219,15 @@ def hyper_for(method: str, eta0: float | None = None, lfiw_temp: float = 5.0,
     if method not in METHODS:
         raise ConfigError(f"unknown method {method!r}; valid: {', '.join(METHODS)}")
     eta0 = default_eta0(foda_norm) if eta0 is None else eta0
-    if method == "foda" and not eta0 > 0:
+    if method in FODA_METHODS and not eta0 > 0:
         raise ConfigError(f"eta0 must be positive, got {eta0}")
     if not lfiw_temp > 0:
         raise ConfigError(f"lfiw temperature T must be positive, got {lfiw_temp}")
     h = Hyper(
-        omega_on=float(method in ("lfiw", "foda", "foda-lr", "remert", "remern")),
-        inv_eta0=(1.0 / eta0) if method == "foda" else 0.0,
+        omega_on=float(method in ("lfiw", "foda", "foda-c", "foda-v", "foda-lr", "remert", "remern")),
+        inv_eta0=(1.0 / eta0) if method in FODA_METHODS else 0.0,
+        delta_c=float(method != "foda-v"),
+        delta_v=float(method != "foda-c"),
         lfiw_temp=float(lfiw_temp),
         remert_on=float(method == "remert"),
         remern_on=float(method == "remern"),

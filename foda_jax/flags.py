@@ -256,9 +256,12 @@ def config_from_args(args, env: str, methods: Sequence[str], default_steps: Opti
 
 
 def grid(args, cfg: Config, methods: Sequence[str], variants: bool = False, sweep_eta0: bool = False) -> RunSpec:
-    """The RunSpec of methods x eta0 x T x seeds (eta0 varies only foda); seed s -> PRNGKey(s)."""
+    """The RunSpec of methods x eta0 x T x seeds (eta0 varies only foda; the ablations foda-c and foda-v
+    take ``cfg.foda_norm``'s default eta0 in a sweep, :func:`foda_jax.runner.spec.method_eta0s`);
+    seed s -> PRNGKey(s)."""
     seeds = range(args.seed, args.seed + args.num_seeds)
-    return run_spec(cfg, labels(methods, eta0s_of(args), args.lfiw_temp, seeds, variants, sweep_eta0))
+    return run_spec(cfg, labels(methods, eta0s_of(args), args.lfiw_temp, seeds, variants, sweep_eta0,
+                                foda_norm=cfg.foda_norm))
 
 
 def eval_every(args, cfg: Config) -> int:

@@ -7,6 +7,8 @@ selected by the traced coefficients of :class:`foda_jax.config.Hyper`:
     sac    w = 1
     lfiw   w = omega
     foda   w = omega * f,   f = max(0, 1 + eta * Delta)   (or the code's form)
+    foda-c w = omega * f with Delta = C_t alone (ablation)
+    foda-v w = omega * f with Delta = (1 - term) V(s') - V(s0) alone (ablation)
     foda-lr w = omega * f_lr, f_lr = max(0, 1 + L), L the prefix log-ratio
     remert w = omega * tau_temporal
     remern w = omega * e_err
@@ -50,13 +52,22 @@ def discriminator_loss(fast_logits: Array, slow_logits: Array):
 
 
 # --- FoDA ------------------------------------------------------------------
-def foda_delta(ret: Array, terminated: Array, v_next: Array, v_s0: Array) -> Array:
-    """Delta_i = C_i + (1 - term_i) V(s'_i) - V(s0_i) (paper, Algorithm 1), [N].
+def foda_delta(ret: Array, terminated: Array, v_next: Array, v_s0: Array,
+               c: Array = 1.0, v: Array = 1.0) -> Array:
+    """Delta_i = c C_i + v ((1 - term_i) V(s'_i) - V(s0_i)), [N].
 
-    This is the telescoped sum of advantages r_j + V(s_{j+1}) - V(s_j) along
-    the episode up to t; a true terminal drops V(s').
+    ret [N] is C_i, the return so far of the episode up to t; terminated [N]
+    (bool) marks true terminals, which drop V(s'); v_next, v_s0 [N] are
+    V(s'_i) and V(s0_i). With c = v = 1 this is the paper's Delta
+    (Algorithm 1): the telescoped sum of advantages r_j + V(s_{j+1}) - V(s_j)
+    along the episode up to t. The scalar coefficients c (of C_t) and v (of
+    the value part) select the ablations: v = 0 is foda-c, c = 0 foda-v.
+
+    Written as ``c*C + v*(1-term)*V(s') - v*V(s0)``, evaluated left to right, so
+    that with c = v = 1 every product is exact and the result is bit-for-bit
+    ``C + (1-term)*V(s') - V(s0)``.
     """
-    return ret + (1.0 - terminated.astype(jnp.float32)) * v_next - v_s0
+    return c * ret + v * (1.0 - terminated.astype(jnp.float32)) * v_next - v * v_s0
 
 
 def foda_factor_paper(delta: Array, inv_eta0: Array):

@@ -171,6 +171,39 @@ def test_sensitivity_grid():
     assert cfg.active_learners == frozenset({"disc", "value"})
 
 
+@pytest.mark.parametrize("norm, default", [("paper", 10.0), ("code", 7.5)])
+def test_ablations_take_the_default_eta0_in_a_sweep(tmp_path, norm, default):
+    """--method=foda,foda-c,foda-v --eta0=5,15: foda at 5 and 15, the ablations at the norm's default
+    eta0, one program; their CSV stems and the manifest's variants follow."""
+    args = compare.parser().parse_args(["--tasks=pendulum", "--method=foda,foda-c,foda-v,sac", "--eta0=5,15",
+                                        "--num-seeds=1", "--steps=100", "--hidden=8", f"--foda-norm={norm}",
+                                        f"--run-dir={tmp_path}"])
+    tasks, methods, sweep = compare.resolve(args)
+    cfg = compare.task_config(args, tasks[0], methods)
+    spec = flags.grid(args, cfg, methods, variants=True, sweep_eta0=sweep)
+    assert [(lab["method"], lab["eta0"]) for lab in spec.labels] == [
+        ("foda", 5.0), ("foda", 15.0), ("foda-c", default), ("foda-v", default), ("sac", 5.0)]
+    assert [compare.run_stem(lab) for lab in spec.labels] == [
+        "foda_eta0-5_seed0", "foda_eta0-15_seed0", "foda-c_seed0", "foda-v_seed0", "sac_seed0"]
+    np.testing.assert_allclose(spec.hypers.inv_eta0, [1 / 5, 1 / 15, 1 / default, 1 / default, 0.0], rtol=1e-6)
+    np.testing.assert_array_equal(spec.hypers.delta_c, [1, 1, 1, 0, 1])
+    np.testing.assert_array_equal(spec.hypers.delta_v, [1, 1, 0, 1, 1])
+    assert cfg.active_learners == frozenset({"disc", "value"})
+    compare.write_manifest(args, tasks, methods, sweep)
+    with open(os.path.join(str(tmp_path), "manifest.json")) as f:
+        assert json.load(f)["variants"] == ["foda eta0=5", "foda eta0=15", "foda-c", "foda-v", "sac"]
+
+
+def test_one_eta0_is_every_methods():
+    """With one --eta0 value the ablations take it too (and the names carry no eta0)."""
+    from foda_jax.runner import spec
+
+    labs = spec.labels(["foda", "foda-c", "foda-v"], [5.0], [5.0], [0], variants=True)
+    assert [(lab["eta0"], lab["variant"]) for lab in labs] == [(5.0, "foda"), (5.0, "foda-c"), (5.0, "foda-v")]
+    labs = spec.labels(["foda", "foda-c", "foda-v"], [5.0, 15.0], [5.0], [0], foda_norm="code")
+    assert [lab["eta0"] for lab in labs] == [5.0, 15.0, 7.5, 7.5]
+
+
 def test_plot_merges_results_dirs(shared, alone, tmp_path):
     """plot OUT DIR1 DIR2 draws the runs of several results dirs (first copy of a run wins)."""
     out = str(tmp_path)

@@ -65,6 +65,50 @@ def test_eta0_infinity_gives_exactly_the_lfiw_weights_and_f_nonnegative():
         assert float(m["f_min"]) >= 0.0 and np.all(np.asarray(w) >= 0)
 
 
+def test_ablation_hyper_points():
+    """foda-c and foda-v are foda's point with one part of Delta switched off, the same eta0 and learners."""
+    for method, (c, v) in (("foda", (1.0, 1.0)), ("foda-c", (1.0, 0.0)), ("foda-v", (0.0, 1.0))):
+        h = hyper_for(method, eta0=4.0)
+        assert (float(h.delta_c), float(h.delta_v)) == (c, v), method
+        assert float(h.omega_on) == 1.0 and float(h.inv_eta0) == np.float32(0.25), method
+        assert float(h.lr_on) == float(h.remert_on) == float(h.remern_on) == 0.0, method
+        assert LEARNERS[method] == LEARNERS["foda"]
+    assert float(hyper_for("foda-c", foda_norm="code").inv_eta0) == np.float32(1 / 7.5)
+    for method in ("sac", "lfiw", "foda-lr", "remert", "remern", "per"):  # unchanged: Delta's full form
+        h = hyper_for(method)
+        assert float(h.delta_c) == float(h.delta_v) == 1.0, method
+
+
+def test_ablation_weights_match_a_numpy_reference():
+    """One batch's weights: foda-c is omega * max(0, 1 + eta C), foda-v omega * max(0, 1 + eta D_V)
+    with D_V = (1 - term) V(s') - V(s0), eta = 1 / (eta0 mean|Delta| + 1e-8); terminals included."""
+    from experiments import bench
+
+    cfg = tiny(method="foda", warmup_steps=0, buffer_size=256, fast_size=32, batch_size=32)
+    ag = build(cfg)
+    st = train.init_state(ag, jax.random.PRNGKey(0), hyper_for("foda"))
+    st = st.replace(replay=bench.fill_replay(st.replay, jax.random.PRNGKey(1), 50))
+    idx = replay.sample(st.replay, jax.random.PRNGKey(2), cfg.batch_size)
+    batch = replay.gather(st.replay, idx)
+    batch = batch.replace(terminated=jnp.arange(cfg.batch_size) % 3 == 0)  # a third are true terminals
+    logits = np.asarray(ag.disc.apply(st.disc.params, batch.obs, batch.action), np.float64)
+    p = 1.0 / (1.0 + np.exp(-logits / 5.0))
+    omega = p / p.mean()
+    v = lambda o: np.asarray(ag.value.apply(st.value.params, o), np.float64)  # noqa: E731
+    ret, term = np.asarray(batch.ret, np.float64), np.asarray(batch.terminated)
+    parts = {"foda-c": ret, "foda-v": np.where(term, 0.0, v(batch.next_obs)) - v(batch.s0)}
+    key = jax.random.PRNGKey(3)
+    w_foda, _ = train.compute_weights(ag, st, batch, idx, st.env.t, key)
+    eta0 = 10.0
+    for method, delta in parts.items():
+        w, m = train.compute_weights(ag, st.replace(hyper=hyper_for(method, eta0=eta0)), batch, idx, st.env.t, key)
+        eta = 1.0 / (eta0 * np.abs(delta).mean() + 1e-8)
+        np.testing.assert_allclose(np.asarray(w), omega * np.maximum(0.0, 1.0 + eta * delta), rtol=1e-4, atol=1e-6,
+                                   err_msg=method)
+        np.testing.assert_allclose(float(m["delta_mean"]), delta.mean(), rtol=1e-4, atol=1e-5, err_msg=method)
+        assert np.abs(np.asarray(w) - np.asarray(w_foda)).max() > 1e-3, method  # not foda's weights
+
+
 def test_lfiw_discriminator_ranks_by_known_density_ratio():
     # fast ~ N(mu, I), slow ~ N(0, I): log ratio = mu.x - |mu|^2/2, monotone in mu.x
     rng = np.random.default_rng(0)

@@ -82,6 +82,18 @@ def test_run_names_and_selection():
 
 
 # --- load_policy from checkpoints ------------------------------------------------
+def test_run_names_of_hyphenated_methods():
+    """foda-c and foda-v name their eta0 as foda does; a partial name with a hyphenated method selects."""
+    labels = [{"method": "foda", "seed": 0, "eta0": 5.0, "lfiw_temp": 5.0},
+              {"method": "foda-c", "seed": 0, "eta0": 10.0, "lfiw_temp": 5.0},
+              {"method": "foda-v", "seed": 0, "eta0": 10.0, "lfiw_temp": 2.5},
+              {"method": "foda-lr", "seed": 1, "eta0": 5.0, "lfiw_temp": 5.0}]
+    assert names.run_names(labels) == ["foda-eta0_5-seed0", "foda-c-eta0_10-seed0", "foda-v-eta0_10-temp_2.5-seed0",
+                                       "foda-lr-seed1"]
+    assert names.parse_name("foda-c-eta0_10-seed0") == {"method": "foda-c", "eta0": 10.0, "seed": 0}
+    assert [names.select_run(labels, n) for n in ("foda-c", "foda-v-seed0", "foda-lr-seed1", "foda")] == [1, 2, 3, 0]
+
+
 def test_load_by_index_name_and_label(run_dir):
     by_index = load_policy(run_dir, run=1)
     by_name = load_policy(run_dir, run="foda-eta0_10-seed0")

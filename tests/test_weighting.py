@@ -1,4 +1,5 @@
 """Each weight formula against an independent NumPy reference on random batches."""
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -64,6 +65,44 @@ def test_foda_delta_and_paper_factor():
         assert np.all(np.asarray(f) >= 0)
     f, eta = weighting.foda_factor_paper(jnp.asarray(ref), 0.0)  # eta0 = inf: exactly off
     assert float(eta) == 0.0 and np.all(np.asarray(f) == 1.0)
+
+
+def test_foda_delta_coefficients_against_hand_computed_arrays():
+    # C, term, V(s'), V(s0); the 2nd and 4th transitions are true terminals (V(s') dropped)
+    ret = jnp.asarray([1.0, 2.0, -0.5, 3.0])
+    term = jnp.asarray([False, True, False, True])
+    vn = jnp.asarray([0.5, 4.0, 1.5, -2.0])
+    v0 = jnp.asarray([0.25, 1.0, -1.0, 0.5])
+    cases = {(1.0, 1.0): [1.25, 1.0, 2.0, 2.5],  # foda: C + (1-term) V(s') - V(s0)
+             (1.0, 0.0): [1.0, 2.0, -0.5, 3.0],  # foda-c: C alone
+             (0.0, 1.0): [0.25, -1.0, 2.5, -0.5],  # foda-v: (1-term) V(s') - V(s0) alone
+             (2.0, 0.5): [2.125, 3.5, 0.25, 5.75]}
+    for (c, v), want in cases.items():
+        got = weighting.foda_delta(ret, term, vn, v0, jnp.float32(c), jnp.float32(v))
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want, np.float32), err_msg=f"c={c} v={v}")
+    np.testing.assert_array_equal(np.asarray(weighting.foda_delta(ret, term, vn, v0)),
+                                  np.asarray(cases[(1.0, 1.0)], np.float32))
+
+
+def test_foda_delta_with_unit_coefficients_is_bit_identical_to_the_paper_expression():
+    rng = np.random.default_rng(7)
+    n = 4096
+    ret = jnp.asarray(rng.normal(0, 30, n).astype(np.float32))
+    vn, v0 = (jnp.asarray(rng.normal(0, 10, n).astype(np.float32)) for _ in range(2))
+    term = jnp.asarray(rng.random(n) < 0.3)
+
+    @jax.jit
+    def paper(ret, term, vn, v0):
+        return ret + (1.0 - term.astype(jnp.float32)) * vn - v0
+
+    ours = jax.jit(weighting.foda_delta)  # c and v traced, as Hyper fields are
+    one = jnp.float32(1.0)
+    want = np.asarray(paper(ret, term, vn, v0))
+    np.testing.assert_array_equal(np.asarray(ours(ret, term, vn, v0, one, one)), want)
+    np.testing.assert_array_equal(np.asarray(jax.vmap(ours, (None,) * 4 + (0, 0))(
+        ret, term, vn, v0, jnp.ones(2), jnp.ones(2)))[1], want)  # as a vmapped run axis
+    np.testing.assert_array_equal(np.asarray(weighting.foda_delta(ret, term, vn, v0)), np.asarray(
+        ret + (1.0 - term.astype(jnp.float32)) * vn - v0))
 
 
 def test_foda_code_factor():

@@ -10,9 +10,9 @@ import numpy as np
 from foda_jax.analysis.tables import YLABEL
 
 # One fixed colour per method, FoDA highlighted (the paper's figures do the same).
-COLORS = {"foda": "#d62728", "foda-lr": "#e377c2", "lfiw": "#1f77b4", "sac": "#2ca02c", "remert": "#9467bd",
-          "remern": "#ff7f0e", "per": "#8c564b"}
-ORDER = ("foda", "foda-lr", "lfiw", "sac", "remert", "remern", "per")
+COLORS = {"foda": "#d62728", "foda-c": "#bcbd22", "foda-v": "#17becf", "foda-lr": "#e377c2", "lfiw": "#1f77b4",
+          "sac": "#2ca02c", "remert": "#9467bd", "remern": "#ff7f0e", "per": "#8c564b"}
+ORDER = ("foda", "foda-c", "foda-v", "foda-lr", "lfiw", "sac", "remert", "remern", "per")
 NORMALISED = "normalised final score"
 
 

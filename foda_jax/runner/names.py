@@ -4,10 +4,10 @@ A program's runs are labelled dicts (``{"method": "foda", "seed": 1,
 "eta0": 10.0, "lfiw_temp": 5.0}``, kept in every checkpoint's metadata). Their
 name is the method, the hyperparameters that method uses, and the seed::
 
-    sac-seed0            foda-eta0_10-seed1        lfiw-temp_2.5-seed0
+    sac-seed0            foda-eta0_10-seed1        lfiw-temp_2.5-seed0      foda-c-eta0_10-seed0
 
-``eta0`` is named for FoDA always; the LFIW temperature (``temp``) for the
-methods that use omega (lfiw, foda, remert, remern) when it is not the default
+``eta0`` is named for FoDA and its ablations (foda-c, foda-v) always; the LFIW temperature (``temp``) for the
+methods that use omega (lfiw, foda, foda-c, foda-v, remert, remern) when it is not the default
 5 or differs between the program's runs. The name without the seed is the
 run's *group* (one method at one grid point): logs and the console report
 groups separately. :func:`select_run` picks a run by index, by name, by a
@@ -17,10 +17,10 @@ from __future__ import annotations
 
 from typing import Dict, List, Mapping, Sequence, Union
 
-from foda_jax.config import METHODS, ConfigError
+from foda_jax.config import FODA_METHODS, METHODS, ConfigError
 
 DEFAULT_TEMP = 5.0
-USES_OMEGA = ("lfiw", "foda", "remert", "remern")
+USES_OMEGA = ("lfiw", "foda", "foda-c", "foda-v", "remert", "remern")
 # name token key -> label key
 TOKEN_KEYS = {"eta0": "eta0", "temp": "lfiw_temp", "seed": "seed"}
 
@@ -50,7 +50,7 @@ def group_name(label: Label, labels: Sequence[Label] = ()) -> str:
     """
     method = str(label.get("method", "run"))
     parts = [method]
-    if method == "foda" and label.get("eta0") is not None:
+    if method in FODA_METHODS and label.get("eta0") is not None:
         parts.append(f"eta0_{_number(label['eta0'])}")
     temp = label.get("lfiw_temp")
     if method in USES_OMEGA and temp is not None and (
@@ -65,13 +65,24 @@ def run_names(labels: Sequence[Label]) -> List[str]:
     return [f"{n}-run{r}" if names.count(n) > 1 else n for r, n in enumerate(names)]
 
 
+def _tokens(text: str) -> List[str]:
+    """``text`` split on "-", a method named with a hyphen (foda-c, foda-lr) kept whole."""
+    parts, out = text.split("-"), []
+    while parts:
+        tok = parts.pop(0)
+        if parts and f"{tok}-{parts[0]}" in METHODS:
+            tok = f"{tok}-{parts.pop(0)}"
+        out.append(tok)
+    return out
+
+
 def parse_name(text: str) -> Dict[str, object]:
     """The label values a (partial) run name states: ``"foda-seed1"`` -> {method: foda, seed: 1}.
 
     Raises RunChoiceError naming the first token it cannot read.
     """
     out: Dict[str, object] = {}
-    for tok in text.split("-"):
+    for tok in _tokens(text):
         if tok in METHODS:
             out["method"] = tok
         elif tok.startswith("seed") and tok[4:].isdigit():

@@ -7,7 +7,7 @@ from typing import Dict, List, Sequence
 import jax
 import jax.numpy as jnp
 
-from foda_jax.config import Config, Hyper, hyper_for
+from foda_jax.config import FODA_METHODS, Config, Hyper, default_eta0, hyper_for
 
 
 @dataclasses.dataclass
@@ -35,16 +35,32 @@ def variant_name(method: str, eta0: float, sweep_eta0: bool) -> str:
     return f"{method} eta0={eta0:g}" if sweep_eta0 and method == "foda" else method
 
 
+def method_eta0s(method: str, eta0s: Sequence[float], foda_norm: str = "paper") -> List[float]:
+    """The eta0 values ``method``'s runs take from the ``--eta0`` list ``eta0s``.
+
+    foda sweeps them all. One value is every method's. Of several (a sweep),
+    the ablations foda-c and foda-v take the default eta0 of ``foda_norm``
+    (:func:`foda_jax.config.default_eta0`: 10, or 7.5 for the code's), and the
+    methods that do not use eta0 keep the first value in their label.
+    """
+    if method == "foda":
+        return list(eta0s)
+    if method in FODA_METHODS and len(eta0s) > 1:
+        return [default_eta0(foda_norm)]
+    return list(eta0s[:1])
+
+
 def labels(methods: Sequence[str], eta0s: Sequence[float], lfiw_temps: Sequence[float],
-           seeds: Sequence[int], variants: bool = False, sweep_eta0: bool = False) -> List[Dict[str, object]]:
-    """The labels of methods x eta0 x T x seeds, in that order (eta0 varies only foda).
+           seeds: Sequence[int], variants: bool = False, sweep_eta0: bool = False,
+           foda_norm: str = "paper") -> List[Dict[str, object]]:
+    """The labels of methods x eta0 x T x seeds, in that order (eta0 per :func:`method_eta0s`).
 
     ``variants``: add a ``variant`` entry (:func:`variant_name`), as the
-    method comparison does.
+    method comparison does. ``foda_norm`` decides the ablations' eta0 in a sweep.
     """
     out = []
     for method in methods:
-        for eta0 in (eta0s if method == "foda" else eta0s[:1]):
+        for eta0 in method_eta0s(method, eta0s, foda_norm):
             for temp in lfiw_temps:
                 for seed in seeds:
                     label = {"method": method, "seed": int(seed), "eta0": float(eta0), "lfiw_temp": float(temp)}

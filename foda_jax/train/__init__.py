@@ -161,7 +161,7 @@ def compute_weights(agent: Agent, state: TrainState, batch: Transition, idx: Arr
         w = w * weighting.select(h.omega_on, weighting.omega(slow_logits, h.lfiw_temp))
     if "value" in L:
         v = v_pair if v_pair is not None else _v_next_s0(agent, state.value.params, batch)
-        delta = weighting.foda_delta(batch.ret, batch.terminated, v[:n], v[n:])
+        delta = weighting.foda_delta(batch.ret, batch.terminated, v[:n], v[n:], h.delta_c, h.delta_v)
         factor = weighting.foda_factor_paper if cfg.foda_norm == "paper" else weighting.foda_factor_code
         f, eta = factor(delta, h.inv_eta0)
         w = w * f
