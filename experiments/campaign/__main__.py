@@ -1,11 +1,13 @@
-"""``python -m experiments.campaign {status,run,merge,page}``: the paper's experiment, entry by entry."""
+"""``python -m experiments.campaign {status,run,command,merge,rate,page}``: the paper's experiment, entry by entry."""
 from __future__ import annotations
 
 import argparse
 import sys
 from typing import List, Optional
 
-from experiments.campaign import manifest
+import os
+
+from experiments.campaign import manifest, store
 
 
 def parser() -> argparse.ArgumentParser:
@@ -24,6 +26,21 @@ def parser() -> argparse.ArgumentParser:
     r.add_argument("--detach", action="store_true", help="start in a new process session and return")
     c = sub.add_parser("command", help="print the commands that reproduce an entry")
     c.add_argument("entry")
+    m = sub.add_parser("merge", help="put a run's output (OUT/ENTRY, finished or not) into the results")
+    m.add_argument("src", help="a campaign run's folder OUT/ENTRY")
+    m.add_argument("--entry", default=None, help="the entry (default: the folder's name)")
+    m.add_argument("--results", default=store.RESULTS)
+    t = sub.add_parser("rate", help="record a rate job: a program's timing.csv, for the cost projections")
+    t.add_argument("timing", help="the program's <task>/timing.csv")
+    t.add_argument("--entry", required=True)
+    t.add_argument("--program", type=int, default=0)
+    t.add_argument("--device", required=True, help="the card it ran on, e.g. 'NVIDIA H100 80GB HBM3'")
+    t.add_argument("--command", required=True, help="the command that ran")
+    t.add_argument("--results", default=store.RESULTS)
+    g = sub.add_parser("page", help="redraw the campaign section of docs/results.md")
+    g.add_argument("--results", default=store.RESULTS)
+    g.add_argument("--doc", default=os.path.join("docs", "results.md"))
+    g.add_argument("--reps", type=int, default=2000, help="bootstrap replicates")
     return p
 
 
@@ -45,11 +62,25 @@ def main(argv: Optional[List[str]] = None) -> int:
                 print(" ".join(["python -m " + manifest.program_module(variants),
                                 *manifest.program_argv(e, variants, "RUN_DIR", None)]))
             return 0
-        from experiments.campaign import status
+        if args.cmd == "merge":
+            name = args.entry or os.path.basename(os.path.normpath(args.src))
+            written = store.merge(args.src, name, args.results)
+            print(f"{name}: {len(written)} files into {store.entry_dir(args.results, name)}")
+            return 0
+        from experiments.campaign import page, status
 
+        if args.cmd == "rate":
+            manifest.entry(args.entry)
+            rec = status.record_rate(args.results, args.entry, args.program, args.timing, args.device, args.command)
+            print(f"{args.entry} program {args.program}: {rec['env_steps_per_s']:,.0f} env-steps/s on {args.device}")
+            return 0
+        if args.cmd == "page":
+            page.write(args.doc, page.render(args.results, args.reps))
+            print(f"wrote the campaign section of {args.doc}")
+            return 0
         print(status.render(status.table(args.results)))
         return 0
-    except ValueError as e:
+    except (ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
 
