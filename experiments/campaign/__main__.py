@@ -37,9 +37,10 @@ def parser() -> argparse.ArgumentParser:
     t.add_argument("--device", required=True, help="the card it ran on, e.g. 'NVIDIA H100 80GB HBM3'")
     t.add_argument("--command", required=True, help="the command that ran")
     t.add_argument("--results", default=store.RESULTS)
-    g = sub.add_parser("page", help="redraw the campaign section of docs/results.md")
+    g = sub.add_parser("page", help="redraw the campaign section of docs/results.md and README's results table")
     g.add_argument("--results", default=store.RESULTS)
     g.add_argument("--doc", default=os.path.join("docs", "results.md"))
+    g.add_argument("--readme", default="README.md", help="the README, whose results table is redrawn too")
     g.add_argument("--reps", type=int, default=2000, help="bootstrap replicates")
     return p
 
@@ -76,7 +77,8 @@ def main(argv: Optional[List[str]] = None) -> int:
             return 0
         if args.cmd == "page":
             page.write(args.doc, page.render(args.results, args.reps))
-            print(f"wrote the campaign section of {args.doc}")
+            page.write(args.readme, page.readme_table(args.results, args.reps))
+            print(f"wrote the campaign section of {args.doc} and the results table of {args.readme}")
             return 0
         print(status.render(status.table(args.results)))
         return 0

@@ -273,3 +273,22 @@ def write(doc: str, block: str) -> None:
     with open(tmp, "w") as f:
         f.write(head + BEGIN + "\n" + block + "\n" + END + tail)
     os.replace(tmp, doc)
+
+
+def readme_table(results: str = store.RESULTS, reps: int = 2000) -> str:
+    """The README's results table: per merged task, the final mean of each method of its
+    figure, P(foda > sac) and the verdict (Figure 5, 6 and A1 entries)."""
+    lines = ["| figure | task | steps | sac | lfiw | remert / remern | foda | P(foda > sac) | paper | verdict |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for e in manifest.ENTRIES.values():
+        s = entry_summary(results, e, reps) if e.figure != "7" else None
+        if not s:
+            continue
+        f = s["final"]
+        mean = lambda v: f"{np.mean(f[v]):.{3 if e.metric == 'eval_success' else 0}f}" if v in f else "-"
+        third = "remern" if "remern" in f else "remert"
+        v = verdict(list(s["pois"].values()))
+        lines.append(f"| {e.figure} | {e.task} | {s['step']:,} | {mean('sac')} | {mean('lfiw')} | {mean(third)} | "
+                     f"{mean('foda')} | {_fmt_poi(s['pois']['sac']) if 'sac' in s['pois'] else '-'} | "
+                     f"{CLAIMS[e.figure]} | {v if s['step'] >= e.steps else 'provisional: ' + v} |")
+    return "\n".join(lines)
