@@ -9,7 +9,8 @@ runs (x seeds) that all share ONE compiled program (a vmap over Hyper).
 with a checkpoint; a second signal exits at once.
 
 Exit codes (docs/runs.md): 0 done, 2 bad input (flags, run directory,
-checkpoint; nothing was written), 3 stopped on a non-finite loss, 4 could
+checkpoint; nothing was written), 3 stopped on a non-finite loss (every run
+diverged, or one with ``--stop-on-diverge``), 4 could
 not write (disk full, file-size limit), 5 out of memory, 130 stopped by
 SIGINT, 143 stopped by SIGTERM.
 """
@@ -217,7 +218,7 @@ def _train(run_spec, agent, run_dir: str, options: dict, args, ckpt, held, state
         with preempt.StopOnSignal(on_second=held.release, save_after_s=args.save_on_stop_after) as stop:
             out = run(run_spec, run_dir, eval_every=options["eval_every"], progress=not args.no_progress,
                       ckpt=ckpt, state=state, agent=agent, keep_policies=options["keep_policies"],
-                      tracker=tracker, stop=stop)
+                      tracker=tracker, stop=stop, stop_on_diverge=args.stop_on_diverge)
     finally:
         ckpt.close()
     steady = out.get("steady_env_steps_per_s")

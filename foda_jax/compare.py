@@ -185,6 +185,7 @@ def task_identity(cfg: Config, run_labels) -> dict:
     c = dataclasses.asdict(cfg)
     c["learners"] = sorted(cfg.active_learners)
     c["hidden"] = list(cfg.hidden)
+    c["debug_nan_runs"] = list(cfg.debug_nan_runs)  # as task.json holds it
     return {"config": c, "labels": run_labels}
 
 
@@ -286,11 +287,11 @@ def run_task(args, task: str, methods, sweep_eta0: bool, deadline: Optional[floa
                                         args.wandb_project, args.wandb_entity)
         out = run(run_spec, task_dir, eval_every=eval_every, progress=not args.no_progress,
                   ckpt=BudgetCheckpointer(ckpt, deadline), state=state, agent=agent,
-                  keep_policies=args.keep_policies, tracker=tracker)
+                  keep_policies=args.keep_policies, tracker=tracker, stop_on_diverge=args.stop_on_diverge)
     finally:
         ckpt.close()
         export_runs(task_dir, task)
-    done = {k: out.get(k) for k in ("final_eval", "wall_s", "env_steps_per_s", "steady_env_steps_per_s")}
+    done = {k: out.get(k) for k in ("final_eval", "diverged_at", "wall_s", "env_steps_per_s", "steady_env_steps_per_s")}
     with open(os.path.join(task_dir, "done.json"), "w") as f:
         json.dump({"labels": run_spec.labels, **done}, f, indent=1)
     return out

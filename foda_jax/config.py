@@ -133,6 +133,9 @@ class Config:
     # test hook (docs/runs.md): from the first chunk boundary at or after this env
     # step, the scan loop sets every replay reward to NaN; -1 = off. Host-side only.
     debug_nan_at_step: int = -1
+    # with debug_nan_at_step: the runs (indices into the program's runs) whose rewards it
+    # sets to NaN; empty = every run. Host-side only.
+    debug_nan_runs: Tuple[int, ...] = ()
 
     @property
     def active_learners(self) -> frozenset:
@@ -246,8 +249,8 @@ def jax_floats(h: Hyper) -> Hyper:
 
 INT32_MAX = 2**31 - 1
 # Config fields a resumed run may change (docs/runs.md); every other field is fixed.
-RESUMABLE_FIELDS = ("total_steps", "chunk_steps", "eval_episodes", "debug_nan_at_step", "train_metrics",
-                    "concurrent_kernels", "group_runs")
+RESUMABLE_FIELDS = ("total_steps", "chunk_steps", "eval_episodes", "debug_nan_at_step", "debug_nan_runs",
+                    "train_metrics", "concurrent_kernels", "group_runs")
 
 
 def check_limits(cfg: Config) -> Config:

@@ -38,7 +38,7 @@ RESUMABLE_FLAGS = {("steps" if field == "total_steps" else field): field for fie
 # Flags a --resume may give besides those: where and how the run continues, not what it computes.
 RESUME_OPTIONS = ("resume", "resume_step", "run_dir", "eval_every", "checkpoint_every", "keep", "devices",
                   "no_progress", "compile_cache", "precompile", "host_workers", "keep_policies", "track",
-                  "wandb_project", "wandb_entity", "save_on_stop_after")
+                  "wandb_project", "wandb_entity", "save_on_stop_after", "stop_on_diverge")
 SAVE_ON_STOP_AFTER_S = 60.0  # default --save-on-stop-after
 INT32 = (-2 ** 31, 2 ** 31 - 1)  # seeds become int32 PRNG seeds
 
@@ -160,8 +160,12 @@ def add_run_flags(p: argparse.ArgumentParser, method_default: str, steps_default
            "0: in this process; same results)")
     a("--devices", type=sharding.parse_devices, default="all",
       help="shard the runs over 'all' local devices (as many as divide the runs) or the first N (docs/scaling.md)")
-    # test hook (docs/runs.md): NaN rewards from this env step on
+    a("--stop-on-diverge", action="store_true",
+      help="stop every run (exit 3) when one goes non-finite; default: that run is frozen and recorded, "
+           "the others go on, exit 3 only if every run diverges (docs/runs.md)")
+    # test hook (docs/runs.md): NaN rewards from this env step on, of these runs (default: all)
     a("--debug-nan-at-step", type=types.integer, default=-1, help=argparse.SUPPRESS)
+    a("--debug-nan-runs", type=types.integer_list, default=(), help=argparse.SUPPRESS)
 
 
 def methods_of(args, default: Sequence[str] = ("foda",)) -> List[str]:
@@ -251,7 +255,7 @@ def config_from_args(args, env: str, methods: Sequence[str], default_steps: Opti
                  flat_adam=args.flat_adam, critics_apart=args.critics_apart, merge_rows=args.merge_rows,
                  concurrent_kernels=args.concurrent_kernels, group_runs=args.group_runs,
                  matmul_dtype=args.matmul_dtype, train_metrics=args.train_metrics,
-                 debug_nan_at_step=args.debug_nan_at_step, **preset)
+                 debug_nan_at_step=args.debug_nan_at_step, debug_nan_runs=tuple(args.debug_nan_runs), **preset)
     return check_limits(resolve_config(cfg, like))
 
 

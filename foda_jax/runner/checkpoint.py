@@ -98,8 +98,9 @@ def config_from_dict(d: dict) -> Config:
     if extra:
         raise CheckpointError(f"checkpoint config has fields this foda_jax does not know: {', '.join(extra)}")
     d = {k: v for k, v in d.items() if k not in REMOVED_FIELDS or v != REMOVED_FIELDS[k]}
-    if "hidden" in d:
-        d["hidden"] = tuple(d["hidden"])
+    for f in ("hidden", "debug_nan_runs"):
+        if f in d:
+            d[f] = tuple(d[f])
     if d.get("learners") is not None:
         d["learners"] = frozenset(d["learners"])
     return Config(**d)

@@ -34,7 +34,7 @@ import numpy as np
 from foda_jax.agent import build
 from foda_jax.envs.metaworld_env import EVAL_SEED_OFFSET, EnvFactory, metaworld_factory, metaworld_recipe
 from foda_jax.envs.wrapper import TRANSITION_DTYPES, Transition
-from foda_jax.runner import logs, sharding
+from foda_jax.runner import diverge, logs, sharding
 from foda_jax.runner.logs import Logger, NonFiniteError, SteadyRate
 from foda_jax.runner.policy_export import Exporter
 from foda_jax.runner.programs import Programs
@@ -184,7 +184,8 @@ def _chunk(progs: Programs, runs: HostRuns, state, actions, iters: int):
 def run(run_spec: RunSpec, run_dir: str, eval_every: int = 5_000, progress: bool = True,
         ckpt=None, state=None, log=print, env_factory: Optional[EnvFactory] = None,
         eval_env_factory: Optional[EnvFactory] = None, workers: Optional[int] = None,
-        devices=None, agent=None, keep_policies: int = 3, tracker=None, stop=None) -> Dict[str, object]:
+        devices=None, agent=None, keep_policies: int = 3, tracker=None, stop=None,
+        stop_on_diverge: bool = False) -> Dict[str, object]:
     """Train every run of ``run_spec`` on host envs; same contract as :func:`foda_jax.runner.loop.run`.
 
     ``env_factory(r, label, num_envs, episode_length)`` builds run r's host
@@ -195,7 +196,8 @@ def run(run_spec: RunSpec, run_dir: str, eval_every: int = 5_000, progress: bool
     CPU count; 0: in this process; the numbers are the same). ``devices``
     (None = all, or an int): the learner's run axis is split over that many
     local devices. ``agent``: the built agent (None: built here).
-    ``keep_policies``, ``tracker`` and ``stop`` as in the scan loop. Writes
+    ``keep_policies``, ``tracker``, ``stop`` and ``stop_on_diverge`` (a diverged
+    run is frozen, :mod:`foda_jax.runner.diverge`) as in the scan loop. Writes
     ``metrics.csv`` (adds ``train_success`` / ``eval_success``),
     ``timing.csv`` (chunk, evaluation and save seconds per chunk), the
     TensorBoard events, the policy exports and ``summary.json``; a progress
@@ -222,18 +224,22 @@ def run(run_spec: RunSpec, run_dir: str, eval_every: int = 5_000, progress: bool
     bar = logs.progress_bar(progress, total * cfg.num_envs, it * cfg.num_envs, run_spec.num_runs)
     if bar is not None and log is print:
         log = bar.write
+    watch = diverge.Watch(run_spec.labels, state, stop_on_diverge, log)
+    poison_runs = diverge.poison_runs(cfg, run_spec.num_runs)  # the NaN test hook's runs, or None
     try:
         while it < total:
             if stop is not None:
                 stop.check(ckpt, it * cfg.num_envs, state)
+            if poison_runs is not None and it * cfg.num_envs >= cfg.debug_nan_at_step:  # the NaN test hook, once
+                state, poison_runs = diverge.poison(state, poison_runs), None
             n = logs.chunk_length(it, chunk, total)
             t1 = time.time()
             state, actions, summary = _chunk(progs, runs, state, actions, n)
             it += n
             env_steps, t2 = it * cfg.num_envs, time.time()
             due = logs.eval_due(env_steps - n * cfg.num_envs, env_steps, eval_every) or it >= total
-            evals = _check_and_eval(progs, run_spec, state, summary, env_steps, logger,
-                                    eval_envs if due else None, length, curve, log)
+            evals = _check_and_eval(progs, run_spec, state, summary, (env_steps, n), logger,
+                                    eval_envs if due else None, length, curve, log, (watch, ckpt))
             if evals is not None:
                 export(env_steps, state.actor.params, evals)
             t3 = time.time()
@@ -252,22 +258,28 @@ def run(run_spec: RunSpec, run_dir: str, eval_every: int = 5_000, progress: bool
         log(curve.text())
     wall = time.time() - t0
     summary = logs.write_summary(run_dir, run_spec.labels, evals, wall,
-                                 (it - it0) * cfg.num_envs * run_spec.num_runs, steady.rate())
+                                 (it - it0) * cfg.num_envs * run_spec.num_runs, steady.rate(), watch.known)
     return {"state": state, **summary}
 
 
-def _check_and_eval(progs, run_spec, state, summary, env_steps, logger, eval_envs, episode_length, curve, log):
-    """Stop on non-finite losses, evaluate if ``eval_envs`` is given, write the chunk's rows."""
+def _check_and_eval(progs, run_spec, state, summary, steps, logger, eval_envs, episode_length, curve, log,
+                    watch_ckpt):
+    """Report diverged runs (stop if all have: :meth:`diverge.Watch.check`), evaluate if
+    ``eval_envs`` is given, write the chunk's rows. ``steps``: (env step, the chunk's iterations);
+    ``watch_ckpt``: (the :class:`diverge.Watch`, the checkpointer or None)."""
+    (env_steps, n), (watch, ckpt) = steps, watch_ckpt
     summary["eval_success"] = np.full(run_spec.num_runs, np.nan)
-    msg = logs.nonfinite_message(np.asarray(state.nonfinite), run_spec.labels, env_steps)
-    if msg is not None:
-        logger.write(env_steps, summary, None)
-        raise NonFiniteError(msg)
+    num_envs = run_spec.cfg.num_envs
+    try:
+        at = watch.check(state, env_steps // num_envs - n, num_envs, None, lambda: diverge.last_good(ckpt))
+    except NonFiniteError:
+        logger.write(env_steps, summary, None, watch.known)
+        raise
     evals = None
     if eval_envs is not None:
         evals, summary["eval_success"] = evaluate(progs, eval_envs, state.actor.params, episode_length)
         curve.add(env_steps, evals)
         log(logs.eval_line(env_steps, run_spec.labels, evals))
         log(logs.eval_line(env_steps, run_spec.labels, summary["eval_success"], "eval_success"))
-    logger.write(env_steps, summary, evals)
+    logger.write(env_steps, summary, evals, at)
     return evals

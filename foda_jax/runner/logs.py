@@ -1,6 +1,6 @@
 """What a run writes and reports: metrics.csv, timing.csv, summary.json, TensorBoard and
 W&B scalars, the console's per-group lines and text curve, chunk boundaries, when to
-evaluate, and the one-line non-finite message.
+evaluate.
 
 A program may hold SAC and FoDA runs (and several eta0 or T values) side by
 side: the console summarises the eval returns per group (one method at one
@@ -66,51 +66,6 @@ def chunk_summary(metrics: Dict[str, jax.Array]) -> Dict[str, np.ndarray]:
     return out
 
 
-def nonfinite_message(bits: np.ndarray, labels, env_steps: int, metrics=None, start_steps: int = 0,
-                      num_envs: int = 1, last_good: Optional[int] = -1,
-                      warmup_steps: int = 0) -> Optional[str]:
-    """One line naming the first run, the losses and the env step that went non-finite, or None.
-
-    With the chunk's per-iteration ``metrics`` ([R, L] arrays) and the env
-    step ``start_steps`` the chunk began at, the step is exact and the losses
-    named first are those non-finite at that step (others of the chunk follow
-    as "then also"); otherwise the chunk's end is named. ``last_good`` is the
-    newest checkpoint's env step (None: no checkpoint saved; -1: not known).
-    Iterations before ``warmup_steps`` (whose metrics are NaN: nothing was
-    learnt yet) are not counted.
-    """
-    bad = np.flatnonzero(bits)
-    if bad.size == 0:
-        return None
-    r = int(bad[0])
-    names = [n for i, n in enumerate(train.LOSS_NAMES) if int(bits[r]) >> i & 1]
-    skip = max(0, -(-(warmup_steps - start_steps) // num_envs))  # warm-up iterations in this chunk
-    firsts = _first_bad_iterations(metrics, r, names, skip)
-    if firsts:
-        first = min(firsts.values())
-        now = [n for n in names if firsts.get(n) == first]
-        later = [n for n in names if n not in now]
-        where = f"at env step {start_steps + (first + 1) * num_envs}"
-        where += f" (then also {', '.join(later)})" if later else ""
-    else:
-        now, where = names, f"by env step {env_steps}"
-    kept = ("last good checkpoint kept" if last_good == -1 else "no checkpoint saved"
-            if last_good is None else f"last good checkpoint: env step {last_good}")
-    return f"non-finite {', '.join(now)} in run {r} ({labels[r]}) {where}; stopped ({kept})"
-
-
-def _first_bad_iterations(metrics, r: int, names, skip: int = 0) -> Dict[str, int]:
-    """name -> index (within the chunk) of run r's first iteration from ``skip`` on that is non-finite."""
-    out: Dict[str, int] = {}
-    for n in names if metrics is not None else ():
-        x = metrics.get("w_mean" if n == "weights" else n)
-        if x is not None:
-            idx = np.flatnonzero(~np.isfinite(np.asarray(x)[r][skip:])) + skip
-            if idx.size:
-                out[n] = int(idx[0])
-    return out
-
-
 class Logger:
     """metrics.csv (long format), timing.csv, TensorBoard events per run and, optionally, W&B.
 
@@ -131,12 +86,18 @@ class Logger:
         if tracker is not None:
             self.sinks.append(tracker)
 
-    def write(self, env_steps: int, summary: Dict[str, np.ndarray], evals: Optional[np.ndarray]):
-        """Append one row per run for this chunk (and its scalars to TensorBoard / W&B)."""
+    def write(self, env_steps: int, summary: Dict[str, np.ndarray], evals: Optional[np.ndarray],
+              diverged_at: Optional[np.ndarray] = None):
+        """Append one row per run for this chunk (and its scalars to TensorBoard / W&B).
+
+        ``diverged_at`` [R]: the env step at which each run diverged (-1: not), written as the
+        ``diverged_at`` column (empty while the run has not; :mod:`foda_jax.runner.diverge`).
+        """
         rows = []
         for r, lab in enumerate(self.labels):
             row = {"run": r, **lab, "env_steps": env_steps,
-                   "eval_return": float(evals[r]) if evals is not None else ""}
+                   "eval_return": float(evals[r]) if evals is not None else "",
+                   "diverged_at": int(diverged_at[r]) if diverged_at is not None and diverged_at[r] >= 0 else ""}
             row.update({k: float(v[r]) for k, v in sorted(summary.items())})
             rows.append(row)
         per_run = {k: np.asarray(v, float) for k, v in summary.items()}
@@ -314,14 +275,18 @@ def advance(bar: Optional[Progress], n: int, rate: Optional[float]) -> None:
 
 
 def write_summary(run_dir: str, run_labels, evals: Optional[np.ndarray], wall_s: float, env_steps: int,
-                  steady: Optional[float]) -> Dict[str, object]:
+                  steady: Optional[float], diverged_at: Optional[np.ndarray] = None) -> Dict[str, object]:
     """Write ``run_dir/summary.json`` and return it (without the labels).
 
     ``final_eval``: the last evaluation's returns [R] (None if none);
+    ``diverged_at``: per run, the env step at which it diverged and was frozen
+    (``diverged_at`` [R] given, -1: it did not), None where it did not;
     ``env_steps_per_s``: ``env_steps`` (all runs) over ``wall_s`` (compiles
     included); ``steady_env_steps_per_s``: :class:`SteadyRate`'s.
     """
-    summary = {"final_eval": [float(x) for x in evals] if evals is not None else None, "wall_s": wall_s,
+    at = np.full(len(run_labels), -1) if diverged_at is None else np.asarray(diverged_at).reshape(-1)
+    summary = {"final_eval": [float(x) for x in evals] if evals is not None else None,
+               "diverged_at": [int(x) if x >= 0 else None for x in at], "wall_s": wall_s,
                "env_steps_per_s": env_steps / max(wall_s, 1e-9), "steady_env_steps_per_s": steady}
     atomic.write_json(os.path.join(run_dir, "summary.json"), {"labels": run_labels, **summary})
     return summary

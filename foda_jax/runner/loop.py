@@ -5,8 +5,10 @@ TrainState has a leading run axis made by ``jax.vmap``. :func:`run` calls
 the jitted chunk (``chunk_steps`` env steps per run), reads back
 chunk-averaged metrics, evaluates, writes ``metrics.csv`` (long format, one
 row per run and chunk), TensorBoard events per run (and W&B scalars with a
-tracker), exports every run's policy at each evaluation, and stops with a
-clear message if a loss went non-finite.
+tracker), exports every run's policy at each evaluation. A run whose losses
+went non-finite is frozen by the program and named once (:mod:`foda_jax.runner.diverge`);
+the loop stops with a clear message when every run has (or, with
+``stop_on_diverge``, at the first).
 """
 from __future__ import annotations
 
@@ -15,13 +17,12 @@ import time
 from typing import Dict, List, Optional, Tuple
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from foda_jax import train
 from foda_jax.agent import Agent, build
 from foda_jax.config import Config
-from foda_jax.runner import logs, sharding
+from foda_jax.runner import diverge, logs, sharding
 from foda_jax.runner.logs import Logger, NonFiniteError, SteadyRate
 from foda_jax.runner.memory import check_memory
 from foda_jax.runner.policy_export import Exporter
@@ -78,7 +79,8 @@ def planned_chunks(cfg: Config, it: int, total: int, chunk_iters: int) -> List[T
 
 def run(run_spec: RunSpec, run_dir: str, eval_every: int = 5_000, progress: bool = True,
         ckpt=None, state=None, log=print, devices=None, agent: Optional[Agent] = None,
-        keep_policies: int = 3, tracker=None, stop=None, precompile: bool = False) -> Dict[str, object]:
+        keep_policies: int = 3, tracker=None, stop=None, precompile: bool = False,
+        stop_on_diverge: bool = False) -> Dict[str, object]:
     """Train every run of ``run_spec`` to cfg.total_steps env steps per run.
 
     Chunks end on multiples of ``cfg.chunk_steps`` (and at the end), so a
@@ -86,8 +88,10 @@ def run(run_spec: RunSpec, run_dir: str, eval_every: int = 5_000, progress: bool
     (a :class:`foda_jax.runner.checkpoint.Manager` or None) saves at its
     interval and at the end; ``state`` resumes from a restored run-stacked
     TrainState. Returns a summary dict (final eval returns, wall time,
-    env-steps/s, the final state). Raises NonFiniteError (after writing
-    logs, without saving) if a loss went non-finite. ``devices`` (None = all,
+    env-steps/s, ``diverged_at``, the final state). A run that goes non-finite
+    is frozen and goes on frozen (:mod:`foda_jax.runner.diverge`); raises
+    NonFiniteError (after writing the chunk's rows, without saving) once every
+    run has diverged, or at the first if ``stop_on_diverge``. ``devices`` (None = all,
     or an int): the run axis is sharded over them (ValueError if they do not
     divide R). ``agent``: the built agent of ``cfg`` (its env built once by
     the caller, which has checked the replay memory); None builds it here
@@ -118,6 +122,7 @@ def run(run_spec: RunSpec, run_dir: str, eval_every: int = 5_000, progress: bool
     logger = Logger(run_dir, run_spec.labels, append=resumed, cfg=cfg, tracker=tracker, say=log)
     it = int(np.asarray(state.step).reshape(-1)[0])
     loop = _Loop(run_spec, progs, eval_every, it, log, Exporter(run_dir, cfg, run_spec.labels, keep_policies))
+    loop.watch = diverge.Watch(run_spec.labels, state, stop_on_diverge, lambda line: loop.log(line))
     _notes(cfg, it, total, progs.chunk_iters, log)
     if precompile:
         _precompile(progs, state, planned_chunks(cfg, it, total, progs.chunk_iters), loop.eval_keys)
@@ -161,7 +166,9 @@ class _Loop:
         # each run's eval episodes derive from its own key and the step only
         self.eval_keys = jax.vmap(lambda k: jax.random.fold_in(k, 12345))(run_spec.keys)
         self.curve, self.evals, self.t0, self.last_n = logs.GroupCurve(run_spec.labels), None, time.time(), 0
+        self.poison_runs = diverge.poison_runs(self.cfg, run_spec.num_runs)  # the NaN test hook's runs
         self.poisoned = False
+        self.watch: Optional[diverge.Watch] = None  # set by run(), from the state it starts from
         self.steady = SteadyRate()
 
     def step(self, state, iters_total: int, logger: "Logger", ckpt):
@@ -177,31 +184,28 @@ class _Loop:
         env_steps = self.it * cfg.num_envs
         summary = logs.chunk_summary(metrics)  # blocks until the chunk is done
         t1 = time.time()
-        bits = np.asarray(state.nonfinite)
-        if bits.any():
-            last = None if ckpt is None else ckpt.latest_step() if hasattr(ckpt, "latest_step") else -1
-            msg = logs.nonfinite_message(bits, self.run_spec.labels, env_steps, metrics, prev, cfg.num_envs, last,
-                                    cfg.warmup_steps)
-            logger.write(env_steps, summary, None)
-            raise NonFiniteError(msg)
+        try:
+            at = self.watch.check(state, self.it - n, cfg.num_envs, metrics, lambda: diverge.last_good(ckpt))
+        except NonFiniteError:
+            logger.write(env_steps, summary, None, self.watch.known)  # the chunk's rows, for diagnosis
+            raise
         final = self.it >= iters_total
         self.evals = self._evaluate(state, env_steps) if final or logs.eval_due(prev, env_steps, self.eval_every) else None
         t2 = time.time()
-        logger.write(env_steps, summary, self.evals)
+        logger.write(env_steps, summary, self.evals, at)
         steps = n * cfg.num_envs * self.run_spec.num_runs
         save_s = logger.save_and_time(ckpt, env_steps, state, final, steps, t1 - t0, t2 - t1)
         self.steady.add((n, phase), steps, t1 - t0, t2 - t1, save_s, evaluated=self.evals is not None)
         return state
 
     def _maybe_poison(self, state):
-        """The debug_nan_at_step test hook: NaN every stored reward once the step is reached."""
+        """The debug_nan_at_step test hook: NaN every stored reward of the hook's runs
+        (``debug_nan_runs``, default all) once the step is reached."""
         k = self.cfg.debug_nan_at_step
-        if k < 0 or self.poisoned or self.it * self.cfg.num_envs < k:
+        if self.poison_runs is None or self.poisoned or self.it * self.cfg.num_envs < k:
             return state
         self.poisoned = True
-        data = state.replay.data
-        return state.replace(replay=state.replay.replace(
-            data=data.replace(reward=jnp.full_like(data.reward, jnp.nan))))
+        return diverge.poison(state, self.poison_runs)
 
     def _evaluate(self, state, env_steps: int) -> np.ndarray:
         keys = jax.vmap(lambda k: jax.random.fold_in(k, self.it))(self.eval_keys)
@@ -228,5 +232,6 @@ class _Loop:
         if self.curve.xs:
             self.log(self.curve.text())
         steps = (self.it - self.it0) * self.cfg.num_envs * self.run_spec.num_runs
-        summary = logs.write_summary(run_dir, self.run_spec.labels, self.evals, wall, steps, self.steady.rate())
+        summary = logs.write_summary(run_dir, self.run_spec.labels, self.evals, wall, steps, self.steady.rate(),
+                                     self.watch.known)
         return {"state": state, **summary}

@@ -46,6 +46,7 @@ class TrainState:
     key: Array
     step: Array  # int32 [] scan iterations done (env steps per env)
     nonfinite: Array  # int32 [] bitmask over LOSS_NAMES, sticky
+    diverged_at: Array  # int32 [] env step at which the run diverged (its learners frozen since); -1: never
     hyper: Hyper
 
 
@@ -78,6 +79,7 @@ def init_state(agent: Agent, key: Array, hyper: Hyper) -> TrainState:
         key=keys[6],
         step=jnp.zeros((), jnp.int32),
         nonfinite=jnp.zeros((), jnp.int32),
+        diverged_at=jnp.full((), -1, jnp.int32),
         hyper=hyper,
     )
 
@@ -286,6 +288,40 @@ def _nonfinite_bits(metrics: Dict[str, Array], w: Array) -> Array:
     return bits
 
 
+# The TrainState fields of a run's learners: what a diverged run keeps at its last finite values
+# (parameters, Polyak targets, optimiser states, ReMERN's running temperature). Its env, buffer
+# (transitions, PER priorities, foda-lr's L and pi_old snapshot), key and counters go on.
+LEARNER_FIELDS = ("actor", "critic", "log_alpha", "disc", "value", "errnet", "remern_temp")
+
+
+def learners_of(state: TrainState) -> Tuple:
+    """The :data:`LEARNER_FIELDS` of ``state``, in that order (None where not compiled in)."""
+    return tuple(getattr(state, f) for f in LEARNER_FIELDS)
+
+
+def all_finite(tree) -> Array:
+    """bool []: every element of every floating-point leaf of ``tree`` is finite (True if none)."""
+    ok = [jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(tree) if jnp.issubdtype(x.dtype, jnp.inexact)]
+    return jnp.all(jnp.stack(ok)) if ok else jnp.asarray(True)
+
+
+def freeze_diverged(cfg: Config, old: TrainState, new: TrainState, run_axis: Optional[str] = None) -> TrainState:
+    """``new`` (``old`` after one iteration's updates) with a diverged run's learners frozen.
+
+    A run diverges at the first iteration whose losses or weights (the ``nonfinite`` bits) or
+    whose new learners (:data:`LEARNER_FIELDS`: parameters, targets, optimiser states) hold a
+    NaN or Inf: ``diverged_at`` [] becomes that iteration's env step, and from then on its
+    learners stay those of ``old`` (their last finite values), whatever its later updates
+    compute. A run that has not diverged gets ``new`` bit for bit. ``run_axis`` as in
+    :func:`update`: the per-run selects run (:func:`_branch`) only while some run is frozen.
+    """
+    was = old.diverged_at >= 0
+    bad = (new.nonfinite != 0) | jnp.logical_not(all_finite(learners_of(new)))
+    kept = _branch(was | bad, run_axis, lambda p: p[0], lambda p: p[1], (learners_of(old), learners_of(new)))
+    at = jnp.where(was, old.diverged_at, jnp.where(bad, (old.step + 1) * cfg.num_envs, -1)).astype(jnp.int32)
+    return new.replace(diverged_at=at, **dict(zip(LEARNER_FIELDS, kept)))
+
+
 def refresh_log_ratio(agent: Agent, state: TrainState) -> Tuple[Array, Any]:
     """foda-lr's refresh: (every slot's prefix log-ratio L [capacity] between the actor
     snapshot ``actor_old`` and the current actor, the new snapshot = current actor params).
@@ -492,6 +528,8 @@ def learn_many(agent: Agent, state: TrainState, running_t: Array, run_axis: Opti
     (``cfg.train_metrics`` "mean"), or :func:`learn_quietly` then one
     :func:`learn` whose metrics are the iteration's ("last").
 
+    A run whose iteration goes non-finite is frozen from then on (:func:`freeze_diverged`).
+
     ``run_axis`` as in :func:`update`: with it, the warm-up test is a real
     branch under the run vmap (no learning computed while no run is ready).
     ``phase`` "learning" / "warmup" compiles no warm-up test at all: the
@@ -501,7 +539,7 @@ def learn_many(agent: Agent, state: TrainState, running_t: Array, run_axis: Opti
     if n == 0:
         return state, {}
 
-    def run(s):
+    def updates(s):
         if n == 1:  # no inner scan: smaller program, faster compile
             return learn(agent, s, running_t)
         if cfg.train_metrics == "last":
@@ -510,6 +548,10 @@ def learn_many(agent: Agent, state: TrainState, running_t: Array, run_axis: Opti
         m = jax.tree_util.tree_map(lambda x: jnp.mean(x, 0), ms)
         # a mean over the n updates is non-finite iff one of its terms is
         return s.replace(nonfinite=s.nonfinite | _nonfinite_bits(m, m["w_mean"])), m
+
+    def run(s):  # a run that diverges keeps its last finite learners (freeze_diverged)
+        new, m = updates(s)
+        return freeze_diverged(cfg, s, new, run_axis), m
 
     if phase == "learning":
         return run(state)
