@@ -38,7 +38,7 @@ import jax
 from foda_jax import flag_types, flags
 from foda_jax.agent import build
 from foda_jax.config import Config, ConfigError
-from foda_jax.runner import checkpoint, compile_cache, logs, sharding
+from foda_jax.runner import checkpoint, compile_cache, logs, names, runinfo, sharding
 from foda_jax.runner.logs import NonFiniteError
 from foda_jax.runner.groups import groups_of
 from foda_jax.runner.memory import check_memory
@@ -103,9 +103,8 @@ def task_config(args, task: str, methods: Sequence[str], like: Optional[Config] 
 
 
 def run_stem(label: Dict[str, object]) -> str:
-    """Per-run CSV file stem: ``<method>_seed<k>`` or ``foda_eta0-5_seed<k>`` in a sweep."""
-    v = str(label["variant"]).replace(" eta0=", "_eta0-").replace(" ", "_")
-    return f"{v}_seed{label['seed']}"
+    """Per-run CSV file stem, the run's name: ``<method>_seed<k>`` or ``foda_eta0-5_seed<k>`` in a sweep."""
+    return names.run_name(label)
 
 
 def resolve(args, sweep_eta0: bool = False):
@@ -352,6 +351,7 @@ def run_suite(args, sweep_eta0: bool = False):
     Exit code 0 when every task finished, EXIT_PAUSED when --max-minutes stopped it.
     """
     tasks, methods, sweep_eta0 = resolve(args, sweep_eta0)
+    runinfo.record_provenance(args.run_dir)  # versions, devices, commit of this call (before the budget's clock)
     deadline = time.time() + 60.0 * args.max_minutes if args.max_minutes else None
     os.makedirs(args.run_dir, exist_ok=True)
     write_manifest(args, tasks, methods, sweep_eta0)

@@ -130,7 +130,7 @@ def parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     a = p.add_argument
     a("run_dir", metavar="RUN_DIR", help="a training run's output directory")
-    a("--run", default=None, help="index or name of one run (e.g. 0, foda-seed1, foda-eta0_10-seed1); "
+    a("--run", default=None, help="index or name of one run (e.g. 0, foda_seed1, foda_eta0-5_seed1); "
                                   "default: every run")
     a("--episodes", type=int, default=10, help="episodes per run (default 10)")
     a("--seed", type=int, default=0, help="seed of the evaluation episodes (default 0)")

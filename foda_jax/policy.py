@@ -3,7 +3,7 @@
 ::
 
     from foda_jax import load_policy
-    pi = load_policy("runs/pendulum-foda", run="foda-seed1")   # newest checkpoint
+    pi = load_policy("runs/pendulum-foda", run="foda_seed1")   # newest checkpoint
     action = pi(obs)                    # obs [obs_dim] or [B, obs_dim] -> [act_dim] / [B, act_dim]
     pi = load_policy(run_dir, run=0, deterministic=False)
     action = pi(obs, key)               # a sample of the tanh-Gaussian policy
@@ -12,7 +12,10 @@ Any run of a multi-run program is chosen by index, by (partial) name or by a
 dict of label values (:func:`foda_jax.runner.names.select_run`). The actor comes
 from a checkpoint (only the actor's arrays are read, checked against the
 checkpoint's checksums; never the replay buffer) or from a policy-only
-export (:mod:`foda_jax.runner.policy_export`).
+export (:mod:`foda_jax.runner.policy_export`). ``Policy.cfg`` is the run's own
+Config (its method and the learners that method uses, not the program's first
+method and union) and ``Policy.record`` its record
+(:func:`foda_jax.runner.records.run_record`: seed, the Hyper fields its method reads).
 """
 from __future__ import annotations
 
@@ -25,7 +28,7 @@ import jax
 import jax.numpy as jnp
 
 from foda_jax import networks
-from foda_jax.runner import checkpoint, names, policy_export
+from foda_jax.runner import checkpoint, names, policy_export, records
 from foda_jax.config import Config, ConfigError
 
 SOURCES = ("auto", "checkpoint", "export")
@@ -41,7 +44,7 @@ class Policy:
     parameters as an argument (for a caller's own jit or scan).
     """
 
-    cfg: Config
+    cfg: Config  # the run's own: its method and learners
     label: dict
     name: str
     run: int  # index of the run in its program
@@ -53,6 +56,7 @@ class Policy:
     obs_dim: int
     act_dim: int
     eval_return: Optional[float] = None  # the export's eval return, if known
+    record: Optional[dict] = None  # the run's record (foda_jax.runner.records.run_record)
 
     def __call__(self, obs, key=None):
         """Actions for ``obs`` ([obs_dim] or [B, obs_dim]); ``key`` only for a sampling policy."""
@@ -66,6 +70,12 @@ class Policy:
         if key is None:
             raise ValueError("a sampling policy needs a PRNG key: policy(obs, key)")
         return self.apply(self.params, obs, key)
+
+
+def actor_config(cfg: Config) -> Config:
+    """The Config fields the actor's forward reads (sizes, matmul dtype) alone, the rest defaults:
+    the runs of a program, whatever their methods, then share one :func:`make_apply`."""
+    return Config(hidden=cfg.hidden, matmul_dtype=cfg.matmul_dtype)
 
 
 @functools.lru_cache(maxsize=32)
@@ -116,7 +126,7 @@ def _actor_from_export(run_dir: str, run, step: Step):
     if labels is None:
         raise policy_export.PolicyError(f"{run_dir} has no policy export ({policy_export.SUBDIR}/)")
     r = names.select_run(labels, run)
-    params, meta = policy_export.read(run_dir, names.run_names(labels)[r], step)
+    params, meta = policy_export.read(run_dir, policy_export.export_name(run_dir, labels, r), step)
     cfg = checkpoint.config_from_dict(meta["config"])
     return cfg, labels, r, int(meta["env_step"]), params, meta.get("eval_return")
 
@@ -125,7 +135,7 @@ def load_policy(run_dir: str, run: names.RunChoice = None, step: Step = None,
                 deterministic: bool = True, source: str = "auto") -> Policy:
     """The trained actor of one run of ``run_dir`` as a :class:`Policy` (a jitted callable).
 
-    ``run``: index, (partial) name such as ``"foda-seed1"``, or a dict of
+    ``run``: index, (partial) name such as ``"foda_seed1"``, or a dict of
     label values; None for a single-run program. ``step``: env step of the
     checkpoint / export (None: the newest; ``"best"``: the export with the best
     eval return). ``source``: "checkpoint", "export", or "auto" (the
@@ -150,12 +160,13 @@ def load_policy(run_dir: str, run: names.RunChoice = None, step: Step = None,
                                                  f"{have}), and {e}") from None
             raise
     source = chosen
+    cfg = records.run_config(cfg, labels[r])
     params = jax.device_put(params)
     obs_dim, act_dim = policy_export.actor_sizes(params)
     return Policy(cfg=cfg, label=dict(labels[r]), name=names.run_names(labels)[r], run=r, env_step=env_step,
                   source=source, params=params, deterministic=deterministic,
-                  apply=make_apply(cfg, act_dim, deterministic), obs_dim=obs_dim, act_dim=act_dim,
-                  eval_return=eval_return)
+                  apply=make_apply(actor_config(cfg), act_dim, deterministic), obs_dim=obs_dim, act_dim=act_dim,
+                  eval_return=eval_return, record=records.run_record(cfg, labels, r))
 
 
 def run_labels(run_dir: str, step: Step = None, source: str = "auto") -> List[dict]:

@@ -113,6 +113,26 @@ def test_every_output_written(shared):
     assert len(pd.read_csv(os.path.join(out, "all_runs.csv"))) == 16
 
 
+def test_provenance_and_one_name_per_run(shared):
+    """RESULTS_DIR/run_info.json records each call's versions, devices and commit; the task's
+    TensorBoard and policy directories are named as its per-run CSVs."""
+    from foda_jax._version import package_version
+    from foda_jax.runner import runinfo
+
+    out = shared["out"]
+    with open(os.path.join(out, "run_info.json")) as f:
+        info = json.load(f)
+    assert "--max-minutes=0.0001" in info["argv"] and "--resume" in info["later_calls"][0]["argv"]
+    for call in (info, *info["later_calls"]):
+        assert call["foda_jax"] == package_version() and call["devices"] and "jax" in call["packages"]
+        assert call["git_commit"] == runinfo.git_commit() and call["git_dirty"] in (True, False, None)
+    stems = sorted(f"{m}_seed{s}" for m in ("sac", "foda") for s in (0, 1))
+    task = os.path.join(out, "pendulum")
+    assert sorted(n[:-4] for n in os.listdir(task) if n.endswith("_seed0.csv") or n.endswith("_seed1.csv")) == stems
+    assert sorted(os.listdir(os.path.join(task, "tb"))) == stems
+    assert sorted(n for n in os.listdir(os.path.join(task, "policies")) if n != "runs.json") == stems
+
+
 def test_shared_program_equals_method_alone(shared, alone):
     """sac inside the sac+foda program == sac alone, same seeds (rtol 1e-4).
 

@@ -118,7 +118,7 @@ def test_host_loop_matches_scan(tmp_path, capsys, method):
                       eval_env_factory=lambda r, lab, n, L: JaxHostEnv(penv, n, spec.keys[r]))
     bar = capsys.readouterr().err.replace("\r", "\n").strip().splitlines()[-1]
     assert "300/300 env steps per run" in bar and bar.count("env-steps/s") == 1 and "left" in bar
-    assert sorted(os.listdir(tmp_path / "host" / "policies" / f"{method}-seed3")) == ["300", "best.json"]
+    assert sorted(os.listdir(tmp_path / "host" / "policies" / f"{method}_seed3")) == ["300", "best.json"]
     da, db = (pd.read_csv(os.path.join(tmp_path, d, "metrics.csv")) for d in ("scan", "host"))
     extra = ("lr_L_absmean",) if method != "sac" else ()
     for c in ("critic_loss", "actor_loss", "alpha", "q_mean", "reward") + extra:

@@ -29,11 +29,15 @@ def test_rebuild_run_info_keeps_the_damaged_file(tmp_path):
     (tmp_path / "run_info.json").write_text('{"config": {"ga')
     problem = repair.check_run_info(str(tmp_path))
     assert problem.startswith("is unreadable")
-    meta = {"config": {"gamma": 0.99}, "labels": [{"seed": 0}], "options": {"keep": 3}, "argv": ["--steps", "9"]}
+    meta = {"config": {"gamma": 0.99, "method": "sac", "learners": ["disc", "value"]},
+            "labels": [{"method": "sac", "seed": 0}, {"method": "foda", "seed": 0}], "options": {"keep": 3},
+            "argv": ["--steps", "9"]}
     note = repair.rebuild_run_info(str(tmp_path), meta, 400, problem)
     assert "rebuilt it from checkpoint 400" in note and "\n" not in note
     info = json.loads((tmp_path / "run_info.json").read_text())
     assert info["config"] == meta["config"] and info["argv"][1:] == ["--steps", "9"] and info["resumes"] == []
+    assert [(r["name"], r["learners"], r.get("eta0")) for r in info["runs"]] == [
+        ("sac_seed0", [], None), ("foda_seed0", ["disc", "value"], 10.0)]  # each run's own record
     damaged = [n for n in os.listdir(tmp_path) if n.startswith("run_info.json.damaged-")]
     assert len(damaged) == 1 and (tmp_path / damaged[0]).read_text() == '{"config": {"ga'
     assert repair.check_run_info(str(tmp_path)) is None

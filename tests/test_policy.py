@@ -24,6 +24,7 @@ import numpy as np
 import pytest
 
 from foda_jax import cli, evaluate, networks, render, train
+from foda_jax._version import package_version
 from foda_jax.agent import build
 from foda_jax.config import Config, ConfigError
 from foda_jax.policy import load_policy
@@ -38,7 +39,7 @@ FLAGS = ["--env", "pendulum", "--method", "sac,foda", "--num-seeds", "1", "--hid
 
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory):
-    """A finished two-run program (sac-seed0, foda-eta0_10-seed0): checkpoints at 200 and 400,
+    """A finished two-run program (sac_seed0, foda_seed0): checkpoints at 200 and 400,
     evaluations (and policy exports, the newest one kept besides the best) at 200 and 400."""
     d = tmp_path_factory.mktemp("policy") / "run"
     assert cli.main(FLAGS + ["--run-dir", str(d)]) == 0
@@ -61,54 +62,117 @@ def test_run_names_and_selection():
               {"method": "foda", "seed": 0, "eta0": 7.5, "lfiw_temp": 5.0},
               {"method": "lfiw", "seed": 3, "eta0": 10.0, "lfiw_temp": 2.5}]
     run_names = names.run_names(labels)
-    assert run_names == ["sac-seed0", "foda-eta0_10-seed0", "foda-eta0_7.5-seed0", "lfiw-temp_2.5-seed3"]
+    assert run_names == ["sac_seed0", "foda_eta0-10_seed0", "foda_eta0-7.5_seed0", "lfiw_seed3"]
     assert [names.select_run(labels, n) for n in run_names] == [0, 1, 2, 3]
-    assert names.select_run(labels, "foda-eta0_7.5") == 2
+    assert names.select_run(labels, "foda_eta0-7.5") == 2
     assert names.select_run(labels, {"method": "lfiw"}) == 3
     assert names.select_run(labels, "2") == 2
     with pytest.raises(names.RunChoiceError, match="matches 2 runs"):
-        names.select_run(labels, "foda-seed0")
+        names.select_run(labels, "foda_seed0")
     with pytest.raises(names.RunChoiceError, match="no run matches"):
-        names.select_run(labels, "sac-seed1")
+        names.select_run(labels, "sac_seed1")
     with pytest.raises(names.RunChoiceError, match="cannot read 'fast'"):
-        names.select_run(labels, "fast-seed0")
+        names.select_run(labels, "fast_seed0")
     with pytest.raises(names.RunChoiceError, match="out of range"):
         names.select_run(labels, 4)
     with pytest.raises(names.RunChoiceError, match="has 4 runs"):
         names.select_run(labels, None)
     assert names.select_run(labels[:1], None) == 0
     # a repeated label still gets a unique name
-    assert names.run_names(labels[:1] * 2) == ["sac-seed0-run0", "sac-seed0-run1"]
+    assert names.run_names(labels[:1] * 2) == ["sac_seed0_run0", "sac_seed0_run1"]
 
 
 # --- load_policy from checkpoints ------------------------------------------------
 def test_run_names_of_hyphenated_methods():
-    """foda-c and foda-v name their eta0 as foda does; a partial name with a hyphenated method selects."""
+    """foda-c and foda-v keep their hyphen; a partial name with a hyphenated method selects."""
     labels = [{"method": "foda", "seed": 0, "eta0": 5.0, "lfiw_temp": 5.0},
               {"method": "foda-c", "seed": 0, "eta0": 10.0, "lfiw_temp": 5.0},
               {"method": "foda-v", "seed": 0, "eta0": 10.0, "lfiw_temp": 2.5},
               {"method": "foda-lr", "seed": 1, "eta0": 5.0, "lfiw_temp": 5.0}]
-    assert names.run_names(labels) == ["foda-eta0_5-seed0", "foda-c-eta0_10-seed0", "foda-v-eta0_10-temp_2.5-seed0",
-                                       "foda-lr-seed1"]
-    assert names.parse_name("foda-c-eta0_10-seed0") == {"method": "foda-c", "eta0": 10.0, "seed": 0}
-    assert [names.select_run(labels, n) for n in ("foda-c", "foda-v-seed0", "foda-lr-seed1", "foda")] == [1, 2, 3, 0]
+    assert names.run_names(labels) == ["foda_seed0", "foda-c_seed0", "foda-v_seed0", "foda-lr_seed1"]
+    assert names.parse_name("foda-c_eta0-10_seed0") == {"method": "foda-c", "eta0": 10.0, "seed": 0}
+    assert [names.select_run(labels, n) for n in ("foda-c", "foda-v_seed0", "foda-lr_seed1", "foda")] == [1, 2, 3, 0]
 
 
 def test_load_by_index_name_and_label(run_dir):
     by_index = load_policy(run_dir, run=1)
-    by_name = load_policy(run_dir, run="foda-eta0_10-seed0")
-    by_part = load_policy(run_dir, run="foda-seed0")
+    by_name = load_policy(run_dir, run="foda_seed0")
+    by_part = load_policy(run_dir, run="foda")
+    by_old = load_policy(run_dir, run="foda-eta0_10-seed0")  # a name of the earlier scheme
     by_label = load_policy(run_dir, run={"method": "foda", "seed": 0})
-    assert by_index.name == "foda-eta0_10-seed0" and by_index.env_step == STEPS
+    assert by_index.name == "foda_seed0" and by_index.env_step == STEPS
     assert by_index.source == "checkpoint" and (by_index.obs_dim, by_index.act_dim) == (3, 1)
     obs = np.random.default_rng(0).normal(size=(5, 3)).astype(np.float32)
     want = np.asarray(by_index(obs))
     assert want.shape == (5, 1) and np.all(np.abs(want) <= 1.0)
-    for pi in (by_name, by_part, by_label):
+    for pi in (by_name, by_part, by_old, by_label):
         np.testing.assert_array_equal(np.asarray(pi(obs)), want)
     assert np.asarray(by_index(obs[0])).shape == (1,)
-    sac = load_policy(run_dir, run="sac-seed0")
+    sac = load_policy(run_dir, run="sac_seed0")
     assert sac.run == 0 and not np.array_equal(np.asarray(sac(obs)), want)
+
+
+def test_each_run_is_described_as_itself(run_dir):
+    """sac and foda in one program: each run's policy (checkpoint or export), policy.json,
+    run_info.json and TensorBoard config state its own method, learners and eta0."""
+    own = {"sac_seed0": ("sac", frozenset(), None), "foda_seed0": ("foda", frozenset({"disc", "value"}), 10.0)}
+    for name, (method, learners, eta0) in own.items():
+        for source in ("checkpoint", "export"):
+            pi = load_policy(run_dir, run=name, source=source)
+            assert (pi.name, pi.cfg.method, pi.cfg.active_learners) == (name, method, learners), source
+            assert pi.record["method"] == method and pi.record["learners"] == sorted(learners)
+            assert pi.record.get("eta0") == eta0 and pi.record["seed"] == 0 and pi.record["hidden"] == [16, 16]
+        step = policy_export.steps(str(run_dir), name)[-1]
+        meta = json.loads((run_dir / "policies" / name / str(step) / "policy.json").read_text())
+        assert meta["config"]["method"] == method and meta["config"]["learners"] == sorted(learners)
+        assert meta["record"] == load_policy(run_dir, run=name, source="export").record
+    info = json.loads((run_dir / "run_info.json").read_text())
+    assert info["config"]["method"] == "sac" and info["config"]["learners"] == ["disc", "value"]  # the program's
+    assert [(r["name"], r["method"], r["learners"], r.get("eta0")) for r in info["runs"]] == [
+        (n, m, sorted(lr), e) for n, (m, lr, e) in own.items()]
+    assert info["foda_jax"] == package_version() and info["git_dirty"] in (True, False, None)
+    assert info["git_commit"] and info["devices"] and "jax" in info["packages"]
+    pytest.importorskip("tensorboardX")
+    assert sorted(os.listdir(run_dir / "tb")) == sorted(own)
+    for rec in info["runs"]:
+        assert tensorboard_config(run_dir / "tb" / rec["name"]) == rec
+
+
+def tensorboard_config(run_tb_dir) -> dict:
+    """The run record a run's TensorBoard events hold as text (tag ``config``)."""
+    import glob
+    import struct
+
+    from tensorboardX.proto import event_pb2
+
+    texts = []
+    for path in glob.glob(os.path.join(run_tb_dir, "events.out.tfevents.*")):
+        with open(path, "rb") as f:
+            while len(head := f.read(12)) == 12:
+                event = event_pb2.Event.FromString(f.read(struct.unpack("<Q", head[:8])[0]))
+                f.read(4)
+                texts += [v.tensor.string_val[0].decode() for v in event.summary.value
+                          if v.tag == "config/text_summary"]
+    (text,) = texts
+    return json.loads(text.strip("`\n"))
+
+
+def test_an_export_under_the_earlier_names_loads(run_dir, tmp_path):
+    """policies/ written by the earlier scheme (``foda-eta0_10-seed0/``, named so in runs.json) load
+    by old and new names alike."""
+    import shutil
+
+    d = tmp_path / "old"
+    shutil.copytree(run_dir / "policies", d / "policies")
+    old = {"sac_seed0": "sac-seed0", "foda_seed0": "foda-eta0_10-seed0"}
+    for new, was in old.items():
+        os.rename(d / "policies" / new, d / "policies" / was)
+    runs = json.loads((d / "policies" / "runs.json").read_text())
+    (d / "policies" / "runs.json").write_text(json.dumps({**runs, "names": list(old.values())}))
+    for new, was in old.items():
+        a, b = load_policy(d, run=was), load_policy(d, run=new)
+        assert a.name == b.name == new and a.env_step == b.env_step == STEPS and a.cfg == b.cfg
+        assert a.cfg.method == new.split("_")[0]
 
 
 def test_actor_is_the_checkpoints(run_dir):
@@ -161,10 +225,10 @@ def test_sampling_policy(run_dir):
 def test_missing_inputs_are_one_line_config_errors(run_dir, tmp_path):
     cases = [(dict(run_dir=tmp_path / "nope"), "does not exist"),
              (dict(run_dir=tmp_path), "neither a checkpoint"),
-             (dict(run_dir=run_dir, run="foda-seed7"), "no run matches"),
+             (dict(run_dir=run_dir, run="foda_seed7"), "no run matches"),
              (dict(run_dir=run_dir, run=None), "has 2 runs"),
              (dict(run_dir=run_dir, run=0, step=300), r"no checkpoint at env step 300 \(it has 200, 400\), "
-                                                      r"and run sac-seed0 .* has no policy export at env step 300"),
+                                                      r"and run sac_seed0 .* has no policy export at env step 300"),
              (dict(run_dir=run_dir, run=0, step=300, source="export"), "no policy export at env step 300"),
              (dict(run_dir=run_dir, run=0, step="best", source="checkpoint"), "'best' names a policy export"),
              (dict(run_dir=run_dir, run=0, source="disk"), "source must be one of")]
@@ -199,15 +263,15 @@ def test_evaluate_cli(run_dir, tmp_path, capsys):
     argv = [str(run_dir), "--episodes", "3", "--seed", "5", "--json", str(out), "--compile-cache", "off"]
     assert evaluate.main(argv) == 0
     lines = capsys.readouterr().out.strip().splitlines()
-    assert [line.split()[0] for line in lines] == ["sac-seed0", "foda-eta0_10-seed0"]
+    assert [line.split()[0] for line in lines] == ["sac_seed0", "foda_seed0"]
     res = json.loads(out.read_text())
-    assert [r["run"] for r in res] == ["sac-seed0", "foda-eta0_10-seed0"]
+    assert [r["run"] for r in res] == ["sac_seed0", "foda_seed0"]
     for r in res:
         assert len(r["returns"]) == 3 and np.isfinite(r["mean"]) and r["seed"] == 5
         np.testing.assert_allclose(r["mean"], np.mean(r["returns"]), rtol=1e-6)
         np.testing.assert_allclose(r["std"], np.std(r["returns"]), rtol=1e-5, atol=1e-6)
     # the same seed gives the same episodes; another seed other ones
-    assert evaluate.main([str(run_dir), "--run", "foda-seed0", "--episodes", "3", "--seed", "5",
+    assert evaluate.main([str(run_dir), "--run", "foda_seed0", "--episodes", "3", "--seed", "5",
                           "--json", str(out)]) == 0
     again = json.loads(out.read_text())
     assert again[0]["returns"] == res[1]["returns"]
@@ -219,7 +283,7 @@ def test_evaluate_cli(run_dir, tmp_path, capsys):
 
 @pytest.mark.parametrize("argv, msg", [
     (["{missing}"], "does not exist"),
-    (["{run}", "--run", "foda-seed7"], "no run matches 'foda-seed7'"),
+    (["{run}", "--run", "foda_seed7"], "no run matches 'foda_seed7'"),
     (["{run}", "--run", "0", "--step", "300"], "no checkpoint at env step 300"),
     (["{run}", "--step", "soon"], "--step must be an env step or 'best'"),
     (["{run}", "--episodes", "0"], "--episodes must be positive"),
@@ -244,21 +308,21 @@ def test_exports_keep_newest_and_best(tmp_path):
     d = tmp_path / "exports"
     for s in sorted(params):
         policy_export.write(str(d), cfg, labels, params[s], s, evals[s], keep=2)
-    assert policy_export.steps(str(d), "sac-seed0") == [200, 400, 500]  # newest 2 + the best
-    assert policy_export.steps(str(d), "foda-eta0_10-seed0") == [100, 400, 500]
-    assert policy_export.best(str(d), "sac-seed0") == {"env_step": 200, "eval_return": 9.0}
-    best = load_policy(d, run="sac-seed0", step="best")
+    assert policy_export.steps(str(d), "sac_seed0") == [200, 400, 500]  # newest 2 + the best
+    assert policy_export.steps(str(d), "foda_seed0") == [100, 400, 500]
+    assert policy_export.best(str(d), "sac_seed0") == {"env_step": 200, "eval_return": 9.0}
+    best = load_policy(d, run="sac_seed0", step="best")
     assert best.source == "export" and best.env_step == 200 and best.eval_return == 9.0
     want = jax.tree_util.tree_map(lambda a: np.asarray(a)[0], params[200])
     for a, b in zip(jax.tree_util.tree_leaves(best.params), jax.tree_util.tree_leaves(want)):
         np.testing.assert_array_equal(np.asarray(a), b)
     newest = load_policy(d, run=1)  # no checkpoint: the newest export
-    assert newest.env_step == 500 and newest.name == "foda-eta0_10-seed0"
-    size = sum(os.path.getsize(os.path.join(root, f)) for root, _, fs in os.walk(d / "policies" / "sac-seed0" / "500")
+    assert newest.env_step == 500 and newest.name == "foda_seed0"
+    size = sum(os.path.getsize(os.path.join(root, f)) for root, _, fs in os.walk(d / "policies" / "sac_seed0" / "500")
                for f in fs)
     assert size < 50_000
     # a damaged export is refused by its checksum
-    npz = d / "policies" / "sac-seed0" / "500" / "actor.npz"
+    npz = d / "policies" / "sac_seed0" / "500" / "actor.npz"
     npz.write_bytes(npz.read_bytes()[:-8] + b"\0" * 8)
     with pytest.raises(policy_export.PolicyError, match="fails its checksum"):
         load_policy(d, run=0)
@@ -276,14 +340,14 @@ def test_exports_after_a_resume_point_are_moved_and_the_best_repointed(tmp_path)
     for s, ret in ((100, 1.0), (200, 2.0), (300, 9.0), (400, 3.0)):
         params = jax.vmap(lambda k: actor.init(k, jnp.zeros((1, 3))))(jax.random.split(jax.random.PRNGKey(s), 1))
         policy_export.write(d, cfg, labels, params, s, [ret], keep=10)
-    assert policy_export.best(d, "sac-seed0")["env_step"] == 300
-    assert policy_export.discard_after(d, 200, dest) == ["sac-seed0/300", "sac-seed0/400"]
-    assert policy_export.steps(d, "sac-seed0") == [100, 200]
-    assert policy_export.best(d, "sac-seed0") == {"env_step": 200, "eval_return": 2.0}
-    assert sorted(os.listdir(os.path.join(dest, "policies", "sac-seed0"))) == ["300", "400"]
+    assert policy_export.best(d, "sac_seed0")["env_step"] == 300
+    assert policy_export.discard_after(d, 200, dest) == ["sac_seed0/300", "sac_seed0/400"]
+    assert policy_export.steps(d, "sac_seed0") == [100, 200]
+    assert policy_export.best(d, "sac_seed0") == {"env_step": 200, "eval_return": 2.0}
+    assert sorted(os.listdir(os.path.join(dest, "policies", "sac_seed0"))) == ["300", "400"]
     assert policy_export.discard_after(d, 200, dest) == []  # nothing newer is left
-    assert policy_export.discard_after(d, 50, dest) == ["sac-seed0/100", "sac-seed0/200"]
-    assert policy_export.best(d, "sac-seed0") is None  # no export left to be the best
+    assert policy_export.discard_after(d, 50, dest) == ["sac_seed0/100", "sac_seed0/200"]
+    assert policy_export.best(d, "sac_seed0") is None  # no export left to be the best
 
 
 def test_resume_step_moves_the_later_exports_aside(run_dir, tmp_path):
@@ -295,7 +359,7 @@ def test_resume_step_moves_the_later_exports_aside(run_dir, tmp_path):
     shutil.copytree(run_dir, d)
     assert cli.main(["--resume", str(d), "--resume-step", "200", "--no-progress"]) == 0
     (stamp,) = os.listdir(d / "discarded")
-    for name in ("sac-seed0", "foda-eta0_10-seed0"):
+    for name in ("sac_seed0", "foda_seed0"):
         assert os.listdir(d / "discarded" / stamp / "policies" / name) == ["400"]
         assert 400 in policy_export.steps(str(d), name)  # written again by the resumed training
     assert "400" in os.listdir(d / "discarded" / stamp)  # the checkpoint
@@ -307,7 +371,7 @@ def test_the_loop_exports_at_each_evaluation(run_dir):
 
     metrics = pd.read_csv(run_dir / "metrics.csv")
     evals = metrics[metrics["eval_return"].notna()]
-    for r, name in enumerate(["sac-seed0", "foda-eta0_10-seed0"]):
+    for r, name in enumerate(["sac_seed0", "foda_seed0"]):
         ret = evals[evals["run"] == r].set_index("env_steps")["eval_return"]
         assert list(ret.index) == [200, 400]
         best = int(ret.idxmax())
@@ -326,7 +390,7 @@ def test_export_of_a_trained_run_acts_like_its_checkpoint(run_dir, tmp_path):
     d = tmp_path / "copy"
     policy_export.write(str(d), r.run_spec.cfg, r.run_spec.labels, r.state.actor.params, r.step, [0.0, 1.0])
     obs = np.random.default_rng(1).normal(size=(7, 3)).astype(np.float32)
-    for run in ("sac-seed0", "foda-seed0"):
+    for run in ("sac_seed0", "foda_seed0"):
         np.testing.assert_array_equal(np.asarray(load_policy(d, run=run)(obs)),
                                       np.asarray(load_policy(run_dir, run=run)(obs)))
 

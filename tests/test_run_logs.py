@@ -11,7 +11,7 @@ import pytest
 
 from foda_jax import cli
 from foda_jax.config import ConfigError
-from foda_jax.runner import logs, tensorboard, tracking
+from foda_jax.runner import logs, records, tensorboard, tracking
 
 LABELS = [{"method": "sac", "seed": 0, "eta0": 10.0, "lfiw_temp": 5.0},
           {"method": "sac", "seed": 1, "eta0": 10.0, "lfiw_temp": 5.0},
@@ -69,21 +69,24 @@ def test_one_event_directory_per_run(tmp_path):
     w.speed(100, {"env_steps_per_s": 1234.0})
     w.close()
     dirs = sorted(os.listdir(tmp_path / "tb"))
-    assert dirs == sorted(["sac-seed0", "sac-seed1", "foda-eta0_10-seed0", "foda-eta0_5-seed0"])
-    foda = scalars(tmp_path / "tb" / "foda-eta0_5-seed0")
+    assert dirs == sorted(["sac_seed0", "sac_seed1", "foda_eta0-10_seed0", "foda_eta0-5_seed0"])
+    foda = scalars(tmp_path / "tb" / "foda_eta0-5_seed0")
     assert foda["losses/critic_loss"] == [(100, 4.0)] and foda["eval/eval_return"] == [(100, 8.0)]
     assert foda["weights/f_q10"] == [(100, pytest.approx(0.6))]
     assert foda["speed/env_steps_per_s"] == [(100, 1234.0)]
-    sac1 = scalars(tmp_path / "tb" / "sac-seed1")
+    sac1 = scalars(tmp_path / "tb" / "sac_seed1")
     assert "eval/eval_return" not in sac1 and "weights/f_q10" not in sac1  # NaNs are not written
-    tags = all_tags(tmp_path / "tb" / "sac-seed0")
+    tags = all_tags(tmp_path / "tb" / "sac_seed0")
     assert {"_hparams_/experiment", "_hparams_/session_start_info", "config/text_summary"} <= tags
 
 
-def test_hparams_hold_label_and_config():
-    hp = tensorboard.hparams_of(LABELS[2], {"env": "pendulum", "hidden": [16, 16], "learners": None})
-    assert hp == {"method": "foda", "seed": 0, "eta0": 10.0, "lfiw_temp": 5.0, "cfg.env": "pendulum",
-                  "cfg.hidden": "[16, 16]", "cfg.learners": "None"}
+def test_hparams_hold_the_runs_own_record():
+    config = {"env": "pendulum", "method": "sac", "hidden": [16, 16], "learners": ["disc", "value"]}
+    assert tensorboard.hparams_of(records.run_record(config, LABELS, 2)) == {
+        "name": "foda_eta0-10_seed0", "method": "foda", "seed": 0, "eta0": 10.0, "lfiw_temp": 5.0,
+        "learners": '["disc", "value"]', "env": "pendulum", "hidden": "[16, 16]"}
+    assert tensorboard.hparams_of(records.run_record(config, LABELS, 0)) == {
+        "name": "sac_seed0", "method": "sac", "seed": 0, "learners": "[]", "env": "pendulum", "hidden": "[16, 16]"}
 
 
 def test_missing_tensorboardx_is_said_once(tmp_path, monkeypatch):
@@ -99,18 +102,21 @@ def test_console_reports_each_group():
     line = logs.eval_line(200, LABELS, [1.0, 3.0, 10.0, np.nan])
     assert line.startswith("env_steps       200  eval_return  sac ")
     assert "sac 2.00 +- 1.00 (2 runs)" in line
-    assert "foda-eta0_10 10.00 +- 0.00 (1 run)" in line and "foda-eta0_5 nan +- nan (0 runs)" in line
-    assert logs.group_means(LABELS, [1.0, 3.0, 10.0, 4.0]) == {"sac": 2.0, "foda-eta0_10": 10.0,
-                                                                 "foda-eta0_5": 4.0}
+    assert "foda_eta0-10 10.00 +- 0.00 (1 run)" in line and "foda_eta0-5 nan +- nan (0 runs)" in line
+    assert logs.group_means(LABELS, [1.0, 3.0, 10.0, 4.0]) == {"sac": 2.0, "foda_eta0-10": 10.0,
+                                                                 "foda_eta0-5": 4.0}
+    # one eta0: the console's groups are the tables' variants
+    one = [lab for lab in LABELS if lab["eta0"] == 10.0]
+    assert list(logs.group_means(one, [1.0, 3.0, 10.0])) == ["sac", "foda"]
 
 
 def test_curve_draws_one_series_per_group():
-    text = logs.ascii_curves([100, 200, 300], {"sac": [0.0, 1.0, 2.0], "foda-eta0_10": [2.0, 1.0, 0.0]},
+    text = logs.ascii_curves([100, 200, 300], {"sac": [0.0, 1.0, 2.0], "foda_eta0-10": [2.0, 1.0, 0.0]},
                                height=3)
     rows = text.splitlines()
     assert rows[0].endswith("|o *") and rows[2].endswith("|* o")  # top row: the highest values
     assert rows[1].endswith("| o ")  # where both cross, the later group's marker is drawn
-    assert rows[-1].strip() == "* sac  o foda-eta0_10"
+    assert rows[-1].strip() == "* sac  o foda_eta0-10"
     assert logs.ascii_curves([1], {"sac": [np.nan]}) == "(no evaluations)"
 
 
@@ -137,9 +143,9 @@ def test_a_grid_logs_each_run_and_group(tmp_path, capsys):
     lines = [line for line in out.splitlines() if line.startswith("env_steps")]
     assert len(lines) == 2 and all("eval_return  sac " in line for line in lines)
     for line in lines:
-        assert "| foda-eta0_5 " in line and "| foda-eta0_10 " in line and line.count("(1 run)") == 3
-    assert "* sac  o foda-eta0_5  + foda-eta0_10" in out  # the curve's legend
-    runs = ["sac-seed0", "foda-eta0_5-seed0", "foda-eta0_10-seed0"]
+        assert "| foda_eta0-5 " in line and "| foda_eta0-10 " in line and line.count("(1 run)") == 3
+    assert "* sac  o foda_eta0-5  + foda_eta0-10" in out  # the curve's legend
+    runs = ["sac_seed0", "foda_eta0-5_seed0", "foda_eta0-10_seed0"]
     assert sorted(os.listdir(d / "tb")) == sorted(runs)
     for name in runs:
         tags = scalars(d / "tb" / name)
@@ -201,8 +207,12 @@ def test_track_logs_every_run_under_its_name(tmp_path, monkeypatch):
     assert len(fake.inits) == 1 and fake.finished == 1
     init = fake.inits[0]
     assert (init["project"], init["entity"], init["name"], init["dir"]) == ("p", "me", "run", str(d))
-    runs = ["sac-seed0", "foda-eta0_5-seed0", "foda-eta0_10-seed0"]
-    assert list(init["config"]["runs"]) == runs and init["config"]["config"]["hidden"] in ([16, 16], (16, 16))
+    runs = ["sac_seed0", "foda_eta0-5_seed0", "foda_eta0-10_seed0"]
+    assert list(init["config"]["runs"]) == runs and init["config"]["config"]["hidden"] == [16, 16]
+    assert "method" not in init["config"]["config"]  # per run: each run's record has its own
+    sac, foda5, _ = init["config"]["runs"].values()
+    assert (sac["method"], sac["learners"], "eta0" in sac) == ("sac", [], False)
+    assert (foda5["method"], foda5["learners"], foda5["eta0"]) == ("foda", ["disc", "value"], 5.0)
     evals = {(step, k): v for step, row in fake.logs for k, v in row.items() if k.endswith("/eval/eval_return")}
     import pandas as pd
 
@@ -212,7 +222,7 @@ def test_track_logs_every_run_under_its_name(tmp_path, monkeypatch):
             want = df[(df["run"] == r) & (df["env_steps"] == step)]["eval_return"].item()
             assert evals[(step, f"{name}/eval/eval_return")] == pytest.approx(want)
     keys = {k for _, row in fake.logs for k in row}
-    assert "foda-eta0_5-seed0/weights/f_median" in keys and "speed/env_steps_per_s" in keys
+    assert "foda_eta0-5_seed0/weights/f_median" in keys and "speed/env_steps_per_s" in keys
     assert all(row["env_steps"] == step for step, row in fake.logs)
-    assert not any(k.startswith("sac-seed0/") and k.endswith("critic_loss") for s, row in fake.logs if s == 100
+    assert not any(k.startswith("sac_seed0/") and k.endswith("critic_loss") for s, row in fake.logs if s == 100
                    for k in row)  # NaN during warm-up: not logged

@@ -5,7 +5,7 @@ evaluate.
 A program may hold SAC and FoDA runs (and several eta0 or T values) side by
 side: the console summarises the eval returns per group (one method at one
 grid point, :func:`foda_jax.runner.names.group_name`: ``sac``,
-``foda-eta0_10``), never one mean over all, and the curve draws one series
+``foda_eta0-5``), never one mean over all, and the curve draws one series
 per group.
 
 Shared by the scan loop (:mod:`foda_jax.runner.loop`) and the host loop

@@ -7,8 +7,9 @@ name from :func:`foda_jax.runner.names.run_names`)::
     RUN_DIR/policies/runs.json                  labels and names of the program's runs
     RUN_DIR/policies/<run name>/<env_step>/
         actor.npz                               actor parameters, one array per leaf
-        policy.json                             format, version, Config, label, env step,
-                                                eval return, obs/act sizes, sha256 of actor.npz
+        policy.json                             format, version, the run's own Config (its method
+                                                and learners) and record, label, env step, eval
+                                                return, obs/act sizes, sha256 of actor.npz
     RUN_DIR/policies/<run name>/best.json       env step and eval return of the best export
 
 :func:`write` keeps the newest ``keep`` exports of every run plus its best
@@ -30,7 +31,7 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import jax
 import numpy as np
 
-from foda_jax.runner import names
+from foda_jax.runner import names, records
 from foda_jax.runner.runinfo import config_dict
 from foda_jax.config import ConfigError
 
@@ -127,7 +128,8 @@ def write_one(run_dir: str, cfg, labels: Sequence[dict], r: int, params, env_ste
     obs_dim, act_dim = actor_sizes(params)
     ret = None if eval_return is None or not math.isfinite(float(eval_return)) else float(eval_return)
     meta = {"format": FORMAT, "version": FORMAT_VERSION, "env_step": int(env_step), "run": int(r),
-            "name": name, "label": dict(labels[r]), "config": config_dict(cfg), "eval_return": ret,
+            "name": name, "label": dict(labels[r]), "config": config_dict(records.run_config(cfg, labels[r])),
+            "record": records.run_record(cfg, labels, r), "eval_return": ret,
             "obs_dim": obs_dim, "act_dim": act_dim, "sha256": hashlib.sha256(blob).hexdigest()}
     final = os.path.join(run_root, str(int(env_step)))
     tmp = f"{final}.tmp{os.getpid()}"
@@ -223,6 +225,20 @@ def read_runs(run_dir: str) -> Optional[List[dict]]:
             return list(json.load(f)["labels"])
     except (OSError, ValueError, KeyError, TypeError):
         raise PolicyError(f"{path} is corrupt") from None
+
+
+def export_name(run_dir: str, labels: Sequence[dict], r: int) -> str:
+    """The directory name of run ``r``'s exports: the name ``runs.json`` recorded (a directory
+    written under an older naming scheme keeps its names), else :func:`names.run_names`'s."""
+    path = os.path.join(policies_dir(run_dir), RUNS_FILE)
+    try:
+        with open(path) as f:
+            stored = json.load(f).get("names")
+    except (OSError, ValueError, AttributeError):
+        stored = None
+    if isinstance(stored, list) and len(stored) == len(labels):
+        return str(stored[r])
+    return names.run_names(labels)[r]
 
 
 def resolve_step(run_dir: str, name: str, step) -> int:

@@ -2,7 +2,7 @@
 
 * :func:`check_run_info` / :func:`rebuild_run_info`: a missing or
   half-written ``run_info.json`` is rebuilt from the checkpoint's metadata
-  (config, labels, options, command line); the damaged file is kept as
+  (config, labels and each run's record, options, command line); the damaged file is kept as
   ``run_info.json.damaged-<time>``.
 * :func:`summary_from_metrics`: the ``summary.json`` of a complete run
   killed before writing it, from the final rows of ``metrics.csv``.
@@ -20,6 +20,7 @@ import time
 from typing import List, Optional
 
 from foda_jax.runner import atomic
+from foda_jax.runner.records import run_records
 
 RUN_INFO, SUMMARY, METRICS, DISCARDED = "run_info.json", "summary.json", "metrics.csv", "discarded"
 KEEP_IN_PLACE = ("writer.lock", DISCARDED)  # never moved by set_aside
@@ -59,7 +60,8 @@ def rebuild_run_info(run_dir: str, meta: dict, step: int, problem: str) -> str:
         os.replace(path, aside)
         kept = f"; the damaged file is kept as {os.path.basename(aside)}"
     argv = meta.get("argv")
-    info = {"config": meta["config"], "labels": meta["labels"], "options": meta.get("options"),
+    info = {"config": meta["config"], "labels": meta["labels"], "runs": run_records(meta["config"], meta["labels"]),
+            "options": meta.get("options"),
             "argv": None if argv is None else ["python -m foda_jax.train", *argv],
             "rebuilt_from_checkpoint": int(step), "rebuilt_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
             "resumes": []}

@@ -1,10 +1,15 @@
 """``run_info.json``: what produced a run directory, for reproducing it later.
 
-Recorded once when a run starts: the config, the run labels, package
-versions, the jax devices, the git commit of the source tree, the command
-line and the start time. Each ``--resume`` appends an entry to ``resumes``
-(command line, time, the checkpoint it continued from, versions, devices,
-commit), so a run continued on another machine or version says so.
+Recorded once when a run starts: the program's config (its ``method`` the
+first run's, its ``learners`` the union it compiles), the run labels, each
+run's own record (``runs``, :func:`foda_jax.runner.records.run_record`),
+foda_jax's version, package versions, the jax devices, the git commit of the
+source tree and whether its tracked files had uncommitted changes, the
+command line and the start time. Each ``--resume`` appends an entry to
+``resumes`` (command line, time, the checkpoint it continued from, versions,
+devices, commit), so a run continued on another machine or version says so.
+A comparison's results folder gets the same provenance without a config
+(:func:`record_provenance`; later calls into it are appended to ``later_calls``).
 
 Also home of :func:`device_memory_bytes`, the memory the input validation
 compares the replay buffers against.
@@ -15,6 +20,7 @@ import dataclasses
 import importlib.metadata
 import json
 import os
+import subprocess
 import sys
 import time
 from typing import Dict, List, Optional, Tuple
@@ -99,28 +105,72 @@ def _read_head(gitdir: str) -> Optional[str]:
     return None
 
 
+def git_dirty(start: Optional[str] = None) -> Optional[bool]:
+    """Whether the git work tree holding ``start`` (default: this package) has uncommitted changes
+    to tracked files (``git status --porcelain --untracked-files=no``); None without git or a repository."""
+    d = os.path.abspath(start or os.path.dirname(__file__))
+    try:
+        out = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=d,
+                             capture_output=True, text=True, timeout=20)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return bool(out.stdout.strip()) if out.returncode == 0 else None
+
+
 def config_dict(cfg) -> dict:
     """A Config as JSON-ready dict (tuples -> lists, the learner set sorted)."""
-    d = dataclasses.asdict(cfg)
-    d["hidden"] = list(cfg.hidden)
+    d = {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(cfg).items()}
     d["learners"] = None if cfg.learners is None else sorted(cfg.learners)
     return d
 
 
 def environment(argv: Optional[List[str]] = None) -> dict:
-    """Versions, devices, commit, command line and the current time."""
+    """Versions (foda_jax's and its packages'), devices, commit and dirty flag, command line, the time."""
+    from foda_jax._version import __version__
+
     return {"argv": list(sys.argv if argv is None else argv),
             "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+            "foda_jax": __version__,
             "python": sys.version.split()[0],
             "packages": package_versions(),
             "devices": jax_devices(),
-            "git_commit": git_commit()}
+            "git_commit": git_commit(),
+            "git_dirty": git_dirty()}
 
 
 def write(run_dir: str, cfg, labels, argv: Optional[List[str]] = None, **extra) -> dict:
     """Write ``run_dir/run_info.json`` for a fresh run; returns what was written."""
-    info = {"config": config_dict(cfg), "labels": labels, **environment(argv), **extra, "resumes": []}
+    from foda_jax.runner.records import run_records
+
+    info = {"config": config_dict(cfg), "labels": labels, "runs": run_records(cfg, labels),
+            **environment(argv), **extra, "resumes": []}
     atomic.write_json(os.path.join(run_dir, FILENAME), info)
+    return info
+
+
+def record_provenance(run_dir: str, argv: Optional[List[str]] = None, **extra) -> dict:
+    """Add this call's :func:`environment` to ``run_dir/run_info.json``: the first call writes it,
+    every later one (a ``--resume``, another suite into the same folder) appends to ``later_calls``.
+
+    For a comparison's results folder, whose tasks record their own configs and runs. An
+    unreadable file is kept aside as ``run_info.json.damaged-<time>`` and started afresh.
+    Returns what was written.
+    """
+    os.makedirs(run_dir, exist_ok=True)
+    path = os.path.join(run_dir, FILENAME)
+    entry = {**environment(argv), **extra}
+    info = None
+    if os.path.exists(path):
+        try:
+            with open(path) as f:
+                info = json.load(f)
+        except (OSError, ValueError):
+            os.replace(path, f"{path}.damaged-{time.strftime('%Y%m%d-%H%M%S')}")
+    if isinstance(info, dict):
+        info.setdefault("later_calls", []).append(entry)
+    else:
+        info = {**entry, "later_calls": []}
+    atomic.write_json(path, info)
     return info
 
 

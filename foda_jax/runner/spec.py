@@ -70,9 +70,14 @@ def labels(methods: Sequence[str], eta0s: Sequence[float], lfiw_temps: Sequence[
     return out
 
 
+def hyper_of(label: Dict[str, object], foda_norm: str = "paper") -> Hyper:
+    """The Hyper point of the run ``label`` names (its method at its eta0 and T; absent: the defaults)."""
+    return hyper_for(str(label["method"]), eta0=label.get("eta0"), lfiw_temp=float(label.get("lfiw_temp", 5.0)),
+                     foda_norm=foda_norm)
+
+
 def run_spec(cfg: Config, run_labels: List[Dict[str, object]]) -> RunSpec:
     """The RunSpec of ``run_labels`` (from :func:`labels`): each run's Hyper, and PRNGKey(seed)."""
-    hypers = [hyper_for(lab["method"], eta0=lab["eta0"], lfiw_temp=lab["lfiw_temp"], foda_norm=cfg.foda_norm)
-              for lab in run_labels]
+    hypers = [hyper_of(lab, cfg.foda_norm) for lab in run_labels]
     keys = jax.vmap(jax.random.PRNGKey)(jnp.asarray([lab["seed"] for lab in run_labels]))
     return RunSpec(cfg, run_labels, stack_hypers(hypers), keys)

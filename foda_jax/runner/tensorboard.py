@@ -1,7 +1,7 @@
 """TensorBoard logs: one sub-directory per run, tags grouped by what they measure.
 
 ``RUN_DIR/tb/<run name>/`` (names from :func:`foda_jax.runner.names.run_names`,
-e.g. ``tb/sac-seed0/``, ``tb/foda-eta0_10-seed0/``) holds one run's events,
+e.g. ``tb/sac_seed0/``, ``tb/foda_seed0/``, ``tb/foda_eta0-5_seed0/``) holds one run's events,
 so TensorBoard lists SAC and FoDA runs of one program apart. Tags:
 
 * ``eval/``    eval_return, eval_success;
@@ -12,8 +12,10 @@ so TensorBoard lists SAC and FoDA runs of one program apart. Tags:
 * ``train/``   train_return, train_success, reward, episodes, alpha, entropy, q_mean;
 * ``speed/``   env-steps/s over all runs and the chunk / eval / save seconds.
 
-Each run's directory also holds its label and the Config as TensorBoard
-hparams (for the HPARAMS tab) and as text (``config``). The writer is
+Each run's directory also holds the run's own record
+(:func:`foda_jax.runner.records.run_record`: its method, seed, the Hyper
+fields its method reads, its learners and the shared Config fields) as
+TensorBoard hparams (for the HPARAMS tab) and as text (``config``). The writer is
 tensorboardX; without it :class:`RunWriters` logs nothing and says so once.
 """
 from __future__ import annotations
@@ -24,7 +26,7 @@ from typing import Callable, Dict, Mapping, Optional, Sequence
 
 import numpy as np
 
-from foda_jax.runner import names
+from foda_jax.runner import names, records
 
 SUBDIR = "tb"
 GROUPS = {
@@ -51,18 +53,16 @@ def _hparam(v):
     return json.dumps(v, default=str) if v is not None else "None"
 
 
-def hparams_of(label: Mapping[str, object], config: Optional[Mapping[str, object]]) -> Dict[str, object]:
-    """The run's label values and (prefixed ``cfg.``) Config fields, as TensorBoard hparams."""
-    out = {k: _hparam(v) for k, v in label.items()}
-    out.update({f"cfg.{k}": _hparam(v) for k, v in (config or {}).items()})
-    return out
+def hparams_of(record: Mapping[str, object]) -> Dict[str, object]:
+    """A run's record (:func:`foda_jax.runner.records.run_record`) as TensorBoard hparams."""
+    return {k: _hparam(v) for k, v in record.items()}
 
 
 class RunWriters:
     """One tensorboardX SummaryWriter per run under ``RUN_DIR/tb/<run name>/``.
 
-    ``config``: the Config as a dict (:func:`foda_jax.runner.runinfo.config_dict`),
-    written with each run's label as hparams and text. ``say`` prints the
+    ``config``: the program's Config as a dict (:func:`foda_jax.runner.runinfo.config_dict`);
+    each run's record built from it and its label is written as hparams and text. ``say`` prints the
     one-line note when tensorboardX is missing (then every method is a no-op).
     """
 
@@ -77,10 +77,9 @@ class RunWriters:
             return
         root = os.path.join(run_dir, SUBDIR)
         self.writers = [SummaryWriter(os.path.join(root, n)) for n in self.names]
-        for w, lab in zip(self.writers, labels):
-            _write_hparams(w, hparams_of(lab, config))
-            w.add_text("config", "```\n" + json.dumps({"label": dict(lab), "config": dict(config or {})},
-                                                     indent=1, default=str) + "\n```", 0)
+        for w, rec in zip(self.writers, records.run_records(config, labels)):
+            _write_hparams(w, hparams_of(rec))
+            w.add_text("config", "```\n" + json.dumps(rec, indent=1, default=str) + "\n```", 0)
 
     @property
     def enabled(self) -> bool:

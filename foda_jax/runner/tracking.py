@@ -1,8 +1,10 @@
 """Optional Weights & Biases tracking (``--track``; off by default).
 
-One W&B run per program: its config holds the Config and every run's label,
-and each metric is logged as ``<run name>/<group>/<metric>`` (the run names
-and groups of the TensorBoard logs, :mod:`foda_jax.runner.tensorboard`) at its env step.
+One W&B run per program: its config (:func:`wandb_config`) holds the Config
+fields the runs share and every run's own record by run name
+(:func:`foda_jax.runner.records.run_record`), and each metric is logged as
+``<run name>/<group>/<metric>`` (the run names and groups of the TensorBoard
+logs, :mod:`foda_jax.runner.tensorboard`) at its env step.
 ``wandb`` is imported only when tracking is on; if it is not installed,
 :func:`open_tracker` raises a one-line :class:`TrackingError` (CLI exit 2)
 before anything runs.
@@ -14,7 +16,7 @@ from typing import Mapping, Optional, Sequence
 
 import numpy as np
 
-from foda_jax.runner import names, tensorboard
+from foda_jax.runner import names, records, tensorboard
 from foda_jax.config import ConfigError
 
 DEFAULT_PROJECT = "foda_jax"
@@ -34,6 +36,12 @@ def require_wandb():
     return wandb
 
 
+def wandb_config(labels: Sequence[Mapping[str, object]], config: Optional[Mapping[str, object]]) -> dict:
+    """The W&B run's config: ``{"config": the shared Config fields, "runs": {run name: its record}}``."""
+    return {"config": records.shared_config(config),
+            "runs": {rec["name"]: rec for rec in records.run_records(config, labels)}}
+
+
 class WandbTracker:
     """Logs a program's per-run metrics to one W&B run (see the module docstring)."""
 
@@ -43,7 +51,7 @@ class WandbTracker:
         self.names = names.run_names(labels)
         name = os.path.basename(os.path.abspath(run_dir))
         self.run = wandb.init(project=project, entity=entity, name=name, dir=run_dir,
-                              config={"config": dict(config), "runs": dict(zip(self.names, map(dict, labels)))})
+                              config=wandb_config(labels, config))
 
     def scalars(self, env_steps: int, per_run: Mapping[str, Sequence[float]]) -> None:
         """Log metric -> [R] values (finite ones) at ``env_steps``."""
