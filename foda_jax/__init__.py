@@ -5,6 +5,7 @@ jitted step for notebooks), :func:`make_train` (a whole run, vmappable),
 :func:`load_policy` (a trained run's actor as a jitted ``obs -> action``) and
 ``python -m foda_jax.evaluate`` (its returns, an HTML page or a video).
 """
+from foda_jax._version import __version__  # noqa: F401
 
 
 def make_update(cfg, agent=None):
@@ -14,11 +15,12 @@ def make_update(cfg, agent=None):
     return train.make_update(cfg, agent)
 
 
-def make_train(cfg, agent=None):
-    """``train(key, hyper)`` for ``cfg``; see :func:`foda_jax.train.make_train`."""
+def make_train(cfg, agent=None, run_axis=None):
+    """``train(key, hyper)`` for ``cfg``; for many runs ``jax.vmap(make_train(cfg, run_axis="run"),
+    axis_name="run")``; see :func:`foda_jax.train.make_train`."""
     from foda_jax import train
 
-    return train.make_train(cfg, agent)
+    return train.make_train(cfg, agent, run_axis)
 
 
 def load_policy(run_dir, run=None, step=None, deterministic=True, source="auto"):
