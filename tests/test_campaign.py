@@ -196,3 +196,14 @@ def test_cli_errors_and_command():
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "unknown entry 'fig9-nope'" in bad.stderr
     ok = run("command", "fig6-humanoid")
     assert ok.returncode == 0 and len(ok.stdout.splitlines()) == 2 and "--method=remert,foda" in ok.stdout
+
+
+def test_diverged_runs_are_counted(tmp_path):
+    results = str(tmp_path / "results")
+    e = manifest.entry("fig5-walker-run")
+    frame = _runs(e, {})
+    frame["diverged_at"] = np.where((frame["method"] == "foda") & (frame["seed"] == 2), 300_000, np.nan)
+    store.merge(_job(tmp_path, e.name, frame), e.name, results)
+    s = page.entry_summary(results, e, reps=100)
+    assert s["diverged"] == {"foda": 1}
+    assert "none; diverged: foda 1 |" in page.suite_table([s])

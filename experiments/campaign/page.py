@@ -13,7 +13,9 @@ runs that collapse, the paper's claim and our verdict:
 A run collapses when, after the first half of its horizon, an evaluation
 falls below 10% of the best evaluation of its variant on the task, on
 reference-normalised scores (``foda_jax.analysis.references``; raw scores
-where the task has no reference, said so in the table).
+where the task has no reference, said so in the table). A run that diverged
+(its learners frozen at their last finite values, docs/runs.md) is counted
+in that column too and keeps its frozen policy's evaluations.
 """
 from __future__ import annotations
 
@@ -67,6 +69,14 @@ def collapses(df, e: manifest.Entry, horizon: int) -> Dict[str, int]:
     return out
 
 
+def diverged(df, e: manifest.Entry) -> Dict[str, int]:
+    """``{variant: runs recorded as diverged (frozen) in their per-run CSV}`` (``diverged_at``)."""
+    if "diverged_at" not in df:
+        return {}
+    d = df[np.isfinite(df["diverged_at"].to_numpy(float))]
+    return {v: int(g["seed"].nunique()) for v, g in d.groupby("stem")}
+
+
 def verdict(intervals: List[tuple]) -> str:
     """agrees / disagrees / within seed noise from (point, low, high) probabilities of improvement."""
     if not intervals:
@@ -102,7 +112,8 @@ def entry_summary(results: str, e: manifest.Entry, reps: int = 2000) -> Optional
     pois = {b: poi(final[ours], final[b], reps) for b in final if ours and b != ours and b in
             {v.name for v in e.variants if not v.method.startswith("foda")}}
     return {"entry": e, "step": step, "final": final, "pois": pois,
-            "collapses": collapses(df, e, e.steps), "normalised": normaliser(e.task, e.metric)[1]}
+            "collapses": collapses(df, e, e.steps), "diverged": diverged(df, e),
+            "normalised": normaliser(e.task, e.metric)[1]}
 
 
 def suite_table(rows: List[dict]) -> str:
@@ -119,7 +130,8 @@ def suite_table(rows: List[dict]) -> str:
                   for v in variants]
         cells += [_fmt_poi(r["pois"][b]) if b in r["pois"] else "-" for b in variants if b != "foda"]
         collapsed = ", ".join(f"{v} {n}" for v, n in r["collapses"].items() if n) or "none"
-        cells.append(collapsed + ("" if r["normalised"] else " (raw scores)"))
+        frozen = ", ".join(f"{v} {n}" for v, n in r.get("diverged", {}).items() if n)
+        cells.append(collapsed + ("" if r["normalised"] else " (raw scores)") + (f"; diverged: {frozen}" if frozen else ""))
         v = verdict(list(r["pois"].values()))
         cells += [CLAIMS[e.figure], v if r["step"] >= e.steps else f"provisional: {v}"]
         lines.append("| " + " | ".join(cells) + " |")
