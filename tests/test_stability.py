@@ -68,3 +68,24 @@ def test_cli(tmp_path, capsys):
     assert main([str(tmp_path / "none")]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 2 and "error: no per-run CSVs" in err
+
+
+def test_drops_on_the_normalised_scale_for_negative_and_positive_tasks():
+    """Pendulum (random -1226.7, reference -150): a run at its solved level, -160 to -150, has no
+    drop on the normalised scale, though raw -160 < 0.5 x -150; -900 (normalised 0.30 against
+    the best 1.0) is one. A DMC task (random 0, reference 1000) reads as raw returns."""
+    def run(task, seed, evals):
+        return pd.DataFrame({"task": task, "variant": "sac", "seed": seed, "env_steps": [100, 200, 300, 400, 500],
+                             "eval_return": evals})
+    df = pd.concat([run("pendulum", 0, [-1200.0, -400, -150, -160, -155]),
+                    run("pendulum", 1, [-1200.0, -400, -150, -900, -155]),
+                    run("cheetah-run", 0, [100.0, 600, 800, 300, 790]),
+                    run("unknown-task", 0, [-10.0, -5, -1, -3, -1])], ignore_index=True)
+    rows = {r["task"]: r for r in stability.stability_summary(df)}
+    assert (rows["pendulum"]["runs_dropped"], rows["pendulum"]["drops"], rows["pendulum"]["lowest"]) == (1, 1, -900.0)
+    assert rows["pendulum"]["normalised"] and rows["cheetah-run"]["drops"] == 1
+    # without a reference: raw returns, where every negative evaluation (-3 and -1 < 0.5 x -1)
+    # counts as a drop; the table says so
+    assert not rows["unknown-task"]["normalised"] and rows["unknown-task"]["drops"] == 2
+    md = stability.stability_markdown(list(rows.values()), ["sac"])
+    assert "unknown-task (no reference: drops judged on raw returns)" in md and "pendulum\n" in md

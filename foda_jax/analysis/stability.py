@@ -7,7 +7,11 @@ midpoint of its first and last evaluation):
 
 * ``lowest``: the lowest of those evaluations;
 * ``drops``: how many of them fall below ``frac`` (default 0.5) of the best
-  evaluation the run had reached up to and including that step.
+  evaluation the run had reached up to and including that step, both on
+  the task's reference-normalised scale (``foda_jax.analysis.references``:
+  0 = random, 1 = reference), so that a task with negative returns
+  (pendulum) is judged as one with positive returns; a task without a
+  reference is judged on its raw returns, and the table says so.
 
 and at its logged learning chunks in the same half (each row the mean over
 the chunk's logged updates, ``foda_jax.analysis.weights``): the largest
@@ -68,12 +72,15 @@ def stability_summary(df, metric: str = "eval_return", frac: float = 0.5, window
     runs). ``df``: rows of per-run CSVs."""
     out: List[dict] = []
     d = df[np.isfinite(df[metric].to_numpy(dtype=float))]
+    scale = {t: _normaliser(t, metric) for t in d["task"].unique()}
     learning = df[np.isfinite(df["critic_loss"].to_numpy(dtype=float))] if "critic_loss" in df else df.iloc[:0]
     chunks = {k: c for k, c in learning.groupby(["task", "variant", "seed"])}
     for (task, variant), g in d.groupby(["task", "variant"], sort=False):
         lows, drops, wmax, ess = [], [], [], []
+        norm, normalised = scale[task]
         for s, r in g.sort_values("env_steps").groupby("seed"):
-            low, n = run_drops(r["env_steps"], r[metric], frac, window)
+            _, n = run_drops(r["env_steps"], norm(r[metric].to_numpy(dtype=float)), frac, window)
+            low, _ = run_drops(r["env_steps"], r[metric], frac, window)
             lows.append(low)
             drops.append(n)
             lo, hi = window or ((r["env_steps"].iloc[0] + r["env_steps"].iloc[-1]) / 2, np.inf)
@@ -81,12 +88,23 @@ def stability_summary(df, metric: str = "eval_return", frac: float = 0.5, window
             wmax.append(_extreme(ch, "w_max", lo, hi, np.max))
             ess.append(_extreme(ch, "ess", lo, hi, np.min))
         wmax, ess = np.asarray(wmax), np.asarray(ess)
-        out.append(dict(task=task, variant=variant, runs=len(lows), runs_dropped=int(np.sum(np.asarray(drops) > 0)),
+        out.append(dict(task=task, variant=variant, normalised=normalised, runs=len(lows), runs_dropped=int(np.sum(np.asarray(drops) > 0)),
                         drops=int(np.sum(drops)), lowest=_nan_or(np.nanmin, lows),
                         lowest_median=_nan_or(np.nanmedian, lows),
                         w_max=_nan_or(np.nanmax, wmax), w_max_median=_nan_or(np.nanmedian, wmax),
                         ess_min=_nan_or(np.nanmin, ess), ess_median=_nan_or(np.nanmedian, ess)))
     return out
+
+
+def _normaliser(task: str, metric: str):
+    """(scores -> reference-normalised scores, True), or (identity, False) without a reference."""
+    from foda_jax.analysis.references import normalise, reference_for
+
+    try:
+        ref = reference_for(task, metric)
+    except ValueError:
+        return (lambda x: np.asarray(x, dtype=float)), False
+    return (lambda x: normalise(np.asarray(x, dtype=float), ref)), True
 
 
 def _nan_or(f, x) -> float:
@@ -105,12 +123,14 @@ def stability_markdown(rows: List[dict], variants: Sequence[str], metric: str = 
     span = (f"env steps in ({window[0]:,.0f}, {window[1]:,.0f}]" if window is not None
             else "the second half of each run's evaluated span")
     lines = [f"Collapses of `{metric}` over {span}: a drop is an "
-             f"evaluation below {frac:g} x the run's best so far. Weights over the same span, from the "
+             f"evaluation below {frac:g} x the run's best so far, on the task's reference-normalised "
+             "scale (0 = random, 1 = reference; the lowest evaluation is shown in raw returns). Weights over the same span, from the "
              "learning chunks' rows (each the mean over the chunk's logged updates): the largest `w_max` "
              "and the smallest `ess` of any chunk.", ""]
     for task in dict.fromkeys(r["task"] for r in rows):
         by = {r["variant"]: r for r in rows if r["task"] == task}
-        lines += [task, "", "| variant | runs | runs with a drop | drops | lowest evaluation: min (median over runs) "
+        raw = "" if all(r.get("normalised", True) for r in by.values()) else " (no reference: drops judged on raw returns)"
+        lines += [task + raw, "", "| variant | runs | runs with a drop | drops | lowest evaluation: min (median over runs) "
                   "| largest chunk `w_max`: max (median) | smallest chunk `ess`: min (median) |",
                   "|---|---|---|---|---|---|---|"]
         for v in [v for v in variants if v in by]:
