@@ -71,6 +71,13 @@ class Policy:
             raise ValueError("a sampling policy needs a PRNG key: policy(obs, key)")
         return self.apply(self.params, obs, key)
 
+    def __repr__(self) -> str:
+        """One line: env, method, run name, env step, source and shapes (never the parameters)."""
+        mode = "mean action" if self.deterministic else "sampling"
+        ret = "" if self.eval_return is None else f", eval return {self.eval_return:.4g}"
+        return (f"Policy({self.cfg.env}, {self.cfg.method}, run {self.name!r}, env step {self.env_step}, "
+                f"from {self.source}{ret}; obs [{self.obs_dim}] -> action [{self.act_dim}], {mode})")
+
 
 def actor_config(cfg: Config) -> Config:
     """The Config fields the actor's forward reads (sizes, matmul dtype) alone, the rest defaults:

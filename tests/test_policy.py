@@ -110,6 +110,8 @@ def test_load_by_index_name_and_label(run_dir):
     assert np.asarray(by_index(obs[0])).shape == (1,)
     sac = load_policy(run_dir, run="sac_seed0")
     assert sac.run == 0 and not np.array_equal(np.asarray(sac(obs)), want)
+    assert repr(by_index) == (f"Policy(pendulum, foda, run 'foda_seed0', env step {STEPS}, from checkpoint; "
+                              "obs [3] -> action [1], mean action)")
 
 
 def test_each_run_is_described_as_itself(run_dir):
