@@ -3,7 +3,7 @@
 Every case is a black-box run on tiny pendulum settings: damaged checkpoint
 metadata, two writers, a damaged run_info.json, a kill between the final
 checkpoint and summary.json, a kill before the first checkpoint, SIGTERM and
-SIGINT, a file-size limit during a save, an address-space limit, and bad
+SIGINT, a file-size limit during a save and on TensorBoard events, an address-space limit, and bad
 flags. Each asserts the exit code, the one line the CLI prints, and that
 nothing was lost: where the run goes on, its metrics.csv and final state
 (the CRC32 of every state leaf, recorded in the final checkpoint's metadata)
@@ -313,6 +313,36 @@ def test_file_size_limit_outside_a_save(tmp_path):
                      preexec=_file_size_limit(1_000))
     one_line(err, rc, 4, "file too large")
     assert os.listdir(d) == [], os.listdir(d)
+
+
+def _file_size_limit_xfsz_ignored(n: int):
+    """A preexec_fn: file-size limit ``n`` bytes, SIGXFSZ ignored (a write past it fails with EFBIG)."""
+    def limit():
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (n, n))
+    return limit
+
+
+def test_tensorboard_write_failure_exits_4(runs, tmp_path):
+    """The TensorBoard events hit a file-size limit mid-run: one line, exit 4 within a bounded
+    time (tensorboardX's writer thread used to die of it and leave training blocked for good,
+    lock held), the earlier checkpoints intact; --resume then finishes the run bit-identically."""
+    ref, half = runs
+    d = copy(half, tmp_path)
+    kept = snapshot(d / "checkpoints")
+    cache = shutil.copytree(ENV["JAX_COMPILATION_CACHE_DIR"], tmp_path / "xla")
+    # no save before the end (never reached): each run's events file (about 1.5 kB a chunk) passes
+    # 16 kB after some 10 chunks, while metrics.csv (2 rows of 0.5 kB a chunk) stays below it
+    argv = [sys.executable, "-m", "foda_jax.train", "--resume", str(d), "--steps", str(4 * STEPS),
+            "--checkpoint-every", "0", "--no-progress", "--compile-cache", str(cache)]
+    p = subprocess.run(argv, env=ENV, text=True, capture_output=True, timeout=180,
+                       preexec_fn=_file_size_limit_xfsz_ignored(16_000))
+    one_line(p.stderr, p.returncode, 4, "TensorBoard", "file too large")
+    assert snapshot(d / "checkpoints") == kept
+    assert not (d / "writer.lock").exists()
+    rc, _, err = cli("--resume", d, "--steps", STEPS, "--no-progress")
+    assert rc == 0, err[-3000:]
+    assert_same_run(d, ref)
 
 
 def test_address_space_limit_is_refused_before_allocating(tmp_path):

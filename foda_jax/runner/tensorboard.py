@@ -15,18 +15,25 @@ so TensorBoard lists SAC and FoDA runs of one program apart. Tags:
 Each run's directory also holds the run's own record
 (:func:`foda_jax.runner.records.run_record`: its method, seed, the Hyper
 fields its method reads, its learners and the shared Config fields) as
-TensorBoard hparams (for the HPARAMS tab) and as text (``config``). The writer is
-tensorboardX; without it :class:`RunWriters` logs nothing and says so once.
+TensorBoard hparams (for the HPARAMS tab) and as text (``config``). The events are
+tensorboardX's protos, written by :class:`EventFile` in the calling thread (not by
+tensorboardX's SummaryWriter, whose background writer thread dies silently of a failed write
+and then blocks the next write for good): a write that fails (disk full, file-size limit)
+raises at once, as a :class:`foda_jax.runner.failures.MachineError` (exit 4). Without
+tensorboardX :class:`RunWriters` logs nothing and says so once.
 """
 from __future__ import annotations
 
+import itertools
 import json
 import os
+import socket
+import time
 from typing import Callable, Dict, Mapping, Optional, Sequence
 
 import numpy as np
 
-from foda_jax.runner import names, records
+from foda_jax.runner import failures, names, records
 
 SUBDIR = "tb"
 GROUPS = {
@@ -70,16 +77,18 @@ class RunWriters:
                  config: Optional[Mapping[str, object]] = None, say: Callable[[str], None] = print):
         self.names = names.run_names(labels)
         try:
-            from tensorboardX import SummaryWriter
+            from tensorboardX import summary
         except ImportError:
             say(MISSING_NOTE)
             self.writers = None
             return
         root = os.path.join(run_dir, SUBDIR)
-        self.writers = [SummaryWriter(os.path.join(root, n)) for n in self.names]
+        self.writers = [EventFile(os.path.join(root, n)) for n in self.names]
         for w, rec in zip(self.writers, records.run_records(config, labels)):
-            _write_hparams(w, hparams_of(rec))
-            w.add_text("config", "```\n" + json.dumps(rec, indent=1, default=str) + "\n```", 0)
+            for s in summary.hparams(hparams_of(rec), {tag("eval_return"): 0.0}):  # the HPARAMS tab
+                w.add(s, 0)
+            w.add(summary.text("config", "```\n" + json.dumps(rec, indent=1, default=str) + "\n```"), 0)
+            w.flush()
 
     @property
     def enabled(self) -> bool:
@@ -90,10 +99,14 @@ class RunWriters:
         """Write metric -> [R] values (finite ones) at ``env_steps``, each under its group's tag."""
         if self.writers is None:
             return
+        from tensorboardX.summary import scalar
+
         for name, values in per_run.items():
             for w, v in zip(self.writers, np.asarray(values, float).reshape(-1)):
                 if np.isfinite(v):
-                    w.add_scalar(tag(name), float(v), env_steps)
+                    w.add(scalar(tag(name), float(v)), env_steps)
+        for w in self.writers:
+            w.flush()
 
     def speed(self, env_steps: int, values: Mapping[str, float]) -> None:
         """Write program-wide ``speed/`` values (all runs at once) into every run's events."""
@@ -102,14 +115,88 @@ class RunWriters:
         self.scalars(env_steps, {k: [v] * len(self.writers) for k, v in values.items()})
 
     def close(self) -> None:
-        """Flush and close every writer."""
+        """Close every events file, also after one fails (then its error is raised)."""
+        errors = []
         for w in self.writers or ():
-            w.close()
+            try:
+                w.close()
+            except Exception as e:  # a MachineError, or an unclassified OSError
+                errors.append(e)
+        if errors:
+            raise errors[0]
 
 
-def _write_hparams(writer, hparams: Dict[str, object]) -> None:
-    """The run's hparams record (HPARAMS tab; its metric is ``eval/eval_return``) in ``writer``'s events."""
-    from tensorboardX.summary import hparams as hparams_summary
+_FILE_NUMBER = itertools.count()
 
-    for summary in hparams_summary(hparams, {tag("eval_return"): 0.0}):
-        writer.file_writer.add_summary(summary)
+
+def event_file_name() -> str:
+    """A new events file's name: ``events.out.tfevents.<time>.<host>.<pid>.<n>`` (TensorBoard reads
+    every file whose name holds ``tfevents``; pid and n keep two writers of one directory apart)."""
+    return f"events.out.tfevents.{int(time.time())}.{socket.gethostname()}.{os.getpid()}.{next(_FILE_NUMBER)}"
+
+
+def tfrecord(data: bytes) -> bytes:
+    """``data`` framed as one TFRecord: length, its masked CRC32C, the data, its masked CRC32C."""
+    import struct
+
+    from tensorboardX.record_writer import masked_crc32c
+
+    head = struct.pack("<Q", len(data))
+    return head + struct.pack("<I", masked_crc32c(head)) + data + struct.pack("<I", masked_crc32c(data))
+
+
+class EventFile:
+    """One TensorBoard events file, written synchronously by the calling thread.
+
+    :meth:`add` queues a Summary proto as an event at a step; :meth:`flush`
+    writes the queued events (unbuffered, so the bytes are in the file when it
+    returns). A failed write raises :func:`foda_jax.runner.failures.classify`'s
+    MachineError naming the file (an unclassified OSError as it is); the file is
+    then broken: later calls write nothing and :meth:`close` does not raise.
+    """
+
+    def __init__(self, logdir: str):
+        from tensorboardX.proto import event_pb2
+
+        self._event = event_pb2.Event
+        self.path = os.path.join(logdir, event_file_name())
+        self._pending, self._file, self.broken = [], None, False
+        self._guarded(lambda: os.makedirs(logdir, exist_ok=True))
+        self._file = self._guarded(lambda: open(self.path, "xb", buffering=0))
+        self._pending.append(tfrecord(self._event(wall_time=time.time(), file_version="brain.Event:2")
+                                    .SerializeToString()))
+        self.flush()
+
+    def add(self, summary, step: int) -> None:
+        """Queue ``summary`` (a tensorboardX Summary proto) as an event at ``step``, now."""
+        if not self.broken:
+            event = self._event(summary=summary, step=int(step), wall_time=time.time())
+            self._pending.append(tfrecord(event.SerializeToString()))
+
+    def flush(self) -> None:
+        """Write every queued event to the file (MachineError, exit 4, if the machine refuses)."""
+        if self.broken or not self._pending:
+            return
+        data, self._pending = memoryview(b"".join(self._pending)), []
+        while data:
+            data = data[self._guarded(lambda: self._file.write(data)):]
+
+    def close(self) -> None:
+        """Write what is queued (unless broken) and close the file."""
+        try:
+            self.flush()
+        finally:
+            if self._file is not None:
+                self._file.close()
+                self._file = None
+
+    def _guarded(self, write: Callable[[], object]):
+        """``write()``; an OSError breaks the file and is raised as one line naming it."""
+        try:
+            return write()
+        except OSError as e:
+            self.broken, self._pending = True, []
+            machine = failures.classify(e, f"writing TensorBoard events {self.path}")
+            if machine is None:
+                raise
+            raise machine from None
