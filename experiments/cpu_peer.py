@@ -1,7 +1,7 @@
 """Our SAC, our FoDA and Brax's SAC on Brax ``inverted_pendulum`` (MJX) in one process.
 
 ``python -m experiments.cpu_peer [--rounds R] [--iters N] [--methods sac,foda] [--critics cli]
-[--train-metrics mean] [--merge-rows cli] [--updates-per-step 1] [--xla-options none] [--paired] [--no-peer]``
+[--train-metrics mean] [--updates-per-step 1] [--xla-options none] [--paired] [--no-peer]``
 
 The settings of the CPU comparison in docs/performance.md: 16 envs, one
 gradient update per env step (16 per iteration of all envs), batch 256,
@@ -18,14 +18,12 @@ first (compiling) epoch. ``--critics apart,batched`` times each method's
 chunk with both critic layouts (``Config.critics_apart``) instead of the
 CLI's choice; ``--train-metrics mean,last`` times each with both
 ``Config.train_metrics`` (the iteration's metrics averaged over its 16
-updates, or its last update's only); ``--merge-rows cli,off,on`` times each
-with the CLI's choice, without and with merged forwards
-(``Config.merge_rows``); ``--updates-per-step 1,0`` times each with one
-gradient update per env step and with none (the env step, acting and the
-buffer insert alone: what the chunk spends besides its learner);
-``--xla-options`` times each
-compiled with XLA compiler options (``none;NAME=VALUE,NAME=VALUE;...``,
-each ``;``-separated entry one variant, ``none`` the default compile).
+updates, or its last update's only); ``--updates-per-step 1,0`` times each
+with one gradient update per env step and with none (the env step, acting
+and the buffer insert alone: what the chunk spends besides its learner);
+``--xla-options`` times each compiled with XLA compiler options
+(``none;NAME=VALUE,NAME=VALUE;...``, each ``;``-separated entry one variant,
+``none`` the default compile).
 ``--paired`` calls each of our chunks once after each of Brax's timed
 epochs instead (from Brax's progress callback, outside its timing), so a
 drift of the machine's speed hits both sides of every pair alike, and
@@ -52,7 +50,6 @@ ENV, NUM_ENVS, BATCH, BUFFER, HIDDEN = "inverted_pendulum", 16, 256, 200_000, (2
 
 
 CRITICS = {"cli": None, "apart": True, "batched": False}  # --critics: Config.critics_apart
-MERGE = {"cli": None, "off": False, "on": True}  # --merge-rows: Config.merge_rows
 
 
 class _CompiledWith(Programs):
@@ -99,15 +96,15 @@ def xla_variants(text: str) -> Dict[str, Optional[dict]]:
 
 
 def our_chunk(method: str, iters: int, spec=None, critics_apart=None, train_metrics: str = "mean",
-              compiler_options: Optional[dict] = None, merge_rows=None, updates_per_step: float = 1.0):
+              compiler_options: Optional[dict] = None, updates_per_step: float = 1.0):
     """(learning chunk, state after the warm-up chunk, spec) for ``method`` at the comparison's settings;
-    ``critics_apart`` and ``merge_rows`` None decide the critic layout and the merged forwards as the
-    CLI does (by the backend); ``updates_per_step``: gradient updates per env step (0: none);
+    ``critics_apart`` None decides the critic layout as the CLI does (by the backend);
+    ``updates_per_step``: gradient updates per env step (0: none);
     ``compiler_options``: XLA options every program compiles with (None: the default compile)."""
     cfg = Config(env=ENV, method=method, num_envs=NUM_ENVS, updates_per_step=updates_per_step,
                  warmup_steps=NUM_ENVS * iters,
                  batch_size=BATCH, buffer_size=BUFFER, hidden=HIDDEN, chunk_steps=NUM_ENVS * iters,
-                 critics_apart=critics_apart, train_metrics=train_metrics, merge_rows=merge_rows)
+                 critics_apart=critics_apart, train_metrics=train_metrics)
     agent = build(cfg, spec)
     progs = Programs(agent, iters, eval_episodes=1) if compiler_options is None else \
         _CompiledWith(agent, iters, compiler_options)
@@ -181,9 +178,6 @@ def _parser() -> argparse.ArgumentParser:
                         "(two networks), batched (one member-axis ensemble)")
     p.add_argument("--train-metrics", default="mean",
                    help="Config.train_metrics of our chunks, comma separated: mean, last")
-    p.add_argument("--merge-rows", default="cli",
-                   help="merged forwards of our chunks (Config.merge_rows), comma separated: cli (as the CLI "
-                        "decides), off, on")
     p.add_argument("--updates-per-step", default="1",
                    help="gradient updates per env step of our chunks, comma separated numbers >= 0 "
                         "(0: the env step, acting and the buffer insert alone)")
@@ -199,7 +193,7 @@ def _parser() -> argparse.ArgumentParser:
 
 def _variants(p: argparse.ArgumentParser, args) -> List[dict]:
     """The chunks to time, one dict per variant: method ``m``, critic layout ``c``, train metrics
-    ``t``, merge ``r``, updates per env step ``u``, XLA entry ``x`` (of ``options``) and its printed
+    ``t``, updates per env step ``u``, XLA entry ``x`` (of ``options``) and its printed
     ``name``; a usage error (exit 2) for a bad list."""
     if args.rounds < 1 or args.iters < 1 or args.peer_epochs < 1 or args.peer_steps < 1:
         p.error("--rounds, --iters, --peer-epochs and --peer-steps must be >= 1")
@@ -211,9 +205,6 @@ def _variants(p: argparse.ArgumentParser, args) -> List[dict]:
     metric_modes = [t for t in args.train_metrics.split(",") if t]
     if not metric_modes or any(t not in TRAIN_METRICS for t in metric_modes):
         p.error(f"--train-metrics: a comma-separated list of {', '.join(TRAIN_METRICS)}, got {args.train_metrics!r}")
-    merges = [r for r in args.merge_rows.split(",") if r]
-    if not merges or any(r not in MERGE for r in merges):
-        p.error(f"--merge-rows: a comma-separated list of {', '.join(MERGE)}, got {args.merge_rows!r}")
     try:
         ratios = [float(u) for u in args.updates_per_step.split(",") if u.strip()]
     except ValueError:
@@ -224,13 +215,12 @@ def _variants(p: argparse.ArgumentParser, args) -> List[dict]:
         options = xla_variants(args.xla_options)
     except ValueError as e:
         p.error(str(e))
-    return [dict(m=m, c=c, t=t, r=r, u=u, x=x, options=options,
+    return [dict(m=m, c=c, t=t, u=u, x=x, options=options,
                  name=" ".join([m] + ([c] if layouts != ["cli"] else []) + ([t] if metric_modes != ["mean"] else [])
-                               + ([f"rows-{r}"] if merges != ["cli"] else [])
                                + ([f"ups={u:g}"] if ratios != [1.0] else [])
                                + ([x] if list(options) != ["none"] else [])))
-            for m, c, t, r, u, x in itertools.product([m for m in args.methods.split(",") if m], layouts,
-                                                      metric_modes, merges, ratios, options)]
+            for m, c, t, u, x in itertools.product([m for m in args.methods.split(",") if m], layouts,
+                                                   metric_modes, ratios, options)]
 
 
 def main(argv=None) -> int:
@@ -240,7 +230,7 @@ def main(argv=None) -> int:
     progs, spec = {}, None
     for v in _variants(p, args):
         chunk, state, spec = our_chunk(v["m"], args.iters, spec, CRITICS[v["c"]], v["t"], v["options"][v["x"]],
-                                       MERGE[v["r"]], v["u"])
+                                       v["u"])
         progs[v["name"]] = [chunk, state]
     methods = list(progs)
     rates = {m: [] for m in methods}

@@ -63,11 +63,6 @@ rate20   the 20-run union program's rate: cheetah-run, sac,lfiw,remert,foda x 5 
          one process per VARIANTS entry DTYPE:METRICS (float32:mean float32:last), RATE_LIMIT (250 s) each
          (its two chunk programs compile in about 95-110 s), EXTRA (more flags); timing.csv has each
          chunk's env-steps/s summed over the runs
-rows80   merged forwards against separate ones in the 80-env 20-run program: the 2M-step cheetah-run command
-         of docs/results.md (80 envs per run, --train-metrics=last --precompile), one process per ROWS80
-         entry MODE:MINUTES in turn (on:4.5 off:4.2; on = --merge-rows, off = --no-merge-rows), each
-         stopped by --max-minutes; all share the XLA cache, so a second invocation on the same machine
-         (e.g. ROWS80=on:8) starts from compiled programs; timing.csv has each chunk's env-steps/s
 maze     the Maze MDP checks (experiments.maze, CPU-sized; MAZE_QUICK=1 for its quick mode)
 quick    the benchmark's CPU quick mode (python -m experiments.bench --quick)"
 
@@ -272,19 +267,6 @@ print(jax.devices(), jax.devices()[0].device_kind)"
         --preset=small --buffer-size=1000000 --fast-size=10000 --warmup=4000 --chunk-steps=4000 \
         --eval-every=100000000 --eval-episodes=1 --checkpoint-every=100000000 --matmul-dtype="$dt" \
         --train-metrics="$tm" --no-progress --no-plots --run-dir "$work/rate20_${dt}_$tm/res" ${EXTRA:-}
-    done
-    ;;
-  rows80)
-    k=0
-    for v in ${ROWS80:-on:4.5 off:4.2}; do
-      mode=${v%%:*}; minutes=${v#*:}; k=$((k + 1))
-      case $mode in on) flag=--merge-rows ;; off) flag=--no-merge-rows ;;
-        *) log "rows80: entry '$v' is not on:MINUTES or off:MINUTES"; continue ;; esac
-      step "rows80_${mode}_$k" 590 $py -m experiments.compare --suite=dmc --tasks=cheetah-run \
-        --method=sac,lfiw,remert,foda --num-seeds=5 --steps=2000000 --num-envs=80 --preset=small \
-        --warmup=10000 --chunk-steps=10000 --eval-every=100000 --eval-episodes=10 \
-        --checkpoint-every=100000000 --train-metrics=last --precompile --no-progress --no-plots "$flag" \
-        --max-minutes="$minutes" --run-dir "$work/rows80_${mode}_$k/res"
     done
     ;;
   maze)

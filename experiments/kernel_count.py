@@ -13,9 +13,7 @@ the instructions that become kernels or library calls: ``fusion``,
 * ``bare``: the new state without the ``nonfinite`` bits as well;
 * ``flat``: ``full`` with ``flat_adam`` (the CLI's GPU default);
 * ``apart``: ``full`` with the twin critics as two networks (``critics_apart``,
-  the CLI's CPU default; the other variants batch them as one ensemble);
-* ``rows``: ``full`` with merged forwards (``merge_rows``);
-* ``flat-rows``: ``full`` with both (the CLI's GPU defaults).
+  the CLI's CPU default; the other variants batch them as one ensemble).
 
 ``--peer`` adds a row ``brax sac`` (variant ``peer``): one update of Brax's SAC
 (``experiments.cpu_pieces.brax_sac_step``: its alpha, critic and actor
@@ -53,7 +51,7 @@ from foda_jax.flags import HelpFormatter
 
 OPS = ("fusion", "custom-call", "dot", "reduce")
 FREE = ("parameter", "get-tuple-element", "tuple", "constant", "bitcast")  # no work when the program runs
-VARIANTS = ("full", "state", "bare", "flat", "apart", "rows", "flat-rows")
+VARIANTS = ("full", "state", "bare", "flat", "apart")
 
 
 def count_ops(hlo_text: str) -> Dict[str, int]:
@@ -135,7 +133,7 @@ def learn_variant(agent, variant: str):
     """``state -> outputs`` of one learn step, for a :data:`VARIANTS` entry."""
     def f(st):
         new, metrics = train.learn(agent, st, jnp.zeros((agent.cfg.num_envs,), jnp.int32))
-        if variant in ("full", "flat", "apart", "rows", "flat-rows"):
+        if variant in ("full", "flat", "apart"):
             return new, metrics
         if variant == "state":
             return new
@@ -148,8 +146,8 @@ def count_method(method: str, hidden: Sequence[int], batch: int = 256) -> Dict[s
     out = {}
     for v in VARIANTS:
         cfg = Config(method=method, env="pendulum", num_envs=1, warmup_steps=0, buffer_size=4 * batch,
-                     batch_size=batch, fast_size=batch, hidden=tuple(hidden), flat_adam=v.startswith("flat"),
-                     critics_apart=v == "apart", merge_rows=v.endswith("rows"))
+                     batch_size=batch, fast_size=batch, hidden=tuple(hidden), flat_adam=v == "flat",
+                     critics_apart=v == "apart")
         agent = build(cfg)
         st = train.init_state(agent, jax.random.PRNGKey(0), hyper_for(method))
         out[v] = count_ops(jax.jit(learn_variant(agent, v)).lower(st).compile().as_text())

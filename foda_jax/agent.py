@@ -65,13 +65,6 @@ def default_critics_apart() -> bool:
     return jax.default_backend() == "cpu"
 
 
-def default_merge_rows() -> bool:
-    """Merged forwards' default (``Config.merge_rows``): on where JAX's default backend is a GPU
-    (one batched matmul per layer instead of two), off elsewhere (on a CPU the merged
-    backward's extra rows cost FLOPs)."""
-    return jax.default_backend() == "gpu"
-
-
 def default_concurrent_kernels() -> bool:
     """Concurrent command buffers' default (``Config.concurrent_kernels``): on where JAX's default
     backend is a GPU (an update's small independent kernels overlap: docs/performance.md), off
@@ -87,8 +80,7 @@ def default_group_runs() -> bool:
 
 
 BACKEND_FIELDS = {"flat_adam": default_flat_adam, "critics_apart": default_critics_apart,
-                  "merge_rows": default_merge_rows, "concurrent_kernels": default_concurrent_kernels,
-                  "group_runs": default_group_runs}
+                  "concurrent_kernels": default_concurrent_kernels, "group_runs": default_group_runs}
 
 # the XLA option Config.concurrent_kernels sets, and its value
 SCHEDULING_OPTION = ("xla_gpu_command_buffer_scheduling_mode", "CONCURRENT")

@@ -330,7 +330,7 @@ def _restart(args, argv: List[str], given: dict, held, top: str) -> int:
                           f"from; start a fresh run with another --run-dir")
     with open(os.path.join(args.resume, repair.RUN_INFO)) as f:
         info = json.load(f)
-    saved_argv = list(info.get("argv") or [])[1:]
+    saved_argv = flags.without_removed_flags(list(info.get("argv") or [])[1:])
     base = parser().parse_args(saved_argv)
     for k, v in given.items():
         setattr(base, k, v)
@@ -361,7 +361,7 @@ def resumed_config(meta: dict, saved: Config, given: dict) -> Config:
                           f"--{others[0].replace('_', '-')} cannot be checked against it; give only "
                           f"{allowed} and the eval/checkpoint options")
     if others:
-        base = parser().parse_args(list(meta["argv"]))
+        base = parser().parse_args(flags.without_removed_flags(meta["argv"]))
         new = argparse.Namespace(**{**vars(base), **given})
         cfg_base, cfg_new = config_from_args(base, like=saved), config_from_args(new, like=saved)
         bad = changed_fields(cfg_base, cfg_new, RESUMABLE_FIELDS)

@@ -198,9 +198,8 @@ def comparable_identity(identity: dict) -> dict:
     (older results dirs resume as long as what they ran is unchanged), :data:`NOT_COMPARED`
     ones dropped."""
     defaults = json.loads(json.dumps(task_identity(Config(), None)["config"]))
-    removed = checkpoint.REMOVED_FIELDS
     config = {k: v for k, v in {**defaults, **identity["config"]}.items()
-              if (k not in removed or v != removed[k]) and k not in NOT_COMPARED}
+              if not checkpoint.removed_as_now(k, v) and k not in NOT_COMPARED}
     return {**identity, "config": config}
 
 
@@ -245,8 +244,7 @@ def saved_config(task_dir: str) -> Optional[Config]:
     with open(meta) as f:
         saved = json.load(f)["config"]
     return Config(flat_adam=bool(saved.get("flat_adam", False)),
-                  critics_apart=bool(saved.get("critics_apart", False)),
-                  merge_rows=bool(saved.get("merge_rows", False)), concurrent_kernels=None,
+                  critics_apart=bool(saved.get("critics_apart", False)), concurrent_kernels=None,
                   group_runs=None)
 
 

@@ -85,14 +85,6 @@ class Config:
     # differ, so a resume keeps the saved value. None: decided by the backend
     # when the agent is built (foda_jax.agent.resolve_config: on on a CPU).
     critics_apart: bool | None = False
-    # One forward per network over rows that share its parameters: the actor
-    # over [s; s'], the critic over [(s, a); (s, a~)], the value net over
-    # [s; s'; s0], with each parameter gradient taken from the rows its own
-    # loss differentiates (foda_jax.networks' grad_rows). The same gradients
-    # (to float rounding), one traced matmul per layer fewer per pair (on a
-    # GPU XLA merges those pairs itself: docs/performance.md). None: decided
-    # by the backend when the agent is built (foda_jax.agent.resolve_config).
-    merge_rows: bool | None = False
     # Compile the programs with XLA's GPU command buffers in CONCURRENT mode
     # (xla_gpu_command_buffer_scheduling_mode): independent kernels of an
     # update run side by side inside its CUDA graph instead of one after

@@ -8,21 +8,10 @@ module: either one network whose parameters carry a leading member axis
 float32 (the default), or bfloat16 for bf16 matmuls (``Config.matmul_dtype``).
 Parameters stay float32 either way, and every module's outputs are float32,
 so the losses, targets and optimiser states never see bf16.
-
-``grad_rows`` (actor, critic, value net; None by default) lets one forward
-serve two uses of the same parameters: over rows ``[x_grad; x_other]`` the
-output is the same as two forwards, but the parameters' gradient comes from
-the first ``grad_rows`` rows only (:func:`dense_rows`), as if the other rows
-had gone through a stop-gradient copy of the parameters; gradients still
-flow to the inputs of every row. Same parameter tree either way, so
-``module.clone(grad_rows=n)`` applies a module's own parameters
-(``Config.merge_rows``: one matmul per layer instead of two in the traced
-program; XLA's GPU compiler already merges such pairs itself, the CPU's does not).
 """
 from __future__ import annotations
 
-import functools
-from typing import Any, Optional, Sequence, Tuple
+from typing import Any, Sequence, Tuple
 
 import flax.linen as nn
 import jax
@@ -31,60 +20,18 @@ import jax.numpy as jnp
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(3,))
-def dense_rows(x, kernel, bias, n: int):
-    """``x @ kernel + bias`` (x [R, in], kernel [in, out], bias [out] -> [R, out]) whose
-    kernel and bias gradients come from rows ``[:n]`` only; x's gradient is that of every row."""
-    return x @ kernel + bias
-
-
-def _dense_rows_fwd(x, kernel, bias, n):
-    return x @ kernel + bias, (x, kernel)
-
-
-def _dense_rows_bwd(n, res, g):
-    x, kernel = res
-    return g @ kernel.T, x[:n].T @ g[:n], jnp.sum(g[:n], axis=0)
-
-
-dense_rows.defvjp(_dense_rows_fwd, _dense_rows_bwd)
-
-
-class RowDense(nn.Module):
-    """``nn.Dense``'s layer (same parameters, names and init) through :func:`dense_rows`:
-    parameter gradients from the first ``grad_rows`` rows of a 2-D input only."""
-
-    features: int
-    grad_rows: int
-    dtype: Any = jnp.float32
-
-    @nn.compact
-    def __call__(self, x):
-        if x.ndim != 2:
-            raise ValueError(f"RowDense takes [rows, in] inputs, got shape {x.shape}")
-        kernel = self.param("kernel", nn.initializers.lecun_normal(), (x.shape[-1], self.features))
-        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
-        dt = self.dtype
-        return dense_rows(x.astype(dt), kernel.astype(dt), bias.astype(dt), self.grad_rows)
-
-
 class MLP(nn.Module):
-    """ReLU MLP: [..., in] -> [..., out] float32 (layers computed in ``dtype``;
-    ``grad_rows``: see the module docstring)."""
+    """ReLU MLP: [..., in] -> [..., out] float32 (layers computed in ``dtype``)."""
 
     hidden: Sequence[int]
     out: int
     dtype: Any = jnp.float32
-    grad_rows: Optional[int] = None
 
     @nn.compact
     def __call__(self, x):
         sizes = (*self.hidden, self.out)
         for i, h in enumerate(sizes):
-            if self.grad_rows is None:
-                x = nn.Dense(h, dtype=self.dtype)(x)  # named Dense_i
-            else:
-                x = RowDense(h, self.grad_rows, self.dtype, name=f"Dense_{i}")(x)
+            x = nn.Dense(h, dtype=self.dtype)(x)  # named Dense_i
             if i < len(self.hidden):
                 x = nn.relu(x)
         return x.astype(jnp.float32)
@@ -96,11 +43,10 @@ class Actor(nn.Module):
     hidden: Sequence[int]
     act_dim: int
     dtype: Any = jnp.float32
-    grad_rows: Optional[int] = None
 
     @nn.compact
     def __call__(self, obs) -> Tuple[jax.Array, jax.Array]:
-        out = MLP(self.hidden, 2 * self.act_dim, self.dtype, self.grad_rows)(obs)
+        out = MLP(self.hidden, 2 * self.act_dim, self.dtype)(obs)
         mean, log_std = jnp.split(out, 2, axis=-1)
         return mean, jnp.clip(log_std, LOG_STD_MIN, LOG_STD_MAX)
 
@@ -110,11 +56,10 @@ class QNet(nn.Module):
 
     hidden: Sequence[int]
     dtype: Any = jnp.float32
-    grad_rows: Optional[int] = None
 
     @nn.compact
     def __call__(self, obs, act):
-        return MLP(self.hidden, 1, self.dtype, self.grad_rows)(jnp.concatenate([obs, act], -1))[..., 0]
+        return MLP(self.hidden, 1, self.dtype)(jnp.concatenate([obs, act], -1))[..., 0]
 
 
 class Critic(nn.Module):
@@ -131,17 +76,16 @@ class Critic(nn.Module):
     n: int = 2
     dtype: Any = jnp.float32
     apart: bool = False
-    grad_rows: Optional[int] = None
 
     @nn.compact
     def __call__(self, obs, act):
         if self.apart:
-            return jnp.stack([QNet(self.hidden, self.dtype, self.grad_rows)(obs, act) for _ in range(self.n)])
+            return jnp.stack([QNet(self.hidden, self.dtype)(obs, act) for _ in range(self.n)])
         ens = nn.vmap(
             QNet, variable_axes={"params": 0}, split_rngs={"params": True},
             in_axes=None, out_axes=0, axis_size=self.n,
         )
-        return ens(self.hidden, self.dtype, self.grad_rows)(obs, act)
+        return ens(self.hidden, self.dtype)(obs, act)
 
 
 class StateNet(nn.Module):
@@ -149,11 +93,10 @@ class StateNet(nn.Module):
 
     hidden: Sequence[int]
     dtype: Any = jnp.float32
-    grad_rows: Optional[int] = None
 
     @nn.compact
     def __call__(self, obs):
-        return MLP(self.hidden, 1, self.dtype, self.grad_rows)(obs)[..., 0]
+        return MLP(self.hidden, 1, self.dtype)(obs)[..., 0]
 
 
 class PairNet(nn.Module):

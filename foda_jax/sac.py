@@ -54,7 +54,6 @@ class SACLosses(NamedTuple):
     critic: Callable  # (critic_params, obs, act, y, w) -> (loss, (q [K,B], abs_td [B]))
     actor: Callable  # (actor_params, critic_params, alpha, obs, key) -> (loss, log_pi)
     alpha: Callable  # (log_alpha, log_pi) -> loss
-    joint: Callable  # (critic_params, actor_params, critic_targ, alpha, batch, w, keys, gamma) -> see make_losses
 
 
 def soft_target(batch, gamma, alpha, q2, logp2):
@@ -80,16 +79,7 @@ def actor_objective(alpha, logp, q_pi):
 
 
 def make_losses(actor: networks.Actor, critic: networks.Critic, act_dim: int) -> SACLosses:
-    """Build SAC's loss closures for the given modules; target entropy -|A|.
-
-    ``joint`` is ``critic`` + ``actor`` (and ``target``) from one actor forward
-    over [s; s'] and one critic forward over [(s, a); (s, a~)] (see
-    :mod:`foda_jax.networks`' ``grad_rows``): its gradient w.r.t. the critic's
-    parameters is ``critic``'s, w.r.t. the actor's ``actor``'s, with the same
-    random draws (``keys[0]`` for a' ~ pi(.|s'), ``keys[1]`` for a~ ~ pi(.|s)).
-    It returns (critic loss + actor loss, (critic loss, actor loss, q [K,B],
-    abs_td [B], log_pi [B])).
-    """
+    """Build SAC's loss closures for the given modules; target entropy -|A|."""
     target_entropy = -float(act_dim)
 
     def policy(actor_params, obs, key):
@@ -114,17 +104,4 @@ def make_losses(actor: networks.Actor, critic: networks.Critic, act_dim: int) ->
         """Temperature loss -log_alpha * (log pi + target_entropy), mean over batch."""
         return -jnp.mean(log_alpha * jax.lax.stop_gradient(log_pi + target_entropy))
 
-    def joint(critic_params, actor_params, critic_targ, alpha, batch, w, keys, gamma):
-        n = batch.reward.shape[0]
-        mean, log_std = actor.clone(grad_rows=n).apply(actor_params, jnp.concatenate([batch.obs, batch.next_obs]))
-        a_pi, logp = networks.sample_action(mean[:n], log_std[:n], keys[1])
-        a2, logp2 = networks.sample_action(mean[n:], log_std[n:], keys[0])
-        q2 = jnp.min(critic.apply(critic_targ, batch.next_obs, a2), axis=0)
-        y = soft_target(batch, gamma, alpha, q2, logp2)
-        q = critic.clone(grad_rows=n).apply(critic_params, jnp.concatenate([batch.obs, batch.obs]),
-                                            jnp.concatenate([batch.action, a_pi]))  # [K, 2B]
-        c_loss, abs_td = weighted_td(q[:, :n], y, w)
-        a_loss = actor_objective(alpha, logp, q[:, n:])
-        return c_loss + a_loss, (c_loss, a_loss, q[:, :n], abs_td, logp)
-
-    return SACLosses(policy, target, critic_loss, actor_loss, alpha_loss, joint)
+    return SACLosses(policy, target, critic_loss, actor_loss, alpha_loss)

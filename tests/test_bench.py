@@ -373,7 +373,6 @@ def test_kernel_count_prices_the_bookkeeping(tmp_path):
     assert per["full"]["fusion"] > per["state"]["fusion"] >= per["bare"]["fusion"] > 0
     assert 0 < per["flat"]["fusion"] < per["full"]["fusion"]  # one Adam per network, not per leaf
     assert per["apart"]["dot"] > per["full"]["dot"]  # two critic networks: each layer's matmul twice
-    assert per["rows"]["dot"] < per["full"]["dot"]  # merged forwards: one matmul per layer for two uses
     out = str(tmp_path / "k")
     assert kernel_count.main(["--methods", "sac", "--hidden", "8", "--peer", "--out", out]) == 0
     with open(os.path.join(out, "kernels.json")) as f:
@@ -470,14 +469,11 @@ def test_cpu_peer_xla_variants_parse_and_compile_the_same_program():
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
 
 
-def test_cpu_peer_refuses_bad_merge_rows_and_updates_per_step(capsys):
-    """experiments.cpu_peer --merge-rows takes cli, off, on, --updates-per-step numbers >= 0: anything
-    else is a usage error (exit 2) before any chunk compiles."""
+def test_cpu_peer_refuses_bad_updates_per_step(capsys):
+    """experiments.cpu_peer --updates-per-step takes numbers >= 0: anything else is a usage error
+    (exit 2) before any chunk compiles."""
     from experiments import cpu_peer
 
-    with pytest.raises(SystemExit) as e:
-        cpu_peer.main(["--merge-rows", "off,maybe", "--no-peer"])
-    assert e.value.code == 2 and "--merge-rows" in capsys.readouterr().err
     for bad in ("1,-1", "one", ""):
         with pytest.raises(SystemExit) as e:
             cpu_peer.main(["--updates-per-step", bad, "--no-peer"])

@@ -222,6 +222,8 @@ def test_config_of_a_removed_field_loads_only_at_the_value_that_ran_as_now():
 
     saved = {**config_dict(Config()), "update_unroll": 1, "sample_ahead": False}
     assert checkpoint.config_from_dict(saved) == Config()
+    for merged in (True, False):  # merged forwards: the same gradients either way
+        assert checkpoint.config_from_dict({**saved, "merge_rows": merged}) == Config()
     with pytest.raises(checkpoint.CheckpointError, match="fields this foda_jax does not know: update_unroll"):
         checkpoint.config_from_dict({**saved, "update_unroll": 4})
 

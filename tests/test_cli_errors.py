@@ -152,8 +152,6 @@ def test_complete_run_resumes_to_nothing(run_dir, capsys):
     ("cpu", [], "flat_adam", False), ("cpu", ["--flat-adam"], "flat_adam", True),
     ("cpu", [], "critics_apart", True), ("cpu", ["--no-critics-apart"], "critics_apart", False),
     ("gpu", [], "critics_apart", False), ("gpu", ["--critics-apart"], "critics_apart", True),
-    ("gpu", [], "merge_rows", True), ("gpu", ["--no-merge-rows"], "merge_rows", False),
-    ("cpu", [], "merge_rows", False), ("cpu", ["--merge-rows"], "merge_rows", True),
     ("gpu", [], "concurrent_kernels", True), ("gpu", ["--no-concurrent-kernels"], "concurrent_kernels", False),
     ("cpu", [], "concurrent_kernels", False), ("cpu", ["--concurrent-kernels"], "concurrent_kernels", True),
     ("cpu", [], "group_runs", True), ("cpu", ["--no-group-runs"], "group_runs", False),
@@ -163,6 +161,19 @@ def test_backend_defaults_flat_adam_on_a_gpu_critics_apart_on_the_cpu(monkeypatc
 
     monkeypatch.setattr(jax, "default_backend", lambda: backend)
     assert getattr(cli.config_from_args(cli.parser().parse_args(BASE + flags)), field) is value
+
+
+def test_a_removed_flag_is_a_usage_error_and_a_saved_command_line_drops_it(capsys):
+    """--merge-rows is gone: given, argparse refuses it (exit 2); a saved command line that holds it
+    (an older run's, re-parsed by --resume) parses without it."""
+    from foda_jax import flags
+
+    for gone in ("--merge-rows", "--no-merge-rows"):
+        with pytest.raises(SystemExit) as e:
+            cli.parser().parse_args(BASE + [gone])
+        assert e.value.code == 2 and f"unrecognized arguments: {gone}" in capsys.readouterr().err
+        assert vars(cli.parser().parse_args(flags.without_removed_flags(BASE + [gone]))) == vars(
+            cli.parser().parse_args(BASE))
 
 
 def test_resume_on_a_gpu_keeps_the_saved_flat_adam(run_dir, capsys, monkeypatch):

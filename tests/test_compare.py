@@ -245,7 +245,7 @@ def test_resume_accepts_older_results(shared, tmp_path, capsys):
     with open(meta) as f:
         identity = json.load(f)
     del identity["config"]["matmul_dtype"]
-    identity["config"].update(update_unroll=1, sample_ahead=False)
+    identity["config"].update(update_unroll=1, sample_ahead=False, merge_rows=True)
     with open(meta, "w") as f:
         json.dump(identity, f)
     argv = TINY + ["--method=sac,foda", f"--run-dir={out}", "--resume", "--no-plots"]

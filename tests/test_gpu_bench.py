@@ -31,7 +31,7 @@ echo "stub ran $#"
 
 STAGES = ("train", "learner", "seeds", "sim", "e2e", "wide", "peer", "cmdbuf", "kernels", "profile", "prof20",
           "xla20", "sched", "groups", "resume",
-          "rho", "compare", "dmc20", "rate20", "rows80", "maze", "quick")
+          "rho", "compare", "dmc20", "rate20", "maze", "quick")
 
 
 def _run(tmp_path, *args, stub=STUB, **extra_env):
@@ -186,18 +186,6 @@ def test_rate20_stage_takes_the_envs_per_run_and_extra_flags(tmp_path):
     assert proc.returncode == 0, proc.stderr
     start = [x for x in _stages_log(tmp_path).splitlines() if "start rate20_" in x]
     assert len(start) == 1 and "--num-envs=32 " in start[0] and start[0].endswith("--precompile --seed=3"), start
-
-
-def test_rows80_stage_runs_the_modes_in_turn_with_their_minutes(tmp_path):
-    proc = _run(tmp_path, "rows80", str(tmp_path / "out"), ROWS80="on:4.5 off:4.2 maybe:1")
-    assert proc.returncode == 0, proc.stderr
-    log = _stages_log(tmp_path)
-    starts = [x for x in log.splitlines() if "start rows80_" in x]
-    assert len(starts) == 2 and "rows80_on_1 " in starts[0] and "rows80_off_2 " in starts[1], starts
-    assert "--merge-rows --max-minutes=4.5" in starts[0] and "--no-merge-rows --max-minutes=4.2" in starts[1]
-    for flag in ("--steps=2000000", "--num-envs=80", "--train-metrics=last", "--precompile", "--eval-episodes=10"):
-        assert flag in starts[0], flag
-    assert "entry 'maybe:1' is not on:MINUTES" in log
 
 
 ENV_STUB = STUB.replace('echo "stub ran $#"', 'echo "flags=${XLA_FLAGS:-none} prng=${JAX_DEFAULT_PRNG_IMPL:-none}"')

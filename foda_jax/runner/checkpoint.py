@@ -53,9 +53,15 @@ FORMAT_VERSION = 2  # 2: the metadata is sealed by a SHA-256 (runner.integrity)
 SUBDIR = "checkpoints"
 DISCARDED = "discarded"  # where --resume-step moves the checkpoints after the chosen one
 METRICS = "metrics.csv"
-# Config fields this foda_jax no longer has, with the value that ran as it does now: a checkpoint
-# that holds them at that value loads; any other value is refused as an unknown field.
-REMOVED_FIELDS = {"update_unroll": 1, "sample_ahead": False}
+# Config fields this foda_jax no longer has, with the values that ran as it does now: a checkpoint
+# that holds one of them loads; any other value is refused as an unknown field. merge_rows: either
+# (merged forwards computed the same gradients, to float rounding).
+REMOVED_FIELDS = {"update_unroll": (1,), "sample_ahead": (False,), "merge_rows": (None, False, True)}
+
+
+def removed_as_now(name: str, value) -> bool:
+    """Whether ``name`` is one of :data:`REMOVED_FIELDS` held at a value that ran as it does now."""
+    return name in REMOVED_FIELDS and value in REMOVED_FIELDS[name]
 
 
 class CheckpointError(ConfigError):
@@ -94,10 +100,10 @@ def _orbax(directory: str, keep: Optional[int] = None, read_only: bool = False) 
 def config_from_dict(d: dict) -> Config:
     """Inverse of :func:`foda_jax.runinfo.config_dict`; unknown fields are refused."""
     known = {f.name for f in dataclasses.fields(Config)}
-    extra = sorted(k for k in set(d) - known if k not in REMOVED_FIELDS or d[k] != REMOVED_FIELDS[k])
+    extra = sorted(k for k in set(d) - known if not removed_as_now(k, d[k]))
     if extra:
         raise CheckpointError(f"checkpoint config has fields this foda_jax does not know: {', '.join(extra)}")
-    d = {k: v for k, v in d.items() if k not in REMOVED_FIELDS or v != REMOVED_FIELDS[k]}
+    d = {k: v for k, v in d.items() if not removed_as_now(k, v)}
     for f in ("hidden", "debug_nan_runs"):
         if f in d:
             d[f] = tuple(d[f])

@@ -193,13 +193,8 @@ def compute_weights(agent: Agent, state: TrainState, batch: Transition, idx: Arr
 
 def _sac_grads(agent: Agent, state: TrainState, batch: Transition, w: Array, alpha: Array, keys):
     """(critic loss, actor loss, q [K,N], abs_td [N], log_pi [N], critic grads, actor grads), both
-    gradients at the step's starting parameters: from the separate losses, or (``cfg.merge_rows``)
-    from :func:`foda_jax.sac.make_losses`' ``joint`` (the same gradients from merged forwards)."""
+    gradients at the step's starting parameters, each from its own loss's forwards."""
     cfg, ls = agent.cfg, agent.losses
-    if cfg.merge_rows:
-        (_, (c_loss, a_loss, q, abs_td, logp)), (g_c, g_a) = jax.value_and_grad(ls.joint, (0, 1), has_aux=True)(
-            state.critic.params, state.actor.params, state.critic.target, alpha, batch, w, keys, cfg.gamma)
-        return c_loss, a_loss, q, abs_td, logp, g_c, g_a
     y = ls.target(state.critic.target, state.actor.params, alpha, batch, keys[0], cfg.gamma)
     (c_loss, (q, abs_td)), g_c = jax.value_and_grad(ls.critic, has_aux=True)(
         state.critic.params, batch.obs, batch.action, y, w)
@@ -234,26 +229,20 @@ def _value_step(agent: Agent, state: TrainState, batch: Transition):
     """FoDA's value-net update, and [V(s'); V(s0)] [2N] under the params BEFORE it (Delta's inputs).
 
     V(s) is regressed on r + g (1-term) V_targ(s'). The forwards under the
-    params: [s'; s0] in one and s in another, or (``cfg.merge_rows``) all 3N
-    rows [s; s'; s0] in one with the parameter gradient from the s rows only.
-    Returns (updated value Learner, [V(s'); V(s0)] stop-gradient, losses), or
-    (None, None, {}) when no value net is compiled in.
+    params: [s'; s0] in one and s in another. Returns (updated value Learner,
+    [V(s'); V(s0)] stop-gradient, losses), or (None, None, {}) when no value
+    net is compiled in.
     """
     if agent.value is None:
         return None, None, {}
-    cfg, n = agent.cfg, batch.reward.shape[0]
+    cfg = agent.cfg
     y = weighting.value_target(batch.reward, batch.terminated,
                                agent.value.apply(state.value.target, batch.next_obs), cfg.gamma)
-    if cfg.merge_rows:
-        def v_loss(p):
-            v = agent.value.clone(grad_rows=n).apply(p, jnp.concatenate([batch.obs, batch.next_obs, batch.s0]))
-            return jnp.mean((v[:n] - y) ** 2), v[n:]
-    else:
-        v_pair = _v_next_s0(agent, state.value.params, batch)
+    v_pair = _v_next_s0(agent, state.value.params, batch)
 
-        def v_loss(p):
-            return jnp.mean((agent.value.apply(p, batch.obs) - y) ** 2), v_pair
-    (loss, v_pair), g = jax.value_and_grad(v_loss, has_aux=True)(state.value.params)
+    def v_loss(p):
+        return jnp.mean((agent.value.apply(p, batch.obs) - y) ** 2)
+    loss, g = jax.value_and_grad(v_loss)(state.value.params)
     value = sac.polyak(sac.apply_grads(state.value, g, agent.critic_tx), cfg.tau)
     return value, jax.lax.stop_gradient(v_pair), dict(v_loss=loss)
 
