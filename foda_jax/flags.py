@@ -9,6 +9,7 @@ the same flags with the same defaults and build the same Config from them.
 from __future__ import annotations
 
 import argparse
+import sys
 from typing import List, Optional, Sequence
 
 from foda_jax import flag_types as types
@@ -261,7 +262,20 @@ def config_from_args(args, env: str, methods: Sequence[str], default_steps: Opti
                  concurrent_kernels=args.concurrent_kernels, group_runs=args.group_runs,
                  matmul_dtype=args.matmul_dtype, train_metrics=args.train_metrics,
                  debug_nan_at_step=args.debug_nan_at_step, debug_nan_runs=tuple(args.debug_nan_runs), **preset)
-    return check_limits(resolve_config(cfg, like))
+    cfg = check_limits(resolve_config(cfg, like))
+    warning = warmup_warning(cfg)
+    if warning:
+        print(warning, file=sys.stderr)
+    return cfg
+
+
+def warmup_warning(cfg: Config) -> Optional[str]:
+    """One line when ``cfg``'s run ends inside its random warm-up (so it makes no gradient update,
+    and its losses are all NaN), else None."""
+    if cfg.warmup_steps < cfg.total_steps or cfg.updates_per_iter == 0:
+        return None
+    return (f"warning: the run's {cfg.total_steps} env steps end inside its {cfg.warmup_steps} random warm-up "
+            "steps, so it makes no gradient update (its losses stay NaN); lower --warmup or raise --steps")
 
 
 def grid(args, cfg: Config, methods: Sequence[str], variants: bool = False, sweep_eta0: bool = False) -> RunSpec:

@@ -43,3 +43,16 @@ def test_good_values():
     a = parse(["--steps", "5", "--gamma", "0.9", "--lr", "3e-4", "--ups", "0", "--eta0", "5, 10", "--hidden", "8,4"])
     assert (a.steps, a.gamma, a.lr, a.ups, a.eta0, a.hidden) == (5, 0.9, 3e-4, 0.0, [5.0, 10.0], (8, 4))
     assert isinstance(F.OneLineParser(), argparse.ArgumentParser)
+
+
+def test_a_run_inside_its_warmup_is_warned_in_one_line(capsys):
+    from foda_jax import cli, flags
+
+    args = cli.parser().parse_args(["--env=pendulum", "--steps=500", "--warmup=1000"])
+    cfg = cli.config_from_args(args)
+    err = capsys.readouterr().err
+    assert cfg.total_steps == 500 and err.count("\n") == 1
+    assert err.startswith("warning: the run's 500 env steps end inside its 1000 random warm-up steps")
+    assert flags.warmup_warning(cfg.__class__(total_steps=2000, warmup_steps=1000)) is None
+    cli.config_from_args(cli.parser().parse_args(["--env=pendulum", "--steps=2000", "--warmup=1000"]))
+    assert capsys.readouterr().err == ""
