@@ -39,17 +39,19 @@ EXIT_WRITE, EXIT_MEMORY = failures.EXIT_WRITE, failures.EXIT_MEMORY  # 4, 5; 143
 
 def parser() -> argparse.ArgumentParser:
     """The CLI's argument parser (``--help`` documents every flag)."""
-    p = flag_types.OneLineParser(prog="python -m foda_jax.train", description=__doc__,
+    p = flag_types.OneLineParser(prog=flag_types.prog_name("python -m foda_jax.train"), description=__doc__,
                                  formatter_class=flags.HelpFormatter)
-    p.add_argument("--env", default="pendulum", type=flags.task_name, help="task name: " + flags.TASK_NAME_HELP)
+    g = flags.argument_sections(p)
+    g["task and method"].add_argument("--env", default="pendulum", type=flags.task_name,
+                                      help="task name: " + flags.TASK_NAME_HELP)
     flags.add_run_flags(p, method_default="foda", steps_default="20000 on builtin tasks, 1M otherwise",
                         run_dir_default="runs/<env>-<method>-<time>")
-    p.add_argument("--resume", default=None, metavar="RUN_DIR",
-                   help="continue the run saved in RUN_DIR (docs/runs.md)")
-    p.add_argument("--resume-step", type=flag_types.integer, default=None, metavar="ENV_STEP",
+    g["checkpoints"].add_argument("--resume", default=None, metavar="RUN_DIR",
+                                  help="continue the run saved in RUN_DIR (docs/runs.md)")
+    g["checkpoints"].add_argument("--resume-step", type=flag_types.integer, default=None, metavar="ENV_STEP",
                    help="with --resume: continue from this checkpoint instead of the newest "
                         "(newer ones are moved to RUN_DIR/discarded/)")
-    p.add_argument("--save-on-stop-after", type=flag_types.nonnegative, default=flags.SAVE_ON_STOP_AFTER_S,
+    g["checkpoints"].add_argument("--save-on-stop-after", type=flag_types.nonnegative, default=flags.SAVE_ON_STOP_AFTER_S,
                    metavar="SECONDS", help="on SIGTERM or SIGINT the run stops after its current chunk and "
                    "saves a checkpoint, unless the newest one is younger than this (docs/runs.md)")
     return p

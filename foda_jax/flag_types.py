@@ -85,3 +85,13 @@ def integer_list(text: str) -> Tuple[int, ...]:
         return tuple(int(p) for p in parts)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected comma-separated integers such as 256,256, got {text!r}") from None
+
+
+def prog_name(module_form: str) -> str:
+    """The name ``usage:`` shows: the console script run (``foda-train``), else ``module_form``
+    (``python -m foda_jax.train``)."""
+    import os
+    import sys
+
+    script = os.path.basename(sys.argv[0]) if sys.argv and sys.argv[0] else ""
+    return script if script.startswith("foda-") else module_form

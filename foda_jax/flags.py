@@ -90,83 +90,94 @@ def csv_list(kind):
     return parse
 
 
+SECTIONS = ("task and method", "training", "evaluation and logging", "checkpoints", "performance")
+
+
+def argument_sections(p: argparse.ArgumentParser) -> dict:
+    """``p``'s --help sections (:data:`SECTIONS`), each an argparse group, made once per parser."""
+    if not hasattr(p, "_foda_sections"):
+        p._foda_sections = {name: p.add_argument_group(name) for name in SECTIONS}
+    return p._foda_sections
+
+
 def add_run_flags(p: argparse.ArgumentParser, method_default: str, steps_default: str, run_dir_default: str) -> None:
     """Every flag of a training run shared by the CLI and the comparison (sizes, schedule,
     method grid, outputs, devices, speed options). The ``*_default`` texts say what the
     defaults of ``--method``, ``--steps`` and ``--run-dir`` are for ``p``'s program."""
     a = p.add_argument
-    a("--method", type=csv_list(str), default=None,
+    g = argument_sections(p)
+    g["task and method"].add_argument("--method", type=csv_list(str), default=None,
       help=f"comma list of {','.join(METHODS)}; all share one program (default: {method_default})")
-    a("--steps", type=types.integer, default=None, help=f"env steps per run (default: {steps_default})")
-    a("--num-seeds", type=types.integer, default=1, help="seeds per grid point, vmapped in one program")
-    a("--seed", type=types.integer, default=0, help="first seed")
-    a("--num-envs", type=types.integer, default=1, help="parallel envs per run")
-    a("--updates-per-step", type=types.nonnegative, default=1.0, help="gradient updates per env step")
-    a("--preset", choices=sorted(PRESETS), default=None,
+    g["training"].add_argument("--steps", type=types.integer, default=None, help=f"env steps per run (default: {steps_default})")
+    g["task and method"].add_argument("--num-seeds", type=types.integer, default=1, help="seeds per grid point, vmapped in one program")
+    g["task and method"].add_argument("--seed", type=types.integer, default=0, help="first seed")
+    g["training"].add_argument("--num-envs", type=types.integer, default=1, help="parallel envs per run")
+    g["training"].add_argument("--updates-per-step", type=types.nonnegative, default=1.0, help="gradient updates per env step")
+    g["training"].add_argument("--preset", choices=sorted(PRESETS), default=None,
       help="size preset (default: cpu for builtin tasks, paper for simulators)")
-    a("--hidden", type=types.integer_list, default=None, help="hidden sizes, e.g. 256,256 (default: the preset's)")
-    a("--batch-size", type=types.integer, default=None, help="minibatch size N (default: the preset's)")
-    a("--buffer-size", type=types.integer, default=None, help="replay buffer capacity (default: the preset's)")
-    a("--fast-size", type=types.integer, default=None, help="LFIW fast window K (default: buffer size / 100)")
-    a("--warmup", type=types.integer, default=None, help="random-action env steps before learning (default: the preset's)")
-    a("--actor-lr", type=types.positive, default=None, help="actor and temperature learning rate (default: the preset's)")
-    a("--critic-lr", type=types.positive, default=None, help="critic and auxiliary nets' learning rate (default: the preset's)")
-    a("--gamma", type=types.number, default=0.99, help="discount factor")
-    a("--tau", type=types.number, default=0.005, help="target network Polyak rate")
-    a("--eta0", type=types.positive_list, default=None,
+    g["training"].add_argument("--hidden", type=types.integer_list, default=None, help="hidden sizes, e.g. 256,256 (default: the preset's)")
+    g["training"].add_argument("--batch-size", type=types.integer, default=None, help="minibatch size N (default: the preset's)")
+    g["training"].add_argument("--buffer-size", type=types.integer, default=None, help="replay buffer capacity (default: the preset's)")
+    g["training"].add_argument("--fast-size", type=types.integer, default=None, help="LFIW fast window K (default: buffer size / 100)")
+    g["training"].add_argument("--warmup", type=types.integer, default=None, help="random-action env steps before learning (default: the preset's)")
+    g["training"].add_argument("--actor-lr", type=types.positive, default=None, help="actor and temperature learning rate (default: the preset's)")
+    g["training"].add_argument("--critic-lr", type=types.positive, default=None, help="critic and auxiliary nets' learning rate (default: the preset's)")
+    g["training"].add_argument("--gamma", type=types.number, default=0.99, help="discount factor")
+    g["training"].add_argument("--tau", type=types.number, default=0.005, help="target network Polyak rate")
+    g["task and method"].add_argument("--eta0", type=types.positive_list, default=None,
       help="FoDA eta0, a comma list sweeps it in one program (default: 10; 7.5 with --foda-norm=code)")
-    a("--lfiw-temp", type=types.positive_list, default=[5.0], help="LFIW temperature T, a comma list sweeps it")
-    a("--foda-norm", choices=["paper", "code"], default="paper", help="FoDA eta normalisation")
-    a("--lr-refresh-steps", type=types.integer, default=Config.lr_refresh_steps,
+    g["task and method"].add_argument("--lfiw-temp", type=types.positive_list, default=[5.0], help="LFIW temperature T, a comma list sweeps it")
+    g["task and method"].add_argument("--foda-norm", choices=["paper", "code"], default="paper", help="FoDA eta normalisation")
+    g["task and method"].add_argument("--lr-refresh-steps", type=types.integer, default=Config.lr_refresh_steps,
       help="foda-lr: env steps between refreshes of the buffer's prefix log-ratio (docs/methods.md)")
-    a("--lr-gap-steps", type=types.integer, default=Config.lr_gap_steps,
+    g["task and method"].add_argument("--lr-gap-steps", type=types.integer, default=Config.lr_gap_steps,
       help="foda-lr: env steps between the pi_old snapshot and the refresh (the policy change measured)")
-    a("--backend", default="mjx", help="Brax backend (mjx, generalized, positional, spring)")
-    a("--flat-adam", action=argparse.BooleanOptionalAction, default=None,
+    g["task and method"].add_argument("--backend", default="mjx", help="Brax backend (mjx, generalized, positional, spring)")
+    g["performance"].add_argument("--flat-adam", action=argparse.BooleanOptionalAction, default=None,
       help="Adam over raveled parameters (same maths, fewer kernels); unset: on where JAX's backend is "
            "a GPU, off on the CPU (docs/performance.md)")
-    a("--critics-apart", action=argparse.BooleanOptionalAction, default=None,
+    g["performance"].add_argument("--critics-apart", action=argparse.BooleanOptionalAction, default=None,
       help="the twin critics as two networks (faster on a CPU) rather than one member-axis ensemble "
            "(fewer kernels); unset: on where JAX's backend is the CPU (docs/performance.md)")
-    a("--concurrent-kernels", action=argparse.BooleanOptionalAction, default=None,
+    g["performance"].add_argument("--concurrent-kernels", action=argparse.BooleanOptionalAction, default=None,
       help="compile with XLA's concurrent GPU command buffers (an update's independent kernels overlap; "
            "the same maths); unset: on where JAX's backend is a GPU (docs/performance.md)")
-    a("--group-runs", action=argparse.BooleanOptionalAction, default=None,
+    g["performance"].add_argument("--group-runs", action=argparse.BooleanOptionalAction, default=None,
       help="in a program of several methods, train each group of runs with its methods' learners only "
            "(sac | lfiw, remert | foda) rather than every run with all of them (the same updates); "
            "unset: on where JAX's backend is the CPU (docs/performance.md)")
-    a("--matmul-dtype", choices=list(MATMUL_DTYPES), default="float32",
+    g["performance"].add_argument("--matmul-dtype", choices=list(MATMUL_DTYPES), default="float32",
       help="dtype of the networks' matmuls (bfloat16: bf16 matmuls, float32 parameters and losses)")
-    a("--train-metrics", choices=list(TRAIN_METRICS), default="mean",
+    g["performance"].add_argument("--train-metrics", choices=list(TRAIN_METRICS), default="mean",
       help="training metrics of an iteration of several updates: the mean over its updates, or its last "
            "update's (fewer kernels; the training itself is the same)")
-    a("--chunk-steps", type=types.integer, default=None,
+    g["performance"].add_argument("--chunk-steps", type=types.integer, default=None,
       help="env steps per jitted chunk (default: 1000 on builtin tasks, 10000 otherwise, at most --steps)")
-    a("--eval-every", type=types.integer, default=None, help="env steps between evaluations (default: steps/20, at least a chunk)")
-    a("--eval-episodes", type=types.integer, default=None, help="episodes per evaluation (default: 5 on builtin tasks, 10 otherwise)")
-    a("--run-dir", default=None, help=f"output directory (default: {run_dir_default})")
-    a("--checkpoint-every", type=types.integer, default=None,
+    g["evaluation and logging"].add_argument("--eval-every", type=types.integer, default=None, help="env steps between evaluations (default: steps/20, at least a chunk)")
+    g["evaluation and logging"].add_argument("--eval-episodes", type=types.integer, default=None, help="episodes per evaluation (default: 5 on builtin tasks, 10 otherwise)")
+    g["evaluation and logging"].add_argument("--run-dir", default=None, help=f"output directory (default: {run_dir_default})")
+    g["checkpoints"].add_argument("--checkpoint-every", type=types.integer, default=None,
       help=f"env steps between checkpoints (default: {CHECKPOINT_CHUNKS} chunks; 0: only at the end)")
-    a("--keep", type=types.integer, default=3, help="checkpoints kept")
-    a("--keep-policies", type=types.integer, default=3, metavar="K",
+    g["checkpoints"].add_argument("--keep", type=types.integer, default=3, help="checkpoints kept")
+    g["evaluation and logging"].add_argument("--keep-policies", type=types.integer, default=3, metavar="K",
       help="policy-only exports kept per run at RUN_DIR/policies/ besides its best by eval return "
            "(0: none; docs/policies.md)")
-    a("--track", action="store_true", help="log to Weights & Biases too (needs the wandb package; docs/logs.md)")
-    a("--wandb-project", default="foda_jax", help="with --track: the W&B project")
-    a("--wandb-entity", default=None, help="with --track: the W&B entity (team or user; default: wandb's)")
-    a("--no-progress", action="store_true", help="no progress bar")
-    a("--compile-cache", default=None, metavar="DIR",
+    g["evaluation and logging"].add_argument("--track", action="store_true", help="log to Weights & Biases too (needs the wandb package; docs/logs.md)")
+    g["evaluation and logging"].add_argument("--wandb-project", default="foda_jax", help="with --track: the W&B project")
+    g["evaluation and logging"].add_argument("--wandb-entity", default=None, help="with --track: the W&B entity (team or user; default: wandb's)")
+    g["evaluation and logging"].add_argument("--no-progress", action="store_true", help="no progress bar")
+    g["performance"].add_argument("--compile-cache", default=None, metavar="DIR",
       help="XLA compilation cache ('off' to disable; default: $JAX_COMPILATION_CACHE_DIR or ~/.cache/foda_jax/xla)")
-    a("--precompile", action="store_true",
+    g["performance"].add_argument("--precompile", action="store_true",
       help="compile the learning chunk and the evaluation in background threads while the first chunk runs, "
            "instead of each when first used (same training; faster on a GPU host, slower on a 2-core CPU; "
            "docs/performance.md)")
-    a("--host-workers", type=types.integer, default=None, metavar="N",
+    g["performance"].add_argument("--host-workers", type=types.integer, default=None, metavar="N",
       help="MetaWorld: step the runs' envs in N worker processes (default: one per run up to the CPU count; "
            "0: in this process; same results)")
-    a("--devices", type=sharding.parse_devices, default="all",
+    g["performance"].add_argument("--devices", type=sharding.parse_devices, default="all",
       help="shard the runs over 'all' local devices (as many as divide the runs) or the first N (docs/scaling.md)")
-    a("--stop-on-diverge", action="store_true",
+    g["training"].add_argument("--stop-on-diverge", action="store_true",
       help="stop every run (exit 3) when one goes non-finite; default: that run is frozen and recorded, "
            "the others go on, exit 3 only if every run diverges (docs/runs.md)")
     # test hook (docs/runs.md): NaN rewards from this env step on, of these runs (default: all)

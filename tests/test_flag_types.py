@@ -56,3 +56,19 @@ def test_a_run_inside_its_warmup_is_warned_in_one_line(capsys):
     assert flags.warmup_warning(cfg.__class__(total_steps=2000, warmup_steps=1000)) is None
     cli.config_from_args(cli.parser().parse_args(["--env=pendulum", "--steps=2000", "--warmup=1000"]))
     assert capsys.readouterr().err == ""
+
+
+def test_help_in_sections_and_usage_names_the_script(monkeypatch):
+    import sys
+
+    from foda_jax import cli, flags
+
+    text = cli.parser().format_help()
+    at = [text.index(f"\n{name}:\n") for name in flags.SECTIONS]
+    assert at == sorted(at)
+    task, training, logging, ckpt, perf = (text[a:b] for a, b in zip(at, at[1:] + [len(text)]))
+    assert "--env ENV" in task and "--eta0" in task and "--steps" in training and "--eval-every" in logging
+    assert "--resume RUN_DIR" in ckpt and "--checkpoint-every" in ckpt and "--matmul-dtype" in perf
+    assert text.startswith("usage: python -m foda_jax.train ")
+    monkeypatch.setattr(sys, "argv", ["/venv/bin/foda-train", "--help"])
+    assert cli.parser().format_usage().startswith("usage: foda-train ")
