@@ -70,10 +70,13 @@ def config_from_args(args, like: Optional[Config] = None) -> Config:
     return flags.config_from_args(args, args.env, flags.methods_of(args), like=like)
 
 
-def main(argv: Optional[List[str]] = None) -> int:
-    """Parse flags, run (or resume), print; one-line errors with the exit codes of the module doc."""
+def main(argv: Optional[List[str]] = None, callback=None) -> int:
+    """Parse flags, run (or resume), print; one-line errors with the exit codes of the module doc.
+    ``callback(env_steps, {run name: {metric: value}})``, if given, gets the metrics the logs
+    write (:class:`foda_jax.runner.tracking.CallbackSink`; ``foda_jax.fit`` uses it)."""
     argv = sys.argv[1:] if argv is None else list(argv)
     args = parser().parse_args(argv)
+    args.callback = callback
     try:
         flags.check_args(args)
         compile_cache.enable(args.compile_cache)
@@ -217,6 +220,7 @@ def _train(run_spec, agent, run_dir: str, options: dict, args, ckpt, held, state
     try:
         tracker = tracking.open_tracker(args.track, run_dir, run_spec.labels, runinfo.config_dict(run_spec.cfg),
                                         args.wandb_project, args.wandb_entity)
+        tracker = tracking.with_callback(tracker, getattr(args, "callback", None), run_spec.labels)
         with preempt.StopOnSignal(on_second=held.release, save_after_s=args.save_on_stop_after) as stop:
             out = run(run_spec, run_dir, eval_every=options["eval_every"], progress=not args.no_progress,
                       ckpt=ckpt, state=state, agent=agent, keep_policies=options["keep_policies"],

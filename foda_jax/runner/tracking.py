@@ -79,3 +79,58 @@ def open_tracker(enabled: bool, run_dir: str, labels, config, project: str = DEF
     if not enabled:
         return None
     return WandbTracker(run_dir, labels, config, project, entity)
+
+
+class CallbackSink:
+    """Calls ``callback(env_steps, {run name: {metric: value}})`` wherever the logs write a
+    program's metrics (each chunk's training metrics, and ``eval_return`` at evaluations);
+    non-finite values are left out. ``foda_jax.fit``'s progress callback."""
+
+    def __init__(self, callback, labels: Sequence[Mapping[str, object]]):
+        self.callback, self.names = callback, names.run_names(labels)
+
+    def scalars(self, env_steps: int, per_run: Mapping[str, Sequence[float]]) -> None:
+        """Pass the chunk's finite metrics on, run by run."""
+        rows = {n: {} for n in self.names}
+        for metric, values in per_run.items():
+            for n, v in zip(self.names, np.asarray(values, float).reshape(-1)):
+                if np.isfinite(v):
+                    rows[n][metric] = float(v)
+        self.callback(int(env_steps), rows)
+
+    def speed(self, env_steps: int, values: Mapping[str, float]) -> None:
+        """Speed values are not passed on."""
+
+    def close(self) -> None:
+        """Nothing to close."""
+
+
+class Fanout:
+    """Several sinks as one tracker."""
+
+    def __init__(self, sinks):
+        self.sinks = list(sinks)
+
+    def scalars(self, env_steps, per_run):
+        """Each sink's ``scalars``."""
+        for s in self.sinks:
+            s.scalars(env_steps, per_run)
+
+    def speed(self, env_steps, values):
+        """Each sink's ``speed``."""
+        for s in self.sinks:
+            s.speed(env_steps, values)
+
+    def close(self):
+        """Each sink's ``close``."""
+        for s in self.sinks:
+            s.close()
+
+
+def with_callback(tracker, callback, labels):
+    """``tracker`` with a :class:`CallbackSink` for ``callback`` beside it (``tracker`` alone when
+    ``callback`` is None; the sink alone when ``tracker`` is None)."""
+    if callback is None:
+        return tracker
+    sink = CallbackSink(callback, labels)
+    return sink if tracker is None else Fanout([tracker, sink])
