@@ -19,7 +19,12 @@ under ``--run-dir RESULTS_DIR``:
 Long runs checkpoint every ``--checkpoint-every`` env steps; ``--max-minutes``
 stops cleanly at a chunk boundary after saving (exit code 75), and rerunning
 the same command with ``--resume`` continues where it stopped (finished
-tasks are skipped). See docs/experiments.md.
+tasks are skipped). SIGTERM / SIGINT stop it the same way, as they stop
+``foda-train`` (:mod:`foda_jax.runner.preempt`: a checkpoint at the chunk
+boundary, one line, exit 143 / 130; a second signal exits at once). One
+process writes a results folder at a time: its ``writer.lock``, and each
+task directory's while that task trains (:mod:`foda_jax.runner.lock`); a
+second writer is refused (exit 2). See docs/experiments.md and docs/runs.md.
 """
 from __future__ import annotations
 
@@ -29,6 +34,7 @@ import functools
 import json
 import os
 import shutil
+import signal
 import sys
 import time
 from typing import Dict, List, Optional, Sequence
@@ -38,7 +44,7 @@ import jax
 from foda_jax import flag_types, flags
 from foda_jax.agent import build
 from foda_jax.config import Config, ConfigError
-from foda_jax.runner import checkpoint, compile_cache, logs, names, runinfo, sharding
+from foda_jax.runner import checkpoint, compile_cache, failures, lock, logs, names, preempt, runinfo, sharding
 from foda_jax.runner.logs import NonFiniteError
 from foda_jax.runner.groups import groups_of
 from foda_jax.runner.memory import check_memory
@@ -71,6 +77,15 @@ class Paused(Exception):
     """Raised at a chunk boundary once the --max-minutes budget is spent (after saving)."""
 
 
+class StoppedBetweenTasks(Exception):
+    """A SIGTERM / SIGINT that came while no task was training: the finished tasks are saved."""
+
+    def __init__(self, signum: int, before: str):
+        self.exit_code = 128 + int(signum)
+        super().__init__(f"stopped by {signal.Signals(signum).name} before {before}; every finished "
+                         f"task is saved; continue with --resume")
+
+
 def add_compare_flags(p: argparse.ArgumentParser) -> None:
     """The run flags of :mod:`foda_jax.flags` plus those only a suite of tasks has."""
     a = p.add_argument
@@ -81,6 +96,9 @@ def add_compare_flags(p: argparse.ArgumentParser) -> None:
     a("--resume", action="store_true", help="continue the runs saved in --run-dir (finished tasks are skipped)")
     a("--max-minutes", type=float, default=None,
       help="stop cleanly at the first chunk boundary after this many minutes (saved; exit 75)")
+    a("--save-on-stop-after", type=flag_types.nonnegative, default=flags.SAVE_ON_STOP_AFTER_S,
+      metavar="SECONDS", help="on SIGTERM or SIGINT the task stops after its current chunk and saves a "
+      "checkpoint, unless the newest one is younger than this (docs/runs.md)")
     a("--bootstrap-reps", type=int, default=2000, help="stratified bootstrap replicates for the IQM CI")
     a("--no-plots", action="store_true", help="skip PNG/table/IQM (run foda-plot later)")
 
@@ -139,6 +157,14 @@ class BudgetCheckpointer:
     def latest_step(self):
         """The inner manager's newest checkpoint step (None: none saved, -1: unknown)."""
         return self.inner.latest_step() if hasattr(self.inner, "latest_step") else None
+
+    def age_s(self):
+        """Seconds since the inner manager's newest checkpoint (None if unknown): for a signal's stop."""
+        return self.inner.age_s() if hasattr(self.inner, "age_s") else None
+
+    def save(self, env_steps: int, state) -> None:
+        """Save now through the inner manager (a signal's stop, :func:`foda_jax.runner.preempt.stop`)."""
+        self.inner.save(env_steps, state)
 
     def maybe_save(self, env_steps: int, state, force: bool = False):
         """Delegate (True if it saved); past the deadline force a save and stop (unless final)."""
@@ -248,11 +274,36 @@ def saved_config(task_dir: str) -> Optional[Config]:
                   group_runs=None)
 
 
-def run_task(args, task: str, methods, sweep_eta0: bool, deadline: Optional[float]) -> dict:
-    """Train every method x seed of ``task`` in one program; write its CSVs. May raise Paused."""
+def run_task(args, task: str, methods, sweep_eta0: bool, deadline: Optional[float], stop=None) -> dict:
+    """Train every method x seed of ``task`` in one program, holding ``task_dir``'s lock; write its
+    CSVs. May raise Paused, or ``stop``'s (a StopOnSignal) preempt.Stopped after a signal."""
+    task_dir = os.path.join(args.run_dir, task)
+    os.makedirs(task_dir, exist_ok=True)
+    with lock.acquire(task_dir, note=print) as held:
+        if stop is None:
+            return _run_task(args, task, task_dir, methods, sweep_eta0, deadline, stop)
+        before, stop.on_second = stop.on_second, _release_all(held.release, stop.on_second)
+        try:  # a second signal releases this lock too, then exits at once
+            return _run_task(args, task, task_dir, methods, sweep_eta0, deadline, stop)
+        finally:
+            stop.on_second = before
+
+
+def _release_all(*releases):
+    """One callable running every one of ``releases`` (each lock's release), whatever the others do."""
+    def release():
+        for r in releases:
+            try:
+                r()
+            except Exception:
+                pass
+    return release
+
+
+def _run_task(args, task: str, task_dir: str, methods, sweep_eta0: bool, deadline: Optional[float], stop) -> dict:
+    """:func:`run_task` under the task directory's lock."""
     from foda_jax.runner import host_loop, loop, runinfo, tracking
 
-    task_dir = os.path.join(args.run_dir, task)
     cfg = task_config(args, task, methods, like=saved_config(task_dir) if args.resume else None)
     run_spec = flags.grid(args, cfg, methods, variants=True, sweep_eta0=sweep_eta0)
     status = prepare_task_dir(task_dir, task_identity(cfg, run_spec.labels), args.resume)
@@ -284,7 +335,10 @@ def run_task(args, task: str, methods, sweep_eta0: bool, deadline: Optional[floa
                                         args.wandb_project, args.wandb_entity)
         out = run(run_spec, task_dir, eval_every=eval_every, progress=not args.no_progress,
                   ckpt=BudgetCheckpointer(ckpt, deadline), state=state, agent=agent,
-                  keep_policies=args.keep_policies, tracker=tracker, stop_on_diverge=args.stop_on_diverge)
+                  keep_policies=args.keep_policies, tracker=tracker, stop=stop,
+                  stop_on_diverge=args.stop_on_diverge)
+    except preempt.Stopped as e:
+        raise preempt.Stopped(e.signum, e.env_steps, e.checkpoint, e.saved, e.age_s, where=task) from None
     finally:
         ckpt.close()
         export_runs(task_dir, task)
@@ -346,23 +400,37 @@ def run_suite(args, sweep_eta0: bool = False):
     """Run every task of ``args`` (one program each), then draw the plots and tables.
 
     Returns (exit code, {task: the loop's summary incl. the final run-stacked "state"}).
-    Exit code 0 when every task finished, EXIT_PAUSED when --max-minutes stopped it.
+    Exit code 0 when every task finished, EXIT_PAUSED when --max-minutes stopped it. The
+    results folder's lock is held throughout (LockError if another process writes it);
+    SIGTERM / SIGINT raise preempt.Stopped (a task saved at its chunk boundary) or
+    :class:`StoppedBetweenTasks`.
     """
     tasks, methods, sweep_eta0 = resolve(args, sweep_eta0)
+    os.makedirs(args.run_dir, exist_ok=True)
+    with lock.acquire(args.run_dir, note=print) as held, \
+            preempt.StopOnSignal(on_second=held.release, save_after_s=args.save_on_stop_after) as stop:
+        return _run_suite(args, tasks, methods, sweep_eta0, stop)
+
+
+def _run_suite(args, tasks, methods, sweep_eta0: bool, stop):
+    """:func:`run_suite` under the results folder's lock and ``stop`` (a StopOnSignal)."""
     runinfo.record_provenance(args.run_dir)  # versions, devices, commit of this call (before the budget's clock)
     deadline = time.time() + 60.0 * args.max_minutes if args.max_minutes else None
-    os.makedirs(args.run_dir, exist_ok=True)
     write_manifest(args, tasks, methods, sweep_eta0)
     results, paused = {}, None
     for task in tasks:
+        if stop.requested:
+            raise StoppedBetweenTasks(stop.signum, f"task {task}")
         if deadline is not None and time.time() >= deadline:
             paused = f"before {task}"
             break
         try:
-            results[task] = run_task(args, task, methods, sweep_eta0, deadline)
+            results[task] = run_task(args, task, methods, sweep_eta0, deadline, stop)
         except Paused as p:
             paused = f"{task} at env step {p.args[0]}"
             break
+    if stop.requested:
+        raise StoppedBetweenTasks(stop.signum, "the plots (python -m experiments.plot draws them)")
     if not args.no_plots:
         from foda_jax.analysis import plot
 
@@ -380,14 +448,19 @@ def run_suite(args, sweep_eta0: bool = False):
 
 
 def main(argv: Optional[List[str]] = None, sweep_eta0: bool = False, prog_parser=None) -> int:
-    """Entry point: parse flags, run the suite; one-line errors (exit 2, non-finite 3)."""
+    """Entry point: parse flags, run the suite; one-line errors (exit 2 bad input or a results
+    folder another process writes, 3 non-finite, 4 could not write, 5 out of memory, 130 / 143
+    stopped by SIGINT / SIGTERM)."""
     args = (prog_parser or parser()).parse_args(argv)
     try:
         compile_cache.enable(args.compile_cache)
         if getattr(args, "measure_cost", False):
             return measure_cost(args)
         return run_suite(args, sweep_eta0)[0]
-    except (ConfigError, ValueError, FileNotFoundError) as e:
+    except (preempt.Stopped, StoppedBetweenTasks, failures.MachineError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return e.exit_code
+    except (ConfigError, ValueError, FileNotFoundError, lock.LockError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     except NonFiniteError as e:
@@ -396,6 +469,12 @@ def main(argv: Optional[List[str]] = None, sweep_eta0: bool = False, prog_parser
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+    except Exception as e:
+        machine = failures.classify(e, "comparing")  # a failed write or allocation: exit 4 / 5, one line
+        if machine is None:
+            raise
+        print(f"error: {machine}", file=sys.stderr)
+        return machine.exit_code
 
 
 # --- the shared program's cost -------------------------------------------

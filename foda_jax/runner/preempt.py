@@ -21,12 +21,13 @@ EXIT_CODES = {signal.SIGTERM: 143, signal.SIGINT: 130}  # 128 + signal number, a
 
 class Stopped(Exception):
     """Training stopped on a signal after ``env_steps``; ``checkpoint``: the newest one's env step
-    (None if none), ``saved``: whether it holds the state at ``env_steps``, ``age_s``: else its age."""
+    (None if none), ``saved``: whether it holds the state at ``env_steps``, ``age_s``: else its age;
+    ``where``: what stopped, named before the message (a comparison's task), or None."""
 
     def __init__(self, signum: int, env_steps: int, checkpoint: Optional[int], saved: bool,
-                 age_s: Optional[float] = None):
-        self.signum, self.env_steps, self.checkpoint, self.saved, self.age_s = (
-            signum, env_steps, checkpoint, saved, age_s)
+                 age_s: Optional[float] = None, where: Optional[str] = None):
+        self.signum, self.env_steps, self.checkpoint, self.saved, self.age_s, self.where = (
+            signum, env_steps, checkpoint, saved, age_s, where)
         super().__init__(self.message())
 
     @property
@@ -45,7 +46,8 @@ class Stopped(Exception):
             age = "" if self.age_s is None else f", {self.age_s:.0f} s old"
             kept = (f"kept the recent checkpoint at env step {self.checkpoint}{age} (see --save-on-stop-after); "
                     f"the steps after it are redone")
-        return f"stopped by {name} after env step {self.env_steps}; {kept}; continue with --resume"
+        where = f"{self.where}: " if self.where else ""
+        return f"{where}stopped by {name} after env step {self.env_steps}; {kept}; continue with --resume"
 
 
 def stop(signum: int, ckpt, env_steps: int, state, save_after_s: float) -> Stopped:
