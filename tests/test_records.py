@@ -123,9 +123,9 @@ def test_tensorboard_hparams_and_wandb_config_are_the_records():
     hp = tensorboard.hparams_of(recs[0])
     assert hp["method"] == "sac" and hp["learners"] == "[]" and "eta0" not in hp and hp["hidden"] == "[16, 16]"
     assert tensorboard.hparams_of(recs[1])["eta0"] == 10.0
-    wb = tracking.wandb_config(labels, runinfo.config_dict(CFG))
-    assert wb["runs"] == {"sac_seed0": recs[0], "foda_seed0": recs[1]}
-    assert "method" not in wb["config"] and "learners" not in wb["config"] and wb["config"]["hidden"] == [16, 16]
+    wb = tracking.wandb_configs(labels, runinfo.config_dict(CFG))
+    assert wb == {"sac_seed0": recs[0], "foda_seed0": recs[1]} and wb["sac_seed0"]["hidden"] == [16, 16]
+    assert tracking.group_of(labels[1], labels, "pendulum") == "pendulum/foda"
 
 
 def test_version_and_provenance(tmp_path):

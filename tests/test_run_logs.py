@@ -2,9 +2,11 @@
 from __future__ import annotations
 
 import glob
+import json
 import os
 import struct
 import sys
+import types
 
 import numpy as np
 import pytest
@@ -180,49 +182,65 @@ def test_track_flag_parses_and_needs_wandb(tmp_path, monkeypatch, capsys):
     assert not d.exists()  # refused before anything ran
 
 
-class FakeWandb:
-    """Stands in for the wandb module: records init's arguments, every log call and finish."""
+class FakeRun:
+    """One stand-in W&B run: its init arguments, its log calls, whether it finished."""
 
-    def __init__(self):
-        self.inits, self.logs, self.finished = [], [], 0
-
-    def init(self, **kwargs):
-        self.inits.append(kwargs)
-        return self
+    def __init__(self, kwargs):
+        self.kwargs, self.logs, self.finished = kwargs, [], False
 
     def log(self, row, step):
         self.logs.append((step, dict(row)))
 
     def finish(self):
-        self.finished += 1
+        self.finished = True
 
 
-def test_track_logs_every_run_under_its_name(tmp_path, monkeypatch):
-    """--track with a stand-in wandb: one W&B run per program, each run's metrics under its name, at their env
-    steps, with metrics.csv's values; finished at the end."""
+class FakeWandb:
+    """Stands in for the wandb module: one FakeRun per init, ids from a counter."""
+
+    def __init__(self):
+        self.runs, self.count = [], 0
+        self.util = types.SimpleNamespace(generate_id=self._id)
+
+    def _id(self):
+        self.count += 1
+        return f"id{self.count}"
+
+    def init(self, **kwargs):
+        self.runs.append(FakeRun(kwargs))
+        return self.runs[-1]
+
+
+def test_track_logs_each_run_to_its_own_wandb_run(tmp_path, monkeypatch):
+    """--track with a stand-in wandb, the CleanRL way: one W&B run per training run, named like it, grouped
+    by task and variant, its own record as config, its metrics at their env steps with metrics.csv's values,
+    all finished; a resume continues the same W&B runs (their ids kept in the run directory)."""
     fake = FakeWandb()
     monkeypatch.setitem(sys.modules, "wandb", fake)
     d = tmp_path / "run"
     assert cli.main(GRID + ["--run-dir", str(d), "--track", "--wandb-project", "p", "--wandb-entity", "me"]) == 0
-    assert len(fake.inits) == 1 and fake.finished == 1
-    init = fake.inits[0]
-    assert (init["project"], init["entity"], init["name"], init["dir"]) == ("p", "me", "run", str(d))
     runs = ["sac_seed0", "foda_eta0-5_seed0", "foda_eta0-10_seed0"]
-    assert list(init["config"]["runs"]) == runs and init["config"]["config"]["hidden"] == [16, 16]
-    assert "method" not in init["config"]["config"]  # per run: each run's record has its own
-    sac, foda5, _ = init["config"]["runs"].values()
-    assert (sac["method"], sac["learners"], "eta0" in sac) == ("sac", [], False)
-    assert (foda5["method"], foda5["learners"], foda5["eta0"]) == ("foda", ["disc", "value"], 5.0)
-    evals = {(step, k): v for step, row in fake.logs for k, v in row.items() if k.endswith("/eval/eval_return")}
+    assert [r.kwargs["name"] for r in fake.runs] == [f"run/{n}" for n in runs] and all(r.finished for r in fake.runs)
+    sac, foda5, _ = (r.kwargs for r in fake.runs)
+    assert (sac["project"], sac["entity"], sac["dir"], sac["resume"]) == ("p", "me", str(d), "allow")
+    assert [r.kwargs["group"] for r in fake.runs] == ["pendulum/sac", "pendulum/foda_eta0-5", "pendulum/foda_eta0-10"]
+    assert (sac["config"]["method"], sac["config"]["learners"], "eta0" in sac["config"]) == ("sac", [], False)
+    assert (foda5["config"]["method"], foda5["config"]["eta0"], foda5["config"]["hidden"]) == ("foda", 5.0, [16, 16])
+    assert json.loads((d / "wandb_runs.json").read_text()) == {n: f"id{i + 1}" for i, n in enumerate(runs)}
     import pandas as pd
 
     df = pd.read_csv(d / "metrics.csv")
-    for r, name in enumerate(runs):
+    for r, run in enumerate(fake.runs):
+        evals = {step: row["eval/eval_return"] for step, row in run.logs if "eval/eval_return" in row}
         for step in (100, 200):
             want = df[(df["run"] == r) & (df["env_steps"] == step)]["eval_return"].item()
-            assert evals[(step, f"{name}/eval/eval_return")] == pytest.approx(want)
-    keys = {k for _, row in fake.logs for k in row}
-    assert "foda_eta0-5_seed0/weights/f_median" in keys and "speed/env_steps_per_s" in keys
-    assert all(row["env_steps"] == step for step, row in fake.logs)
-    assert not any(k.startswith("sac_seed0/") and k.endswith("critic_loss") for s, row in fake.logs if s == 100
-                   for k in row)  # NaN during warm-up: not logged
+            assert evals[step] == pytest.approx(want)
+        assert all(row["env_steps"] == step for step, row in run.logs)
+    keys = {k for _, row in fake.runs[1].logs for k in row}
+    assert "weights/f_median" in keys and "speed/env_steps_per_s" in keys
+    assert not any(k.endswith("critic_loss") for s, row in fake.runs[0].logs if s == 100 for k in row)  # NaN: not logged
+    # a resume continues the same three W&B runs
+    again = FakeWandb()
+    monkeypatch.setitem(sys.modules, "wandb", again)
+    assert cli.main(["--resume", str(d), "--steps", "300", "--track", "--wandb-project", "p"]) == 0
+    assert [r.kwargs["id"] for r in again.runs] == ["id1", "id2", "id3"] and again.count == 0

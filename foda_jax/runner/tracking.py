@@ -1,22 +1,27 @@
-"""Optional Weights & Biases tracking (``--track``; off by default).
+"""Optional Weights & Biases tracking (``--track``; off by default), the way CleanRL does it.
 
-One W&B run per program: its config (:func:`wandb_config`) holds the Config
-fields the runs share and every run's own record by run name
-(:func:`foda_jax.runner.records.run_record`), and each metric is logged as
-``<run name>/<group>/<metric>`` (the run names and groups of the TensorBoard
-logs, :mod:`foda_jax.runner.tensorboard`) at its env step.
-``wandb`` is imported only when tracking is on; if it is not installed,
-:func:`open_tracker` raises a one-line :class:`TrackingError` (CLI exit 2)
-before anything runs.
+One W&B run per training run (each method, grid point and seed of a
+program), named ``<run directory>/<run name>`` and grouped by task and
+variant (``cheetah-run/foda``: a group's runs are its seeds), with the run's
+own record as its config (:func:`foda_jax.runner.records.run_record`:
+method, seed, the Hyper fields its method reads, its learners, the shared
+Config fields). Each metric is logged as ``<group>/<metric>`` (the
+TensorBoard tags, :mod:`foda_jax.runner.tensorboard`) at its env step. The
+W&B run ids are kept in ``RUN_DIR/wandb_runs.json``, so a ``--resume``
+continues the same W&B runs (``resume="allow"``). ``wandb`` (0.19.10 or
+newer: several runs in one process) is imported only when tracking is on;
+if it is not installed, :func:`open_tracker` raises a one-line
+:class:`TrackingError` (CLI exit 2) before anything runs.
 """
 from __future__ import annotations
 
+import json
 import os
-from typing import Mapping, Optional, Sequence
+from typing import Dict, Mapping, Optional, Sequence
 
 import numpy as np
 
-from foda_jax.runner import names, records, tensorboard
+from foda_jax.runner import atomic, names, records, tensorboard
 from foda_jax.config import ConfigError
 
 DEFAULT_PROJECT = "foda_jax"
@@ -36,41 +41,71 @@ def require_wandb():
     return wandb
 
 
-def wandb_config(labels: Sequence[Mapping[str, object]], config: Optional[Mapping[str, object]]) -> dict:
-    """The W&B run's config: ``{"config": the shared Config fields, "runs": {run name: its record}}``."""
-    return {"config": records.shared_config(config),
-            "runs": {rec["name"]: rec for rec in records.run_records(config, labels)}}
+def wandb_configs(labels: Sequence[Mapping[str, object]], config: Optional[Mapping[str, object]]) -> dict:
+    """Each W&B run's config by run name: the run's own record."""
+    return {rec["name"]: rec for rec in records.run_records(config, labels)}
+
+
+def group_of(label: Mapping[str, object], labels: Sequence[Mapping[str, object]], env: str) -> str:
+    """The W&B group of a run: ``<task>/<variant>`` (the run's name less its seed)."""
+    return f"{env}/{names.group_name(label, labels)}"
+
+
+IDS_FILE = "wandb_runs.json"
+
+
+def run_ids(run_dir: str, run_names: Sequence[str], new_id) -> Dict[str, str]:
+    """The W&B run id of each run: those ``RUN_DIR/wandb_runs.json`` holds (a resume continues
+    them), new ones (``new_id()``) for the rest, written back."""
+    path = os.path.join(run_dir, IDS_FILE)
+    ids = {}
+    if os.path.exists(path):
+        with open(path) as f:
+            ids = dict(json.load(f))
+    out = {n: ids.get(n) or new_id() for n in run_names}
+    if out != ids:
+        atomic.write_json(path, out)
+    return out
 
 
 class WandbTracker:
-    """Logs a program's per-run metrics to one W&B run (see the module docstring)."""
+    """Logs each run's metrics to its own W&B run (see the module docstring)."""
 
     def __init__(self, run_dir: str, labels: Sequence[Mapping[str, object]], config: Mapping[str, object],
                  project: str = DEFAULT_PROJECT, entity: Optional[str] = None):
         wandb = require_wandb()
         self.names = names.run_names(labels)
-        name = os.path.basename(os.path.abspath(run_dir))
-        self.run = wandb.init(project=project, entity=entity, name=name, dir=run_dir,
-                              config=wandb_config(labels, config))
+        base = os.path.basename(os.path.abspath(run_dir))
+        ids = run_ids(run_dir, self.names, wandb.util.generate_id)
+        configs = wandb_configs(labels, config)
+        env = str((config or {}).get("env", "task"))
+        self.runs = [wandb.init(project=project, entity=entity, name=f"{base}/{n}", id=ids[n], resume="allow",
+                                group=group_of(lab, labels, env), job_type=str(lab["method"]),
+                                tags=[env, str(lab["method"])], dir=run_dir, config=configs[n],
+                                reinit="create_new")
+                     for n, lab in zip(self.names, labels)]
 
     def scalars(self, env_steps: int, per_run: Mapping[str, Sequence[float]]) -> None:
-        """Log metric -> [R] values (finite ones) at ``env_steps``."""
-        row = {}
+        """Log each run's finite metrics ([R] values per metric) to its W&B run at ``env_steps``."""
+        rows = [{} for _ in self.names]
         for metric, values in per_run.items():
-            for n, v in zip(self.names, np.asarray(values, float).reshape(-1)):
+            for row, v in zip(rows, np.asarray(values, float).reshape(-1)):
                 if np.isfinite(v):
-                    row[f"{n}/{tensorboard.tag(metric)}"] = float(v)
-        if row:
-            self.run.log({"env_steps": env_steps, **row}, step=int(env_steps))
+                    row[tensorboard.tag(metric)] = float(v)
+        for run, row in zip(self.runs, rows):
+            if row:
+                run.log({"env_steps": env_steps, **row}, step=int(env_steps))
 
     def speed(self, env_steps: int, values: Mapping[str, float]) -> None:
-        """Log program-wide speed values at ``env_steps``."""
-        self.run.log({"env_steps": env_steps, **{tensorboard.tag(k): float(v) for k, v in values.items()}},
-                     step=int(env_steps))
+        """Log the program-wide speed values to every run at ``env_steps``."""
+        row = {"env_steps": env_steps, **{tensorboard.tag(k): float(v) for k, v in values.items()}}
+        for run in self.runs:
+            run.log(row, step=int(env_steps))
 
     def close(self) -> None:
-        """Finish the W&B run."""
-        self.run.finish()
+        """Finish every W&B run."""
+        for run in self.runs:
+            run.finish()
 
 
 def open_tracker(enabled: bool, run_dir: str, labels, config, project: str = DEFAULT_PROJECT,
