@@ -10,7 +10,8 @@ of the training and evaluation keys of the run); each episode counts its
 rewards up to its termination or time limit. MetaWorld also reports the
 success rate. ``--html`` writes one episode of a Brax task as an interactive
 page; ``--video`` renders one with mujoco (docs/policies.md).
-Exit codes: 0 done, 2 bad input (run directory, run, checkpoint, task).
+Exit codes: 0 done, 2 bad input (run directory, run, checkpoint, task; a checkpoint that is not
+the run's own, e.g. another run's copied into ``checkpoints/``, is refused).
 """
 from __future__ import annotations
 

@@ -11,7 +11,8 @@
 Any run of a multi-run program is chosen by index, by (partial) name or by a
 dict of label values (:func:`foda_jax.runner.names.select_run`). The actor comes
 from a checkpoint (only the actor's arrays are read, checked against the
-checkpoint's checksums; never the replay buffer) or from a policy-only
+checkpoint's checksums, and the checkpoint against the run's own record and its
+folder's env step, :func:`foda_jax.runner.checkpoint.read_meta`; never the replay buffer) or from a policy-only
 export (:mod:`foda_jax.runner.policy_export`). ``Policy.cfg`` is the run's own
 Config (its method and the learners that method uses, not the program's first
 method and union) and ``Policy.record`` its record

@@ -22,11 +22,17 @@ temporary directory and raises a one-line
 :class:`foda_jax.runner.failures.MachineError`.
 
 :func:`load` only reads: a failed load leaves the run directory untouched.
+Every reader (resume, :func:`read_actor`, :func:`peek`) refuses a checkpoint
+that is not the run's own (:func:`read_meta`): one whose metadata holds
+another env step than its folder's name, or another env, Config field no
+resume may change, or runs than the run directory records of itself
+(``run_info.json``, or a comparison task's ``task.json``).
 """
 from __future__ import annotations
 
 import contextlib
 import dataclasses
+import json
 import math
 import logging
 import os
@@ -42,7 +48,7 @@ import orbax.checkpoint as ocp
 
 from foda_jax import train
 from foda_jax.agent import Agent, build
-from foda_jax.config import Config, ConfigError, Hyper
+from foda_jax.config import LEARNERS, RESUMABLE_FIELDS, Config, ConfigError, Hyper
 from foda_jax.runner import failures, integrity, policy_export
 from foda_jax.runner.memory import check_memory as check_replay_memory
 from foda_jax.runner.runinfo import config_dict
@@ -280,7 +286,62 @@ def read_meta(mgr: ocp.CheckpointManager, step: int) -> dict:
     for k in ("env_steps", "config", "labels", "keys", "metrics", "checksums"):
         if k not in meta:
             raise CheckpointError(f"{where} metadata lacks {k!r} (corrupt)")
+    if meta["env_steps"] != step:
+        raise CheckpointError(f"{where} holds env step {meta['env_steps']}, not {step}: it was moved or "
+                              f"copied there from another step, so it is not this run's checkpoint {step}")
+    problem = foreign_to_run(os.path.dirname(os.path.abspath(str(mgr.directory))), meta)
+    if problem:
+        raise CheckpointError(f"{where} is not this run's: {problem}")
     return meta
+
+
+# What a run directory records of itself: a run's run_info.json, else a comparison task's task.json.
+RUN_RECORDS = ("run_info.json", "task.json")
+
+
+def run_record_of(run_dir: str):
+    """(file name, saved Config dict, labels or None) of ``run_dir``'s own record
+    (:data:`RUN_RECORDS`), or None when neither file is there and readable."""
+    for name in RUN_RECORDS:
+        try:
+            with open(os.path.join(run_dir, name)) as f:
+                info = json.load(f)
+        except (OSError, ValueError):
+            continue
+        if isinstance(info, dict) and isinstance(info.get("config"), dict):
+            return name, info["config"], info.get("labels")
+    return None
+
+
+def fixed_fields(config: dict) -> dict:
+    """The fields of a saved Config dict that no resume may change (all but
+    :data:`foda_jax.config.RESUMABLE_FIELDS`), JSON-normalised; ``learners`` as the sorted set
+    of learners compiled in (a record may name them or leave them to the method)."""
+    d = json.loads(json.dumps(config, default=str))
+    out = {k: v for k, v in d.items() if k not in RESUMABLE_FIELDS and k != "learners"}
+    learners = d.get("learners")
+    out["learners"] = sorted(LEARNERS.get(d.get("method"), ()) if learners is None else learners)
+    return out
+
+
+def mismatch(meta: dict, config: dict, labels, source: str) -> Optional[str]:
+    """Why checkpoint metadata ``meta`` is not of the run whose record ``source`` holds ``config``
+    and ``labels`` (its env first, then any other field that no resume changes, then its runs),
+    or None. Fields only one side has (another foda_jax version's) are not compared."""
+    mine, theirs = fixed_fields(meta["config"]), fixed_fields(config)
+    for k in sorted(set(mine) & set(theirs), key=lambda k: (k != "env", k)):
+        if mine[k] != theirs[k]:
+            return f"its {k} is {mine[k]!r}, the run's {source} says {theirs[k]!r}"
+    if labels is not None and json.loads(json.dumps(labels)) != json.loads(json.dumps(meta["labels"])):
+        return f"it holds other runs than the run's {source} ({len(meta['labels'])} vs {len(labels)} labels)"
+    return None
+
+
+def foreign_to_run(run_dir: str, meta: dict) -> Optional[str]:
+    """:func:`mismatch` of ``meta`` against ``run_dir``'s own record; None also when the run has no
+    readable record (a damaged run_info.json is rebuilt from the checkpoint by a resume)."""
+    record = run_record_of(run_dir)
+    return None if record is None else mismatch(meta, record[1], record[2], record[0])
 
 
 def abstract_state(cfg: Config, keys: jax.Array, agent: Optional[Agent] = None):
