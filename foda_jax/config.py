@@ -17,9 +17,11 @@ Methods that differ only in these coefficients share one program (``experiments`
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Tuple
 
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 METHODS = ("sac", "lfiw", "foda", "foda-c", "foda-v", "foda-lr", "remert", "remern", "per")
@@ -208,6 +210,25 @@ def default_eta0(norm: str) -> float:
     return 10.0 if norm == "paper" else 7.5
 
 
+def float32_problem(value: float) -> str | None:
+    """Why ``value`` cannot stand as a divisor in the float32 program (it or its inverse is 0 or
+    inf in float32, e.g. 1e-50, or 1e-39 whose inverse 1e39 overflows), else None."""
+    for what, x in (("it", value), ("its inverse", 1.0 / value if value else float("inf"))):
+        with np.errstate(over="ignore"):  # an overflow is what is looked for, not a warning
+            x32 = float(np.float32(x))
+        if x32 == 0.0 or not math.isfinite(x32):
+            return f"{what} is {x32:g} in float32, the program's dtype"
+    return None
+
+
+def check_float32(name: str, value: float) -> None:
+    """ConfigError (one line) if :func:`float32_problem` finds ``value`` (flag ``name``) unusable."""
+    problem = float32_problem(value)
+    if problem:
+        raise ConfigError(f"{name} {value:g} is out of float32's range ({problem}); "
+                          f"give a value between about 3e-39 and 3e38")
+
+
 def hyper_for(method: str, eta0: float | None = None, lfiw_temp: float = 5.0,
               foda_norm: str = "paper", **extra) -> Hyper:
     """The Hyper point that makes the shared weight formula equal ``method``."""
@@ -216,8 +237,11 @@ def hyper_for(method: str, eta0: float | None = None, lfiw_temp: float = 5.0,
     eta0 = default_eta0(foda_norm) if eta0 is None else eta0
     if method in FODA_METHODS and not eta0 > 0:
         raise ConfigError(f"eta0 must be positive, got {eta0}")
+    if method in FODA_METHODS:
+        check_float32("eta0", eta0)  # the program holds 1/eta0
     if not lfiw_temp > 0:
         raise ConfigError(f"lfiw temperature T must be positive, got {lfiw_temp}")
+    check_float32("lfiw temperature T", lfiw_temp)  # omega divides the logits by it
     h = Hyper(
         omega_on=float(method in ("lfiw", "foda", "foda-c", "foda-v", "foda-lr", "remert", "remern")),
         inv_eta0=(1.0 / eta0) if method in FODA_METHODS else 0.0,

@@ -15,7 +15,7 @@ from typing import List, Optional, Sequence
 from foda_jax import flag_types as types
 from foda_jax.agent import resolve_config
 from foda_jax.config import (LEARNERS, MATMUL_DTYPES, METHODS, RESUMABLE_FIELDS, TRAIN_METRICS, Config, ConfigError,
-                             check_limits, default_eta0)
+                             check_float32, check_limits, default_eta0)
 from foda_jax.runner import sharding
 from foda_jax.runner.spec import RunSpec, labels, run_spec
 
@@ -208,7 +208,11 @@ def eta0s_of(args) -> List[float]:
 
 
 def check_args(args) -> None:
-    """Refuse non-positive counts among the flags that are not Config fields (ConfigError, one line)."""
+    """Refuse non-positive counts among the flags that are not Config fields, and ``--eta0`` /
+    ``--lfiw-temp`` values that float32 cannot divide by (ConfigError, one line)."""
+    for name in ("eta0", "lfiw_temp"):  # the program holds 1/eta0 and divides logits by T, in float32
+        for value in getattr(args, name, None) or ():
+            check_float32(f"--{name.replace('_', '-')}", value)
     if args.num_seeds <= 0:
         raise ConfigError(f"--num-seeds must be positive, got {args.num_seeds}")
     last = args.seed + args.num_seeds - 1

@@ -134,6 +134,30 @@ def test_bad_inputs_in_process(run_dir, tmp_path, capsys):
     assert not (tmp_path / "never").exists()
 
 
+@pytest.mark.parametrize("flag", ["--eta0=1e-50", "--eta0=5,1e-39", "--eta0=1e39", "--lfiw-temp=1e-50"])
+def test_float32_cannot_hold_it(tmp_path, capsys, flag):
+    """Positive in float64 but 0 or inf in float32 (the program's dtype), itself or as its inverse
+    (the program holds 1/eta0): refused in one line, exit 2, before anything is written; the
+    comparison suite refuses it too."""
+    import warnings
+
+    from foda_jax import compare
+
+    fresh = ["--steps", "200", "--warmup", "100", "--no-progress", "--run-dir", str(tmp_path / "never")]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a warning would be a second line on stderr
+        check(flag, cli.main([flag] + fresh), capsys.readouterr().err, "float32")
+        check(flag, compare.main(["--method=foda", flag] + fresh), capsys.readouterr().err, "float32")
+    assert not (tmp_path / "never").exists()
+
+
+def test_float32_extremes_that_it_holds_are_accepted():
+    from foda_jax.config import hyper_for
+
+    assert float(hyper_for("foda", eta0=1e-30).inv_eta0) == pytest.approx(1e30, rel=1e-6)
+    assert float(hyper_for("lfiw", lfiw_temp=1e30).lfiw_temp) == pytest.approx(1e30, rel=1e-6)
+
+
 def test_env_message_lists_valid_names(capsys):
     assert cli.main(["--env=nope"]) == 2
     line = capsys.readouterr().err.strip()
