@@ -88,27 +88,29 @@ class StoppedBetweenTasks(Exception):
 
 def add_compare_flags(p: argparse.ArgumentParser) -> None:
     """The run flags of :mod:`foda_jax.flags` plus those only a suite of tasks has."""
-    a = p.add_argument
-    a("--tasks", type=flags.csv_list(flags.task_name), default=None,
-      help="comma list of tasks, each " + flags.TASK_NAME_HELP + " (default: the suite's)")
+    g = flags.argument_sections(p)
+    g["task and method"].add_argument("--tasks", type=flags.csv_list(flags.task_name), default=None,
+                                      help="comma list of tasks, each " + flags.TASK_NAME_HELP + " (default: the suite's)")
     flags.add_run_flags(p, method_default="the suite's", steps_default="the suite's",
                         run_dir_default="results/<suite>")
-    a("--resume", action="store_true", help="continue the runs saved in --run-dir (finished tasks are skipped)")
-    a("--max-minutes", type=float, default=None,
-      help="stop cleanly at the first chunk boundary after this many minutes (saved; exit 75)")
-    a("--save-on-stop-after", type=flag_types.nonnegative, default=flags.SAVE_ON_STOP_AFTER_S,
-      metavar="SECONDS", help="on SIGTERM or SIGINT the task stops after its current chunk and saves a "
-      "checkpoint, unless the newest one is younger than this (docs/runs.md)")
-    a("--bootstrap-reps", type=int, default=2000, help="stratified bootstrap replicates for the IQM CI")
-    a("--no-plots", action="store_true", help="skip PNG/table/IQM (run foda-plot later)")
+    ck, ev = g["checkpoints"], g["evaluation and logging"]
+    ck.add_argument("--resume", action="store_true", help="continue the runs saved in --run-dir (finished tasks are skipped)")
+    ck.add_argument("--max-minutes", type=float, default=None,
+                    help="stop cleanly at the first chunk boundary after this many minutes (saved; exit 75)")
+    ck.add_argument("--save-on-stop-after", type=flag_types.nonnegative, default=flags.SAVE_ON_STOP_AFTER_S,
+                    metavar="SECONDS", help="on SIGTERM or SIGINT the task stops after its current chunk and saves a "
+                    "checkpoint, unless the newest one is younger than this (docs/runs.md)")
+    ev.add_argument("--bootstrap-reps", type=int, default=2000, help="stratified bootstrap replicates for the IQM CI")
+    ev.add_argument("--no-plots", action="store_true", help="skip PNG/table/IQM (run foda-plot later)")
 
 
 def parser() -> argparse.ArgumentParser:
     """Argument parser of ``python -m experiments.compare``."""
-    p = flag_types.OneLineParser(prog="python -m experiments.compare", description=__doc__,
+    p = flag_types.OneLineParser(prog=flag_types.prog_name("python -m experiments.compare"), description=__doc__,
                                  formatter_class=flags.HelpFormatter)
-    p.add_argument("--suite", choices=sorted(SUITES), default="builtin", help="task suite")
-    p.add_argument("--measure-cost", action="store_true",
+    g = flags.argument_sections(p)
+    g["task and method"].add_argument("--suite", choices=sorted(SUITES), default="builtin", help="task suite")
+    g["performance"].add_argument("--measure-cost", action="store_true",
                    help="only time each method alone vs the shared program (first task) and exit")
     add_compare_flags(p)
     p.set_defaults(num_seeds=5)  # a comparison is over seeds: the paper's five

@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from foda_jax import envs, policy as policy_lib, render
+from foda_jax import envs, flag_types, policy as policy_lib, render
 from foda_jax.agent import env_kwargs
 from foda_jax.config import ConfigError
 from foda_jax.envs import wrapper
@@ -127,7 +127,7 @@ def evaluate(policy, episodes: int = 10, seed: int = 0, spec=None) -> Dict[str, 
 
 def parser() -> argparse.ArgumentParser:
     """The evaluation CLI's argument parser."""
-    p = argparse.ArgumentParser(prog="python -m foda_jax.evaluate", description=__doc__,
+    p = argparse.ArgumentParser(prog=flag_types.prog_name("python -m foda_jax.evaluate"), description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     a = p.add_argument
     a("run_dir", metavar="RUN_DIR", help="a training run's output directory")

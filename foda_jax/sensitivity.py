@@ -12,12 +12,12 @@ from __future__ import annotations
 import argparse
 from typing import List, Optional
 
-from foda_jax import compare, flags
+from foda_jax import compare, flag_types, flags
 
 
 def parser() -> argparse.ArgumentParser:
     """Argument parser of ``python -m experiments.sensitivity``."""
-    p = argparse.ArgumentParser(prog="python -m experiments.sensitivity", description=__doc__,
+    p = argparse.ArgumentParser(prog=flag_types.prog_name("python -m experiments.sensitivity"), description=__doc__,
                                 formatter_class=flags.HelpFormatter)
     p.add_argument("--suite", choices=sorted(compare.SUITES), default="dmc",
                    help="suite whose step count is the default")

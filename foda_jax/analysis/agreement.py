@@ -23,6 +23,7 @@ from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 
+from foda_jax import flag_types
 from foda_jax.analysis import stats
 from foda_jax.analysis.plot import final_scores, last_eval_steps, load_runs, variant_order
 
@@ -91,7 +92,7 @@ def table(rows: List[dict], name_a: str, name_b: str) -> str:
 
 def main(argv=None) -> int:
     """CLI: print the agreement table of two results folders; exit 2 on bad input."""
-    ap = argparse.ArgumentParser(prog="python -m experiments.agreement", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog=flag_types.prog_name("python -m experiments.agreement"), description=__doc__.split("\n")[0])
     ap.add_argument("dir_a", help="the reference results folder (A)")
     ap.add_argument("dir_b", help="the results folder compared with it (B)")
     ap.add_argument("--at", type=int, default=None, help="env step (default: the latest every run reached)")

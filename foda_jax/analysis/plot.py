@@ -47,6 +47,7 @@ from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 
+from foda_jax import flag_types
 from foda_jax.analysis import aggregate, figures, stability, tables, weights
 from foda_jax.analysis.references import load_refs
 from foda_jax.analysis.stats import seed_mean_band
@@ -263,7 +264,7 @@ def write_aggregates(final, tasks, variants, metric, refs, reps, seed, j) -> Lis
 
 def main(argv=None) -> int:
     """``python -m experiments.plot RESULTS_DIR``: re-draw everything from the saved CSVs."""
-    p = argparse.ArgumentParser(prog="python -m experiments.plot", description=__doc__,
+    p = argparse.ArgumentParser(prog=flag_types.prog_name("python -m experiments.plot"), description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("results_dir", help="read its <task>/*_seed*.csv and write the figures here")
     p.add_argument("more_dirs", nargs="*", help="further results dirs whose runs are drawn too")
