@@ -26,7 +26,7 @@ pendulum's dims, 200,000-slot buffer): the body of each program's update
 loop, every instruction that runs (``ops``: all but parameters, tuples,
 their elements, constants and bitcasts), and of those the fusions, dots
 and copies. Work done once per iteration (Brax's one sample of 16 x 256
-rows, our presampled draws) is outside the body.
+rows) is outside the body; ours draws each update's rows inside it.
 
 At one seed and 16 envs the GPU is bound by launches (docs/performance.md),
 so these counts, not the flops, price the update. Writes ``OUT/kernels.md``

@@ -227,7 +227,7 @@ def test_foda_learn_step_matches_a_reference_with_separate_forwards():
     @jax.jit
     def reference(st):
         h = st.hyper
-        _, k_s, _, k_t, k_a, _ = jax.random.split(st.key, 6)
+        _, k_s, _, k_t, k_a = jax.random.split(st.key, 5)
         idx, fidx = train._sample(ag, st, k_s)
         batch, fast = replay.gather(st.replay, idx), replay.gather(st.replay, fidx)
 

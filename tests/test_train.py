@@ -140,34 +140,6 @@ def test_several_updates_set_the_nonfinite_bits_each_would(poison):
     assert "critic_loss" in names, names
 
 
-@pytest.mark.parametrize("method", ["foda", "remert", "per"])
-def test_presampled_draws_are_the_ones_each_update_would_make(method):
-    """learn_steps draws every update's indices and rows before its scan (:func:`train.presample`):
-    the same keys and indices as drawing update by update, and bit for bit the same training
-    as a scan of :func:`train.learn` drawing its own (prioritized replay draws update by update)."""
-    cfg = tiny(method=method, num_envs=4, updates_per_step=1.0, buffer_size=400, fast_size=40, warmup_steps=0)
-    ag, n = build(cfg), cfg.updates_per_iter
-    st = train.init_state(ag, jax.random.PRNGKey(1), hyper_for(method))
-    st = jax.jit(lambda s: jax.lax.scan(lambda c, _: (train.update(ag, c)[0], None), s, None, length=20)[0])(st)
-    key, draws = train.presample(ag, st, n)
-    if method == "per":
-        assert draws is None and key is st.key
-    else:
-        k = st.key
-        for i in range(n):
-            k, k_s, k_w, k_t, k_a, _ = jax.random.split(k, 6)
-            idx, fidx = train._sample(ag, st, k_s)
-            for x, y in ((idx, draws.idx[i]), (fidx, draws.fidx[i]), (k_w, draws.k_w[i]), (k_a, draws.k_a[i])):
-                np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-            np.testing.assert_array_equal(np.asarray(st.replay.data.obs)[np.asarray(idx)],
-                                          np.asarray(draws.batch.obs[i]))
-        np.testing.assert_array_equal(np.asarray(k), np.asarray(key))
-    pre = jax.jit(lambda s: train.learn_steps(ag, s, s.env.t, n))(st)
-    own = jax.jit(lambda s: jax.lax.scan(lambda c, _: train.learn(ag, c, s.env.t), s, None, length=n))(st)
-    for x, y in zip(_leaves(pre), _leaves(own)):
-        np.testing.assert_array_equal(x, y)
-
-
 def test_last_update_metrics_train_the_same_and_report_the_last_update():
     """train_metrics "last": the same new state as "mean" (to float rounding: the programs fuse
     differently), metrics

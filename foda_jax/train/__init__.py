@@ -11,7 +11,7 @@
 """
 from __future__ import annotations
 
-from typing import Any, Callable, Dict, NamedTuple, Optional, Tuple
+from typing import Any, Callable, Dict, Optional, Tuple
 
 import jax
 import jax.numpy as jnp
@@ -366,74 +366,25 @@ def maybe_refresh(agent: Agent, state: TrainState, run_axis: Optional[str] = Non
     return state.replace(replay=state.replay.replace(log_ratio=log_ratio), actor_old=actor_old)
 
 
-class Draw(NamedTuple):
-    """What one update draws from its key before touching any network: the
-    batch's slot indices ``idx`` [N] and rows ``batch``, the fast batch's
-    ``fidx`` and ``fast`` (dead code when no discriminator reads them), and the
-    keys of the weights and of the two policy samples."""
-
-    idx: Array
-    fidx: Array
-    batch: Transition
-    fast: Transition
-    k_w: Array
-    k_t: Array
-    k_a: Array
-
-
-def _split_update_key(key: Array):
-    """(next key, k_s, k_w, k_t, k_a): one update's 6-way split (the 6th key is unused)."""
-    key, k_s, k_w, k_t, k_a, _ = jax.random.split(key, 6)  # 6: keeps the key streams
-    return key, k_s, k_w, k_t, k_a
-
-
-def _draw(agent: Agent, state: TrainState, k_s: Array, k_w: Array, k_t: Array, k_a: Array) -> Draw:
-    """The update's samples and gathered rows from ``k_s`` (see :class:`Draw`)."""
-    idx, fidx = _sample(agent, state, k_s)
-    return Draw(idx, fidx, replay.gather(state.replay, idx), replay.gather(state.replay, fidx), k_w, k_t, k_a)
-
-
-def presample(agent: Agent, state: TrainState, n: int) -> Tuple[Array, Optional[Draw]]:
-    """The draws of the next ``n`` updates at once: (the key after them, a
-    :class:`Draw` with leading axis [n]), the same values ``n`` :func:`learn`
-    calls would draw one by one (the key chain is the same, and nothing an
-    update changes is read: sizes, positions, episode ends and L stay fixed
-    while an iteration learns). With prioritized replay each update's draw
-    depends on the priorities the one before it set, so it is (state.key, None)
-    and every update draws its own.
-    """
-    if "per" in agent.cfg.active_learners:
-        return state.key, None
-
-    def chain(key, _):
-        key, *ks = _split_update_key(key)
-        return key, tuple(ks)
-    key, keys = jax.lax.scan(chain, state.key, None, length=n)
-    return key, jax.vmap(lambda *ks: _draw(agent, state, *ks))(*keys)
-
-
-def learn(agent: Agent, state: TrainState, running_t: Array, check: bool = True,
-          draw: Optional[Draw] = None) -> Tuple[TrainState, Dict[str, Array]]:
+def learn(agent: Agent, state: TrainState, running_t: Array,
+          check: bool = True) -> Tuple[TrainState, Dict[str, Array]]:
     """One gradient update of every learner from a fresh sample of the buffer.
 
     running_t [num_envs] is the envs' current episode step (ReMERT's h for
     unfinished episodes). Returns the new state and scalar metrics.
     ``check``: set the state's ``nonfinite`` bits from this update's losses
     and weights (:func:`learn_many` checks the mean of several updates
-    instead: the same bits, fewer kernels). ``draw``: this update's samples
-    from :func:`presample` (whose caller advances ``state.key``), or None to
-    draw them here from ``state.key``.
+    instead: the same bits, fewer kernels).
     """
-    if draw is None:
-        key, *ks = _split_update_key(state.key)
-        state = state.replace(key=key)
-        draw = _draw(agent, state, *ks)
-    idx, batch = draw.idx, draw.batch
-    disc, slow_logits, disc_metrics = _disc_step(agent, state, batch, draw.fast)
+    key, k_s, k_w, k_t, k_a = jax.random.split(state.key, 5)
+    state = state.replace(key=key)
+    idx, fidx = _sample(agent, state, k_s)
+    batch, fast = replay.gather(state.replay, idx), replay.gather(state.replay, fidx)
+    disc, slow_logits, disc_metrics = _disc_step(agent, state, batch, fast)
     value, v_pair, value_metrics = _value_step(agent, state, batch)
-    w, weight_metrics = compute_weights(agent, state, batch, idx, running_t, draw.k_w, slow_logits, v_pair)
+    w, weight_metrics = compute_weights(agent, state, batch, idx, running_t, k_w, slow_logits, v_pair)
     state = state.replace(disc=disc, value=value)  # the SAC step reads neither
-    state, m, abs_td = _sac_step(agent, state, batch, w, (draw.k_t, draw.k_a))
+    state, m, abs_td = _sac_step(agent, state, batch, w, (k_t, k_a))
     state, aux_metrics = _aux_step(agent, state, batch, abs_td, weight_metrics)
     m.update(disc_metrics)
     m.update(value_metrics)
@@ -446,33 +397,20 @@ def learn(agent: Agent, state: TrainState, running_t: Array, check: bool = True,
     return state, m
 
 
-def _scan_learn(agent: Agent, state: TrainState, running_t: Array, n: int, check: bool, body_out: Callable):
-    """``n`` :func:`learn` steps in one ``lax.scan`` over their :func:`presample` draws;
-    ``body_out(state, metrics)`` is each step's scan output. Returns (state, stacked outputs)."""
-    key, draws = presample(agent, state, n)
-
-    def body(s, d):
-        s, m = learn(agent, s, running_t, check, d)
-        return s, body_out(s, m)
-    if draws is None:
-        return jax.lax.scan(lambda s, _: body(s, None), state, None, length=n)
-    state, out = jax.lax.scan(body, state, draws)
-    return state.replace(key=key), out
-
-
 def learn_steps(agent: Agent, state: TrainState, running_t: Array, n: int,
                 check: bool = True) -> Tuple[TrainState, Dict[str, Array]]:
     """``n`` :func:`learn` steps in one ``lax.scan``; metrics stacked [n].
 
     ``check`` as in :func:`learn`, at every step.
     """
-    return _scan_learn(agent, state, running_t, n, check, lambda s, m: m)
+    return jax.lax.scan(lambda s, _: learn(agent, s, running_t, check), state, None, length=n)
 
 
 def learn_quietly(agent: Agent, state: TrainState, running_t: Array, n: int) -> TrainState:
     """``n`` :func:`learn` steps in one ``lax.scan`` with no metrics and no non-finite
     check: the new state only (the metrics' reductions are dead code and compile away)."""
-    return _scan_learn(agent, state, running_t, n, False, lambda s, m: None)[0]
+    return jax.lax.scan(lambda s, _: (learn(agent, s, running_t, check=False)[0], None),
+                        state, None, length=n)[0]
 
 
 def act_step(agent: Agent, state: TrainState, obs: Array) -> Tuple[TrainState, Array]:
