@@ -287,3 +287,10 @@ def changed_fields(saved: Config, new: Config, allowed=RESUMABLE_FIELDS):
     """Names of fields that differ between ``saved`` and ``new`` and may not change."""
     return [f.name for f in dataclasses.fields(Config)
             if f.name not in allowed and getattr(saved, f.name) != getattr(new, f.name)]
+
+
+def config_dict(cfg: Config) -> dict:
+    """A Config as a JSON-ready dict (tuples -> lists, the learner set sorted)."""
+    d = {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(cfg).items()}
+    d["learners"] = None if cfg.learners is None else sorted(cfg.learners)
+    return d

@@ -16,7 +16,6 @@ compares the replay buffers against.
 """
 from __future__ import annotations
 
-import dataclasses
 import importlib.metadata
 import json
 import os
@@ -25,6 +24,7 @@ import sys
 import time
 from typing import Dict, List, Optional, Tuple
 
+from foda_jax.config import config_dict  # noqa: F401  (the runner's callers use it from here)
 from foda_jax.runner import atomic
 
 FILENAME = "run_info.json"
@@ -115,13 +115,6 @@ def git_dirty(start: Optional[str] = None) -> Optional[bool]:
     except (OSError, subprocess.SubprocessError):
         return None
     return bool(out.stdout.strip()) if out.returncode == 0 else None
-
-
-def config_dict(cfg) -> dict:
-    """A Config as JSON-ready dict (tuples -> lists, the learner set sorted)."""
-    d = {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(cfg).items()}
-    d["learners"] = None if cfg.learners is None else sorted(cfg.learners)
-    return d
 
 
 def environment(argv: Optional[List[str]] = None) -> dict:
