@@ -221,6 +221,9 @@ def _train(run_spec, agent, run_dir: str, options: dict, args, ckpt, held, state
         tracker = tracking.open_tracker(args.track, run_dir, run_spec.labels, runinfo.config_dict(run_spec.cfg),
                                         args.wandb_project, args.wandb_entity)
         tracker = tracking.with_callback(tracker, getattr(args, "callback", None), run_spec.labels)
+        warning = flags.warmup_warning(run_spec.cfg)
+        if warning:
+            print(warning, file=sys.stderr)
         with preempt.StopOnSignal(on_second=held.release, save_after_s=args.save_on_stop_after) as stop:
             out = run(run_spec, run_dir, eval_every=options["eval_every"], progress=not args.no_progress,
                       ckpt=ckpt, state=state, agent=agent, keep_policies=options["keep_policies"],

@@ -335,6 +335,9 @@ def _run_task(args, task: str, task_dir: str, methods, sweep_eta0: bool, deadlin
     try:
         tracker = tracking.open_tracker(args.track, task_dir, run_spec.labels, runinfo.config_dict(cfg),
                                         args.wandb_project, args.wandb_entity)
+        warning = flags.warmup_warning(cfg)
+        if warning:
+            print(f"{task}: {warning}", file=sys.stderr)
         out = run(run_spec, task_dir, eval_every=eval_every, progress=not args.no_progress,
                   ckpt=BudgetCheckpointer(ckpt, deadline), state=state, agent=agent,
                   keep_policies=args.keep_policies, tracker=tracker, stop=stop,

@@ -277,16 +277,13 @@ def config_from_args(args, env: str, methods: Sequence[str], default_steps: Opti
                  concurrent_kernels=args.concurrent_kernels, group_runs=args.group_runs,
                  matmul_dtype=args.matmul_dtype, train_metrics=args.train_metrics,
                  debug_nan_at_step=args.debug_nan_at_step, debug_nan_runs=tuple(args.debug_nan_runs), **preset)
-    cfg = check_limits(resolve_config(cfg, like))
-    warning = warmup_warning(cfg)
-    if warning:
-        print(warning, file=sys.stderr)
-    return cfg
+    return check_limits(resolve_config(cfg, like))
 
 
 def warmup_warning(cfg: Config) -> Optional[str]:
     """One line when ``cfg``'s run ends inside its random warm-up (so it makes no gradient update,
-    and its losses are all NaN), else None."""
+    and its losses are all NaN), else None. Printed when training starts (after every check of
+    the input, so that bad input still gets one line alone)."""
     if cfg.warmup_steps < cfg.total_steps or cfg.updates_per_iter == 0:
         return None
     return (f"warning: the run's {cfg.total_steps} env steps end inside its {cfg.warmup_steps} random warm-up "

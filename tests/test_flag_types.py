@@ -45,17 +45,18 @@ def test_good_values():
     assert isinstance(F.OneLineParser(), argparse.ArgumentParser)
 
 
-def test_a_run_inside_its_warmup_is_warned_in_one_line(capsys):
+def test_a_run_inside_its_warmup_is_warned_in_one_line(tmp_path, capsys):
     from foda_jax import cli, flags
+    from foda_jax.config import Config
 
-    args = cli.parser().parse_args(["--env=pendulum", "--steps=500", "--warmup=1000"])
-    cfg = cli.config_from_args(args)
+    assert flags.warmup_warning(Config(total_steps=2000, warmup_steps=1000)) is None
+    assert flags.warmup_warning(Config(total_steps=500, warmup_steps=1000)).startswith(
+        "warning: the run's 500 env steps end inside its 1000 random warm-up steps")
+    rc = cli.main(["--env=pendulum", "--steps=400", "--warmup=1000", "--hidden=8,8", "--batch-size=8",
+                   "--buffer-size=1000", "--fast-size=10", "--chunk-steps=200", "--eval-episodes=1",
+                   "--no-progress", "--run-dir", str(tmp_path / "r")])
     err = capsys.readouterr().err
-    assert cfg.total_steps == 500 and err.count("\n") == 1
-    assert err.startswith("warning: the run's 500 env steps end inside its 1000 random warm-up steps")
-    assert flags.warmup_warning(cfg.__class__(total_steps=2000, warmup_steps=1000)) is None
-    cli.config_from_args(cli.parser().parse_args(["--env=pendulum", "--steps=2000", "--warmup=1000"]))
-    assert capsys.readouterr().err == ""
+    assert rc == 0 and err.count("warning: the run's 400 env steps end inside its 1000 random warm-up") == 1
 
 
 def test_help_in_sections_and_usage_names_the_script(monkeypatch):
