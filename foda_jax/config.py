@@ -237,7 +237,7 @@ def hyper_for(method: str, eta0: float | None = None, lfiw_temp: float = 5.0,
     eta0 = default_eta0(foda_norm) if eta0 is None else eta0
     if method in FODA_METHODS and not eta0 > 0:
         raise ConfigError(f"eta0 must be positive, got {eta0}")
-    if method in FODA_METHODS:
+    if method in FODA_METHODS and eta0 != float("inf"):  # inf: 1/eta0 = 0 exactly, FoDA's factor off
         check_float32("eta0", eta0)  # the program holds 1/eta0
     if not lfiw_temp > 0:
         raise ConfigError(f"lfiw temperature T must be positive, got {lfiw_temp}")
