@@ -207,3 +207,31 @@ def test_diverged_runs_are_counted(tmp_path):
     s = page.entry_summary(results, e, reps=100)
     assert s["diverged"] == {"foda": 1}
     assert "none; diverged: foda 1 |" in page.suite_table([s])
+
+
+def test_run_an_entry_end_to_end_then_merge(tmp_path, monkeypatch):
+    """``campaign run`` on a tiny builtin entry: the compare process writes as it goes, the job's
+    records sit beside it, and ``merge`` + ``status`` read it as a complete entry."""
+    from experiments.campaign import run
+
+    tiny = manifest.Entry("test-pendulum", "5", "builtin", "pendulum", manifest._methods("sac", "foda"), 400)
+    monkeypatch.setitem(manifest.ENTRIES, tiny.name, tiny)
+    monkeypatch.setattr(manifest, "SEEDS", 1)
+    monkeypatch.setattr(manifest, "SETTINGS", ("--hidden=8,8", "--batch-size=8", "--buffer-size=1000",
+                                               "--fast-size=10", "--warmup=100", "--chunk-steps=100",
+                                               "--eval-every=200", "--eval-episodes=1", "--no-progress",
+                                               "--no-plots"))
+    monkeypatch.setenv("FODA_COMMIT", "abc123")
+    monkeypatch.setenv("JAX_PLATFORMS", "cpu")
+    out = str(tmp_path / "out")
+    assert run.run_entry(tiny.name, out, max_minutes=5) == 0
+    root = os.path.join(out, tiny.name)
+    assert json.load(open(os.path.join(root, "device.json")))["commit"] == "abc123"
+    rec = json.load(open(os.path.join(root, "run.json")))["programs"]
+    assert [p["rc"] for p in rec] == [0] and rec[0]["command"].startswith("python -m experiments.compare")
+    assert "--method=sac,foda" in rec[0]["command"] and "--num-seeds=1" in rec[0]["command"]
+    assert os.path.exists(os.path.join(root, "p0", "pendulum", "metrics.csv"))
+    results = str(tmp_path / "results")
+    store.merge(root, tiny.name, results)
+    done = status.reached(store.load_entry(results, tiny), tiny)
+    assert done == {"sac_seed0": 400, "foda_seed0": 400}
