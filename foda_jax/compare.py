@@ -44,7 +44,8 @@ import jax
 from foda_jax import flag_types, flags
 from foda_jax.agent import build
 from foda_jax.config import Config, ConfigError
-from foda_jax.runner import checkpoint, compile_cache, failures, lock, logs, names, preempt, runinfo, sharding
+from foda_jax.runner import (atomic, checkpoint, compile_cache, failures, lock, logs, names, preempt, runinfo,
+                             sharding)
 from foda_jax.runner.logs import NonFiniteError
 from foda_jax.runner.groups import groups_of
 from foda_jax.runner.memory import check_memory
@@ -238,8 +239,7 @@ def prepare_task_dir(task_dir: str, identity: dict, resume: bool) -> str:
         if not resume:
             raise ConfigError(f"{task_dir} already holds results; pass --resume to continue "
                               "them, or choose another --run-dir")
-        with open(meta) as f:
-            old = comparable_identity(json.load(f))
+        old = comparable_identity(atomic.read_json(meta))
         new = comparable_identity(identity)
         if old != new:
             diff = sorted(k for k in set(old["config"]) | set(new["config"])
@@ -248,8 +248,7 @@ def prepare_task_dir(task_dir: str, identity: dict, resume: bool) -> str:
                               f"(differs in: {', '.join(diff) or 'runs/labels'}); rerun the same command")
         return "done" if os.path.exists(os.path.join(task_dir, "done.json")) else "resume"
     os.makedirs(task_dir, exist_ok=True)
-    with open(meta, "w") as f:
-        json.dump(identity, f, indent=1)
+    atomic.write_json(meta, identity)
     return "fresh"
 
 
@@ -269,8 +268,7 @@ def saved_config(task_dir: str) -> Optional[Config]:
     meta = os.path.join(task_dir, "task.json")
     if not os.path.exists(meta):
         return None
-    with open(meta) as f:
-        saved = json.load(f)["config"]
+    saved = atomic.read_json(meta)["config"]
     return Config(flat_adam=bool(saved.get("flat_adam", False)),
                   critics_apart=bool(saved.get("critics_apart", False)), concurrent_kernels=None,
                   group_runs=None)
@@ -311,8 +309,7 @@ def _run_task(args, task: str, task_dir: str, methods, sweep_eta0: bool, deadlin
     status = prepare_task_dir(task_dir, task_identity(cfg, run_spec.labels), args.resume)
     if status == "done":
         print(f"{task}: finished earlier; skipped")
-        with open(os.path.join(task_dir, "done.json")) as f:
-            return json.load(f)
+        return atomic.read_json(os.path.join(task_dir, "done.json"))
     eval_every, every = flags.eval_every(args, cfg), flags.checkpoint_every(args, cfg)
     restored = restore_checkpoint(task_dir, run_spec) if status == "resume" else None
     if restored is None:
@@ -348,8 +345,7 @@ def _run_task(args, task: str, task_dir: str, methods, sweep_eta0: bool, deadlin
         ckpt.close()
         export_runs(task_dir, task)
     done = {k: out.get(k) for k in ("final_eval", "diverged_at", "wall_s", "env_steps_per_s", "steady_env_steps_per_s")}
-    with open(os.path.join(task_dir, "done.json"), "w") as f:
-        json.dump({"labels": run_spec.labels, **done}, f, indent=1)
+    atomic.write_json(os.path.join(task_dir, "done.json"), {"labels": run_spec.labels, **done})
     return out
 
 
@@ -387,8 +383,7 @@ def write_manifest(args, tasks, methods, sweep_eta0: bool) -> None:
     path = os.path.join(args.run_dir, "manifest.json")
     old = {}
     if os.path.exists(path):
-        with open(path) as f:
-            old = json.load(f)
+        old = atomic.read_json(path)
     eta0s = flags.eta0s_of(args)
     variants = [variant_name(m, e, sweep_eta0) for m in methods for e in method_eta0s(m, eta0s, args.foda_norm)]
     metaworld = any(flags.is_host_task(t) for t in tasks)
@@ -397,8 +392,7 @@ def write_manifest(args, tasks, methods, sweep_eta0: bool) -> None:
            "metric": "eval_success" if metaworld else "eval_return",
            "seeds": args.num_seeds, "steps": args.steps or SUITES[args.suite].steps,
            "command": " ".join(["python -m experiments." + ("sensitivity" if sweep_eta0 else "compare")] + sys.argv[1:])}
-    with open(path, "w") as f:
-        json.dump(man, f, indent=1)
+    atomic.write_json(path, man)
 
 
 def run_suite(args, sweep_eta0: bool = False):

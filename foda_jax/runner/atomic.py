@@ -41,6 +41,19 @@ def write_json(path: str, obj: Union[dict, list], indent: int = 1) -> None:
     write_text(path, json.dumps(obj, indent=indent, default=str) + "\n")
 
 
+def read_json(path: str, error=None):
+    """``path``'s JSON; a damaged file (truncated, not JSON, unreadable) raises ``error`` (default
+    :class:`foda_jax.config.ConfigError`) in one line naming the file, never a bare JSON error."""
+    from foda_jax.config import ConfigError
+
+    try:
+        with open(path) as f:
+            return json.load(f)
+    except (ValueError, UnicodeDecodeError, OSError) as e:
+        reason = e.strerror if isinstance(e, OSError) and e.strerror else f"not JSON: {e}"
+        raise (error or ConfigError)(f"{path} is damaged ({reason}); restore it or remove it") from None
+
+
 def sync_dir(directory: str) -> None:
     """fsync a directory so a rename inside it survives a power cut (no-op where unsupported)."""
     try:

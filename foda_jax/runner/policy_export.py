@@ -31,7 +31,7 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import jax
 import numpy as np
 
-from foda_jax.runner import names, records
+from foda_jax.runner import atomic, names, records
 from foda_jax.runner.runinfo import config_dict
 from foda_jax.config import ConfigError
 
@@ -108,8 +108,7 @@ def best(run_dir: str, name: str) -> Optional[dict]:
     path = os.path.join(policies_dir(run_dir), name, BEST_FILE)
     if not os.path.exists(path):
         return None
-    with open(path) as f:
-        return json.load(f)
+    return atomic.read_json(path, PolicyError)
 
 
 def write_one(run_dir: str, cfg, labels: Sequence[dict], r: int, params, env_step: int,
