@@ -26,7 +26,7 @@ import numpy as np
 
 from experiments.campaign import manifest, status, store
 from foda_jax.analysis import stats
-from foda_jax.analysis.references import normalise, reference_for
+from foda_jax.analysis.references import normaliser
 
 BEGIN, END = "<!-- campaign:begin -->", "<!-- campaign:end -->"
 CLAIMS = {"5": "FoDA above SAC, LFIW and ReMERT", "6": "FoDA at least as good; better on some tasks",
@@ -41,15 +41,6 @@ def scores_at(df, e: manifest.Entry, step: int) -> Dict[str, np.ndarray]:
     d = df[(df["env_steps"] == step) & np.isfinite(df[e.metric].to_numpy(float))]
     return {v.name: d[d["stem"] == v.name].sort_values("seed")[e.metric].to_numpy(float)
             for v in e.variants if (d["stem"] == v.name).any()}
-
-
-def normaliser(task: str, metric: str):
-    """(function to reference-normalised scores, True) or (identity, False) without a reference."""
-    try:
-        ref = reference_for(task, metric)
-    except ValueError:
-        return (lambda x: np.asarray(x, float)), False
-    return (lambda x: normalise(np.asarray(x, float), ref)), True
 
 
 def collapses(df, e: manifest.Entry, horizon: int) -> Dict[str, int]:

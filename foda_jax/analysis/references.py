@@ -136,3 +136,13 @@ def reference_for(task: str, metric: str, refs: Optional[Dict[str, Reference]] =
 def normalise(scores, ref: Reference):
     """``(scores - random) / (reference - random)`` of an array of final scores (same shape)."""
     return (np.asarray(scores, np.float64) - ref.random) / (ref.reference - ref.random)
+
+
+def normaliser(task: str, metric: str, refs: Optional[Dict[str, Reference]] = None):
+    """(scores -> reference-normalised scores, True) for ``task``, or (scores as floats, False)
+    where it has no reference pair: the scale that collapses and drops are judged on."""
+    try:
+        ref = reference_for(task, metric, refs)
+    except ValueError:
+        return (lambda x: np.asarray(x, np.float64)), False
+    return (lambda x: normalise(x, ref)), True

@@ -28,6 +28,8 @@ from typing import List, Optional, Sequence, Tuple
 
 import numpy as np
 
+from foda_jax.analysis.references import normaliser
+
 
 Window = Optional[Tuple[float, float]]
 
@@ -72,7 +74,7 @@ def stability_summary(df, metric: str = "eval_return", frac: float = 0.5, window
     runs). ``df``: rows of per-run CSVs."""
     out: List[dict] = []
     d = df[np.isfinite(df[metric].to_numpy(dtype=float))]
-    scale = {t: _normaliser(t, metric) for t in d["task"].unique()}
+    scale = {t: normaliser(t, metric) for t in d["task"].unique()}
     learning = df[np.isfinite(df["critic_loss"].to_numpy(dtype=float))] if "critic_loss" in df else df.iloc[:0]
     chunks = {k: c for k, c in learning.groupby(["task", "variant", "seed"])}
     for (task, variant), g in d.groupby(["task", "variant"], sort=False):
@@ -94,17 +96,6 @@ def stability_summary(df, metric: str = "eval_return", frac: float = 0.5, window
                         w_max=_nan_or(np.nanmax, wmax), w_max_median=_nan_or(np.nanmedian, wmax),
                         ess_min=_nan_or(np.nanmin, ess), ess_median=_nan_or(np.nanmedian, ess)))
     return out
-
-
-def _normaliser(task: str, metric: str):
-    """(scores -> reference-normalised scores, True), or (identity, False) without a reference."""
-    from foda_jax.analysis.references import normalise, reference_for
-
-    try:
-        ref = reference_for(task, metric)
-    except ValueError:
-        return (lambda x: np.asarray(x, dtype=float)), False
-    return (lambda x: normalise(np.asarray(x, dtype=float), ref)), True
 
 
 def _nan_or(f, x) -> float:
