@@ -31,9 +31,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import functools
-import json
 import os
-import shutil
 import signal
 import sys
 import time
@@ -44,8 +42,8 @@ import jax
 from foda_jax import flag_types, flags
 from foda_jax.agent import build
 from foda_jax.config import Config, ConfigError
-from foda_jax.runner import (atomic, checkpoint, compile_cache, failures, lock, logs, names, preempt, runinfo,
-                             sharding)
+from foda_jax.runner import (atomic, compile_cache, failures, lock, logs, names, preempt, runinfo, sharding,
+                             taskdir)
 from foda_jax.runner.logs import NonFiniteError
 from foda_jax.runner.groups import groups_of
 from foda_jax.runner.memory import check_memory
@@ -178,102 +176,7 @@ class BudgetCheckpointer:
         return saved
 
 
-def open_checkpoints(task_dir: str, run_spec, every: int, keep: int, eval_every: int):
-    """A :class:`foda_jax.runner.checkpoint.Manager` for ``task_dir``.
-
-    Its metadata carries the loop options but no CLI argv, so
-    ``python -m foda_jax.train --resume <task_dir>`` can also continue one task.
-    """
-    options = {"eval_every": eval_every, "checkpoint_every": every, "keep": keep}
-    return checkpoint.Manager(task_dir, run_spec, every, keep, meta={"options": options})
-
-
-def restore_checkpoint(task_dir: str, run_spec):
-    """The newest verified checkpoint of ``task_dir`` (metrics.csv cut back to it), or None if none."""
-    if not os.path.isdir(checkpoint.checkpoint_dir(task_dir)):
-        return None
-    try:
-        restored = checkpoint.load(task_dir)
-    except checkpoint.CheckpointError as e:
-        if "no finished checkpoint" in str(e):
-            return None
-        raise
-    if [dict(lab) for lab in restored.run_spec.labels] != run_spec.labels:
-        raise ConfigError(f"--resume: the checkpoint in {task_dir} holds other runs; rerun the same command")
-    dropped = checkpoint.truncate_metrics(task_dir, restored.meta)
-    checkpoint.discard_after(task_dir, restored.step)  # exports made after it
-    print(f"{os.path.basename(task_dir)}: resuming at env step {restored.step} (dropped {dropped} metrics "
-          "rows logged after that checkpoint)")
-    return restored
-
-
 # --- one task ------------------------------------------------------------
-def task_identity(cfg: Config, run_labels) -> dict:
-    """What must not change between a run and its --resume (config and run labels)."""
-    c = dataclasses.asdict(cfg)
-    c["learners"] = sorted(cfg.active_learners)
-    c["hidden"] = list(cfg.hidden)
-    c["debug_nan_runs"] = list(cfg.debug_nan_runs)  # as task.json holds it
-    return {"config": c, "labels": run_labels}
-
-
-# Config fields --resume does not compare: how the programs are laid out, not what they compute
-NOT_COMPARED = ("concurrent_kernels", "group_runs")
-
-
-def comparable_identity(identity: dict) -> dict:
-    """``identity`` as --resume compares it: fields added to Config since it was saved filled
-    in at their defaults, removed ones dropped where they hold the value that ran as now
-    (older results dirs resume as long as what they ran is unchanged), :data:`NOT_COMPARED`
-    ones dropped."""
-    defaults = json.loads(json.dumps(task_identity(Config(), None)["config"]))
-    config = {k: v for k, v in {**defaults, **identity["config"]}.items()
-              if not checkpoint.removed_as_now(k, v) and k not in NOT_COMPARED}
-    return {**identity, "config": config}
-
-
-def prepare_task_dir(task_dir: str, identity: dict, resume: bool) -> str:
-    """Check ``task_dir`` against ``identity``: returns "done", "resume" or "fresh"."""
-    meta = os.path.join(task_dir, "task.json")
-    if os.path.exists(meta):
-        if not resume:
-            raise ConfigError(f"{task_dir} already holds results; pass --resume to continue "
-                              "them, or choose another --run-dir")
-        old = comparable_identity(atomic.read_json(meta))
-        new = comparable_identity(identity)
-        if old != new:
-            diff = sorted(k for k in set(old["config"]) | set(new["config"])
-                          if old["config"].get(k) != new["config"].get(k))
-            raise ConfigError(f"--resume: {task_dir} was made with other settings "
-                              f"(differs in: {', '.join(diff) or 'runs/labels'}); rerun the same command")
-        return "done" if os.path.exists(os.path.join(task_dir, "done.json")) else "resume"
-    os.makedirs(task_dir, exist_ok=True)
-    atomic.write_json(meta, identity)
-    return "fresh"
-
-
-def _clear_logs(task_dir: str) -> None:
-    """Remove logs of a start that left no checkpoint (the run restarts from step 0)."""
-    for name in ("metrics.csv", "summary.json"):
-        p = os.path.join(task_dir, name)
-        if os.path.exists(p):
-            os.remove(p)
-    shutil.rmtree(os.path.join(task_dir, "tb"), ignore_errors=True)
-    shutil.rmtree(os.path.join(task_dir, "policies"), ignore_errors=True)
-
-
-def saved_config(task_dir: str) -> Optional[Config]:
-    """The Config fields a resume keeps from ``task_dir/task.json`` (those the backend decided and
-    that change results; ``concurrent_kernels`` and ``group_runs`` None: decided again), or None without one."""
-    meta = os.path.join(task_dir, "task.json")
-    if not os.path.exists(meta):
-        return None
-    saved = atomic.read_json(meta)["config"]
-    return Config(flat_adam=bool(saved.get("flat_adam", False)),
-                  critics_apart=bool(saved.get("critics_apart", False)), concurrent_kernels=None,
-                  group_runs=None)
-
-
 def run_task(args, task: str, methods, sweep_eta0: bool, deadline: Optional[float], stop=None) -> dict:
     """Train every method x seed of ``task`` in one program, holding ``task_dir``'s lock; write its
     CSVs. May raise Paused, or ``stop``'s (a StopOnSignal) preempt.Stopped after a signal."""
@@ -304,23 +207,23 @@ def _run_task(args, task: str, task_dir: str, methods, sweep_eta0: bool, deadlin
     """:func:`run_task` under the task directory's lock."""
     from foda_jax.runner import host_loop, loop, runinfo, tracking
 
-    cfg = task_config(args, task, methods, like=saved_config(task_dir) if args.resume else None)
+    cfg = task_config(args, task, methods, like=taskdir.saved_config(task_dir) if args.resume else None)
     run_spec = flags.grid(args, cfg, methods, variants=True, sweep_eta0=sweep_eta0)
-    status = prepare_task_dir(task_dir, task_identity(cfg, run_spec.labels), args.resume)
+    status = taskdir.prepare_task_dir(task_dir, taskdir.task_identity(cfg, run_spec.labels), args.resume)
     if status == "done":
         print(f"{task}: finished earlier; skipped")
         return atomic.read_json(os.path.join(task_dir, "done.json"))
     eval_every, every = flags.eval_every(args, cfg), flags.checkpoint_every(args, cfg)
-    restored = restore_checkpoint(task_dir, run_spec) if status == "resume" else None
+    restored = taskdir.restore_checkpoint(task_dir, run_spec) if status == "resume" else None
     if restored is None:
-        _clear_logs(task_dir)
+        taskdir.clear_logs(task_dir)
         state, agent = None, build(cfg)  # builds the env: once per task
         devices = len(sharding.resolve_devices(args.devices, run_spec.num_runs))
         check_memory(cfg, run_spec.num_runs // devices, agent.spec,
                      grouped=devices == 1 and groups_of(agent.cfg, run_spec.labels) is not None)
     else:
         state, agent = restored.state, restored.agent._replace(cfg=cfg)
-    ckpt = open_checkpoints(task_dir, run_spec, every, args.keep, eval_every)
+    ckpt = taskdir.open_checkpoints(task_dir, run_spec, every, args.keep, eval_every)
     variants = ", ".join(dict.fromkeys(lab["variant"] for lab in run_spec.labels))
     print(f"{task}: {run_spec.num_runs} runs ({variants} x {args.num_seeds} seeds) in one program, learners "
           f"{sorted(cfg.active_learners)}, {cfg.total_steps} env steps each, hidden {cfg.hidden}; "
