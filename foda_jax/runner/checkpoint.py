@@ -26,14 +26,14 @@ Every reader (resume, :func:`read_actor`, :func:`peek`) refuses a checkpoint
 that is not the run's own (:func:`read_meta`): one whose metadata holds
 another env step than its folder's name, or another env, Config field no
 resume may change, or runs than the run directory records of itself
-(``run_info.json``, or a comparison task's ``task.json``).
+(``run_info.json``, or a comparison task's ``task.json``;
+:mod:`foda_jax.runner.ownership`). How the state's leaves are stored and
+checksummed: :mod:`foda_jax.runner.leaves`.
 """
 from __future__ import annotations
 
 import contextlib
 import dataclasses
-import json
-import math
 import logging
 import os
 import shutil
@@ -48,8 +48,9 @@ import orbax.checkpoint as ocp
 
 from foda_jax import train
 from foda_jax.agent import Agent, build
-from foda_jax.config import LEARNERS, RESUMABLE_FIELDS, Config, ConfigError, Hyper
-from foda_jax.runner import failures, integrity, policy_export
+from foda_jax.config import Config, ConfigError, Hyper
+from foda_jax.runner import failures, integrity, leaves, ownership, policy_export
+from foda_jax.runner.leaves import keys_from_list, keys_to_list, leaf_checksums
 from foda_jax.runner.memory import check_memory as check_replay_memory
 from foda_jax.runner.runinfo import config_dict
 from foda_jax.runner.spec import RunSpec
@@ -118,41 +119,6 @@ def config_from_dict(d: dict) -> Config:
     return Config(**d)
 
 
-def keys_to_list(keys) -> list:
-    """Run keys [R] (raw uint32 or typed) as nested lists of ints."""
-    if jax.dtypes.issubdtype(keys.dtype, jax.dtypes.prng_key):
-        keys = jax.random.key_data(keys)
-    return np.asarray(keys).tolist()
-
-
-def keys_from_list(data) -> jax.Array:
-    """Raw uint32 PRNG keys from :func:`keys_to_list`'s output."""
-    return jnp.asarray(np.asarray(data, np.uint32))
-
-
-def _storable(tree):
-    """``tree`` with every zero-size leaf (e.g. MJX's empty ``act`` for a model
-    without actuator state) replaced by a one-element placeholder: orbax
-    refuses to write zero-size arrays. :func:`_restored` undoes it."""
-    return jax.tree_util.tree_map(lambda a: np.zeros((1,), a.dtype) if a.size == 0 else a, tree)
-
-
-def _restored(tree, abstract):
-    """Undo :func:`_storable`: zero-size leaves of ``abstract`` get their own (empty) shape back."""
-    return jax.tree_util.tree_map(
-        lambda a, s: np.zeros(s.shape, s.dtype) if math.prod(s.shape) == 0 else a, tree, abstract)
-
-
-def leaf_checksums(tree) -> Dict[str, int]:
-    """CRC32 of every leaf's bytes (with its dtype and shape), keyed by its tree path."""
-    out = {}
-    for path, x in jax.tree_util.tree_leaves_with_path(tree):
-        a = np.ascontiguousarray(np.asarray(x))
-        head = f"{a.dtype.str}{a.shape}".encode()
-        out[jax.tree_util.keystr(path)] = zlib.crc32(a.reshape(-1).view(np.uint8), zlib.crc32(head))
-    return out
-
-
 def metrics_length(run_dir: str) -> Dict[str, int]:
     """Bytes, data rows and CRC32 of ``RUN_DIR/metrics.csv`` (those of an empty file if absent)."""
     path = os.path.join(run_dir, METRICS)
@@ -209,7 +175,7 @@ class Manager:
                 "checksums": leaf_checksums(host), "saved_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
                 **self.extra}
         meta = integrity.seal(meta)
-        args = ocp.args.Composite(state=ocp.args.StandardSave(_storable(host)), meta=ocp.args.JsonSave(meta))
+        args = ocp.args.Composite(state=ocp.args.StandardSave(leaves.storable(host)), meta=ocp.args.JsonSave(meta))
         try:  # a failure is reported once, below, not as orbax's log records and threads' tracebacks
             with _quiet(logging.CRITICAL), failures.background_errors_hidden():
                 self._mgr.save(int(env_steps), args=args, force=True)
@@ -289,59 +255,10 @@ def read_meta(mgr: ocp.CheckpointManager, step: int) -> dict:
     if meta["env_steps"] != step:
         raise CheckpointError(f"{where} holds env step {meta['env_steps']}, not {step}: it was moved or "
                               f"copied there from another step, so it is not this run's checkpoint {step}")
-    problem = foreign_to_run(os.path.dirname(os.path.abspath(str(mgr.directory))), meta)
+    problem = ownership.foreign_to_run(os.path.dirname(os.path.abspath(str(mgr.directory))), meta)
     if problem:
         raise CheckpointError(f"{where} is not this run's: {problem}")
     return meta
-
-
-# What a run directory records of itself: a run's run_info.json, else a comparison task's task.json.
-RUN_RECORDS = ("run_info.json", "task.json")
-
-
-def run_record_of(run_dir: str):
-    """(file name, saved Config dict, labels or None) of ``run_dir``'s own record
-    (:data:`RUN_RECORDS`), or None when neither file is there and readable."""
-    for name in RUN_RECORDS:
-        try:
-            with open(os.path.join(run_dir, name)) as f:
-                info = json.load(f)
-        except (OSError, ValueError):
-            continue
-        if isinstance(info, dict) and isinstance(info.get("config"), dict):
-            return name, info["config"], info.get("labels")
-    return None
-
-
-def fixed_fields(config: dict) -> dict:
-    """The fields of a saved Config dict that no resume may change (all but
-    :data:`foda_jax.config.RESUMABLE_FIELDS`), JSON-normalised; ``learners`` as the sorted set
-    of learners compiled in (a record may name them or leave them to the method)."""
-    d = json.loads(json.dumps(config, default=str))
-    out = {k: v for k, v in d.items() if k not in RESUMABLE_FIELDS and k != "learners"}
-    learners = d.get("learners")
-    out["learners"] = sorted(LEARNERS.get(d.get("method"), ()) if learners is None else learners)
-    return out
-
-
-def mismatch(meta: dict, config: dict, labels, source: str) -> Optional[str]:
-    """Why checkpoint metadata ``meta`` is not of the run whose record ``source`` holds ``config``
-    and ``labels`` (its env first, then any other field that no resume changes, then its runs),
-    or None. Fields only one side has (another foda_jax version's) are not compared."""
-    mine, theirs = fixed_fields(meta["config"]), fixed_fields(config)
-    for k in sorted(set(mine) & set(theirs), key=lambda k: (k != "env", k)):
-        if mine[k] != theirs[k]:
-            return f"its {k} is {mine[k]!r}, the run's {source} says {theirs[k]!r}"
-    if labels is not None and json.loads(json.dumps(labels)) != json.loads(json.dumps(meta["labels"])):
-        return f"it holds other runs than the run's {source} ({len(meta['labels'])} vs {len(labels)} labels)"
-    return None
-
-
-def foreign_to_run(run_dir: str, meta: dict) -> Optional[str]:
-    """:func:`mismatch` of ``meta`` against ``run_dir``'s own record; None also when the run has no
-    readable record (a damaged run_info.json is rebuilt from the checkpoint by a resume)."""
-    record = run_record_of(run_dir)
-    return None if record is None else mismatch(meta, record[1], record[2], record[0])
 
 
 def abstract_state(cfg: Config, keys: jax.Array, agent: Optional[Agent] = None):
@@ -354,13 +271,13 @@ def abstract_state(cfg: Config, keys: jax.Array, agent: Optional[Agent] = None):
 def read_state(mgr: ocp.CheckpointManager, step: int, meta: dict, abstract):
     """The host (numpy) state of checkpoint ``step``, checked against ``meta``'s checksums."""
     where = f"checkpoint {step} in {mgr.directory}"
-    target = _storable(jax.tree_util.tree_map(lambda s: np.zeros(s.shape, s.dtype), abstract))  # lazily zeroed
+    target = leaves.storable(jax.tree_util.tree_map(lambda s: np.zeros(s.shape, s.dtype), abstract))  # lazily zeroed
     try:
         with _quiet():
             host = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(target))).state
     except Exception as e:
         raise CheckpointError(f"{where} is corrupt or does not match its config ({_first_line(e)})") from None
-    host = _restored(host, abstract)
+    host = leaves.restored(host, abstract)
     sums = leaf_checksums(host)
     bad = [k for k in meta["checksums"] if sums.get(k) != meta["checksums"][k]]
     if bad or set(sums) != set(meta["checksums"]):
