@@ -210,7 +210,7 @@ class Hyper:
 
 
 def default_eta0(norm: str) -> float:
-    """SPEC defaults: eta0 = 10 for the paper's normalisation, 7.5 for the code's."""
+    """Default eta0: 10 for the paper's normalisation, 7.5 for the authors' code's (docs/methods.md)."""
     return 10.0 if norm == "paper" else 7.5
 
 

@@ -26,7 +26,7 @@ PRESETS = {
     # the CPU default: small nets, short run, learns pendulum in minutes
     "cpu": dict(hidden=(64, 64), batch_size=128, buffer_size=100_000, fast_size=1_000,
                 warmup_steps=1_000, actor_lr=3e-4, critic_lr=3e-4),
-    # SPEC.md defaults (DMC, from the authors' code)
+    # the paper's DMC settings, from the authors' code (docs/methods.md)
     "paper": dict(hidden=(1024, 1024), batch_size=256, buffer_size=1_000_000, fast_size=10_000,
                   warmup_steps=10_000, actor_lr=3e-4, critic_lr=1e-4),
     # the documented cheaper preset: paper settings with 256x256 networks

@@ -1,8 +1,13 @@
 """Per-sample critic weights w for every method, and their auxiliary losses.
 
-Each weight formula is a small pure function over batch arrays (SPEC.md,
-"Q-loss weights"); :func:`combine` multiplies the factors a method uses,
-selected by the traced coefficients of :class:`foda_jax.config.Hyper`:
+Each weight formula is a small pure function over batch arrays (the
+formulas of *Foresight Distribution Adjustment for Off-policy Reinforcement
+Learning* and of the baselines it compares with; docs/methods.md has each as
+implemented). ``compute_weights`` in :mod:`foda_jax.train` multiplies the
+factors of the learners compiled in, each through :func:`select` by its
+traced 0/1 coefficient of :class:`foda_jax.config.Hyper` (``omega_on``,
+``lr_on``, ``remert_on``, ``remern_on``; FoDA's factor is 1 where
+``inv_eta0`` = 0):
 
     sac    w = 1
     lfiw   w = omega
@@ -14,7 +19,12 @@ selected by the traced coefficients of :class:`foda_jax.config.Hyper`:
     remern w = omega * e_err
     per    w = importance correction of prioritized sampling
 
-Everything here is computed under ``stop_gradient`` by the caller.
+The functions here stop no gradient themselves. The caller does: the
+critic's weight ``w`` is ``stop_gradient``-ed after the product, and so are
+the discriminator's logits and the value net's V(s'), V(s0) that feed it;
+:func:`discriminator_loss` is differentiated (the discriminator's loss),
+:func:`value_target` reads the value net's Polyak target, and the error
+net's loss stops the gradient of :func:`errnet_target`.
 """
 from __future__ import annotations
 
