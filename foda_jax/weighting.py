@@ -3,7 +3,7 @@
 Each weight formula is a small pure function over batch arrays (the
 formulas of *Foresight Distribution Adjustment for Off-policy Reinforcement
 Learning* and of the baselines it compares with; docs/methods.md has each as
-implemented). :func:`foda_jax.train.weights.compute_weights` multiplies the
+implemented). :func:`foda_jax.train.compute_weights` multiplies the
 factors of the learners compiled in, each through :func:`select` by its
 traced 0/1 coefficient of :class:`foda_jax.config.Hyper` (``omega_on``,
 ``lr_on``, ``remert_on``, ``remern_on``; FoDA's factor is 1 where
