@@ -13,6 +13,7 @@ from foda_jax import train, weighting
 from foda_jax.agent import build
 from foda_jax.config import LEARNERS, METHODS, hyper_for
 from foda_jax.envs.base import EnvSpec
+from foda_jax.train import learning
 
 
 def _filled_state(cfg, steps, seed=0):
@@ -228,7 +229,7 @@ def test_foda_learn_step_matches_a_reference_with_separate_forwards():
     def reference(st):
         h = st.hyper
         _, k_s, _, k_t, k_a = jax.random.split(st.key, 5)
-        idx, fidx = train._sample(ag, st, k_s)
+        idx, fidx = learning._sample(ag, st, k_s)
         batch, fast = replay.gather(st.replay, idx), replay.gather(st.replay, fidx)
 
         def d_loss(p):
@@ -241,7 +242,7 @@ def test_foda_learn_step_matches_a_reference_with_separate_forwards():
         delta = weighting.foda_delta(batch.ret, batch.terminated, v(batch.next_obs), v(batch.s0))
         f, eta = weighting.foda_factor_paper(delta, h.inv_eta0)
         w = omega * f
-        critic = train._sac_step(ag, st, batch, w, (k_t, k_a))[0].critic
+        critic = learning._sac_step(ag, st, batch, w, (k_t, k_a))[0].critic
         ref = dict(disc_loss=loss, disc_acc=acc, eta=eta, delta_mean=jnp.mean(delta), f_min=jnp.min(f),
                    w_mean=jnp.mean(w), w_std=jnp.std(w), w_max=jnp.max(w))
         return disc, critic, ref

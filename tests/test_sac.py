@@ -188,6 +188,7 @@ def test_the_actor_step_reads_the_critic_before_its_update():
     from foda_jax import replay, train
     from foda_jax.agent import build
     from foda_jax.config import Config, hyper_for
+    from foda_jax.train import learning
 
     ag = build(Config(env="pendulum", method="sac", hidden=(16, 16), batch_size=32, buffer_size=256, fast_size=32,
                       warmup_steps=0, num_envs=1))
@@ -195,7 +196,7 @@ def test_the_actor_step_reads_the_critic_before_its_update():
     st = st.replace(replay=bench.fill_replay(st.replay, jax.random.PRNGKey(1), 200))
     batch = replay.gather(st.replay, jnp.arange(32))
     keys = jax.random.split(jax.random.PRNGKey(3))
-    step = jax.jit(lambda s: train._sac_step(ag, s, batch, jnp.ones((32,)), keys)[0])
+    step = jax.jit(lambda s: learning._sac_step(ag, s, batch, jnp.ones((32,)), keys)[0])
     for _ in range(3):  # Adam's first step is about lr * sign(g): give it a history first
         st = step(st)
     new = step(st)
