@@ -9,6 +9,7 @@ the same flags with the same defaults and build the same Config from them.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from typing import List, Optional, Sequence
 
@@ -210,9 +211,25 @@ def eta0s_of(args) -> List[float]:
     return eta0s
 
 
+def check_utf8_path(flag: str, path) -> None:
+    """Refuse a path with bytes that are not UTF-8 (ConfigError, one line): checkpoints are
+    written by tensorstore, which takes UTF-8 paths only. None or a bool (a switch): nothing."""
+    if not isinstance(path, str):
+        return
+    try:
+        os.path.abspath(path).encode("utf-8")  # the working directory's part too
+    except UnicodeEncodeError:
+        shown = os.fsencode(os.path.abspath(path)).decode("utf-8", "backslashreplace")
+        raise ConfigError(f"{flag} {shown}: the path is not valid UTF-8, and checkpoints need a UTF-8 "
+                          f"path; choose another") from None
+
+
 def check_args(args) -> None:
     """Refuse non-positive counts among the flags that are not Config fields, and ``--eta0`` /
-    ``--lfiw-temp`` values that float32 cannot divide by (ConfigError, one line)."""
+    ``--lfiw-temp`` values that float32 cannot divide by, and run directories whose path is
+    not UTF-8 (ConfigError, one line)."""
+    for name in ("run_dir", "resume"):
+        check_utf8_path(f"--{name.replace('_', '-')}", getattr(args, name, None))
     for name in ("eta0", "lfiw_temp"):  # the program holds 1/eta0 and divides logits by T, in float32
         for value in getattr(args, name, None) or ():
             check_float32(f"--{name.replace('_', '-')}", value)

@@ -4,6 +4,7 @@ from __future__ import annotations
 import errno
 import os
 import signal
+import time
 
 import pytest
 
@@ -46,6 +47,10 @@ def test_first_signal_is_recorded_and_handlers_restored():
     with preempt.StopOnSignal() as stop:
         assert not stop.requested
         os.kill(os.getpid(), signal.SIGTERM)
+        for _ in range(500):  # the watcher thread records it
+            if stop.requested:
+                break
+            time.sleep(0.01)
         assert stop.signum == signal.SIGTERM
     assert signal.getsignal(signal.SIGTERM) is before
     msg = preempt.Stopped(signal.SIGTERM, 600, 600, True)

@@ -7,11 +7,19 @@ finishes the chunk it is in, writes a checkpoint (unless a recent one
 exists) and stops with :class:`Stopped`. A second signal exits at once
 (exit code 128 + signal number) after ``on_second`` (which releases the run
 directory's lock); nothing is saved then.
+
+Python runs its signal handlers only when the main thread executes
+bytecode, which it does not while XLA compiles or runs a chunk. So the
+handler proper runs on a watcher thread, woken through
+:func:`signal.set_wakeup_fd` (the C-level handler writes the signal's
+number there at once): it acknowledges the first signal and ends the
+process on the second even in the middle of a chunk.
 """
 from __future__ import annotations
 
 import os
 import signal
+import socket
 import threading
 from typing import Callable, Optional
 
@@ -65,7 +73,9 @@ class StopOnSignal:
     """Context manager: SIGTERM/SIGINT set :attr:`signum` instead of killing the process.
 
     Only the main thread can install signal handlers; elsewhere it does
-    nothing and the default behaviour stays. ``on_second`` runs before a
+    nothing and the default behaviour stays. The signals are handled on a
+    watcher thread (see the module doc), so :attr:`signum` is set, and the
+    first signal acknowledged, while the main thread is still inside XLA. ``on_second`` runs before a
     second signal ends the process; ``save_after_s`` is what the loop passes
     to :func:`stop`.
     """
@@ -85,9 +95,9 @@ class StopOnSignal:
         if self.signum is not None:
             raise stop(self.signum, ckpt, env_steps, state, self.save_after_s)
 
-    def _handle(self, signum, frame) -> None:
+    def _handle(self, signum) -> None:
+        """One signal, on the watcher thread: record and acknowledge it, or exit on the second."""
         name = signal.Signals(signum).name
-        # os.write, not print: the handler may interrupt a print in progress
         if self.signum is None:
             self.signum = signum  # the loop reports it on stderr, in one line, when it stops
             os.write(1, f"{name}: stopping after this chunk (send it again to exit at once, unsaved)\n".encode())
@@ -98,13 +108,38 @@ class StopOnSignal:
         finally:
             os._exit(EXIT_CODES.get(signum, 128 + int(signum)))
 
+    def _watch(self, reader: socket.socket) -> None:
+        """The watcher thread: each byte the C-level handler writes is one signal's number."""
+        with reader:
+            while True:
+                try:
+                    data = reader.recv(64)
+                except OSError:
+                    return
+                if not data:
+                    return
+                for signum in data:
+                    if signum in EXIT_CODES:
+                        self._handle(signum)
+
     def __enter__(self) -> "StopOnSignal":
         if threading.current_thread() is threading.main_thread():
-            for s in SIGNALS:
-                self._old[s] = signal.signal(s, self._handle)
+            reader, self._writer = socket.socketpair()
+            self._writer.setblocking(False)
+            self._old_fd = signal.set_wakeup_fd(self._writer.fileno(), warn_on_full_buffer=False)
+            threading.Thread(target=self._watch, args=(reader,), name="stop-on-signal", daemon=True).start()
+            for s in SIGNALS:  # a Python handler must be set for the wakeup byte; it does nothing itself
+                self._old[s] = signal.signal(s, _ignore)
         return self
 
     def __exit__(self, *exc) -> None:
         for s, old in self._old.items():
             signal.signal(s, old)
+        if self._old:
+            signal.set_wakeup_fd(self._old_fd)
+            self._writer.close()  # the watcher's recv returns b"": it ends
         self._old = {}
+
+
+def _ignore(signum, frame) -> None:
+    """The Python-level handler: the watcher thread handles the signal (:meth:`StopOnSignal._handle`)."""
