@@ -97,7 +97,8 @@ def main(argv: Optional[List[str]] = None, callback=None) -> int:
         print("interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
     except Exception as e:
-        machine = failures.classify(e, "training")
+        run_dir = args.resume or args.run_dir
+        machine = failures.classify(e, "training", run_dir and os.path.join(run_dir, "checkpoints"))
         if machine is not None:
             return _fail(machine, machine.exit_code)
         if isinstance(e, (ValueError, FileNotFoundError, ImportError)):
@@ -288,13 +289,15 @@ def _continue(args, argv: List[str], given: dict, held) -> int:
     if step == cfg.total_steps:
         return _complete(args.resume, meta, cfg)
     moved = checkpoint.discard_after(args.resume, restored.step)
+    old_summary = repair.set_summary_aside(args.resume)  # the run's end is redone or moved
     dropped = checkpoint.truncate_metrics(args.resume, restored.meta)
     runinfo.record_resume(args.resume, restored.step, argv=[sys.argv[0]] + argv, options=options,
                           discarded_checkpoints=moved)
     run_spec = dataclasses.replace(restored.run_spec, cfg=cfg)
     print(f"{args.resume}: resuming {run_spec.num_runs} run(s) at env step {restored.step} of {cfg.total_steps} "
           f"(dropped {dropped} metrics rows logged after the checkpoint"
-          + (f"; moved checkpoints {moved} to {checkpoint.DISCARDED}/" if moved else "") + ")")
+          + (f"; moved checkpoints {moved} to {checkpoint.DISCARDED}/" if moved else "")
+          + (f"; moved the old summary.json to {old_summary}" if old_summary else "") + ")")
     meta = {"options": options, **({"argv": restored.meta["argv"]} if "argv" in restored.meta else {})}
     ckpt = checkpoint.Manager(args.resume, run_spec, options["checkpoint_every"], options["keep"], meta=meta)
     agent = restored.agent._replace(cfg=cfg)  # only resumable (host-side) fields differ
@@ -360,8 +363,11 @@ def resumed_config(meta: dict, saved: Config, given: dict) -> Config:
     method, learners, env, optimiser, ...) or the set of runs, it is refused
     with a message naming the field; if it changes nothing it is accepted.
     Fields the saved run left to its backend keep the saved value, but for
-    ``concurrent_kernels`` and ``group_runs`` (they change no run's training): the flag's, else
-    this backend's.
+    ``concurrent_kernels`` (it changes no run's training): the flag's, else this backend's.
+    ``group_runs`` keeps its saved value (its float rounding differs from the union program's,
+    so a changed layout would not continue the run bit for bit); a flag that changes it is
+    refused. The NaN test hook (``debug_nan_at_step``, ``debug_nan_runs``) is the flag's, else
+    off: it is not part of the run.
     """
     others = sorted(k for k in given if k not in flags.RESUME_OPTIONS and k not in flags.RESUMABLE_FLAGS)
     if others and "argv" not in meta:
@@ -383,9 +389,22 @@ def resumed_config(meta: dict, saved: Config, given: dict) -> Config:
             raise ConfigError("--resume: cannot change the set of runs (--method, --num-seeds, --seed, "
                               "--eta0, --lfiw-temp); a resumed run keeps its runs")
     updates = {field: given[flag] for flag, field in flags.RESUMABLE_FLAGS.items() if flag in given}
-    for field in ("concurrent_kernels", "group_runs"):
-        updates.setdefault(field, None)  # None: decided again (resolve_config)
+    _keep_run_groups(saved, updates)
+    updates.setdefault("concurrent_kernels", None)  # None: decided again (resolve_config)
+    updates.setdefault("debug_nan_at_step", -1)  # the test hook applies to the process that is given it
+    updates.setdefault("debug_nan_runs", ())
     return check_limits(resolve_config(dataclasses.replace(saved, **updates)))
+
+
+def _keep_run_groups(saved: Config, updates: dict) -> None:
+    """Refuse a ``--group-runs`` / ``--no-group-runs`` that changes the saved run grouping;
+    set ``updates["group_runs"]`` to the saved value (None, if not saved: decided again)."""
+    given = updates.get("group_runs")
+    if given is not None and saved.group_runs is not None and bool(given) != bool(saved.group_runs):
+        flag = "--group-runs" if given else "--no-group-runs"
+        raise ConfigError(f"--resume: cannot change the run grouping ({flag}; saved group_runs={saved.group_runs}): "
+                          f"its rounding differs, so the run would not continue bit for bit (docs/runs.md)")
+    updates["group_runs"] = saved.group_runs
 
 
 def resumed_options(meta: dict, given: dict) -> dict:

@@ -10,8 +10,10 @@ of the training and evaluation keys of the run); each episode counts its
 rewards up to its termination or time limit. MetaWorld also reports the
 success rate. ``--html`` writes one episode of a Brax task as an interactive
 page; ``--video`` renders one with mujoco (docs/policies.md).
-Exit codes: 0 done, 2 bad input (run directory, run, checkpoint, task; a checkpoint that is not
-the run's own, e.g. another run's copied into ``checkpoints/``, is refused).
+Exit codes: 0 done, 2 bad input (run directory, run, checkpoint, task, flags; a checkpoint that
+is not the run's own, e.g. another run's copied into ``checkpoints/``, is refused), 5 out of
+memory (``--episodes`` whose envs cannot fit, refused before they are allocated, or an
+allocation that fails while they play).
 """
 from __future__ import annotations
 
@@ -29,9 +31,11 @@ from foda_jax import envs, flag_types, policy as policy_lib, render
 from foda_jax.agent import env_kwargs
 from foda_jax.config import ConfigError
 from foda_jax.envs import wrapper
-from foda_jax.runner import compile_cache, names
+from foda_jax.runner import compile_cache, failures, memory, names, runinfo
 
-EXIT_OK, EXIT_BAD_INPUT = 0, 2
+EXIT_OK, EXIT_BAD_INPUT, EXIT_MEMORY = 0, 2, failures.EXIT_MEMORY
+# an episode's bytes counted this many times: the scan's carry in and out, and the step's temporaries
+EPISODE_COPIES = 4
 
 
 def task_spec(cfg):
@@ -103,6 +107,22 @@ def host_episode_returns(policy, spec, seed: int, episodes: int):
     return total, success
 
 
+def check_episode_memory(spec, episodes: int, act_dim: int) -> int:
+    """The bytes ``episodes`` envs of jittable task ``spec`` need at once (their states,
+    observations, actions and returns, :data:`EPISODE_COPIES` times); a one-line MachineError
+    (exit 5) if the device (on the CPU: the least host limit) cannot hold them."""
+    one = jax.eval_shape(lambda k: wrapper.batch_reset(spec, k, 1), jax.random.PRNGKey(0))
+    per_env = sum(x.size * x.dtype.itemsize for x in jax.tree_util.tree_leaves(one)) + 4 * (act_dim + 3)
+    need = per_env * episodes * EPISODE_COPIES
+    have, where = memory.available(jax.default_backend() == "cpu")
+    if have is not None and need > have:
+        hb = runinfo.human_bytes
+        raise failures.MachineError(f"--episodes {episodes}: the episodes' envs need about {hb(need)} "
+                                    f"({episodes} x {per_env} B x {EPISODE_COPIES}) but {where} has {hb(have)}; "
+                                    f"use fewer --episodes", EXIT_MEMORY)
+    return need
+
+
 def evaluate(policy, episodes: int = 10, seed: int = 0, spec=None) -> Dict[str, object]:
     """Mean/std return (and MetaWorld's success rate) of ``policy`` over ``episodes`` from ``seed``.
 
@@ -114,6 +134,8 @@ def evaluate(policy, episodes: int = 10, seed: int = 0, spec=None) -> Dict[str, 
     if episodes <= 0:
         raise ConfigError(f"--episodes must be positive, got {episodes}")
     spec = spec if spec is not None else task_spec(policy.cfg)
+    if spec.family != "host":
+        check_episode_memory(spec, episodes, policy.act_dim)
     out: Dict[str, object] = {"run": policy.name, "label": policy.label, "env_step": policy.env_step,
                               "source": policy.source, "episodes": episodes, "seed": seed}
     if spec.family == "host":
@@ -127,14 +149,14 @@ def evaluate(policy, episodes: int = 10, seed: int = 0, spec=None) -> Dict[str, 
 
 def parser() -> argparse.ArgumentParser:
     """The evaluation CLI's argument parser."""
-    p = argparse.ArgumentParser(prog=flag_types.prog_name("python -m foda_jax.evaluate"), description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = flag_types.OneLineParser(prog=flag_types.prog_name("python -m foda_jax.evaluate"), description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     a = p.add_argument
     a("run_dir", metavar="RUN_DIR", help="a training run's output directory")
     a("--run", default=None, help="index or name of one run (e.g. 0, foda_seed1, foda_eta0-5_seed1); "
                                   "default: every run")
-    a("--episodes", type=int, default=10, help="episodes per run (default 10)")
-    a("--seed", type=int, default=0, help="seed of the evaluation episodes (default 0)")
+    a("--episodes", type=flag_types.integer, default=10, help="episodes per run (default 10)")
+    a("--seed", type=flag_types.integer, default=0, help="seed of the evaluation episodes (default 0)")
     a("--step", default=None, metavar="K",
       help="env step of the checkpoint or policy export to load, or 'best' (the export with the best "
            "eval return); default: the newest")
@@ -175,10 +197,23 @@ def main(argv: Optional[List[str]] = None) -> int:
     args = parser().parse_args(sys.argv[1:] if argv is None else argv)
     try:
         return _main(args)
+    except failures.MachineError as e:
+        return _fail(e, e.exit_code)
     except (ConfigError, ValueError, FileNotFoundError, ImportError) as e:
-        lines = str(e).strip().splitlines()
-        print(f"error: {lines[0] if lines else type(e).__name__}", file=sys.stderr)
-        return EXIT_BAD_INPUT
+        machine = failures.classify(e, "evaluating")  # XLA's out of memory is a ValueError too
+        return _fail(machine, machine.exit_code) if machine else _fail(e, EXIT_BAD_INPUT)
+    except Exception as e:
+        machine = failures.classify(e, "evaluating")
+        if machine is None:
+            raise
+        return _fail(machine, machine.exit_code)
+
+
+def _fail(e: BaseException, code: int) -> int:
+    """Print ``error: <first line of e>`` on stderr; return ``code``."""
+    lines = str(e).strip().splitlines()
+    print(f"error: {lines[0] if lines else type(e).__name__}", file=sys.stderr)
+    return code
 
 
 def _main(args) -> int:

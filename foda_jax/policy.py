@@ -149,8 +149,16 @@ def load_policy(run_dir: str, run: names.RunChoice = None, step: Step = None,
     eval return). ``source``: "checkpoint", "export", or "auto" (the
     checkpoint at ``step`` if there is one, else the export). ``deterministic``: mean action tanh(mu);
     False: ``policy(obs, key)`` samples. Raises a ConfigError subclass (one
-    line) for a missing run directory, run, checkpoint or export.
+    line) for a missing run directory, run, checkpoint or export. With ``step``
+    None, a newest checkpoint or export that a training run deletes while it
+    is read (``--keep``, ``--keep-policies``) is retried at the new newest one
+    (:func:`newest_while_pruned`).
     """
+    return newest_while_pruned(run_dir, step, lambda: _load_policy(run_dir, run, step, deterministic, source))
+
+
+def _load_policy(run_dir: str, run, step: Step, deterministic: bool, source: str) -> Policy:
+    """:func:`load_policy`, one try."""
     if source not in SOURCES:
         raise ConfigError(f"source must be one of {', '.join(SOURCES)}, got {source!r}")
     _check_run_dir(run_dir)
@@ -180,6 +188,11 @@ def load_policy(run_dir: str, run: names.RunChoice = None, step: Step = None,
 def run_labels(run_dir: str, step: Step = None, source: str = "auto") -> List[dict]:
     """The labels of every run of ``run_dir``'s program, from the checkpoint or export
     :func:`load_policy` would read for ``step`` and ``source``."""
+    return newest_while_pruned(run_dir, step, lambda: _run_labels(run_dir, step, source))
+
+
+def _run_labels(run_dir: str, step: Step, source: str) -> List[dict]:
+    """:func:`run_labels`, one try."""
     if source not in SOURCES:
         raise ConfigError(f"source must be one of {', '.join(SOURCES)}, got {source!r}")
     _check_run_dir(run_dir)
@@ -200,15 +213,62 @@ def _auto_source(run_dir: str, step: Step) -> str:
     ``step`` "best" is always an export's; a step that neither has is
     refused by the checkpoint reader (which lists the steps it has).
     """
-    exports = policy_export.read_runs(run_dir) is not None
     if step == "best":
         return "export"
     if has_checkpoint(run_dir):
         d = checkpoint.checkpoint_dir(run_dir)
-        ok = step is None or os.path.exists(os.path.join(d, str(int(step)), "state"))
-        return "checkpoint" if ok or not exports else "export"
-    if exports:
+        if step is None or os.path.exists(os.path.join(d, str(int(step)), "state")):
+            return "checkpoint"  # policies/runs.json is not read: a damaged one blocks no checkpoint
+        return "export" if _has_exports(run_dir) else "checkpoint"
+    if policy_export.read_runs(run_dir) is not None:
         return "export"
     raise checkpoint.CheckpointError(f"{run_dir} is not a foda_jax run directory: it has neither a "
                                      f"checkpoint ({checkpoint.SUBDIR}/) nor a policy export "
                                      f"({policy_export.SUBDIR}/)")
+
+
+def _has_exports(run_dir: str) -> bool:
+    """Whether ``run_dir`` has readable policy exports (a damaged runs.json counts as none)."""
+    try:
+        return policy_export.read_runs(run_dir) is not None
+    except policy_export.PolicyError:
+        return False
+
+
+PRUNE_TRIES = 5
+
+
+def newest_while_pruned(run_dir: str, step: Step, read: Callable):
+    """``read()``, tried again (up to :data:`PRUNE_TRIES` times) while it fails because a writer
+    replaced the newest checkpoint or export it chose; ``step`` given: one try only.
+
+    A training run with ``--keep 1`` deletes its newest checkpoint as soon as
+    it has saved the next one, so a reader that chose it may find it gone.
+    A failure with the directory's listing unchanged is raised as it is; one
+    that keeps coming with the listing changing says a writer is pruning.
+    """
+    if step is not None:
+        return read()
+    for _ in range(PRUNE_TRIES):
+        before = _listing(run_dir)
+        try:
+            return read()
+        except (ConfigError, OSError) as e:
+            if _listing(run_dir) == before:
+                raise
+            last = e
+    raise ConfigError(f"{run_dir}: its newest checkpoint or policy export was deleted while it was read, "
+                      f"{PRUNE_TRIES} times: a training run is writing and pruning it (--keep, --keep-policies); "
+                      f"pass a step it keeps, or read it once the run ends ({str(last).splitlines()[0]})")
+
+
+def _listing(run_dir: str) -> tuple:
+    """The names in ``run_dir``'s checkpoints/ and in each run's policies/ folder: what a pruning
+    writer changes."""
+    out = []
+    for d in (checkpoint.checkpoint_dir(run_dir), policy_export.policies_dir(run_dir)):
+        for root, dirs, _ in os.walk(d):
+            out.append((root, tuple(sorted(dirs))))
+            if root != d:
+                dirs[:] = []  # one level below policies/: the runs' export steps
+    return tuple(out)

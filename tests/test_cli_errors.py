@@ -14,6 +14,7 @@ import sys
 import pytest
 
 from foda_jax import cli
+from foda_jax.config import ConfigError
 
 # The tiny configuration of tests/test_checkpoint.py (same program: compiled once).
 BASE = ["--env", "pendulum", "--method", "foda", "--num-seeds", "2", "--hidden", "16,16",
@@ -225,9 +226,11 @@ def test_resume_decides_concurrent_kernels_again(monkeypatch):
     assert cli.resumed_config(meta, saved, {}).concurrent_kernels is True
     assert cli.resumed_config(meta, saved, {"concurrent_kernels": False}).concurrent_kernels is False
     assert cli.resumed_config(meta, saved, {}).flat_adam is False  # the fields that change results: kept
-    assert saved.group_runs is True  # the CPU's; decided again on the GPU, or by the flag
-    assert cli.resumed_config(meta, saved, {}).group_runs is False
+    assert saved.group_runs is True  # the CPU's; kept on the GPU (another layout rounds otherwise)
+    assert cli.resumed_config(meta, saved, {}).group_runs is True
     assert cli.resumed_config(meta, saved, {"group_runs": True}).group_runs is True
+    with pytest.raises(ConfigError, match="cannot change the run grouping"):
+        cli.resumed_config(meta, saved, {"group_runs": False})
 
 
 def test_compile_cache_flag(tmp_path):

@@ -182,7 +182,7 @@ class Manager:
                 self._mgr.wait_until_finished()
         except Exception as e:
             failures.remove_unfinished_saves(self.dir)
-            machine = failures.classify(e, f"saving checkpoint {env_steps} in {self.dir}")
+            machine = failures.classify(e, f"saving checkpoint {env_steps} in {self.dir}", self.dir)
             if machine is None:
                 raise
             raise machine from None
@@ -272,6 +272,7 @@ def read_state(mgr: ocp.CheckpointManager, step: int, meta: dict, abstract):
     """The host (numpy) state of checkpoint ``step``, checked against ``meta``'s checksums."""
     where = f"checkpoint {step} in {mgr.directory}"
     target = leaves.storable(jax.tree_util.tree_map(lambda s: np.zeros(s.shape, s.dtype), abstract))  # lazily zeroed
+    failures.hide_closed_loop_callbacks()  # a failed read's late callbacks would print tracebacks
     try:
         with _quiet():
             host = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(target))).state
@@ -304,6 +305,7 @@ def read_actor(run_dir: str, step: Optional[int] = None):
     where = f"checkpoint {step} in {mgr.directory}"
     path = os.path.join(checkpoint_dir(run_dir), str(step), "state")
     ckptr = ocp.PyTreeCheckpointer()
+    failures.hide_closed_loop_callbacks()
     try:
         with _quiet():
             tree = ckptr.metadata(path).item_metadata.tree

@@ -65,11 +65,17 @@ def is_memory(e: BaseException) -> bool:
     return False
 
 
-def classify(e: BaseException, doing: str) -> Optional[MachineError]:
+def classify(e: BaseException, doing: str, checkpoint_dir: Optional[str] = None) -> Optional[MachineError]:
     """A one-line MachineError for a failed write or allocation while ``doing`` (e.g. 'saving
-    checkpoint 400 in runs/x'), or None if ``e`` is neither."""
+    checkpoint 400 in runs/x'), or None if ``e`` is neither. ``checkpoint_dir``: the run's
+    checkpoints folder; a write failure before its first checkpoint says so (a --resume then
+    starts the run again from env step 0) instead of promising earlier checkpoints."""
     code = write_errno(e)
     if code is not None:
+        if checkpoint_dir is not None and not has_finished_checkpoint(checkpoint_dir):
+            return MachineError(f"{doing}: {WRITE_ERRNOS[code]} (errno {code}); no checkpoint was saved yet: "
+                                f"free space or raise the limit, then --resume starts the run again from "
+                                f"env step 0", EXIT_WRITE)
         return MachineError(f"{doing}: {WRITE_ERRNOS[code]} (errno {code}); earlier checkpoints are intact: "
                             f"free space or raise the limit, then continue with --resume", EXIT_WRITE)
     if is_memory(e):
@@ -77,6 +83,32 @@ def classify(e: BaseException, doing: str) -> Optional[MachineError]:
         return MachineError(f"{doing}: out of memory ({first}); the memory check counts only the replay "
                             f"buffers: use fewer --num-seeds or a smaller --buffer-size", EXIT_MEMORY)
     return None
+
+
+def has_finished_checkpoint(checkpoint_dir: str) -> bool:
+    """Whether ``checkpoint_dir`` holds a finished checkpoint (a step's folder, not a save's temporary one)."""
+    try:
+        return any(n.isdigit() for n in os.listdir(checkpoint_dir))
+    except OSError:
+        return False
+
+
+def hide_closed_loop_callbacks() -> None:
+    """From now on, drop the "Event loop is closed" RuntimeErrors that sys.unraisablehook gets
+    (every other unraisable exception still reaches the hook there was). A failed orbax read
+    leaves tensorstore callbacks that fire on its closed asyncio loop, during the read and
+    after it, each printing a traceback around the one line that reports the failure; the
+    checkpoint readers call this before they read. Idempotent."""
+    before = sys.unraisablehook
+    if getattr(before, "hides_closed_loop", False):
+        return
+
+    def hook(unraisable):
+        e = unraisable.exc_value
+        if not (isinstance(e, RuntimeError) and str(e) == "Event loop is closed"):
+            before(unraisable)
+    hook.hides_closed_loop = True
+    sys.unraisablehook = hook
 
 
 @contextlib.contextmanager

@@ -107,3 +107,15 @@ def set_aside(run_dir: str) -> Optional[str]:
     for n in names:
         shutil.move(os.path.join(run_dir, n), os.path.join(dest, n))
     return rel
+
+
+def set_summary_aside(run_dir: str) -> Optional[str]:
+    """Move ``summary.json`` (the result of an end a resume trains past or redoes) to
+    ``discarded/<time>/summary.json``; returns that path relative to ``run_dir`` (None if none)."""
+    path = os.path.join(run_dir, SUMMARY)
+    if not os.path.exists(path):
+        return None
+    rel = os.path.join(DISCARDED, stamp(), SUMMARY)
+    os.makedirs(os.path.dirname(os.path.join(run_dir, rel)), exist_ok=True)
+    shutil.move(path, os.path.join(run_dir, rel))
+    return rel

@@ -83,7 +83,8 @@ class RunWriters:
             self.writers = None
             return
         root = os.path.join(run_dir, SUBDIR)
-        self.writers = [EventFile(os.path.join(root, n)) for n in self.names]
+        ckpts = os.path.join(run_dir, "checkpoints")  # a failed write names what a resume has
+        self.writers = [EventFile(os.path.join(root, n), ckpts) for n in self.names]
         for w, rec in zip(self.writers, records.run_records(config, labels)):
             for s in summary.hparams(hparams_of(rec), {tag("eval_return"): 0.0}):  # the HPARAMS tab
                 w.add(s, 0)
@@ -155,11 +156,11 @@ class EventFile:
     then broken: later calls write nothing and :meth:`close` does not raise.
     """
 
-    def __init__(self, logdir: str):
+    def __init__(self, logdir: str, checkpoint_dir: Optional[str] = None):
         from tensorboardX.proto import event_pb2
 
         self._event = event_pb2.Event
-        self.path = os.path.join(logdir, event_file_name())
+        self.path, self.checkpoint_dir = os.path.join(logdir, event_file_name()), checkpoint_dir
         self._pending, self._file, self.broken = [], None, False
         self._guarded(lambda: os.makedirs(logdir, exist_ok=True))
         self._file = self._guarded(lambda: open(self.path, "xb", buffering=0))
@@ -196,7 +197,7 @@ class EventFile:
             return write()
         except OSError as e:
             self.broken, self._pending = True, []
-            machine = failures.classify(e, f"writing TensorBoard events {self.path}")
+            machine = failures.classify(e, f"writing TensorBoard events {self.path}", self.checkpoint_dir)
             if machine is None:
                 raise
             raise machine from None
