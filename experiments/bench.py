@@ -190,8 +190,7 @@ LEARNER_VARIANTS = {"": {}, "flat-adam": {"flat_adam": True}, "bf16": {"matmul_d
                     "last": {"train_metrics": "last"},
                     "bf16 last": {"matmul_dtype": "bfloat16", "train_metrics": "last"},
                     "serial last": {"concurrent_kernels": False, "train_metrics": "last"},
-                    "apart last": {"critics_apart": True, "train_metrics": "last"},
-                    "fused last": {"fused_mlp": True, "train_metrics": "last"}}
+                    "apart last": {"critics_apart": True, "train_metrics": "last"}}
 SEED_VARIANTS = ("bf16", "bf16 flat-adam")  # the seeds section's variant rows, at its largest count
 
 
@@ -355,7 +354,7 @@ def bench_learner(section: str, method: str, hidden, sz: Sizes, repeats: int,
                     obs_act=f"{SYNTH_OBS}/{SYNTH_ACT} (synthetic, cheetah-run dims)",
                     updates_per_call=n, seeds=runs, vmapped=seeds is not None, flat_adam=cfg.flat_adam,
                     critics_apart=agent.cfg.critics_apart, matmul_dtype=cfg.matmul_dtype,
-                    concurrent_kernels=agent.cfg.concurrent_kernels, fused_mlp=cfg.fused_mlp)
+                    concurrent_kernels=agent.cfg.concurrent_kernels)
     row = rate_row(section, learner_name(method, hidden, seeds, variant), settings, n * runs, "updates/s", first, times, run)
     row["per_seed"] = row["value"] / runs
     if flops is not None and row.get("value"):
@@ -631,7 +630,7 @@ def bench_e2e(p: Dict[str, Any], sz: Sizes, repeats: int, specs: SpecCache) -> D
                     updates_per_iter=cfg.updates_per_iter, hidden=_dims(cfg.hidden), batch=cfg.batch_size,
                     buffer=cfg.buffer_size, warmup_steps=cfg.warmup_steps, iters_per_chunk=iters,
                     env_steps_per_chunk=steps, runs=1, run_vmap=bool(p.get("vmapped", False)),
-                    matmul_dtype=cfg.matmul_dtype, flat_adam=cfg.flat_adam, fused_mlp=cfg.fused_mlp,
+                    matmul_dtype=cfg.matmul_dtype, flat_adam=cfg.flat_adam,
                     critics_apart=agent.cfg.critics_apart, chunk_phase="learning" if p.get("steady") else "any")
     name = e2e_name(p)
     row = rate_row("e2e", name, settings, steps, "env-steps/s", first, times, chunk,

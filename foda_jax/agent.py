@@ -111,17 +111,16 @@ def build(cfg: Config, env_spec: Optional[EnvSpec] = None) -> Agent:
     spec = env_spec if env_spec is not None else envs.make(cfg.env, **env_kwargs(cfg))
     learners = cfg.active_learners
     dt = jnp.dtype(cfg.matmul_dtype)
-    fu = cfg.fused_mlp
-    actor = networks.Actor(cfg.hidden, spec.act_dim, dtype=dt, fused=fu)
-    critic = networks.Critic(cfg.hidden, dtype=dt, apart=cfg.critics_apart, fused=fu)
+    actor = networks.Actor(cfg.hidden, spec.act_dim, dtype=dt)
+    critic = networks.Critic(cfg.hidden, dtype=dt, apart=cfg.critics_apart)
     return Agent(
         cfg=cfg,
         spec=spec,
         actor=actor,
         critic=critic,
-        disc=networks.PairNet(cfg.hidden, dtype=dt, fused=fu) if "disc" in learners else None,
-        value=networks.StateNet(cfg.hidden, dtype=dt, fused=fu) if "value" in learners else None,
-        errnet=networks.PairNet(cfg.hidden, nonneg=True, dtype=dt, fused=fu) if "errnet" in learners else None,
+        disc=networks.PairNet(cfg.hidden, dtype=dt) if "disc" in learners else None,
+        value=networks.StateNet(cfg.hidden, dtype=dt) if "value" in learners else None,
+        errnet=networks.PairNet(cfg.hidden, nonneg=True, dtype=dt) if "errnet" in learners else None,
         actor_tx=adam(cfg.actor_lr, cfg.flat_adam),
         critic_tx=adam(cfg.critic_lr, cfg.flat_adam),
         losses=sac.make_losses(actor, critic, spec.act_dim),

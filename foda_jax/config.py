@@ -106,10 +106,6 @@ class Config:
     # (bf16 matmuls; parameters, optimiser states and losses stay float32).
     # Changes results at bf16 rounding, so a resume may not change it.
     matmul_dtype: str = "float32"
-    # the networks' forward passes as one Pallas kernel each
-    # (foda_jax.fused_mlp; a GPU kernel, interpret mode elsewhere): the same
-    # parameters and function to float rounding, other kernels.
-    fused_mlp: bool = False
     # the training metrics of an iteration of several updates: "mean" over
     # its updates, or those of its "last" update only (the others' metric
     # reductions are then dead code: fewer kernels per update, one more copy

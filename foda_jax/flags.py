@@ -149,9 +149,6 @@ def add_run_flags(p: argparse.ArgumentParser, method_default: str, steps_default
            "unset: on where JAX's backend is the CPU (docs/performance.md)")
     g["performance"].add_argument("--matmul-dtype", choices=list(MATMUL_DTYPES), default="float32",
       help="dtype of the networks' matmuls (bfloat16: bf16 matmuls, float32 parameters and losses)")
-    g["performance"].add_argument("--fused-mlp", action="store_true",
-      help="compute the networks' forward passes with one Pallas kernel each (GPU; the same function "
-           "to float rounding; docs/performance.md)")
     g["performance"].add_argument("--train-metrics", choices=list(TRAIN_METRICS), default="mean",
       help="training metrics of an iteration of several updates: the mean over its updates, or its last "
            "update's (fewer kernels; the training itself is the same)")
@@ -295,7 +292,7 @@ def config_from_args(args, env: str, methods: Sequence[str], default_steps: Opti
                  chunk_steps=chunk, eval_episodes=episodes, brax_backend=args.backend,
                  flat_adam=args.flat_adam, critics_apart=args.critics_apart,
                  concurrent_kernels=args.concurrent_kernels, group_runs=args.group_runs,
-                 matmul_dtype=args.matmul_dtype, fused_mlp=args.fused_mlp, train_metrics=args.train_metrics,
+                 matmul_dtype=args.matmul_dtype, train_metrics=args.train_metrics,
                  debug_nan_at_step=args.debug_nan_at_step, debug_nan_runs=tuple(args.debug_nan_runs), **preset)
     return check_limits(resolve_config(cfg, like))
 

@@ -17,44 +17,19 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from foda_jax import fused_mlp
-
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
 
-class DenseParams(nn.Module):
-    """The parameters of ``nn.Dense(features)`` (same names, shapes and init draws), unapplied."""
-
-    features: int
-
-    @nn.compact
-    def __call__(self, n_in: int):
-        return (self.param("kernel", nn.initializers.lecun_normal(), (n_in, self.features)),
-                self.param("bias", nn.initializers.zeros_init(), (self.features,)))
-
-
 class MLP(nn.Module):
-    """ReLU MLP: [..., in] -> [..., out] float32 (layers computed in ``dtype``).
-
-    ``fused``: compute it with :func:`foda_jax.fused_mlp.mlp` (one Pallas
-    kernel for the forward pass; interpret mode off a GPU) where its shapes
-    allow (two equal power-of-two hidden layers, float32, rows a multiple of
-    its tile), else as below. The same parameters and function either way.
-    """
+    """ReLU MLP: [..., in] -> [..., out] float32 (layers computed in ``dtype``)."""
 
     hidden: Sequence[int]
     out: int
     dtype: Any = jnp.float32
-    fused: bool = False
 
     @nn.compact
     def __call__(self, x):
         sizes = (*self.hidden, self.out)
-        if self.fused and fused_mlp.fits(self.hidden, self.dtype, x):
-            layers = [DenseParams(h, name=f"Dense_{i}")(n) for i, (n, h) in enumerate(zip((x.shape[-1], *self.hidden), sizes))]
-            rows = x.reshape(-1, x.shape[-1])
-            y = fused_mlp.mlp(layers, rows, interpret=jax.default_backend() != "gpu")
-            return y.reshape(*x.shape[:-1], self.out)
         for i, h in enumerate(sizes):
             x = nn.Dense(h, dtype=self.dtype)(x)  # named Dense_i
             if i < len(self.hidden):
@@ -68,11 +43,10 @@ class Actor(nn.Module):
     hidden: Sequence[int]
     act_dim: int
     dtype: Any = jnp.float32
-    fused: bool = False
 
     @nn.compact
     def __call__(self, obs) -> Tuple[jax.Array, jax.Array]:
-        out = MLP(self.hidden, 2 * self.act_dim, self.dtype, self.fused)(obs)
+        out = MLP(self.hidden, 2 * self.act_dim, self.dtype)(obs)
         mean, log_std = jnp.split(out, 2, axis=-1)
         return mean, jnp.clip(log_std, LOG_STD_MIN, LOG_STD_MAX)
 
@@ -82,11 +56,10 @@ class QNet(nn.Module):
 
     hidden: Sequence[int]
     dtype: Any = jnp.float32
-    fused: bool = False
 
     @nn.compact
     def __call__(self, obs, act):
-        return MLP(self.hidden, 1, self.dtype, self.fused)(jnp.concatenate([obs, act], -1))[..., 0]
+        return MLP(self.hidden, 1, self.dtype)(jnp.concatenate([obs, act], -1))[..., 0]
 
 
 class Critic(nn.Module):
@@ -103,17 +76,16 @@ class Critic(nn.Module):
     n: int = 2
     dtype: Any = jnp.float32
     apart: bool = False
-    fused: bool = False
 
     @nn.compact
     def __call__(self, obs, act):
         if self.apart:
-            return jnp.stack([QNet(self.hidden, self.dtype, self.fused)(obs, act) for _ in range(self.n)])
+            return jnp.stack([QNet(self.hidden, self.dtype)(obs, act) for _ in range(self.n)])
         ens = nn.vmap(
             QNet, variable_axes={"params": 0}, split_rngs={"params": True},
             in_axes=None, out_axes=0, axis_size=self.n,
         )
-        return ens(self.hidden, self.dtype, self.fused)(obs, act)
+        return ens(self.hidden, self.dtype)(obs, act)
 
 
 class StateNet(nn.Module):
@@ -121,11 +93,10 @@ class StateNet(nn.Module):
 
     hidden: Sequence[int]
     dtype: Any = jnp.float32
-    fused: bool = False
 
     @nn.compact
     def __call__(self, obs):
-        return MLP(self.hidden, 1, self.dtype, self.fused)(obs)[..., 0]
+        return MLP(self.hidden, 1, self.dtype)(obs)[..., 0]
 
 
 class PairNet(nn.Module):
@@ -134,11 +105,10 @@ class PairNet(nn.Module):
     hidden: Sequence[int]
     nonneg: bool = False
     dtype: Any = jnp.float32
-    fused: bool = False
 
     @nn.compact
     def __call__(self, obs, act):
-        y = MLP(self.hidden, 1, self.dtype, self.fused)(jnp.concatenate([obs, act], -1))[..., 0]
+        y = MLP(self.hidden, 1, self.dtype)(jnp.concatenate([obs, act], -1))[..., 0]
         return nn.softplus(y) if self.nonneg else y
 
 
