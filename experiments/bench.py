@@ -189,15 +189,14 @@ LEARNER_VARIANTS = {"": {}, "flat-adam": {"flat_adam": True}, "bf16": {"matmul_d
                     "bf16 flat-adam": {"matmul_dtype": "bfloat16", "flat_adam": True},
                     "last": {"train_metrics": "last"},
                     "bf16 last": {"matmul_dtype": "bfloat16", "train_metrics": "last"},
-                    "serial last": {"concurrent_kernels": False, "train_metrics": "last"},
-                    "apart last": {"critics_apart": True, "train_metrics": "last"}}
+                    "serial last": {"concurrent_kernels": False, "train_metrics": "last"}}
 SEED_VARIANTS = ("bf16", "bf16 flat-adam")  # the seeds section's variant rows, at its largest count
 
 
 def variant_fields(variant: str) -> Dict[str, Any]:
     """The Config fields of a :data:`LEARNER_VARIANTS` row: its overrides on top of the fields the
-    CLI leaves to the backend (critic layout, command-buffer mode)."""
-    return {"critics_apart": None, "concurrent_kernels": None, **LEARNER_VARIANTS[variant]}
+    CLI leaves to the backend (the command-buffer mode)."""
+    return {"concurrent_kernels": None, **LEARNER_VARIANTS[variant]}
 
 
 def learner_config(method: str, hidden, sz: Sizes, buffer: int, variant: str = "") -> Config:
@@ -306,7 +305,7 @@ def bench_groups(sz: Sizes, repeats: int, runs_per_method: int, grouped: bool) -
                                       for ls, ms in groups),
                     hidden=_dims(sz.hiddens[0]), batch=sz.batch, buffer=sz.seed_buffer,
                     updates_per_call=sz.seed_updates_per_call, seeds=runs,
-                    critics_apart=agents[0].cfg.critics_apart, concurrent_kernels=agents[0].cfg.concurrent_kernels)
+                    concurrent_kernels=agents[0].cfg.concurrent_kernels)
     row = rate_row("groups", groups_name(runs_per_method, grouped), settings, sz.seed_updates_per_call * runs,
                    "updates/s", first, times, run)
     row["per_seed"] = row["value"] / runs
@@ -353,7 +352,7 @@ def bench_learner(section: str, method: str, hidden, sz: Sizes, repeats: int,
     settings = dict(method=method, hidden=_dims(hidden), batch=sz.batch, buffer=buffer,
                     obs_act=f"{SYNTH_OBS}/{SYNTH_ACT} (synthetic, cheetah-run dims)",
                     updates_per_call=n, seeds=runs, vmapped=seeds is not None, flat_adam=cfg.flat_adam,
-                    critics_apart=agent.cfg.critics_apart, matmul_dtype=cfg.matmul_dtype,
+                    matmul_dtype=cfg.matmul_dtype,
                     concurrent_kernels=agent.cfg.concurrent_kernels)
     row = rate_row(section, learner_name(method, hidden, seeds, variant), settings, n * runs, "updates/s", first, times, run)
     row["per_seed"] = row["value"] / runs
@@ -631,7 +630,7 @@ def bench_e2e(p: Dict[str, Any], sz: Sizes, repeats: int, specs: SpecCache) -> D
                     buffer=cfg.buffer_size, warmup_steps=cfg.warmup_steps, iters_per_chunk=iters,
                     env_steps_per_chunk=steps, runs=1, run_vmap=bool(p.get("vmapped", False)),
                     matmul_dtype=cfg.matmul_dtype, flat_adam=cfg.flat_adam,
-                    critics_apart=agent.cfg.critics_apart, chunk_phase="learning" if p.get("steady") else "any")
+                    chunk_phase="learning" if p.get("steady") else "any")
     name = e2e_name(p)
     row = rate_row("e2e", name, settings, steps, "env-steps/s", first, times, chunk,
                    learning_in_timed_window=bool(learning), timed_from_env_step=timed_from, **extra)

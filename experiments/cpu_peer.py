@@ -1,6 +1,6 @@
 """Our SAC, our FoDA and Brax's SAC on Brax ``inverted_pendulum`` (MJX) in one process.
 
-``python -m experiments.cpu_peer [--rounds R] [--iters N] [--methods sac,foda] [--critics cli]
+``python -m experiments.cpu_peer [--rounds R] [--iters N] [--methods sac,foda]
 [--train-metrics mean] [--updates-per-step 1] [--xla-options none] [--paired] [--no-peer]``
 
 The settings of the CPU comparison in docs/performance.md: 16 envs, one
@@ -14,9 +14,7 @@ hits every method alike) and the median and the range of env-steps/s are
 printed. Brax: ``brax.training.agents.sac.train`` with the bench's
 single-device shim (``experiments.bench.bench_peer``), run between the first
 and second halves of our rounds; its per-epoch ``training/sps`` after the
-first (compiling) epoch. ``--critics apart,batched`` times each method's
-chunk with both critic layouts (``Config.critics_apart``) instead of the
-CLI's choice; ``--train-metrics mean,last`` times each with both
+first (compiling) epoch. ``--train-metrics mean,last`` times each method's chunk with both
 ``Config.train_metrics`` (the iteration's metrics averaged over its 16
 updates, or its last update's only); ``--updates-per-step 1,0`` times each
 with one gradient update per env step and with none (the env step, acting
@@ -48,8 +46,6 @@ from foda_jax.runner.spec import stack_hypers
 
 ENV, NUM_ENVS, BATCH, BUFFER, HIDDEN = "inverted_pendulum", 16, 256, 200_000, (256, 256)
 
-
-CRITICS = {"cli": None, "apart": True, "batched": False}  # --critics: Config.critics_apart
 
 
 class _CompiledWith(Programs):
@@ -95,16 +91,15 @@ def xla_variants(text: str) -> Dict[str, Optional[dict]]:
     return out
 
 
-def our_chunk(method: str, iters: int, spec=None, critics_apart=None, train_metrics: str = "mean",
+def our_chunk(method: str, iters: int, spec=None, train_metrics: str = "mean",
               compiler_options: Optional[dict] = None, updates_per_step: float = 1.0):
     """(learning chunk, state after the warm-up chunk, spec) for ``method`` at the comparison's settings;
-    ``critics_apart`` None decides the critic layout as the CLI does (by the backend);
     ``updates_per_step``: gradient updates per env step (0: none);
     ``compiler_options``: XLA options every program compiles with (None: the default compile)."""
     cfg = Config(env=ENV, method=method, num_envs=NUM_ENVS, updates_per_step=updates_per_step,
                  warmup_steps=NUM_ENVS * iters,
                  batch_size=BATCH, buffer_size=BUFFER, hidden=HIDDEN, chunk_steps=NUM_ENVS * iters,
-                 critics_apart=critics_apart, train_metrics=train_metrics)
+                 train_metrics=train_metrics)
     agent = build(cfg, spec)
     progs = Programs(agent, iters, eval_episodes=1) if compiler_options is None else \
         _CompiledWith(agent, iters, compiler_options)
@@ -173,9 +168,6 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--methods", default="sac,foda", help="our methods, comma separated")
     p.add_argument("--peer-epochs", type=int, default=4, help="Brax's timed epochs (one more compiles)")
     p.add_argument("--peer-steps", type=int, default=32, help="Brax training steps (16 env steps each) per epoch")
-    p.add_argument("--critics", default="cli",
-                   help="critic layouts of our chunks, comma separated: cli (as the CLI builds it), apart "
-                        "(two networks), batched (one member-axis ensemble)")
     p.add_argument("--train-metrics", default="mean",
                    help="Config.train_metrics of our chunks, comma separated: mean, last")
     p.add_argument("--updates-per-step", default="1",
@@ -192,16 +184,13 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _variants(p: argparse.ArgumentParser, args) -> List[dict]:
-    """The chunks to time, one dict per variant: method ``m``, critic layout ``c``, train metrics
+    """The chunks to time, one dict per variant: method ``m``, train metrics
     ``t``, updates per env step ``u``, XLA entry ``x`` (of ``options``) and its printed
     ``name``; a usage error (exit 2) for a bad list."""
     if args.rounds < 1 or args.iters < 1 or args.peer_epochs < 1 or args.peer_steps < 1:
         p.error("--rounds, --iters, --peer-epochs and --peer-steps must be >= 1")
     if args.paired and args.no_peer:
         p.error("--paired needs Brax: drop --no-peer")
-    layouts = [c for c in args.critics.split(",") if c]
-    if not layouts or any(c not in CRITICS for c in layouts):
-        p.error(f"--critics: a comma-separated list of {', '.join(CRITICS)}, got {args.critics!r}")
     metric_modes = [t for t in args.train_metrics.split(",") if t]
     if not metric_modes or any(t not in TRAIN_METRICS for t in metric_modes):
         p.error(f"--train-metrics: a comma-separated list of {', '.join(TRAIN_METRICS)}, got {args.train_metrics!r}")
@@ -215,12 +204,12 @@ def _variants(p: argparse.ArgumentParser, args) -> List[dict]:
         options = xla_variants(args.xla_options)
     except ValueError as e:
         p.error(str(e))
-    return [dict(m=m, c=c, t=t, u=u, x=x, options=options,
-                 name=" ".join([m] + ([c] if layouts != ["cli"] else []) + ([t] if metric_modes != ["mean"] else [])
+    return [dict(m=m, t=t, u=u, x=x, options=options,
+                 name=" ".join([m] + ([t] if metric_modes != ["mean"] else [])
                                + ([f"ups={u:g}"] if ratios != [1.0] else [])
                                + ([x] if list(options) != ["none"] else [])))
-            for m, c, t, u, x in itertools.product([m for m in args.methods.split(",") if m], layouts,
-                                                   metric_modes, ratios, options)]
+            for m, t, u, x in itertools.product([m for m in args.methods.split(",") if m],
+                                                metric_modes, ratios, options)]
 
 
 def main(argv=None) -> int:
@@ -229,8 +218,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     progs, spec = {}, None
     for v in _variants(p, args):
-        chunk, state, spec = our_chunk(v["m"], args.iters, spec, CRITICS[v["c"]], v["t"], v["options"][v["x"]],
-                                       v["u"])
+        chunk, state, spec = our_chunk(v["m"], args.iters, spec, v["t"], v["options"][v["x"]], v["u"])
         progs[v["name"]] = [chunk, state]
     methods = list(progs)
     rates = {m: [] for m in methods}

@@ -108,8 +108,7 @@ def brax_learner(iters: int):
 def our_learner(iters: int):
     """(jitted run(state) -> state, state): ``iters`` x ``train.learn_many`` on a filled buffer."""
     cfg = Config(env="synthetic", method="sac", hidden=cpu_peer.HIDDEN, batch_size=cpu_peer.BATCH,
-                 buffer_size=cpu_peer.BUFFER, num_envs=cpu_peer.NUM_ENVS, warmup_steps=0,
-                 critics_apart=None)  # as the CLI: decided by the backend
+                 buffer_size=cpu_peer.BUFFER, num_envs=cpu_peer.NUM_ENVS, warmup_steps=0)
     agent = build(cfg, bench.synthetic_spec(OBS, ACT, 1000))
     k1, k2 = jax.random.split(jax.random.PRNGKey(0))
     st = train.init_state(agent, k1, hyper_for("sac"))
@@ -190,7 +189,7 @@ def main(argv=None) -> int:
     chunk, cstate, spec = cpu_peer.our_chunk("sac", args.iters)
     vstate = jax.tree_util.tree_map(lambda x: x.copy(), cstate)
     cfg = Config(env=cpu_peer.ENV, method="sac", num_envs=cpu_peer.NUM_ENVS, warmup_steps=0,
-                 batch_size=cpu_peer.BATCH, buffer_size=cpu_peer.BUFFER, hidden=cpu_peer.HIDDEN, critics_apart=None)
+                 batch_size=cpu_peer.BATCH, buffer_size=cpu_peer.BUFFER, hidden=cpu_peer.HIDDEN)
     vchunk = bench.vmapped_chunk(build(cfg, spec), args.iters)
     first = lambda f: lambda s: f(s)[0]  # noqa: E731  (drop the metrics)
     pieces = {"brax learner": brax_learner(args.iters), "ours learner": our_learner(args.iters),

@@ -11,9 +11,7 @@ the instructions that become kernels or library calls: ``fusion``,
 * ``full``: the step as the trainer runs it (new state and metrics);
 * ``state``: the new state only (the metrics' reductions are dead code);
 * ``bare``: the new state without the ``nonfinite`` bits as well;
-* ``flat``: ``full`` with ``flat_adam`` (the CLI's GPU default);
-* ``apart``: ``full`` with the twin critics as two networks (``critics_apart``,
-  the CLI's CPU default; the other variants batch them as one ensemble).
+* ``flat``: ``full`` with ``flat_adam`` (the CLI's GPU default).
 
 ``--peer`` adds a row ``brax sac`` (variant ``peer``): one update of Brax's SAC
 (``experiments.cpu_pieces.brax_sac_step``: its alpha, critic and actor
@@ -51,7 +49,7 @@ from foda_jax.flags import HelpFormatter
 
 OPS = ("fusion", "custom-call", "dot", "reduce")
 FREE = ("parameter", "get-tuple-element", "tuple", "constant", "bitcast")  # no work when the program runs
-VARIANTS = ("full", "state", "bare", "flat", "apart")
+VARIANTS = ("full", "state", "bare", "flat")
 
 
 def count_ops(hlo_text: str) -> Dict[str, int]:
@@ -133,7 +131,7 @@ def learn_variant(agent, variant: str):
     """``state -> outputs`` of one learn step, for a :data:`VARIANTS` entry."""
     def f(st):
         new, metrics = train.learn(agent, st, jnp.zeros((agent.cfg.num_envs,), jnp.int32))
-        if variant in ("full", "flat", "apart"):
+        if variant in ("full", "flat"):
             return new, metrics
         if variant == "state":
             return new
@@ -146,8 +144,7 @@ def count_method(method: str, hidden: Sequence[int], batch: int = 256) -> Dict[s
     out = {}
     for v in VARIANTS:
         cfg = Config(method=method, env="pendulum", num_envs=1, warmup_steps=0, buffer_size=4 * batch,
-                     batch_size=batch, fast_size=batch, hidden=tuple(hidden), flat_adam=v == "flat",
-                     critics_apart=v == "apart")
+                     batch_size=batch, fast_size=batch, hidden=tuple(hidden), flat_adam=v == "flat")
         agent = build(cfg)
         st = train.init_state(agent, jax.random.PRNGKey(0), hyper_for(method))
         out[v] = count_ops(jax.jit(learn_variant(agent, v)).lower(st).compile().as_text())

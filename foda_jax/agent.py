@@ -58,13 +58,6 @@ def default_flat_adam() -> bool:
     return jax.default_backend() == "gpu"
 
 
-def default_critics_apart() -> bool:
-    """The twin critics' default layout (``Config.critics_apart``): two networks on a CPU
-    (their independent matmuls run on two cores at once), one member-axis ensemble
-    elsewhere (one batched matmul per layer: fewer kernels on a GPU)."""
-    return jax.default_backend() == "cpu"
-
-
 def default_concurrent_kernels() -> bool:
     """Concurrent command buffers' default (``Config.concurrent_kernels``): on where JAX's default
     backend is a GPU (an update's small independent kernels overlap: docs/performance.md), off
@@ -79,8 +72,7 @@ def default_group_runs() -> bool:
     return jax.default_backend() == "cpu"
 
 
-BACKEND_FIELDS = {"flat_adam": default_flat_adam, "critics_apart": default_critics_apart,
-                  "concurrent_kernels": default_concurrent_kernels, "group_runs": default_group_runs}
+BACKEND_FIELDS = {"flat_adam": default_flat_adam, "concurrent_kernels": default_concurrent_kernels, "group_runs": default_group_runs}
 
 # the XLA option Config.concurrent_kernels sets, and its value
 SCHEDULING_OPTION = ("xla_gpu_command_buffer_scheduling_mode", "CONCURRENT")
@@ -112,7 +104,7 @@ def build(cfg: Config, env_spec: Optional[EnvSpec] = None) -> Agent:
     learners = cfg.active_learners
     dt = jnp.dtype(cfg.matmul_dtype)
     actor = networks.Actor(cfg.hidden, spec.act_dim, dtype=dt)
-    critic = networks.Critic(cfg.hidden, dtype=dt, apart=cfg.critics_apart)
+    critic = networks.Critic(cfg.hidden, dtype=dt)
     return Agent(
         cfg=cfg,
         spec=spec,

@@ -80,13 +80,6 @@ class Config:
     # rounding), fewer kernels. None: decided by the backend when the agent
     # is built (foda_jax.agent.resolve_config: on on a GPU).
     flat_adam: bool | None = False
-    # The twin critics as two networks with their own parameters (their
-    # matmuls are independent, and XLA's CPU backend runs them on its cores at
-    # once), or as one ensemble with a leading member axis (one batched matmul
-    # per layer: fewer kernels). The parameter trees (and the init draws)
-    # differ, so a resume keeps the saved value. None: decided by the backend
-    # when the agent is built (foda_jax.agent.resolve_config: on on a CPU).
-    critics_apart: bool | None = False
     # Compile the programs with XLA's GPU command buffers in CONCURRENT mode
     # (xla_gpu_command_buffer_scheduling_mode): independent kernels of an
     # update run side by side inside its CUDA graph instead of one after

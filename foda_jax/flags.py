@@ -43,7 +43,7 @@ RESUME_OPTIONS = ("resume", "resume_step", "run_dir", "eval_every", "checkpoint_
                   "wandb_project", "wandb_entity", "save_on_stop_after", "stop_on_diverge")
 SAVE_ON_STOP_AFTER_S = 60.0  # default --save-on-stop-after
 # Flags this foda_jax no longer has (none takes a value): a saved command line parses without them.
-REMOVED_FLAGS = ("--merge-rows", "--no-merge-rows")
+REMOVED_FLAGS = ("--merge-rows", "--no-merge-rows", "--critics-apart", "--no-critics-apart")
 
 
 def without_removed_flags(argv: Sequence[str]) -> List[str]:
@@ -137,9 +137,6 @@ def add_run_flags(p: argparse.ArgumentParser, method_default: str, steps_default
     g["performance"].add_argument("--flat-adam", action=argparse.BooleanOptionalAction, default=None,
       help="Adam over raveled parameters (same maths, fewer kernels); unset: on where JAX's backend is "
            "a GPU, off on the CPU (docs/performance.md)")
-    g["performance"].add_argument("--critics-apart", action=argparse.BooleanOptionalAction, default=None,
-      help="the twin critics as two networks (faster on a CPU) rather than one member-axis ensemble "
-           "(fewer kernels); unset: on where JAX's backend is the CPU (docs/performance.md)")
     g["performance"].add_argument("--concurrent-kernels", action=argparse.BooleanOptionalAction, default=None,
       help="compile with XLA's concurrent GPU command buffers (an update's independent kernels overlap; "
            "the same maths); unset: on where JAX's backend is a GPU (docs/performance.md)")
@@ -261,7 +258,7 @@ def config_from_args(args, env: str, methods: Sequence[str], default_steps: Opti
     Sizes come from ``--preset`` (default: cpu on builtin tasks, paper
     otherwise) with the size flags on top. ``--steps`` defaults to
     ``default_steps``, else 20000 on builtin tasks and 1M otherwise.
-    Fields left to the backend (``--flat-adam``, ``--critics-apart``,
+    Fields left to the backend (``--flat-adam``,
     ``--concurrent-kernels``, ``--group-runs`` unset) take ``like``'s value where it holds one
     (a resumed run's), else the backend's
     (:func:`foda_jax.agent.resolve_config`).
@@ -290,7 +287,7 @@ def config_from_args(args, env: str, methods: Sequence[str], default_steps: Opti
                  lr_gap_steps=args.lr_gap_steps,
                  learners=frozenset().union(*(LEARNERS[m] for m in methods)),
                  chunk_steps=chunk, eval_episodes=episodes, brax_backend=args.backend,
-                 flat_adam=args.flat_adam, critics_apart=args.critics_apart,
+                 flat_adam=args.flat_adam,
                  concurrent_kernels=args.concurrent_kernels, group_runs=args.group_runs,
                  matmul_dtype=args.matmul_dtype, train_metrics=args.train_metrics,
                  debug_nan_at_step=args.debug_nan_at_step, debug_nan_runs=tuple(args.debug_nan_runs), **preset)

@@ -1,8 +1,8 @@
 """Flax modules: actor, critic ensemble, value net, discriminator, error net.
 
 All are MLPs over flat float32 inputs. The twin critics are one ``Critic``
-module: either one network whose parameters carry a leading member axis
-(``nn.vmap``, the GPU's layout) or two networks (``apart``, the CPU's).
+module: one network whose parameters carry a leading member axis
+(``nn.vmap``), the same on every backend.
 
 ``dtype`` (every module) is the dtype the dense layers compute in:
 float32 (the default), or bfloat16 for bf16 matmuls (``Config.matmul_dtype``).
@@ -65,22 +65,16 @@ class QNet(nn.Module):
 class Critic(nn.Module):
     """Ensemble of ``n`` critics: (obs, act) -> Q [n, ...].
 
-    ``apart`` False: one module whose parameters carry a leading member axis
-    (``VmapQNet_0``), so each layer is one batched matmul (fewer kernels,
-    what a GPU wants). True: ``n`` separate networks (``QNet_0``...), whose
-    independent matmuls and optimiser updates XLA's CPU backend runs on
-    separate cores at once. Same function, different parameter trees.
+    One module whose parameters carry a leading member axis
+    (``VmapQNet_0``), so each layer is one batched matmul.
     """
 
     hidden: Sequence[int]
     n: int = 2
     dtype: Any = jnp.float32
-    apart: bool = False
 
     @nn.compact
     def __call__(self, obs, act):
-        if self.apart:
-            return jnp.stack([QNet(self.hidden, self.dtype)(obs, act) for _ in range(self.n)])
         ens = nn.vmap(
             QNet, variable_axes={"params": 0}, split_rngs={"params": True},
             in_axes=None, out_axes=0, axis_size=self.n,

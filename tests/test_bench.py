@@ -372,7 +372,6 @@ def test_kernel_count_prices_the_bookkeeping(tmp_path):
     per = kernel_count.count_method("sac", (16, 16), batch=8)
     assert per["full"]["fusion"] > per["state"]["fusion"] >= per["bare"]["fusion"] > 0
     assert 0 < per["flat"]["fusion"] < per["full"]["fusion"]  # one Adam per network, not per leaf
-    assert per["apart"]["dot"] > per["full"]["dot"]  # two critic networks: each layer's matmul twice
     out = str(tmp_path / "k")
     assert kernel_count.main(["--methods", "sac", "--hidden", "8", "--peer", "--out", out]) == 0
     with open(os.path.join(out, "kernels.json")) as f:

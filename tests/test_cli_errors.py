@@ -175,13 +175,11 @@ def test_complete_run_resumes_to_nothing(run_dir, capsys):
 @pytest.mark.parametrize("backend, flags, field, value", [
     ("gpu", [], "flat_adam", True), ("gpu", ["--no-flat-adam"], "flat_adam", False),
     ("cpu", [], "flat_adam", False), ("cpu", ["--flat-adam"], "flat_adam", True),
-    ("cpu", [], "critics_apart", True), ("cpu", ["--no-critics-apart"], "critics_apart", False),
-    ("gpu", [], "critics_apart", False), ("gpu", ["--critics-apart"], "critics_apart", True),
     ("gpu", [], "concurrent_kernels", True), ("gpu", ["--no-concurrent-kernels"], "concurrent_kernels", False),
     ("cpu", [], "concurrent_kernels", False), ("cpu", ["--concurrent-kernels"], "concurrent_kernels", True),
     ("cpu", [], "group_runs", True), ("cpu", ["--no-group-runs"], "group_runs", False),
     ("gpu", [], "group_runs", False), ("gpu", ["--group-runs"], "group_runs", True)])
-def test_backend_defaults_flat_adam_on_a_gpu_critics_apart_on_the_cpu(monkeypatch, backend, flags, field, value):
+def test_backend_defaults_flat_adam_on_a_gpu_group_runs_on_the_cpu(monkeypatch, backend, flags, field, value):
     import jax
 
     monkeypatch.setattr(jax, "default_backend", lambda: backend)
@@ -189,11 +187,11 @@ def test_backend_defaults_flat_adam_on_a_gpu_critics_apart_on_the_cpu(monkeypatc
 
 
 def test_a_removed_flag_is_a_usage_error_and_a_saved_command_line_drops_it(capsys):
-    """--merge-rows is gone: given, argparse refuses it (exit 2); a saved command line that holds it
-    (an older run's, re-parsed by --resume) parses without it."""
+    """--merge-rows and --critics-apart are gone: given, argparse refuses them (exit 2); a saved
+    command line that holds one (an older run's, re-parsed by --resume) parses without it."""
     from foda_jax import flags
 
-    for gone in ("--merge-rows", "--no-merge-rows"):
+    for gone in ("--merge-rows", "--no-merge-rows", "--critics-apart", "--no-critics-apart"):
         with pytest.raises(SystemExit) as e:
             cli.parser().parse_args(BASE + [gone])
         assert e.value.code == 2 and f"unrecognized arguments: {gone}" in capsys.readouterr().err
@@ -247,15 +245,15 @@ def test_compile_cache_flag(tmp_path):
         jax.config.update("jax_compilation_cache_dir", before)
 
 
-def test_resume_on_a_gpu_keeps_the_saved_critic_layout(run_dir, capsys, monkeypatch):
-    """A run made on the CPU (two critic networks) resumes on a GPU with them, and refuses
-    --no-critics-apart (its parameter tree is the saved one)."""
-    before = snapshot(run_dir)
-    import jax
+def test_a_saved_config_with_two_critic_networks_is_refused_in_one_line():
+    """The twin critics have one layout (the member-axis ensemble): a saved config that held it
+    (critics_apart False) loads, one with two critic networks (another parameter tree) is refused."""
+    from foda_jax.runner import checkpoint
+    from foda_jax.runner.runinfo import config_dict
 
-    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
-    assert cli.main(["--resume", str(run_dir), "--no-progress"]) == 0
-    assert "nothing to do" in capsys.readouterr().out
-    check("apart-resume", cli.main(["--resume", str(run_dir), "--no-critics-apart", "--no-progress"]),
-          capsys.readouterr().err, "cannot change critics_apart (saved True, given False)")
-    assert snapshot(run_dir) == before
+    d = config_dict(cli.config_from_args(cli.parser().parse_args(BASE)))
+    assert checkpoint.config_from_dict({**d, "critics_apart": False}) == checkpoint.config_from_dict(d)
+    with pytest.raises(checkpoint.CheckpointError) as e:
+        checkpoint.config_from_dict({**d, "critics_apart": True})
+    assert str(e.value) == ("checkpoint config holds critics_apart=True, a setting this foda_jax no longer has "
+                            "(it runs as critics_apart=False); start a fresh run")

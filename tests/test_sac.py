@@ -163,24 +163,6 @@ def test_bf16_matmuls_keep_float32_state_and_track_float32():
         raise AssertionError("float16 accepted")
 
 
-def test_critics_apart_are_two_networks_computing_the_same_function():
-    # apart=True: two QNets with their own parameters; stacking them into the
-    # member axis gives the batched ensemble the same parameters, and the same Q
-    obs = jax.random.normal(jax.random.PRNGKey(1), (7, 3))
-    act = jax.random.uniform(jax.random.PRNGKey(2), (7, 2), minval=-1.0, maxval=1.0)
-    batched, apart = networks.Critic((8, 8)), networks.Critic((8, 8), apart=True)
-    pa = apart.init(jax.random.PRNGKey(0), obs, act)
-    assert sorted(pa["params"]) == ["QNet_0", "QNet_1"]
-    members = [pa["params"][f"QNet_{i}"] for i in range(2)]
-    assert not np.allclose(members[0]["MLP_0"]["Dense_0"]["kernel"], members[1]["MLP_0"]["Dense_0"]["kernel"])
-    stacked = {"params": {"VmapQNet_0": jax.tree_util.tree_map(lambda *x: jnp.stack(x), *members)}}
-    q = apart.apply(pa, obs, act)
-    assert q.shape == (2, 7)
-    np.testing.assert_allclose(np.asarray(q), _critic_np(stacked, np.asarray(obs), np.asarray(act)),
-                               rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose(np.asarray(q), np.asarray(batched.apply(stacked, obs, act)), rtol=1e-6, atol=1e-7)
-
-
 def test_the_actor_step_reads_the_critic_before_its_update():
     # _sac_step takes every gradient at the step's starting parameters: the actor's
     # new parameters are one Adam step on grad L_pi(actor, critic_before), not critic_after

@@ -62,8 +62,10 @@ DISCARDED = "discarded"  # where --resume-step moves the checkpoints after the c
 METRICS = "metrics.csv"
 # Config fields this foda_jax no longer has, with the values that ran as it does now: a checkpoint
 # that holds one of them loads; any other value is refused as an unknown field. merge_rows: either
-# (merged forwards computed the same gradients, to float rounding).
-REMOVED_FIELDS = {"update_unroll": (1,), "sample_ahead": (False,), "merge_rows": (None, False, True)}
+# (merged forwards computed the same gradients, to float rounding); critics_apart: False (the
+# member-axis ensemble, the one critic layout now; two networks have another parameter tree).
+REMOVED_FIELDS = {"update_unroll": (1,), "sample_ahead": (False,), "merge_rows": (None, False, True),
+                  "critics_apart": (None, False)}
 
 
 def removed_as_now(name: str, value) -> bool:
@@ -108,6 +110,11 @@ def config_from_dict(d: dict) -> Config:
     """Inverse of :func:`foda_jax.runinfo.config_dict`; unknown fields are refused."""
     known = {f.name for f in dataclasses.fields(Config)}
     extra = sorted(k for k in set(d) - known if not removed_as_now(k, d[k]))
+    gone = [k for k in extra if k in REMOVED_FIELDS]
+    if gone:
+        raise CheckpointError(f"checkpoint config holds {gone[0]}={d[gone[0]]!r}, a setting this foda_jax "
+                              f"no longer has (it runs as {gone[0]}={REMOVED_FIELDS[gone[0]][-1]!r}); "
+                              f"start a fresh run")
     if extra:
         raise CheckpointError(f"checkpoint config has fields this foda_jax does not know: {', '.join(extra)}")
     d = {k: v for k, v in d.items() if not removed_as_now(k, v)}

@@ -107,6 +107,4 @@ def saved_config(task_dir: str) -> Optional[Config]:
     if not os.path.exists(meta):
         return None
     saved = atomic.read_json(meta)["config"]
-    return Config(flat_adam=bool(saved.get("flat_adam", False)),
-                  critics_apart=bool(saved.get("critics_apart", False)), concurrent_kernels=None,
-                  group_runs=None)
+    return Config(flat_adam=bool(saved.get("flat_adam", False)), concurrent_kernels=None, group_runs=None)
