@@ -4,9 +4,11 @@
 [--step K] [--html out.html] [--video out.mp4]``
 
 Every run of the program is evaluated (one line each) unless ``--run``
-chooses one. Episodes are played by the mean action tanh(mu) (``--sample``:
-draws from the policy) on the run's own task, from ``--seed`` (independent
-of the training and evaluation keys of the run); each episode counts its
+chooses one. A multi-host run's directory (its ``hostI-of-H/`` folders)
+reads as one program: its runs are every host's, indexed and named as one
+process would have them. Episodes are played by the mean action tanh(mu)
+(``--sample``: draws from the policy) on the run's own task, from ``--seed``
+(independent of the training and evaluation keys of the run); each episode counts its
 rewards up to its termination or time limit. MetaWorld also reports the
 success rate. ``--html`` writes one episode of a Brax task as an interactive
 page; ``--video`` renders one with mujoco (docs/policies.md).
@@ -152,7 +154,8 @@ def parser() -> argparse.ArgumentParser:
     p = flag_types.OneLineParser(prog=flag_types.prog_name("python -m foda_jax.evaluate"), description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     a = p.add_argument
-    a("run_dir", metavar="RUN_DIR", help="a training run's output directory")
+    a("run_dir", metavar="RUN_DIR", help="a training run's output directory (a multi-host run's: the folder "
+                                         "holding its hostI-of-H/ folders)")
     a("--run", default=None, help="index or name of one run (e.g. 0, foda_seed1, foda_eta0-5_seed1); "
                                   "default: every run")
     a("--episodes", type=flag_types.integer, default=10, help="episodes per run (default 10)")

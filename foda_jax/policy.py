@@ -17,6 +17,8 @@ export (:mod:`foda_jax.runner.policy_export`). ``Policy.cfg`` is the run's own
 Config (its method and the learners that method uses, not the program's first
 method and union) and ``Policy.record`` its record
 (:func:`foda_jax.runner.records.run_record`: seed, the Hyper fields its method reads).
+A multi-host run's directory (its ``hostI-of-H/`` folders, :mod:`foda_jax.hostdirs`)
+reads as one program: runs are chosen, indexed and named among every host's runs.
 """
 from __future__ import annotations
 
@@ -28,7 +30,7 @@ from typing import Callable, List, Optional, Union
 import jax
 import jax.numpy as jnp
 
-from foda_jax import networks
+from foda_jax import hostdirs, networks
 from foda_jax.runner import checkpoint, names, policy_export, records
 from foda_jax.config import Config, ConfigError
 
@@ -48,7 +50,7 @@ class Policy:
     cfg: Config  # the run's own: its method and learners
     label: dict
     name: str
-    run: int  # index of the run in its program
+    run: int  # index of the run in its program (a multi-host run's: among every host's runs)
     env_step: int  # env steps of training behind these parameters
     source: str  # "checkpoint" or "export"
     params: dict  # the actor's parameters of this run (unstacked)
@@ -152,9 +154,33 @@ def load_policy(run_dir: str, run: names.RunChoice = None, step: Step = None,
     line) for a missing run directory, run, checkpoint or export. With ``step``
     None, a newest checkpoint or export that a training run deletes while it
     is read (``--keep``, ``--keep-policies``) is retried at the new newest one
-    (:func:`newest_while_pruned`).
+    (:func:`newest_while_pruned`). A multi-host run's directory reads as one
+    program (:func:`host_folders`).
     """
+    hosts = host_folders(run_dir)
+    if hosts:
+        return _load_from_hosts(hosts, run, step, deterministic, source)
     return newest_while_pruned(run_dir, step, lambda: _load_policy(run_dir, run, step, deterministic, source))
+
+
+def host_folders(run_dir: str) -> List[str]:
+    """The ``hostI-of-H/`` folders of a multi-host run's directory (:func:`foda_jax.hostdirs.host_dirs`),
+    host 0 first; [] for any other directory, or one with a checkpoint or export of its own."""
+    if not os.path.isdir(run_dir) or has_checkpoint(run_dir) or os.path.isdir(policy_export.policies_dir(run_dir)):
+        return []
+    return hostdirs.host_dirs(run_dir)
+
+
+def _load_from_hosts(hosts: List[str], run, step: Step, deterministic: bool, source: str) -> Policy:
+    """:func:`load_policy` of a multi-host run: ``run`` chosen among every host's runs, its actor
+    read from its host's folder; the Policy's index, name and record are the whole program's."""
+    per_host = [run_labels(h, step, source) for h in hosts]
+    labels = [lab for host in per_host for lab in host]
+    g = names.select_run(labels, run)
+    host, r = hostdirs.locate([len(x) for x in per_host], g)
+    pi = load_policy(hosts[host], run=r, step=step, deterministic=deterministic, source=source)
+    return dataclasses.replace(pi, name=names.run_names(labels)[g], run=g,
+                               record=records.run_record(pi.cfg, labels, g))
 
 
 def _load_policy(run_dir: str, run, step: Step, deterministic: bool, source: str) -> Policy:
@@ -187,7 +213,11 @@ def _load_policy(run_dir: str, run, step: Step, deterministic: bool, source: str
 
 def run_labels(run_dir: str, step: Step = None, source: str = "auto") -> List[dict]:
     """The labels of every run of ``run_dir``'s program, from the checkpoint or export
-    :func:`load_policy` would read for ``step`` and ``source``."""
+    :func:`load_policy` would read for ``step`` and ``source`` (a multi-host run: every host's, in
+    host order)."""
+    hosts = host_folders(run_dir)
+    if hosts:
+        return [lab for h in hosts for lab in run_labels(h, step, source)]
     return newest_while_pruned(run_dir, step, lambda: _run_labels(run_dir, step, source))
 
 
@@ -224,7 +254,7 @@ def _auto_source(run_dir: str, step: Step) -> str:
         return "export"
     raise checkpoint.CheckpointError(f"{run_dir} is not a foda_jax run directory: it has neither a "
                                      f"checkpoint ({checkpoint.SUBDIR}/) nor a policy export "
-                                     f"({policy_export.SUBDIR}/)")
+                                     f"({policy_export.SUBDIR}/) nor a multi-host run's hostI-of-H/ folders")
 
 
 def _has_exports(run_dir: str) -> bool:

@@ -3,7 +3,10 @@
 ``python -m experiments.plot RESULTS_DIR [MORE_DIRS ...] [--metric eval_return] [--refs FILE] [--band std|ci]``
 
 Reads the per-run CSVs ``RESULTS_DIR/<task>/<variant>_seed<k>.csv`` written
-by ``experiments.compare`` / ``experiments.sensitivity`` and writes:
+by ``experiments.compare`` / ``experiments.sensitivity``, or the runs of a
+``foda-train`` run directory (its ``metrics.csv``) or of a multi-host run's
+directory (its ``hostI-of-H/`` folders, read as one run;
+:mod:`foda_jax.analysis.rundirs`), and writes into ``RESULTS_DIR``:
 
 * ``all_runs.csv``: every row of every run (long format, ``task`` column);
 * ``learning_curves.png``: one panel per task, the mean over seeds of the
@@ -39,7 +42,6 @@ population ones (numpy's default, ddof = 0).
 from __future__ import annotations
 
 import argparse
-import glob
 import json
 import os
 import sys
@@ -48,7 +50,7 @@ from typing import Dict, List, Optional, Sequence
 import numpy as np
 
 from foda_jax import flag_types
-from foda_jax.analysis import aggregate, figures, stability, tables, weights
+from foda_jax.analysis import aggregate, figures, rundirs, stability, tables, weights
 from foda_jax.analysis.references import load_refs
 from foda_jax.analysis.stats import seed_mean_band
 
@@ -56,17 +58,16 @@ BANDS = {"std": "mean ± 1 std over seeds", "ci": "mean, 95% bootstrap CI over s
 
 
 def load_runs(results_dir: str, more_dirs: Sequence[str] = ()):
-    """All per-run CSVs under ``results_dir`` (and ``more_dirs``) as one DataFrame (task column included).
+    """Every run of ``results_dir`` (and ``more_dirs``) as one DataFrame (task column included).
 
+    Each directory is a suite's results folder or task folder, a train run
+    directory or a multi-host run's (:func:`foda_jax.analysis.rundirs.dir_rows`).
     A variant whose runs carry several eta0 (or lfiw_temp) values, e.g. after
     merging results dirs, is split into one variant per value.
     """
     import pandas as pd
 
-    files = [f for d in (results_dir, *more_dirs) for f in sorted(glob.glob(os.path.join(d, "*", "*_seed*.csv")))]
-    if not files:
-        raise FileNotFoundError(f"no per-run CSVs (<task>/<method>_seed<k>.csv) under {results_dir}")
-    df = pd.concat([pd.read_csv(f) for f in files], ignore_index=True)
+    df = pd.concat([rundirs.dir_rows(d) for d in (results_dir, *more_dirs)], ignore_index=True)
     df = split_grid_points(df)
     return df.drop_duplicates(subset=["task", "variant", "seed", "env_steps"], keep="first")
 
@@ -266,7 +267,8 @@ def main(argv=None) -> int:
     """``python -m experiments.plot RESULTS_DIR``: re-draw everything from the saved CSVs."""
     p = argparse.ArgumentParser(prog=flag_types.prog_name("python -m experiments.plot"), description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("results_dir", help="read its <task>/*_seed*.csv and write the figures here")
+    p.add_argument("results_dir", help="a results folder (its <task>/*_seed*.csv), a train run directory or a "
+                                       "multi-host run's; the figures are written here")
     p.add_argument("more_dirs", nargs="*", help="further results dirs whose runs are drawn too")
     p.add_argument("--metric", default=None, choices=("eval_return", "eval_success"),
                    help="the evaluation metric to aggregate (default: eval_success where logged)")
