@@ -1,5 +1,7 @@
 """Statistics and figures of a results directory, read from its per-run CSVs.
 
+* :mod:`foda_jax.analysis.rundirs`: the runs of any directory as rows (a
+  suite's results or task folder, a train run directory, a multi-host run's).
 * :mod:`foda_jax.analysis.stats`: IQM, mean, performance profiles, probability
   of improvement, stratified bootstrap.
 * :mod:`foda_jax.analysis.references`: fixed per-task (random, reference)
