@@ -14,7 +14,7 @@ def main(argv=None) -> int:
     """CLI: print the stability table of a results folder, over a window of env steps if given."""
     ap = argparse.ArgumentParser(prog="python -m experiments.stability",
                                  description="the stability.md table of a results folder")
-    ap.add_argument("results_dir")
+    ap.add_argument("results_dir", metavar="RUN_DIR", help="a results folder or run directory")
     ap.add_argument("--from", dest="lo", type=float, default=None, help="window start, env steps (exclusive)")
     ap.add_argument("--to", dest="hi", type=float, default=None, help="window end, env steps (inclusive)")
     ap.add_argument("--metric", default="eval_return")

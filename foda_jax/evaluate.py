@@ -1,6 +1,6 @@
 """Evaluate a trained run: mean and std of the return over fresh episodes.
 
-``python -m foda_jax.evaluate RUN_DIR [--run NAME] [--episodes N] [--seed S]
+``python -m foda_jax.evaluate RUN_DIR [--run NAME] [--eval-episodes N] [--seed S]
 [--step K] [--html out.html] [--video out.mp4]``
 
 Every run of the program is evaluated (one line each) unless ``--run``
@@ -14,7 +14,7 @@ success rate. ``--html`` writes one episode of a Brax task as an interactive
 page; ``--video`` renders one with mujoco (docs/policies.md).
 Exit codes: 0 done, 2 bad input (run directory, run, checkpoint, task, flags; a checkpoint that
 is not the run's own, e.g. another run's copied into ``checkpoints/``, is refused), 5 out of
-memory (``--episodes`` whose envs cannot fit, refused before they are allocated, or an
+memory (``--eval-episodes`` whose envs cannot fit, refused before they are allocated, or an
 allocation that fails while they play).
 """
 from __future__ import annotations
@@ -119,9 +119,9 @@ def check_episode_memory(spec, episodes: int, act_dim: int) -> int:
     have, where = memory.available(jax.default_backend() == "cpu")
     if have is not None and need > have:
         hb = runinfo.human_bytes
-        raise failures.MachineError(f"--episodes {episodes}: the episodes' envs need about {hb(need)} "
+        raise failures.MachineError(f"--eval-episodes {episodes}: the episodes' envs need about {hb(need)} "
                                     f"({episodes} x {per_env} B x {EPISODE_COPIES}) but {where} has {hb(have)}; "
-                                    f"use fewer --episodes", EXIT_MEMORY)
+                                    f"use fewer --eval-episodes", EXIT_MEMORY)
     return need
 
 
@@ -134,7 +134,7 @@ def evaluate(policy, episodes: int = 10, seed: int = 0, spec=None) -> Dict[str, 
     [episodes], ``mean``, ``std`` (and ``success_rate``).
     """
     if episodes <= 0:
-        raise ConfigError(f"--episodes must be positive, got {episodes}")
+        raise ConfigError(f"--eval-episodes must be positive, got {episodes}")
     spec = spec if spec is not None else task_spec(policy.cfg)
     if spec.family != "host":
         check_episode_memory(spec, episodes, policy.act_dim)
@@ -158,7 +158,9 @@ def parser() -> argparse.ArgumentParser:
                                          "holding its hostI-of-H/ folders)")
     a("--run", default=None, help="index or name of one run (e.g. 0, foda_seed1, foda_eta0-5_seed1); "
                                   "default: every run")
-    a("--episodes", type=flag_types.integer, default=10, help="episodes per run (default 10)")
+    a("--eval-episodes", dest="episodes", metavar="N", type=flag_types.integer, default=10,
+      help="evaluation episodes per run (default 10)")
+    flag_types.add_alias(p, "--episodes", "episodes", flag_types.integer)
     a("--seed", type=flag_types.integer, default=0, help="seed of the evaluation episodes (default 0)")
     a("--step", default=None, metavar="K",
       help="env step of the checkpoint or policy export to load, or 'best' (the export with the best "
@@ -224,7 +226,7 @@ def _main(args) -> int:
     step = _step(args.step)
     args.step = step
     if args.episodes <= 0:
-        raise ConfigError(f"--episodes must be positive, got {args.episodes}")
+        raise ConfigError(f"--eval-episodes must be positive, got {args.episodes}")
     results = []
     for run in _runs(args):
         pi = policy_lib.load_policy(args.run_dir, run=run, step=step, deterministic=not args.sample,

@@ -95,3 +95,12 @@ def prog_name(module_form: str) -> str:
 
     script = os.path.basename(sys.argv[0]) if sys.argv and sys.argv[0] else ""
     return script if script.startswith("foda-") else module_form
+
+
+def add_alias(parser: argparse.ArgumentParser, old: str, dest: str, type=None) -> None:
+    """Accept ``old`` as a hidden second spelling of the option stored in ``dest``.
+
+    Add it after the option itself: that one's default stands, ``--help``
+    shows one name per idea, and a command written with ``old`` still runs.
+    """
+    parser.add_argument(old, dest=dest, type=type, default=argparse.SUPPRESS, help=argparse.SUPPRESS)

@@ -73,3 +73,33 @@ def test_help_in_sections_and_usage_names_the_script(monkeypatch):
     assert text.startswith("usage: python -m foda_jax.train ")
     monkeypatch.setattr(sys, "argv", ["/venv/bin/foda-train", "--help"])
     assert cli.parser().format_usage().startswith("usage: foda-train ")
+
+
+def test_one_flag_name_per_idea_across_the_tools():
+    # the tools spell an idea as foda-train and foda-compare do; an older
+    # spelling still parses to the same value but is not in --help
+    import contextlib
+    import io
+
+    from experiments.campaign import __main__ as campaign
+    from foda_jax import cli, compare, evaluate
+    from foda_jax.analysis import agreement, plot
+
+    def help_of(main, *argv):
+        out = io.StringIO()
+        with contextlib.redirect_stdout(out), contextlib.suppress(SystemExit):
+            main([*argv, "--help"])
+        return out.getvalue()
+
+    assert "--eval-episodes" in cli.parser().format_help()
+    ev = help_of(evaluate.main, "RUN")
+    assert "--eval-episodes" in ev and "--episodes" not in ev.replace("--eval-episodes", "") and "RUN_DIR" in ev
+    assert "--bootstrap-reps" in help_of(compare.main)
+    for text in (help_of(plot.main), help_of(agreement.main), help_of(campaign.main, "page")):
+        assert "--bootstrap-reps" in text and "--reps" not in text.replace("--bootstrap-reps", ""), text
+    assert "RUN_DIR" in help_of(plot.main) and "RUN_DIR_A" in help_of(agreement.main)
+    assert "results_dir" not in help_of(plot.main)
+    # the older spellings: the same values
+    p = evaluate.parser()
+    assert p.parse_args(["D", "--episodes", "7"]).episodes == p.parse_args(["D", "--eval-episodes", "7"]).episodes == 7
+    assert p.parse_args(["D"]).episodes == 10

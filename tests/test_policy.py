@@ -288,7 +288,7 @@ def test_evaluate_cli(run_dir, tmp_path, capsys):
     (["{run}", "--run", "foda_seed7"], "no run matches 'foda_seed7'"),
     (["{run}", "--run", "0", "--step", "300"], "no checkpoint at env step 300"),
     (["{run}", "--step", "soon"], "--step must be an env step or 'best'"),
-    (["{run}", "--episodes", "0"], "--episodes must be positive"),
+    (["{run}", "--episodes", "0"], "--eval-episodes must be positive"),
     (["{run}", "--run", "0", "--html", "x.html"], "--html draws Brax tasks"),
     (["{run}", "--html", "x.html"], "--html / --video draw one run"),
 ])

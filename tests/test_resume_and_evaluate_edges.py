@@ -110,7 +110,7 @@ def test_evaluate_refuses_episodes_that_cannot_fit(finished):
     limit = 8 << 30  # an address-space limit: the check refuses before anything is allocated
     rc, _, err = evaluate(finished, "--episodes", 100_000_000,
                           preexec=lambda: resource.setrlimit(resource.RLIMIT_AS, (limit, limit)))
-    one_line(err, rc, 5, "--episodes 100000000", "use fewer --episodes")
+    one_line(err, rc, 5, "--eval-episodes 100000000", "use fewer --eval-episodes")
 
 
 @pytest.mark.parametrize("value", ["abc", "1.5"])

@@ -8,6 +8,7 @@ from typing import List, Optional
 import os
 
 from experiments.campaign import manifest, store
+from foda_jax import flag_types
 
 
 def parser() -> argparse.ArgumentParser:
@@ -41,7 +42,8 @@ def parser() -> argparse.ArgumentParser:
     g.add_argument("--results", default=store.RESULTS)
     g.add_argument("--doc", default=os.path.join("docs", "results.md"))
     g.add_argument("--readme", default="README.md", help="the README, whose results table is redrawn too")
-    g.add_argument("--reps", type=int, default=2000, help="bootstrap replicates")
+    g.add_argument("--bootstrap-reps", dest="reps", type=int, default=2000, help="bootstrap replicates")
+    flag_types.add_alias(g, "--reps", "reps", int)
     return p
 
 

@@ -93,11 +93,12 @@ def table(rows: List[dict], name_a: str, name_b: str) -> str:
 def main(argv=None) -> int:
     """CLI: print the agreement table of two results folders; exit 2 on bad input."""
     ap = argparse.ArgumentParser(prog=flag_types.prog_name("python -m experiments.agreement"), description=__doc__.split("\n")[0])
-    ap.add_argument("dir_a", help="the reference results folder (A)")
-    ap.add_argument("dir_b", help="the results folder compared with it (B)")
+    ap.add_argument("dir_a", metavar="RUN_DIR_A", help="the reference results folder or run directory (A)")
+    ap.add_argument("dir_b", metavar="RUN_DIR_B", help="the results folder or run directory compared with it (B)")
     ap.add_argument("--at", type=int, default=None, help="env step (default: the latest every run reached)")
     ap.add_argument("--metric", default="eval_return")
-    ap.add_argument("--reps", type=int, default=2000, help="bootstrap resamples")
+    ap.add_argument("--bootstrap-reps", dest="reps", type=int, default=2000, help="bootstrap resamples")
+    flag_types.add_alias(ap, "--reps", "reps", int)
     args = ap.parse_args(argv)
     try:
         df_a, df_b = load_runs(args.dir_a), load_runs(args.dir_b)

@@ -267,12 +267,13 @@ def main(argv=None) -> int:
     """``python -m experiments.plot RESULTS_DIR``: re-draw everything from the saved CSVs."""
     p = argparse.ArgumentParser(prog=flag_types.prog_name("python -m experiments.plot"), description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("results_dir", help="a results folder (its <task>/*_seed*.csv), a train run directory or a "
+    p.add_argument("results_dir", metavar="RUN_DIR", help="a results folder (its <task>/*_seed*.csv), a train run directory or a "
                                        "multi-host run's; the figures are written here")
-    p.add_argument("more_dirs", nargs="*", help="further results dirs whose runs are drawn too")
+    p.add_argument("more_dirs", metavar="MORE_DIR", nargs="*", help="further results dirs whose runs are drawn too")
     p.add_argument("--metric", default=None, choices=("eval_return", "eval_success"),
                    help="the evaluation metric to aggregate (default: eval_success where logged)")
-    p.add_argument("--reps", type=int, default=2000, help="bootstrap replicates")
+    p.add_argument("--bootstrap-reps", dest="reps", type=int, default=2000, help="bootstrap replicates")
+    flag_types.add_alias(p, "--reps", "reps", int)
     p.add_argument("--refs", default=None, metavar="FILE",
                    help="JSON {task: [random, reference]} or CSV task,random,reference: normalisation "
                         "pairs that add to or replace the built-in table")
@@ -280,7 +281,7 @@ def main(argv=None) -> int:
                    help="learning-curve band: std over seeds (default) or 95%% bootstrap CI of the mean")
     args = p.parse_args(argv)
     if args.reps < 1:
-        print(f"error: --reps must be at least 1, got {args.reps}", file=sys.stderr)
+        print(f"error: --bootstrap-reps must be at least 1, got {args.reps}", file=sys.stderr)
         return 2
     try:
         for path in redraw(args.results_dir, args.metric, args.reps, more_dirs=args.more_dirs,
