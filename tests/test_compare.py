@@ -175,6 +175,11 @@ def test_finished_task_is_skipped(shared, capsys):
     """A finished task is not rerun by --resume (the plots are redrawn)."""
     assert compare.main(TINY + ["--method=sac,foda", f"--run-dir={shared['out']}", "--resume"]) == 0
     assert "finished earlier; skipped" in capsys.readouterr().out
+    # --resume RUN_DIR, as foda-train spells it, is the same call
+    assert compare.main(TINY + ["--method=sac,foda", "--resume", shared["out"]]) == 0
+    assert "finished earlier; skipped" in capsys.readouterr().out
+    assert compare.main(TINY + ["--method=sac,foda", "--resume", shared["out"], "--run-dir=elsewhere"]) == 2
+    assert "name two folders" in capsys.readouterr().err
 
 
 def test_sensitivity_grid():
