@@ -43,12 +43,14 @@ from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 import jax
 import jax.numpy as jnp
 
+from foda_jax import layout as layouts
 from foda_jax import replay, train
 from foda_jax.agent import Agent, build, compiler_options
 from foda_jax.config import LEARNERS, METHODS, Config, hyper_for
 from foda_jax.envs import wrapper
 from foda_jax.envs.base import EnvSpec
 from foda_jax.flags import HelpFormatter, task_name
+from foda_jax.layout import Layout
 from foda_jax.runner import compile_cache
 from foda_jax.runner.groups import run_groups
 from foda_jax.runner.programs import Programs
@@ -184,7 +186,7 @@ def fill_replay(rs: replay.ReplayState, key: jax.Array, episode_length: int) -> 
                       pos=jnp.zeros((), jnp.int32), count=jnp.asarray(cap, jnp.int32))
 
 
-# learner-row variants: row-name suffix -> Config overrides (the same maths, other kernels)
+# learner-row variants: row-name suffix -> Config and Layout overrides (the same maths, other kernels)
 LEARNER_VARIANTS = {"": {}, "flat-adam": {"flat_adam": True}, "bf16": {"matmul_dtype": "bfloat16"},
                     "bf16 flat-adam": {"matmul_dtype": "bfloat16", "flat_adam": True},
                     "last": {"train_metrics": "last"},
@@ -194,9 +196,15 @@ SEED_VARIANTS = ("bf16", "bf16 flat-adam")  # the seeds section's variant rows, 
 
 
 def variant_fields(variant: str) -> Dict[str, Any]:
-    """The Config fields of a :data:`LEARNER_VARIANTS` row: its overrides on top of the fields the
-    CLI leaves to the backend (the command-buffer mode)."""
-    return {"concurrent_kernels": None, **LEARNER_VARIANTS[variant]}
+    """The Config fields of a :data:`LEARNER_VARIANTS` row (its Layout's: :func:`variant_layout`)."""
+    return {k: v for k, v in LEARNER_VARIANTS[variant].items() if k not in layouts.FIELDS}
+
+
+def variant_layout(variant: str) -> Layout:
+    """The resolved Layout of a :data:`LEARNER_VARIANTS` row: its overrides on top of the fields
+    the CLI leaves to the backend (the command-buffer mode)."""
+    over = {k: v for k, v in LEARNER_VARIANTS[variant].items() if k in layouts.FIELDS}
+    return layouts.resolve(Layout(**{"concurrent_kernels": None, **over}))
 
 
 def learner_config(method: str, hidden, sz: Sizes, buffer: int, variant: str = "") -> Config:
@@ -211,19 +219,19 @@ def learner_programs(agent: Agent, n_updates: int, seeds: Optional[int], jit_ini
 
     ``seeds=None``: one unbatched run; else both are vmapped over ``seeds`` runs.
     ``run(state) -> (state, metrics)`` runs ``n_updates`` steps and donates its input;
-    its metrics are their mean, or the last step's where ``cfg.train_metrics`` is
+    its metrics are their mean, or the last step's where ``agent.layout.train_metrics`` is
     "last" (the steps before it then compute none, as in ``train.learn_many``).
     """
     def init(key):
         return prefilled_state(agent, key, hyper_for(agent.cfg.method))
 
     def run(st):
-        if agent.cfg.train_metrics == "last":
+        if agent.layout.train_metrics == "last":
             return train.learn(agent, train.learn_quietly(agent, st, st.env.t, n_updates - 1), st.env.t)
         st, ms = train.learn_steps(agent, st, st.env.t, n_updates)
         return st, jax.tree_util.tree_map(lambda x: jnp.mean(x, 0), ms)
 
-    options = compiler_options(agent.cfg)
+    options = compiler_options(agent.layout)
     if seeds is None:
         return (jax.jit(init) if jit_init else eager(init)), jax.jit(run, donate_argnums=0, compiler_options=options)
     run = jax.jit(jax.vmap(run), donate_argnums=0, compiler_options=options)
@@ -279,7 +287,7 @@ def group_programs(agents: Sequence[Agent], n_updates: int):
                               states, None, length=n_updates - 1)[0]
         out = step(states, True)
         return tuple(s for s, _ in out), tuple(m for _, m in out)
-    return jax.jit(init), jax.jit(run, donate_argnums=0, compiler_options=compiler_options(agents[0].cfg))
+    return jax.jit(init), jax.jit(run, donate_argnums=0, compiler_options=compiler_options(agents[0].layout))
 
 
 def groups_name(runs_per_method: int, grouped: bool) -> str:
@@ -293,7 +301,7 @@ def bench_groups(sz: Sizes, repeats: int, runs_per_method: int, grouped: bool) -
     one union program or grouped by auxiliary networks (:func:`comparison_groups`)."""
     groups = comparison_groups(runs_per_method, grouped)
     agents = [build(dataclasses.replace(learner_config(ms[-1], sz.hiddens[0], sz, sz.seed_buffer, "last"),
-                                        learners=ls), synthetic_spec()) for ls, ms in groups]
+                                        learners=ls), synthetic_spec(), variant_layout("last")) for ls, ms in groups]
     init, run = group_programs(agents, sz.seed_updates_per_call)
     key = jax.random.PRNGKey(0)
     keys = [jax.random.split(jax.random.fold_in(key, g), len(ms)) for g, (_, ms) in enumerate(groups)]
@@ -305,7 +313,7 @@ def bench_groups(sz: Sizes, repeats: int, runs_per_method: int, grouped: bool) -
                                       for ls, ms in groups),
                     hidden=_dims(sz.hiddens[0]), batch=sz.batch, buffer=sz.seed_buffer,
                     updates_per_call=sz.seed_updates_per_call, seeds=runs,
-                    concurrent_kernels=agents[0].cfg.concurrent_kernels)
+                    concurrent_kernels=agents[0].layout.concurrent_kernels)
     row = rate_row("groups", groups_name(runs_per_method, grouped), settings, sz.seed_updates_per_call * runs,
                    "updates/s", first, times, run)
     row["per_seed"] = row["value"] / runs
@@ -341,7 +349,7 @@ def bench_learner(section: str, method: str, hidden, sz: Sizes, repeats: int,
     buffer = sz.buffer if seeds is None else sz.seed_buffer
     n = sz.updates_per_call if seeds is None else sz.seed_updates_per_call
     cfg = learner_config(method, hidden, sz, buffer, variant)
-    agent = build(cfg, synthetic_spec())
+    agent = build(cfg, synthetic_spec(), variant_layout(variant))
     init, run = learner_programs(agent, n, seeds, sz.jit_init)
     key = jax.random.PRNGKey(0)
     state = init(key if seeds is None else jax.random.split(key, seeds))
@@ -351,9 +359,9 @@ def bench_learner(section: str, method: str, hidden, sz: Sizes, repeats: int,
     runs = 1 if seeds is None else seeds
     settings = dict(method=method, hidden=_dims(hidden), batch=sz.batch, buffer=buffer,
                     obs_act=f"{SYNTH_OBS}/{SYNTH_ACT} (synthetic, cheetah-run dims)",
-                    updates_per_call=n, seeds=runs, vmapped=seeds is not None, flat_adam=cfg.flat_adam,
+                    updates_per_call=n, seeds=runs, vmapped=seeds is not None, flat_adam=agent.layout.flat_adam,
                     matmul_dtype=cfg.matmul_dtype,
-                    concurrent_kernels=agent.cfg.concurrent_kernels)
+                    concurrent_kernels=agent.layout.concurrent_kernels)
     row = rate_row(section, learner_name(method, hidden, seeds, variant), settings, n * runs, "updates/s", first, times, run)
     row["per_seed"] = row["value"] / runs
     if flops is not None and row.get("value"):
@@ -605,7 +613,7 @@ def bench_e2e(p: Dict[str, Any], sz: Sizes, repeats: int, specs: SpecCache) -> D
     with the warm-up test (the scan loop's when it ends inside one).
     """
     cfg, iters = e2e_config(p, sz)
-    agent = build(cfg, specs.get(cfg.env))
+    agent = build(cfg, specs.get(cfg.env), variant_layout(p.get("variant", "")))
     progs = Programs(agent, iters, eval_episodes=1)
     chunk = (vmapped_chunk(agent, iters) if p.get("vmapped") else
              progs.chunk_of(iters, "learning") if p.get("steady") else progs.chunk)
@@ -629,7 +637,7 @@ def bench_e2e(p: Dict[str, Any], sz: Sizes, repeats: int, specs: SpecCache) -> D
                     updates_per_iter=cfg.updates_per_iter, hidden=_dims(cfg.hidden), batch=cfg.batch_size,
                     buffer=cfg.buffer_size, warmup_steps=cfg.warmup_steps, iters_per_chunk=iters,
                     env_steps_per_chunk=steps, runs=1, run_vmap=bool(p.get("vmapped", False)),
-                    matmul_dtype=cfg.matmul_dtype, flat_adam=cfg.flat_adam,
+                    matmul_dtype=cfg.matmul_dtype, flat_adam=agent.layout.flat_adam,
                     chunk_phase="learning" if p.get("steady") else "any")
     name = e2e_name(p)
     row = rate_row("e2e", name, settings, steps, "env-steps/s", first, times, chunk,

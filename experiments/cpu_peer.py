@@ -15,7 +15,7 @@ printed. Brax: ``brax.training.agents.sac.train`` with the bench's
 single-device shim (``experiments.bench.bench_peer``), run between the first
 and second halves of our rounds; its per-epoch ``training/sps`` after the
 first (compiling) epoch. ``--train-metrics mean,last`` times each method's chunk with both
-``Config.train_metrics`` (the iteration's metrics averaged over its 16
+``Layout.train_metrics`` (the iteration's metrics averaged over its 16
 updates, or its last update's only); ``--updates-per-step 1,0`` times each
 with one gradient update per env step and with none (the env step, acting
 and the buffer insert alone: what the chunk spends besides its learner);
@@ -41,6 +41,7 @@ import jax
 from experiments import bench
 from foda_jax.agent import build
 from foda_jax.config import TRAIN_METRICS, Config, hyper_for
+from foda_jax.layout import Layout
 from foda_jax.runner.programs import Programs
 from foda_jax.runner.spec import stack_hypers
 
@@ -98,9 +99,8 @@ def our_chunk(method: str, iters: int, spec=None, train_metrics: str = "mean",
     ``compiler_options``: XLA options every program compiles with (None: the default compile)."""
     cfg = Config(env=ENV, method=method, num_envs=NUM_ENVS, updates_per_step=updates_per_step,
                  warmup_steps=NUM_ENVS * iters,
-                 batch_size=BATCH, buffer_size=BUFFER, hidden=HIDDEN, chunk_steps=NUM_ENVS * iters,
-                 train_metrics=train_metrics)
-    agent = build(cfg, spec)
+                 batch_size=BATCH, buffer_size=BUFFER, hidden=HIDDEN, chunk_steps=NUM_ENVS * iters)
+    agent = build(cfg, spec, Layout(train_metrics=train_metrics))
     progs = Programs(agent, iters, eval_episodes=1) if compiler_options is None else \
         _CompiledWith(agent, iters, compiler_options)
     state = progs.init(jax.random.PRNGKey(0)[None], stack_hypers([hyper_for(method)]))
@@ -169,7 +169,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--peer-epochs", type=int, default=4, help="Brax's timed epochs (one more compiles)")
     p.add_argument("--peer-steps", type=int, default=32, help="Brax training steps (16 env steps each) per epoch")
     p.add_argument("--train-metrics", default="mean",
-                   help="Config.train_metrics of our chunks, comma separated: mean, last")
+                   help="Layout.train_metrics of our chunks, comma separated: mean, last")
     p.add_argument("--updates-per-step", default="1",
                    help="gradient updates per env step of our chunks, comma separated numbers >= 0 "
                         "(0: the env step, acting and the buffer insert alone)")

@@ -46,6 +46,7 @@ from foda_jax import train
 from foda_jax.agent import build
 from foda_jax.config import METHODS, Config, hyper_for
 from foda_jax.flags import HelpFormatter
+from foda_jax.layout import Layout
 
 OPS = ("fusion", "custom-call", "dot", "reduce")
 FREE = ("parameter", "get-tuple-element", "tuple", "constant", "bitcast")  # no work when the program runs
@@ -144,8 +145,8 @@ def count_method(method: str, hidden: Sequence[int], batch: int = 256) -> Dict[s
     out = {}
     for v in VARIANTS:
         cfg = Config(method=method, env="pendulum", num_envs=1, warmup_steps=0, buffer_size=4 * batch,
-                     batch_size=batch, fast_size=batch, hidden=tuple(hidden), flat_adam=v == "flat")
-        agent = build(cfg)
+                     batch_size=batch, fast_size=batch, hidden=tuple(hidden))
+        agent = build(cfg, layout=Layout(flat_adam=v == "flat"))
         st = train.init_state(agent, jax.random.PRNGKey(0), hyper_for(method))
         out[v] = count_ops(jax.jit(learn_variant(agent, v)).lower(st).compile().as_text())
     return out

@@ -92,7 +92,7 @@ def build_row(args) -> Dict[str, Any]:
     p = dict(env=args.env, num_envs=n, ratio="1" if args.ratio == "1" else f"1/{n}",
              ups=1.0 if args.ratio == "1" else 1.0 / n, method=args.method, vmapped=args.run_vmap)
     cfg, iters = bench.e2e_config(p, sz)
-    agent = build(cfg)
+    agent = build(cfg, layout=bench.variant_layout(""))
     progs = Programs(agent, iters, eval_episodes=1)
     state = progs.init(jax.random.PRNGKey(0)[None], stack_hypers([hyper_for(cfg.method)]))
     chunk = bench.vmapped_chunk(agent, iters) if args.run_vmap else progs.chunk
@@ -104,7 +104,7 @@ def build_learner(args, sz) -> Dict[str, Any]:
     """The ``--learner-runs`` row: ``--updates`` learn steps per call, vmapped over the runs."""
     h, runs = sz.hiddens[0], args.learner_runs
     cfg = bench.learner_config(args.method, h, sz, sz.seed_buffer, args.variant)
-    agent = build(cfg, bench.synthetic_spec())
+    agent = build(cfg, bench.synthetic_spec(), bench.variant_layout(args.variant))
     init, run = bench.learner_programs(agent, args.updates, runs, sz.jit_init)
     state = init(jax.random.split(jax.random.PRNGKey(0), runs))
     return dict(chunk=run, state=state, iters=args.updates, per_iter=runs, unit="run-updates", cfg=cfg,
@@ -123,7 +123,7 @@ def build_compare(args) -> Dict[str, Any]:
         raise ValueError(f"--compare takes one task, got {', '.join(tasks)}")
     cfg = compare.task_config(cargs, tasks[0], methods)
     rs = flags.grid(cargs, cfg, methods, variants=True, sweep_eta0=sweep)
-    progs = Programs(build(cfg), args.iters, eval_episodes=1)
+    progs = Programs(build(cfg, layout=flags.layout_from_args(cargs)), args.iters, eval_episodes=1)
     state = progs.init(rs.keys, rs.hypers)
     warm = train.first_learning_iter(cfg)
     if warm:

@@ -5,7 +5,7 @@
 Builds the learner of ``--seeds`` vmapped runs (256x256, batch 256, a
 prefilled buffer of 2^17 slots per run, the last update's metrics; the
 benchmark's ``seeds`` rows) twice: with XLA's default command-buffer mode,
-and with ``Config.concurrent_kernels`` (``xla_gpu_command_buffer_scheduling_mode
+and with ``Layout.concurrent_kernels`` (``xla_gpu_command_buffer_scheduling_mode
 = CONCURRENT``: independent kernels of an update overlap inside its CUDA
 graph). For each it prints
 
@@ -35,15 +35,15 @@ from experiments.determinism import compare_states
 from foda_jax.agent import build
 from foda_jax.config import METHODS
 
-MODES = {"serial": False, "concurrent": True}  # row name -> Config.concurrent_kernels
+MODES = {"serial": False, "concurrent": True}  # row name -> Layout.concurrent_kernels
 
 
 def check_mode(method: str, seeds: int, concurrent: bool, sz: bench.Sizes, repeats: int, calls: int) -> Dict:
     """One mode's row: {'rate', 'range', 'temp_mib', 'finals'} (see the module docstring; ``finals``:
     the two final states, host copies)."""
-    cfg = dataclasses.replace(bench.learner_config(method, sz.hiddens[0], sz, sz.seed_buffer, "last"),
-                              concurrent_kernels=concurrent)
-    agent = build(cfg, bench.synthetic_spec())
+    cfg = bench.learner_config(method, sz.hiddens[0], sz, sz.seed_buffer, "last")
+    layout = dataclasses.replace(bench.variant_layout("last"), concurrent_kernels=concurrent)
+    agent = build(cfg, bench.synthetic_spec(), layout)
     init, run = bench.learner_programs(agent, sz.seed_updates_per_call, seeds)
     keys = jax.random.split(jax.random.PRNGKey(0), seeds)
     run = run.lower(init(keys)).compile()  # compiled once: its memory analysis, then every call

@@ -1,24 +1,25 @@
-"""Static pieces of a run built from a Config: env spec, modules, optimisers.
+"""Static pieces of a run built from a Config and a Layout: env spec, modules, optimisers.
 
-``build(cfg)`` is called once, outside jit; the returned :class:`Agent` is
+``build(cfg, layout=...)`` is called once, outside jit; the returned :class:`Agent` is
 closed over by the jitted functions of :mod:`foda_jax.train`.
 """
 from __future__ import annotations
 
-import dataclasses
 from typing import NamedTuple, Optional
 
-import jax
 import jax.numpy as jnp
 import optax
 
 from foda_jax import envs, networks, sac
+from foda_jax import layout as layout_mod
 from foda_jax.config import Config
 from foda_jax.envs.base import EnvSpec
+from foda_jax.layout import Layout
 
 
 class Agent(NamedTuple):
-    """Everything static a run needs: env, network modules, optimisers, losses."""
+    """Everything static a run needs: env, network modules, optimisers, losses, and the
+    resolved :class:`foda_jax.layout.Layout` its programs compile with."""
 
     cfg: Config
     spec: EnvSpec
@@ -30,6 +31,7 @@ class Agent(NamedTuple):
     actor_tx: optax.GradientTransformation
     critic_tx: optax.GradientTransformation
     losses: sac.SACLosses
+    layout: Layout = Layout()
 
 
 def env_kwargs(cfg: Config) -> dict:
@@ -52,54 +54,16 @@ def adam(lr: float, flat: bool) -> optax.GradientTransformation:
     return optax.flatten(tx) if flat else tx
 
 
-def default_flat_adam() -> bool:
-    """Flat Adam's default: on where JAX's default backend is a GPU (fewer kernels pay there),
-    off elsewhere (slower on a CPU)."""
-    return jax.default_backend() == "gpu"
+def compiler_options(layout: Layout) -> Optional[dict]:
+    """The XLA compile options of programs laid out as ``layout`` (:func:`foda_jax.layout.compiler_options`)."""
+    return layout_mod.compiler_options(layout)
 
 
-def default_concurrent_kernels() -> bool:
-    """Concurrent command buffers' default (``Config.concurrent_kernels``): on where JAX's default
-    backend is a GPU (an update's small independent kernels overlap: docs/performance.md), off
-    elsewhere (the option only concerns GPU programs)."""
-    return jax.default_backend() == "gpu"
-
-
-def default_group_runs() -> bool:
-    """Run groups' default (``Config.group_runs``): on where JAX's default backend is the CPU
-    (a SAC run skips the discriminator's and the value net's FLOPs: docs/performance.md), off
-    elsewhere (on a GPU, bound by kernel count, the 20-run learner ran 0.99x grouped)."""
-    return jax.default_backend() == "cpu"
-
-
-BACKEND_FIELDS = {"flat_adam": default_flat_adam, "concurrent_kernels": default_concurrent_kernels, "group_runs": default_group_runs}
-
-# the XLA option Config.concurrent_kernels sets, and its value
-SCHEDULING_OPTION = ("xla_gpu_command_buffer_scheduling_mode", "CONCURRENT")
-
-
-def compiler_options(cfg: Config) -> Optional[dict]:
-    """The XLA compile options of ``cfg``'s programs (``jax.jit(..., compiler_options=...)``):
-    the concurrent command-buffer mode if ``cfg.concurrent_kernels``, else None (XLA's default)."""
-    return dict([SCHEDULING_OPTION]) if cfg.concurrent_kernels else None
-
-
-def resolve_config(cfg: Config, like: Optional[Config] = None) -> Config:
-    """``cfg`` with the fields left to the backend (None in :data:`BACKEND_FIELDS`) decided:
-    as in ``like`` (a resumed run keeps its saved value) or, without ``like``, by the
-    backend's default."""
-    decided = {}
-    for name, default in BACKEND_FIELDS.items():
-        if getattr(cfg, name) is None:
-            saved = getattr(like, name) if like is not None else None
-            decided[name] = saved if saved is not None else default()
-    return dataclasses.replace(cfg, **decided) if decided else cfg
-
-
-def build(cfg: Config, env_spec: Optional[EnvSpec] = None) -> Agent:
-    """Validate ``cfg`` (resolved by :func:`resolve_config`) and build the static agent
-    (its env spec made if not given)."""
-    cfg = resolve_config(cfg).validate()
+def build(cfg: Config, env_spec: Optional[EnvSpec] = None, layout: Optional[Layout] = None) -> Agent:
+    """Validate ``cfg`` and build the static agent (its env spec made if not given), compiled as
+    ``layout`` (default ``Layout()``; its None fields decided by :func:`foda_jax.layout.resolve`)."""
+    cfg = cfg.validate()
+    layout = layout_mod.resolve(layout)
     spec = env_spec if env_spec is not None else envs.make(cfg.env, **env_kwargs(cfg))
     learners = cfg.active_learners
     dt = jnp.dtype(cfg.matmul_dtype)
@@ -113,7 +77,8 @@ def build(cfg: Config, env_spec: Optional[EnvSpec] = None) -> Agent:
         disc=networks.PairNet(cfg.hidden, dtype=dt) if "disc" in learners else None,
         value=networks.StateNet(cfg.hidden, dtype=dt) if "value" in learners else None,
         errnet=networks.PairNet(cfg.hidden, nonneg=True, dtype=dt) if "errnet" in learners else None,
-        actor_tx=adam(cfg.actor_lr, cfg.flat_adam),
-        critic_tx=adam(cfg.critic_lr, cfg.flat_adam),
+        actor_tx=adam(cfg.actor_lr, layout.flat_adam),
+        critic_tx=adam(cfg.critic_lr, layout.flat_adam),
         losses=sac.make_losses(actor, critic, spec.act_dim),
+        layout=layout,
     )

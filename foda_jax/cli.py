@@ -26,8 +26,10 @@ import time
 from typing import List, Optional
 
 from foda_jax import flag_types, flags
-from foda_jax.agent import build, resolve_config
-from foda_jax.config import RESUMABLE_FIELDS, Config, ConfigError, changed_fields, check_limits
+from foda_jax import layout as layouts
+from foda_jax.agent import build
+from foda_jax.config import Config, ConfigError, changed_fields, check_limits
+from foda_jax.layout import Layout
 from foda_jax.runner import compile_cache, failures, lock, preempt, repair, sharding
 from foda_jax.runner.logs import NonFiniteError
 from foda_jax.runner.groups import groups_of
@@ -65,9 +67,9 @@ def given_flags(argv: List[str]) -> dict:
     return vars(p.parse_args(argv))
 
 
-def config_from_args(args, like: Optional[Config] = None) -> Config:
-    """The validated Config of the parsed flags (``like``: see :func:`foda_jax.flags.config_from_args`)."""
-    return flags.config_from_args(args, args.env, flags.methods_of(args), like=like)
+def config_from_args(args) -> Config:
+    """The validated Config of the parsed flags (:func:`foda_jax.flags.config_from_args`)."""
+    return flags.config_from_args(args, args.env, flags.methods_of(args))
 
 
 def main(argv: Optional[List[str]] = None, callback=None) -> int:
@@ -126,13 +128,13 @@ def _fresh(args, argv: List[str]) -> int:
         return _start(plan, args, argv, held)
 
 
-def _plan_fresh(args, like: Optional[Config] = None, existing_ok: bool = False) -> dict:
+def _plan_fresh(args, like: Optional[Layout] = None, existing_ok: bool = False) -> dict:
     """Everything a fresh run needs, validated; nothing is written (ConfigError, one line).
 
-    ``like``: see :func:`config_from_args`; ``existing_ok``: the run directory
-    may hold a run (a restart, which sets its files aside first).
+    ``like``: the layout fields left unset take its values (:func:`foda_jax.flags.layout_from_args`);
+    ``existing_ok``: the run directory may hold a run (a restart, which sets its files aside first).
     """
-    cfg = config_from_args(args, like=like)
+    cfg = config_from_args(args)
     methods = flags.methods_of(args)
     every_run = flags.grid(args, cfg, methods)
     host = sharding.host_slice(every_run.num_runs)  # several hosts: this one's runs (docs/scaling.md)
@@ -142,8 +144,8 @@ def _plan_fresh(args, like: Optional[Config] = None, existing_ok: bool = False) 
     _check_run_dir(run_dir)
     if not existing_ok:
         _refuse_existing(run_dir)
-    agent = build(cfg)  # builds the env: once per run
-    grouped = len(devs) == 1 and groups_of(agent.cfg, every_run.labels[host.start:host.stop]) is not None
+    agent = build(cfg, layout=flags.layout_from_args(args, like))  # builds the env: once per run
+    grouped = len(devs) == 1 and groups_of(agent.layout, every_run.labels[host.start:host.stop]) is not None
     check_memory(cfg, len(host) // len(devs), agent.spec, grouped=grouped)
     options = {"eval_every": flags.eval_every(args, cfg), "checkpoint_every": flags.checkpoint_every(args, cfg),
                "keep": args.keep, "keep_policies": args.keep_policies}
@@ -159,9 +161,11 @@ def _start(plan: dict, args, argv: List[str], held, **info_extra) -> int:
     print(f"{cfg.env}: {run_spec.num_runs} run(s) [{','.join(plan['methods'])}] x {cfg.total_steps} env steps, "
           f"hidden {cfg.hidden}, batch {cfg.batch_size}, {len(devs)} {devs[0].platform} device(s); "
           f"logs in {run_dir}")
-    runinfo.write(run_dir, cfg, run_spec.labels, argv=[sys.argv[0]] + argv, options=options, **info_extra)
+    layout = layouts.to_dict(plan["agent"].layout)
+    runinfo.write(run_dir, cfg, run_spec.labels, argv=[sys.argv[0]] + argv, options=options, layout=layout,
+                  **info_extra)
     ckpt = checkpoint.Manager(run_dir, run_spec, options["checkpoint_every"], options["keep"],
-                              meta={"options": options, "argv": argv})
+                              meta={"options": options, "layout": layout, "argv": argv})
     return _train(run_spec, plan["agent"], run_dir, options, args, ckpt, held)
 
 
@@ -275,6 +279,7 @@ def _continue(args, argv: List[str], given: dict, held) -> int:
     meta = checkpoint.peek(args.resume, step=args.resume_step)  # flags are checked before the state is read
     step, saved = meta["env_steps"], checkpoint.config_from_dict(meta["config"])
     cfg, options = resumed_config(meta, saved, given), resumed_options(meta, given)
+    layout = resumed_layout(meta, given)
     if step > cfg.total_steps:
         raise ConfigError(f"--steps {cfg.total_steps} is below the checkpoint's env step {step}")
     if cfg.chunk_steps != saved.chunk_steps and step % cfg.chunk_steps:
@@ -292,15 +297,16 @@ def _continue(args, argv: List[str], given: dict, held) -> int:
     old_summary = repair.set_summary_aside(args.resume)  # the run's end is redone or moved
     dropped = checkpoint.truncate_metrics(args.resume, restored.meta)
     runinfo.record_resume(args.resume, restored.step, argv=[sys.argv[0]] + argv, options=options,
-                          discarded_checkpoints=moved)
+                          layout=layouts.to_dict(layout), discarded_checkpoints=moved)
     run_spec = dataclasses.replace(restored.run_spec, cfg=cfg)
     print(f"{args.resume}: resuming {run_spec.num_runs} run(s) at env step {restored.step} of {cfg.total_steps} "
           f"(dropped {dropped} metrics rows logged after the checkpoint"
           + (f"; moved checkpoints {moved} to {checkpoint.DISCARDED}/" if moved else "")
           + (f"; moved the old summary.json to {old_summary}" if old_summary else "") + ")")
-    meta = {"options": options, **({"argv": restored.meta["argv"]} if "argv" in restored.meta else {})}
+    meta = {"options": options, "layout": layouts.to_dict(layout),
+            **({"argv": restored.meta["argv"]} if "argv" in restored.meta else {})}
     ckpt = checkpoint.Manager(args.resume, run_spec, options["checkpoint_every"], options["keep"], meta=meta)
-    agent = restored.agent._replace(cfg=cfg)  # only resumable (host-side) fields differ
+    agent = restored.agent._replace(cfg=cfg, layout=layout)  # only resumable fields differ
     return _train(run_spec, agent, args.resume, options, args, ckpt, held, state=restored.state)
 
 
@@ -348,7 +354,7 @@ def _restart(args, argv: List[str], given: dict, held, top: str) -> int:
         setattr(base, k, v)
     base.run_dir, base.resume = top, None
     flags.check_args(base)
-    saved = checkpoint.config_from_dict(info["config"])  # fields its backend decided stay as they were
+    saved = layouts.from_meta(info)  # the layout fields its backend decided stay as they were
     plan = _plan_fresh(base, like=saved, existing_ok=True)
     moved = repair.set_aside(args.resume)
     print(f"{args.resume}: no checkpoint yet; restarting from env step 0 (its files moved to {moved}/)")
@@ -358,28 +364,26 @@ def _restart(args, argv: List[str], given: dict, held, top: str) -> int:
 def resumed_config(meta: dict, saved: Config, given: dict) -> Config:
     """The Config of a resumed run: ``saved`` with the resumable fields given on the command line.
 
-    Any other flag given is checked by re-parsing the saved command line with
-    and without it: if it changes a Config field that may not change (shapes,
-    method, learners, env, optimiser, ...) or the set of runs, it is refused
-    with a message naming the field; if it changes nothing it is accepted.
-    Fields the saved run left to its backend keep the saved value, but for
-    ``concurrent_kernels`` (it changes no run's training): the flag's, else this backend's.
-    ``group_runs`` keeps its saved value (its float rounding differs from the union program's,
-    so a changed layout would not continue the run bit for bit); a flag that changes it is
-    refused. The NaN test hook (``debug_nan_at_step``, ``debug_nan_runs``) is the flag's, else
-    off: it is not part of the run.
+    Any other flag given (but the layout's: :func:`resumed_layout`) is checked
+    by re-parsing the saved command line with and without it: if it changes a
+    Config field that may not change (shapes, method, learners, env,
+    optimiser, ...) or the set of runs, it is refused with a message naming
+    the field; if it changes nothing it is accepted. The NaN test hook
+    (``debug_nan_at_step``, ``debug_nan_runs``) is the flag's, else off: it is
+    not part of the run.
     """
-    others = sorted(k for k in given if k not in flags.RESUME_OPTIONS and k not in flags.RESUMABLE_FLAGS)
+    others = sorted(k for k in given if k not in flags.RESUME_OPTIONS and k not in flags.RESUMABLE_FLAGS
+                    and k not in flags.LAYOUT_FLAGS)
     if others and "argv" not in meta:
-        allowed = ", ".join(f"--{f.replace('_', '-')}" for f in flags.RESUMABLE_FLAGS)
+        allowed = ", ".join(f"--{f.replace('_', '-')}" for f in (*flags.RESUMABLE_FLAGS, *flags.LAYOUT_FLAGS))
         raise ConfigError(f"--resume: this checkpoint was not made by the CLI, so "
                           f"--{others[0].replace('_', '-')} cannot be checked against it; give only "
                           f"{allowed} and the eval/checkpoint options")
     if others:
         base = parser().parse_args(flags.without_removed_flags(meta["argv"]))
         new = argparse.Namespace(**{**vars(base), **given})
-        cfg_base, cfg_new = config_from_args(base, like=saved), config_from_args(new, like=saved)
-        bad = changed_fields(cfg_base, cfg_new, RESUMABLE_FIELDS)
+        cfg_base, cfg_new = config_from_args(base), config_from_args(new)
+        bad = changed_fields(cfg_base, cfg_new)
         if bad:
             f = bad[0]
             raise ConfigError(f"--resume: cannot change {f} (saved {getattr(saved, f)!r}, given "
@@ -389,22 +393,16 @@ def resumed_config(meta: dict, saved: Config, given: dict) -> Config:
             raise ConfigError("--resume: cannot change the set of runs (--method, --num-seeds, --seed, "
                               "--eta0, --lfiw-temp); a resumed run keeps its runs")
     updates = {field: given[flag] for flag, field in flags.RESUMABLE_FLAGS.items() if flag in given}
-    _keep_run_groups(saved, updates)
-    updates.setdefault("concurrent_kernels", None)  # None: decided again (resolve_config)
     updates.setdefault("debug_nan_at_step", -1)  # the test hook applies to the process that is given it
     updates.setdefault("debug_nan_runs", ())
-    return check_limits(resolve_config(dataclasses.replace(saved, **updates)))
+    return check_limits(dataclasses.replace(saved, **updates))
 
 
-def _keep_run_groups(saved: Config, updates: dict) -> None:
-    """Refuse a ``--group-runs`` / ``--no-group-runs`` that changes the saved run grouping;
-    set ``updates["group_runs"]`` to the saved value (None, if not saved: decided again)."""
-    given = updates.get("group_runs")
-    if given is not None and saved.group_runs is not None and bool(given) != bool(saved.group_runs):
-        flag = "--group-runs" if given else "--no-group-runs"
-        raise ConfigError(f"--resume: cannot change the run grouping ({flag}; saved group_runs={saved.group_runs}): "
-                          f"its rounding differs, so the run would not continue bit for bit (docs/runs.md)")
-    updates["group_runs"] = saved.group_runs
+def resumed_layout(meta: dict, given: dict) -> Layout:
+    """The Layout of a resumed run: the saved one (checkpoint metadata ``meta``) changed by the
+    layout flags ``given`` as each field's resume rule says (:func:`foda_jax.layout.resumed`: a
+    flag that would change a field whose rounding differs is refused in one line)."""
+    return layouts.resumed(layouts.from_meta(meta), {k: given[k] for k in flags.LAYOUT_FLAGS if k in given})
 
 
 def resumed_options(meta: dict, given: dict) -> dict:

@@ -118,9 +118,9 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
-def task_config(args, task: str, methods: Sequence[str], like: Optional[Config] = None) -> Config:
+def task_config(args, task: str, methods: Sequence[str]) -> Config:
     """The static Config of ``task``'s shared program (learners = union over ``methods``)."""
-    return flags.config_from_args(args, task, methods, default_steps=SUITES[args.suite].steps, like=like)
+    return flags.config_from_args(args, task, methods, default_steps=SUITES[args.suite].steps)
 
 
 def run_stem(label: Dict[str, object]) -> str:
@@ -213,9 +213,10 @@ def _run_task(args, task: str, task_dir: str, methods, sweep_eta0: bool, deadlin
     """:func:`run_task` under the task directory's lock."""
     from foda_jax.runner import host_loop, loop, runinfo, tracking
 
-    cfg = task_config(args, task, methods, like=taskdir.saved_config(task_dir) if args.resume else None)
+    cfg = task_config(args, task, methods)
+    layout = taskdir.task_layout(task_dir, args.resume, args)
     run_spec = flags.grid(args, cfg, methods, variants=True, sweep_eta0=sweep_eta0)
-    status = taskdir.prepare_task_dir(task_dir, taskdir.task_identity(cfg, run_spec.labels), args.resume)
+    status = taskdir.prepare_task_dir(task_dir, taskdir.task_identity(cfg, run_spec.labels, layout), args.resume)
     if status == "done":
         print(f"{task}: finished earlier; skipped")
         return atomic.read_json(os.path.join(task_dir, "done.json"))
@@ -223,13 +224,13 @@ def _run_task(args, task: str, task_dir: str, methods, sweep_eta0: bool, deadlin
     restored = taskdir.restore_checkpoint(task_dir, run_spec) if status == "resume" else None
     if restored is None:
         taskdir.clear_logs(task_dir)
-        state, agent = None, build(cfg)  # builds the env: once per task
+        state, agent = None, build(cfg, layout=layout)  # builds the env: once per task
         devices = len(sharding.resolve_devices(args.devices, run_spec.num_runs))
         check_memory(cfg, run_spec.num_runs // devices, agent.spec,
-                     grouped=devices == 1 and groups_of(agent.cfg, run_spec.labels) is not None)
+                     grouped=devices == 1 and groups_of(agent.layout, run_spec.labels) is not None)
     else:
-        state, agent = restored.state, restored.agent._replace(cfg=cfg)
-    ckpt = taskdir.open_checkpoints(task_dir, run_spec, every, args.keep, eval_every)
+        state, agent = restored.state, restored.agent._replace(cfg=cfg, layout=layout)
+    ckpt = taskdir.open_checkpoints(task_dir, run_spec, every, args.keep, eval_every, layout)
     variants = ", ".join(dict.fromkeys(lab["variant"] for lab in run_spec.labels))
     print(f"{task}: {run_spec.num_runs} runs ({variants} x {args.num_seeds} seeds) in one program, learners "
           f"{sorted(cfg.active_learners)}, {cfg.total_steps} env steps each, hidden {cfg.hidden}; "
@@ -397,8 +398,8 @@ class TimedProgram:
         self.name, self.runs, self.learners = "+".join(methods), run_spec.num_runs, sorted(cfg.active_learners)
         chunk_iters = logs.chunk_iters(cfg)
         self.updates = chunk_iters * cfg.updates_per_iter  # per run and chunk
-        agent = build(cfg)
-        groups = groups_of(agent.cfg, run_spec.labels)
+        agent = build(cfg, layout=flags.layout_from_args(args))
+        groups = groups_of(agent.layout, run_spec.labels)
         self.grouped = groups is not None
         progs = Programs(agent, chunk_iters, cfg.eval_episodes, groups=groups)
         self.chunk = progs.chunk

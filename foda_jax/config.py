@@ -24,12 +24,13 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from foda_jax.layout import TRAIN_METRICS  # noqa: F401  (Layout.train_metrics; imported from here too)
+
 METHODS = ("sac", "lfiw", "foda", "foda-c", "foda-v", "foda-lr", "remert", "remern", "per")
 # FoDA and its two ablations of Delta: the methods whose weight uses eta0
 FODA_METHODS = ("foda", "foda-c", "foda-v")
 FODA_NORMS = ("paper", "code")
 MATMUL_DTYPES = ("float32", "bfloat16")
-TRAIN_METRICS = ("mean", "last")  # Config.train_metrics
 # Which auxiliary learners each method needs (static: decides what is built).
 LEARNERS = {
     "sac": frozenset(),
@@ -61,7 +62,7 @@ class Config:
 
     env: str = "pendulum"
     method: str = "sac"
-    total_steps: int = 20_000
+    total_steps: int = dataclasses.field(default=20_000, metadata={"resume": True})
     num_envs: int = 1
     updates_per_step: float = 1.0  # gradient updates per env step (per env)
     warmup_steps: int = 1_000  # uniform random actions before learning
@@ -75,36 +76,10 @@ class Config:
     critic_lr: float = 3e-4
     foda_norm: str = "paper"
     learners: frozenset | None = None
-    # Adam over each network's parameters raveled into one vector
-    # (optax.flatten): the same elementwise maths (values agree to float
-    # rounding), fewer kernels. None: decided by the backend when the agent
-    # is built (foda_jax.agent.resolve_config: on on a GPU).
-    flat_adam: bool | None = False
-    # Compile the programs with XLA's GPU command buffers in CONCURRENT mode
-    # (xla_gpu_command_buffer_scheduling_mode): independent kernels of an
-    # update run side by side inside its CUDA graph instead of one after
-    # another. The same kernels and maths; no effect off a GPU. Not kept by a
-    # resume (it changes no result). None: decided by the backend when the
-    # agent is built (foda_jax.agent.resolve_config: on on a GPU).
-    concurrent_kernels: bool | None = False
-    # A program of several methods steps each group of runs that share a set
-    # of auxiliary networks with those learners only (foda_jax.runner.groups:
-    # sac | lfiw, remert | foda), instead of every run training the union's.
-    # Each run's updates are the union program's (to float rounding); a
-    # learner a run does not use stays untrained. Not kept by a resume (it
-    # changes no run's training). None: decided by the backend when the agent
-    # is built (foda_jax.agent.resolve_config: on on a CPU).
-    group_runs: bool | None = False
     # dtype the networks' dense layers compute in: "float32", or "bfloat16"
     # (bf16 matmuls; parameters, optimiser states and losses stay float32).
     # Changes results at bf16 rounding, so a resume may not change it.
     matmul_dtype: str = "float32"
-    # the training metrics of an iteration of several updates: "mean" over
-    # its updates, or those of its "last" update only (the others' metric
-    # reductions are then dead code: fewer kernels per update, one more copy
-    # of the update body to compile). The new state is the same either way;
-    # the non-finite check then reads the last update's losses and weights.
-    train_metrics: str = "mean"
     # foda-lr (docs/methods.md, "foda-lr"): env steps (summed over envs)
     # between refreshes of the buffer's prefix log-ratio L (a refresh is two
     # actor forwards over the whole buffer); env steps before each refresh at
@@ -114,15 +89,15 @@ class Config:
     lr_gap_steps: int = 1
     lr_block: int = 4_096
     # env steps per jitted chunk of the scan loop
-    chunk_steps: int = 1_000
-    eval_episodes: int = 5
+    chunk_steps: int = dataclasses.field(default=1_000, metadata={"resume": True})
+    eval_episodes: int = dataclasses.field(default=5, metadata={"resume": True})
     brax_backend: str = "mjx"
     # test hook (docs/runs.md): from the first chunk boundary at or after this env
     # step, the scan loop sets every replay reward to NaN; -1 = off. Host-side only.
-    debug_nan_at_step: int = -1
+    debug_nan_at_step: int = dataclasses.field(default=-1, metadata={"resume": True})
     # with debug_nan_at_step: the runs (indices into the program's runs) whose rewards it
     # sets to NaN; empty = every run. Host-side only.
-    debug_nan_runs: Tuple[int, ...] = ()
+    debug_nan_runs: Tuple[int, ...] = dataclasses.field(default=(), metadata={"resume": True})
 
     @property
     def active_learners(self) -> frozenset:
@@ -173,8 +148,6 @@ class Config:
             raise ConfigError(f"warmup_steps must be >= 0, got {self.warmup_steps}")
         if self.matmul_dtype not in MATMUL_DTYPES:
             raise ConfigError(f"matmul_dtype must be one of {', '.join(MATMUL_DTYPES)}, got {self.matmul_dtype!r}")
-        if self.train_metrics not in TRAIN_METRICS:
-            raise ConfigError(f"train_metrics must be one of {', '.join(TRAIN_METRICS)}, got {self.train_metrics!r}")
         return self
 
 
@@ -257,9 +230,9 @@ def jax_floats(h: Hyper) -> Hyper:
 
 
 INT32_MAX = 2**31 - 1
-# Config fields a resumed run may change (docs/runs.md); every other field is fixed.
-RESUMABLE_FIELDS = ("total_steps", "chunk_steps", "eval_episodes", "debug_nan_at_step", "debug_nan_runs",
-                    "train_metrics", "concurrent_kernels", "group_runs")
+# Config fields a resumed run may change (docs/runs.md): those whose metadata says "resume";
+# every other field is the run's identity and fixed.
+RESUMABLE_FIELDS = tuple(f.name for f in dataclasses.fields(Config) if f.metadata.get("resume"))
 
 
 def check_limits(cfg: Config) -> Config:

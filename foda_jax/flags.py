@@ -14,7 +14,7 @@ import sys
 from typing import List, Optional, Sequence
 
 from foda_jax import flag_types as types
-from foda_jax.agent import resolve_config
+from foda_jax import layout as layouts
 from foda_jax.config import (LEARNERS, MATMUL_DTYPES, METHODS, RESUMABLE_FIELDS, TRAIN_METRICS, Config, ConfigError,
                              check_float32, check_limits, default_eta0)
 from foda_jax.runner import sharding
@@ -37,6 +37,9 @@ PRESETS = {
 
 # The flag of each Config field a resumed run may change (config.RESUMABLE_FIELDS).
 RESUMABLE_FLAGS = {("steps" if field == "total_steps" else field): field for field in RESUMABLE_FIELDS}
+# The flags of the Layout fields (each named as its field): a resume applies its field's rule
+# (foda_jax.layout.resumed), not the Config's.
+LAYOUT_FLAGS = layouts.FIELDS
 # Flags a --resume may give besides those: where and how the run continues, not what it computes.
 RESUME_OPTIONS = ("resume", "resume_step", "run_dir", "eval_every", "checkpoint_every", "keep", "devices",
                   "no_progress", "compile_cache", "precompile", "host_workers", "keep_policies", "track",
@@ -146,9 +149,9 @@ def add_run_flags(p: argparse.ArgumentParser, method_default: str, steps_default
            "unset: on where JAX's backend is the CPU (docs/performance.md)")
     g["performance"].add_argument("--matmul-dtype", choices=list(MATMUL_DTYPES), default="float32",
       help="dtype of the networks' matmuls (bfloat16: bf16 matmuls, float32 parameters and losses)")
-    g["performance"].add_argument("--train-metrics", choices=list(TRAIN_METRICS), default="mean",
+    g["performance"].add_argument("--train-metrics", choices=list(TRAIN_METRICS), default=None,
       help="training metrics of an iteration of several updates: the mean over its updates, or its last "
-           "update's (fewer kernels; the training itself is the same)")
+           "update's (fewer kernels; the training itself is the same) (default: mean)")
     g["performance"].add_argument("--chunk-steps", type=types.integer, default=None,
       help="env steps per jitted chunk (default: 1000 on builtin tasks, 10000 otherwise, at most --steps)")
     g["evaluation and logging"].add_argument("--eval-every", type=types.integer, default=None, help="env steps between evaluations (default: steps/20, at least a chunk)")
@@ -251,17 +254,13 @@ def check_args(args) -> None:
         raise ConfigError(f"--host-workers must be >= 0, got {args.host_workers}")
 
 
-def config_from_args(args, env: str, methods: Sequence[str], default_steps: Optional[int] = None,
-                     like: Optional[Config] = None) -> Config:
+def config_from_args(args, env: str, methods: Sequence[str], default_steps: Optional[int] = None) -> Config:
     """The validated static Config of ``env``'s program for ``methods`` (learners: their union).
 
     Sizes come from ``--preset`` (default: cpu on builtin tasks, paper
     otherwise) with the size flags on top. ``--steps`` defaults to
     ``default_steps``, else 20000 on builtin tasks and 1M otherwise.
-    Fields left to the backend (``--flat-adam``,
-    ``--concurrent-kernels``, ``--group-runs`` unset) take ``like``'s value where it holds one
-    (a resumed run's), else the backend's
-    (:func:`foda_jax.agent.resolve_config`).
+    How its programs compile is :func:`layout_from_args`.
     """
     from foda_jax.envs import registry
 
@@ -287,11 +286,15 @@ def config_from_args(args, env: str, methods: Sequence[str], default_steps: Opti
                  lr_gap_steps=args.lr_gap_steps,
                  learners=frozenset().union(*(LEARNERS[m] for m in methods)),
                  chunk_steps=chunk, eval_episodes=episodes, brax_backend=args.backend,
-                 flat_adam=args.flat_adam,
-                 concurrent_kernels=args.concurrent_kernels, group_runs=args.group_runs,
-                 matmul_dtype=args.matmul_dtype, train_metrics=args.train_metrics,
-                 debug_nan_at_step=args.debug_nan_at_step, debug_nan_runs=tuple(args.debug_nan_runs), **preset)
-    return check_limits(resolve_config(cfg, like))
+                 matmul_dtype=args.matmul_dtype, debug_nan_at_step=args.debug_nan_at_step, debug_nan_runs=tuple(args.debug_nan_runs), **preset)
+    return check_limits(cfg)
+
+
+def layout_from_args(args, like: Optional[layouts.Layout] = None) -> layouts.Layout:
+    """The resolved Layout of the layout flags (``--flat-adam``, ``--concurrent-kernels``,
+    ``--group-runs``, ``--train-metrics``): a flag left unset takes ``like``'s value where it
+    holds one (a restarted run's), else the backend's (:func:`foda_jax.layout.resolve`)."""
+    return layouts.resolve(layouts.Layout(**{name: getattr(args, name) for name in LAYOUT_FLAGS}), like)
 
 
 def warmup_warning(cfg: Config) -> Optional[str]:

@@ -163,7 +163,7 @@ def test_e2e_variant_rows_and_the_peer_ratio_reads_only_the_plain_row():
     assert bench.e2e_name(plan[1]) == "humanoid n=16 ups=1 steady bf16 flat-adam"
     for p in plan:
         cfg, _ = bench.e2e_config(p, bench.FULL)
-        assert (cfg.matmul_dtype, cfg.flat_adam) == ("bfloat16", True)
+        assert (cfg.matmul_dtype, bench.variant_layout(p["variant"]).flat_adam) == ("bfloat16", True)
     base = dict(env="humanoid", num_envs=16, updates_per_step="1", method="sac")
 
     def row(value, **settings):

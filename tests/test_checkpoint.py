@@ -112,7 +112,8 @@ def test_extend_then_resume_equals_uninterrupted(reference, tmp_path):
     assert_same_state(checkpoint.load(d).state, checkpoint.load(reference).state)
     info = json.loads(read(d / runinfo.FILENAME))
     assert [e["from_env_step"] for e in info["resumes"]] == [STEPS // 2]
-    assert checkpoint.peek(d)["config"]["train_metrics"] == "last"
+    assert checkpoint.peek(d)["layout"]["train_metrics"] == "last"
+    assert info["layout"]["train_metrics"] == "mean" and info["resumes"][0]["layout"]["train_metrics"] == "last"
 
 
 def _wait_and_kill(proc, ckdir, timeout=240.0) -> bool:
@@ -224,8 +225,10 @@ def test_config_of_a_removed_field_loads_only_at_the_value_that_ran_as_now():
     assert checkpoint.config_from_dict(saved) == Config()
     for merged in (True, False):  # merged forwards: the same gradients either way
         assert checkpoint.config_from_dict({**saved, "merge_rows": merged}) == Config()
-    with pytest.raises(checkpoint.CheckpointError, match="fields this foda_jax does not know: update_unroll"):
+    with pytest.raises(checkpoint.CheckpointError, match="holds update_unroll=4, a setting this foda_jax no longer has"):
         checkpoint.config_from_dict({**saved, "update_unroll": 4})
+    with pytest.raises(checkpoint.CheckpointError, match="fields this foda_jax does not know: no_such_field"):
+        checkpoint.config_from_dict({**saved, "no_such_field": 1})
 
 
 def test_zero_size_leaf_survives_save_and_resume(tmp_path, monkeypatch):

@@ -182,8 +182,10 @@ def test_complete_run_resumes_to_nothing(run_dir, capsys):
 def test_backend_defaults_flat_adam_on_a_gpu_group_runs_on_the_cpu(monkeypatch, backend, flags, field, value):
     import jax
 
+    from foda_jax import flags as flag_mod
+
     monkeypatch.setattr(jax, "default_backend", lambda: backend)
-    assert getattr(cli.config_from_args(cli.parser().parse_args(BASE + flags)), field) is value
+    assert getattr(flag_mod.layout_from_args(cli.parser().parse_args(BASE + flags)), field) is value
 
 
 def test_a_removed_flag_is_a_usage_error_and_a_saved_command_line_drops_it(capsys):
@@ -209,26 +211,35 @@ def test_resume_on_a_gpu_keeps_the_saved_flat_adam(run_dir, capsys, monkeypatch)
         assert cli.main(["--resume", str(run_dir), "--no-progress"] + flags) == 0
         assert "nothing to do" in capsys.readouterr().out
     check("flat-resume", cli.main(["--resume", str(run_dir), "--flat-adam", "--no-progress"]),
-          capsys.readouterr().err, "cannot change flat_adam (saved False, given True)")
+          capsys.readouterr().err, "cannot change flat_adam (--flat-adam; saved False, given True)")
     assert snapshot(run_dir) == before
 
 
 def test_resume_decides_concurrent_kernels_again(monkeypatch):
-    """A run saved on the CPU (off) resumes on a GPU with the GPU's default, or the flag given."""
+    """A run saved on the CPU (off) resumes on a GPU with the GPU's default, or the flag given;
+    the fields whose rounding differs keep the saved value (a flag that changes one: refused);
+    train_metrics is the flag's, else the saved one."""
     import jax
 
-    saved = cli.config_from_args(cli.parser().parse_args(BASE))
+    from foda_jax import flags as flag_mod
+    from foda_jax import layout as layouts
+
+    saved = flag_mod.layout_from_args(cli.parser().parse_args(BASE + ["--train-metrics", "last"]))
     assert saved.concurrent_kernels is False
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
-    meta = {"argv": BASE}
-    assert cli.resumed_config(meta, saved, {}).concurrent_kernels is True
-    assert cli.resumed_config(meta, saved, {"concurrent_kernels": False}).concurrent_kernels is False
-    assert cli.resumed_config(meta, saved, {}).flat_adam is False  # the fields that change results: kept
+    meta = {"argv": BASE, "layout": layouts.to_dict(saved)}
+    assert cli.resumed_layout(meta, {}).concurrent_kernels is True
+    assert cli.resumed_layout(meta, {"concurrent_kernels": False}).concurrent_kernels is False
+    assert cli.resumed_layout(meta, {}).flat_adam is False  # the fields that change rounding: kept
     assert saved.group_runs is True  # the CPU's; kept on the GPU (another layout rounds otherwise)
-    assert cli.resumed_config(meta, saved, {}).group_runs is True
-    assert cli.resumed_config(meta, saved, {"group_runs": True}).group_runs is True
-    with pytest.raises(ConfigError, match="cannot change the run grouping"):
-        cli.resumed_config(meta, saved, {"group_runs": False})
+    assert cli.resumed_layout(meta, {}).group_runs is True
+    assert cli.resumed_layout(meta, {"group_runs": True}).group_runs is True
+    with pytest.raises(ConfigError, match="cannot change group_runs"):
+        cli.resumed_layout(meta, {"group_runs": False})
+    assert cli.resumed_layout(meta, {}).train_metrics == "last"
+    assert cli.resumed_layout(meta, {"train_metrics": "mean"}).train_metrics == "mean"
+    old = {"config": {**layouts.to_dict(saved), "env": "pendulum"}}  # an older foda_jax's: in its config
+    assert cli.resumed_layout(old, {}) == cli.resumed_layout(meta, {})
 
 
 def test_compile_cache_flag(tmp_path):

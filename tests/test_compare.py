@@ -278,7 +278,7 @@ def test_resume_keeps_the_saved_flat_adam_whatever_the_backend(shared, tmp_path,
     capsys.readouterr()
     assert compare.main(argv + ["--flat-adam"]) == 2
     cap = capsys.readouterr()
-    assert "differs in: flat_adam" in cap.out + cap.err
+    assert "cannot change flat_adam (--flat-adam; saved False, given True)" in cap.out + cap.err
 
 
 def test_resume_sets_aside_policy_exports_newer_than_the_checkpoint(alone, tmp_path):

@@ -1,4 +1,4 @@
-"""Config.concurrent_kernels: the XLA option it sets, that the option reaches XLA through every
+"""Layout.concurrent_kernels: the XLA option it sets, that the option reaches XLA through every
 jit the programs use, and that it changes no bit off a GPU."""
 import dataclasses
 
@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 from experiments import bench, schedule_check
-from foda_jax import agent as agent_mod
-from foda_jax.agent import build, compiler_options, resolve_config
+from foda_jax import layout as agent_mod
+from foda_jax.agent import build, compiler_options
+from foda_jax.layout import Layout, resolve
 from foda_jax.config import hyper_for
 from foda_jax.runner import sharding
 from foda_jax.runner.programs import Programs
@@ -19,19 +20,19 @@ BOGUS = ("xla_gpu_command_buffer_scheduling_mode", "NOT_A_MODE")
 
 
 def test_options_follow_the_field_and_the_backend(monkeypatch):
-    assert compiler_options(tiny(concurrent_kernels=False)) is None
-    assert compiler_options(tiny(concurrent_kernels=True)) == {
+    assert compiler_options(Layout(concurrent_kernels=False)) is None
+    assert compiler_options(Layout(concurrent_kernels=True)) == {
         "xla_gpu_command_buffer_scheduling_mode": "CONCURRENT"}
-    assert resolve_config(tiny(concurrent_kernels=None)).concurrent_kernels is False  # the CPU
+    assert resolve(Layout(concurrent_kernels=None)).concurrent_kernels is False  # the CPU
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
-    assert resolve_config(tiny(concurrent_kernels=None)).concurrent_kernels is True
+    assert resolve(Layout(concurrent_kernels=None)).concurrent_kernels is True
 
 
 @pytest.mark.parametrize("mesh", [False, True])
 def test_the_option_reaches_xla_through_the_programs(monkeypatch, mesh):
     """With the option's value replaced by one XLA rejects, compiling a program fails: the
     programs pass it on (with the field off they pass nothing, and compile)."""
-    ag = build(tiny(concurrent_kernels=True))
+    ag = build(tiny(), layout=Layout(concurrent_kernels=True))
     m = sharding.run_mesh(1) if mesh else None
     f = Programs(ag, mesh=m)._jit(lambda x: x * 2.0)
     x = jnp.ones((1, 3))
@@ -39,7 +40,7 @@ def test_the_option_reaches_xla_through_the_programs(monkeypatch, mesh):
     monkeypatch.setattr(agent_mod, "SCHEDULING_OPTION", BOGUS)
     with pytest.raises(Exception, match="NOT_A_MODE"):
         Programs(ag, mesh=m)._jit(lambda x: x * 3.0)(x)
-    off = build(tiny(concurrent_kernels=False))
+    off = build(tiny(), layout=Layout(concurrent_kernels=False))
     np.testing.assert_array_equal(Programs(off, mesh=m)._jit(lambda x: x * 3.0)(x), 3.0 * np.ones((1, 3)))
 
 
@@ -47,15 +48,15 @@ def test_the_notebook_update_compiles_with_the_option(monkeypatch):
     from foda_jax import train
 
     monkeypatch.setattr(agent_mod, "SCHEDULING_OPTION", BOGUS)
-    init, _ = train.make_update(tiny(concurrent_kernels=True))
+    init, _ = train.make_update(tiny(), layout=Layout(concurrent_kernels=True))
     with pytest.raises(Exception, match="NOT_A_MODE"):
         init(jax.random.PRNGKey(0), hyper_for("sac"))
 
 
 def test_the_benchmark_learner_compiles_with_the_option(monkeypatch):
     monkeypatch.setattr(agent_mod, "SCHEDULING_OPTION", BOGUS)
-    cfg = dataclasses.replace(bench.learner_config("sac", (8, 8), bench.QUICK, 256), concurrent_kernels=True)
-    init, run = bench.learner_programs(build(cfg, bench.synthetic_spec()), 2, seeds=1)
+    cfg = bench.learner_config("sac", (8, 8), bench.QUICK, 256)
+    init, run = bench.learner_programs(build(cfg, bench.synthetic_spec(), Layout(concurrent_kernels=True)), 2, seeds=1)
     with pytest.raises(Exception, match="NOT_A_MODE"):
         run(init(jax.random.split(jax.random.PRNGKey(0), 1)))
 

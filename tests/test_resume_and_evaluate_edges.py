@@ -48,12 +48,12 @@ def evaluate(*args, preexec=None):
 @pytest.mark.parametrize("flag", ["--no-group-runs", "--group-runs"])
 def test_resume_refuses_another_run_grouping(finished, tmp_path, flag):
     d = shutil.copytree(finished, tmp_path / "run")
-    saved = json.loads((d / "run_info.json").read_text())["config"]["group_runs"]
+    saved = json.loads((d / "run_info.json").read_text())["layout"]["group_runs"]
     if (flag == "--group-runs") == bool(saved):
         pytest.skip(f"the backend saved group_runs={saved}, which {flag} keeps")
     before = snapshot(d)
     rc, _, err = cli("--resume", d, "--steps", 600, "--no-progress", flag)
-    one_line(err, rc, 2, "cannot change the run grouping", flag)
+    one_line(err, rc, 2, "cannot change group_runs", flag)
     assert snapshot(d) == before
 
 

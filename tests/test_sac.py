@@ -94,18 +94,17 @@ def test_polyak_and_critic_ensemble_members_differ():
 def test_flat_adam_matches_per_leaf_adam():
     # Adam over raveled parameters is the same maths as per-leaf Adam: after
     # one FoDA learn step (every network updated) the params agree to rounding.
-    import dataclasses
-
     from experiments import bench
     from foda_jax import train
     from foda_jax.agent import build
     from foda_jax.config import Config, hyper_for
+    from foda_jax.layout import Layout
 
     base = Config(env="pendulum", method="foda", hidden=(16, 16), batch_size=16, buffer_size=512,
                   fast_size=64, warmup_steps=0)
     hyper, out = hyper_for("foda", 10.0, 5.0, "paper"), []
     for flat in (False, True):
-        ag = build(dataclasses.replace(base, flat_adam=flat))
+        ag = build(base, layout=Layout(flat_adam=flat))
         st0 = train.init_state(ag, jax.random.PRNGKey(0), hyper)
         st0 = st0.replace(replay=bench.fill_replay(st0.replay, jax.random.PRNGKey(1), 200))
         out.append(jax.jit(lambda s, ag=ag: train.learn(ag, s, s.env.t)[0])(st0))

@@ -144,10 +144,10 @@ def test_last_update_metrics_train_the_same_and_report_the_last_update():
     """train_metrics "last": the same new state as "mean" (to float rounding: the programs fuse
     differently), metrics
     equal to the last of the updates' own, and the non-finite bits read from that update."""
-    import dataclasses
+    from foda_jax.layout import Layout
 
     cfg = tiny(method="foda", num_envs=4, updates_per_step=1.0, buffer_size=400, fast_size=40, warmup_steps=0)
-    ag_mean, ag_last = build(cfg), build(dataclasses.replace(cfg, train_metrics="last"))
+    ag_mean, ag_last = build(cfg), build(cfg, layout=Layout(train_metrics="last"))
     st = train.init_state(ag_mean, jax.random.PRNGKey(3), hyper_for("foda"))
     st = jax.jit(lambda s: jax.lax.scan(lambda c, _: (train.update(ag_mean, c)[0], None), s, None, length=20)[0])(st)
     many = lambda ag: jax.jit(lambda s: train.learn_many(ag, s, s.env.t, phase="learning"))  # noqa: E731

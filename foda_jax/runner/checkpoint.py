@@ -5,7 +5,8 @@
 * ``state``: the run-stacked TrainState (every network, target and
   optimiser state, the replay buffer, env states, RNG keys, counters and
   Hyper), saved from a host copy;
-* ``meta``: JSON with a format name and version, the Config, the RunSpec
+* ``meta``: JSON with a format name and version, the Config, the Layout
+  (given by the caller's ``meta``), the RunSpec
   labels and keys, the loop options (eval/checkpoint interval, keep), the
   CLI's arguments, the length and CRC32 of ``metrics.csv`` at that moment,
   a CRC32 of every state leaf (orbax does not checksum data; we verify on
@@ -46,6 +47,7 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
+from foda_jax import layout as layouts
 from foda_jax import train
 from foda_jax.agent import Agent, build
 from foda_jax.config import Config, ConfigError, Hyper
@@ -107,7 +109,10 @@ def _orbax(directory: str, keep: Optional[int] = None, read_only: bool = False) 
 
 # --- (de)serialising the pieces of a RunSpec ---------------------------------
 def config_from_dict(d: dict) -> Config:
-    """Inverse of :func:`foda_jax.runinfo.config_dict`; unknown fields are refused."""
+    """Inverse of :func:`foda_jax.runinfo.config_dict`; unknown fields are refused. The Layout
+    fields an older foda_jax saved among the Config's are left out (:func:`foda_jax.layout.from_meta`
+    reads them)."""
+    d = {k: v for k, v in d.items() if k not in layouts.FIELDS}
     known = {f.name for f in dataclasses.fields(Config)}
     extra = sorted(k for k in set(d) - known if not removed_as_now(k, d[k]))
     gone = [k for k in extra if k in REMOVED_FIELDS]
@@ -222,7 +227,7 @@ class Restored:
     state: object  # run-stacked TrainState on the default device
     meta: dict
     step: int  # env steps done
-    agent: Agent  # built from the saved Config (its env built once)
+    agent: Agent  # built from the saved Config and Layout (its env built once)
 
 
 def open_run(run_dir: str) -> ocp.CheckpointManager:
@@ -340,7 +345,7 @@ def load(run_dir: str, step: Optional[int] = None, check_memory: bool = True) ->
     with _chosen(run_dir, step) as (mgr, step):
         meta = read_meta(mgr, step)
         cfg, keys = _spec_parts(meta, f"checkpoint {step} in {mgr.directory}")
-        agent = build(cfg)
+        agent = build(cfg, layout=layouts.from_meta(meta))  # the saved layout: its optimiser states' tree
         if check_memory:
             check_replay_memory(cfg, keys.shape[0], agent.spec)
         host = read_state(mgr, step, meta, abstract_state(cfg, keys, agent))

@@ -50,15 +50,16 @@ def run_groups(methods: Sequence[str]) -> Optional[Groups]:
     return tuple((ls, n) for _, ls, n in out) if len(out) > 1 else None
 
 
-def groups_of(cfg, labels: Sequence[Dict[str, object]]) -> Optional[Groups]:
+def groups_of(layout, labels: Sequence[Dict[str, object]]) -> Optional[Groups]:
     """The run groups of a program of runs labelled ``labels`` (each with a "method") under the
-    resolved ``cfg``: :func:`run_groups` of their methods if ``cfg.group_runs``, else None."""
-    return run_groups([lab["method"] for lab in labels]) if cfg.group_runs else None
+    resolved ``layout`` (a :class:`foda_jax.layout.Layout`): :func:`run_groups` of their methods
+    if ``layout.group_runs``, else None."""
+    return run_groups([lab["method"] for lab in labels]) if layout.group_runs else None
 
 
 def group_agents(agent: Agent, groups: Groups) -> Tuple[Agent, ...]:
-    """One Agent per group: ``agent``'s Config with the group's learners, on the same env spec."""
-    return tuple(build(dataclasses.replace(agent.cfg, learners=ls), agent.spec) for ls, _ in groups)
+    """One Agent per group: ``agent``'s Config with the group's learners, on the same env spec and layout."""
+    return tuple(build(dataclasses.replace(agent.cfg, learners=ls), agent.spec, agent.layout) for ls, _ in groups)
 
 
 def to_group(state: train.TrainState, learners: frozenset) -> train.TrainState:

@@ -111,7 +111,7 @@ def run(run_spec: RunSpec, run_dir: str, eval_every: int = 5_000, progress: bool
     mesh = sharding.run_mesh(sharding.resolve_devices(devices, run_spec.num_runs))
     fresh = agent is None
     agent = build(cfg) if fresh else agent
-    groups = groups_of(agent.cfg, run_spec.labels) if mesh.devices.size == 1 else None
+    groups = groups_of(agent.layout, run_spec.labels) if mesh.devices.size == 1 else None
     if fresh and state is None:
         check_memory(cfg, run_spec.num_runs // mesh.devices.size, agent.spec, grouped=groups is not None)
     progs = Programs(agent, logs.chunk_iters(cfg), cfg.eval_episodes, mesh, groups)

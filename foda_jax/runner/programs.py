@@ -66,7 +66,7 @@ class Programs:
         XLA options (:func:`foda_jax.agent.compiler_options`); on a mesh split over the run axis,
         inside a ``shard_map`` when ``local`` (per-device run vmap)."""
         donate_argnums = 0 if donate else ()
-        options = compiler_options(self.agent.cfg)
+        options = compiler_options(self.agent.layout)
         if self.mesh is None:
             return jax.jit(fn, donate_argnums=donate_argnums, compiler_options=options)
         if local:

@@ -61,7 +61,7 @@ def rebuild_run_info(run_dir: str, meta: dict, step: int, problem: str) -> str:
         kept = f"; the damaged file is kept as {os.path.basename(aside)}"
     argv = meta.get("argv")
     info = {"config": meta["config"], "labels": meta["labels"], "runs": run_records(meta["config"], meta["labels"]),
-            "options": meta.get("options"),
+            "options": meta.get("options"), **({"layout": meta["layout"]} if "layout" in meta else {}),
             "argv": None if argv is None else ["python -m foda_jax.train", *argv],
             "rebuilt_from_checkpoint": int(step), "rebuilt_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
             "resumes": []}

@@ -1,9 +1,10 @@
 """A comparison's task directory: its identity, what a resume compares, its checkpoints.
 
 Each task of a suite trains in ``RESULTS_DIR/<task>/``. ``task.json`` holds the
-task's identity (its Config and run labels); ``--resume`` continues the task
-only when the identity it would run under compares equal, and restores the
-newest verified checkpoint (:mod:`foda_jax.runner.checkpoint`).
+task's identity (its Config and run labels) and the Layout it compiled with;
+``--resume`` continues the task only when the identity it would run under
+compares equal, with the saved layout (:func:`foda_jax.layout.resumed`), and
+restores the newest verified checkpoint (:mod:`foda_jax.runner.checkpoint`).
 """
 from __future__ import annotations
 
@@ -13,18 +14,21 @@ import os
 import shutil
 from typing import Optional
 
+from foda_jax import layout as layouts
 from foda_jax.config import Config, ConfigError
+from foda_jax.layout import Layout
 from foda_jax.runner import atomic, checkpoint
 
 
-def open_checkpoints(task_dir: str, run_spec, every: int, keep: int, eval_every: int):
+def open_checkpoints(task_dir: str, run_spec, every: int, keep: int, eval_every: int, layout: Layout):
     """A :class:`foda_jax.runner.checkpoint.Manager` for ``task_dir``.
 
-    Its metadata carries the loop options but no CLI argv, so
+    Its metadata carries the loop options and the layout but no CLI argv, so
     ``python -m foda_jax.train --resume <task_dir>`` can also continue one task.
     """
     options = {"eval_every": eval_every, "checkpoint_every": every, "keep": keep}
-    return checkpoint.Manager(task_dir, run_spec, every, keep, meta={"options": options})
+    return checkpoint.Manager(task_dir, run_spec, every, keep,
+                              meta={"options": options, "layout": layouts.to_dict(layout)})
 
 
 def restore_checkpoint(task_dir: str, run_spec):
@@ -46,28 +50,25 @@ def restore_checkpoint(task_dir: str, run_spec):
     return restored
 
 
-def task_identity(cfg: Config, run_labels) -> dict:
-    """What must not change between a run and its --resume (config and run labels)."""
+def task_identity(cfg: Config, run_labels, layout: Optional[Layout] = None) -> dict:
+    """What must not change between a run and its --resume (config and run labels), with the
+    ``layout`` it compiles with (not compared: a resume keeps it, :func:`saved_layout`)."""
     c = dataclasses.asdict(cfg)
     c["learners"] = sorted(cfg.active_learners)
     c["hidden"] = list(cfg.hidden)
     c["debug_nan_runs"] = list(cfg.debug_nan_runs)  # as task.json holds it
-    return {"config": c, "labels": run_labels}
-
-
-# Config fields --resume does not compare: how the programs are laid out, not what they compute
-NOT_COMPARED = ("concurrent_kernels", "group_runs")
+    return {"config": c, "labels": run_labels, **({"layout": layouts.to_dict(layout)} if layout else {})}
 
 
 def comparable_identity(identity: dict) -> dict:
     """``identity`` as --resume compares it: fields added to Config since it was saved filled
     in at their defaults, removed ones dropped where they hold the value that ran as now
-    (older results dirs resume as long as what they ran is unchanged), :data:`NOT_COMPARED`
-    ones dropped."""
+    (older results dirs resume as long as what they ran is unchanged), the Layout's dropped
+    (an older foda_jax saved them among the Config's)."""
     defaults = json.loads(json.dumps(task_identity(Config(), None)["config"]))
     config = {k: v for k, v in {**defaults, **identity["config"]}.items()
-              if not checkpoint.removed_as_now(k, v) and k not in NOT_COMPARED}
-    return {**identity, "config": config}
+              if not checkpoint.removed_as_now(k, v) and k not in layouts.FIELDS}
+    return {"config": config, "labels": identity.get("labels")}
 
 
 def prepare_task_dir(task_dir: str, identity: dict, resume: bool) -> str:
@@ -100,11 +101,19 @@ def clear_logs(task_dir: str) -> None:
     shutil.rmtree(os.path.join(task_dir, "policies"), ignore_errors=True)
 
 
-def saved_config(task_dir: str) -> Optional[Config]:
-    """The Config fields a resume keeps from ``task_dir/task.json`` (those the backend decided and
-    that change results; ``concurrent_kernels`` and ``group_runs`` None: decided again), or None without one."""
+def task_layout(task_dir: str, resume: bool, args) -> Layout:
+    """The Layout ``task_dir``'s task compiles with: with ``resume``, the one its task.json records
+    changed by the layout flags of ``args`` as each field's rule says (:func:`foda_jax.layout.resumed`);
+    else the flags' (:func:`foda_jax.flags.layout_from_args`)."""
+    from foda_jax import flags
+
+    saved = saved_layout(task_dir) if resume else None
+    if saved is None:
+        return flags.layout_from_args(args)
+    return layouts.resumed(saved, {name: getattr(args, name) for name in flags.LAYOUT_FLAGS})
+
+
+def saved_layout(task_dir: str) -> Optional[Layout]:
+    """The Layout ``task_dir/task.json`` records (:func:`foda_jax.layout.from_meta`), or None without one."""
     meta = os.path.join(task_dir, "task.json")
-    if not os.path.exists(meta):
-        return None
-    saved = atomic.read_json(meta)["config"]
-    return Config(flat_adam=bool(saved.get("flat_adam", False)), concurrent_kernels=None, group_runs=None)
+    return layouts.from_meta(atomic.read_json(meta)) if os.path.exists(meta) else None

@@ -17,6 +17,7 @@ from foda_jax.agent import Agent, build, compiler_options
 from foda_jax.config import Config
 from foda_jax.envs import wrapper
 from foda_jax.envs.wrapper import Transition
+from foda_jax.layout import Layout
 from foda_jax.train.foda_lr import maybe_refresh
 from foda_jax.train.learning import learn_many
 from foda_jax.train.phases import check_phase, iters_total, warming_up
@@ -91,14 +92,15 @@ def update(agent: Agent, state: TrainState, run_axis: Optional[str] = None,
     return state.replace(step=state.step + 1), m
 
 
-def make_update(cfg: Config, agent: Optional[Agent] = None):
-    """Notebook API: (init, update) for ``cfg``, both jitted.
+def make_update(cfg: Config, agent: Optional[Agent] = None, layout: Optional[Layout] = None):
+    """Notebook API: (init, update) for ``cfg``, both jitted (``agent``: built from ``cfg`` and
+    ``layout`` if not given; :func:`foda_jax.agent.build`).
 
     ``init(key, hyper) -> TrainState``; ``update(state) -> (state, metrics)``; both compile
-    with the agent's XLA options (``cfg.concurrent_kernels``: :func:`foda_jax.agent.compiler_options`).
+    with the agent's XLA options (``agent.layout.concurrent_kernels``: :func:`foda_jax.agent.compiler_options`).
     """
-    agent = agent if agent is not None else build(cfg)
-    options = compiler_options(agent.cfg)
+    agent = agent if agent is not None else build(cfg, layout=layout)
+    options = compiler_options(agent.layout)
     return (jax.jit(lambda k, h: init_state(agent, k, h), compiler_options=options),
             jax.jit(lambda s: update(agent, s), compiler_options=options))
 
@@ -127,7 +129,8 @@ def make_chunk(agent: Agent, length: int, run_axis: Optional[str] = None, phase:
     return chunk
 
 
-def make_train(cfg: Config, agent: Optional[Agent] = None, run_axis: Optional[str] = None) -> Callable:
+def make_train(cfg: Config, agent: Optional[Agent] = None, run_axis: Optional[str] = None,
+               layout: Optional[Layout] = None) -> Callable:
     """``train(key, hyper) -> (final TrainState, per-iteration metrics)``: pure, jittable.
 
     Runs ``total_steps // num_envs`` iterations in a single ``lax.scan``.
@@ -135,9 +138,9 @@ def make_train(cfg: Config, agent: Optional[Agent] = None, run_axis: Optional[st
     axis_name=RUN_AXIS)(keys, hypers)`` keeps env resets and the warm-up test
     real branches (a plain ``jax.vmap(make_train(cfg))`` gives the same
     result but computes a reset every step, which is slow for Playground's
-    DM Control tasks).
+    DM Control tasks). ``agent``: built from ``cfg`` and ``layout`` if not given.
     """
-    agent = agent if agent is not None else build(cfg)
+    agent = agent if agent is not None else build(cfg, layout=layout)
     iters = iters_total(cfg)
 
     def train(key, hyper):

@@ -217,7 +217,7 @@ def learn_many(agent: Agent, state: TrainState, running_t: Array, run_axis: Opti
     """``cfg.updates_per_iter`` learn steps after warm-up.
 
     Several updates are :func:`learn_steps` with their metrics averaged
-    (``cfg.train_metrics`` "mean"), or :func:`learn_quietly` then one
+    (``agent.layout.train_metrics`` "mean"), or :func:`learn_quietly` then one
     :func:`learn` whose metrics are the iteration's ("last").
 
     A run whose iteration goes non-finite is frozen from then on (:func:`freeze_diverged`).
@@ -234,7 +234,7 @@ def learn_many(agent: Agent, state: TrainState, running_t: Array, run_axis: Opti
     def updates(s):
         if n == 1:  # no inner scan: smaller program, faster compile
             return learn(agent, s, running_t)
-        if cfg.train_metrics == "last":
+        if agent.layout.train_metrics == "last":
             return learn(agent, learn_quietly(agent, s, running_t, n - 1), running_t)
         s, ms = learn_steps(agent, s, running_t, n, check=False)
         m = jax.tree_util.tree_map(lambda x: jnp.mean(x, 0), ms)
