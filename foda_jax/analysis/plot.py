@@ -61,13 +61,24 @@ def load_runs(results_dir: str, more_dirs: Sequence[str] = ()):
     """Every run of ``results_dir`` (and ``more_dirs``) as one DataFrame (task column included).
 
     Each directory is a suite's results folder or task folder, a train run
-    directory or a multi-host run's (:func:`foda_jax.analysis.rundirs.dir_rows`).
+    directory or a multi-host run's (:func:`foda_jax.analysis.rundirs.dir_rows`);
+    with ``more_dirs``, ``results_dir`` may hold none (the figures' folder).
     A variant whose runs carry several eta0 (or lfiw_temp) values, e.g. after
     merging results dirs, is split into one variant per value.
+    FileNotFoundError (one line) if no directory holds a run.
     """
     import pandas as pd
 
-    df = pd.concat([rundirs.dir_rows(d) for d in (results_dir, *more_dirs)], ignore_index=True)
+    frames = []
+    for i, d in enumerate((results_dir, *more_dirs)):
+        try:
+            frames.append(rundirs.dir_rows(d))
+        except FileNotFoundError:
+            if i > 0 or not more_dirs:
+                raise
+    if not frames:
+        raise FileNotFoundError(f"no runs under {', '.join(more_dirs)} (nor {results_dir})")
+    df = pd.concat(frames, ignore_index=True)
     df = split_grid_points(df)
     return df.drop_duplicates(subset=["task", "variant", "seed", "env_steps"], keep="first")
 
