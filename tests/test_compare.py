@@ -279,6 +279,9 @@ def test_resume_keeps_the_saved_flat_adam_whatever_the_backend(shared, tmp_path,
     assert compare.main(argv + ["--flat-adam"]) == 2
     cap = capsys.readouterr()
     assert "cannot change flat_adam (--flat-adam; saved False, given True)" in cap.out + cap.err
+    assert compare.main(argv + ["--no-group-runs"]) == 2  # a suite keeps its run grouping, as foda-train does
+    cap = capsys.readouterr()
+    assert "cannot change group_runs (--no-group-runs; saved True, given False)" in cap.out + cap.err
 
 
 def test_resume_sets_aside_policy_exports_newer_than_the_checkpoint(alone, tmp_path):
