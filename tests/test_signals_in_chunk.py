@@ -10,6 +10,7 @@ lock released and no checkpoint touched (docs/runs.md, "Faults").
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import queue
 import signal
@@ -79,23 +80,35 @@ print("the program returned", flush=True)
 """
 
 
+@contextlib.contextmanager
+def killed_on_exit(p):
+    """Kill subprocess ``p`` on the way out if it still runs (a failed wait leaves no orphan)."""
+    try:
+        yield p
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+
+
+def signal_twice(p, out, signum):
+    """Send ``signum``, wait for its acknowledgement on stdout, send it again; (name, stderr)."""
+    name = signal.Signals(signum).name
+    p.send_signal(signum)
+    wait_for_line(out, f"{name}: stopping after this chunk")
+    p.send_signal(signum)
+    return name, p.communicate(timeout=DEADLINE_S)[1]
+
+
 @pytest.mark.parametrize("signum, code", [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
 def test_signals_are_answered_inside_an_xla_call(signum, code):
     """The first signal is acknowledged while the program runs, the second exits at once."""
     p = subprocess.Popen([sys.executable, "-c", ENDLESS], env=ENV, text=True,
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    try:
+    with killed_on_exit(p):
         out = lines_of(p.stdout)
         wait_for_line(out, "inside XLA")
-        name = signal.Signals(signum).name
-        p.send_signal(signum)
-        wait_for_line(out, f"{name}: stopping after this chunk")
-        p.send_signal(signum)
-        _, err = p.communicate(timeout=DEADLINE_S)
-    finally:
-        if p.poll() is None:
-            p.kill()
-            p.wait()
+        name, err = signal_twice(p, out, signum)
     one_line(err, p.returncode, code, f"{name} again: exited at once, nothing saved")
 
 
@@ -107,21 +120,13 @@ def test_signals_inside_a_chunk_are_answered_there(tmp_path, signum, code):
     d = tmp_path / "run"
     p = subprocess.Popen([sys.executable, "-m", "foda_jax.train", *LONG, "--run-dir", str(d)], env=ENV,
                          text=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    try:
+    with killed_on_exit(p):
         out = lines_of(p.stdout)
         end = time.monotonic() + DEADLINE_S
         while not (p.poll() is None and caught(p.pid, signal.SIGTERM)):  # SIGINT: Python's own, from the start
             assert p.poll() is None and time.monotonic() < end, p.stderr.read()[-3000:]
             time.sleep(0.05)
-        name = signal.Signals(signum).name
-        p.send_signal(signum)
-        wait_for_line(out, f"{name}: stopping after this chunk")
-        p.send_signal(signum)
-        _, err = p.communicate(timeout=DEADLINE_S)
-    finally:
-        if p.poll() is None:
-            p.kill()
-            p.wait()
+        name, err = signal_twice(p, out, signum)
     one_line(err, p.returncode, code, f"{name} again: exited at once, nothing saved")
     assert not (d / "writer.lock").exists(), "the lock outlived its run"
     assert not [n for n in os.listdir(d / "checkpoints") if n.isdigit()], "a checkpoint was written"
