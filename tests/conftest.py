@@ -4,7 +4,9 @@ A persistent XLA compilation cache (in the temp dir, shared with the CLI
 subprocesses the tests start) saves recompiling identical programs.
 
 """
+import fcntl
 import os
+import shutil
 import tempfile
 
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(tempfile.gettempdir(), "foda_jax_xla_cache"))
@@ -30,3 +32,24 @@ def tiny(**kw) -> Config:
 @pytest.fixture
 def tiny_cfg():
     return tiny
+
+
+def shared_dir(tmp_path_factory, name: str, build):
+    """A directory made once per test session and shared by every xdist worker: ``build(path)``
+    fills it; the first worker to ask builds it under a file lock, the others wait and reuse it.
+    Tests read it only; one that changes it works on a ``shutil.copytree`` copy."""
+    base = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        base = base.parent  # the session's folder, shared by its workers
+    d, done = base / f"shared-{name}", base / f"shared-{name}.done"
+    with open(base / f"shared-{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            if not done.exists():
+                shutil.rmtree(d, ignore_errors=True)
+                d.mkdir()
+                build(d)
+                done.touch()
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
+    return d

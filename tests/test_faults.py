@@ -23,6 +23,7 @@ import sys
 import time
 
 import pytest
+from conftest import shared_dir
 from test_cli_errors import snapshot
 
 STEPS, HALF = 600, 400  # checkpoints every 200 env steps: the half run has 200 and 400
@@ -86,16 +87,25 @@ def assert_same_run(run_dir, reference):
     assert got["checksums"] == want["checksums"] and got["env_steps"] == want["env_steps"]
 
 
-@pytest.fixture(scope="module")
-def runs(tmp_path_factory):
-    """(reference, half): an uninterrupted STEPS-step run and a HALF-step run of the same config,
-    made side by side; tests copy ``half`` and continue it with ``--resume ... --steps STEPS``."""
-    root = tmp_path_factory.mktemp("faults")
-    ref, half = root / "reference", root / "half"
-    procs = [start(BASE + ["--steps", STEPS, "--run-dir", ref]), start(BASE + ["--steps", HALF, "--run-dir", half])]
+def _make_runs(root):
+    procs = [start(BASE + ["--steps", STEPS, "--run-dir", root / "reference"]),
+             start(BASE + ["--steps", HALF, "--run-dir", root / "half"])]
     for p in procs:
         rc, _, err = finish(p)
         assert rc == 0, err[-3000:]
+
+
+def made_runs(tmp_path_factory):
+    """(reference, half): an uninterrupted STEPS-step run and a HALF-step run of the same config,
+    made side by side once per session (tests/test_resume_and_evaluate_edges.py reads ``half`` too)."""
+    root = shared_dir(tmp_path_factory, "faults", _make_runs)
+    return root / "reference", root / "half"
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    """(reference, half); tests copy ``half`` and continue it with ``--resume ... --steps STEPS``."""
+    ref, half = made_runs(tmp_path_factory)
     assert steps_of(half) == [200, 400] and not os.path.exists(half / "writer.lock")
     return ref, half
 

@@ -19,20 +19,19 @@ import sys
 
 import pytest
 from test_cli_errors import snapshot
-from test_faults import BASE, ENV, cli, one_line, steps_of
+from test_faults import BASE, ENV, HALF, cli, made_runs, one_line, steps_of
 
 from foda_jax import policy as policy_lib
 from foda_jax.runner import checkpoint
 
-STEPS = 400
+STEPS = HALF  # the shared run's length: 400
 
 
 @pytest.fixture(scope="module")
 def finished(tmp_path_factory):
-    """A finished 400-step run with checkpoints 200 and 400, and its summary.json."""
-    d = tmp_path_factory.mktemp("edges") / "run"
-    rc, _, err = cli(*BASE, "--steps", STEPS, "--run-dir", d)
-    assert rc == 0, err[-3000:]
+    """A finished 400-step run with checkpoints 200 and 400, and its summary.json: test_faults.py's
+    HALF-step run of the same flags, made once per session (read here only; tests change copies)."""
+    _, d = made_runs(tmp_path_factory)
     assert steps_of(d) == [200, 400] and (d / "summary.json").exists()
     return d
 
