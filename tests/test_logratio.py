@@ -3,6 +3,7 @@
 actions, a whole-buffer refresh with 2 envs, the refresh schedule under the run
 vmap, f = 1 exactly (foda-lr = lfiw) when pi_old == pi_new, and a CLI run."""
 import csv
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -205,7 +206,9 @@ def test_snapshot_and_refresh_run_on_due_iterations_under_the_run_vmap(gap):
     ag = build(cfg)
     hypers = jax.tree_util.tree_map(lambda *x: jnp.stack(x), hyper_for("foda-lr"), hyper_for("lfiw"))
     st = jax.vmap(lambda k, h: train.init_state(ag, k, h))(jax.random.split(jax.random.PRNGKey(0), 2), hypers)
-    chunk = lambda n: jax.jit(jax.vmap(train.make_chunk(ag, n, train.RUN_AXIS), axis_name=train.RUN_AXIS))  # noqa: E731
+    # one compiled program per chunk length (the gap-1 run calls chunk(1) twice, the gap-40 run chunk(40))
+    chunk = functools.cache(lambda n: jax.jit(jax.vmap(train.make_chunk(ag, n, train.RUN_AXIS),
+                                                       axis_name=train.RUN_AXIS)))
     init_actor = st.actor.params
     snap_state, _ = chunk(80 - gap)(st)  # iterations 0 .. 79 - gap
     st80, _ = chunk(gap)(snap_state)  # .. 79: the snapshot at 80 - gap, no refresh yet
