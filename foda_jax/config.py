@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from foda_jax.errors import ConfigError  # noqa: F401  (raised here; imported from here too)
 from foda_jax.layout import TRAIN_METRICS  # noqa: F401  (Layout.train_metrics; imported from here too)
 
 METHODS = ("sac", "lfiw", "foda", "foda-c", "foda-v", "foda-lr", "remert", "remern", "per")
@@ -43,10 +44,6 @@ LEARNERS = {
     "remern": frozenset({"disc", "errnet"}),
     "per": frozenset({"per"}),
 }
-
-
-class ConfigError(ValueError):
-    """A bad configuration value; the CLI prints it on one line, exit 2."""
 
 
 @dataclasses.dataclass(frozen=True)

@@ -21,6 +21,8 @@ from __future__ import annotations
 import dataclasses
 from typing import Optional
 
+from foda_jax.errors import ConfigError
+
 TRAIN_METRICS = ("mean", "last")  # Layout.train_metrics
 RESUME_RULES = ("kept", "free", "again")
 # the XLA option Layout.concurrent_kernels sets, and its value
@@ -57,7 +59,6 @@ class Layout:
 
     def validate(self) -> "Layout":
         """Raise ConfigError (one line) naming the first bad field."""
-        from foda_jax.config import ConfigError
 
         if self.train_metrics not in TRAIN_METRICS:
             raise ConfigError(f"train_metrics must be one of {', '.join(TRAIN_METRICS)}, "
@@ -98,7 +99,6 @@ def resumed(saved: Layout, given: dict) -> Layout:
     """The layout a resume runs with: ``saved`` changed by the flags ``given`` (field -> value,
     None: not given) as each field's resume rule says; ConfigError (one line) for a flag that
     would change a ``"kept"`` field."""
-    from foda_jax.config import ConfigError
 
     out = {}
     for name in FIELDS:

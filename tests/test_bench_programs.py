@@ -132,7 +132,8 @@ def test_learner_rows_last_variant_trains_as_the_mean_one():
     sz = bench.QUICK
     runs = []
     for variant in ("", "last"):
-        agent = build(bench.learner_config("sac", (16, 16), sz, 1024, variant), bench.synthetic_spec())
+        agent = build(bench.learner_config("sac", (16, 16), sz, 1024, variant), bench.synthetic_spec(),
+                      layout=bench.variant_layout(variant))
         init, run = bench.learner_programs(agent, 3, 2, jit_init=True)
         runs.append(run(init(jax.random.split(jax.random.PRNGKey(0), 2))))
     (a, ma), (b, mb) = runs
