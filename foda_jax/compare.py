@@ -93,9 +93,8 @@ def add_compare_flags(p: argparse.ArgumentParser) -> None:
     flags.add_run_flags(p, method_default="the suite's", steps_default="the suite's",
                         run_dir_default="results/<suite>")
     ck, ev = g["checkpoints"], g["evaluation and logging"]
-    ck.add_argument("--resume", nargs="?", const=True, default=False, metavar="RUN_DIR",
-                    help="continue the runs saved in RUN_DIR, as foda-train spells it (bare: in --run-dir); "
-                         "finished tasks are skipped")
+    ck.add_argument("--resume", nargs="?", const=True, default=False, metavar="RUN_DIR", help="continue the "
+                    "runs saved in RUN_DIR (bare: in --run-dir); finished tasks are skipped")
     ck.add_argument("--max-minutes", type=float, default=None,
                     help="stop cleanly at the first chunk boundary after this many minutes (saved; exit 75)")
     ck.add_argument("--save-on-stop-after", type=flag_types.nonnegative, default=flags.SAVE_ON_STOP_AFTER_S,
@@ -145,7 +144,7 @@ def resolve(args, sweep_eta0: bool = False):
     if len(args.lfiw_temp) != 1:
         raise ConfigError(f"--lfiw-temp takes one value here (per-run files are named by method and eta0), "
                           f"got {args.lfiw_temp}")
-    if isinstance(args.resume, str):  # --resume RUN_DIR
+    if isinstance(args.resume, str):  # --resume RUN_DIR, as foda-train spells it
         if args.run_dir and os.path.abspath(args.run_dir) != os.path.abspath(args.resume):
             raise ConfigError(f"--resume {args.resume} and --run-dir {args.run_dir} name two folders; give one")
         args.run_dir, args.resume = args.resume, True
