@@ -77,6 +77,14 @@ def read(path) -> bytes:
         return f.read()
 
 
+def resume_equals(d, ref):
+    """The stopped run ``d`` left no lock, and ``--resume`` to STEPS ends as the reference ``ref`` did."""
+    assert not (d / "writer.lock").exists()
+    rc, _, err = cli("--resume", d, "--steps", STEPS, "--no-progress")
+    assert rc == 0, err[-3000:]
+    assert_same_run(d, ref)
+
+
 def assert_same_run(run_dir, reference):
     """metrics.csv byte-identical, and the final checkpoint's state leaves CRC-identical, to ``reference``."""
     assert read(os.path.join(run_dir, "metrics.csv")) == read(os.path.join(reference, "metrics.csv"))

@@ -19,7 +19,7 @@ import time
 import pytest
 from test_cli_errors import snapshot
 from test_faults import (BASE, ENV, STEPS, TIMEOUT, assert_same_run, cli, copy, finish, one_line,  # noqa: F401
-                         runs, start, steps_of)
+                         resume_equals, runs, start, steps_of)
 
 
 # --- signals -----------------------------------------------------------------------------------
@@ -51,10 +51,7 @@ def test_signal_stops_then_resume_is_bit_identical(runs, tmp_path, signum, code,
     else:
         kept = int(line.split("kept the recent checkpoint at env step ")[1].split(",")[0])
         assert kept < at and steps_of(d)[-1] == kept
-    assert not (d / "writer.lock").exists()
-    rc, _, err = cli("--resume", d, "--steps", STEPS, "--no-progress")
-    assert rc == 0, err[-3000:]
-    assert_same_run(d, ref)
+    resume_equals(d, ref)
 
 
 def test_second_signal_exits_at_once(tmp_path):
@@ -96,10 +93,7 @@ def test_file_size_limit_during_a_save(runs, tmp_path):
     after = snapshot(d / "checkpoints")
     assert after == kept, ("a failed save left or changed files in checkpoints/",
                            sorted(set(after) ^ set(kept)), [k for k in kept if after.get(k) != kept[k]])
-    assert not (d / "writer.lock").exists()
-    rc, _, err = cli("--resume", d, "--steps", STEPS, "--no-progress")
-    assert rc == 0, err[-3000:]
-    assert_same_run(d, ref)
+    resume_equals(d, ref)
 
 
 def test_file_size_limit_outside_a_save(tmp_path):
@@ -136,10 +130,7 @@ def test_tensorboard_write_failure_exits_4(runs, tmp_path):
                        preexec_fn=_file_size_limit_xfsz_ignored(16_000))
     one_line(p.stderr, p.returncode, 4, "TensorBoard", "file too large")
     assert snapshot(d / "checkpoints") == kept
-    assert not (d / "writer.lock").exists()
-    rc, _, err = cli("--resume", d, "--steps", STEPS, "--no-progress")
-    assert rc == 0, err[-3000:]
-    assert_same_run(d, ref)
+    resume_equals(d, ref)
 
 
 def test_address_space_limit_is_refused_before_allocating(tmp_path):
