@@ -10,7 +10,7 @@ process's, all threads: less sensitive than wall time to other load). The timed
 chunks hold no refresh (they run with ``lr_refresh_steps`` beyond their
 end: what is timed is foda-lr's per-update work, the refresh's untaken
 branch included); the refresh is timed on its own
-(``train.refresh_log_ratio`` jitted on the same state, median of
+(``foda_lr.refresh_log_ratio`` jitted on the same state, median of
 ``--rounds``), and its share of a run at ``--refresh-steps`` is refresh time
 / (refresh interval x per-iteration time).
 """
@@ -23,9 +23,9 @@ import time
 
 import jax
 
-from foda_jax import train
 from foda_jax.agent import build
 from foda_jax.config import Config, hyper_for
+from foda_jax.experimental import foda_lr
 from foda_jax.runner.programs import Programs
 from foda_jax.runner.spec import stack_hypers
 
@@ -78,7 +78,7 @@ def main(argv=None) -> int:
               f"(range {min(times[m]):.3f}-{max(times[m]):.3f})")
     if "foda-lr" in methods:
         agent = progs["foda-lr"].agent
-        refresh = jax.jit(jax.vmap(lambda s: train.refresh_log_ratio(agent, s)))
+        refresh = jax.jit(jax.vmap(lambda s: foda_lr.refresh_log_ratio(agent, s)))
         timed(refresh, states["foda-lr"], 1)  # compiles
         t_ref, _ = timed(lambda s: (s, refresh(s)), states["foda-lr"], args.rounds)
         per_iter = statistics.median(times["foda-lr"]) / args.chunk_steps

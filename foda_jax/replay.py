@@ -11,7 +11,7 @@ env ``e``'s transition of insertion round ``n`` sits at slot
 * ``close_episodes`` fills in each finished episode's length, from which
   ReMERT's steps-to-end h is computed; ``steps_to_end`` reads it;
 * ``log_ratio`` (only when foda-lr is compiled in) holds each slot's prefix
-  log-ratio L, written by :func:`foda_jax.logratio.refresh`; ``add`` sets
+  log-ratio L, written by :func:`foda_jax.experimental.logratio.refresh`; ``add`` sets
   it to 0 on the slots it writes (f = 1 until the next refresh).
 
 Samplers return indices; ``gather`` turns indices into a batch. No sampler

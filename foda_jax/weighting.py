@@ -156,7 +156,7 @@ def per_weight(prob: Array, buffer_size: Array, beta: Array) -> Array:
 
 # --- foda-lr ---------------------------------------------------------------
 def logratio_factor(prefix: Array) -> Array:
-    """foda-lr's factor f = max(0, 1 + L) of prefix log-ratios L [N] (foda_jax.logratio), [N].
+    """foda-lr's factor f = max(0, 1 + L) of prefix log-ratios L [N] (foda_jax.experimental.logratio), [N].
 
     1 + L is the first-order term of the per-decision importance weight
     prod_{j<=t} pi_new(a_j|s_j) / pi_old(a_j|s_j) of the sample's episode

@@ -21,8 +21,9 @@ import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PACKAGE = os.path.join(ROOT, "foda_jax")
-CORE = ("foda_jax.config", "foda_jax.networks", "foda_jax.sac", "foda_jax.weighting", "foda_jax.logratio",
-        "foda_jax.replay", "foda_jax.agent", "foda_jax.train", "foda_jax.envs")
+CORE = ("foda_jax.config", "foda_jax.networks", "foda_jax.sac", "foda_jax.weighting", "foda_jax.branches",
+        "foda_jax.replay", "foda_jax.agent", "foda_jax.train", "foda_jax.envs",
+        "foda_jax.experimental")
 HOST_SIDE = ("foda_jax.runner", "foda_jax.cli", "foda_jax.flags", "foda_jax.flag_types", "foda_jax.compare")
 
 

@@ -11,10 +11,11 @@ import numpy as np
 import pytest
 
 from conftest import tiny
-from foda_jax import cli, logratio, networks, replay, train
+from foda_jax import cli, networks, replay, train
 from foda_jax.agent import build
 from foda_jax.config import Config, ConfigError, hyper_for
 from foda_jax.envs.wrapper import Transition
+from foda_jax.experimental import foda_lr, logratio
 
 
 def test_segmented_cumsum_restarts_at_every_start_flag():
@@ -173,7 +174,7 @@ def test_no_policy_change_gives_f_one_and_the_lfiw_weights_exactly():
     ag, st = _learning_state(cfg, 130)
     assert float(jnp.max(jnp.abs(st.replay.log_ratio))) > 0  # a refresh after learning moved pi
     # refresh right after a snapshot: pi_old == pi_new (each piece jitted, as in a program)
-    log_ratio, snap = jax.jit(lambda s: train.refresh_log_ratio(ag, s))(st.replace(actor_old=st.actor.params))
+    log_ratio, snap = jax.jit(lambda s: foda_lr.refresh_log_ratio(ag, s))(st.replace(actor_old=st.actor.params))
     weights = jax.jit(lambda s, b, i, t, k: train.compute_weights(ag, s, b, i, t, k))
     np.testing.assert_array_equal(np.asarray(log_ratio), 0.0)
     st0 = st.replace(replay=st.replay.replace(log_ratio=log_ratio))

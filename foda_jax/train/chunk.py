@@ -17,8 +17,8 @@ from foda_jax.agent import Agent, build, compiler_options
 from foda_jax.config import Config
 from foda_jax.envs import wrapper
 from foda_jax.envs.wrapper import Transition
+from foda_jax.experimental.foda_lr import maybe_refresh
 from foda_jax.layout import Layout
-from foda_jax.train.foda_lr import maybe_refresh
 from foda_jax.train.learning import learn_many
 from foda_jax.train.phases import check_phase, iters_total, warming_up
 from foda_jax.train.state import TrainState, init_state

@@ -16,10 +16,11 @@ import jax.numpy as jnp
 
 from foda_jax import replay, sac, weighting
 from foda_jax.agent import Agent
+from foda_jax.branches import branch_per_run
 from foda_jax.config import Config
 from foda_jax.envs import wrapper
 from foda_jax.envs.wrapper import Transition
-from foda_jax.train.phases import branch_per_run, warming_up
+from foda_jax.train.phases import warming_up
 from foda_jax.train.state import LEARNER_FIELDS, LOSS_NAMES, TrainState, all_finite, learners_of
 from foda_jax.train.weights import compute_weights, v_next_s0
 

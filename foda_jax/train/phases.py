@@ -1,23 +1,14 @@
-"""Which scan iterations of a run do what: warm-up, a chunk's phase, work due on some iterations.
+"""Which scan iterations of a run do what: warm-up and a chunk's phase.
 
 An iteration is ``num_envs`` env steps. The first ``warmup_steps`` env steps act
 uniformly at random and do not learn (:func:`warming_up`); a chunk whose
 iterations are all before or all after that point compiles the test away
-(:data:`PHASES`, :func:`chunk_phase`). :func:`branch_per_run` runs work due
-on some iterations as a real branch, also under the runner's vmap over runs.
+(:data:`PHASES`, :func:`chunk_phase`). Work due on only some iterations runs
+as a real branch by :func:`foda_jax.branches.branch_per_run`.
 """
 from __future__ import annotations
 
-from typing import Callable, Optional
-
-import jax
-import jax.numpy as jnp
-
 from foda_jax.config import Config
-from foda_jax.envs import wrapper
-
-Array = jax.Array
-
 
 PHASES = ("any", "warmup", "learning")  # what a chunk's iterations are known to be (see chunk.make_chunk)
 
@@ -54,15 +45,3 @@ def chunk_phase(cfg: Config, it: int, n: int) -> str:
     if it + n <= first:
         return "warmup"
     return "any"
-
-
-def branch_per_run(due: Array, run_axis: Optional[str], when_due: Callable, otherwise: Callable, state):
-    """``when_due(state)`` where ``due`` [] (per run) holds, else ``otherwise(state)``: one
-    ``lax.cond``, kept a real branch under the run vmap by testing "some run is due" and
-    selecting per run inside it (as :func:`foda_jax.train.learning.learn_many` does for warm-up)."""
-    if run_axis is None:
-        return jax.lax.cond(due, when_due, otherwise, state)
-
-    def per_run(s):
-        return jax.tree_util.tree_map(lambda a, b: jnp.where(due, a, b), when_due(s), otherwise(s))
-    return jax.lax.cond(wrapper.any_over_runs(due, run_axis), per_run, otherwise, state)

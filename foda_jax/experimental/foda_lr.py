@@ -1,7 +1,10 @@
 """foda-lr's schedule: the pi_old snapshot and the refresh of the buffer's prefix log-ratio L.
 
-The refresh itself (segments, truncation, blocks) is :mod:`foda_jax.logratio`'s;
-here are its inputs from the state and the iterations on which it is due.
+The refresh itself (segments, truncation, blocks) is
+:mod:`foda_jax.experimental.logratio`'s; here are its inputs from the state
+and the iterations on which it is due. ``state`` is a
+:class:`foda_jax.train.state.TrainState`, used by its fields only: this
+module does not import :mod:`foda_jax.train`, whose chunk imports it.
 """
 from __future__ import annotations
 
@@ -9,19 +12,18 @@ from typing import Any, Optional, Tuple
 
 import jax
 
-from foda_jax import logratio
 from foda_jax.agent import Agent
-from foda_jax.train.phases import branch_per_run
-from foda_jax.train.state import TrainState
+from foda_jax.branches import branch_per_run
+from foda_jax.experimental import logratio
 
 Array = jax.Array
 
 
-def refresh_log_ratio(agent: Agent, state: TrainState) -> Tuple[Array, Any]:
+def refresh_log_ratio(agent: Agent, state: Any) -> Tuple[Array, Any]:
     """foda-lr's refresh: (every slot's prefix log-ratio L [capacity] between the actor
     snapshot ``actor_old`` and the current actor, the new snapshot = current actor params).
 
-    See :mod:`foda_jax.logratio` (segments, truncation, blocks).
+    See :mod:`foda_jax.experimental.logratio` (segments, truncation, blocks).
     """
     cfg = agent.cfg
     buf = logratio.refresh(agent.actor, state.actor.params, state.actor_old, state.replay,
@@ -29,8 +31,8 @@ def refresh_log_ratio(agent: Agent, state: TrainState) -> Tuple[Array, Any]:
     return buf.log_ratio, state.actor.params
 
 
-def maybe_refresh(agent: Agent, state: TrainState, run_axis: Optional[str] = None,
-                  phase: str = "any") -> TrainState:
+def maybe_refresh(agent: Agent, state: Any, run_axis: Optional[str] = None,
+                  phase: str = "any") -> Any:
     """foda-lr's schedule: snapshot pi_old, and refresh the buffer's L, on the due iterations.
 
     With R = ``cfg.lr_refresh_iters`` and G = ``cfg.lr_gap_iters`` (G <= R):
