@@ -581,7 +581,7 @@ def e2e_config(p: Dict[str, Any], sz: Sizes) -> Tuple[Config, int]:
     warmup = n * (iters if p.get("steady") else max(1, min(iters // 2, math.ceil(sz.batch / n))))
     cfg = Config(env=p["env"], method=p["method"], num_envs=n, updates_per_step=p["ups"],
                  warmup_steps=warmup, batch_size=sz.batch, buffer_size=sz.buffer,
-                 fast_size=min(sz.fast, sz.buffer), hidden=tuple(sz.e2e_hidden), chunk_steps=iters * n,
+                 fast_size=min(sz.fast, sz.buffer), hidden=tuple(sz.e2e_hidden),
                  **variant_fields(p.get("variant", "")))
     return cfg, iters
 

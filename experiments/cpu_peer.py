@@ -99,7 +99,7 @@ def our_chunk(method: str, iters: int, spec=None, train_metrics: str = "mean",
     ``compiler_options``: XLA options every program compiles with (None: the default compile)."""
     cfg = Config(env=ENV, method=method, num_envs=NUM_ENVS, updates_per_step=updates_per_step,
                  warmup_steps=NUM_ENVS * iters,
-                 batch_size=BATCH, buffer_size=BUFFER, hidden=HIDDEN, chunk_steps=NUM_ENVS * iters)
+                 batch_size=BATCH, buffer_size=BUFFER, hidden=HIDDEN)
     agent = build(cfg, spec, Layout(train_metrics=train_metrics))
     progs = Programs(agent, iters, eval_episodes=1) if compiler_options is None else \
         _CompiledWith(agent, iters, compiler_options)

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import functools
 import json
 import os
 import sys
@@ -31,6 +30,8 @@ from foda_jax.agent import build
 from foda_jax.config import Config, ConfigError, changed_fields, check_limits
 from foda_jax.layout import Layout
 from foda_jax.runner import compile_cache, failures, lock, preempt, repair, sharding
+from foda_jax.runner import options as run_options
+from foda_jax.runner.options import RunOptions
 from foda_jax.runner.logs import NonFiniteError
 from foda_jax.runner.groups import groups_of
 from foda_jax.runner.memory import check_memory
@@ -135,10 +136,11 @@ def _plan_fresh(args, like: Optional[Layout] = None, existing_ok: bool = False) 
     ``existing_ok``: the run directory may hold a run (a restart, which sets its files aside first).
     """
     cfg = config_from_args(args)
+    options = flags.options_from_args(args, cfg)
     methods = flags.methods_of(args)
     every_run = flags.grid(args, cfg, methods)
     host = sharding.host_slice(every_run.num_runs)  # several hosts: this one's runs (docs/scaling.md)
-    devs = sharding.resolve_devices(args.devices, len(host))
+    devs = sharding.resolve_devices(options.devices, len(host))
     run_dir = sharding.host_run_dir(args.run_dir or os.path.join(
         "runs", f"{args.env}-{'+'.join(methods)}-{time.strftime('%Y%m%d-%H%M%S')}"), host)
     _check_run_dir(run_dir)
@@ -147,8 +149,6 @@ def _plan_fresh(args, like: Optional[Layout] = None, existing_ok: bool = False) 
     agent = build(cfg, layout=flags.layout_from_args(args, like))  # builds the env: once per run
     grouped = len(devs) == 1 and groups_of(agent.layout, every_run.labels[host.start:host.stop]) is not None
     check_memory(cfg, len(host) // len(devs), agent.spec, grouped=grouped)
-    options = {"eval_every": flags.eval_every(args, cfg), "checkpoint_every": flags.checkpoint_every(args, cfg),
-               "keep": args.keep, "keep_policies": args.keep_policies}
     return {"cfg": cfg, "methods": methods, "run_spec": sharding.host_spec(every_run, host), "devices": devs,
             "run_dir": run_dir, "agent": agent, "options": options}
 
@@ -161,11 +161,11 @@ def _start(plan: dict, args, argv: List[str], held, **info_extra) -> int:
     print(f"{cfg.env}: {run_spec.num_runs} run(s) [{','.join(plan['methods'])}] x {cfg.total_steps} env steps, "
           f"hidden {cfg.hidden}, batch {cfg.batch_size}, {len(devs)} {devs[0].platform} device(s); "
           f"logs in {run_dir}")
-    layout = layouts.to_dict(plan["agent"].layout)
-    runinfo.write(run_dir, cfg, run_spec.labels, argv=[sys.argv[0]] + argv, options=options, layout=layout,
+    layout, saved_options = layouts.to_dict(plan["agent"].layout), run_options.to_dict(options)
+    runinfo.write(run_dir, cfg, run_spec.labels, argv=[sys.argv[0]] + argv, options=saved_options, layout=layout,
                   **info_extra)
-    ckpt = checkpoint.Manager(run_dir, run_spec, options["checkpoint_every"], options["keep"],
-                              meta={"options": options, "layout": layout, "argv": argv})
+    ckpt = checkpoint.Manager(run_dir, run_spec, options.checkpoint_every, options.keep,
+                              meta={"options": saved_options, "layout": layout, "argv": argv})
     return _train(run_spec, plan["agent"], run_dir, options, args, ckpt, held)
 
 
@@ -209,7 +209,7 @@ def _refuse_existing(run_dir: str) -> None:
                               f"--resume {run_dir} or choose another --run-dir")
 
 
-def _train(run_spec, agent, run_dir: str, options: dict, args, ckpt, held, state=None) -> int:
+def _train(run_spec, agent, run_dir: str, options: RunOptions, args, ckpt, held, state=None) -> int:
     """Run the scan loop (or, for MetaWorld, the host loop) with checkpoints; print the result.
 
     SIGTERM / SIGINT while it runs stop it at the next chunk boundary with a
@@ -218,10 +218,10 @@ def _train(run_spec, agent, run_dir: str, options: dict, args, ckpt, held, state
     """
     from foda_jax.runner import loop, runinfo, tracking
 
-    run = functools.partial(loop.run, devices=args.devices, precompile=args.precompile)
+    run = loop.run
     if flags.is_host_task(run_spec.cfg.env):  # MetaWorld steps on the host CPU: same learning step
         from foda_jax.runner import host_loop
-        run = functools.partial(host_loop.run, workers=args.host_workers, devices=args.devices)
+        run = host_loop.run
     try:
         tracker = tracking.open_tracker(args.track, run_dir, run_spec.labels, runinfo.config_dict(run_spec.cfg),
                                         args.wandb_project, args.wandb_entity)
@@ -230,9 +230,7 @@ def _train(run_spec, agent, run_dir: str, options: dict, args, ckpt, held, state
         if warning:
             print(warning, file=sys.stderr)
         with preempt.StopOnSignal(on_second=held.release, save_after_s=args.save_on_stop_after) as stop:
-            out = run(run_spec, run_dir, eval_every=options["eval_every"], progress=not args.no_progress,
-                      ckpt=ckpt, state=state, agent=agent, keep_policies=options["keep_policies"],
-                      tracker=tracker, stop=stop, stop_on_diverge=args.stop_on_diverge)
+            out = run(run_spec, run_dir, options, ckpt=ckpt, state=state, agent=agent, tracker=tracker, stop=stop)
     finally:
         ckpt.close()
     steady = out.get("steady_env_steps_per_s")
@@ -278,13 +276,14 @@ def _continue(args, argv: List[str], given: dict, held) -> int:
 
     meta = checkpoint.peek(args.resume, step=args.resume_step)  # flags are checked before the state is read
     step, saved = meta["env_steps"], checkpoint.config_from_dict(meta["config"])
-    cfg, options = resumed_config(meta, saved, given), resumed_options(meta, given)
+    cfg, options = resumed_config(meta, saved, given), resumed_options(meta, given, args, saved)
     layout = resumed_layout(meta, given)
     if step > cfg.total_steps:
         raise ConfigError(f"--steps {cfg.total_steps} is below the checkpoint's env step {step}")
-    if cfg.chunk_steps != saved.chunk_steps and step % cfg.chunk_steps:
-        raise ConfigError(f"--chunk-steps {cfg.chunk_steps} does not divide the checkpoint's env step {step}")
-    sharding.resolve_devices(args.devices, len(meta["labels"]))
+    chunk = options.chunk_steps
+    if chunk != run_options.saved_options(meta).get("chunk_steps") and step % chunk:
+        raise ConfigError(f"--chunk-steps {chunk} does not divide the checkpoint's env step {step}")
+    sharding.resolve_devices(options.devices, len(meta["labels"]))
     restored = checkpoint.load(args.resume, step=step)  # verifies the state
     checkpoint.check_metrics(args.resume, meta)
     # --- every check passed: from here on the run directory is modified ---
@@ -296,16 +295,16 @@ def _continue(args, argv: List[str], given: dict, held) -> int:
     moved = checkpoint.discard_after(args.resume, restored.step)
     old_summary = repair.set_summary_aside(args.resume)  # the run's end is redone or moved
     dropped = checkpoint.truncate_metrics(args.resume, restored.meta)
-    runinfo.record_resume(args.resume, restored.step, argv=[sys.argv[0]] + argv, options=options,
+    runinfo.record_resume(args.resume, restored.step, argv=[sys.argv[0]] + argv, options=run_options.to_dict(options),
                           layout=layouts.to_dict(layout), discarded_checkpoints=moved)
     run_spec = dataclasses.replace(restored.run_spec, cfg=cfg)
     print(f"{args.resume}: resuming {run_spec.num_runs} run(s) at env step {restored.step} of {cfg.total_steps} "
           f"(dropped {dropped} metrics rows logged after the checkpoint"
           + (f"; moved checkpoints {moved} to {checkpoint.DISCARDED}/" if moved else "")
           + (f"; moved the old summary.json to {old_summary}" if old_summary else "") + ")")
-    meta = {"options": options, "layout": layouts.to_dict(layout),
+    meta = {"options": run_options.to_dict(options), "layout": layouts.to_dict(layout),
             **({"argv": restored.meta["argv"]} if "argv" in restored.meta else {})}
-    ckpt = checkpoint.Manager(args.resume, run_spec, options["checkpoint_every"], options["keep"], meta=meta)
+    ckpt = checkpoint.Manager(args.resume, run_spec, options.checkpoint_every, options.keep, meta=meta)
     agent = restored.agent._replace(cfg=cfg, layout=layout)  # only resumable fields differ
     return _train(run_spec, agent, args.resume, options, args, ckpt, held, state=restored.state)
 
@@ -337,8 +336,7 @@ def _restart(args, argv: List[str], given: dict, held, top: str) -> int:
     """
     from foda_jax.runner import checkpoint
 
-    extra = sorted(k for k in given if k not in ("resume", "no_progress", "compile_cache", "precompile",
-                                                   "devices", "host_workers", "save_on_stop_after"))
+    extra = sorted(k for k in given if k not in flags.PROCESS_FLAGS)
     if extra:
         raise ConfigError(f"{args.resume} has no checkpoint yet, so --resume starts its saved command line "
                           f"again; --{extra[0].replace('_', '-')} cannot be given then")
@@ -368,9 +366,8 @@ def resumed_config(meta: dict, saved: Config, given: dict) -> Config:
     by re-parsing the saved command line with and without it: if it changes a
     Config field that may not change (shapes, method, learners, env,
     optimiser, ...) or the set of runs, it is refused with a message naming
-    the field; if it changes nothing it is accepted. The NaN test hook
-    (``debug_nan_at_step``, ``debug_nan_runs``) is the flag's, else off: it is
-    not part of the run.
+    the field; if it changes nothing it is accepted. The run options are
+    :func:`resumed_options`'.
     """
     others = sorted(k for k in given if k not in flags.RESUME_OPTIONS and k not in flags.RESUMABLE_FLAGS
                     and k not in flags.LAYOUT_FLAGS)
@@ -378,7 +375,7 @@ def resumed_config(meta: dict, saved: Config, given: dict) -> Config:
         allowed = ", ".join(f"--{f.replace('_', '-')}" for f in (*flags.RESUMABLE_FLAGS, *flags.LAYOUT_FLAGS))
         raise ConfigError(f"--resume: this checkpoint was not made by the CLI, so "
                           f"--{others[0].replace('_', '-')} cannot be checked against it; give only "
-                          f"{allowed} and the eval/checkpoint options")
+                          f"{allowed} and the run options (--chunk-steps, --eval-every, ...)")
     if others:
         base = parser().parse_args(flags.without_removed_flags(meta["argv"]))
         new = argparse.Namespace(**{**vars(base), **given})
@@ -393,8 +390,6 @@ def resumed_config(meta: dict, saved: Config, given: dict) -> Config:
             raise ConfigError("--resume: cannot change the set of runs (--method, --num-seeds, --seed, "
                               "--eta0, --lfiw-temp); a resumed run keeps its runs")
     updates = {field: given[flag] for flag, field in flags.RESUMABLE_FLAGS.items() if flag in given}
-    updates.setdefault("debug_nan_at_step", -1)  # the test hook applies to the process that is given it
-    updates.setdefault("debug_nan_runs", ())
     return check_limits(dataclasses.replace(saved, **updates))
 
 
@@ -405,10 +400,15 @@ def resumed_layout(meta: dict, given: dict) -> Layout:
     return layouts.resumed(layouts.from_meta(meta), {k: given[k] for k in flags.LAYOUT_FLAGS if k in given})
 
 
-def resumed_options(meta: dict, given: dict) -> dict:
-    """eval_every, checkpoint_every, keep and keep_policies of a resumed run: given, else the saved ones."""
-    saved = dict(meta.get("options") or {})
-    cfg = meta["config"]
-    defaults = {"eval_every": flags.default_eval_every(cfg["chunk_steps"], cfg["total_steps"]),
-                "checkpoint_every": flags.CHECKPOINT_CHUNKS * cfg["chunk_steps"], "keep": 3, "keep_policies": 3}
-    return {k: given[k] if k in given else saved.get(k, defaults[k]) for k in defaults}
+def resumed_options(meta: dict, given: dict, args, saved: Config) -> RunOptions:
+    """The RunOptions of a resumed run. A saved option (:data:`foda_jax.runner.options.SAVED`: chunk,
+    evaluation and checkpoint cadence, what is kept) is the flag's value if ``given``, else the one
+    checkpoint metadata ``meta`` records (an older foda_jax's ``config`` held some), else its default
+    for the ``saved`` Config; a process option (devices, progress, the NaN test hook, ...) is the flag's
+    value in ``args``, else its default: the hook applies to the process given it only."""
+    recorded, flagged = run_options.saved_options(meta), run_options.from_flags(given)
+    values = run_options.from_flags(vars(args))
+    defaults = flags.option_defaults(saved, flagged.get("chunk_steps", recorded.get("chunk_steps")))
+    for k in run_options.SAVED:
+        values[k] = flagged[k] if k in flagged else recorded.get(k, defaults.get(k, values[k]))
+    return RunOptions(**values).validate()

@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import functools
 import os
 import signal
 import sys
@@ -213,41 +212,36 @@ def _run_task(args, task: str, task_dir: str, methods, sweep_eta0: bool, deadlin
     from foda_jax.runner import host_loop, loop, runinfo, tracking
 
     cfg = task_config(args, task, methods)
-    layout = taskdir.task_layout(task_dir, args.resume, args)
+    options, layout = flags.options_from_args(args, cfg), taskdir.task_layout(task_dir, args.resume, args)
     run_spec = flags.grid(args, cfg, methods, variants=True, sweep_eta0=sweep_eta0)
-    status = taskdir.prepare_task_dir(task_dir, taskdir.task_identity(cfg, run_spec.labels, layout), args.resume)
+    identity = taskdir.task_identity(cfg, run_spec.labels, layout, options)
+    status = taskdir.prepare_task_dir(task_dir, identity, args.resume)
     if status == "done":
         print(f"{task}: finished earlier; skipped")
         return atomic.read_json(os.path.join(task_dir, "done.json"))
-    eval_every, every = flags.eval_every(args, cfg), flags.checkpoint_every(args, cfg)
     restored = taskdir.restore_checkpoint(task_dir, run_spec) if status == "resume" else None
     if restored is None:
         taskdir.clear_logs(task_dir)
         state, agent = None, build(cfg, layout=layout)  # builds the env: once per task
-        devices = len(sharding.resolve_devices(args.devices, run_spec.num_runs))
+        devices = len(sharding.resolve_devices(options.devices, run_spec.num_runs))
         check_memory(cfg, run_spec.num_runs // devices, agent.spec,
                      grouped=devices == 1 and groups_of(agent.layout, run_spec.labels) is not None)
     else:
         state, agent = restored.state, restored.agent._replace(cfg=cfg, layout=layout)
-    ckpt = taskdir.open_checkpoints(task_dir, run_spec, every, args.keep, eval_every, layout)
+    ckpt = taskdir.open_checkpoints(task_dir, run_spec, options, layout)
     variants = ", ".join(dict.fromkeys(lab["variant"] for lab in run_spec.labels))
     print(f"{task}: {run_spec.num_runs} runs ({variants} x {args.num_seeds} seeds) in one program, learners "
           f"{sorted(cfg.active_learners)}, {cfg.total_steps} env steps each, hidden {cfg.hidden}; "
           f"{jax.devices()[0].platform}")
-    if flags.is_host_task(task):
-        run = functools.partial(host_loop.run, workers=args.host_workers, devices=args.devices)
-    else:
-        run = functools.partial(loop.run, devices=args.devices, precompile=args.precompile)
+    run = host_loop.run if flags.is_host_task(task) else loop.run
     try:
         tracker = tracking.open_tracker(args.track, task_dir, run_spec.labels, runinfo.config_dict(cfg),
                                         args.wandb_project, args.wandb_entity)
         warning = flags.warmup_warning(cfg)
         if warning:
             print(f"{task}: {warning}", file=sys.stderr)
-        out = run(run_spec, task_dir, eval_every=eval_every, progress=not args.no_progress,
-                  ckpt=BudgetCheckpointer(ckpt, deadline), state=state, agent=agent,
-                  keep_policies=args.keep_policies, tracker=tracker, stop=stop,
-                  stop_on_diverge=args.stop_on_diverge)
+        out = run(run_spec, task_dir, options, ckpt=BudgetCheckpointer(ckpt, deadline), state=state,
+                  agent=agent, tracker=tracker, stop=stop)
     except preempt.Stopped as e:
         raise preempt.Stopped(e.signum, e.env_steps, e.checkpoint, e.saved, e.age_s, where=task) from None
     finally:
@@ -395,12 +389,13 @@ class TimedProgram:
         cfg = dataclasses.replace(task_config(args, task, methods), warmup_steps=0)
         run_spec = flags.grid(args, cfg, methods, variants=True)
         self.name, self.runs, self.learners = "+".join(methods), run_spec.num_runs, sorted(cfg.active_learners)
-        chunk_iters = logs.chunk_iters(cfg)
+        options = flags.options_from_args(args, cfg)
+        chunk_iters = logs.chunk_iters(cfg, options.chunk_steps)
         self.updates = chunk_iters * cfg.updates_per_iter  # per run and chunk
         agent = build(cfg, layout=flags.layout_from_args(args))
         groups = groups_of(agent.layout, run_spec.labels)
         self.grouped = groups is not None
-        progs = Programs(agent, chunk_iters, cfg.eval_episodes, groups=groups)
+        progs = Programs(agent, chunk_iters, options.eval_episodes, groups=groups)
         self.chunk = progs.chunk
         self.state, m = self.chunk(progs.init(run_spec.keys, run_spec.hypers))  # compiles
         jax.block_until_ready(m)

@@ -55,6 +55,9 @@ class Config:
     ``total_steps`` counts environment steps summed over ``num_envs``.
     ``learners`` is the set of auxiliary learners compiled in (the union over
     every method that will share the program); ``None`` = those of ``method``.
+    How the host drives the run (chunk length, evaluation and checkpoint
+    cadence, the NaN test hook) is no part of it:
+    :class:`foda_jax.runner.options.RunOptions`.
     """
 
     env: str = "pendulum"
@@ -85,16 +88,7 @@ class Config:
     lr_refresh_steps: int = 5_000
     lr_gap_steps: int = 1
     lr_block: int = 4_096
-    # env steps per jitted chunk of the scan loop
-    chunk_steps: int = dataclasses.field(default=1_000, metadata={"resume": True})
-    eval_episodes: int = dataclasses.field(default=5, metadata={"resume": True})
     brax_backend: str = "mjx"
-    # test hook (docs/runs.md): from the first chunk boundary at or after this env
-    # step, the scan loop sets every replay reward to NaN; -1 = off. Host-side only.
-    debug_nan_at_step: int = dataclasses.field(default=-1, metadata={"resume": True})
-    # with debug_nan_at_step: the runs (indices into the program's runs) whose rewards it
-    # sets to NaN; empty = every run. Host-side only.
-    debug_nan_runs: Tuple[int, ...] = dataclasses.field(default=(), metadata={"resume": True})
 
     @property
     def active_learners(self) -> frozenset:
@@ -123,7 +117,7 @@ class Config:
             raise ConfigError(f"unknown method {self.method!r}; valid: {', '.join(METHODS)}")
         if self.foda_norm not in FODA_NORMS:
             raise ConfigError(f"foda_norm must be one of {FODA_NORMS}, got {self.foda_norm!r}")
-        for f in ("total_steps", "num_envs", "batch_size", "buffer_size", "fast_size", "chunk_steps",
+        for f in ("total_steps", "num_envs", "batch_size", "buffer_size", "fast_size",
                   "lr_refresh_steps", "lr_gap_steps", "lr_block"):
             if getattr(self, f) <= 0:
                 raise ConfigError(f"{f} must be positive, got {getattr(self, f)}")
@@ -233,13 +227,11 @@ RESUMABLE_FIELDS = tuple(f.name for f in dataclasses.fields(Config) if f.metadat
 
 
 def check_limits(cfg: Config) -> Config:
-    """Checks beyond ``Config.validate``: counters fit int32, eval_episodes positive.
+    """Checks beyond ``Config.validate``: counters fit int32.
 
     Raises ConfigError naming the field; returns ``cfg`` (validated) otherwise.
     """
     cfg.validate()
-    if cfg.eval_episodes <= 0:
-        raise ConfigError(f"eval_episodes must be positive, got {cfg.eval_episodes}")
     for f in ("total_steps", "buffer_size"):  # step, pos and count are int32 in the state
         if getattr(cfg, f) > INT32_MAX:
             raise ConfigError(f"{f} {getattr(cfg, f)} exceeds the int32 limit {INT32_MAX}")

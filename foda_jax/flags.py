@@ -17,7 +17,9 @@ from foda_jax import flag_types as types
 from foda_jax import layout as layouts
 from foda_jax.config import (LEARNERS, MATMUL_DTYPES, METHODS, RESUMABLE_FIELDS, TRAIN_METRICS, Config, ConfigError,
                              check_float32, check_limits, default_eta0)
+from foda_jax.runner import options as run_options
 from foda_jax.runner import sharding
+from foda_jax.runner.options import RunOptions
 from foda_jax.runner.spec import RunSpec, labels, run_spec
 
 CHECKPOINT_CHUNKS = 5  # default --checkpoint-every: this many chunks
@@ -40,10 +42,15 @@ RESUMABLE_FLAGS = {("steps" if field == "total_steps" else field): field for fie
 # The flags of the Layout fields (each named as its field): a resume applies its field's rule
 # (foda_jax.layout.resumed), not the Config's.
 LAYOUT_FLAGS = layouts.FIELDS
-# Flags a --resume may give besides those: where and how the run continues, not what it computes.
-RESUME_OPTIONS = ("resume", "resume_step", "run_dir", "eval_every", "checkpoint_every", "keep", "devices",
-                  "no_progress", "compile_cache", "precompile", "host_workers", "keep_policies", "track",
-                  "wandb_project", "wandb_entity", "save_on_stop_after", "stop_on_diverge")
+# Flags of how this process runs, not of what the run computes or records (the process options,
+# foda_jax.runner.options.PROCESS, and three of the CLI's): a resume may give them, and so may the
+# restart of a run killed before its first checkpoint (which starts its saved command line again).
+PROCESS_FLAGS = ("resume", "compile_cache", "save_on_stop_after",
+                 *(run_options.FLAGS[f] for f in run_options.PROCESS))
+# Flags a --resume may give besides the resumable Config and Layout fields': those and the saved
+# options' (foda_jax.runner.options.SAVED), where the run continues and what it reports to.
+RESUME_OPTIONS = (*PROCESS_FLAGS, "resume_step", "run_dir", "track", "wandb_project", "wandb_entity",
+                  *(run_options.FLAGS[f] for f in run_options.SAVED))
 SAVE_ON_STOP_AFTER_S = 60.0  # default --save-on-stop-after
 # Flags this foda_jax no longer has (none takes a value): a saved command line parses without them.
 REMOVED_FLAGS = ("--merge-rows", "--no-merge-rows", "--critics-apart", "--no-critics-apart")
@@ -277,17 +284,33 @@ def config_from_args(args, env: str, methods: Sequence[str], default_steps: Opti
     if args.fast_size is None:
         preset["fast_size"] = max(1, preset["buffer_size"] // 100)
     steps = args.steps if args.steps is not None else default_steps or (20_000 if builtin else 1_000_000)
-    chunk = args.chunk_steps if args.chunk_steps is not None else max(
-        args.num_envs, min(steps, 1_000 if builtin else 10_000))
-    episodes = args.eval_episodes if args.eval_episodes is not None else (5 if builtin else 10)
     cfg = Config(env=env, method=methods[0], total_steps=steps, num_envs=args.num_envs,
                  updates_per_step=args.updates_per_step, gamma=args.gamma, tau=args.tau,
                  foda_norm=args.foda_norm, lr_refresh_steps=args.lr_refresh_steps,
                  lr_gap_steps=args.lr_gap_steps,
                  learners=frozenset().union(*(LEARNERS[m] for m in methods)),
-                 chunk_steps=chunk, eval_episodes=episodes, brax_backend=args.backend,
-                 matmul_dtype=args.matmul_dtype, debug_nan_at_step=args.debug_nan_at_step, debug_nan_runs=tuple(args.debug_nan_runs), **preset)
+                 brax_backend=args.backend, matmul_dtype=args.matmul_dtype, **preset)
     return check_limits(cfg)
+
+
+def options_from_args(args, cfg: Config) -> RunOptions:
+    """The validated RunOptions of the parsed flags for ``cfg``'s run: each flag's value, else its
+    default (the chunk, evaluation and checkpoint defaults follow ``cfg``: :func:`option_defaults`)."""
+    given = run_options.from_flags(vars(args))
+    derived = option_defaults(cfg, given.get("chunk_steps"))
+    values = {k: derived[k] if v is None and k in derived else v for k, v in given.items()}
+    return RunOptions(**values).validate()
+
+
+def option_defaults(cfg: Config, chunk_steps: Optional[int] = None) -> dict:
+    """The defaults of the saved options that follow ``cfg``: ``chunk_steps`` 1000 env steps on
+    builtin tasks and 10000 otherwise (at most the run, at least an iteration), ``eval_episodes``
+    5 / 10, ``eval_every`` a twentieth of the run (at least a chunk, ``chunk_steps`` if given),
+    ``checkpoint_every`` :data:`CHECKPOINT_CHUNKS` chunks."""
+    builtin = cfg.env in BUILTIN_TASKS
+    chunk = chunk_steps or max(cfg.num_envs, min(cfg.total_steps, 1_000 if builtin else 10_000))
+    return {"chunk_steps": chunk, "eval_episodes": 5 if builtin else 10,
+            "eval_every": default_eval_every(chunk, cfg.total_steps), "checkpoint_every": CHECKPOINT_CHUNKS * chunk}
 
 
 def layout_from_args(args, like: Optional[layouts.Layout] = None) -> layouts.Layout:
@@ -316,19 +339,9 @@ def grid(args, cfg: Config, methods: Sequence[str], variants: bool = False, swee
                                 foda_norm=cfg.foda_norm))
 
 
-def eval_every(args, cfg: Config) -> int:
-    """``--eval-every``, default a twentieth of the run (at least one chunk)."""
-    return args.eval_every or default_eval_every(cfg.chunk_steps, cfg.total_steps)
-
-
 def default_eval_every(chunk_steps: int, total_steps: int) -> int:
     """A twentieth of the run, at least one chunk."""
     return max(chunk_steps, total_steps // 20)
-
-
-def checkpoint_every(args, cfg: Config) -> int:
-    """``--checkpoint-every``, default :data:`CHECKPOINT_CHUNKS` chunks."""
-    return args.checkpoint_every if args.checkpoint_every is not None else CHECKPOINT_CHUNKS * cfg.chunk_steps
 
 
 def is_host_task(env: str) -> bool:

@@ -24,7 +24,7 @@ from foda_jax.config import Config  # noqa: E402
 def tiny(**kw) -> Config:
     """A small pendulum config; override any field with kwargs."""
     base = dict(env="pendulum", total_steps=400, warmup_steps=100, hidden=(16, 16), batch_size=16,
-                buffer_size=2000, fast_size=200, chunk_steps=100, eval_episodes=2)
+                buffer_size=2000, fast_size=200)
     base.update(kw)
     return Config(**base)
 

@@ -50,7 +50,7 @@ def test_one_run_chunk_without_the_run_vmap_matches_the_vmapped_chunk():
     from foda_jax.runner.spec import stack_hypers
 
     cfg = Config(env="pendulum", method="sac", num_envs=4, hidden=(16, 16), batch_size=16,
-                 buffer_size=256, fast_size=64, warmup_steps=16, chunk_steps=32)
+                 buffer_size=256, fast_size=64, warmup_steps=16)
     ag = build(cfg)
     progs = Programs(ag, 8, eval_episodes=1)
     init = lambda: progs.init(jax.random.PRNGKey(3)[None], stack_hypers([hyper_for("sac")]))  # noqa: E731
@@ -242,7 +242,7 @@ def test_cpu_peer_xla_variants_parse_and_compile_the_same_program():
     with pytest.raises(ValueError, match="no variant"):
         xla_variants(" ; ")
     agent = build(Config(env="pendulum", method="sac", num_envs=2, hidden=(8,), batch_size=4, buffer_size=64,
-                         fast_size=16, warmup_steps=0, chunk_steps=4))
+                         fast_size=16, warmup_steps=0))
     states = []
     for progs in (Programs(agent, 2), _CompiledWith(agent, 2, {"xla_cpu_enable_fast_math": False})):
         s = progs.init(jax.random.PRNGKey(0)[None], stack_hypers([hyper_for("sac")]))

@@ -27,7 +27,7 @@ def test_run_groups_split_consecutive_runs_by_networks():
 
 def _union_and_grouped():
     cfg = tiny(env="pointmass", method="foda", learners=frozenset({"disc", "value", "remert"}),
-               warmup_steps=40, chunk_steps=40, num_envs=2)  # pointmass: 100-step episodes
+               warmup_steps=40, num_envs=2)  # pointmass: 100-step episodes
     agent = build(cfg)
     groups = rg.run_groups(METHODS)
     keys = jax.random.split(jax.random.PRNGKey(3), len(METHODS))

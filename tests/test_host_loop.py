@@ -17,9 +17,15 @@ import pytest
 from foda_jax.config import Config, hyper_for
 from foda_jax.envs import make, wrapper
 from foda_jax.runner import host_loop, loop
+from foda_jax.runner.options import RunOptions
 from foda_jax.runner.spec import RunSpec, stack_hypers
 
-SMALL = dict(hidden=(16, 16), batch_size=16, buffer_size=1000, fast_size=100, eval_episodes=1)
+SMALL = dict(hidden=(16, 16), batch_size=16, buffer_size=1000, fast_size=100)
+
+
+def _options(chunk_steps: int, eval_every: int, **kw) -> RunOptions:
+    """The run options of this file's runs: one eval episode, no progress bar unless asked."""
+    return RunOptions(chunk_steps=chunk_steps, eval_every=eval_every, eval_episodes=1, **{"progress": False, **kw})
 
 
 def _spec(cfg: Config, methods, seeds):
@@ -57,11 +63,10 @@ def test_host_loop_trains_metaworld(tmp_path):
     pytest.importorskip("metaworld")
     from foda_jax.envs.metaworld_env import HostVecEnv
 
-    cfg = Config(env="reach", method="foda", total_steps=60, num_envs=2, warmup_steps=20, chunk_steps=20,
-                 **SMALL)
+    cfg = Config(env="reach", method="foda", total_steps=60, num_envs=2, warmup_steps=20, **SMALL)
     spec = _spec(cfg, ["foda"], [0, 1])
     mk = lambda off: lambda r, lab, n, L: HostVecEnv("reach", n, lab["seed"] + off, episode_length=15)  # noqa: E731
-    out = host_loop.run(spec, str(tmp_path), eval_every=40, progress=False, log=lambda *_: None,
+    out = host_loop.run(spec, str(tmp_path), _options(20, 40), log=lambda *_: None,
                         env_factory=mk(0), eval_env_factory=mk(99))
     df = pd.read_csv(tmp_path / "metrics.csv")
     assert list(df["env_steps"]) == [20, 20, 40, 40, 60, 60]
@@ -108,12 +113,11 @@ def test_host_loop_matches_scan(tmp_path, capsys, method):
     """pendulum via the host loop == the scan loop (same keys, same env episodes; foda-lr with
     refreshes of its prefix log-ratio every 50 iterations after warm-up); the host loop
     shows a progress bar with one rate and the time left, and exports the policy at its evaluation."""
-    cfg = Config(env="pendulum", method=method, total_steps=300, warmup_steps=100, chunk_steps=100,
-                 lr_refresh_steps=50, **SMALL)
+    cfg = Config(env="pendulum", method=method, total_steps=300, warmup_steps=100, lr_refresh_steps=50, **SMALL)
     spec = _spec(cfg, [method], [3])
     penv = make("pendulum")
-    a = loop.run(spec, str(tmp_path / "scan"), eval_every=10**9, progress=False, log=lambda *_: None)
-    b = host_loop.run(spec, str(tmp_path / "host"), eval_every=10**9, progress=True, log=lambda *_: None,
+    a = loop.run(spec, str(tmp_path / "scan"), _options(100, 10**9), log=lambda *_: None)
+    b = host_loop.run(spec, str(tmp_path / "host"), _options(100, 10**9, progress=True), log=lambda *_: None,
                       env_factory=lambda r, lab, n, L: JaxHostEnv(penv, n, spec.keys[r]),
                       eval_env_factory=lambda r, lab, n, L: JaxHostEnv(penv, n, spec.keys[r]))
     bar = capsys.readouterr().err.replace("\r", "\n").strip().splitlines()[-1]
@@ -132,11 +136,11 @@ def test_host_loop_matches_scan(tmp_path, capsys, method):
 def test_worker_processes_train_exactly_like_one_process(tmp_path):
     """MetaWorld reach, 2 runs: envs stepped in 2 worker processes == stepped in this process."""
     pytest.importorskip("metaworld")
-    cfg = Config(env="reach", method="sac", total_steps=40, num_envs=2, warmup_steps=20, chunk_steps=20, **SMALL)
+    cfg = Config(env="reach", method="sac", total_steps=40, num_envs=2, warmup_steps=20, **SMALL)
     spec = _spec(cfg, ["sac"], [0, 1])
-    quiet = dict(eval_every=10**9, progress=False, log=lambda *_: None)  # one (final) evaluation
-    a = host_loop.run(spec, str(tmp_path / "local"), workers=0, **quiet)
-    b = host_loop.run(spec, str(tmp_path / "workers"), workers=2, **quiet)
+    quiet = dict(log=lambda *_: None)  # one (final) evaluation
+    a = host_loop.run(spec, str(tmp_path / "local"), _options(20, 10**9, workers=0), **quiet)
+    b = host_loop.run(spec, str(tmp_path / "workers"), _options(20, 10**9, workers=2), **quiet)
     da, db = (pd.read_csv(tmp_path / d / "metrics.csv") for d in ("local", "workers"))
     pd.testing.assert_frame_equal(da, db)
     assert np.isfinite(da["eval_return"].iloc[-2:]).all()  # the evaluation ran (a full 500-step episode)

@@ -248,15 +248,15 @@ def test_evaluation_equals_the_runs_final_eval(run_dir):
         final = json.load(f)["final_eval"]
     meta = checkpoint.peek(str(run_dir))
     keys = checkpoint.keys_from_list(meta["keys"])
-    cfg = checkpoint.config_from_dict(meta["config"])
+    cfg, episodes = checkpoint.config_from_dict(meta["config"]), meta["options"]["eval_episodes"]
     ag = build(cfg)
     for r in (0, 1):
         pi = load_policy(run_dir, run=r)
         key = jax.random.fold_in(jax.random.fold_in(keys[r], 12345), STEPS // cfg.num_envs)
-        returns = evaluate.episode_returns(pi, evaluate.task_spec(pi.cfg), key, cfg.eval_episodes)
-        assert returns.shape == (cfg.eval_episodes,) and np.all(np.isfinite(returns))
+        returns = evaluate.episode_returns(pi, evaluate.task_spec(pi.cfg), key, episodes)
+        assert returns.shape == (episodes,) and np.all(np.isfinite(returns))
         np.testing.assert_allclose(returns.mean(), final[r], rtol=1e-5)
-        np.testing.assert_allclose(returns.mean(), train.make_eval(ag, cfg.eval_episodes)(pi.params, key),
+        np.testing.assert_allclose(returns.mean(), train.make_eval(ag, episodes)(pi.params, key),
                                    rtol=1e-6)
 
 

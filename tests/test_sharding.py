@@ -44,7 +44,7 @@ import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CHILD_XLA_FLAGS = "--xla_backend_optimization_level=1 --xla_llvm_disable_expensive_passes=true"
-METHODS, SEEDS, CHUNK = ("sac", "foda"), 4, 100
+METHODS, SEEDS, CHUNK, EVAL_EPISODES = ("sac", "foda"), 4, 100, 2
 # Cross-device HLO ops; a run-sharded program must contain none of them.
 COLLECTIVE_OPS = ("all-reduce", "all-gather", "reduce-scatter", "all-to-all", "ragged-all-to-all",
                   "collective-permute", "collective-broadcast")
@@ -205,6 +205,13 @@ def test_two_hosts_own_contiguous_runs(tmp_path, mode):
 
 
 # --- the subprocess side ---------------------------------------------------------------
+def _options(**kw):
+    """The run options of this file's loop runs: chunks of CHUNK env steps, an evaluation each."""
+    from foda_jax.runner.options import RunOptions
+
+    return RunOptions(chunk_steps=CHUNK, eval_episodes=EVAL_EPISODES, eval_every=CHUNK, progress=False, **kw)
+
+
 def _setup():
     """The shared tiny config: 8 runs = (sac, foda) x 4 seeds in one program."""
     import jax
@@ -215,8 +222,7 @@ def _setup():
     from foda_jax.runner.spec import RunSpec, stack_hypers
 
     cfg = Config(env="pendulum", method="foda", learners=LEARNERS["foda"], total_steps=2 * CHUNK,
-                 warmup_steps=50, hidden=(16, 16), batch_size=16, buffer_size=2000, fast_size=200,
-                 chunk_steps=CHUNK, eval_episodes=2)
+                 warmup_steps=50, hidden=(16, 16), batch_size=16, buffer_size=2000, fast_size=200)
     labels = [{"method": m, "seed": s} for m in METHODS for s in range(SEEDS)]
     hypers = stack_hypers([hyper_for(lab["method"]) for lab in labels])
     keys = jax.vmap(jax.random.PRNGKey)(jnp.asarray([lab["seed"] for lab in labels]))
@@ -280,10 +286,10 @@ def _child(tmp: str) -> dict:
     from foda_jax.runner.programs import Programs
 
     ag, spec = _setup()
-    one = Programs(ag, CHUNK, spec.cfg.eval_episodes)
+    one = Programs(ag, CHUNK, EVAL_EPISODES)
     s1a, _ = one.chunk(one.init(spec.keys, spec.hypers))
     s1b, _ = one.chunk(s1a)
-    four = Programs(ag, CHUNK, spec.cfg.eval_episodes, sharding.run_mesh(sharding.resolve_devices(4, spec.num_runs)))
+    four = Programs(ag, CHUNK, EVAL_EPISODES, sharding.run_mesh(sharding.resolve_devices(4, spec.num_runs)))
     s4 = four.init(spec.keys, spec.hypers)
     hlo = four.chunk.lower(s4).compile().as_text()
     s4a, m4a = four.chunk(s4)
@@ -319,7 +325,7 @@ def _loop_matches(four, spec, want, tmp: str) -> bool:
     orig = loop.Programs  # the loop's Programs gives ``four``, so its compiled programs are reused
     loop.Programs = lambda *a, **k: four
     try:
-        out = loop.run(spec, os.path.join(tmp, "run"), eval_every=CHUNK, progress=False, log=lambda *a: None)
+        out = loop.run(spec, os.path.join(tmp, "run"), _options(), log=lambda *a: None)
     finally:
         loop.Programs = orig
     with open(os.path.join(tmp, "run", "metrics.csv")) as f:
@@ -341,7 +347,7 @@ def _host(tmp: str) -> dict:
     ag, spec = _setup()
     sl = sharding.host_slice(spec.num_runs)
     mine = sharding.host_spec(spec, sl)
-    progs = Programs(ag, CHUNK, spec.cfg.eval_episodes, sharding.run_mesh(sharding.resolve_devices(None, mine.num_runs)))
+    progs = Programs(ag, CHUNK, EVAL_EPISODES, sharding.run_mesh(sharding.resolve_devices(None, mine.num_runs)))
     st = progs.init(mine.keys, mine.hypers)
     hlo = progs.chunk.lower(st).compile().as_text()
     st, _ = progs.chunk(st)
@@ -367,8 +373,8 @@ def _host_loop(tmp: str) -> dict:
     envs = lambda r, lab, n, L: JaxHostEnv(penv, n, spec.keys[r])  # noqa: E731
     outs, rows = {}, []
     for d in (4, 1):
-        out = host_loop.run(spec, os.path.join(tmp, f"d{d}"), eval_every=CHUNK, progress=False,
-                            log=lambda *a: None, env_factory=envs, eval_env_factory=envs, devices=d)
+        out = host_loop.run(spec, os.path.join(tmp, f"d{d}"), _options(devices=d), log=lambda *a: None,
+                            env_factory=envs, eval_env_factory=envs)
         outs[d] = out["state"]
         with open(os.path.join(tmp, f"d{d}", "metrics.csv")) as f:
             rows.append(sum(1 for _ in f) - 1)

@@ -150,20 +150,21 @@ def test_precompiled_programs_train_the_same_and_compile_once(tmp_path):
     state, and no program compiled twice (XLA backend compiles counted by jax.monitoring)."""
     import pandas as pd
     from foda_jax.runner import loop, spec
+    from foda_jax.runner.options import RunOptions
 
     compiles, live = [], [True]  # jax.monitoring has no public unregister: the listener goes quiet after the test
     jax.monitoring.register_event_duration_secs_listener(
         lambda name, secs, **kw: compiles.append(name) if live[0] and name.endswith("backend_compile_duration")
         else None)
-    cfg = tiny(method="foda", num_envs=2, total_steps=240, warmup_steps=80, chunk_steps=40, buffer_size=400)
+    cfg = tiny(method="foda", num_envs=2, total_steps=240, warmup_steps=80, buffer_size=400)
     run_spec = spec.run_spec(cfg, spec.labels(["sac", "foda"], [10.0], [5.0], [0]))
     outs, counts = {}, {}
     try:
         for pre in (False, True):
             jax.clear_caches()
             start = len(compiles)
-            out = loop.run(run_spec, str(tmp_path / str(pre)), eval_every=120, progress=False,
-                           log=lambda *a: None, precompile=pre)
+            options = RunOptions(chunk_steps=40, eval_episodes=2, eval_every=120, progress=False, precompile=pre)
+            out = loop.run(run_spec, str(tmp_path / str(pre)), options, log=lambda *a: None)
             counts[pre], outs[pre] = len(compiles) - start, out
     finally:
         live[0] = False

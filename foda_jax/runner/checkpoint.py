@@ -7,7 +7,7 @@
   Hyper), saved from a host copy;
 * ``meta``: JSON with a format name and version, the Config, the Layout
   (given by the caller's ``meta``), the RunSpec
-  labels and keys, the loop options (eval/checkpoint interval, keep), the
+  labels and keys, the run options (:class:`foda_jax.runner.options.RunOptions`), the
   CLI's arguments, the length and CRC32 of ``metrics.csv`` at that moment,
   a CRC32 of every state leaf (orbax does not checksum data; we verify on
   load), and a SHA-256 over all of it (:mod:`foda_jax.runner.integrity`), so
@@ -54,6 +54,7 @@ from foda_jax.config import Config, ConfigError, Hyper
 from foda_jax.runner import failures, integrity, leaves, ownership, policy_export
 from foda_jax.runner.leaves import keys_from_list, keys_to_list, leaf_checksums
 from foda_jax.runner.memory import check_memory as check_replay_memory
+from foda_jax.runner.options import MOVED_FROM_CONFIG
 from foda_jax.runner.runinfo import config_dict
 from foda_jax.runner.spec import RunSpec
 
@@ -110,9 +111,9 @@ def _orbax(directory: str, keep: Optional[int] = None, read_only: bool = False) 
 # --- (de)serialising the pieces of a RunSpec ---------------------------------
 def config_from_dict(d: dict) -> Config:
     """Inverse of :func:`foda_jax.runinfo.config_dict`; unknown fields are refused. The Layout
-    fields an older foda_jax saved among the Config's are left out (:func:`foda_jax.layout.from_meta`
-    reads them)."""
-    d = {k: v for k, v in d.items() if k not in layouts.FIELDS}
+    fields and run options an older foda_jax saved among the Config's are left out
+    (:func:`foda_jax.layout.from_meta` and :func:`foda_jax.runner.options.saved_options` read them)."""
+    d = {k: v for k, v in d.items() if k not in layouts.FIELDS and k not in MOVED_FROM_CONFIG}
     known = {f.name for f in dataclasses.fields(Config)}
     extra = sorted(k for k in set(d) - known if not removed_as_now(k, d[k]))
     gone = [k for k in extra if k in REMOVED_FIELDS]
@@ -123,9 +124,8 @@ def config_from_dict(d: dict) -> Config:
     if extra:
         raise CheckpointError(f"checkpoint config has fields this foda_jax does not know: {', '.join(extra)}")
     d = {k: v for k, v in d.items() if not removed_as_now(k, v)}
-    for f in ("hidden", "debug_nan_runs"):
-        if f in d:
-            d[f] = tuple(d[f])
+    if "hidden" in d:
+        d["hidden"] = tuple(d["hidden"])
     if d.get("learners") is not None:
         d["learners"] = frozenset(d["learners"])
     return Config(**d)

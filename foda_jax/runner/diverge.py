@@ -9,8 +9,8 @@ which prints one line per run that diverged in the chunk and raises
 :class:`foda_jax.runner.logs.NonFiniteError` (CLI exit 3) once every run has
 diverged, or at the first with ``stop_on_diverge`` (``--stop-on-diverge``).
 
-The test hook :func:`poison` (``Config.debug_nan_at_step`` with
-``Config.debug_nan_runs``) NaNs the replay rewards of chosen runs.
+The test hook :func:`poison` (``RunOptions.debug_nan_at_step`` with
+``RunOptions.debug_nan_runs``) NaNs the replay rewards of chosen runs.
 """
 from __future__ import annotations
 
@@ -106,12 +106,13 @@ def last_good(ckpt) -> Optional[int]:
     return None if ckpt is None else ckpt.latest_step() if hasattr(ckpt, "latest_step") else -1
 
 
-def poison_runs(cfg, num_runs: int) -> Optional[np.ndarray]:
-    """The runs the NaN test hook poisons (``cfg.debug_nan_runs``; empty: all), or None when the
-    hook is off; ConfigError for a run index outside ``[0, num_runs)``."""
-    if cfg.debug_nan_at_step < 0:
+def poison_runs(options, num_runs: int) -> Optional[np.ndarray]:
+    """The runs the NaN test hook poisons (``options.debug_nan_runs`` of a
+    :class:`foda_jax.runner.options.RunOptions`; empty: all), or None when the hook is off;
+    ConfigError for a run index outside ``[0, num_runs)``."""
+    if options.debug_nan_at_step < 0:
         return None
-    runs = np.asarray(cfg.debug_nan_runs or range(num_runs), np.int32)
+    runs = np.asarray(options.debug_nan_runs or range(num_runs), np.int32)
     bad = [int(r) for r in runs if not 0 <= r < num_runs]
     if bad:
         raise ConfigError(f"--debug-nan-runs {bad[0]} is not a run of this program (0..{num_runs - 1})")

@@ -36,6 +36,7 @@ from foda_jax.envs.metaworld_env import EVAL_SEED_OFFSET, EnvFactory, metaworld_
 from foda_jax.envs.wrapper import TRANSITION_DTYPES, Transition
 from foda_jax.runner import diverge, logs, sharding
 from foda_jax.runner.logs import Logger, NonFiniteError, SteadyRate
+from foda_jax.runner.options import RunOptions
 from foda_jax.runner.policy_export import Exporter
 from foda_jax.runner.programs import Programs
 from foda_jax.runner.spec import RunSpec
@@ -132,7 +133,7 @@ def evaluate(progs: Programs, eval_envs, actor_params, episode_length: int):
 
 
 def _env_groups(run_spec: RunSpec, episode_length: int, env_factory, eval_env_factory,
-                workers: Optional[int]):
+                workers: Optional[int], eval_episodes: int):
     """The training and evaluation env groups: worker processes for MetaWorld, else in-process.
 
     ``workers`` None picks :func:`foda_jax.runner.workers.auto_workers`; 0
@@ -147,7 +148,7 @@ def _env_groups(run_spec: RunSpec, episode_length: int, env_factory, eval_env_fa
                                       for lab in run_spec.labels]
             train_envs = WorkerEnvs(recipes(cfg.num_envs, 0), w)
             try:
-                return train_envs, WorkerEnvs(recipes(cfg.eval_episodes, EVAL_SEED_OFFSET), w), w
+                return train_envs, WorkerEnvs(recipes(eval_episodes, EVAL_SEED_OFFSET), w), w
             except BaseException:
                 train_envs.close()
                 raise
@@ -155,7 +156,7 @@ def _env_groups(run_spec: RunSpec, episode_length: int, env_factory, eval_env_fa
     eval_env_factory = eval_env_factory or metaworld_factory(cfg.env, EVAL_SEED_OFFSET)
     labels = list(enumerate(run_spec.labels))
     return (LocalEnvs([env_factory(r, lab, cfg.num_envs, length) for r, lab in labels]),
-            LocalEnvs([eval_env_factory(r, lab, cfg.eval_episodes, length) for r, lab in labels]), 0)
+            LocalEnvs([eval_env_factory(r, lab, eval_episodes, length) for r, lab in labels]), 0)
 
 
 def _chunk(progs: Programs, runs: HostRuns, state, actions, iters: int):
@@ -181,36 +182,35 @@ def _chunk(progs: Programs, runs: HostRuns, state, actions, iters: int):
     return state, actions, summary
 
 
-def run(run_spec: RunSpec, run_dir: str, eval_every: int = 5_000, progress: bool = True,
-        ckpt=None, state=None, log=print, env_factory: Optional[EnvFactory] = None,
-        eval_env_factory: Optional[EnvFactory] = None, workers: Optional[int] = None,
-        devices=None, agent=None, keep_policies: int = 3, tracker=None, stop=None,
-        stop_on_diverge: bool = False) -> Dict[str, object]:
+def run(run_spec: RunSpec, run_dir: str, options: RunOptions = RunOptions(), ckpt=None, state=None,
+        log=print, agent=None, tracker=None, stop=None, env_factory: Optional[EnvFactory] = None,
+        eval_env_factory: Optional[EnvFactory] = None) -> Dict[str, object]:
     """Train every run of ``run_spec`` on host envs; same contract as :func:`foda_jax.runner.loop.run`.
 
     ``env_factory(r, label, num_envs, episode_length)`` builds run r's host
     vector env (default: MetaWorld's ``HostVecEnv`` seeded by the label's seed);
     ``eval_env_factory`` the eval env (default: the same with seed offset
-    ``EVAL_SEED_OFFSET``, ``cfg.eval_episodes`` envs). The default MetaWorld
-    envs are stepped in ``workers`` processes (None: one per run up to the
-    CPU count; 0: in this process; the numbers are the same). ``devices``
+    ``EVAL_SEED_OFFSET``, ``options.eval_episodes`` envs). The default MetaWorld
+    envs are stepped in ``options.workers`` processes (None: one per run up to the
+    CPU count; 0: in this process; the numbers are the same). ``options.devices``
     (None = all, or an int): the learner's run axis is split over that many
     local devices. ``agent``: the built agent (None: built here).
-    ``keep_policies``, ``tracker``, ``stop`` and ``stop_on_diverge`` (a diverged
+    ``tracker``, ``stop`` and the other ``options`` (a diverged
     run is frozen, :mod:`foda_jax.runner.diverge`) as in the scan loop. Writes
     ``metrics.csv`` (adds ``train_success`` / ``eval_success``),
     ``timing.csv`` (chunk, evaluation and save seconds per chunk), the
     TensorBoard events, the policy exports and ``summary.json``; a progress
-    bar (``progress``) shows the steady rate and the time left.
+    bar (``options.progress``) shows the steady rate and the time left.
     """
     cfg = run_spec.cfg
     agent = agent if agent is not None else build(cfg)
     length = agent.spec.episode_length
     os.makedirs(run_dir, exist_ok=True)
-    total, chunk = logs.iters_total(cfg), logs.chunk_iters(cfg)
-    devs = sharding.resolve_devices(devices, run_spec.num_runs)
+    total, chunk = logs.iters_total(cfg), logs.chunk_iters(cfg, options.chunk_steps)
+    devs = sharding.resolve_devices(options.devices, run_spec.num_runs)
     progs = Programs(agent, mesh=sharding.run_mesh(devs) if len(devs) > 1 else None)
-    train_envs, eval_envs, w = _env_groups(run_spec, length, env_factory, eval_env_factory, workers)
+    train_envs, eval_envs, w = _env_groups(run_spec, length, env_factory, eval_env_factory, options.workers,
+                                           options.eval_episodes)
     if w:
         log(f"host envs: {run_spec.num_runs} run(s) stepped in {w} worker process(es)")
     runs = HostRuns(train_envs)
@@ -218,26 +218,26 @@ def run(run_spec: RunSpec, run_dir: str, eval_every: int = 5_000, progress: bool
     state = state if resumed else progs.host_init(run_spec.keys, run_spec.hypers)
     state, actions = progs.act(state, runs.reset())
     logger = Logger(run_dir, run_spec.labels, append=resumed, cfg=cfg, tracker=tracker, say=log)
-    export = Exporter(run_dir, cfg, run_spec.labels, keep_policies)
+    export = Exporter(run_dir, cfg, run_spec.labels, options.keep_policies)
     it = int(np.asarray(state.step).reshape(-1)[0])
     t0, it0, evals, curve, steady = time.time(), it, None, logs.GroupCurve(run_spec.labels), SteadyRate()
-    bar = logs.progress_bar(progress, total * cfg.num_envs, it * cfg.num_envs, run_spec.num_runs)
+    bar = logs.progress_bar(options.progress, total * cfg.num_envs, it * cfg.num_envs, run_spec.num_runs)
     if bar is not None and log is print:
         log = bar.write
-    watch = diverge.Watch(run_spec.labels, state, stop_on_diverge, log)
-    poison_runs = diverge.poison_runs(cfg, run_spec.num_runs)  # the NaN test hook's runs, or None
+    watch = diverge.Watch(run_spec.labels, state, options.stop_on_diverge, log)
+    poison_runs = diverge.poison_runs(options, run_spec.num_runs)  # the NaN test hook's runs, or None
     try:
         while it < total:
             if stop is not None:
                 stop.check(ckpt, it * cfg.num_envs, state)
-            if poison_runs is not None and it * cfg.num_envs >= cfg.debug_nan_at_step:  # the NaN test hook, once
+            if poison_runs is not None and it * cfg.num_envs >= options.debug_nan_at_step:  # the NaN test hook, once
                 state, poison_runs = diverge.poison(state, poison_runs), None
             n = logs.chunk_length(it, chunk, total)
             t1 = time.time()
             state, actions, summary = _chunk(progs, runs, state, actions, n)
             it += n
             env_steps, t2 = it * cfg.num_envs, time.time()
-            due = logs.eval_due(env_steps - n * cfg.num_envs, env_steps, eval_every) or it >= total
+            due = logs.eval_due(env_steps - n * cfg.num_envs, env_steps, options.eval_every) or it >= total
             evals = _check_and_eval(progs, run_spec, state, summary, (env_steps, n), logger,
                                     eval_envs if due else None, length, curve, log, (watch, ckpt))
             if evals is not None:

@@ -34,9 +34,9 @@ from foda_jax.runner.tensorboard import RunWriters
 iters_total = train.iters_total  # a run's scan iterations: defined with the scan it counts
 
 
-def chunk_iters(cfg: Config) -> int:
-    """Iterations of a full chunk (``chunk_steps`` env steps), at least 1."""
-    return max(1, cfg.chunk_steps // cfg.num_envs)
+def chunk_iters(cfg: Config, chunk_steps: int) -> int:
+    """Iterations of a full chunk of ``chunk_steps`` env steps (``RunOptions.chunk_steps``), at least 1."""
+    return max(1, chunk_steps // cfg.num_envs)
 
 
 def chunk_length(it: int, chunk: int, total: int) -> int:

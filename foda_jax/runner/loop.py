@@ -25,6 +25,7 @@ from foda_jax.config import Config
 from foda_jax.runner import diverge, logs, sharding
 from foda_jax.runner.logs import Logger, NonFiniteError, SteadyRate
 from foda_jax.runner.memory import check_memory
+from foda_jax.runner.options import RunOptions
 from foda_jax.runner.policy_export import Exporter
 from foda_jax.runner.groups import groups_of
 from foda_jax.runner.programs import Programs
@@ -77,13 +78,12 @@ def planned_chunks(cfg: Config, it: int, total: int, chunk_iters: int) -> List[T
     return out
 
 
-def run(run_spec: RunSpec, run_dir: str, eval_every: int = 5_000, progress: bool = True,
-        ckpt=None, state=None, log=print, devices=None, agent: Optional[Agent] = None,
-        keep_policies: int = 3, tracker=None, stop=None, precompile: bool = False,
-        stop_on_diverge: bool = False) -> Dict[str, object]:
-    """Train every run of ``run_spec`` to cfg.total_steps env steps per run.
+def run(run_spec: RunSpec, run_dir: str, options: RunOptions = RunOptions(), ckpt=None, state=None,
+        log=print, agent: Optional[Agent] = None, tracker=None, stop=None) -> Dict[str, object]:
+    """Train every run of ``run_spec`` to cfg.total_steps env steps per run, driven as ``options``
+    (:class:`foda_jax.runner.options.RunOptions`) says.
 
-    Chunks end on multiples of ``cfg.chunk_steps`` (and at the end), so a
+    Chunks end on multiples of ``options.chunk_steps`` (and at the end), so a
     resumed run cuts its chunks where an uninterrupted one does. ``ckpt``
     (a :class:`foda_jax.runner.checkpoint.Manager` or None) saves at its
     interval and at the end; ``state`` resumes from a restored run-stacked
@@ -91,42 +91,42 @@ def run(run_spec: RunSpec, run_dir: str, eval_every: int = 5_000, progress: bool
     env-steps/s, ``diverged_at``, the final state). A run that goes non-finite
     is frozen and goes on frozen (:mod:`foda_jax.runner.diverge`); raises
     NonFiniteError (after writing the chunk's rows, without saving) once every
-    run has diverged, or at the first if ``stop_on_diverge``. ``devices`` (None = all,
-    or an int): the run axis is sharded over them (ValueError if they do not
+    run has diverged, or at the first if ``options.stop_on_diverge``. ``options.devices``
+    (None = all, or an int): the run axis is sharded over them (ValueError if they do not
     divide R). ``agent``: the built agent of ``cfg`` (its env built once by
     the caller, which has checked the replay memory); None builds it here
     and, for a fresh run, checks the memory (ConfigError if it cannot fit).
-    ``keep_policies``: policy exports kept per run besides its best (0:
+    ``options.keep_policies``: policy exports kept per run besides its best (0:
     none; :mod:`foda_jax.runner.policy_export`); ``tracker``: a
     :class:`foda_jax.runner.tracking.WandbTracker` (closed at the end) or None.
     ``stop`` (a :class:`foda_jax.runner.preempt.StopOnSignal` or None) is
     checked before every chunk: after SIGTERM/SIGINT the loop saves and
-    raises :class:`foda_jax.runner.preempt.Stopped`. ``precompile``: the
+    raises :class:`foda_jax.runner.preempt.Stopped`. ``options.precompile``: the
     first chunk's program compiles before the loop, then the other
     full-length chunk programs and the evaluation compile in background
     threads while it runs (:meth:`Programs.precompile`); the training is
     the same.
     """
     cfg = run_spec.cfg
-    mesh = sharding.run_mesh(sharding.resolve_devices(devices, run_spec.num_runs))
+    mesh = sharding.run_mesh(sharding.resolve_devices(options.devices, run_spec.num_runs))
     fresh = agent is None
     agent = build(cfg) if fresh else agent
     groups = groups_of(agent.layout, run_spec.labels) if mesh.devices.size == 1 else None
     if fresh and state is None:
         check_memory(cfg, run_spec.num_runs // mesh.devices.size, agent.spec, grouped=groups is not None)
-    progs = Programs(agent, logs.chunk_iters(cfg), cfg.eval_episodes, mesh, groups)
+    progs = Programs(agent, logs.chunk_iters(cfg, options.chunk_steps), options.eval_episodes, mesh, groups)
     os.makedirs(run_dir, exist_ok=True)
     total = logs.iters_total(cfg)
     resumed = state is not None
     state = state if resumed else progs.init(run_spec.keys, run_spec.hypers)
     logger = Logger(run_dir, run_spec.labels, append=resumed, cfg=cfg, tracker=tracker, say=log)
     it = int(np.asarray(state.step).reshape(-1)[0])
-    loop = _Loop(run_spec, progs, eval_every, it, log, Exporter(run_dir, cfg, run_spec.labels, keep_policies))
-    loop.watch = diverge.Watch(run_spec.labels, state, stop_on_diverge, lambda line: loop.log(line))
+    loop = _Loop(run_spec, progs, options, it, log, Exporter(run_dir, cfg, run_spec.labels, options.keep_policies))
+    loop.watch = diverge.Watch(run_spec.labels, state, options.stop_on_diverge, lambda line: loop.log(line))
     _notes(cfg, it, total, progs.chunk_iters, log)
-    if precompile:
+    if options.precompile:
         _precompile(progs, state, planned_chunks(cfg, it, total, progs.chunk_iters), loop.eval_keys)
-    bar = logs.progress_bar(progress, total * cfg.num_envs, it * cfg.num_envs, run_spec.num_runs)
+    bar = logs.progress_bar(options.progress, total * cfg.num_envs, it * cfg.num_envs, run_spec.num_runs)
     if bar is not None and log is print:
         loop.log = bar.write
     try:
@@ -158,15 +158,16 @@ def _notes(cfg: Config, it: int, total: int, chunk: int, log) -> None:
 class _Loop:
     """The scan loop's bookkeeping: one call of :meth:`step` per chunk."""
 
-    def __init__(self, run_spec: RunSpec, progs: Programs, eval_every: int, it: int, log, export):
-        self.run_spec, self.progs, self.eval_every, self.log = run_spec, progs, eval_every, log
+    def __init__(self, run_spec: RunSpec, progs: Programs, options: RunOptions, it: int, log, export):
+        self.run_spec, self.progs, self.options, self.log = run_spec, progs, options, log
+        self.eval_every = options.eval_every
         self.export = export
         self.cfg = run_spec.cfg
         self.it = self.it0 = it
         # each run's eval episodes derive from its own key and the step only
         self.eval_keys = jax.vmap(lambda k: jax.random.fold_in(k, 12345))(run_spec.keys)
         self.curve, self.evals, self.t0, self.last_n = logs.GroupCurve(run_spec.labels), None, time.time(), 0
-        self.poison_runs = diverge.poison_runs(self.cfg, run_spec.num_runs)  # the NaN test hook's runs
+        self.poison_runs = diverge.poison_runs(options, run_spec.num_runs)  # the NaN test hook's runs
         self.poisoned = False
         self.watch: Optional[diverge.Watch] = None  # set by run(), from the state it starts from
         self.steady = SteadyRate()
@@ -201,7 +202,7 @@ class _Loop:
     def _maybe_poison(self, state):
         """The debug_nan_at_step test hook: NaN every stored reward of the hook's runs
         (``debug_nan_runs``, default all) once the step is reached."""
-        k = self.cfg.debug_nan_at_step
+        k = self.options.debug_nan_at_step
         if self.poison_runs is None or self.poisoned or self.it * self.cfg.num_envs < k:
             return state
         self.poisoned = True

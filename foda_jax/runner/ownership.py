@@ -14,6 +14,7 @@ from typing import Optional
 
 from foda_jax.config import LEARNERS, RESUMABLE_FIELDS
 from foda_jax.layout import FIELDS as LAYOUT_FIELDS
+from foda_jax.runner.options import FIELDS as OPTION_FIELDS
 
 
 # What a run directory records of itself: a run's run_info.json, else a comparison task's task.json.
@@ -36,11 +37,13 @@ def run_record_of(run_dir: str):
 
 def fixed_fields(config: dict) -> dict:
     """The fields of a saved Config dict that no resume may change (all but
-    :data:`foda_jax.config.RESUMABLE_FIELDS`, and the Layout fields an older foda_jax saved
-    among them: how it compiled, not what it computed), JSON-normalised; ``learners`` as the sorted set
-    of learners compiled in (a record may name them or leave them to the method)."""
+    :data:`foda_jax.config.RESUMABLE_FIELDS`, and the Layout fields and run options an older foda_jax
+    saved among them: how it compiled and was driven, not what it computed), JSON-normalised;
+    ``learners`` as the sorted set of learners compiled in (a record may name them or leave them
+    to the method)."""
     d = json.loads(json.dumps(config, default=str))
-    out = {k: v for k, v in d.items() if k not in RESUMABLE_FIELDS and k not in LAYOUT_FIELDS and k != "learners"}
+    out = {k: v for k, v in d.items()
+           if k not in RESUMABLE_FIELDS and k not in LAYOUT_FIELDS and k not in OPTION_FIELDS and k != "learners"}
     learners = d.get("learners")
     out["learners"] = sorted(LEARNERS.get(d.get("method"), ()) if learners is None else learners)
     return out

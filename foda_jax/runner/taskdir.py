@@ -1,7 +1,8 @@
 """A comparison's task directory: its identity, what a resume compares, its checkpoints.
 
 Each task of a suite trains in ``RESULTS_DIR/<task>/``. ``task.json`` holds the
-task's identity (its Config and run labels) and the Layout it compiled with;
+task's identity (its Config, chunk length, evaluation episodes and run labels) and
+the Layout it compiled with;
 ``--resume`` continues the task only when the identity it would run under
 compares equal, with the saved layout (:func:`foda_jax.layout.resumed`), and
 restores the newest verified checkpoint (:mod:`foda_jax.runner.checkpoint`).
@@ -18,17 +19,22 @@ from foda_jax import layout as layouts
 from foda_jax.config import Config, ConfigError
 from foda_jax.layout import Layout
 from foda_jax.runner import atomic, checkpoint
+from foda_jax.runner import options as run_options
+from foda_jax.runner.options import RunOptions
+
+# The run options a comparison's task keeps as its identity: a --resume of the suite that would
+# change them is refused (a task's chunks and evaluations stay those it started with).
+IDENTITY_OPTIONS = ("chunk_steps", "eval_episodes")
 
 
-def open_checkpoints(task_dir: str, run_spec, every: int, keep: int, eval_every: int, layout: Layout):
+def open_checkpoints(task_dir: str, run_spec, options: RunOptions, layout: Layout):
     """A :class:`foda_jax.runner.checkpoint.Manager` for ``task_dir``.
 
-    Its metadata carries the loop options and the layout but no CLI argv, so
+    Its metadata carries the run options and the layout but no CLI argv, so
     ``python -m foda_jax.train --resume <task_dir>`` can also continue one task.
     """
-    options = {"eval_every": eval_every, "checkpoint_every": every, "keep": keep}
-    return checkpoint.Manager(task_dir, run_spec, every, keep,
-                              meta={"options": options, "layout": layouts.to_dict(layout)})
+    return checkpoint.Manager(task_dir, run_spec, options.checkpoint_every, options.keep,
+                              meta={"options": run_options.to_dict(options), "layout": layouts.to_dict(layout)})
 
 
 def restore_checkpoint(task_dir: str, run_spec):
@@ -50,25 +56,33 @@ def restore_checkpoint(task_dir: str, run_spec):
     return restored
 
 
-def task_identity(cfg: Config, run_labels, layout: Optional[Layout] = None) -> dict:
-    """What must not change between a run and its --resume (config and run labels), with the
-    ``layout`` it compiles with (not compared: a resume keeps it, :func:`saved_layout`)."""
+def task_identity(cfg: Config, run_labels, layout: Optional[Layout] = None,
+                  options: Optional[RunOptions] = None) -> dict:
+    """What must not change between a run and its --resume (config, the :data:`IDENTITY_OPTIONS`
+    of ``options`` and run labels), with the ``layout`` it compiles with (not compared: a resume
+    keeps it, :func:`saved_layout`)."""
     c = dataclasses.asdict(cfg)
     c["learners"] = sorted(cfg.active_learners)
     c["hidden"] = list(cfg.hidden)
-    c["debug_nan_runs"] = list(cfg.debug_nan_runs)  # as task.json holds it
-    return {"config": c, "labels": run_labels, **({"layout": layouts.to_dict(layout)} if layout else {})}
+    opts = {k: getattr(options or RunOptions(), k) for k in IDENTITY_OPTIONS}
+    return {"config": c, "options": opts, "labels": run_labels,
+            **({"layout": layouts.to_dict(layout)} if layout else {})}
 
 
 def comparable_identity(identity: dict) -> dict:
     """``identity`` as --resume compares it: fields added to Config since it was saved filled
     in at their defaults, removed ones dropped where they hold the value that ran as now
     (older results dirs resume as long as what they ran is unchanged), the Layout's dropped
-    (an older foda_jax saved them among the Config's)."""
+    and the run options taken out (an older foda_jax saved both among the Config's; of the
+    options, the :data:`IDENTITY_OPTIONS` are compared, the NaN test hook is the process's)."""
     defaults = json.loads(json.dumps(task_identity(Config(), None)["config"]))
-    config = {k: v for k, v in {**defaults, **identity["config"]}.items()
-              if not checkpoint.removed_as_now(k, v) and k not in layouts.FIELDS}
-    return {"config": config, "labels": identity.get("labels")}
+    saved = identity["config"]
+    config = {k: v for k, v in {**defaults, **saved}.items()
+              if not checkpoint.removed_as_now(k, v) and k not in layouts.FIELDS
+              and k not in run_options.MOVED_FROM_CONFIG}
+    opts = {**{k: saved[k] for k in IDENTITY_OPTIONS if k in saved}, **(identity.get("options") or {})}
+    return {"config": config, "options": {k: opts.get(k, getattr(RunOptions(), k)) for k in IDENTITY_OPTIONS},
+            "labels": identity.get("labels")}
 
 
 def prepare_task_dir(task_dir: str, identity: dict, resume: bool) -> str:
@@ -81,8 +95,8 @@ def prepare_task_dir(task_dir: str, identity: dict, resume: bool) -> str:
         old = comparable_identity(atomic.read_json(meta))
         new = comparable_identity(identity)
         if old != new:
-            diff = sorted(k for k in set(old["config"]) | set(new["config"])
-                          if old["config"].get(k) != new["config"].get(k))
+            diff = sorted(k for part in ("config", "options") for k in set(old[part]) | set(new[part])
+                          if old[part].get(k) != new[part].get(k))
             raise ConfigError(f"--resume: {task_dir} was made with other settings "
                               f"(differs in: {', '.join(diff) or 'runs/labels'}); rerun the same command")
         return "done" if os.path.exists(os.path.join(task_dir, "done.json")) else "resume"
