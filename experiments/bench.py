@@ -105,6 +105,8 @@ QUICK = Sizes(hiddens=((16, 16),), batch=16, buffer=2048, fast=256, updates_per_
               envs=("pendulum",), env_counts=(1, 4), e2e_counts=(4,), sim_steps=50, sim_steps_big=50, e2e_work=40,
               e2e_max_iters=30, e2e_hidden=(16, 16), jit_init=False,  # the peer is skipped
               host_tasks=("reach",), host_envs=2, host_steps=5)
+# --quick --tiny (tests/test_bench.py): quick mode's rows with one hidden layer, which compile faster
+TINY = dataclasses.replace(QUICK, hiddens=((16,),), e2e_hidden=(16,))
 
 
 # ----------------------------------------------------------------------------- timing
@@ -947,6 +949,7 @@ def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m experiments.bench", description=__doc__.split("\n")[0],
                                 formatter_class=HelpFormatter)
     p.add_argument("--quick", action="store_true", help="CPU mode: tiny sizes, pendulum, no peer")
+    p.add_argument("--tiny", action="store_true", help="with --quick: one hidden layer (the test's sizes)")
     p.add_argument("--out", default=os.path.join("results", "bench"), help="writes OUT/bench.json and bench.md")
     p.add_argument("--sections", nargs="+", default=list(SECTIONS),
                    help=f"any of {', '.join(SECTIONS)} (space or comma separated), run in this order")
@@ -995,8 +998,8 @@ def _ints(text: str) -> Tuple[int, ...]:
 
 
 def sizes_for(args: argparse.Namespace) -> Sizes:
-    """QUICK or FULL, with the --seed-counts / --env-counts / --envs overrides applied."""
-    sz = QUICK if args.quick else FULL
+    """QUICK (TINY with --tiny) or FULL, with the --seed-counts / --env-counts / --envs overrides applied."""
+    sz = (TINY if args.tiny else QUICK) if args.quick else FULL
     if args.seed_counts:
         sz = dataclasses.replace(sz, seed_counts=args.seed_counts)
     if args.env_counts:

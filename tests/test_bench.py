@@ -15,10 +15,11 @@ from experiments import bench
 from foda_jax import train
 
 
-# Quick mode, trimmed to one row per learner program (sac; 2 seeds; 1 env) so the
-# test compiles only a few programs (about 170 s cold on an idle 2-core CPU, less with the
-# persistent cache); the other methods' learners are tested in tests/test_methods.py.
-ARGV = ["--quick", "--methods", "sac", "--seed-counts", "2", "--env-counts", "1"]
+# Quick mode, trimmed to one row per learner program (sac; 2 seeds; 1 env) and to one
+# hidden layer (--tiny) so the test compiles only a few, smaller programs (about 190 s cold
+# under a load of 3 on a 2-core CPU with two layers; less with the persistent cache); the
+# other methods' learners are tested in tests/test_methods.py.
+ARGV = ["--quick", "--tiny", "--methods", "sac", "--seed-counts", "2", "--env-counts", "1"]
 
 
 def test_quick_mode_writes_table_and_json(tmp_path, capsys):
@@ -36,7 +37,8 @@ def test_quick_mode_writes_table_and_json(tmp_path, capsys):
     by_section = {s: [r for r in rows if r["section"] == s] for s in bench.SECTIONS}
     sz = bench.sizes_for(bench.parser().parse_args(ARGV))
     # + the flat-adam and bf16 rows (one width in quick mode)
-    assert [r["name"].split()[-1] for r in by_section["updates"]] == ["16x16", "flat-adam", "bf16"]
+    assert sz.hiddens == ((16,),) and bench.QUICK.hiddens == ((16, 16),)  # --tiny: the sizes, not quick mode's
+    assert [r["name"].split()[-1] for r in by_section["updates"]] == ["16", "flat-adam", "bf16"]
     assert by_section["updates"][2]["settings"]["matmul_dtype"] == "bfloat16"
     # + bf16 and bf16 flat-adam at the most seeds
     assert len(by_section["seeds"]) == len(sz.seed_methods) * len(sz.seed_counts) + 2

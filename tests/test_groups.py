@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from conftest import tiny
+from foda_jax import train
 from foda_jax.agent import build
 from foda_jax.config import hyper_for
 from foda_jax.runner import groups as rg
@@ -26,7 +27,11 @@ def test_run_groups_split_consecutive_runs_by_networks():
 
 
 def _union_and_grouped():
-    cfg = tiny(env="pointmass", method="foda", learners=frozenset({"disc", "value", "remert"}),
+    """(initial state, state, metrics) of the union program and of the grouped one: one chunk of 120
+    iterations each, warm-up (20) and learning in the same chunk ("any" phase, both branches compiled
+    once, not a warm-up and a learning program per side). One hidden layer: what is grouped does not
+    depend on the depth, and every program compiles faster."""
+    cfg = tiny(env="pointmass", method="foda", learners=frozenset({"disc", "value", "remert"}), hidden=(16,),
                warmup_steps=40, num_envs=2)  # pointmass: 100-step episodes
     agent = build(cfg)
     groups = rg.run_groups(METHODS)
@@ -35,11 +40,12 @@ def _union_and_grouped():
     out = []
     for g in (None, groups):
         progs = Programs(agent, 20, 1, groups=g)
-        state = progs.init(keys, hypers)
+        state = progs.init(keys, hypers)  # the same program both times: the persistent cache compiles it once
         state0 = jax.device_get(state)
-        state, _ = progs.chunk_of(20, "warmup")(state)
-        state, m = progs.chunk_of(100, "learning")(state)  # episodes end: ReMERT's bookkeeping runs
-        out.append((state0, jax.device_get(state), jax.device_get(m)))
+        state, m = progs.chunk_of(120, "any")(state)  # episodes end: ReMERT's bookkeeping runs
+        assert train.chunk_phase(cfg, 0, 120) == "any"  # the chunk holds both phases
+        learning = jax.tree_util.tree_map(lambda x: x[:, train.first_learning_iter(cfg):], m)  # [R, 100]
+        out.append((state0, jax.device_get(state), jax.device_get(learning)))
     return out
 
 
