@@ -1,7 +1,7 @@
-"""Training loop for host-stepped envs (family "host", e.g. MetaWorld).
+"""Training on host-stepped envs (family "host", e.g. MetaWorld): the source of :mod:`foda_jax.runner.driver`.
 
 The environment runs on the CPU in Python; everything else is the same jitted
-code as the scan loop (:mod:`foda_jax.runner.loop`). One program holds R
+code as the scan loop (:mod:`foda_jax.runner.loop`), driven by the same driver. One program holds R
 runs (seeds x methods, a vmap over TrainState): run r owns one host vector
 env of ``num_envs`` envs (``HostVecEnv(task, num_envs, seed_r)``), and every
 iteration
@@ -24,8 +24,6 @@ simulators cannot be saved, so their episodes restart from fresh resets.
 """
 from __future__ import annotations
 
-import os
-import time
 from typing import Dict, Optional
 
 import jax
@@ -34,10 +32,8 @@ import numpy as np
 from foda_jax.agent import build
 from foda_jax.envs.metaworld_env import EVAL_SEED_OFFSET, EnvFactory, metaworld_factory, metaworld_recipe
 from foda_jax.envs.wrapper import TRANSITION_DTYPES, Transition
-from foda_jax.runner import diverge, logs, sharding
-from foda_jax.runner.logs import Logger, NonFiniteError, SteadyRate
+from foda_jax.runner import driver, logs, sharding
 from foda_jax.runner.options import RunOptions
-from foda_jax.runner.policy_export import Exporter
 from foda_jax.runner.programs import Programs
 from foda_jax.runner.spec import RunSpec
 from foda_jax.runner.workers import LocalEnvs, WorkerEnvs, auto_workers
@@ -185,7 +181,8 @@ def _chunk(progs: Programs, runs: HostRuns, state, actions, iters: int):
 def run(run_spec: RunSpec, run_dir: str, options: RunOptions = RunOptions(), ckpt=None, state=None,
         log=print, agent=None, tracker=None, stop=None, env_factory: Optional[EnvFactory] = None,
         eval_env_factory: Optional[EnvFactory] = None) -> Dict[str, object]:
-    """Train every run of ``run_spec`` on host envs; same contract as :func:`foda_jax.runner.loop.run`.
+    """Train every run of ``run_spec`` on host envs: :func:`foda_jax.runner.driver.run` with a
+    :class:`HostSource`; the same contract as :func:`foda_jax.runner.loop.run`.
 
     ``env_factory(r, label, num_envs, episode_length)`` builds run r's host
     vector env (default: MetaWorld's ``HostVecEnv`` seeded by the label's seed);
@@ -194,92 +191,61 @@ def run(run_spec: RunSpec, run_dir: str, options: RunOptions = RunOptions(), ckp
     envs are stepped in ``options.workers`` processes (None: one per run up to the
     CPU count; 0: in this process; the numbers are the same). ``options.devices``
     (None = all, or an int): the learner's run axis is split over that many
-    local devices. ``agent``: the built agent (None: built here).
-    ``tracker``, ``stop`` and the other ``options`` (a diverged
-    run is frozen, :mod:`foda_jax.runner.diverge`) as in the scan loop. Writes
-    ``metrics.csv`` (adds ``train_success`` / ``eval_success``),
-    ``timing.csv`` (chunk, evaluation and save seconds per chunk), the
-    TensorBoard events, the policy exports and ``summary.json``; a progress
-    bar (``options.progress``) shows the steady rate and the time left.
+    local devices. ``agent``: the built agent (None: built here). Writes what
+    the scan loop writes; ``metrics.csv`` adds ``train_success`` / ``eval_success``.
     """
-    cfg = run_spec.cfg
-    agent = agent if agent is not None else build(cfg)
-    length = agent.spec.episode_length
-    os.makedirs(run_dir, exist_ok=True)
-    total, chunk = logs.iters_total(cfg), logs.chunk_iters(cfg, options.chunk_steps)
-    devs = sharding.resolve_devices(options.devices, run_spec.num_runs)
-    progs = Programs(agent, mesh=sharding.run_mesh(devs) if len(devs) > 1 else None)
-    train_envs, eval_envs, w = _env_groups(run_spec, length, env_factory, eval_env_factory, options.workers,
-                                           options.eval_episodes)
-    if w:
-        log(f"host envs: {run_spec.num_runs} run(s) stepped in {w} worker process(es)")
-    runs = HostRuns(train_envs)
-    resumed = state is not None
-    state = state if resumed else progs.host_init(run_spec.keys, run_spec.hypers)
-    state, actions = progs.act(state, runs.reset())
-    logger = Logger(run_dir, run_spec.labels, append=resumed, cfg=cfg, tracker=tracker, say=log)
-    export = Exporter(run_dir, cfg, run_spec.labels, options.keep_policies)
-    it = int(np.asarray(state.step).reshape(-1)[0])
-    t0, it0, evals, curve, steady = time.time(), it, None, logs.GroupCurve(run_spec.labels), SteadyRate()
-    bar = logs.progress_bar(options.progress, total * cfg.num_envs, it * cfg.num_envs, run_spec.num_runs)
-    if bar is not None and log is print:
-        log = bar.write
-    watch = diverge.Watch(run_spec.labels, state, options.stop_on_diverge, log)
-    poison_runs = diverge.poison_runs(options, run_spec.num_runs)  # the NaN test hook's runs, or None
-    try:
-        while it < total:
-            if stop is not None:
-                stop.check(ckpt, it * cfg.num_envs, state)
-            if poison_runs is not None and it * cfg.num_envs >= options.debug_nan_at_step:  # the NaN test hook, once
-                state, poison_runs = diverge.poison(state, poison_runs), None
-            n = logs.chunk_length(it, chunk, total)
-            t1 = time.time()
-            state, actions, summary = _chunk(progs, runs, state, actions, n)
-            it += n
-            env_steps, t2 = it * cfg.num_envs, time.time()
-            due = logs.eval_due(env_steps - n * cfg.num_envs, env_steps, options.eval_every) or it >= total
-            evals = _check_and_eval(progs, run_spec, state, summary, (env_steps, n), logger,
-                                    eval_envs if due else None, length, curve, log, (watch, ckpt))
-            if evals is not None:
-                export(env_steps, state.actor.params, evals)
-            t3 = time.time()
-            steps = n * cfg.num_envs * run_spec.num_runs
-            save_s = logger.save_and_time(ckpt, env_steps, state, it >= total, steps, t2 - t1, t3 - t2)
-            # one jitted step per iteration whatever the chunk's length: only the first chunk compiles
-            steady.add("host", steps, t2 - t1, t3 - t2, save_s, evaluated=evals is not None)
-            logs.advance(bar, n * cfg.num_envs, steady.rate())
-    finally:
-        if bar is not None:
-            bar.close()
-        logger.close()
-        runs.close()
-        eval_envs.close()
-    if curve.xs:
-        log(curve.text())
-    wall = time.time() - t0
-    summary = logs.write_summary(run_dir, run_spec.labels, evals, wall,
-                                 (it - it0) * cfg.num_envs * run_spec.num_runs, steady.rate(), watch.known)
-    return {"state": state, **summary}
+    source = HostSource(run_spec, options, agent, env_factory, eval_env_factory, log)
+    return driver.run(run_spec, run_dir, source, options, ckpt=ckpt, state=state, log=log, tracker=tracker,
+                      stop=stop)
 
 
-def _check_and_eval(progs, run_spec, state, summary, steps, logger, eval_envs, episode_length, curve, log,
-                    watch_ckpt):
-    """Report diverged runs (stop if all have: :meth:`diverge.Watch.check`), evaluate if
-    ``eval_envs`` is given, write the chunk's rows. ``steps``: (env step, the chunk's iterations);
-    ``watch_ckpt``: (the :class:`diverge.Watch`, the checkpointer or None)."""
-    (env_steps, n), (watch, ckpt) = steps, watch_ckpt
-    summary["eval_success"] = np.full(run_spec.num_runs, np.nan)
-    num_envs = run_spec.cfg.num_envs
-    try:
-        at = watch.check(state, env_steps // num_envs - n, num_envs, None, lambda: diverge.last_good(ckpt))
-    except NonFiniteError:
-        logger.write(env_steps, summary, None, watch.known)
-        raise
-    evals = None
-    if eval_envs is not None:
-        evals, summary["eval_success"] = evaluate(progs, eval_envs, state.actor.params, episode_length)
-        curve.add(env_steps, evals)
-        log(logs.eval_line(env_steps, run_spec.labels, evals))
-        log(logs.eval_line(env_steps, run_spec.labels, summary["eval_success"], "eval_success"))
-    logger.write(env_steps, summary, evals, at)
-    return evals
+class HostSource:
+    """The host loop's chunks for :func:`foda_jax.runner.driver.run`: R host vector envs (one per
+    run, :class:`HostRuns`) stepped with the actions of one jitted, run-vmapped ``train.host_step``
+    per iteration, and deterministic episodes on separate eval envs (:func:`evaluate`)."""
+
+    def __init__(self, run_spec: RunSpec, options: RunOptions, agent=None, env_factory: Optional[EnvFactory] = None,
+                 eval_env_factory: Optional[EnvFactory] = None, log=print):
+        cfg = run_spec.cfg
+        self.run_spec = run_spec
+        agent = agent if agent is not None else build(cfg)
+        self.length = agent.spec.episode_length
+        self.chunk_iters = logs.chunk_iters(cfg, options.chunk_steps)
+        devs = sharding.resolve_devices(options.devices, run_spec.num_runs)
+        self.progs = Programs(agent, mesh=sharding.run_mesh(devs) if len(devs) > 1 else None)
+        train_envs, self.eval_envs, w = _env_groups(run_spec, self.length, env_factory, eval_env_factory,
+                                                    options.workers, options.eval_episodes)
+        if w:
+            log(f"host envs: {run_spec.num_runs} run(s) stepped in {w} worker process(es)")
+        self.runs, self.actions = HostRuns(train_envs), None
+
+    def init(self, state):
+        """``state`` (a restored one) or fresh states, with the first actions on freshly reset envs
+        (host simulators cannot be saved: a resumed run's episodes restart)."""
+        spec = self.run_spec
+        state = state if state is not None else self.progs.host_init(spec.keys, spec.hypers)
+        state, self.actions = self.progs.act(state, self.runs.reset())
+        return state
+
+    def prepare(self, state, it: int, total: int, log) -> None:
+        """Nothing: one jitted step serves every chunk."""
+
+    def chunk(self, state, it: int, n: int):
+        """``n`` host iterations; (state, summary, None, "host"): one jitted step per iteration
+        whatever the chunk's length, so only the first chunk compiles. ``eval_success`` is NaN
+        until an evaluation fills it."""
+        state, self.actions, summary = _chunk(self.progs, self.runs, state, self.actions, n)
+        summary["eval_success"] = np.full(self.run_spec.num_runs, np.nan)
+        return state, summary, None, "host"
+
+    def evaluate(self, state, it: int, env_steps: int):
+        """Deterministic episodes on the eval envs: (returns [R], {"eval_success": [R]})."""
+        returns, success = evaluate(self.progs, self.eval_envs, state.actor.params, self.length)
+        return returns, {"eval_success": success}
+
+    def close(self) -> None:
+        """Close the training and evaluation envs (and their worker processes)."""
+        try:
+            self.runs.close()
+        finally:
+            self.eval_envs.close()
