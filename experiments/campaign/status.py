@@ -20,6 +20,9 @@ import numpy as np
 from experiments.campaign import manifest, store
 
 RATES = "rates.json"
+# A machine is held 30 minutes at most, its start and the wheels' install included (about 2):
+# a program longer than this cannot finish in one hold, and its entry must be split.
+HOLD_MINUTES = 28.0
 
 
 def timing_rate(path: str) -> dict:
@@ -143,15 +146,24 @@ def table(results: str = store.RESULTS) -> List[dict]:
 
 def render(rows: List[dict]) -> str:
     """The status rows as a Markdown table."""
-    lines = ["| entry | figure | runs | programs | status | minutes a program | cost basis |",
-             "|---|---|---|---|---|---|---|"]
+    lines = ["| entry | figure | runs | programs | status | minutes a program | cost basis | each program in one hold |",
+             "|---|---|---|---|---|---|---|---|"]
     for r in rows:
         state = r["state"] + (f" ({r['reached']:,} steps)" if r["state"] == "partial" else "")
         c = r["cost"]
         mins = ", ".join(f"{m:.0f}" for m in c["minutes"]) if c else "not timed"
         lines.append(f"| {r['entry']} | {r['figure']} | {r['runs']} | {r['programs']} | {state} | {mins} | "
-                     f"{c['basis'] if c else '-'} |")
+                     f"{c['basis'] if c else '-'} | {fits_a_hold(c)} |")
     return "\n".join(lines)
+
+
+def fits_a_hold(c: Optional[dict]) -> str:
+    """Whether every program of a :func:`cost` fits one machine hold (:data:`HOLD_MINUTES`):
+    "yes", "no: split it" (the longest program's minutes over the hold's), or "-" when untimed."""
+    if not c:
+        return "-"
+    longest = max(c["minutes"])
+    return "yes" if longest <= HOLD_MINUTES else f"no: split it ({longest:.0f} > {HOLD_MINUTES:.0f} min)"
 
 
 def record_rate(results: str, name: str, program: int, timing: str, device: str, command: str) -> dict:
