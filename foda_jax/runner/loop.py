@@ -46,14 +46,13 @@ def run_phase(cfg: Config, it: int, n: int, chunk_iters: int) -> str:
 
 
 def _precompile(progs: Programs, state, chunks, eval_keys) -> None:
-    """Compile the first chunk's program here, then the other chunks' and the evaluation's in
-    background threads while the first chunk runs (:meth:`Programs.precompile`)."""
+    """Start compiling every chunk program of ``chunks`` and the evaluation at once, in background
+    threads (:meth:`Programs.precompile`), from the shapes of ``state`` (arrays or
+    ShapeDtypeStructs): the first chunk runs as soon as its own program is ready."""
     if not chunks:
         return
-    progs.precompile(state, chunks[:1], eval_keys, evaluate=False)
-    progs.chunk_of(*chunks[0])  # waits for its compile
     keys = jax.vmap(lambda k: jax.random.fold_in(k, 0))(eval_keys)  # the shape evaluate is called with
-    progs.precompile(state, chunks[1:], keys)
+    progs.precompile(state, chunks, keys)
 
 
 def planned_chunks(cfg: Config, it: int, total: int, chunk_iters: int) -> List[Tuple[int, str]]:
@@ -81,10 +80,9 @@ def run(run_spec: RunSpec, run_dir: str, options: RunOptions = RunOptions(), ckp
     ``options.devices`` (None = all, or an int): the run axis is sharded over them (ValueError
     if they do not divide R). ``agent``: the built agent of ``cfg`` (its env built once by the
     caller, which has checked the replay memory); None builds it here and, for a fresh run,
-    checks the memory (ConfigError if it cannot fit). ``options.precompile``: the first chunk's
-    program compiles before the loop, then the other full-length chunk programs and the
-    evaluation compile in background threads while it runs (:meth:`Programs.precompile`); the
-    training is the same.
+    checks the memory (ConfigError if it cannot fit). ``options.precompile``: every full-length
+    chunk program and the evaluation compile in background threads from the start, beside the
+    init program (:meth:`ScanSource.init`, :meth:`Programs.precompile`); the training is the same.
     """
     source = ScanSource(run_spec, options, agent, check_memory_first=agent is None and state is None)
     return driver.run(run_spec, run_dir, source, options, ckpt=ckpt, state=state, log=log, tracker=tracker,
@@ -121,16 +119,33 @@ class ScanSource:
         self.chunk_iters = self.progs.chunk_iters
         # each run's eval episodes derive from its own key and the step only
         self.eval_keys = jax.vmap(lambda k: jax.random.fold_in(k, 12345))(run_spec.keys)
+        self._compiling = False  # whether the compiles ahead have started
 
     def init(self, state):
-        """``state`` (a restored one), else the fresh states of the runs' keys and Hyper points."""
-        return state if state is not None else self.progs.init(self.run_spec.keys, self.run_spec.hypers)
+        """``state`` (a restored one), else the fresh states of the runs' keys and Hyper points.
+
+        With ``options.precompile`` a fresh run's chunk programs and evaluation start compiling
+        from the states' shapes (``jax.eval_shape``) before the init program compiles and runs,
+        so that all of them compile at once (docs/performance.md, "Compile")."""
+        if state is not None:
+            return state
+        keys, hypers = self.run_spec.keys, self.run_spec.hypers
+        if self.options.precompile:
+            self._compile_ahead(jax.eval_shape(self.progs.init, keys, hypers), 0)
+        return self.progs.init(keys, hypers)
 
     def prepare(self, state, it: int, total: int, log) -> None:
-        """The notes on extra programs, and with ``options.precompile`` the compiles ahead."""
+        """The notes on extra programs, and with ``options.precompile`` the compiles ahead (a
+        resumed run's; a fresh run's started in :meth:`init`)."""
         _notes(self.cfg, it, total, self.chunk_iters, log)
-        if self.options.precompile:
-            _precompile(self.progs, state, planned_chunks(self.cfg, it, total, self.chunk_iters), self.eval_keys)
+        if self.options.precompile and not self._compiling:
+            self._compile_ahead(state, it)
+
+    def _compile_ahead(self, state, it: int) -> None:
+        """Start compiling the programs iterations ``[it, total)`` run, from ``state``'s shapes."""
+        self._compiling = True
+        total = logs.iters_total(self.cfg)
+        _precompile(self.progs, state, planned_chunks(self.cfg, it, total, self.chunk_iters), self.eval_keys)
 
     def chunk(self, state, it: int, n: int):
         """The chunk program of ``n`` iterations in its phase; (state, summary, metrics, (n, phase))."""

@@ -187,6 +187,8 @@ class Programs:
 def _abstract(tree):
     """``tree``'s arrays as ShapeDtypeStructs with their shardings and weak types (what a jit call keys on)."""
     def one(x):
+        if isinstance(x, jax.ShapeDtypeStruct):
+            return x
         if isinstance(x, jax.Array):
             return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding, weak_type=x.aval.weak_type)
         x = jnp.asarray(x)
