@@ -32,7 +32,7 @@ e2e      humanoid, 16 envs, one update per env step, learning-only chunk: sac an
 wide     e2e and sim at 1024 envs, one update per iteration (WIDE_LIMIT, 330 s)
 peer     Brax's own SAC trainer, then our matching e2e row, in one process (PEER_LIMIT, 360 s)
 cmdbuf   the humanoid n=16 e2e row as is, then with XLA command buffers for loops and conditionals (CB_FLAGS)
-kernels  the compiled learn step's kernel counts (experiments.kernel_count, sac and foda)
+kernels  the compiled learn step's kernel counts (experiments.diagnostics.kernel_count, sac and foda)
 profile  jax.profiler summaries of one humanoid chunk (16 envs) with and without the run vmap, and one
          cheetah-run chunk at 1024 envs and one update per iteration
 prof20   jax.profiler summaries of the 20-run program's parts: the FoDA learner alone vmapped over 20 runs
@@ -42,7 +42,7 @@ xla20    the FoDA learner vmapped over 20 runs (metrics of the last update), one
          (';'-separated; each entry is env assignments, e.g. XLA_FLAGS=--xla_gpu_triton_gemm_any=true, or
          'default': the programs' own options), steps xla20_<k> (k = the entry's position), XLA_LIMIT (60 s) each
 sched    XLA's command-buffer modes, serial against concurrent, on that learner in one process
-         (experiments.schedule_check: updates/s, temporary memory, bit-for-bit repeats), SCHED_LIMIT (240 s)
+         (experiments.diagnostics.schedule_check: updates/s, temporary memory, bit-for-bit repeats), SCHED_LIMIT (240 s)
 groups   the paper's comparison's learner (sac, lfiw, remert, foda x 5 runs, metrics of the last update) as one
          union program and grouped by auxiliary networks (bench --sections groups), GROUPS_LIMIT (150 s)
 resume   straight run against half + resume, pendulum FoDA (bit-identical final state expected)
@@ -181,28 +181,29 @@ print(jax.devices(), jax.devices()[0].device_kind)"
       --env-counts 16 --envs humanoid --only "humanoid n=16 ups=1" --budget e2e=110 --max-seconds 155
     ;;
   sched)
-    step sched "${SCHED_LIMIT:-240}" $py -m experiments.schedule_check --seeds 20 --repeats 5 --calls 2
+    step sched "${SCHED_LIMIT:-240}" $py -m experiments.diagnostics.schedule_check --seeds 20 --repeats 5 --calls 2
     ;;
   groups)
     lim=${GROUPS_LIMIT:-150}
     bench groups "$lim" --sections groups --seed-counts 20 --budget groups=$((lim - 10)) --max-seconds $((lim - 5))
     ;;
   kernels)
-    step kernels 120 $py -m experiments.kernel_count --methods sac,foda --out "$work/kernels/res"
+    step kernels 120 $py -m experiments.diagnostics.kernel_count --methods sac,foda --out "$work/kernels/res"
     ;;
   profile)
-    step profile 190 $py -m experiments.profile_chunk --env humanoid --num-envs 16 --top 60 --out "$work/profile/res"
-    step profile_run_vmap 190 $py -m experiments.profile_chunk --env humanoid --num-envs 16 --run-vmap --top 60 \
-      --out "$work/profile_run_vmap/res"
-    step profile_wide 170 $py -m experiments.profile_chunk --env cheetah-run --num-envs 1024 --ratio low \
+    step profile 190 $py -m experiments.diagnostics.profile_chunk --env humanoid --num-envs 16 --top 60 \
+      --out "$work/profile/res"
+    step profile_run_vmap 190 $py -m experiments.diagnostics.profile_chunk --env humanoid --num-envs 16 --run-vmap \
+      --top 60 --out "$work/profile_run_vmap/res"
+    step profile_wide 170 $py -m experiments.diagnostics.profile_chunk --env cheetah-run --num-envs 1024 --ratio low \
       --out "$work/profile_wide/res"
     ;;
   prof20)
     for v in "" last; do
-      step "prof20_learner${v:+_$v}" 120 $py -m experiments.profile_chunk --learner-runs 20 --method foda \
+      step "prof20_learner${v:+_$v}" 120 $py -m experiments.diagnostics.profile_chunk --learner-runs 20 --method foda \
         ${v:+--variant $v} --calls 10 --top 40 --out "$work/prof20_learner${v:+_$v}/res"
     done
-    step prof20_program 240 $py -m experiments.profile_chunk --calls 3 --iters 16 --top 40 \
+    step prof20_program 240 $py -m experiments.diagnostics.profile_chunk --calls 3 --iters 16 --top 40 \
       --compare="--suite=dmc --tasks=cheetah-run --method=sac,lfiw,remert,foda --num-seeds=5 --num-envs=16 \
 --preset=small --buffer-size=1000000 --fast-size=10000 --warmup=4000 --train-metrics=last" \
       --out "$work/prof20_program/res"
@@ -221,13 +222,13 @@ print(jax.devices(), jax.devices()[0].device_kind)"
     done
     ;;
   resume)  # pendulum: three short CLI processes that compile in seconds
-    step resume 120 $py -m experiments.resume_check --out "$work/resume/res" -- --env=pendulum --method=foda \
-      --num-seeds=2 --preset=small --buffer-size=10000 --warmup=1000 --steps=4000 --chunk-steps=1000 \
+    step resume 120 $py -m experiments.diagnostics.resume_check --out "$work/resume/res" -- --env=pendulum \
+      --method=foda --num-seeds=2 --preset=small --buffer-size=10000 --warmup=1000 --steps=4000 --chunk-steps=1000 \
       --eval-every=2000 --checkpoint-every=2000 --eval-episodes=2 --no-progress
     ;;
   rho)
     n=${RHO_STEPS:-20000}
-    step rho 290 $py -m experiments.compare --suite=dmc --tasks=cheetah-run --method=sac,lfiw,remert,remern,foda \
+    step rho 290 $py -m foda_jax.compare --suite=dmc --tasks=cheetah-run --method=sac,lfiw,remert,remern,foda \
       --num-seeds=1 --steps="$n" --num-envs=1 --preset=paper --buffer-size=$((n + 10000)) --fast-size=10000 \
       --warmup=5000 --checkpoint-every=100000000 --chunk-steps=2500 --eval-every="$n" --eval-episodes=2 \
       --max-minutes=4.3 --no-progress --no-plots --run-dir "$work/rho/res"
@@ -236,7 +237,7 @@ print(jax.devices(), jax.devices()[0].device_kind)"
     name=${NAME:-compare}
     # EXTRA is word-split on purpose: several flags in one variable
     # shellcheck disable=SC2086
-    step "$name" "${LIMIT:-560}" $py -m experiments.compare --suite="${SUITE:-dmc}" --tasks="${TASKS:-cheetah-run}" \
+    step "$name" "${LIMIT:-560}" $py -m foda_jax.compare --suite="${SUITE:-dmc}" --tasks="${TASKS:-cheetah-run}" \
       --method="${METHOD:-sac,lfiw,remert,foda}" --num-seeds="${NUM_SEEDS:-3}" --steps="$steps" \
       --num-envs="${NUM_ENVS:-1}" --preset=small --buffer-size="${BUFFER:-$((steps + 50000))}" --fast-size=10000 \
       --checkpoint-every=100000000 --chunk-steps="${CHUNK_STEPS:-$((steps / 20))}" --eval-every=$((steps / 10)) \
@@ -249,7 +250,7 @@ print(jax.devices(), jax.devices()[0].device_kind)"
     frac=$(awk -v n=${#tasks[@]} 'BEGIN { printf "%.2f", 0.9 / n }')
     for t in "${tasks[@]}"; do
       name=dmc20; [ ${#tasks[@]} -gt 1 ] && name=dmc20_$t
-      step "$name" "${LIMIT:-540}" env XLA_PYTHON_CLIENT_MEM_FRACTION="$frac" $py -m experiments.compare \
+      step "$name" "${LIMIT:-540}" env XLA_PYTHON_CLIENT_MEM_FRACTION="$frac" $py -m foda_jax.compare \
         --suite=dmc --tasks="$t" --method="${METHOD:-sac,lfiw,remert,foda,foda-lr}" --num-seeds=5 \
         --steps="${3:-400000}" --num-envs=16 --preset=small --buffer-size="${BUFFER:-400000}" --fast-size=10000 \
         --warmup=10000 --chunk-steps=10000 --eval-every=20000 --eval-episodes=5 --checkpoint-every=100000000 \
@@ -262,7 +263,7 @@ print(jax.devices(), jax.devices()[0].device_kind)"
       dt=${v%%:*}; tm=${v#*:}
       # EXTRA is word-split on purpose, as in compare
       # shellcheck disable=SC2086
-      step "rate20_${dt}_$tm" "${RATE_LIMIT:-250}" $py -m experiments.compare --suite=dmc --tasks=cheetah-run \
+      step "rate20_${dt}_$tm" "${RATE_LIMIT:-250}" $py -m foda_jax.compare --suite=dmc --tasks=cheetah-run \
         --method=sac,lfiw,remert,foda --num-seeds=5 --steps="${3:-24000}" --num-envs="${NUM_ENVS:-16}" \
         --preset=small --buffer-size=1000000 --fast-size=10000 --warmup=4000 --chunk-steps=4000 \
         --eval-every=100000000 --eval-episodes=1 --checkpoint-every=100000000 --matmul-dtype="$dt" \

@@ -85,7 +85,7 @@ def test_quick_mode_writes_table_and_json(tmp_path, capsys):
 
 def test_comparison_groups_split_by_networks():
     """Grouped: sac alone, lfiw with remert (the same discriminator), foda; every group carries its
-    methods' learners. Union: one group with all of them, as experiments.compare compiles it."""
+    methods' learners. Union: one group with all of them, as foda-compare compiles it."""
     assert bench.comparison_groups(2, grouped=False) == [
         (frozenset({"disc", "value", "remert"}), ["sac", "sac", "lfiw", "lfiw", "remert", "remert", "foda", "foda"])]
     assert bench.comparison_groups(1, grouped=True) == [
@@ -109,6 +109,17 @@ def test_cli_rejects_unknown_section_budget_and_method(capsys):
     assert "unknown method" in capsys.readouterr().err
     only = bench.sizes_for(bench.parser().parse_args(["--envs", "cheetah-run", "--env-counts", "1024"]))
     assert only.envs == ("cheetah-run",) and only.env_counts == (1024,)
+
+
+def test_run_limit_is_the_max_seconds_flag(capsys):
+    """The whole run's limit: --max-seconds, else 510 s in full mode and none with --quick; <= 0 exits 2."""
+    p = bench.parser()
+    assert bench.run_limit(p.parse_args([])) == 510.0
+    assert bench.run_limit(p.parse_args(["--quick"])) >= 1e9
+    assert bench.run_limit(p.parse_args(["--quick", "--max-seconds", "90"])) == 90.0
+    with pytest.raises(SystemExit) as e:
+        bench.main(["--quick", "--max-seconds", "0"])
+    assert e.value.code == 2 and "--max-seconds must be > 0" in capsys.readouterr().err
 
 
 def test_e2e_plan_leads_with_peer_row_and_low_ratio_is_one_update_per_iteration():
@@ -155,8 +166,8 @@ def test_e2e_variant_rows_and_the_peer_ratio_reads_only_the_plain_row():
 
 
 def test_kernel_kinds_from_names():
-    from experiments import profile_chunk
-    from experiments.profile_chunk import by_kind, kernel_kind
+    from experiments.diagnostics import profile_chunk
+    from experiments.diagnostics.profile_chunk import by_kind, kernel_kind
 
     assert kernel_kind("sm90_xmma_gemm_f32f32_tf32f32_f32_tn_n") == "matmul"
     assert kernel_kind("triton_gemm_dot_12") == "matmul"
@@ -189,7 +200,7 @@ def test_kernel_kinds_from_names():
 def test_kinds_are_summed_over_every_device_stream_and_their_overlap_measured():
     """Two GPU streams (concurrent command buffers): kinds summed over both; a 4 us matmul on one
     stream under a 6 us fusion on the other, then a 2 us fusion alone: 12 us of kernels, 8 active."""
-    from experiments.profile_chunk import by_kind
+    from experiments.diagnostics.profile_chunk import by_kind
 
     s1, s2 = "/device:GPU:0 / Stream #1", "/device:GPU:0 / Stream #2"
     ev = [dict(name="loop_add_fusion", dur_us=6.0, where=s1, ts=0.0), dict(name="gemm_fusion_dot", dur_us=4.0, where=s2, ts=1.0),
@@ -204,7 +215,7 @@ def test_kinds_are_summed_over_every_device_stream_and_their_overlap_measured():
 
 def test_profile_gaps_are_summed_by_the_work_that_ends_them():
     """device_gaps on a hand-made trace: two gaps (10 us, 30 us), one too small to count (2 us)."""
-    from experiments.profile_chunk import device_gaps
+    from experiments.diagnostics.profile_chunk import device_gaps
 
     gpu, host = "/device:GPU:0 / Stream #1", "/host:CPU / python3"
 

@@ -16,6 +16,8 @@ import pytest
 from experiments import bench
 from foda_jax import train
 from foda_jax.agent import build
+from foda_jax.config import hyper_for
+from foda_jax.runner.spec import stack_hypers
 
 
 def test_group_programs_match_separate_learners():
@@ -25,7 +27,7 @@ def test_group_programs_match_separate_learners():
               for m in ("sac", "foda")]
     init, run = bench.group_programs(agents, 3)
     keys = [jax.random.split(jax.random.PRNGKey(g), 2) for g in range(2)]
-    hypers = [bench.stack_hypers([bench.hyper_for(a.cfg.method)] * 2) for a in agents]
+    hypers = [stack_hypers([hyper_for(a.cfg.method)] * 2) for a in agents]
     states = init(keys, hypers)
     expect = []
     for a, st in zip(agents, states):
@@ -89,8 +91,8 @@ def test_flop_count_is_per_update_whatever_the_scan_length_and_seed_count():
 
 
 def test_profile_chunk_writes_its_report(tmp_path):
-    """experiments.profile_chunk on a tiny pendulum row: the trace is read back and summarised."""
-    from experiments import profile_chunk
+    """experiments.diagnostics.profile_chunk on a tiny pendulum row: the trace is read back and summarised."""
+    from experiments.diagnostics import profile_chunk
 
     out = str(tmp_path / "prof")
     assert profile_chunk.main(["--env", "pendulum", "--num-envs", "4", "--quick", "--calls", "1", "--out", out]) == 0
@@ -105,7 +107,7 @@ def test_profile_chunk_writes_its_report(tmp_path):
 def test_profile_learner_mode_counts_per_update_and_sums_kinds(tmp_path):
     """--learner-runs: the learner alone over 2 vmapped runs (metrics of the last update);
     the report's units are run-updates, and its kind rows add up to the busiest thread's time."""
-    from experiments import profile_chunk
+    from experiments.diagnostics import profile_chunk
 
     out = str(tmp_path / "learner")
     assert profile_chunk.main(["--learner-runs", "2", "--method", "sac", "--variant", "last", "--updates", "3",
@@ -144,8 +146,8 @@ def test_learner_rows_last_variant_trains_as_the_mean_one():
 
 
 def test_profile_compare_mode_profiles_the_programs_learning_chunk(tmp_path):
-    """--compare: the program experiments.compare builds (union learner, 2 runs), past warm-up."""
-    from experiments import profile_chunk
+    """--compare: the program foda-compare builds (union learner, 2 runs), past warm-up."""
+    from experiments.diagnostics import profile_chunk
 
     out = str(tmp_path / "cmp")
     flags = ("--tasks=pendulum --method=sac,foda --num-seeds=1 --num-envs=2 --preset=cpu --hidden=8,8 "
@@ -158,9 +160,9 @@ def test_profile_compare_mode_profiles_the_programs_learning_chunk(tmp_path):
 
 
 def test_kernel_count_prices_the_bookkeeping(tmp_path):
-    """experiments.kernel_count: dropping the metrics, then the nonfinite bits, never adds kernels;
+    """experiments.diagnostics.kernel_count: dropping the metrics, then the nonfinite bits, never adds kernels;
     the hand-made HLO line counts as one fusion; --peer adds Brax's SAC update as a row."""
-    from experiments import kernel_count
+    from experiments.diagnostics import kernel_count
 
     assert kernel_count.count_ops("  %f = f32[] fusion(%a), kind=kLoop\n  %d = f32[2] dot(%x, %y)") == dict(
         fusion=1, dot=1, reduce=0, **{"custom-call": 0})
@@ -179,7 +181,7 @@ def test_kernel_count_prices_the_bookkeeping(tmp_path):
 def test_loop_body_ops_counts_one_trip_of_the_update_loop():
     """kernel_count.loop_body_ops picks the while loop whose body holds the most dots and counts
     the instructions that run in it (parameters, tuples, constants and bitcasts are free)."""
-    from experiments import kernel_count
+    from experiments.diagnostics import kernel_count
 
     def f(x, w):
         small = jax.lax.scan(lambda c, _: (c + 1.0, None), x, None, length=3)[0]  # a loop with no dot
@@ -221,10 +223,10 @@ def test_steady_e2e_row_times_the_learning_only_chunk():
 
 
 def test_cpu_peer_xla_variants_parse_and_compile_the_same_program():
-    """experiments.cpu_peer's --xla-options: entries parse to typed options, malformed ones are
+    """experiments.diagnostics.cpu_peer's --xla-options: entries parse to typed options, malformed ones are
     one-line errors, and a program compiled with options computes what the default compile does."""
     import jax
-    from experiments.cpu_peer import _CompiledWith, xla_variants
+    from experiments.diagnostics.cpu_peer import _CompiledWith, xla_variants
     from foda_jax.agent import build
     from foda_jax.config import Config, hyper_for
     from foda_jax.runner.programs import Programs
@@ -252,9 +254,9 @@ def test_cpu_peer_xla_variants_parse_and_compile_the_same_program():
 
 
 def test_cpu_peer_refuses_bad_updates_per_step(capsys):
-    """experiments.cpu_peer --updates-per-step takes numbers >= 0: anything else is a usage error
+    """experiments.diagnostics.cpu_peer --updates-per-step takes numbers >= 0: anything else is a usage error
     (exit 2) before any chunk compiles."""
-    from experiments import cpu_peer
+    from experiments.diagnostics import cpu_peer
 
     for bad in ("1,-1", "one", ""):
         with pytest.raises(SystemExit) as e:
@@ -263,10 +265,11 @@ def test_cpu_peer_refuses_bad_updates_per_step(capsys):
 
 
 def test_cpu_peer_paired_times_one_call_after_each_timed_brax_epoch(monkeypatch, capsys):
-    """experiments.cpu_peer --paired: each of our chunks is called once after each of Brax's timed
+    """experiments.diagnostics.cpu_peer --paired: each of our chunks is called once after each of Brax's timed
     epochs (none after the compiling one), and the per-pair ratios are printed; --paired without
     Brax is a usage error."""
-    from experiments import bench, cpu_peer
+    from experiments import bench
+    from experiments.diagnostics import cpu_peer
 
     for name, value in dict(ENV="pendulum", NUM_ENVS=2, BATCH=8, BUFFER=2048, HIDDEN=(8,)).items():
         monkeypatch.setattr(cpu_peer, name, value)

@@ -260,8 +260,8 @@ def test_zero_size_leaf_survives_save_and_resume(tmp_path, monkeypatch):
 
 
 def test_resume_check_tool(tmp_path):
-    # experiments.resume_check: straight vs half + --resume, compared leaf by leaf
-    from experiments import resume_check
+    # experiments.diagnostics.resume_check: straight vs half + --resume, compared leaf by leaf
+    from experiments.diagnostics import resume_check
 
     flags = [f for f in BASE if f != "--no-progress"] + ["--steps", "400"]
     assert resume_check.main(["--out", str(tmp_path), "--"] + flags) == 0

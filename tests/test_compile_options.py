@@ -7,7 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from experiments import bench, schedule_check
+from experiments import bench
+from experiments.diagnostics import schedule_check
 from foda_jax import layout as agent_mod
 from foda_jax.agent import build, compiler_options
 from foda_jax.layout import Layout, resolve

@@ -1,11 +1,11 @@
-"""experiments.cpu_pieces: Brax's SAC step built from its public pieces, at a tiny size."""
+"""experiments.diagnostics.cpu_pieces: Brax's SAC step built from its public pieces, at a tiny size."""
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments import cpu_pieces
+from experiments.diagnostics import cpu_pieces
 
 
 def test_brax_step_updates_every_part_and_its_target_follows_by_polyak():

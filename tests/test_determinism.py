@@ -1,10 +1,10 @@
-"""experiments.determinism: the bitwise state comparison by hand, and the check end to end on the CPU."""
+"""experiments.diagnostics.determinism: the bitwise state comparison by hand, and the check end to end on the CPU."""
 import json
 import os
 
 import numpy as np
 
-from experiments import determinism
+from experiments.diagnostics import determinism
 
 
 def test_compare_states_by_hand():

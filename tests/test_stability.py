@@ -57,7 +57,7 @@ def test_a_window_replaces_the_second_half():
 
 
 def test_cli(tmp_path, capsys):
-    from experiments.stability import main
+    from experiments.diagnostics.stability import main
     from tests.test_plot import write_run
 
     d = str(tmp_path / "r")

@@ -1,6 +1,6 @@
 """Our SAC, our FoDA and Brax's SAC on Brax ``inverted_pendulum`` (MJX) in one process.
 
-``python -m experiments.cpu_peer [--rounds R] [--iters N] [--methods sac,foda]
+``python -m experiments.diagnostics.cpu_peer [--rounds R] [--iters N] [--methods sac,foda]
 [--train-metrics mean] [--updates-per-step 1] [--xla-options none] [--paired] [--no-peer]``
 
 The settings of the CPU comparison in docs/performance.md: 16 envs, one
@@ -162,7 +162,7 @@ def line(name: str, xs: List[float]) -> str:
 
 def _parser() -> argparse.ArgumentParser:
     """The command line of :func:`main`."""
-    p = argparse.ArgumentParser(prog="python -m experiments.cpu_peer", description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(prog="python -m experiments.diagnostics.cpu_peer", description=__doc__.split("\n")[0])
     p.add_argument("--rounds", type=int, default=6, help="timed calls of each of our chunks (interleaved)")
     p.add_argument("--iters", type=int, default=32, help="iterations (16 env steps, 16 updates) per chunk")
     p.add_argument("--methods", default="sac,foda", help="our methods, comma separated")

@@ -1,8 +1,8 @@
 """The CPU comparison's pieces, ours against Brax's, interleaved in one process.
 
-``python -m experiments.cpu_pieces [--rounds R] [--iters N]``
+``python -m experiments.diagnostics.cpu_pieces [--rounds R] [--iters N]``
 
-At the settings of ``experiments.cpu_peer`` (inverted_pendulum's dims, obs 4
+At the settings of ``experiments.diagnostics.cpu_peer`` (inverted_pendulum's dims, obs 4
 and act 1; 256x256; batch 256; 16 updates per iteration; 200,000-slot
 buffer of random transitions) it times, ``--iters`` iterations per call:
 
@@ -40,7 +40,8 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from experiments import bench, cpu_peer
+from experiments import bench
+from experiments.diagnostics import cpu_peer
 from foda_jax import train
 from foda_jax.agent import build
 from foda_jax.config import Config, hyper_for
@@ -180,7 +181,7 @@ def gemm_floor(iters: int, hidden: int = 256, rows: int = cpu_peer.BATCH):
 
 def main(argv=None) -> int:
     """Time every piece, interleaved; print rates and ratios to Brax's learner."""
-    p = argparse.ArgumentParser(prog="python -m experiments.cpu_pieces", description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(prog="python -m experiments.diagnostics.cpu_pieces", description=__doc__.split("\n")[0])
     p.add_argument("--rounds", type=int, default=7, help="timed calls of each piece (interleaved)")
     p.add_argument("--iters", type=int, default=8, help="iterations (16 updates or 16 env steps) per call")
     args = p.parse_args(argv)

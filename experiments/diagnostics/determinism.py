@@ -1,6 +1,6 @@
 """Is the simulator bit-reproducible here? One compiled program, run again from the same start.
 
-``python -m experiments.determinism --env cheetah-run --num-envs 1600 --steps 200``
+``python -m experiments.diagnostics.determinism --env cheetah-run --num-envs 1600 --steps 200``
 jits ``steps`` wrapped ``batch_step`` calls of ``num_envs`` envs in a scan
 (uniform random actions in [-1, 1] from a carried key: the ``uniform`` sim
 row of ``experiments.bench``), runs that one executable ``--repeats`` times
@@ -92,8 +92,9 @@ def run(env: str, num_envs: int, steps: int, repeats: int) -> Dict[str, Any]:
 
 
 def parser() -> argparse.ArgumentParser:
-    """The command line of ``python -m experiments.determinism``."""
-    p = argparse.ArgumentParser(prog="python -m experiments.determinism", description=__doc__.split("\n")[0])
+    """The command line of ``python -m experiments.diagnostics.determinism``."""
+    p = argparse.ArgumentParser(prog="python -m experiments.diagnostics.determinism",
+                                description=__doc__.split("\n")[0])
     p.add_argument("--env", default="cheetah-run", help="any env name of foda_jax (default cheetah-run)")
     p.add_argument("--num-envs", type=int, default=1600, help="envs stepped at once (default 1600: 20 runs x 80)")
     p.add_argument("--steps", type=int, default=200, help="steps per call (default 200)")

@@ -1,6 +1,6 @@
 """Count the kernels of one compiled learn step, and what its bookkeeping costs.
 
-    python -m experiments.kernel_count [--methods sac,foda] [--hidden 256,256] [--peer] [--loop] [--out OUT]
+    python -m experiments.diagnostics.kernel_count [--methods sac,foda] [--hidden 256,256] [--peer] [--loop] [--out OUT]
 
 For each method this compiles ``train.learn`` (batch 256, one unbatched run,
 on whatever device JAX has) in several ways and counts, in the optimised HLO,
@@ -14,12 +14,12 @@ the instructions that become kernels or library calls: ``fusion``,
 * ``flat``: ``full`` with ``flat_adam`` (the CLI's GPU default).
 
 ``--peer`` adds a row ``brax sac`` (variant ``peer``): one update of Brax's SAC
-(``experiments.cpu_pieces.brax_sac_step``: its alpha, critic and actor
+(``experiments.diagnostics.cpu_pieces.brax_sac_step``: its alpha, critic and actor
 updates and Polyak step, losses returned) at the same sizes and task dims,
 so the two learners' compiled programs can be compared op for op.
 
 ``--loop`` counts what one update costs inside an iteration of 16 (the
-pieces ``ours learner`` and ``brax learner`` of ``experiments.cpu_pieces``,
+pieces ``ours learner`` and ``brax learner`` of ``experiments.diagnostics.cpu_pieces``,
 pendulum's dims, 200,000-slot buffer): the body of each program's update
 loop, every instruction that runs (``ops``: all but parameters, tuples,
 their elements, constants and bitcasts), and of those the fusions, dots
@@ -106,9 +106,9 @@ def shape_bytes(shape: str) -> int:
 
 
 def count_loops(peer: bool) -> Dict[str, Dict[str, int]]:
-    """{learner: :func:`loop_body_ops`} of ``experiments.cpu_pieces``' 16-update learners
+    """{learner: :func:`loop_body_ops`} of ``experiments.diagnostics.cpu_pieces``' 16-update learners
     (one iteration per call): ours, and with ``peer`` Brax's."""
-    from experiments import cpu_pieces
+    from experiments.diagnostics import cpu_pieces
     pieces = {"ours sac": cpu_pieces.our_learner}
     if peer:
         pieces["brax sac"] = cpu_pieces.brax_learner
@@ -155,7 +155,7 @@ def count_method(method: str, hidden: Sequence[int], batch: int = 256) -> Dict[s
 def count_peer(hidden: Sequence[int], batch: int = 256) -> Dict[str, int]:
     """Op counts of one compiled update of Brax's SAC on batch ``batch``, the dims of
     :func:`count_method`'s task (pendulum)."""
-    from experiments import cpu_pieces
+    from experiments.diagnostics import cpu_pieces
     spec = build(Config(method="sac", env="pendulum")).spec
     sgd, carry = cpu_pieces.brax_sac_step(spec.obs_dim, spec.act_dim, hidden)
     rows = cpu_pieces.brax_transitions(batch, spec.obs_dim, spec.act_dim, carry[1])
@@ -175,7 +175,8 @@ def report(counts: Dict[str, Dict[str, Dict[str, int]]], hidden: Sequence[int]) 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
     """Entry point; exit 2 on an unknown method."""
-    p = argparse.ArgumentParser(prog="python -m experiments.kernel_count", description=__doc__.split("\n")[0],
+    p = argparse.ArgumentParser(prog="python -m experiments.diagnostics.kernel_count",
+                                description=__doc__.split("\n")[0],
                                 formatter_class=HelpFormatter)
     p.add_argument("--methods", default="sac,foda", help="comma list of methods to count")
     p.add_argument("--hidden", default="256,256", help="hidden sizes of the networks")

@@ -1,6 +1,6 @@
 """What foda-lr's buffer refresh costs: chunk times of foda vs foda-lr, and one refresh alone.
 
-``python -m experiments.lr_cost --env pendulum --rounds 9``
+``python -m experiments.diagnostics.lr_cost --env pendulum --rounds 9``
 
 Builds the learning-phase chunk (``Programs.chunk_of(n, "learning")``, as
 the scan loop runs it after warm-up) of each method on the same Config,
@@ -47,7 +47,7 @@ def timed(fn, state, rounds: int):
 
 def main(argv=None) -> int:
     """Print the median chunk time per method, the refresh's time and its share of a run."""
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m experiments.diagnostics.lr_cost", description=__doc__.splitlines()[0])
     p.add_argument("--env", default="pendulum")
     p.add_argument("--methods", default="foda,foda-lr", help="comma list, timed round-robin")
     p.add_argument("--chunk-steps", type=int, default=1000)

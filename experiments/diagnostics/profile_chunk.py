@@ -1,9 +1,10 @@
 """Profile one training chunk: where the device time of an e2e row goes.
 
-    python -m experiments.profile_chunk --env humanoid --num-envs 16 --out OUT
-    python -m experiments.profile_chunk --env pendulum --num-envs 4 --quick --out OUT   # CPU check
-    python -m experiments.profile_chunk --learner-runs 20 --method foda --variant last --out OUT
-    python -m experiments.profile_chunk --compare="--tasks=cheetah-run --method=sac,lfiw,remert,foda --num-envs=16 \
+    python -m experiments.diagnostics.profile_chunk --env humanoid --num-envs 16 --out OUT
+    python -m experiments.diagnostics.profile_chunk --env pendulum --num-envs 4 --quick --out OUT   # CPU check
+    python -m experiments.diagnostics.profile_chunk --learner-runs 20 --method foda --variant last --out OUT
+    python -m experiments.diagnostics.profile_chunk \
+        --compare="--tasks=cheetah-run --method=sac,lfiw,remert,foda --num-envs=16 \
         --preset=small --buffer-size=1000000 --warmup=4000" --iters 16 --out OUT
 
 Builds the chunk of one ``experiments.bench`` e2e row (same Config, the
@@ -22,7 +23,7 @@ and how much of it overlaps (:func:`by_kind`).
 ``seeds`` row (``--updates`` learn steps per call over a pre-filled buffer,
 vmapped over N runs, synthetic cheetah-run dims, 256x256, batch 256), with a
 ``--variant`` of ``bench.LEARNER_VARIANTS``; counts are then per update.
-``--compare="FLAGS"`` profiles a many-run program as ``experiments.compare FLAGS``
+``--compare="FLAGS"`` profiles a many-run program as ``foda-compare FLAGS``
 builds it (one task; its union of learners; ``--num-seeds`` 5 unless given):
 its warm-up chunk runs once untimed, then ``--iters`` learning iterations
 per traced call. On a GPU the device threads' events are the kernels (and memcpys); on
@@ -55,7 +56,8 @@ from foda_jax.runner.spec import stack_hypers
 
 def parser() -> argparse.ArgumentParser:
     """The CLI flags."""
-    p = argparse.ArgumentParser(prog="python -m experiments.profile_chunk", description=__doc__.split("\n")[0],
+    p = argparse.ArgumentParser(prog="python -m experiments.diagnostics.profile_chunk",
+                                description=__doc__.split("\n")[0],
                                 formatter_class=HelpFormatter)
     p.add_argument("--env", default="humanoid", type=task_name, help="task of the e2e row (either spelling)")
     p.add_argument("--num-envs", type=int, default=16, help="parallel envs of the run")
@@ -69,7 +71,7 @@ def parser() -> argparse.ArgumentParser:
                    help="learner variant of --learner-runs (e.g. 'last', 'bf16')")
     p.add_argument("--updates", type=int, default=16, help="learn steps per call of --learner-runs")
     p.add_argument("--compare", default=None, metavar="FLAGS",
-                   help="profile the program `experiments.compare FLAGS` builds (one task), its learning chunk")
+                   help="profile the program `foda-compare FLAGS` builds (one task), its learning chunk")
     p.add_argument("--iters", type=int, default=16, help="learning iterations per traced call of --compare")
     p.add_argument("--calls", type=int, default=3, help="traced chunk calls")
     p.add_argument("--top", type=int, default=25, help="rows in the table")
@@ -113,7 +115,7 @@ def build_learner(args, sz) -> Dict[str, Any]:
 
 
 def build_compare(args) -> Dict[str, Any]:
-    """The ``--compare`` row: the program of ``experiments.compare FLAGS`` (one task), its state
+    """The ``--compare`` row: the program of ``foda-compare FLAGS`` (one task), its state
     past warm-up (the warm-up chunk run once), and its learning-only chunk of ``--iters`` iterations."""
     from foda_jax import compare, flags  # the comparison's CLI: only this mode needs it
 

@@ -1,6 +1,6 @@
 """Does a resumed run match an uninterrupted one on this device?
 
-``python -m experiments.resume_check --out DIR [--tol 1e-4] -- TRAIN_FLAGS...``
+``python -m experiments.diagnostics.resume_check --out DIR [--tol 1e-4] -- TRAIN_FLAGS...``
 
 Runs the training CLI three times with the same ``TRAIN_FLAGS`` (which must
 include ``--steps N``): straight to N steps in ``DIR/straight``; to N/2 steps
@@ -100,11 +100,14 @@ def metric_diffs(path_a: str, path_b: str, first_step: int) -> Dict[str, Dict[st
 def main(argv: Optional[List[str]] = None) -> int:
     """Run straight / half + resume, compare, print; exit 0 within tolerance."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    if "--" not in argv:
-        print("error: usage: python -m experiments.resume_check --out DIR [--tol T] -- TRAIN_FLAGS", file=sys.stderr)
+    if "--" not in argv and not {"-h", "--help"} & set(argv):
+        print("error: usage: python -m experiments.diagnostics.resume_check --out DIR [--tol T] -- TRAIN_FLAGS",
+              file=sys.stderr)
         return 2
-    cut = argv.index("--")
-    p = argparse.ArgumentParser(prog="python -m experiments.resume_check", formatter_class=HelpFormatter)
+    cut = argv.index("--") if "--" in argv else len(argv)
+    p = argparse.ArgumentParser(prog="python -m experiments.diagnostics.resume_check",
+                                usage="%(prog)s --out DIR [--tol T] -- TRAIN_FLAGS...",
+                                description=__doc__.split("\n")[0], formatter_class=HelpFormatter)
     p.add_argument("--out", required=True, help="directory of the two runs and resume_check.json")
     p.add_argument("--tol", type=float, default=1e-4, help="largest relative difference counted as equal")
     args = p.parse_args(argv[:cut])

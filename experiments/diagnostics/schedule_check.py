@@ -1,6 +1,6 @@
 """XLA's GPU command-buffer scheduling, serial against concurrent, on the many-run learner.
 
-``python -m experiments.schedule_check [--method foda] [--seeds 20] [--repeats 5] [--calls 2]``
+``python -m experiments.diagnostics.schedule_check [--method foda] [--seeds 20] [--repeats 5] [--calls 2]``
 
 Builds the learner of ``--seeds`` vmapped runs (256x256, batch 256, a
 prefilled buffer of 2^17 slots per run, the last update's metrics; the
@@ -13,7 +13,7 @@ graph). For each it prints
   calls of 200 updates, after two untimed ones);
 * the compiled program's temporary memory (XLA's memory analysis);
 * the state after ``--calls`` calls from the same initial state, twice,
-  compared (``experiments.determinism.compare_states``): does each mode
+  compared (``experiments.diagnostics.determinism.compare_states``): does each mode
   repeat itself bit for bit, and do the two modes compute the same bits
   (else the largest difference).
 
@@ -31,7 +31,7 @@ from typing import Any, Dict, List
 import jax
 
 from experiments import bench
-from experiments.determinism import compare_states
+from experiments.diagnostics.determinism import compare_states
 from foda_jax.agent import build
 from foda_jax.config import METHODS
 
@@ -82,7 +82,8 @@ def report(rows: Dict[str, Dict], method: str, seeds: int) -> str:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(prog="python -m experiments.diagnostics.schedule_check",
+                                description=__doc__.split("\n")[0])
     p.add_argument("--method", choices=METHODS, default="foda")
     p.add_argument("--seeds", type=int, default=20, help="runs vmapped in the learner")
     p.add_argument("--repeats", type=int, default=5, help="timed calls per mode")

@@ -1,4 +1,4 @@
-"""``python -m experiments.stability RESULTS_DIR [--from A --to B]``: the ``stability.md`` table of
+"""``python -m experiments.diagnostics.stability RESULTS_DIR [--from A --to B]``: the ``stability.md`` table of
 :mod:`foda_jax.analysis.stability` for a results folder, over the second half of each run or a
 window of env steps (lo, hi]."""
 from __future__ import annotations
@@ -12,7 +12,7 @@ from foda_jax.analysis.stability import stability_markdown, stability_summary
 
 def main(argv=None) -> int:
     """CLI: print the stability table of a results folder, over a window of env steps if given."""
-    ap = argparse.ArgumentParser(prog="python -m experiments.stability",
+    ap = argparse.ArgumentParser(prog="python -m experiments.diagnostics.stability",
                                  description="the stability.md table of a results folder")
     ap.add_argument("results_dir", metavar="RUN_DIR", help="a results folder or run directory")
     ap.add_argument("--from", dest="lo", type=float, default=None, help="window start, env steps (exclusive)")
