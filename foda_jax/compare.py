@@ -1,7 +1,7 @@
 """Method comparison on a suite of tasks: one compiled program per task.
 
-``python -m experiments.compare --suite=dmc --method=sac,lfiw,remert,foda --num-seeds=5 --steps=2000000``
-(console script ``foda-compare``)
+``foda-compare --suite=dmc --method=sac,lfiw,remert,foda --num-seeds=5 --steps=2000000``
+(``python -m foda_jax.compare``)
 
 For every task, every method x seed runs inside ONE jitted program: the
 methods are points of the traced ``Hyper`` (see ``foda_jax.config``) and the
@@ -14,7 +14,7 @@ under ``--run-dir RESULTS_DIR``:
   ``<task>/<method>_seed<k>.csv``;
 * ``all_runs.csv``, learning-curve PNGs, ``final_scores.md`` and the IQM
   with stratified-bootstrap CIs (``iqm.md``, ``iqm.json``, ``iqm.png``),
-  all re-drawn from the CSVs by ``python -m experiments.plot RESULTS_DIR``.
+  all re-drawn from the CSVs by ``foda-plot RESULTS_DIR``.
 
 Long runs checkpoint every ``--checkpoint-every`` env steps; ``--max-minutes``
 stops cleanly at a chunk boundary after saving (exit code 75), and rerunning
@@ -104,8 +104,8 @@ def add_compare_flags(p: argparse.ArgumentParser) -> None:
 
 
 def parser() -> argparse.ArgumentParser:
-    """Argument parser of ``python -m experiments.compare``."""
-    p = flag_types.OneLineParser(prog=flag_types.prog_name("python -m experiments.compare"), description=__doc__,
+    """Argument parser of ``foda-compare`` (``python -m foda_jax.compare``)."""
+    p = flag_types.OneLineParser(prog=flag_types.prog_name("python -m foda_jax.compare"), description=__doc__,
                                  formatter_class=flags.HelpFormatter)
     g = flags.argument_sections(p)
     g["task and method"].add_argument("--suite", choices=sorted(SUITES), default="builtin", help="task suite")

@@ -196,6 +196,20 @@ def test_cli_errors_and_command():
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "unknown entry 'fig9-nope'" in bad.stderr
     ok = run("command", "fig6-humanoid")
     assert ok.returncode == 0 and len(ok.stdout.splitlines()) == 2 and "--method=remert,foda" in ok.stdout
+    assert all(line.startswith("foda-compare --suite=mujoco ") for line in ok.stdout.splitlines())
+
+
+def test_program_runs_the_module_of_its_console_script():
+    """``campaign run`` starts ``python -m MODULE`` and records ``SCRIPT ARGS``: pyproject's script
+    SCRIPT must run that MODULE's main, and the module must run as a program."""
+    import tomllib
+
+    scripts = tomllib.loads(open(os.path.join(ROOT, "pyproject.toml")).read())["project"]["scripts"]
+    variants = manifest.entry("fig5-cheetah-run").variants
+    module = manifest.program_module(variants)
+    script = manifest.program_command(variants, []).strip()
+    assert scripts[script] == module + ":main"
+    assert 'if __name__ == "__main__":' in open(os.path.join(ROOT, *module.split(".")) + ".py").read()
 
 
 def test_diverged_runs_are_counted(tmp_path):
@@ -228,7 +242,7 @@ def test_run_an_entry_end_to_end_then_merge(tmp_path, monkeypatch):
     root = os.path.join(out, tiny.name)
     assert json.load(open(os.path.join(root, "device.json")))["commit"] == "abc123"
     rec = json.load(open(os.path.join(root, "run.json")))["programs"]
-    assert [p["rc"] for p in rec] == [0] and rec[0]["command"].startswith("python -m experiments.compare")
+    assert [p["rc"] for p in rec] == [0] and rec[0]["command"].startswith("foda-compare --suite=")
     assert "--method=sac,foda" in rec[0]["command"] and "--num-seeds=1" in rec[0]["command"]
     assert os.path.exists(os.path.join(root, "p0", "pendulum", "metrics.csv"))
     results = str(tmp_path / "results")

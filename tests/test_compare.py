@@ -1,4 +1,4 @@
-"""foda_jax.compare (``python -m experiments.compare``) / plot / sensitivity end to end on the pure-JAX pendulum (tiny sizes).
+"""foda_jax.compare (``foda-compare``) / plot / sensitivity end to end on the pure-JAX pendulum (tiny sizes).
 
 One shared program runs sac and foda x 2 seeds; it is stopped by --max-minutes
 after its first chunk and finished by --resume. Its sac runs must equal a run
@@ -24,8 +24,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from experiments import plot, sensitivity
-from foda_jax import compare, flags
+from foda_jax import compare, flags, sensitivity
+from foda_jax.analysis import plot
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TINY = ["--suite=builtin", "--num-seeds=2", "--steps=400", "--hidden=16,16", "--batch-size=16",
@@ -42,7 +42,7 @@ def _env() -> dict:
     return env
 
 
-def _cli(argv, module="experiments.compare"):
+def _cli(argv, module="foda_jax.compare"):
     """Run ``python -m module argv``; returns (exit code, stdout + stderr)."""
     p = subprocess.run([sys.executable, "-m", module, *argv], cwd=ROOT, env=_env(),
                        capture_output=True, text=True, timeout=900)
@@ -153,7 +153,7 @@ def test_shared_program_equals_method_alone(shared, alone):
 
 
 def test_plot_redraws_from_csvs(shared):
-    """experiments.plot re-creates the figures and tables from the saved CSVs alone."""
+    """foda-plot re-creates the figures and tables from the saved CSVs alone."""
     out = shared["out"]
     before = open(os.path.join(out, "final_scores.md")).read()
     for name in ("learning_curves.png", "final_scores.md", "iqm.md", "iqm.json", "iqm.png", "all_runs.csv"):

@@ -1,4 +1,4 @@
-"""Faults of the comparison suite (``python -m experiments.compare`` in subprocesses, tiny pendulum).
+"""Faults of the comparison suite (``python -m foda_jax.compare`` in subprocesses, tiny pendulum).
 
 A second writer of the same ``--run-dir`` is refused (the run lock a single
 run has); SIGTERM / SIGINT stop the suite at a chunk boundary with a
@@ -26,8 +26,8 @@ TIMEOUT = 300
 
 
 def start(*args) -> subprocess.Popen:
-    """``python -m experiments.compare TINY args`` in a subprocess (text stdout and stderr captured)."""
-    return subprocess.Popen([sys.executable, "-m", "experiments.compare", *TINY, *map(str, args)], cwd=ROOT,
+    """``python -m foda_jax.compare TINY args`` in a subprocess (text stdout and stderr captured)."""
+    return subprocess.Popen([sys.executable, "-m", "foda_jax.compare", *TINY, *map(str, args)], cwd=ROOT,
                             env=ENV, text=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
 
 
@@ -57,7 +57,7 @@ def test_second_writer_is_refused_and_sigint_stops(tmp_path):
     first = start(f"--run-dir={out}", "--steps=20000")
     try:
         wait_for_rows(first, out / "pendulum")
-        p = subprocess.run([sys.executable, "-m", "experiments.compare", *TINY, "--steps=20000",
+        p = subprocess.run([sys.executable, "-m", "foda_jax.compare", *TINY, "--steps=20000",
                             f"--run-dir={out}", "--resume"], cwd=ROOT, env=ENV, text=True, capture_output=True,
                            timeout=120)  # refused at once (it used to train alongside)
         one_line(p.stderr, p.returncode, 2, f"{out} is being written by pid {first.pid}")

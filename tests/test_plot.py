@@ -124,10 +124,11 @@ def test_grid_points_are_aggregated_apart(tmp_path):
         {"foda eta0=5": 0.1, "foda eta0=15": 0.9, "sac eta0=5": 0.2, "sac eta0=10": 0.4})
 
 
-def test_experiments_plot_shim_and_no_experiments_import(results):
-    """``python -m experiments.plot`` still works; foda_jax.analysis imports nothing of experiments or the CLI."""
+def test_plot_runs_as_a_module_and_imports_no_experiments(results):
+    """``python -m foda_jax.analysis.plot`` (``foda-plot``'s module) runs; foda_jax.analysis imports
+    nothing of experiments or the CLI."""
     env = dict(os.environ, PYTHONPATH=ROOT)
-    r = subprocess.run([sys.executable, "-m", "experiments.plot", results, "--reps", "20"], cwd=ROOT, env=env,
+    r = subprocess.run([sys.executable, "-m", "foda_jax.analysis.plot", results, "--reps", "20"], cwd=ROOT, env=env,
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     assert "wrote" in r.stdout and os.path.exists(os.path.join(results, "poi.md"))

@@ -67,7 +67,7 @@ def test_comparison_stems_are_the_run_names():
     assert names.run_names(sweep) == stems
     one = spec.labels(["sac", "foda"], [10.0], [5.0], [0], variants=True)
     assert [compare.run_stem(x) for x in one] == names.run_names(one) == ["sac_seed0", "foda_seed0"]
-    # experiments.sensitivity labels one eta0 as a sweep: the variant decides
+    # foda-sensitivity labels one eta0 as a sweep: the variant decides
     single = spec.labels(["foda"], [5.0], [5.0], [0], variants=True, sweep_eta0=True)
     assert [compare.run_stem(x) for x in single] == names.run_names(single) == ["foda_eta0-5_seed0"]
     assert names.group_name(single[0], single) == "foda_eta0-5"

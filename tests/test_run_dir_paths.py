@@ -18,7 +18,7 @@ from test_faults import BASE, ENV, one_line
 CASES = {
     "train": ["foda_jax.train", *BASE, "--steps", "200", "--run-dir"],
     "resume": ["foda_jax.train", "--no-progress", "--resume"],
-    "compare": ["experiments.compare", *TINY, "--run-dir"],
+    "compare": ["foda_jax.compare", *TINY, "--run-dir"],
 }
 
 

@@ -62,8 +62,7 @@ def main(argv: Optional[List[str]] = None) -> int:
         if args.cmd == "command":
             e = manifest.entry(args.entry)
             for variants in e.program_variants():
-                print(" ".join(["python -m " + manifest.program_module(variants),
-                                *manifest.program_argv(e, variants, "RUN_DIR", None)]))
+                print(manifest.program_command(variants, manifest.program_argv(e, variants, "RUN_DIR", None)))
             return 0
         if args.cmd == "merge":
             name = args.entry or os.path.basename(os.path.normpath(args.src))

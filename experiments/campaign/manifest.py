@@ -14,6 +14,7 @@ import dataclasses
 from typing import Dict, List, Tuple
 
 SEEDS = 5
+SCRIPTS = {"foda_jax.compare": "foda-compare"}  # a program's module -> its console script (pyproject)
 # The settings of every entry, as compare flags (one update per env step).
 # How they differ from the paper is stated once on docs/results.md.
 SETTINGS = ("--num-envs=80", "--preset=small", "--warmup=10000", "--chunk-steps=10000",
@@ -98,7 +99,7 @@ def entry(name: str) -> Entry:
 
 
 def program_argv(e: Entry, variants: Tuple[Variant, ...], run_dir: str, max_minutes: float | None) -> List[str]:
-    """The ``experiments.compare`` arguments of one program of ``e``."""
+    """The ``foda-compare`` arguments of one program of ``e``."""
     methods = list(dict.fromkeys(v.method for v in variants))
     eta0s = [v.eta0 for v in variants if v.eta0 is not None]
     argv = [f"--suite={e.suite}", f"--tasks={e.task}", f"--method={','.join(methods)}",
@@ -111,5 +112,11 @@ def program_argv(e: Entry, variants: Tuple[Variant, ...], run_dir: str, max_minu
 
 
 def program_module(variants: Tuple[Variant, ...]) -> str:
-    """The module a program runs: ``experiments.compare`` (several ``--eta0`` values sweep FoDA's)."""
-    return "experiments.compare"
+    """The module a program runs, ``foda_jax.compare`` (several ``--eta0`` values sweep FoDA's):
+    ``campaign run`` starts it as ``python -m`` with its own interpreter."""
+    return "foda_jax.compare"
+
+
+def program_command(variants: Tuple[Variant, ...], argv: List[str]) -> str:
+    """One program as a shell command, spelled as its console script: ``foda-compare ARGS``."""
+    return " ".join([SCRIPTS[program_module(variants)], *argv])

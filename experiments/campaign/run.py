@@ -1,6 +1,6 @@
 """``campaign run ENTRY``: one entry's programs end to end, writing as they go.
 
-Each program is one ``experiments.compare`` (or ``.sensitivity``) process
+Each program is one ``foda-compare`` process (``python -m foda_jax.compare``)
 under ``OUT/<entry>/p<k>/``; its long log ``<task>/metrics.csv`` and
 ``timing.csv`` grow chunk by chunk, so a machine taken back mid-way leaves
 the curves so far (``campaign merge`` cuts per-run CSVs from them). Beside
@@ -78,7 +78,7 @@ def run_entry(name: str, out: str, max_minutes: Optional[float], programs: Optio
             t0 = time.time()
             rc = subprocess.call(cmd, stdout=log, stderr=subprocess.STDOUT)
             record["programs"].append({"program": k, "variants": [v.name for v in variants],
-                                       "command": " ".join(["python -m " + manifest.program_module(variants), *argv]),
+                                       "command": manifest.program_command(variants, argv),
                                        "rc": rc, "wall_s": round(time.time() - t0, 1)})
             _write_json(os.path.join(root, "run.json"), record)
             worst = max(worst, rc)

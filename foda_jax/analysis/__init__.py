@@ -10,5 +10,5 @@
 * :mod:`foda_jax.analysis.tables`, :mod:`foda_jax.analysis.figures`: Markdown
   tables and matplotlib figures.
 * :mod:`foda_jax.analysis.plot`: ``python -m foda_jax.analysis.plot RESULTS_DIR``
-  (also ``python -m experiments.plot``) redraws everything.
+  (``foda-plot``) redraws everything.
 """

@@ -1,6 +1,6 @@
 """Do two results folders agree within seed noise? Method by method, at one step.
 
-``python -m experiments.agreement DIR_A DIR_B [--at STEPS] [--metric eval_return]``
+``foda-agreement DIR_A DIR_B [--at STEPS] [--metric eval_return]``
 
 A change that should not alter learning (more envs per run at the same
 updates per env step, bf16 matmuls, another card) is run as its own results
@@ -92,7 +92,7 @@ def table(rows: List[dict], name_a: str, name_b: str) -> str:
 
 def main(argv=None) -> int:
     """CLI: print the agreement table of two results folders; exit 2 on bad input."""
-    ap = argparse.ArgumentParser(prog=flag_types.prog_name("python -m experiments.agreement"), description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog=flag_types.prog_name("python -m foda_jax.analysis.agreement"), description=__doc__.split("\n")[0])
     ap.add_argument("dir_a", metavar="RUN_DIR_A", help="the reference results folder or run directory (A)")
     ap.add_argument("dir_b", metavar="RUN_DIR_B", help="the results folder or run directory compared with it (B)")
     ap.add_argument("--at", type=int, default=None, help="env step (default: the latest every run reached)")

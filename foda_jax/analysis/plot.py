@@ -1,9 +1,9 @@
 """Re-draw every figure and table of a results directory from its CSVs.
 
-``python -m experiments.plot RESULTS_DIR [MORE_DIRS ...] [--metric eval_return] [--refs FILE] [--band std|ci]``
+``foda-plot RESULTS_DIR [MORE_DIRS ...] [--metric eval_return] [--refs FILE] [--band std|ci]``
 
 Reads the per-run CSVs ``RESULTS_DIR/<task>/<variant>_seed<k>.csv`` written
-by ``experiments.compare`` / ``experiments.sensitivity``, or the runs of a
+by ``foda-compare`` / ``foda-sensitivity``, or the runs of a
 ``foda-train`` run directory (its ``metrics.csv``) or of a multi-host run's
 directory (its ``hostI-of-H/`` folders, read as one run;
 :mod:`foda_jax.analysis.rundirs`), and writes into ``RESULTS_DIR``:
@@ -275,8 +275,8 @@ def write_aggregates(final, tasks, variants, metric, refs, reps, seed, j) -> Lis
 
 
 def main(argv=None) -> int:
-    """``python -m experiments.plot RESULTS_DIR``: re-draw everything from the saved CSVs."""
-    p = argparse.ArgumentParser(prog=flag_types.prog_name("python -m experiments.plot"), description=__doc__,
+    """``foda-plot RESULTS_DIR``: re-draw everything from the saved CSVs."""
+    p = argparse.ArgumentParser(prog=flag_types.prog_name("python -m foda_jax.analysis.plot"), description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("results_dir", metavar="RUN_DIR", help="a results folder (its <task>/*_seed*.csv), a train run directory or a "
                                        "multi-host run's; the figures are written here")

@@ -17,10 +17,10 @@ and at its logged learning chunks in the same half (each row the mean over
 the chunk's logged updates, ``foda_jax.analysis.weights``): the largest
 ``w_max`` and the smallest ``ess`` of any chunk. :func:`stability_summary`
 reduces the runs of each (task, variant); :func:`stability_markdown` writes
-the table ``experiments.plot`` saves as ``stability.md``. A window of env
+the table ``foda-plot`` saves as ``stability.md``. A window of env
 steps (lo, hi] can replace the second half, e.g. to compare two folders
 over the span both ran:
-``python -m experiments.stability RESULTS_DIR --from 500000 --to 1000000``.
+``python -m experiments.diagnostics.stability RESULTS_DIR --from 500000 --to 1000000``.
 """
 from __future__ import annotations
 
