@@ -41,11 +41,10 @@ import jax
 from foda_jax import flag_types, flags
 from foda_jax.agent import build
 from foda_jax.config import Config, ConfigError
-from foda_jax.runner import (atomic, compile_cache, failures, lock, logs, names, preempt, runinfo, sharding,
-                             taskdir)
+from foda_jax.runner import (atomic, compile_cache, failures, lock, logs, names, preempt, rundir, runinfo,
+                             sharding, taskdir)
 from foda_jax.runner.logs import NonFiniteError
 from foda_jax.runner.groups import groups_of
-from foda_jax.runner.memory import check_memory
 from foda_jax.runner.spec import method_eta0s, variant_name
 
 EXIT_PAUSED = 75  # stopped by --max-minutes after saving; rerun with --resume
@@ -208,8 +207,10 @@ def _release_all(*releases):
 
 
 def _run_task(args, task: str, task_dir: str, methods, sweep_eta0: bool, deadline: Optional[float], stop) -> dict:
-    """:func:`run_task` under the task directory's lock."""
-    from foda_jax.runner import host_loop, loop, runinfo, tracking
+    """:func:`run_task` under the task directory's lock: the task's identity checked against its
+    ``task.json`` (:mod:`foda_jax.runner.taskdir`), then the run directory's shared steps
+    (:mod:`foda_jax.runner.rundir`): restore or build, checkpoints, train."""
+    from foda_jax.runner import runinfo, tracking
 
     cfg = task_config(args, task, methods)
     options, layout = flags.options_from_args(args, cfg), taskdir.task_layout(task_dir, args.resume, args)
@@ -222,26 +223,23 @@ def _run_task(args, task: str, task_dir: str, methods, sweep_eta0: bool, deadlin
     restored = taskdir.restore_checkpoint(task_dir, run_spec) if status == "resume" else None
     if restored is None:
         taskdir.clear_logs(task_dir)
-        state, agent = None, build(cfg, layout=layout)  # builds the env: once per task
-        devices = len(sharding.resolve_devices(options.devices, run_spec.num_runs))
-        check_memory(cfg, run_spec.num_runs // devices, agent.spec,
-                     grouped=devices == 1 and groups_of(agent.layout, run_spec.labels) is not None)
+        devices = sharding.resolve_devices(options.devices, run_spec.num_runs)
+        state, agent = None, rundir.checked_agent(cfg, layout, run_spec.labels, devices)
     else:
         state, agent = restored.state, restored.agent._replace(cfg=cfg, layout=layout)
-    ckpt = taskdir.open_checkpoints(task_dir, run_spec, options, layout)
+    ckpt = rundir.open_checkpoints(task_dir, run_spec, options, layout)
     variants = ", ".join(dict.fromkeys(lab["variant"] for lab in run_spec.labels))
     print(f"{task}: {run_spec.num_runs} runs ({variants} x {args.num_seeds} seeds) in one program, learners "
           f"{sorted(cfg.active_learners)}, {cfg.total_steps} env steps each, hidden {cfg.hidden}; "
           f"{jax.devices()[0].platform}")
-    run = host_loop.run if flags.is_host_task(task) else loop.run
     try:
         tracker = tracking.open_tracker(args.track, task_dir, run_spec.labels, runinfo.config_dict(cfg),
                                         args.wandb_project, args.wandb_entity)
         warning = flags.warmup_warning(cfg)
         if warning:
             print(f"{task}: {warning}", file=sys.stderr)
-        out = run(run_spec, task_dir, options, ckpt=BudgetCheckpointer(ckpt, deadline), state=state,
-                  agent=agent, tracker=tracker, stop=stop)
+        out = rundir.train(run_spec, agent, task_dir, options, BudgetCheckpointer(ckpt, deadline), tracker=tracker,
+                           stop=stop, state=state)
     except preempt.Stopped as e:
         raise preempt.Stopped(e.signum, e.env_steps, e.checkpoint, e.saved, e.age_s, where=task) from None
     finally:

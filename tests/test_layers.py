@@ -2,7 +2,7 @@
 itself back through another.
 
 * Importing each core module (``__main__`` entry points aside) in a fresh interpreter leaves no host-side
-  module (``foda_jax.runner``, ``foda_jax.cli``, ``foda_jax.flags``,
+  module (``foda_jax.runner``, ``foda_jax.cli``, ``foda_jax.launch``, ``foda_jax.flags``,
   ``foda_jax.flag_types``, ``foda_jax.compare``) in ``sys.modules``.
 * Statically (the ``import`` statements of every ``foda_jax`` source file,
   those inside functions included), the module graph has no cycle and no core
@@ -24,7 +24,8 @@ PACKAGE = os.path.join(ROOT, "foda_jax")
 CORE = ("foda_jax.config", "foda_jax.networks", "foda_jax.sac", "foda_jax.weighting", "foda_jax.branches",
         "foda_jax.replay", "foda_jax.agent", "foda_jax.train", "foda_jax.envs",
         "foda_jax.experimental")
-HOST_SIDE = ("foda_jax.runner", "foda_jax.cli", "foda_jax.flags", "foda_jax.flag_types", "foda_jax.compare")
+HOST_SIDE = ("foda_jax.runner", "foda_jax.cli", "foda_jax.launch", "foda_jax.flags", "foda_jax.flag_types",
+             "foda_jax.compare")
 
 
 def _under(name: str, prefixes) -> bool:

@@ -5,7 +5,8 @@ task's identity (its Config, chunk length, evaluation episodes and run labels) a
 the Layout it compiled with;
 ``--resume`` continues the task only when the identity it would run under
 compares equal, with the saved layout (:func:`foda_jax.layout.resumed`), and
-restores the newest verified checkpoint (:mod:`foda_jax.runner.checkpoint`).
+restores the newest verified checkpoint (:mod:`foda_jax.runner.checkpoint`), cutting the
+folder back to it as a run directory's resume does (:func:`foda_jax.runner.rundir.cut_back`).
 """
 from __future__ import annotations
 
@@ -18,23 +19,13 @@ from typing import Optional
 from foda_jax import layout as layouts
 from foda_jax.config import Config, ConfigError
 from foda_jax.layout import Layout
-from foda_jax.runner import atomic, checkpoint
+from foda_jax.runner import atomic, checkpoint, rundir
 from foda_jax.runner import options as run_options
 from foda_jax.runner.options import RunOptions
 
 # The run options a comparison's task keeps as its identity: a --resume of the suite that would
 # change them is refused (a task's chunks and evaluations stay those it started with).
 IDENTITY_OPTIONS = ("chunk_steps", "eval_episodes")
-
-
-def open_checkpoints(task_dir: str, run_spec, options: RunOptions, layout: Layout):
-    """A :class:`foda_jax.runner.checkpoint.Manager` for ``task_dir``.
-
-    Its metadata carries the run options and the layout but no CLI argv, so
-    ``python -m foda_jax.train --resume <task_dir>`` can also continue one task.
-    """
-    return checkpoint.Manager(task_dir, run_spec, options.checkpoint_every, options.keep,
-                              meta={"options": run_options.to_dict(options), "layout": layouts.to_dict(layout)})
 
 
 def restore_checkpoint(task_dir: str, run_spec):
@@ -49,8 +40,7 @@ def restore_checkpoint(task_dir: str, run_spec):
         raise
     if [dict(lab) for lab in restored.run_spec.labels] != run_spec.labels:
         raise ConfigError(f"--resume: the checkpoint in {task_dir} holds other runs; rerun the same command")
-    dropped = checkpoint.truncate_metrics(task_dir, restored.meta)
-    checkpoint.discard_after(task_dir, restored.step)  # exports made after it
+    dropped = rundir.cut_back(task_dir, restored)[1]  # and the checkpoints and exports made after it
     print(f"{os.path.basename(task_dir)}: resuming at env step {restored.step} (dropped {dropped} metrics "
           "rows logged after that checkpoint)")
     return restored
