@@ -47,7 +47,7 @@ def adam(lr: float, flat: bool) -> optax.GradientTransformation:
     Adam is elementwise, so raveling changes only float rounding (XLA fuses
     the two programs differently; tests/test_sac.py checks one update agrees
     to 1e-7); it turns one small update per parameter leaf into one update
-    per network: fewer kernels (``experiments.kernel_count`` counts them;
+    per network: fewer kernels (``experiments.diagnostics.kernel_count`` counts them;
     ``experiments.bench``'s ``flat-adam`` rows time them).
     """
     tx = optax.adam(lr)

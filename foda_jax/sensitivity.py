@@ -1,10 +1,10 @@
 """FoDA's eta0 sensitivity (the paper's Figure 7): eta0 values vmapped in one program per task.
 
-``foda-sensitivity --tasks=cheetah-run,walker-run --eta0=5,10,15 --num-seeds=3`` (or ``python -m experiments.sensitivity``)
+``foda-sensitivity --tasks=cheetah-run,walker-run --eta0=5,10,15 --num-seeds=3``
 
 Only ``foda`` runs; every eta0 x seed of a task shares one compiled program
 (eta0 is the traced ``Hyper.inv_eta0``). Outputs are those of
-``experiments.compare`` under ``--run-dir`` (default ``results/sensitivity``),
+``foda-compare`` under ``--run-dir`` (default ``results/sensitivity``),
 with per-run CSVs ``<task>/foda_eta0-<e>_seed<k>.csv`` and one curve per eta0.
 """
 from __future__ import annotations
@@ -16,8 +16,8 @@ from foda_jax import compare, flag_types, flags
 
 
 def parser() -> argparse.ArgumentParser:
-    """Argument parser of ``python -m experiments.sensitivity``."""
-    p = argparse.ArgumentParser(prog=flag_types.prog_name("python -m experiments.sensitivity"), description=__doc__,
+    """Argument parser of ``foda-sensitivity``."""
+    p = argparse.ArgumentParser(prog=flag_types.prog_name("python -m foda_jax.sensitivity"), description=__doc__,
                                 formatter_class=flags.HelpFormatter)
     p.add_argument("--suite", choices=sorted(compare.SUITES), default="dmc",
                    help="suite whose step count is the default")

@@ -46,11 +46,9 @@ def test_foda_commands_have_no_experiments_shim():
 # a command that no longer exists: a removed shim or a diagnostic moved under experiments.diagnostics
 STALE = re.compile(r"\bexperiments[./](compare|sensitivity|plot|agreement|stats|stability|cpu_peer|cpu_pieces|"
                    r"determinism|kernel_count|lr_cost|profile_chunk|resume_check|schedule_check)\b")
-# pages whose commands are renamed by their owners (the replacements are listed in the commit that moved them)
-PENDING = {"README.md", "architecture.md", "performance.md", "results.md", "runs.md"}
 
 
 def test_docs_name_no_removed_experiments_module():
     pages = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
     stale = {p.name for p in pages if STALE.search(p.read_text())}
-    assert stale <= PENDING, sorted(stale - PENDING)
+    assert not stale, sorted(stale)

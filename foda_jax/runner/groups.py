@@ -1,6 +1,6 @@
 """The runs of one program split by learner set: each group trains only the learners its methods use.
 
-A comparison program (``experiments.compare``) compiles the union of its
+A comparison program (``foda-compare``) compiles the union of its
 methods' auxiliary learners, so in one vmap over all runs every run trains
 every learner: a SAC run also trains LFIW's discriminator and FoDA's value
 net, and multiplies their factors away (``weighting.select``). With
