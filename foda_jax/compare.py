@@ -183,9 +183,8 @@ class BudgetCheckpointer:
 def run_task(args, task: str, methods, sweep_eta0: bool, deadline: Optional[float], stop=None) -> dict:
     """Train every method x seed of ``task`` in one program, holding ``task_dir``'s lock; write its
     CSVs. May raise Paused, or ``stop``'s (a StopOnSignal) preempt.Stopped after a signal."""
-    task_dir = os.path.join(args.run_dir, task)
-    os.makedirs(task_dir, exist_ok=True)
-    with lock.acquire(task_dir, note=print) as held:
+    task_dir = rundir.make(os.path.join(args.run_dir, task))
+    with rundir.take_lock(task_dir) as held:
         if stop is None:
             return _run_task(args, task, task_dir, methods, sweep_eta0, deadline, stop)
         before, stop.on_second = stop.on_second, _release_all(held.release, stop.on_second)
@@ -306,8 +305,8 @@ def run_suite(args, sweep_eta0: bool = False):
     :class:`StoppedBetweenTasks`.
     """
     tasks, methods, sweep_eta0 = resolve(args, sweep_eta0)
-    os.makedirs(args.run_dir, exist_ok=True)
-    with lock.acquire(args.run_dir, note=print) as held, \
+    rundir.check(args.run_dir)  # a file, or under one: one line, as foda-train says it
+    with rundir.take_lock(rundir.make(args.run_dir)) as held, \
             preempt.StopOnSignal(on_second=held.release, save_after_s=args.save_on_stop_after) as stop:
         return _run_suite(args, tasks, methods, sweep_eta0, stop)
 

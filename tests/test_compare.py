@@ -171,6 +171,19 @@ def test_refuses_to_overwrite_or_change(shared):
     assert compare.main(argv[:1] + ["--num-seeds=3"] + argv[2:] + ["--resume"]) == 2
 
 
+def test_a_results_folder_on_a_file_is_refused_in_one_line(tmp_path, capsys):
+    """A --run-dir that is a file, or lies under one, is refused before anything runs, in
+    foda-train's words (one line, exit 2; the run directory checks are shared)."""
+    f = tmp_path / "file"
+    f.write_text("")
+    for run_dir, says in ((f, "is a file, not a directory"), (f / "sub", "which is a file")):
+        assert compare.main(TINY + ["--method=sac", f"--run-dir={run_dir}"]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith(f"error: --run-dir {run_dir} ") and says in err
+        assert len(err.strip().splitlines()) == 1
+    assert f.read_text() == ""
+
+
 def test_finished_task_is_skipped(shared, capsys):
     """A finished task is not rerun by --resume (the plots are redrawn)."""
     assert compare.main(TINY + ["--method=sac,foda", f"--run-dir={shared['out']}", "--resume"]) == 0

@@ -19,7 +19,7 @@ from typing import List, Optional, Tuple
 from foda_jax import layout as layouts
 from foda_jax.agent import build
 from foda_jax.config import ConfigError
-from foda_jax.runner import lock, repair
+from foda_jax.runner import failures, lock, repair
 from foda_jax.runner import options as run_options
 from foda_jax.runner.groups import groups_of
 from foda_jax.runner.memory import check_memory
@@ -119,8 +119,7 @@ def restartable(run_dir: str) -> bool:
     if not os.path.isdir(run_dir) or not any(os.path.exists(os.path.join(run_dir, n))
                                              for n in (repair.RUN_INFO, repair.METRICS)):
         return False
-    d = checkpoint.checkpoint_dir(run_dir)
-    return not (os.path.isdir(d) and any(n.isdigit() for n in os.listdir(d)))
+    return not failures.has_finished_checkpoint(checkpoint.checkpoint_dir(run_dir))
 
 
 def complete(run_dir: str, meta: dict, total_steps: int) -> str:
