@@ -329,7 +329,7 @@ def _run_suite(args, tasks, methods, sweep_eta0: bool, stop):
             paused = f"{task} at env step {p.args[0]}"
             break
     if stop.requested:
-        raise StoppedBetweenTasks(stop.signum, "the plots (python -m experiments.plot draws them)")
+        raise StoppedBetweenTasks(stop.signum, "the plots (foda-plot draws them)")
     if not args.no_plots:
         from foda_jax.analysis import plot
 
