@@ -291,7 +291,7 @@ def write_manifest(args, tasks, methods, sweep_eta0: bool) -> None:
            "variants": list(dict.fromkeys(old.get("variants", []) + variants)),
            "metric": "eval_success" if metaworld else "eval_return",
            "seeds": args.num_seeds, "steps": args.steps or SUITES[args.suite].steps,
-           "command": " ".join(["python -m experiments." + ("sensitivity" if sweep_eta0 else "compare")] + sys.argv[1:])}
+           "command": " ".join(["foda-sensitivity" if sweep_eta0 else "foda-compare"] + sys.argv[1:])}
     atomic.write_json(path, man)
 
 
