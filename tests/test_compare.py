@@ -184,6 +184,22 @@ def test_a_results_folder_on_a_file_is_refused_in_one_line(tmp_path, capsys):
     assert f.read_text() == ""
 
 
+def test_a_task_folder_is_a_run_directory_foda_train_resumes(shared, tmp_path):
+    """A comparison's task folder is an ordinary run directory: ``foda-train --resume`` continues
+    it from its checkpoint (whose metadata, made without a command line, takes the resumable flags)."""
+    import shutil
+
+    task = str(tmp_path / "pendulum")
+    shutil.copytree(os.path.join(shared["out"], "pendulum"), task, ignore=shutil.ignore_patterns("writer.lock"))
+    code, log = _cli(["--resume", task, "--steps=600", "--no-progress"], module="foda_jax.train")
+    assert code == 0, log[-3000:]
+    assert f"{task}: resuming 4 run(s) at env step 400 of 600" in log
+    df = pd.read_csv(os.path.join(task, "metrics.csv"))
+    assert sorted(df["env_steps"].unique())[-2:] == [500, 600] and (df["env_steps"] == 600).sum() == 4
+    code, log = _cli(["--resume", task, "--steps=600", "--hidden=8,8"], module="foda_jax.train")
+    assert code == 2 and "this checkpoint was not made by the CLI, so --hidden cannot be checked" in log
+
+
 def test_finished_task_is_skipped(shared, capsys):
     """A finished task is not rerun by --resume (the plots are redrawn)."""
     assert compare.main(TINY + ["--method=sac,foda", f"--run-dir={shared['out']}", "--resume"]) == 0
