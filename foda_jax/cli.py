@@ -24,8 +24,9 @@ from typing import List, Optional
 from foda_jax import flag_types, flags, launch
 from foda_jax.config import ConfigError
 from foda_jax.launch import config_from_args, resumed_layout, resumed_options  # noqa: F401 (their home before)
-from foda_jax.runner import compile_cache, failures, lock, preempt, rundir
-from foda_jax.runner.logs import NonFiniteError
+from foda_jax.runner import compile_cache, preempt
+from foda_jax.runner.rundir import failures, lock, lifecycle as rundir
+from foda_jax.runner.report.logs import NonFiniteError
 
 EXIT_OK, EXIT_BAD_INPUT, EXIT_NONFINITE, EXIT_INTERRUPTED = 0, 2, 3, 130
 EXIT_WRITE, EXIT_MEMORY = failures.EXIT_WRITE, failures.EXIT_MEMORY  # 4, 5; 143: SIGTERM
@@ -62,7 +63,7 @@ def given_flags(argv: List[str]) -> dict:
 def main(argv: Optional[List[str]] = None, callback=None) -> int:
     """Parse flags, run (or resume), print; one-line errors with the exit codes of the module doc.
     ``callback(env_steps, {run name: {metric: value}})``, if given, gets the metrics the logs
-    write (:class:`foda_jax.runner.tracking.CallbackSink`; ``foda_jax.fit`` uses it)."""
+    write (:class:`foda_jax.runner.report.tracking.CallbackSink`; ``foda_jax.fit`` uses it)."""
     argv = sys.argv[1:] if argv is None else list(argv)
     args = parser().parse_args(argv)
     args.callback = callback

@@ -23,7 +23,7 @@ tasks are skipped). SIGTERM / SIGINT stop it the same way, as they stop
 ``foda-train`` (:mod:`foda_jax.runner.preempt`: a checkpoint at the chunk
 boundary, one line, exit 143 / 130; a second signal exits at once). One
 process writes a results folder at a time: its ``writer.lock``, and each
-task directory's while that task trains (:mod:`foda_jax.runner.lock`); a
+task directory's while that task trains (:mod:`foda_jax.runner.rundir.lock`); a
 second writer is refused (exit 2). See docs/experiments.md and docs/runs.md.
 """
 from __future__ import annotations
@@ -41,9 +41,10 @@ import jax
 from foda_jax import flag_types, flags
 from foda_jax.agent import build
 from foda_jax.config import Config, ConfigError
-from foda_jax.runner import (atomic, compile_cache, failures, lock, logs, names, preempt, rundir, runinfo,
-                             sharding, taskdir)
-from foda_jax.runner.logs import NonFiniteError
+from foda_jax.runner import compile_cache, preempt, sharding
+from foda_jax.runner.report import logs, names
+from foda_jax.runner.rundir import atomic, failures, lock, lifecycle as rundir, runinfo, taskdir
+from foda_jax.runner.report.logs import NonFiniteError
 from foda_jax.runner.groups import groups_of
 from foda_jax.runner.spec import method_eta0s, variant_name
 
@@ -207,9 +208,10 @@ def _release_all(*releases):
 
 def _run_task(args, task: str, task_dir: str, methods, sweep_eta0: bool, deadline: Optional[float], stop) -> dict:
     """:func:`run_task` under the task directory's lock: the task's identity checked against its
-    ``task.json`` (:mod:`foda_jax.runner.taskdir`), then the run directory's shared steps
-    (:mod:`foda_jax.runner.rundir`): restore or build, checkpoints, train."""
-    from foda_jax.runner import runinfo, tracking
+    ``task.json`` (:mod:`foda_jax.runner.rundir.taskdir`), then the run directory's shared steps
+    (:mod:`foda_jax.runner.rundir.lifecycle`): restore or build, checkpoints, train."""
+    from foda_jax.runner.report import tracking
+    from foda_jax.runner.rundir import runinfo
 
     cfg = task_config(args, task, methods)
     options, layout = flags.options_from_args(args, cfg), taskdir.task_layout(task_dir, args.resume, args)

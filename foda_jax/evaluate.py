@@ -33,7 +33,9 @@ from foda_jax import envs, flag_types, policy as policy_lib, render
 from foda_jax.agent import env_kwargs
 from foda_jax.config import ConfigError
 from foda_jax.envs import wrapper
-from foda_jax.runner import compile_cache, failures, memory, names, runinfo
+from foda_jax.runner import compile_cache, memory
+from foda_jax.runner.report import names
+from foda_jax.runner.rundir import failures, runinfo
 
 EXIT_OK, EXIT_BAD_INPUT, EXIT_MEMORY = 0, 2, failures.EXIT_MEMORY
 # an episode's bytes counted this many times: the scan's carry in and out, and the step's temporaries

@@ -57,7 +57,8 @@ def fit(env: str = "pendulum", method: Union[str, Sequence[str]] = "foda", seeds
     defaults to the CLI's ``runs/<env>-<methods>-<time>``. Bad input raises a one-line
     ConfigError; a run that cannot finish raises RuntimeError with the CLI's exit code."""
     from foda_jax import cli, load_policy
-    from foda_jax.runner import names, policy_export
+    from foda_jax.runner.report import names
+    from foda_jax.runner.rundir import policy_export
 
     methods = [method] if isinstance(method, str) else list(method)
     run_dir = run_dir or os.path.join("runs", f"{env}-{'+'.join(methods)}-{time.strftime('%Y%m%d-%H%M%S')}")

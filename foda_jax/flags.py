@@ -58,7 +58,7 @@ REMOVED_FLAGS = ("--merge-rows", "--no-merge-rows", "--critics-apart", "--no-cri
 
 def without_removed_flags(argv: Sequence[str]) -> List[str]:
     """A saved command line ``argv`` without :data:`REMOVED_FLAGS`, so that it parses again
-    (what they chose ran as now: ``foda_jax.runner.checkpoint.REMOVED_FIELDS``)."""
+    (what they chose ran as now: ``foda_jax.runner.rundir.checkpoint.REMOVED_FIELDS``)."""
     return [a for a in argv if a not in REMOVED_FLAGS]
 INT32 = (-2 ** 31, 2 ** 31 - 1)  # seeds become int32 PRNG seeds
 
@@ -254,7 +254,7 @@ def check_args(args) -> None:
     if args.keep_policies < 0:
         raise ConfigError(f"--keep-policies must be >= 0, got {args.keep_policies}")
     if args.track:
-        from foda_jax.runner import tracking
+        from foda_jax.runner.report import tracking
 
         tracking.require_wandb()  # before anything runs
     if args.host_workers is not None and args.host_workers < 0:

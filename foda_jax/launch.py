@@ -8,7 +8,7 @@ and RunOptions its flags may change by each field's metadata
 (:func:`resumed_config`, :func:`resumed_layout`, :func:`resumed_options`),
 restarts one killed before its first checkpoint, and finishes a complete
 one. The run directory's own steps (lock, checks, checkpoints, the loops)
-are :mod:`foda_jax.runner.rundir`'s, which a comparison's tasks share. Every
+are :mod:`foda_jax.runner.rundir.lifecycle`'s, which a comparison's tasks share. Every
 function takes the parsed flags ``args`` and the command line ``argv``;
 ``parse`` (the CLI parser's ``parse_args``) re-reads a saved command line.
 Bad input raises a one-line ConfigError before anything is written.
@@ -27,7 +27,8 @@ from foda_jax import flags
 from foda_jax import layout as layouts
 from foda_jax.config import Config, ConfigError, changed_fields, check_limits
 from foda_jax.layout import Layout
-from foda_jax.runner import preempt, repair, rundir, sharding
+from foda_jax.runner import preempt, sharding
+from foda_jax.runner.rundir import repair, lifecycle as rundir
 from foda_jax.runner import options as run_options
 from foda_jax.runner.options import RunOptions
 from foda_jax.runner.spec import RunSpec
@@ -87,7 +88,7 @@ def plan_fresh(args, like: Optional[Layout] = None, existing_ok: bool = False) -
 
 def start(plan: Plan, args, argv: List[str], held, **info_extra) -> int:
     """Write run_info.json into the locked, empty run directory of ``plan`` and train from env step 0."""
-    from foda_jax.runner import runinfo  # imports orbax: only once the input is known to be good
+    from foda_jax.runner.rundir import runinfo  # imports orbax: only once the input is known to be good
 
     cfg, run_spec, devs = plan.cfg, plan.run_spec, plan.devices
     print(f"{cfg.env}: {run_spec.num_runs} run(s) [{','.join(plan.methods)}] x {cfg.total_steps} env steps, "
@@ -103,7 +104,8 @@ def train(run_spec, agent, run_dir: str, options: RunOptions, args, ckpt, held, 
     """Train with the flags' tracker and callback (:func:`foda_jax.runner.rundir.train`); print the
     result; 0. SIGTERM / SIGINT while it runs stop it at the next chunk boundary with a checkpoint
     (:mod:`foda_jax.runner.preempt`); a second one exits at once, releasing ``held`` (the lock)."""
-    from foda_jax.runner import runinfo, tracking
+    from foda_jax.runner.report import tracking
+    from foda_jax.runner.rundir import runinfo
 
     try:
         tracker = tracking.open_tracker(args.track, run_dir, run_spec.labels, runinfo.config_dict(run_spec.cfg),
@@ -129,7 +131,7 @@ def resume(args, argv: List[str], given: dict, parse: Parse) -> int:
 
     A directory killed before its first checkpoint starts again from env step 0.
     """
-    from foda_jax.runner import checkpoint
+    from foda_jax.runner.rundir import checkpoint
 
     if "run_dir" in given and os.path.abspath(args.run_dir) != os.path.abspath(args.resume):
         raise ConfigError("--run-dir cannot be given with --resume (the run continues in RUN_DIR)")
@@ -144,7 +146,7 @@ def resume(args, argv: List[str], given: dict, parse: Parse) -> int:
 
 def _continue(args, argv: List[str], given: dict, held, parse: Parse) -> int:
     """Resume from the chosen checkpoint: every check first, then repair, cut metrics.csv, train."""
-    from foda_jax.runner import checkpoint, runinfo
+    from foda_jax.runner.rundir import checkpoint, runinfo
 
     meta = checkpoint.peek(args.resume, step=args.resume_step)  # flags are checked before the state is read
     step, saved = meta["env_steps"], checkpoint.config_from_dict(meta["config"])

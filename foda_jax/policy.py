@@ -9,14 +9,14 @@
     action = pi(obs, key)               # a sample of the tanh-Gaussian policy
 
 Any run of a multi-run program is chosen by index, by (partial) name or by a
-dict of label values (:func:`foda_jax.runner.names.select_run`). The actor comes
+dict of label values (:func:`foda_jax.runner.report.names.select_run`). The actor comes
 from a checkpoint (only the actor's arrays are read, checked against the
 checkpoint's checksums, and the checkpoint against the run's own record and its
-folder's env step, :func:`foda_jax.runner.checkpoint.read_meta`; never the replay buffer) or from a policy-only
-export (:mod:`foda_jax.runner.policy_export`). ``Policy.cfg`` is the run's own
+folder's env step, :func:`foda_jax.runner.rundir.checkpoint.read_meta`; never the replay buffer) or from a policy-only
+export (:mod:`foda_jax.runner.rundir.policy_export`). ``Policy.cfg`` is the run's own
 Config (its method and the learners that method uses, not the program's first
 method and union) and ``Policy.record`` its record
-(:func:`foda_jax.runner.records.run_record`: seed, the Hyper fields its method reads).
+(:func:`foda_jax.runner.report.records.run_record`: seed, the Hyper fields its method reads).
 A multi-host run's directory (its ``hostI-of-H/`` folders, :mod:`foda_jax.hostdirs`)
 reads as one program: runs are chosen, indexed and named among every host's runs.
 """
@@ -31,7 +31,8 @@ import jax
 import jax.numpy as jnp
 
 from foda_jax import hostdirs, networks
-from foda_jax.runner import checkpoint, names, policy_export, records
+from foda_jax.runner.report import names, records
+from foda_jax.runner.rundir import checkpoint, policy_export
 from foda_jax.config import Config, ConfigError
 
 SOURCES = ("auto", "checkpoint", "export")
@@ -59,7 +60,7 @@ class Policy:
     obs_dim: int
     act_dim: int
     eval_return: Optional[float] = None  # the export's eval return, if known
-    record: Optional[dict] = None  # the run's record (foda_jax.runner.records.run_record)
+    record: Optional[dict] = None  # the run's record (foda_jax.runner.report.records.run_record)
 
     def __call__(self, obs, key=None):
         """Actions for ``obs`` ([obs_dim] or [B, obs_dim]); ``key`` only for a sampling policy."""

@@ -1,4 +1,4 @@
-"""foda_jax.runner.atomic: a replaced file is old or new, never half-written."""
+"""foda_jax.runner.rundir.atomic: a replaced file is old or new, never half-written."""
 from __future__ import annotations
 
 import json
@@ -6,7 +6,7 @@ import os
 import subprocess
 import sys
 
-from foda_jax.runner import atomic
+from foda_jax.runner.rundir import atomic
 
 
 def test_write_json_replaces_and_leaves_no_tmp(tmp_path):
@@ -21,7 +21,7 @@ def test_failed_write_keeps_the_old_file(tmp_path):
     """Under a file-size limit the write fails (EFBIG); the old file and no temporary remain."""
     p = tmp_path / "x.txt"
     p.write_text("old")
-    code = ("import resource, sys; from foda_jax.runner import atomic\n"
+    code = ("import resource, sys; from foda_jax.runner.rundir import atomic\n"
             "resource.setrlimit(resource.RLIMIT_FSIZE, (1000, 1000))\n"
             "try:\n    atomic.write_text(sys.argv[1], 'y' * 5000)\n"
             "except OSError as e:\n    print(e.errno)\n")

@@ -31,7 +31,7 @@ import pandas as pd
 import pytest
 
 from foda_jax import cli
-from foda_jax.runner import checkpoint, runinfo
+from foda_jax.runner.rundir import checkpoint, runinfo
 
 STEPS = 800  # a multiple of --eval-every and --checkpoint-every, as is STEPS // 2
 BASE = ["--env", "pendulum", "--method", "foda", "--num-seeds", "2", "--hidden", "16,16",
@@ -218,7 +218,7 @@ def test_memory_estimate_refuses_huge_obs():
 
 
 def test_config_of_a_removed_field_loads_only_at_the_value_that_ran_as_now():
-    from foda_jax.runner.runinfo import config_dict
+    from foda_jax.runner.rundir.runinfo import config_dict
     from foda_jax.config import Config
 
     saved = {**config_dict(Config()), "update_unroll": 1, "sample_ahead": False}

@@ -259,8 +259,8 @@ def test_compile_cache_flag(tmp_path):
 def test_a_saved_config_with_two_critic_networks_is_refused_in_one_line():
     """The twin critics have one layout (the member-axis ensemble): a saved config that held it
     (critics_apart False) loads, one with two critic networks (another parameter tree) is refused."""
-    from foda_jax.runner import checkpoint
-    from foda_jax.runner.runinfo import config_dict
+    from foda_jax.runner.rundir import checkpoint
+    from foda_jax.runner.rundir.runinfo import config_dict
 
     d = config_dict(cli.config_from_args(cli.parser().parse_args(BASE)))
     assert checkpoint.config_from_dict({**d, "critics_apart": False}) == checkpoint.config_from_dict(d)

@@ -51,7 +51,7 @@ def _cli(argv, module="foda_jax.compare"):
 
 def _final_state(out: str):
     """The run-stacked TrainState saved at the end of ``out``'s pendulum task."""
-    from foda_jax.runner import checkpoint
+    from foda_jax.runner.rundir import checkpoint
 
     return checkpoint.load(os.path.join(out, "pendulum")).state
 
@@ -117,7 +117,7 @@ def test_provenance_and_one_name_per_run(shared):
     """RESULTS_DIR/run_info.json records each call's versions, devices and commit; the task's
     TensorBoard and policy directories are named as its per-run CSVs."""
     from foda_jax._version import package_version
-    from foda_jax.runner import runinfo
+    from foda_jax.runner.rundir import runinfo
 
     out = shared["out"]
     with open(os.path.join(out, "run_info.json")) as f:
@@ -319,7 +319,7 @@ def test_resume_sets_aside_policy_exports_newer_than_the_checkpoint(alone, tmp_p
     moves the exports at 400 to discarded/, and training exports 400 again."""
     import shutil
 
-    from foda_jax.runner import policy_export
+    from foda_jax.runner.rundir import policy_export
 
     out = tmp_path / "copy"
     shutil.copytree(alone["out"], out)

@@ -4,7 +4,7 @@ import pytest
 
 from foda_jax import cli, compare, load_policy
 from foda_jax.config import ConfigError
-from foda_jax.runner import atomic
+from foda_jax.runner.rundir import atomic
 
 TINY = ["--hidden=8,8", "--batch-size=8", "--buffer-size=1000", "--fast-size=10", "--warmup=100",
         "--chunk-steps=100", "--eval-every=200", "--eval-episodes=1", "--no-progress"]

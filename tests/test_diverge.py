@@ -26,7 +26,9 @@ import pytest
 from foda_jax import cli, train
 from foda_jax.agent import build
 from foda_jax.config import hyper_for
-from foda_jax.runner import checkpoint, diverge, names
+from foda_jax.runner import diverge
+from foda_jax.runner.report import names
+from foda_jax.runner.rundir import checkpoint
 
 RUNS = 3
 BASE = ["--env", "pendulum", "--method", "sac", "--num-seeds", str(RUNS), "--hidden", "16,16",
@@ -54,7 +56,7 @@ def leaves(tree, run: int):
 
 
 def name_of(run_dir, r: int) -> str:
-    """Run ``r``'s name (:func:`foda_jax.runner.names.run_names`) from ``run_dir``'s summary.json."""
+    """Run ``r``'s name (:func:`foda_jax.runner.report.names.run_names`) from ``run_dir``'s summary.json."""
     with open(run_dir / "summary.json") as f:
         return names.run_names(json.load(f)["labels"])[r]
 

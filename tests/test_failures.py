@@ -1,4 +1,4 @@
-"""foda_jax.runner.failures and .preempt: machine failures and signals as exit codes."""
+"""foda_jax.runner.rundir.failures and .preempt: machine failures and signals as exit codes."""
 from __future__ import annotations
 
 import errno
@@ -8,7 +8,8 @@ import time
 
 import pytest
 
-from foda_jax.runner import failures, preempt
+from foda_jax.runner import preempt
+from foda_jax.runner.rundir import failures
 
 
 @pytest.mark.parametrize("exc, code", [

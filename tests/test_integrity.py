@@ -1,10 +1,10 @@
-"""foda_jax.runner.integrity and .repair: sealed metadata, rebuilt run_info.json and summary.json."""
+"""foda_jax.runner.rundir.integrity and .repair: sealed metadata, rebuilt run_info.json and summary.json."""
 from __future__ import annotations
 
 import json
 import os
 
-from foda_jax.runner import integrity, repair
+from foda_jax.runner.rundir import integrity, repair
 
 
 def test_seal_catches_one_changed_byte():

@@ -1,4 +1,4 @@
-"""foda_jax.runner.lock: one writer per run directory, stale locks taken over or explained."""
+"""foda_jax.runner.rundir.lock: one writer per run directory, stale locks taken over or explained."""
 from __future__ import annotations
 
 import json
@@ -8,7 +8,7 @@ import sys
 
 import pytest
 
-from foda_jax.runner import lock
+from foda_jax.runner.rundir import lock
 
 
 def test_second_writer_is_refused_then_admitted_after_release(tmp_path):

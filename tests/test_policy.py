@@ -28,7 +28,8 @@ from foda_jax._version import package_version
 from foda_jax.agent import build
 from foda_jax.config import Config, ConfigError
 from foda_jax.policy import load_policy
-from foda_jax.runner import checkpoint, names, policy_export
+from foda_jax.runner.report import names
+from foda_jax.runner.rundir import checkpoint, policy_export
 
 STEPS = 400
 FLAGS = ["--env", "pendulum", "--method", "sac,foda", "--num-seeds", "1", "--hidden", "16,16",
@@ -193,7 +194,7 @@ def test_a_damaged_actor_checksum_is_refused(run_dir, tmp_path):
     and the metadata's own SHA-256 recomputed so that only the leaf's CRC disagrees)."""
     import shutil
 
-    from foda_jax.runner import integrity
+    from foda_jax.runner.rundir import integrity
 
     d = tmp_path / "copy"
     shutil.copytree(run_dir, d)

@@ -1,4 +1,4 @@
-"""One naming scheme (foda_jax.runner.names) and each run's own record (foda_jax.runner.records)."""
+"""One naming scheme (foda_jax.runner.report.names) and each run's own record (foda_jax.runner.report.records)."""
 from __future__ import annotations
 
 import json
@@ -9,7 +9,9 @@ import pytest
 import foda_jax
 from foda_jax import compare
 from foda_jax.config import Config
-from foda_jax.runner import names, records, runinfo, spec, tensorboard, tracking
+from foda_jax.runner import spec
+from foda_jax.runner.report import names, records, tensorboard, tracking
+from foda_jax.runner.rundir import runinfo
 
 
 def lab(method, seed=0, eta0=10.0, temp=5.0, **extra):

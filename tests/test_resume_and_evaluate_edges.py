@@ -22,7 +22,7 @@ from test_cli_errors import snapshot
 from test_faults import BASE, ENV, HALF, cli, made_runs, one_line, steps_of
 
 from foda_jax import policy as policy_lib
-from foda_jax.runner import checkpoint
+from foda_jax.runner.rundir import checkpoint
 
 STEPS = HALF  # the shared run's length: 400
 

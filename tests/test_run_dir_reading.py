@@ -25,7 +25,7 @@ import pytest
 from foda_jax import cli, evaluate, hostdirs, networks, policy
 from foda_jax.analysis import agreement, plot
 from foda_jax.config import Config
-from foda_jax.runner import policy_export
+from foda_jax.runner.rundir import policy_export
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 FLAGS = ["--env", "pendulum", "--method", "sac", "--hidden", "16,16", "--batch-size", "16",

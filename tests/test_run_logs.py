@@ -13,7 +13,7 @@ import pytest
 
 from foda_jax import cli
 from foda_jax.config import ConfigError
-from foda_jax.runner import logs, records, tensorboard, tracking
+from foda_jax.runner.report import logs, records, tensorboard, tracking
 
 LABELS = [{"method": "sac", "seed": 0, "eta0": 10.0, "lfiw_temp": 5.0},
           {"method": "sac", "seed": 1, "eta0": 10.0, "lfiw_temp": 5.0},

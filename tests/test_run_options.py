@@ -17,7 +17,7 @@ import pytest
 
 from foda_jax import cli, flags
 from foda_jax.config import Config, ConfigError, config_dict
-from foda_jax.runner import checkpoint, ownership, taskdir
+from foda_jax.runner.rundir import checkpoint, ownership, taskdir
 from foda_jax.runner import options as run_options
 from foda_jax.runner.options import RunOptions
 

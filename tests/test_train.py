@@ -90,7 +90,7 @@ def test_update_is_traced_once():
 
 def test_steady_rate_leaves_out_compiling_chunks_and_the_first_eval():
     """logs.SteadyRate: a chunk length's first run and the first eval compile, so neither counts."""
-    from foda_jax.runner.logs import SteadyRate
+    from foda_jax.runner.report.logs import SteadyRate
 
     r = SteadyRate()
     r.add(10, 100, 60.0)                            # first chunk: compiles, left out

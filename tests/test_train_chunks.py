@@ -104,7 +104,7 @@ def test_loop_runs_the_learning_chunk_only_when_warmup_ends_at_a_chunk_boundary(
 def test_chunks_end_on_multiples_and_evaluations_on_crossings():
     """logs.chunk_length cuts chunks on multiples of the chunk (a resume off a boundary first
     finishes its chunk); logs.eval_due fires when (prev, now] holds a multiple of ``every``."""
-    from foda_jax.runner import logs
+    from foda_jax.runner.report import logs
 
     assert [logs.chunk_length(it, 8, 20) for it in (0, 8, 16, 3)] == [8, 8, 4, 5]
     assert logs.iters_total(tiny(total_steps=10, num_envs=4)) == 2 and logs.iters_total(tiny(total_steps=3, num_envs=4)) == 1

@@ -114,7 +114,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     flags = argv[cut + 1:]
     n = _steps(flags)
     from foda_jax import cli
-    from foda_jax.runner import checkpoint
+    from foda_jax.runner.rundir import checkpoint
 
     straight, resumed = os.path.join(args.out, "straight"), os.path.join(args.out, "resumed")
     for d, steps in ((straight, n), (resumed, n // 2)):

@@ -6,7 +6,7 @@ holds the env step, and its learners stay at their last finite values. At
 every chunk boundary the loops (:mod:`foda_jax.runner.loop`,
 :mod:`foda_jax.runner.host_loop`) hand the new state to a :class:`Watch`,
 which prints one line per run that diverged in the chunk and raises
-:class:`foda_jax.runner.logs.NonFiniteError` (CLI exit 3) once every run has
+:class:`foda_jax.runner.report.logs.NonFiniteError` (CLI exit 3) once every run has
 diverged, or at the first with ``stop_on_diverge`` (``--stop-on-diverge``).
 
 The test hook :func:`poison` (``RunOptions.debug_nan_at_step`` with
@@ -21,8 +21,8 @@ import numpy as np
 
 from foda_jax import train
 from foda_jax.config import ConfigError
-from foda_jax.runner import names
-from foda_jax.runner.logs import NonFiniteError
+from foda_jax.runner.report import names
+from foda_jax.runner.report.logs import NonFiniteError
 
 
 def diverged_at(state) -> np.ndarray:

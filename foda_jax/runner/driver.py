@@ -4,7 +4,7 @@ A run's chunks come from a *source*: the scan loop's jitted chunk programs
 (:class:`foda_jax.runner.loop.ScanSource`) or the host loop's host-stepped
 envs feeding the jitted learning step (:class:`foda_jax.runner.host_loop.HostSource`).
 :func:`run` drives either the same way: the progress bar, the logs
-(``metrics.csv``, ``timing.csv``, TensorBoard, W&B; :class:`foda_jax.runner.logs.Logger`),
+(``metrics.csv``, ``timing.csv``, TensorBoard, W&B; :class:`foda_jax.runner.report.logs.Logger`),
 the policy exports, the console's text curve, the steady rate, the diverged
 runs' watch (:mod:`foda_jax.runner.diverge`), the evaluation schedule, the
 checkpoint saves, ``summary.json``, the stop signals' check and the NaN test
@@ -33,10 +33,11 @@ from typing import Dict
 
 import numpy as np
 
-from foda_jax.runner import diverge, logs
-from foda_jax.runner.logs import Logger, NonFiniteError, SteadyRate
+from foda_jax.runner import diverge
+from foda_jax.runner.report import logs
+from foda_jax.runner.report.logs import Logger, NonFiniteError, SteadyRate
 from foda_jax.runner.options import RunOptions
-from foda_jax.runner.policy_export import Exporter
+from foda_jax.runner.rundir.policy_export import Exporter
 from foda_jax.runner.spec import RunSpec
 
 
@@ -45,11 +46,11 @@ def run(run_spec: RunSpec, run_dir: str, source, options: RunOptions = RunOption
     """Train every run of ``run_spec`` to ``cfg.total_steps`` env steps per run with the chunks of
     ``source`` (see the module doc), driven as ``options`` says; ``source`` is closed at the end.
 
-    ``ckpt`` (a :class:`foda_jax.runner.checkpoint.Manager` or None) saves at its interval and
+    ``ckpt`` (a :class:`foda_jax.runner.rundir.checkpoint.Manager` or None) saves at its interval and
     at the end; ``state`` resumes from a restored run-stacked TrainState. A run that goes
     non-finite is frozen and goes on frozen; raises NonFiniteError (after writing the chunk's
     rows, without saving) once every run has diverged, or at the first if
-    ``options.stop_on_diverge``. ``tracker``: a :class:`foda_jax.runner.tracking.WandbTracker`
+    ``options.stop_on_diverge``. ``tracker``: a :class:`foda_jax.runner.report.tracking.WandbTracker`
     (closed at the end) or None. ``stop`` (a :class:`foda_jax.runner.preempt.StopOnSignal` or
     None) is checked before every chunk: after SIGTERM/SIGINT it saves and raises
     :class:`foda_jax.runner.preempt.Stopped`. Returns a summary dict (final eval returns, wall

@@ -32,7 +32,8 @@ import numpy as np
 from foda_jax.agent import build
 from foda_jax.envs.metaworld_env import EVAL_SEED_OFFSET, EnvFactory, metaworld_factory, metaworld_recipe
 from foda_jax.envs.wrapper import TRANSITION_DTYPES, Transition
-from foda_jax.runner import driver, logs, sharding
+from foda_jax.runner import driver, sharding
+from foda_jax.runner.report import logs
 from foda_jax.runner.options import RunOptions
 from foda_jax.runner.programs import Programs
 from foda_jax.runner.spec import RunSpec
@@ -159,7 +160,7 @@ def _chunk(progs: Programs, runs: HostRuns, state, actions, iters: int):
     """``iters`` host iterations; returns (state, next actions, summary of [R] arrays).
 
     Learn metrics are averaged over the chunk's iterations, ignoring NaN (the
-    value before learning starts), like :func:`foda_jax.runner.logs.chunk_summary`.
+    value before learning starts), like :func:`foda_jax.runner.report.logs.chunk_summary`.
     """
     sums: Dict[str, np.ndarray] = {}
     counts: Dict[str, np.ndarray] = {}

@@ -18,7 +18,8 @@ import numpy as np
 from foda_jax import train
 from foda_jax.agent import Agent, build
 from foda_jax.config import Config
-from foda_jax.runner import driver, logs, sharding
+from foda_jax.runner import driver, sharding
+from foda_jax.runner.report import logs
 from foda_jax.runner.memory import check_memory
 from foda_jax.runner.options import RunOptions
 from foda_jax.runner.groups import groups_of

@@ -15,7 +15,7 @@ from foda_jax import replay
 from foda_jax.config import Config, ConfigError
 from foda_jax.envs.base import EnvSpec
 from foda_jax.envs.wrapper import example_transition
-from foda_jax.runner import runinfo
+from foda_jax.runner.rundir import runinfo
 
 CGROUP_FILES = ("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory/memory.limit_in_bytes")
 CGROUP_USED = ("/sys/fs/cgroup/memory.current", "/sys/fs/cgroup/memory/memory.usage_in_bytes")

@@ -28,7 +28,7 @@ from foda_jax.errors import ConfigError
 
 RESUME_RULES = ("saved", "process")
 # Fields a Config of an older foda_jax held: a saved config dict with them still loads, and they
-# become the run's saved options (foda_jax.runner.checkpoint.config_from_dict, saved_options).
+# become the run's saved options (foda_jax.runner.rundir.checkpoint.config_from_dict, saved_options).
 MOVED_FROM_CONFIG = ("chunk_steps", "eval_episodes", "debug_nan_at_step", "debug_nan_runs")
 
 

@@ -5,7 +5,7 @@ task's identity (its Config, chunk length, evaluation episodes and run labels) a
 the Layout it compiled with;
 ``--resume`` continues the task only when the identity it would run under
 compares equal, with the saved layout (:func:`foda_jax.layout.resumed`), and
-restores the newest verified checkpoint (:mod:`foda_jax.runner.checkpoint`), cutting the
+restores the newest verified checkpoint (:mod:`foda_jax.runner.rundir.checkpoint`), cutting the
 folder back to it as a run directory's resume does (:func:`foda_jax.runner.rundir.cut_back`).
 """
 from __future__ import annotations
@@ -19,7 +19,7 @@ from typing import Optional
 from foda_jax import layout as layouts
 from foda_jax.config import Config, ConfigError
 from foda_jax.layout import Layout
-from foda_jax.runner import atomic, checkpoint, rundir
+from foda_jax.runner.rundir import atomic, checkpoint, lifecycle as rundir
 from foda_jax.runner import options as run_options
 from foda_jax.runner.options import RunOptions
 

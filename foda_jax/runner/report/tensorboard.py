@@ -1,6 +1,6 @@
 """TensorBoard logs: one sub-directory per run, tags grouped by what they measure.
 
-``RUN_DIR/tb/<run name>/`` (names from :func:`foda_jax.runner.names.run_names`,
+``RUN_DIR/tb/<run name>/`` (names from :func:`foda_jax.runner.report.names.run_names`,
 e.g. ``tb/sac_seed0/``, ``tb/foda_seed0/``, ``tb/foda_eta0-5_seed0/``) holds one run's events,
 so TensorBoard lists SAC and FoDA runs of one program apart. Tags:
 
@@ -13,13 +13,13 @@ so TensorBoard lists SAC and FoDA runs of one program apart. Tags:
 * ``speed/``   env-steps/s over all runs and the chunk / eval / save seconds.
 
 Each run's directory also holds the run's own record
-(:func:`foda_jax.runner.records.run_record`: its method, seed, the Hyper
+(:func:`foda_jax.runner.report.records.run_record`: its method, seed, the Hyper
 fields its method reads, its learners and the shared Config fields) as
 TensorBoard hparams (for the HPARAMS tab) and as text (``config``). The events are
 tensorboardX's protos, written by :class:`EventFile` in the calling thread (not by
 tensorboardX's SummaryWriter, whose background writer thread dies silently of a failed write
 and then blocks the next write for good): a write that fails (disk full, file-size limit)
-raises at once, as a :class:`foda_jax.runner.failures.MachineError` (exit 4). Without
+raises at once, as a :class:`foda_jax.runner.rundir.failures.MachineError` (exit 4). Without
 tensorboardX :class:`RunWriters` logs nothing and says so once.
 """
 from __future__ import annotations
@@ -33,7 +33,8 @@ from typing import Callable, Dict, Mapping, Optional, Sequence
 
 import numpy as np
 
-from foda_jax.runner import failures, names, records
+from foda_jax.runner.report import names, records
+from foda_jax.runner.rundir import failures
 
 SUBDIR = "tb"
 GROUPS = {
@@ -61,14 +62,14 @@ def _hparam(v):
 
 
 def hparams_of(record: Mapping[str, object]) -> Dict[str, object]:
-    """A run's record (:func:`foda_jax.runner.records.run_record`) as TensorBoard hparams."""
+    """A run's record (:func:`foda_jax.runner.report.records.run_record`) as TensorBoard hparams."""
     return {k: _hparam(v) for k, v in record.items()}
 
 
 class RunWriters:
     """One tensorboardX SummaryWriter per run under ``RUN_DIR/tb/<run name>/``.
 
-    ``config``: the program's Config as a dict (:func:`foda_jax.runner.runinfo.config_dict`);
+    ``config``: the program's Config as a dict (:func:`foda_jax.runner.rundir.runinfo.config_dict`);
     each run's record built from it and its label is written as hparams and text. ``say`` prints the
     one-line note when tensorboardX is missing (then every method is a no-op).
     """
@@ -151,7 +152,7 @@ class EventFile:
 
     :meth:`add` queues a Summary proto as an event at a step; :meth:`flush`
     writes the queued events (unbuffered, so the bytes are in the file when it
-    returns). A failed write raises :func:`foda_jax.runner.failures.classify`'s
+    returns). A failed write raises :func:`foda_jax.runner.rundir.failures.classify`'s
     MachineError naming the file (an unclassified OSError as it is); the file is
     then broken: later calls write nothing and :meth:`close` does not raise.
     """

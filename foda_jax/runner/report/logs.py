@@ -4,7 +4,7 @@ evaluate.
 
 A program may hold SAC and FoDA runs (and several eta0 or T values) side by
 side: the console summarises the eval returns per group (one method at one
-grid point, :func:`foda_jax.runner.names.group_name`: ``sac``,
+grid point, :func:`foda_jax.runner.report.names.group_name`: ``sac``,
 ``foda_eta0-5``), never one mean over all, and the curve draws one series
 per group.
 
@@ -26,9 +26,10 @@ import numpy as np
 
 from foda_jax import train
 from foda_jax.config import Config
-from foda_jax.runner import atomic, names
-from foda_jax.runner.runinfo import config_dict
-from foda_jax.runner.tensorboard import RunWriters
+from foda_jax.runner.report import names
+from foda_jax.runner.rundir import atomic
+from foda_jax.runner.rundir.runinfo import config_dict
+from foda_jax.runner.report.tensorboard import RunWriters
 
 
 iters_total = train.iters_total  # a run's scan iterations: defined with the scan it counts
@@ -70,7 +71,7 @@ class Logger:
     """metrics.csv (long format), timing.csv, TensorBoard events per run and, optionally, W&B.
 
     ``cfg``: the program's Config (written into each run's TensorBoard hparams
-    and text); ``tracker``: a :class:`foda_jax.runner.tracking.WandbTracker`
+    and text); ``tracker``: a :class:`foda_jax.runner.report.tracking.WandbTracker`
     or None; ``say``: prints the one-line note when tensorboardX is missing.
     """
 

@@ -2,7 +2,7 @@
 
 Recorded once when a run starts: the program's config (its ``method`` the
 first run's, its ``learners`` the union it compiles), the run labels, each
-run's own record (``runs``, :func:`foda_jax.runner.records.run_record`),
+run's own record (``runs``, :func:`foda_jax.runner.report.records.run_record`),
 foda_jax's version, package versions, the jax devices, the git commit of the
 source tree and whether its tracked files had uncommitted changes, the
 command line and the start time. Each ``--resume`` appends an entry to
@@ -25,7 +25,7 @@ import time
 from typing import Dict, List, Optional, Tuple
 
 from foda_jax.config import config_dict  # noqa: F401  (the runner's callers use it from here)
-from foda_jax.runner import atomic
+from foda_jax.runner.rundir import atomic
 
 FILENAME = "run_info.json"
 # Distribution names whose versions are recorded (absent ones are skipped).
@@ -133,7 +133,7 @@ def environment(argv: Optional[List[str]] = None) -> dict:
 
 def write(run_dir: str, cfg, labels, argv: Optional[List[str]] = None, **extra) -> dict:
     """Write ``run_dir/run_info.json`` for a fresh run; returns what was written."""
-    from foda_jax.runner.records import run_records
+    from foda_jax.runner.report.records import run_records
 
     info = {"config": config_dict(cfg), "labels": labels, "runs": run_records(cfg, labels),
             **environment(argv), **extra, "resumes": []}
@@ -171,7 +171,7 @@ def record_resume(run_dir: str, from_step: int, argv: Optional[List[str]] = None
     """Append a resume entry to ``run_info.json``.
 
     The file must be readable (OSError / ValueError otherwise: a damaged one
-    is repaired first, :mod:`foda_jax.runner.repair`); it is replaced
+    is repaired first, :mod:`foda_jax.runner.rundir.repair`); it is replaced
     atomically, so a kill leaves the old or the new file, never a part.
     """
     path = os.path.join(run_dir, FILENAME)

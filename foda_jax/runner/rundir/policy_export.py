@@ -2,7 +2,7 @@
 
 A checkpoint holds the whole TrainState, replay buffer included (GBs at the
 paper's sizes); an export holds what acting needs. Layout, per run (its
-name from :func:`foda_jax.runner.names.run_names`)::
+name from :func:`foda_jax.runner.report.names.run_names`)::
 
     RUN_DIR/policies/runs.json                  labels and names of the program's runs
     RUN_DIR/policies/<run name>/<env_step>/
@@ -31,8 +31,9 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import jax
 import numpy as np
 
-from foda_jax.runner import atomic, names, records
-from foda_jax.runner.runinfo import config_dict
+from foda_jax.runner.report import names, records
+from foda_jax.runner.rundir import atomic
+from foda_jax.runner.rundir.runinfo import config_dict
 from foda_jax.config import ConfigError
 
 FORMAT = "foda_jax.policy"

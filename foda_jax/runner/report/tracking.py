@@ -3,10 +3,10 @@
 One W&B run per training run (each method, grid point and seed of a
 program), named ``<run directory>/<run name>`` and grouped by task and
 variant (``cheetah-run/foda``: a group's runs are its seeds), with the run's
-own record as its config (:func:`foda_jax.runner.records.run_record`:
+own record as its config (:func:`foda_jax.runner.report.records.run_record`:
 method, seed, the Hyper fields its method reads, its learners, the shared
 Config fields). Each metric is logged as ``<group>/<metric>`` (the
-TensorBoard tags, :mod:`foda_jax.runner.tensorboard`) at its env step. The
+TensorBoard tags, :mod:`foda_jax.runner.report.tensorboard`) at its env step. The
 W&B run ids are kept in ``RUN_DIR/wandb_runs.json``, so a ``--resume``
 continues the same W&B runs (``resume="allow"``). ``wandb`` (0.19.10 or
 newer: several runs in one process) is imported only when tracking is on;
@@ -21,7 +21,8 @@ from typing import Dict, Mapping, Optional, Sequence
 
 import numpy as np
 
-from foda_jax.runner import atomic, names, records, tensorboard
+from foda_jax.runner.report import names, records, tensorboard
+from foda_jax.runner.rundir import atomic
 from foda_jax.config import ConfigError
 
 DEFAULT_PROJECT = "foda_jax"

@@ -19,7 +19,7 @@ from typing import List, Optional, Tuple
 from foda_jax import layout as layouts
 from foda_jax.agent import build
 from foda_jax.config import ConfigError
-from foda_jax.runner import failures, lock, repair
+from foda_jax.runner.rundir import failures, lock, repair
 from foda_jax.runner import options as run_options
 from foda_jax.runner.groups import groups_of
 from foda_jax.runner.memory import check_memory
@@ -76,11 +76,11 @@ def checked_agent(cfg, layout, labels, devices: list):
 
 
 def open_checkpoints(run_dir: str, run_spec, options, layout, argv: Optional[List[str]] = None):
-    """A :class:`foda_jax.runner.checkpoint.Manager` for ``run_dir``: its metadata carries the run
+    """A :class:`foda_jax.runner.rundir.checkpoint.Manager` for ``run_dir``: its metadata carries the run
     ``options`` and the ``layout`` (the run's identity beside its Config and labels), and the
     command line ``argv`` that made it, if one did (a suite's task has none, so
     ``foda-train --resume <task_dir>`` accepts only the resumable flags there)."""
-    from foda_jax.runner import checkpoint  # imports orbax: only once the input is known to be good
+    from foda_jax.runner.rundir import checkpoint  # imports orbax: only once the input is known to be good
 
     meta = {"options": run_options.to_dict(options), "layout": layouts.to_dict(layout),
             **({"argv": argv} if argv is not None else {})}
@@ -105,7 +105,7 @@ def cut_back(run_dir: str, restored) -> Tuple[List[int], int]:
     exports) moved to ``discarded/``, metrics.csv's rows logged after it dropped; returns
     (the moved checkpoint steps, the number of rows dropped). A metrics.csv modified since the
     checkpoint is refused before anything moves."""
-    from foda_jax.runner import checkpoint
+    from foda_jax.runner.rundir import checkpoint
 
     checkpoint.check_metrics(run_dir, restored.meta)
     moved = checkpoint.discard_after(run_dir, restored.step)
@@ -114,7 +114,7 @@ def cut_back(run_dir: str, restored) -> Tuple[List[int], int]:
 
 def restartable(run_dir: str) -> bool:
     """Whether ``run_dir`` holds a run with no finished checkpoint (its first process was killed early)."""
-    from foda_jax.runner import checkpoint
+    from foda_jax.runner.rundir import checkpoint
 
     if not os.path.isdir(run_dir) or not any(os.path.exists(os.path.join(run_dir, n))
                                              for n in (repair.RUN_INFO, repair.METRICS)):

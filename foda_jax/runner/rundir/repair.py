@@ -19,8 +19,8 @@ import shutil
 import time
 from typing import List, Optional
 
-from foda_jax.runner import atomic
-from foda_jax.runner.records import run_records
+from foda_jax.runner.rundir import atomic
+from foda_jax.runner.report.records import run_records
 
 RUN_INFO, SUMMARY, METRICS, DISCARDED = "run_info.json", "summary.json", "metrics.csv", "discarded"
 KEEP_IN_PLACE = ("writer.lock", DISCARDED)  # never moved by set_aside

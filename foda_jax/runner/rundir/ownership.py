@@ -3,7 +3,7 @@
 A run directory records what it runs: a run's ``run_info.json``, or a
 comparison task's ``task.json``. A checkpoint whose metadata holds another
 env, another value of a Config field that no resume may change, or other
-runs than that record is foreign: :func:`foda_jax.runner.checkpoint.read_meta`
+runs than that record is foreign: :func:`foda_jax.runner.rundir.checkpoint.read_meta`
 refuses it with the reason :func:`foreign_to_run` gives.
 """
 from __future__ import annotations

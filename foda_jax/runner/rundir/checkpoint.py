@@ -10,7 +10,7 @@
   labels and keys, the run options (:class:`foda_jax.runner.options.RunOptions`), the
   CLI's arguments, the length and CRC32 of ``metrics.csv`` at that moment,
   a CRC32 of every state leaf (orbax does not checksum data; we verify on
-  load), and a SHA-256 over all of it (:mod:`foda_jax.runner.integrity`), so
+  load), and a SHA-256 over all of it (:mod:`foda_jax.runner.rundir.integrity`), so
   nothing a resume trusts can change unnoticed.
 
 Orbax writes each step into ``<step>.orbax-checkpoint-tmp-*`` and renames it
@@ -20,7 +20,7 @@ unfinished temporary directory is never listed as a step (and is cleaned up
 when a writable :class:`Manager` opens the directory on resume). A save
 that fails for want of disk space or a file-size limit removes its
 temporary directory and raises a one-line
-:class:`foda_jax.runner.failures.MachineError`.
+:class:`foda_jax.runner.rundir.failures.MachineError`.
 
 :func:`load` only reads: a failed load leaves the run directory untouched.
 Every reader (resume, :func:`read_actor`, :func:`peek`) refuses a checkpoint
@@ -28,8 +28,8 @@ that is not the run's own (:func:`read_meta`): one whose metadata holds
 another env step than its folder's name, or another env, Config field no
 resume may change, or runs than the run directory records of itself
 (``run_info.json``, or a comparison task's ``task.json``;
-:mod:`foda_jax.runner.ownership`). How the state's leaves are stored and
-checksummed: :mod:`foda_jax.runner.leaves`.
+:mod:`foda_jax.runner.rundir.ownership`). How the state's leaves are stored and
+checksummed: :mod:`foda_jax.runner.rundir.leaves`.
 """
 from __future__ import annotations
 
@@ -51,15 +51,15 @@ from foda_jax import layout as layouts
 from foda_jax import train
 from foda_jax.agent import Agent, build
 from foda_jax.config import Config, ConfigError, Hyper
-from foda_jax.runner import failures, integrity, leaves, ownership, policy_export
-from foda_jax.runner.leaves import keys_from_list, keys_to_list, leaf_checksums
+from foda_jax.runner.rundir import failures, integrity, leaves, ownership, policy_export
+from foda_jax.runner.rundir.leaves import keys_from_list, keys_to_list, leaf_checksums
 from foda_jax.runner.memory import check_memory as check_replay_memory
 from foda_jax.runner.options import MOVED_FROM_CONFIG
-from foda_jax.runner.runinfo import config_dict
+from foda_jax.runner.rundir.runinfo import config_dict
 from foda_jax.runner.spec import RunSpec
 
 FORMAT = "foda_jax.checkpoint"
-FORMAT_VERSION = 2  # 2: the metadata is sealed by a SHA-256 (runner.integrity)
+FORMAT_VERSION = 2  # 2: the metadata is sealed by a SHA-256 (runner.rundir.integrity)
 SUBDIR = "checkpoints"
 DISCARDED = "discarded"  # where --resume-step moves the checkpoints after the chosen one
 METRICS = "metrics.csv"

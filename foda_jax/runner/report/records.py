@@ -26,7 +26,7 @@ from typing import Dict, List, Mapping, Optional, Sequence, Union
 import numpy as np
 
 from foda_jax.config import FODA_METHODS, LEARNERS, Config, config_dict, default_eta0
-from foda_jax.runner import names
+from foda_jax.runner.report import names
 from foda_jax.runner.spec import hyper_of
 
 # Config fields that differ between a program's runs (the record states the run's own)
