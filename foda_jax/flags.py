@@ -113,84 +113,103 @@ def argument_sections(p: argparse.ArgumentParser) -> dict:
 
 def add_run_flags(p: argparse.ArgumentParser, method_default: str, steps_default: str, run_dir_default: str) -> None:
     """Every flag of a training run shared by the CLI and the comparison (sizes, schedule,
-    method grid, outputs, devices, speed options). The ``*_default`` texts say what the
-    defaults of ``--method``, ``--steps`` and ``--run-dir`` are for ``p``'s program."""
-    a = p.add_argument
+    method grid, outputs, devices, speed options), section by section. The ``*_default`` texts
+    say what the defaults of ``--method``, ``--steps`` and ``--run-dir`` are for ``p``'s program."""
     g = argument_sections(p)
-    g["task and method"].add_argument("--method", type=csv_list(str), default=None,
+    _method_flags(g["task and method"], method_default)
+    _training_flags(g["training"], steps_default)
+    _performance_flags(g["performance"])
+    _output_flags(g["evaluation and logging"], run_dir_default)
+    _checkpoint_flags(g["checkpoints"])
+    # test hook (docs/runs.md): NaN rewards from this env step on, of these runs (default: all)
+    p.add_argument("--debug-nan-at-step", type=types.integer, default=-1, help=argparse.SUPPRESS)
+    p.add_argument("--debug-nan-runs", type=types.integer_list, default=(), help=argparse.SUPPRESS)
+
+def _method_flags(s, method_default: str) -> None:
+    """Add the task-and-method section: the method grid and its scalars to the argument group ``s``."""
+    s.add_argument("--method", type=csv_list(str), default=None,
       help=f"comma list of {','.join(METHODS)}; all share one program (default: {method_default})")
-    g["training"].add_argument("--steps", type=types.integer, default=None, help=f"env steps per run (default: {steps_default})")
-    g["task and method"].add_argument("--num-seeds", type=types.integer, default=1, help="seeds per grid point, vmapped in one program")
-    g["task and method"].add_argument("--seed", type=types.integer, default=0, help="first seed")
-    g["training"].add_argument("--num-envs", type=types.integer, default=1, help="parallel envs per run")
-    g["training"].add_argument("--updates-per-step", type=types.nonnegative, default=1.0, help="gradient updates per env step")
-    g["training"].add_argument("--preset", choices=sorted(PRESETS), default=None,
-      help="size preset (default: cpu for builtin tasks, paper for simulators)")
-    g["training"].add_argument("--hidden", type=types.integer_list, default=None, help="hidden sizes, e.g. 256,256 (default: the preset's)")
-    g["training"].add_argument("--batch-size", type=types.integer, default=None, help="minibatch size N (default: the preset's)")
-    g["training"].add_argument("--buffer-size", type=types.integer, default=None, help="replay buffer capacity (default: the preset's)")
-    g["training"].add_argument("--fast-size", type=types.integer, default=None, help="LFIW fast window K (default: buffer size / 100)")
-    g["training"].add_argument("--warmup", type=types.integer, default=None, help="random-action env steps before learning (default: the preset's)")
-    g["training"].add_argument("--actor-lr", type=types.positive, default=None, help="actor and temperature learning rate (default: the preset's)")
-    g["training"].add_argument("--critic-lr", type=types.positive, default=None, help="critic and auxiliary nets' learning rate (default: the preset's)")
-    g["training"].add_argument("--gamma", type=types.number, default=0.99, help="discount factor")
-    g["training"].add_argument("--tau", type=types.number, default=0.005, help="target network Polyak rate")
-    g["task and method"].add_argument("--eta0", type=types.positive_list, default=None,
+    s.add_argument("--num-seeds", type=types.integer, default=1, help="seeds per grid point, vmapped in one program")
+    s.add_argument("--seed", type=types.integer, default=0, help="first seed")
+    s.add_argument("--eta0", type=types.positive_list, default=None,
       help="FoDA eta0, a comma list sweeps it in one program (default: 10; 7.5 with --foda-norm=code)")
-    g["task and method"].add_argument("--lfiw-temp", type=types.positive_list, default=[5.0], help="LFIW temperature T, a comma list sweeps it")
-    g["task and method"].add_argument("--foda-norm", choices=["paper", "code"], default="paper", help="FoDA eta normalisation")
-    g["task and method"].add_argument("--lr-refresh-steps", type=types.integer, default=Config.lr_refresh_steps,
+    s.add_argument("--lfiw-temp", type=types.positive_list, default=[5.0], help="LFIW temperature T, a comma list sweeps it")
+    s.add_argument("--foda-norm", choices=["paper", "code"], default="paper", help="FoDA eta normalisation")
+    s.add_argument("--lr-refresh-steps", type=types.integer, default=Config.lr_refresh_steps,
       help="foda-lr: env steps between refreshes of the buffer's prefix log-ratio (docs/methods.md)")
-    g["task and method"].add_argument("--lr-gap-steps", type=types.integer, default=Config.lr_gap_steps,
+    s.add_argument("--lr-gap-steps", type=types.integer, default=Config.lr_gap_steps,
       help="foda-lr: env steps between the pi_old snapshot and the refresh (the policy change measured)")
-    g["task and method"].add_argument("--backend", default="mjx", help="Brax backend (mjx, generalized, positional, spring)")
-    g["performance"].add_argument("--flat-adam", action=argparse.BooleanOptionalAction, default=None,
+    s.add_argument("--backend", default="mjx", help="Brax backend (mjx, generalized, positional, spring)")
+
+def _training_flags(s, steps_default: str) -> None:
+    """Add the training section: sizes, schedule, learning rates to the argument group ``s``."""
+    s.add_argument("--steps", type=types.integer, default=None, help=f"env steps per run (default: {steps_default})")
+    s.add_argument("--num-envs", type=types.integer, default=1, help="parallel envs per run")
+    s.add_argument("--updates-per-step", type=types.nonnegative, default=1.0, help="gradient updates per env step")
+    s.add_argument("--preset", choices=sorted(PRESETS), default=None,
+      help="size preset (default: cpu for builtin tasks, paper for simulators)")
+    s.add_argument("--hidden", type=types.integer_list, default=None, help="hidden sizes, e.g. 256,256 (default: the preset's)")
+    s.add_argument("--batch-size", type=types.integer, default=None, help="minibatch size N (default: the preset's)")
+    s.add_argument("--buffer-size", type=types.integer, default=None, help="replay buffer capacity (default: the preset's)")
+    s.add_argument("--fast-size", type=types.integer, default=None, help="LFIW fast window K (default: buffer size / 100)")
+    s.add_argument("--warmup", type=types.integer, default=None, help="random-action env steps before learning (default: the preset's)")
+    s.add_argument("--actor-lr", type=types.positive, default=None, help="actor and temperature learning rate (default: the preset's)")
+    s.add_argument("--critic-lr", type=types.positive, default=None, help="critic and auxiliary nets' learning rate (default: the preset's)")
+    s.add_argument("--gamma", type=types.number, default=0.99, help="discount factor")
+    s.add_argument("--tau", type=types.number, default=0.005, help="target network Polyak rate")
+    s.add_argument("--stop-on-diverge", action="store_true",
+      help="stop every run (exit 3) when one goes non-finite; default: that run is frozen and recorded, "
+           "the others go on, exit 3 only if every run diverges (docs/runs.md)")
+
+def _performance_flags(s) -> None:
+    """Add the performance section: layout, chunk length, caches, devices to the argument group ``s``."""
+    s.add_argument("--flat-adam", action=argparse.BooleanOptionalAction, default=None,
       help="Adam over raveled parameters (same maths, fewer kernels); unset: on where JAX's backend is "
            "a GPU, off on the CPU (docs/performance.md)")
-    g["performance"].add_argument("--concurrent-kernels", action=argparse.BooleanOptionalAction, default=None,
+    s.add_argument("--concurrent-kernels", action=argparse.BooleanOptionalAction, default=None,
       help="compile with XLA's concurrent GPU command buffers (an update's independent kernels overlap; "
            "the same maths); unset: on where JAX's backend is a GPU (docs/performance.md)")
-    g["performance"].add_argument("--group-runs", action=argparse.BooleanOptionalAction, default=None,
+    s.add_argument("--group-runs", action=argparse.BooleanOptionalAction, default=None,
       help="in a program of several methods, train each group of runs with its methods' learners only "
            "(sac | lfiw, remert | foda) rather than every run with all of them (the same updates); "
            "unset: on where JAX's backend is the CPU (docs/performance.md)")
-    g["performance"].add_argument("--matmul-dtype", choices=list(MATMUL_DTYPES), default="float32",
+    s.add_argument("--matmul-dtype", choices=list(MATMUL_DTYPES), default="float32",
       help="dtype of the networks' matmuls (bfloat16: bf16 matmuls, float32 parameters and losses)")
-    g["performance"].add_argument("--train-metrics", choices=list(TRAIN_METRICS), default=None,
+    s.add_argument("--train-metrics", choices=list(TRAIN_METRICS), default=None,
       help="training metrics of an iteration of several updates: the mean over its updates, or its last "
            "update's (fewer kernels; the training itself is the same) (default: mean)")
-    g["performance"].add_argument("--chunk-steps", type=types.integer, default=None,
+    s.add_argument("--chunk-steps", type=types.integer, default=None,
       help="env steps per jitted chunk (default: 1000 on builtin tasks, 10000 otherwise, at most --steps)")
-    g["evaluation and logging"].add_argument("--eval-every", type=types.integer, default=None, help="env steps between evaluations (default: steps/20, at least a chunk)")
-    g["evaluation and logging"].add_argument("--eval-episodes", type=types.integer, default=None, help="episodes per evaluation (default: 5 on builtin tasks, 10 otherwise)")
-    g["evaluation and logging"].add_argument("--run-dir", default=None, help=f"output directory (default: {run_dir_default})")
-    g["checkpoints"].add_argument("--checkpoint-every", type=types.integer, default=None,
-      help=f"env steps between checkpoints (default: {CHECKPOINT_CHUNKS} chunks; 0: only at the end)")
-    g["checkpoints"].add_argument("--keep", type=types.integer, default=3, help="checkpoints kept")
-    g["evaluation and logging"].add_argument("--keep-policies", type=types.integer, default=3, metavar="K",
-      help="policy-only exports kept per run at RUN_DIR/policies/ besides its best by eval return "
-           "(0: none; docs/policies.md)")
-    g["evaluation and logging"].add_argument("--track", action="store_true", help="log to Weights & Biases too (needs the wandb package; docs/logs.md)")
-    g["evaluation and logging"].add_argument("--wandb-project", default="foda_jax", help="with --track: the W&B project")
-    g["evaluation and logging"].add_argument("--wandb-entity", default=None, help="with --track: the W&B entity (team or user; default: wandb's)")
-    g["evaluation and logging"].add_argument("--no-progress", action="store_true", help="no progress bar")
-    g["performance"].add_argument("--compile-cache", default=None, metavar="DIR",
+    s.add_argument("--compile-cache", default=None, metavar="DIR",
       help="XLA compilation cache ('off' to disable; default: $JAX_COMPILATION_CACHE_DIR or ~/.cache/foda_jax/xla)")
-    g["performance"].add_argument("--precompile", action="store_true",
-      help="compile the learning chunk and the evaluation in background threads while the first chunk runs, "
-           "instead of each when first used (same training; faster on a GPU host, slower on a 2-core CPU; "
+    s.add_argument("--precompile", action="store_true",
+      help="compile every chunk program and the evaluation in background threads from launch, beside the init "
+           "program, instead of each when first used (same training; faster on a GPU host, slower on a 2-core CPU; "
            "docs/performance.md)")
-    g["performance"].add_argument("--host-workers", type=types.integer, default=None, metavar="N",
+    s.add_argument("--host-workers", type=types.integer, default=None, metavar="N",
       help="MetaWorld: step the runs' envs in N worker processes (default: one per run up to the CPU count; "
            "0: in this process; same results)")
-    g["performance"].add_argument("--devices", type=sharding.parse_devices, default="all",
+    s.add_argument("--devices", type=sharding.parse_devices, default="all",
       help="shard the runs over 'all' local devices (as many as divide the runs) or the first N (docs/scaling.md)")
-    g["training"].add_argument("--stop-on-diverge", action="store_true",
-      help="stop every run (exit 3) when one goes non-finite; default: that run is frozen and recorded, "
-           "the others go on, exit 3 only if every run diverges (docs/runs.md)")
-    # test hook (docs/runs.md): NaN rewards from this env step on, of these runs (default: all)
-    a("--debug-nan-at-step", type=types.integer, default=-1, help=argparse.SUPPRESS)
-    a("--debug-nan-runs", type=types.integer_list, default=(), help=argparse.SUPPRESS)
+
+def _output_flags(s, run_dir_default: str) -> None:
+    """Add the evaluation-and-logging section: evaluation, outputs, trackers to the argument group ``s``."""
+    s.add_argument("--eval-every", type=types.integer, default=None, help="env steps between evaluations (default: steps/20, at least a chunk)")
+    s.add_argument("--eval-episodes", type=types.integer, default=None, help="episodes per evaluation (default: 5 on builtin tasks, 10 otherwise)")
+    s.add_argument("--run-dir", default=None, help=f"output directory (default: {run_dir_default})")
+    s.add_argument("--keep-policies", type=types.integer, default=3, metavar="K",
+      help="policy-only exports kept per run at RUN_DIR/policies/ besides its best by eval return "
+           "(0: none; docs/policies.md)")
+    s.add_argument("--track", action="store_true", help="log to Weights & Biases too (needs the wandb package; docs/logs.md)")
+    s.add_argument("--wandb-project", default="foda_jax", help="with --track: the W&B project")
+    s.add_argument("--wandb-entity", default=None, help="with --track: the W&B entity (team or user; default: wandb's)")
+    s.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+def _checkpoint_flags(s) -> None:
+    """Add the checkpoints section to the argument group ``s``."""
+    s.add_argument("--checkpoint-every", type=types.integer, default=None,
+      help=f"env steps between checkpoints (default: {CHECKPOINT_CHUNKS} chunks; 0: only at the end)")
+    s.add_argument("--keep", type=types.integer, default=3, help="checkpoints kept")
 
 
 def methods_of(args, default: Sequence[str] = ("foda",)) -> List[str]:
