@@ -23,9 +23,10 @@ from typing import List, Optional
 
 from foda_jax import flag_types, flags, launch
 from foda_jax.config import ConfigError
+from foda_jax.errors import one_line
 from foda_jax.launch import config_from_args, resumed_layout, resumed_options  # noqa: F401 (their home before)
 from foda_jax.runner import compile_cache, preempt
-from foda_jax.runner.rundir import failures, lock, lifecycle as rundir
+from foda_jax.runner.rundir import failures, lock
 from foda_jax.runner.report.logs import NonFiniteError
 
 EXIT_OK, EXIT_BAD_INPUT, EXIT_NONFINITE, EXIT_INTERRUPTED = 0, 2, 3, 130
@@ -98,5 +99,5 @@ def main(argv: Optional[List[str]] = None, callback=None) -> int:
 
 def _fail(e: BaseException, code: int) -> int:
     """Print ``error: <first line of e>`` on stderr; return ``code``."""
-    print(f"error: {rundir.one_line(e)}", file=sys.stderr)
+    print(f"error: {one_line(e)}", file=sys.stderr)
     return code

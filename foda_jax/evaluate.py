@@ -32,6 +32,7 @@ import numpy as np
 from foda_jax import envs, flag_types, policy as policy_lib, render
 from foda_jax.agent import env_kwargs
 from foda_jax.config import ConfigError
+from foda_jax.errors import one_line
 from foda_jax.envs import wrapper
 from foda_jax.runner import compile_cache, memory
 from foda_jax.runner.report import names
@@ -219,8 +220,7 @@ def main(argv: Optional[List[str]] = None) -> int:
 
 def _fail(e: BaseException, code: int) -> int:
     """Print ``error: <first line of e>`` on stderr; return ``code``."""
-    lines = str(e).strip().splitlines()
-    print(f"error: {lines[0] if lines else type(e).__name__}", file=sys.stderr)
+    print(f"error: {one_line(e)}", file=sys.stderr)
     return code
 
 

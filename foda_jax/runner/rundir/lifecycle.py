@@ -19,6 +19,7 @@ from typing import List, Optional, Tuple
 from foda_jax import layout as layouts
 from foda_jax.agent import build
 from foda_jax.config import ConfigError
+from foda_jax.errors import one_line
 from foda_jax.runner.rundir import failures, lock, repair
 from foda_jax.runner import options as run_options
 from foda_jax.runner.groups import groups_of
@@ -137,9 +138,3 @@ def complete(run_dir: str, meta: dict, total_steps: int) -> str:
     repair.write_summary(run_dir, summary)
     return (f"{run_dir}: complete at env step {step} of {total_steps}; wrote the missing summary.json "
             f"(final eval returns from metrics.csv)")
-
-
-def one_line(e: BaseException) -> str:
-    """The first line of ``e``'s message (its type's name when it has none)."""
-    lines = str(e).strip().splitlines()
-    return lines[0] if lines else type(e).__name__
