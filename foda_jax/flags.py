@@ -187,8 +187,8 @@ def _performance_flags(s) -> None:
            "program, instead of each when first used (same training; faster on a GPU host, slower on a 2-core CPU; "
            "docs/performance.md)")
     s.add_argument("--host-workers", type=types.integer, default=None, metavar="N",
-      help="MetaWorld: step the runs' envs in N worker processes (default: one per run up to the CPU count; "
-           "0: in this process; same results)")
+      help="MetaWorld: step the runs' envs in N worker processes (default: one per CPU, each stepping an equal "
+           "share of all runs' envs; 0: in this process; same results)")
     s.add_argument("--devices", type=sharding.parse_devices, default="all",
       help="shard the runs over 'all' local devices (as many as divide the runs) or the first N (docs/scaling.md)")
 

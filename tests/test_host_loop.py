@@ -134,13 +134,14 @@ def test_host_loop_matches_scan(tmp_path, capsys, method):
 
 
 def test_worker_processes_train_exactly_like_one_process(tmp_path):
-    """MetaWorld reach, 2 runs: envs stepped in 2 worker processes == stepped in this process."""
+    """MetaWorld reach, 2 runs of 4 envs: stepped in 3 worker processes (each run's envs cut
+    over two workers) == stepped in this process."""
     pytest.importorskip("metaworld")
-    cfg = Config(env="reach", method="sac", total_steps=40, num_envs=2, warmup_steps=20, **SMALL)
+    cfg = Config(env="reach", method="sac", total_steps=80, num_envs=4, warmup_steps=40, **SMALL)
     spec = _spec(cfg, ["sac"], [0, 1])
     quiet = dict(log=lambda *_: None)  # one (final) evaluation
-    a = host_loop.run(spec, str(tmp_path / "local"), _options(20, 10**9, workers=0), **quiet)
-    b = host_loop.run(spec, str(tmp_path / "workers"), _options(20, 10**9, workers=2), **quiet)
+    a = host_loop.run(spec, str(tmp_path / "local"), _options(40, 10**9, workers=0), **quiet)
+    b = host_loop.run(spec, str(tmp_path / "workers"), _options(40, 10**9, workers=3), **quiet)
     da, db = (pd.read_csv(tmp_path / d / "metrics.csv") for d in ("local", "workers"))
     pd.testing.assert_frame_equal(da, db)
     assert np.isfinite(da["eval_return"].iloc[-2:]).all()  # the evaluation ran (a full 500-step episode)
@@ -169,6 +170,53 @@ def test_worker_envs_step_like_local_envs_across_episode_ends():
         assert all(int(t[0]) == 6 for _, _, t in workers.step(acts))  # every env restarted after step 500
     finally:
         local.close(), workers.close()
+
+
+def test_pieced_envs_step_like_whole_envs_across_episode_ends():
+    """Two runs of 3 envs cut over 3 workers (HostVecEnv(first=...)) == the whole HostVecEnvs,
+    over 25 random steps through two resets of a 10-step episode."""
+    pytest.importorskip("metaworld")
+    from foda_jax.envs.metaworld_env import HostVecEnv
+    from foda_jax.runner.workers import PiecedEnvs, WorkerEnvs, balanced_pieces
+
+    pieces = balanced_pieces([3, 3], 3)
+    assert pieces == [(0, 0, 2, 0), (0, 2, 3, 1), (1, 0, 1, 1), (1, 1, 3, 2)]
+    whole = [HostVecEnv("reach", 3, seed, episode_length=10) for seed in (0, 1)]
+    recipes = [(HostVecEnv, ("reach", b - a, g, 10, None, a)) for g, a, b, _ in pieces]
+    pieced = PiecedEnvs(WorkerEnvs(recipes, 3, assign=[w for *_, w in pieces]), [g for g, *_ in pieces])
+    try:
+        assert pieced.num_envs == [3, 3]
+        for x, e in zip(pieced.reset(), whole):
+            np.testing.assert_array_equal(x, e.reset())
+        rng = np.random.default_rng(0)
+        for _ in range(25):
+            acts = [rng.uniform(-1, 1, (3, 4)).astype(np.float32) for _ in whole]
+            for (o, tr, t), e, a in zip(pieced.step(acts), whole, acts):
+                o2, tr2 = e.step(a)
+                np.testing.assert_array_equal(o, o2), np.testing.assert_array_equal(t, e.t)
+                for k in ("reward", "next_obs", "terminated", "truncated", "ret", "s0", "t"):
+                    np.testing.assert_array_equal(tr[k], tr2[k], err_msg=k)
+                np.testing.assert_array_equal(tr["info"]["success"], tr2["info"]["success"])
+    finally:
+        pieced.close()
+        for e in whole:
+            e.close()
+
+
+def test_balanced_pieces_give_every_worker_its_share():
+    """20 runs of 80 envs over 16 workers: 100 envs each, a run in at most two pieces."""
+    from foda_jax.runner.workers import balanced_pieces
+
+    pieces = balanced_pieces([80] * 20, 16)
+    per_worker = np.bincount([w for *_, w in pieces], weights=[b - a for _, a, b, _ in pieces])
+    assert per_worker.tolist() == [100.0] * 16 and len(pieces) == 32
+    for g in range(20):
+        mine = [(a, b) for h, a, b, _ in pieces if h == g]
+        assert mine[0][0] == 0 and mine[-1][1] == 80 and len(mine) <= 2
+        assert all(x[1] == y[0] for x, y in zip(mine, mine[1:]))  # contiguous
+    assert balanced_pieces([5, 1, 7], 40)[-1][3] == 12  # never more workers than envs
+    with pytest.raises(ValueError, match="workers >= 1"):
+        balanced_pieces([3], 0)
 
 
 def _broken_env(message):

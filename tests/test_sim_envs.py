@@ -214,3 +214,28 @@ def test_metaworld_vector_env_matches_the_raw_envs_across_episode_ends():
     assert any(final_success), "no episode succeeded on its last step: the final_info path went untested"
     assert np.all(env.episodes == 2)
     env.close()
+
+
+def test_touching_object_equals_metaworlds_own():
+    """Our array form of SawyerXYZEnv.touching_object == MetaWorld's loop, for every geom, over
+    MetaWorld's scripted pick-place and stick-push policies (which grasp: True cases occur)."""
+    pytest.importorskip("metaworld")
+    import metaworld
+    from metaworld.policies import SawyerPickPlaceV3Policy, SawyerStickPushV3Policy
+
+    from foda_jax.envs.metaworld_env import touching_object
+
+    for name, policy in (("pick-place-v3", SawyerPickPlaceV3Policy()), ("stick-push-v3", SawyerStickPushV3Policy())):
+        bench = metaworld.MT1(name, seed=0)
+        env = bench.train_classes[name]()
+        env.set_task(bench.train_tasks[0])
+        obs, _ = env.reset()
+        touches = 0
+        for _ in range(120):
+            obs, *_ = env.step(np.clip(policy.get_action(obs), -1, 1))
+            for gid in range(env.model.ngeom):
+                ours = touching_object(env, gid)
+                assert ours == type(env).touching_object(env, gid), (name, gid)
+                touches += ours
+        env.close()
+        assert touches > 0, name  # the grasp happened, so the True branch was compared

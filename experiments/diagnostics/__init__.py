@@ -6,6 +6,7 @@ number it measured names the command.
 * ``determinism``: is the simulator bit-reproducible on this device (docs/runs.md)?
 * ``kernel_count``: the kernels of one compiled learn step (docs/performance.md);
 * ``lr_cost``: what foda-lr's buffer refresh costs (docs/methods.md);
+* ``metaworld_contacts``: our MetaWorld contact test against MetaWorld's, side by side (docs/performance.md);
 * ``profile_chunk``: where the device time of a chunk goes, from a ``jax.profiler`` trace;
 * ``resume_check``: does a resumed run match an uninterrupted one on this device (docs/runs.md)?
 * ``schedule_check``: XLA's command-buffer modes, serial against concurrent (docs/performance.md);

@@ -57,6 +57,25 @@ def _metaworld():
     return metaworld
 
 
+def touching_object(env, object_geom_id: int) -> bool:
+    """MetaWorld's ``SawyerXYZEnv.touching_object`` over MuJoCo's contact arrays.
+
+    Whether both gripper pads push on geom ``object_geom_id`` (a positive summed
+    contact force for each pad), the same value as MetaWorld's, whose Python
+    loop over ``data.contact`` takes a quarter of a stick-push step
+    (docs/performance.md). The forces are summed in the same contact order.
+    """
+    data = env.data
+    g1, g2 = data.contact.geom1, data.contact.geom2
+    on_object = (g1 == object_geom_id) | (g2 == object_geom_id)
+    forces = []
+    for pad in ("leftpad_geom", "rightpad_geom"):
+        pad_id = data.geom(pad).id
+        hits = data.contact.efc_address[on_object & ((g1 == pad_id) | (g2 == pad_id))]
+        forces.append(sum(data.efc_force[a] for a in hits))
+    return 0 < forces[0] and 0 < forces[1]
+
+
 def _random_task_env(env_cls, tasks, rng: np.random.Generator, episode_length: int):
     """One MetaWorld env for a gymnasium vector env: every reset draws one of ``tasks`` and a
     fresh env seed from ``rng``; MetaWorld's own ``max_path_length`` is ``episode_length``."""
@@ -74,6 +93,7 @@ def _random_task_env(env_cls, tasks, rng: np.random.Generator, episode_length: i
 
     env = env_cls()
     env.max_path_length = int(episode_length)
+    env.touching_object = functools.partial(touching_object, env)  # this env only; same values
     return RandomTaskEpisodes(env)
 
 
@@ -103,14 +123,16 @@ class HostVecEnv:
     """
 
     def __init__(self, name: str, num_envs: int, seed: int, episode_length: int = 500,
-                 task_seed: Optional[int] = None):
+                 task_seed: Optional[int] = None, first: int = 0):
         """Build ``num_envs`` copies of task ``name`` (ours or MetaWorld's spelling) sharing one
         MT1 task set.
 
         ``task_seed`` (default ``seed``) seeds MT1's 50 goals; ``seed`` seeds the
-        per-env episode streams (env i uses ``default_rng([seed, i])``). An
+        per-env episode streams (env i uses ``default_rng([seed, first + i])``). An
         evaluation env can share the training goals with the same ``task_seed``
-        and a different ``seed``.
+        and a different ``seed``. ``first``: the index of this object's first env
+        in a larger vector env, so that pieces ``(first=0, num_envs=a)`` and
+        ``(first=a, num_envs=b)`` together step exactly like one of ``a + b`` envs.
         """
         from gymnasium.vector import AutoresetMode, SyncVectorEnv
 
@@ -118,7 +140,7 @@ class HostVecEnv:
         mw_name = metaworld_name(name)
         bench = mw.MT1(mw_name, seed=int(seed if task_seed is None else task_seed))
         tasks, cls = list(bench.train_tasks), bench.train_classes[mw_name]
-        rngs = [np.random.default_rng([int(seed), i]) for i in range(num_envs)]
+        rngs = [np.random.default_rng([int(seed), int(first) + i]) for i in range(num_envs)]
         self._vec = SyncVectorEnv([functools.partial(_random_task_env, cls, tasks, rng, episode_length)
                                    for rng in rngs], copy=False, autoreset_mode=AutoresetMode.SAME_STEP)
         self.name = mw_name[:-len(METAWORLD_SUFFIX)]
@@ -205,10 +227,12 @@ EnvFactory = Callable[[int, Dict[str, object], int, int], object]  # (run, label
 
 
 def metaworld_recipe(task: str, label: Dict[str, object], num_envs: int, episode_length: int,
-                     seed_offset: int = 0) -> Tuple[Callable[..., "HostVecEnv"], tuple]:
+                     seed_offset: int = 0, first: int = 0) -> Tuple[Callable[..., "HostVecEnv"], tuple]:
     """Run ``label``'s env as a picklable (constructor, args) pair: ``num_envs`` envs of ``task``
-    seeded by the label's seed plus ``seed_offset`` (what a worker process builds)."""
-    return HostVecEnv, (task, int(num_envs), int(label["seed"]) + seed_offset, int(episode_length))
+    seeded by the label's seed plus ``seed_offset`` (what a worker process builds); ``first``:
+    the piece's first env index within the run's env (see :class:`HostVecEnv`)."""
+    return HostVecEnv, (task, int(num_envs), int(label["seed"]) + seed_offset, int(episode_length), None,
+                        int(first))
 
 
 def metaworld_factory(task: str, seed_offset: int = 0) -> EnvFactory:

@@ -37,7 +37,7 @@ from foda_jax.runner.report import logs
 from foda_jax.runner.options import RunOptions
 from foda_jax.runner.programs import Programs
 from foda_jax.runner.spec import RunSpec
-from foda_jax.runner.workers import LocalEnvs, WorkerEnvs, auto_workers
+from foda_jax.runner.workers import LocalEnvs, PiecedEnvs, WorkerEnvs, auto_workers, balanced_pieces
 
 # The numpy dtypes of the host transitions, those the replay buffer stores.
 _DTYPES = {field: np.dtype(dtype) for field, dtype in TRANSITION_DTYPES.items()}
@@ -60,7 +60,7 @@ class HostRuns:
     """
 
     def __init__(self, envs):
-        self.group = envs if isinstance(envs, (LocalEnvs, WorkerEnvs)) else LocalEnvs(envs)
+        self.group = envs if isinstance(envs, (LocalEnvs, WorkerEnvs, PiecedEnvs)) else LocalEnvs(envs)
         self.envs = getattr(self.group, "envs", None)  # the env objects, when they live in this process
         self.R, self.E = len(self.group.num_envs), int(self.group.num_envs[0])
         self.ep_success = np.zeros((self.R, self.E), bool)
@@ -129,23 +129,33 @@ def evaluate(progs: Programs, eval_envs, actor_params, episode_length: int):
     return total.mean(1), success.mean(1)
 
 
+def _worker_envs(run_spec: RunSpec, num_envs: int, length: int, workers: int, seed_offset: int) -> PiecedEnvs:
+    """Every run's MetaWorld envs (``num_envs`` a run) cut into equal shares of ``workers``
+    processes (:func:`foda_jax.runner.workers.balanced_pieces`); the numbers of unpieced envs."""
+    task, labels = run_spec.cfg.env, run_spec.labels
+    pieces = balanced_pieces([num_envs] * len(labels), workers)
+    recipes = [metaworld_recipe(task, labels[g], stop - start, length, seed_offset, first=start)
+               for g, start, stop, _ in pieces]
+    return PiecedEnvs(WorkerEnvs(recipes, workers, assign=[w for *_, w in pieces]), [g for g, *_ in pieces])
+
+
 def _env_groups(run_spec: RunSpec, episode_length: int, env_factory, eval_env_factory,
                 workers: Optional[int], eval_episodes: int):
     """The training and evaluation env groups: worker processes for MetaWorld, else in-process.
 
-    ``workers`` None picks :func:`foda_jax.runner.workers.auto_workers`; 0
-    steps in this process. Custom factories (tests, other host envs) always
-    run in-process.
+    ``workers`` None picks :func:`foda_jax.runner.workers.auto_workers` (one per
+    CPU); 0 steps in this process. Every worker steps the same number of envs,
+    a run's envs split over workers where needed. Custom factories (tests,
+    other host envs) always run in-process.
     """
     cfg, length = run_spec.cfg, episode_length
     if env_factory is None and eval_env_factory is None:
-        w = auto_workers(run_spec.num_runs) if workers is None else int(workers)
+        total = run_spec.num_runs * cfg.num_envs
+        w = min(auto_workers(total) if workers is None else int(workers), total)
         if w > 0:
-            recipes = lambda n, off: [metaworld_recipe(cfg.env, lab, n, length, off)  # noqa: E731
-                                      for lab in run_spec.labels]
-            train_envs = WorkerEnvs(recipes(cfg.num_envs, 0), w)
+            train_envs = _worker_envs(run_spec, cfg.num_envs, length, w, 0)
             try:
-                return train_envs, WorkerEnvs(recipes(eval_episodes, EVAL_SEED_OFFSET), w), w
+                return train_envs, _worker_envs(run_spec, eval_episodes, length, w, EVAL_SEED_OFFSET), w
             except BaseException:
                 train_envs.close()
                 raise
@@ -189,8 +199,8 @@ def run(run_spec: RunSpec, run_dir: str, options: RunOptions = RunOptions(), ckp
     vector env (default: MetaWorld's ``HostVecEnv`` seeded by the label's seed);
     ``eval_env_factory`` the eval env (default: the same with seed offset
     ``EVAL_SEED_OFFSET``, ``options.eval_episodes`` envs). The default MetaWorld
-    envs are stepped in ``options.workers`` processes (None: one per run up to the
-    CPU count; 0: in this process; the numbers are the same). ``options.devices``
+    envs are stepped in ``options.workers`` processes (None: one per CPU, each
+    stepping an equal share of all runs' envs; 0: in this process; the numbers are the same). ``options.devices``
     (None = all, or an int): the learner's run axis is split over that many
     local devices. ``agent``: the built agent (None: built here). Writes what
     the scan loop writes; ``metrics.csv`` adds ``train_success`` / ``eval_success``.

@@ -12,7 +12,11 @@ interchangeable groups of envs:
   ``(constructor, args)`` inside one of W worker processes (started with
   ``spawn``, never ``fork``, as the parent holds JAX's threads); a step sends
   every worker its envs' actions, then collects the replies, so the workers
-  step at the same time.
+  step at the same time;
+* :class:`PiecedEnvs`: each run's vector env cut into pieces
+  (:func:`balanced_pieces`) so that every worker steps the same number of
+  envs, whatever the run count: 20 runs of 80 envs on 16 workers step 100
+  envs a worker, not 160 on the four workers that would hold two runs.
 
 gymnasium's ``AsyncVectorEnv`` would run one process per env, R x (training
 + evaluation envs) of them; this pool bounds them to the worker count
@@ -86,16 +90,18 @@ def _serve(conn, recipes: Sequence[Recipe]) -> None:
 class WorkerEnvs:
     """Host vector envs built from recipes and stepped in ``workers`` processes.
 
-    Env i lives in worker ``i % workers``; the lists in and out keep the
-    envs' order, as :class:`LocalEnvs` does.
+    Env i lives in worker ``assign[i]`` (default ``i % workers``); the lists in
+    and out keep the envs' order, as :class:`LocalEnvs` does.
     """
 
-    def __init__(self, recipes: Sequence[Recipe], workers: int):
+    def __init__(self, recipes: Sequence[Recipe], workers: int, assign: Optional[Sequence[int]] = None):
         if workers < 1:
             raise ValueError(f"workers must be >= 1, got {workers}")
         ctx = mp.get_context("spawn")
-        self.n, self.W = len(recipes), min(int(workers), len(recipes))
-        self.slots = [list(range(w, self.n, self.W)) for w in range(self.W)]
+        self.n = len(recipes)
+        assign = [i % min(int(workers), self.n) for i in range(self.n)] if assign is None else list(assign)
+        self.W = max(assign) + 1
+        self.slots = [[i for i in range(self.n) if assign[i] == w] for w in range(self.W)]
         self.conns, self.procs = [], []
         for w in range(self.W):
             parent, child = ctx.Pipe()
@@ -149,7 +155,76 @@ class WorkerEnvs:
         self.conns, self.procs = [], []
 
 
-def auto_workers(num_groups: int) -> int:
-    """Workers to use by default: one per env group up to the CPU count, none on a single core."""
+def balanced_pieces(sizes: Sequence[int], workers: int) -> List[Tuple[int, int, int, int]]:
+    """Cut vector envs of ``sizes`` envs into pieces for ``workers`` processes, each worker
+    stepping ``sum(sizes) / workers`` envs (rounded), as few pieces as that allows.
+
+    Returns ``(group, start, stop, worker)`` per piece, in group order then env
+    order: piece envs ``start..stop-1`` of group ``group``, stepped by ``worker``.
+    The envs are laid end to end and worker w takes the w-th of ``workers``
+    equal cuts, so a group is split only where a cut falls inside it.
+    """
+    total = int(sum(sizes))
+    if workers < 1 or total < 1:
+        raise ValueError(f"need workers >= 1 and envs >= 1, got {workers} and {total}")
+    W, pieces, k = min(int(workers), total), [], 0
+    for g, n in enumerate(sizes):
+        start = 0
+        while start < n:
+            w = (k + start) * W // total
+            stop = min(n, -(-(w + 1) * total // W) - k)  # where worker w's cut ends, within group g
+            pieces.append((g, start, stop, w))
+            start = stop
+        k += n
+    return pieces
+
+
+def _concat(parts: Sequence[Any]) -> Any:
+    """Pieces' arrays (or dicts of them, nested) joined along the env axis."""
+    if len(parts) == 1:
+        return parts[0]
+    if isinstance(parts[0], dict):
+        return {key: _concat([p[key] for p in parts]) for key in parts[0]}
+    return np.concatenate([np.asarray(p) for p in parts])
+
+
+class PiecedEnvs:
+    """Groups (one vector env per run) made of pieces that may live in different workers.
+
+    ``inner``: a :class:`WorkerEnvs` or :class:`LocalEnvs` over the pieces, in
+    group order; ``owner[j]``: the group of piece j. Seen from outside it is one
+    vector env per group, with the numbers of the unpieced env when a piece's
+    envs keep their index in the group (``HostVecEnv(first=...)``).
+    """
+
+    def __init__(self, inner: Any, owner: Sequence[int]):
+        self.inner, self.owner = inner, list(owner)
+        if self.owner != sorted(self.owner):
+            raise ValueError(f"pieces must come in group order, got owners {self.owner}")
+        self.G = self.owner[-1] + 1
+        self._of = [[j for j, g in enumerate(self.owner) if g == grp] for grp in range(self.G)]
+        sizes = inner.num_envs
+        self.num_envs = [sum(sizes[j] for j in js) for js in self._of]
+        self._cuts = [np.cumsum([sizes[j] for j in js])[:-1] for js in self._of]
+
+    def reset(self) -> List[np.ndarray]:
+        """Reset every env; a list of obs [num_envs_g, obs_dim], one per group."""
+        obs = self.inner.reset()
+        return [_concat([obs[j] for j in js]) for js in self._of]
+
+    def step(self, actions: Sequence[np.ndarray]) -> List[Tuple[np.ndarray, dict, np.ndarray]]:
+        """Step group g with actions[g] (its pieces at once); a list of (next obs, transition, t)."""
+        split = [np.split(np.asarray(a), cut) for a, cut in zip(actions, self._cuts)]
+        outs = self.inner.step([piece for parts in split for piece in parts])
+        return [tuple(_concat([outs[j][i] for j in js]) for i in range(3)) for js in self._of]
+
+    def close(self) -> None:
+        """Close the pieces (and their workers)."""
+        self.inner.close()
+
+
+def auto_workers(num_envs: int) -> int:
+    """Workers to use by default for ``num_envs`` host envs in all: one per CPU (at most one per
+    env), none on a single core."""
     cpus = os.cpu_count() or 1
-    return 0 if cpus < 2 or num_groups < 2 else min(num_groups, cpus)
+    return 0 if cpus < 2 or num_envs < 2 else min(num_envs, cpus)
