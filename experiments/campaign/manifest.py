@@ -73,7 +73,10 @@ ETA0_AND_ABLATIONS = (Variant("foda_eta0-5", "foda", 5.0), Variant("foda_eta0-15
 DMC = ("walker-run", "fish-swim", "hopper-hop", "hopper-stand", "cheetah-run", "humanoid-stand")
 MUJOCO = ("humanoid", "ant", "halfcheetah", "hopper", "walker2d")
 METAWORLD_TASKS = ("stick-push", "pick-place", "basketball", "peg-insert-side", "sweep", "hammer")
-# 20 Brax humanoid replay buffers of 1M slots do not fit one card beside the rest: two programs
+# Two programs of two variants each, where one of four does not fit: 20 Brax humanoid replay
+# buffers of 1M slots do not fit one card beside the rest, and MetaWorld steps on the host's
+# CPUs (30M env steps on 16 cores at about 1.1k env-steps/s a core is 28 minutes at best,
+# docs/performance.md), which one machine hold cannot also spend on start and compile.
 HALVES = ((0, 1), (2, 3))
 
 
@@ -82,8 +85,8 @@ def _entries() -> List[Entry]:
     out += [Entry(f"fig6-{t}", "6", "mujoco", t, COMPARISON, 2_000_000,
                   programs=HALVES if t == "humanoid" else None) for t in MUJOCO]
     out += [Entry(f"fig7-{t}", "7", "dmc", t, ETA0_AND_ABLATIONS, 2_000_000) for t in ("cheetah-run", "walker-run")]
-    out += [Entry(f"figA1-{t}", "A1", "metaworld", t, METAWORLD, 1_500_000, metric="eval_success")
-            for t in METAWORLD_TASKS]
+    out += [Entry(f"figA1-{t}", "A1", "metaworld", t, METAWORLD, 1_500_000, metric="eval_success",
+                  programs=HALVES) for t in METAWORLD_TASKS]
     return out
 
 
