@@ -223,7 +223,9 @@ def _run_task(args, task: str, task_dir: str, methods, sweep_eta0: bool, deadlin
         return atomic.read_json(os.path.join(task_dir, "done.json"))
     restored = taskdir.restore_checkpoint(task_dir, run_spec) if status == "resume" else None
     if restored is None:
-        taskdir.clear_logs(task_dir)
+        moved = taskdir.set_aside(task_dir)
+        if moved:
+            print(f"{task}: no finished checkpoint; its files are set aside in {moved}, starting at env step 0")
         devices = sharding.resolve_devices(options.devices, run_spec.num_runs)
         state, agent = None, rundir.checked_agent(cfg, layout, run_spec.labels, devices)
     else:

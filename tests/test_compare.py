@@ -334,3 +334,25 @@ def test_resume_sets_aside_policy_exports_newer_than_the_checkpoint(alone, tmp_p
     for name in names:
         assert os.listdir(task / "discarded" / stamp / "policies" / name) == ["400"], name
         assert 400 in policy_export.steps(str(task), name)  # written again by the resumed training
+
+
+def test_resume_without_a_checkpoint_sets_the_start_aside(alone, tmp_path):
+    """A task with no finished checkpoint (made here by removing every checkpoint and done.json of
+    a finished copy): --resume moves its files to discarded/<time>/, as foda-train's restart does,
+    keeps task.json, and trains again from env step 0 to the same numbers."""
+    import shutil
+
+    out = tmp_path / "copy"
+    shutil.copytree(alone["out"], out)
+    task = out / "pendulum"
+    shutil.rmtree(task / "checkpoints")
+    (task / "done.json").unlink()
+    before = pd.read_csv(task / "metrics.csv")
+    code, log = _cli(TINY + ["--method=sac", f"--run-dir={out}", "--resume", "--no-plots"])
+    assert code == 0 and "pendulum: no finished checkpoint; its files are set aside in discarded/" in log, log[-3000:]
+    (stamp,) = os.listdir(task / "discarded")
+    kept = task / "discarded" / stamp
+    assert not (kept / "task.json").exists() and (task / "task.json").exists()
+    pd.testing.assert_frame_equal(pd.read_csv(kept / "metrics.csv"), before)
+    again = pd.read_csv(task / "metrics.csv")
+    pd.testing.assert_frame_equal(again[["run", "env_steps"] + COMPARED], before[["run", "env_steps"] + COMPARED])

@@ -93,12 +93,13 @@ def write_summary(run_dir: str, summary: dict) -> None:
     atomic.write_json(os.path.join(run_dir, SUMMARY), summary)
 
 
-def set_aside(run_dir: str) -> Optional[str]:
-    """Move everything in ``run_dir`` but the lock and ``discarded/`` to ``discarded/<time>/``.
+def set_aside(run_dir: str, keep: tuple = ()) -> Optional[str]:
+    """Move everything in ``run_dir`` but the lock, ``discarded/`` and the names in ``keep`` to
+    ``discarded/<time>/``.
 
     Returns that folder relative to ``run_dir`` (None if there was nothing to move).
     """
-    names = sorted(n for n in os.listdir(run_dir) if n not in KEEP_IN_PLACE)
+    names = sorted(n for n in os.listdir(run_dir) if n not in KEEP_IN_PLACE + tuple(keep))
     if not names:
         return None
     rel = os.path.join(DISCARDED, stamp())

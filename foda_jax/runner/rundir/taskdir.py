@@ -13,13 +13,12 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import shutil
 from typing import Optional
 
 from foda_jax import layout as layouts
 from foda_jax.config import Config, ConfigError
 from foda_jax.layout import Layout
-from foda_jax.runner.rundir import atomic, checkpoint, lifecycle as rundir
+from foda_jax.runner.rundir import atomic, checkpoint, lifecycle as rundir, repair
 from foda_jax.runner import options as run_options
 from foda_jax.runner.options import RunOptions
 
@@ -95,14 +94,11 @@ def prepare_task_dir(task_dir: str, identity: dict, resume: bool) -> str:
     return "fresh"
 
 
-def clear_logs(task_dir: str) -> None:
-    """Remove logs of a start that left no checkpoint (the run restarts from step 0)."""
-    for name in ("metrics.csv", "summary.json"):
-        p = os.path.join(task_dir, name)
-        if os.path.exists(p):
-            os.remove(p)
-    shutil.rmtree(os.path.join(task_dir, "tb"), ignore_errors=True)
-    shutil.rmtree(os.path.join(task_dir, "policies"), ignore_errors=True)
+def set_aside(task_dir: str) -> Optional[str]:
+    """Move the files of a start that left no finished checkpoint (logs, exports, unfinished
+    checkpoints) to ``discarded/<time>/``, as ``foda-train``'s restart does; ``task.json`` stays.
+    Returns that folder relative to ``task_dir`` (None if there was nothing to move)."""
+    return repair.set_aside(task_dir, keep=("task.json",))
 
 
 def task_layout(task_dir: str, resume: bool, args) -> Layout:
