@@ -163,6 +163,8 @@ def test_four_devices_match_one_and_resume_on_one(tmp_path):
         assert r[name]["max_rel"] < 1e-3, (name, r[name])
     assert r["eval_max_abs"] < 0.5, r
     assert r["npz_roundtrip_exact"] and r["resharded_back_exact"] and r["loop_exact"], r
+    pre = r["precompile"]  # compiled ahead on the mesh: the same programs, no second compile
+    assert pre["same_state"] and pre["compiles"]["True"] == pre["compiles"]["False"] > 0, pre
     print(f"child: {r['wall_s']:.1f}s (test {time.time() - t0:.1f}s); diffs {r['sharded_vs_one']}")
 
 
@@ -315,7 +317,27 @@ def _child(tmp: str) -> dict:
             "resharded_back_exact": resharded_exact and _exact(r4b, s4b),
             "eval_max_abs": float(np.max(np.abs(np.asarray(ev4) - np.asarray(ev1)))),
             "bad_devices_error": bad, "all_picks": {str(n): len(sharding.resolve_devices("all", n)) for n in (8, 6, 5)},
-            "loop_exact": _loop_matches(four, spec, s4b, tmp)}
+            "loop_exact": _loop_matches(four, spec, s4b, tmp), "precompile": _precompile_on_the_mesh(spec, tmp)}
+
+
+def _precompile_on_the_mesh(spec, tmp: str) -> dict:
+    """The scan loop on 4 devices with and without ``precompile``: XLA compiles of each (counted by
+    jax.monitoring; the programs compiled ahead from ``jax.eval_shape`` must carry the run
+    sharding, else the chunk would compile again) and whether the final states are equal."""
+    import jax
+
+    from foda_jax.runner import loop
+
+    compiles = []
+    jax.monitoring.register_event_duration_secs_listener(
+        lambda name, secs, **kw: compiles.append(name) if name.endswith("backend_compile_duration") else None)
+    counts, states = {}, {}
+    for pre in (False, True):
+        jax.clear_caches()
+        start = len(compiles)
+        out = loop.run(spec, os.path.join(tmp, f"pre-{pre}"), _options(devices=4, precompile=pre), log=lambda *a: None)
+        counts[str(pre)], states[pre] = len(compiles) - start, out["state"]
+    return {"compiles": counts, "same_state": _exact(states[False], states[True])}
 
 
 def _loop_matches(four, spec, want, tmp: str) -> bool:
