@@ -320,15 +320,16 @@ def _run_suite(args, tasks, methods, sweep_eta0: bool, stop):
     runinfo.record_provenance(args.run_dir)  # versions, devices, commit of this call (before the budget's clock)
     deadline = time.time() + 60.0 * args.max_minutes if args.max_minutes else None
     write_manifest(args, tasks, methods, sweep_eta0)
-    results, paused = {}, None
+    results, paused, trained = {}, None, False
     for task in tasks:
         if stop.requested:
             raise StoppedBetweenTasks(stop.signum, f"task {task}")
-        if deadline is not None and time.time() >= deadline:
+        if trained and deadline is not None and time.time() >= deadline:  # every call trains a chunk
             paused = f"before {task}"
             break
         try:
             results[task] = run_task(args, task, methods, sweep_eta0, deadline, stop)
+            trained = trained or "state" in results[task]  # a finished task skipped returns its done.json
         except Paused as p:
             paused = f"{task} at env step {p.args[0]}"
             break
