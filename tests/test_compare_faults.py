@@ -52,12 +52,13 @@ def wait_for_rows(proc: subprocess.Popen, task_dir) -> None:
 
 def test_second_writer_is_refused_and_sigint_stops(tmp_path):
     """A --resume of the results folder while a comparison writes it is refused in one line (exit 2)
-    and loses nothing; the first one, stopped by SIGINT, saves and exits 130 in one line."""
+    and loses nothing; the first one, stopped by SIGINT, saves and exits 130 in one line. (The
+    first's 2M steps only keep it running until the signal, however slow the second's start.)"""
     out = tmp_path / "out"
-    first = start(f"--run-dir={out}", "--steps=20000")
+    first = start(f"--run-dir={out}", "--steps=2000000")
     try:
         wait_for_rows(first, out / "pendulum")
-        p = subprocess.run([sys.executable, "-m", "foda_jax.compare", *TINY, "--steps=20000",
+        p = subprocess.run([sys.executable, "-m", "foda_jax.compare", *TINY, "--steps=2000000",
                             f"--run-dir={out}", "--resume"], cwd=ROOT, env=ENV, text=True, capture_output=True,
                            timeout=120)  # refused at once (it used to train alongside)
         one_line(p.stderr, p.returncode, 2, f"{out} is being written by pid {first.pid}")
