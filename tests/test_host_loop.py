@@ -134,19 +134,45 @@ def test_host_loop_matches_scan(tmp_path, capsys, method):
 
 
 def test_worker_processes_train_exactly_like_one_process(tmp_path):
-    """MetaWorld reach, 2 runs of 4 envs: stepped in 3 worker processes (each run's envs cut
-    over two workers) == stepped in this process."""
+    """MetaWorld reach, one run of 4 envs: stepped in 3 worker processes (its envs cut over all
+    three) == stepped in this process, bit for bit."""
     pytest.importorskip("metaworld")
     cfg = Config(env="reach", method="sac", total_steps=80, num_envs=4, warmup_steps=40, **SMALL)
-    spec = _spec(cfg, ["sac"], [0, 1])
+    spec = _spec(cfg, ["sac"], [0])
     quiet = dict(log=lambda *_: None)  # one (final) evaluation
     a = host_loop.run(spec, str(tmp_path / "local"), _options(40, 10**9, workers=0), **quiet)
     b = host_loop.run(spec, str(tmp_path / "workers"), _options(40, 10**9, workers=3), **quiet)
     da, db = (pd.read_csv(tmp_path / d / "metrics.csv") for d in ("local", "workers"))
     pd.testing.assert_frame_equal(da, db)
-    assert np.isfinite(da["eval_return"].iloc[-2:]).all()  # the evaluation ran (a full 500-step episode)
+    assert np.isfinite(da["eval_return"].iloc[-1:]).all()  # the evaluation ran (a full 500-step episode)
     for x, y in zip(jax.tree_util.tree_leaves(a["state"]), jax.tree_util.tree_leaves(b["state"])):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_two_halves_train_like_one_program(tmp_path):
+    """MetaWorld reach, 3 runs of 2 envs in 2 worker processes: the runs in two halves that take
+    turns with the learner (1 run, then 2) train like all 3 stepped in this process, to float
+    rounding (the learner's vmap is over fewer runs); counts and steps are equal."""
+    pytest.importorskip("metaworld")
+    cfg = Config(env="reach", method="sac", total_steps=80, num_envs=2, warmup_steps=40, **SMALL)
+    spec = _spec(cfg, ["sac"], [0, 1, 2])
+    logged = []
+    a = host_loop.run(spec, str(tmp_path / "one"), _options(40, 10**9, workers=0), log=lambda *_: None)
+    b = host_loop.run(spec, str(tmp_path / "halves"), _options(40, 10**9, workers=2), log=logged.append)
+    assert any("in two halves that take turns with the learner" in str(x) for x in logged), logged
+    da, db = (pd.read_csv(tmp_path / d / "metrics.csv") for d in ("one", "halves"))
+    assert list(da.columns) == list(db.columns) and len(da) == len(db) == 6
+    for c in da.columns:
+        if da[c].dtype.kind not in "fc":
+            np.testing.assert_array_equal(db[c], da[c], err_msg=c)
+        else:
+            np.testing.assert_allclose(db[c], da[c], rtol=1e-4, atol=1e-6, err_msg=c)
+    for x, y in zip(jax.tree_util.tree_leaves(a["state"]), jax.tree_util.tree_leaves(b["state"])):
+        x, y = np.asarray(x), np.asarray(y)
+        if x.dtype.kind == "f":
+            np.testing.assert_allclose(y, x, rtol=1e-4, atol=1e-6)
+        else:
+            np.testing.assert_array_equal(y, x)
 
 
 def test_worker_envs_step_like_local_envs_across_episode_ends():

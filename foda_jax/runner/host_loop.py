@@ -12,6 +12,12 @@ iteration
    learn (ReMERT's running t comes from the host env's t) and compute the
    next actions for every run.
 
+With worker processes on one device the runs go in two halves that take
+turns (:func:`_chunk_in_halves`): the workers step one half's envs while the
+learner updates the other half, so neither waits for the other all the time.
+Each run computes what it does above; only the learner's vmap is over half
+the runs (equal to float rounding, ``tests/test_host_loop.py``).
+
 The order of key splits and step counts equals ``train.update``, so with a
 host env that reproduces a jittable env, the host loop trains exactly like
 the scan. Evaluation runs ``eval_episodes`` deterministic (mean-action)
@@ -24,9 +30,11 @@ simulators cannot be saved, so their episodes restart from fresh resets.
 """
 from __future__ import annotations
 
+import functools
 from typing import Dict, Optional
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from foda_jax.agent import build
@@ -68,7 +76,7 @@ class HostRuns:
 
     def _zero_stats(self):
         z = lambda: np.zeros(self.R, np.float64)  # noqa: E731
-        self.ret_sum, self.done, self.succ, self.reward, self.steps = z(), z(), z(), z(), 0
+        self.ret_sum, self.done, self.succ, self.reward, self.steps = z(), z(), z(), z(), z()
 
     def reset(self) -> np.ndarray:
         """Reset every env; obs [R, E, obs_dim]."""
@@ -77,17 +85,28 @@ class HostRuns:
 
     def step(self, actions: np.ndarray):
         """Step run r's envs with actions[r]; returns (next_obs, Transition, running_t), [R, E, ...]."""
-        outs = self.group.step(actions)
+        every = slice(0, self.R)
+        self.send(every, actions)
+        return self.recv(every)
+
+    def send(self, runs: slice, actions: np.ndarray) -> None:
+        """Start stepping the envs of ``runs`` (a slice of the R runs) with ``actions`` [n, E, act]."""
+        self.group.send(range(self.R)[runs], list(actions))
+
+    def recv(self, runs: slice):
+        """The oldest :meth:`send`'s results, of ``runs``: (next_obs, Transition, running_t) [n, E, ...]."""
+        outs = self.group.recv(range(self.R)[runs])
         fields = {f: np.stack([np.asarray(tr[f], dt) for _, tr, _ in outs]) for f, dt in _DTYPES.items()}
         success = np.stack([_success(tr, self.E) for _, tr, _ in outs])
         done = fields["terminated"] | fields["truncated"]
-        self.ep_success |= success
-        self.ret_sum += (done * fields["ret"]).sum(1)
-        self.succ += (done & self.ep_success).sum(1)
-        self.done += done.sum(1)
-        self.reward += fields["reward"].mean(1)
-        self.steps += 1
-        self.ep_success[done] = False
+        ep_success = self.ep_success[runs]  # a view: updated in place
+        ep_success |= success
+        self.ret_sum[runs] += (done * fields["ret"]).sum(1)
+        self.succ[runs] += (done & ep_success).sum(1)
+        self.done[runs] += done.sum(1)
+        self.reward[runs] += fields["reward"].mean(1)
+        self.steps[runs] += 1
+        ep_success[done] = False
         running_t = np.stack([t for _, _, t in outs])
         return np.stack([o for o, _, _ in outs]).astype(np.float32), Transition(**fields), running_t
 
@@ -100,7 +119,7 @@ class HostRuns:
         d = np.maximum(self.done, 1)
         out = {"train_return": np.where(self.done > 0, self.ret_sum / d, np.nan),
                "train_success": np.where(self.done > 0, self.succ / d, np.nan),
-               "episodes": self.done.copy(), "reward": self.reward / max(self.steps, 1)}
+               "episodes": self.done.copy(), "reward": self.reward / np.maximum(self.steps, 1)}
         self._zero_stats()
         return out
 
@@ -129,31 +148,37 @@ def evaluate(progs: Programs, eval_envs, actor_params, episode_length: int):
     return total.mean(1), success.mean(1)
 
 
-def _worker_envs(run_spec: RunSpec, num_envs: int, length: int, workers: int, seed_offset: int) -> PiecedEnvs:
+def _worker_envs(run_spec: RunSpec, num_envs: int, length: int, workers: int, seed_offset: int,
+                 halves: bool = False) -> PiecedEnvs:
     """Every run's MetaWorld envs (``num_envs`` a run) cut into equal shares of ``workers``
-    processes (:func:`foda_jax.runner.workers.balanced_pieces`); the numbers of unpieced envs."""
+    processes (:func:`foda_jax.runner.workers.balanced_pieces`); the numbers of unpieced envs.
+    ``halves``: each half of the runs (:func:`_chunk_in_halves`) is shared out on its own, so
+    that every worker has envs of both halves."""
     task, labels = run_spec.cfg.env, run_spec.labels
-    pieces = balanced_pieces([num_envs] * len(labels), workers)
+    R = len(labels)
+    bounds = (0, R // 2, R) if halves else (0, R)
+    pieces = [(a + g, start, stop, w) for a, b in zip(bounds, bounds[1:])
+              for g, start, stop, w in balanced_pieces([num_envs] * (b - a), workers)]
     recipes = [metaworld_recipe(task, labels[g], stop - start, length, seed_offset, first=start)
                for g, start, stop, _ in pieces]
     return PiecedEnvs(WorkerEnvs(recipes, workers, assign=[w for *_, w in pieces]), [g for g, *_ in pieces])
 
 
 def _env_groups(run_spec: RunSpec, episode_length: int, env_factory, eval_env_factory,
-                workers: Optional[int], eval_episodes: int):
+                workers: Optional[int], eval_episodes: int, halves: bool):
     """The training and evaluation env groups: worker processes for MetaWorld, else in-process.
 
     ``workers`` None picks :func:`foda_jax.runner.workers.auto_workers` (one per
     CPU); 0 steps in this process. Every worker steps the same number of envs,
-    a run's envs split over workers where needed. Custom factories (tests,
-    other host envs) always run in-process.
+    a run's envs split over workers where needed (each half's apart with
+    ``halves``). Custom factories (tests, other host envs) always run in-process.
     """
     cfg, length = run_spec.cfg, episode_length
     if env_factory is None and eval_env_factory is None:
         total = run_spec.num_runs * cfg.num_envs
         w = min(auto_workers(total) if workers is None else int(workers), total)
         if w > 0:
-            train_envs = _worker_envs(run_spec, cfg.num_envs, length, w, 0)
+            train_envs = _worker_envs(run_spec, cfg.num_envs, length, w, 0, halves)
             try:
                 return train_envs, _worker_envs(run_spec, eval_episodes, length, w, EVAL_SEED_OFFSET), w
             except BaseException:
@@ -166,12 +191,26 @@ def _env_groups(run_spec: RunSpec, episode_length: int, env_factory, eval_env_fa
             LocalEnvs([eval_env_factory(r, lab, eval_episodes, length) for r, lab in labels]), 0)
 
 
-def _chunk(progs: Programs, runs: HostRuns, state, actions, iters: int):
-    """``iters`` host iterations; returns (state, next actions, summary of [R] arrays).
+def _add(sums: Dict[str, np.ndarray], counts: Dict[str, np.ndarray], m: Dict[str, object]) -> None:
+    """Add one iteration's learn metrics ([R] each) to the running sums, NaN left out."""
+    for k, v in m.items():
+        v = np.asarray(v, np.float64)
+        seen = ~np.isnan(v)
+        sums[k] = sums.get(k, 0.0) + np.where(seen, v, 0.0)
+        counts[k] = counts.get(k, 0) + seen
 
-    Learn metrics are averaged over the chunk's iterations, ignoring NaN (the
-    value before learning starts), like :func:`foda_jax.runner.report.logs.chunk_summary`.
-    """
+
+def _summary(runs: HostRuns, sums, counts) -> Dict[str, np.ndarray]:
+    """The chunk's summary: learn metrics averaged over its iterations (NaN where none was seen,
+    like :func:`foda_jax.runner.report.logs.chunk_summary`), and the episode statistics."""
+    summary = {k: np.where(counts[k] > 0, sums[k] / np.maximum(counts[k], 1), np.nan) for k in sums}
+    summary.update(runs.pop_stats())
+    return summary
+
+
+def _chunk(progs: Programs, runs: HostRuns, state, actions, iters: int):
+    """``iters`` host iterations, the envs stepped then the learner; returns (state, next
+    actions, summary of [R] arrays)."""
     sums: Dict[str, np.ndarray] = {}
     counts: Dict[str, np.ndarray] = {}
     for _ in range(iters):
@@ -179,14 +218,49 @@ def _chunk(progs: Programs, runs: HostRuns, state, actions, iters: int):
         # host arrays go in as they are: one transfer each (onto the mesh, when sharded)
         state, actions, m = progs.step(state, trans, running_t, next_obs)
         actions, m = jax.device_get((actions, m))  # one transfer; the envs need the actions anyway
-        for k, v in m.items():
-            v = np.asarray(v, np.float64)
-            seen = ~np.isnan(v)
-            sums[k] = sums.get(k, 0.0) + np.where(seen, v, 0.0)
-            counts[k] = counts.get(k, 0) + seen
-    summary = {k: np.where(counts[k] > 0, sums[k] / np.maximum(counts[k], 1), np.nan) for k in sums}
-    summary.update(runs.pop_stats())
-    return state, actions, summary
+        _add(sums, counts, m)
+    return state, actions, _summary(runs, sums, counts)
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def _split(state, h: int):
+    """``state`` [R] as its first ``h`` runs and the rest."""
+    return (jax.tree_util.tree_map(lambda x: x[:h], state), jax.tree_util.tree_map(lambda x: x[h:], state))
+
+
+@jax.jit
+def _join(a, b):
+    """Two run-stacked states as one, ``a``'s runs first."""
+    return jax.tree_util.tree_map(lambda x, y: jnp.concatenate([x, y]), a, b)
+
+
+def _chunk_in_halves(progs: Programs, runs: HostRuns, state, actions, iters: int):
+    """:func:`_chunk` with the runs in two halves, so that the workers step one half's envs
+    while the learner updates the other's. Each run computes what it computes in
+    :func:`_chunk` (its env gets the actions of its own state, in the same order); only
+    the learner's vmap is over half the runs."""
+    halves = (slice(0, runs.R // 2), slice(runs.R // 2, runs.R))
+    states, acts = list(_split(state, runs.R // 2)), [np.asarray(actions)[h] for h in halves]
+    for h, a in zip(halves, acts):
+        runs.send(h, a)
+    sums: Dict[str, np.ndarray] = {}
+    counts: Dict[str, np.ndarray] = {}
+    for i in range(iters):
+        pending = []
+        for k, h in enumerate(halves):
+            next_obs, trans, running_t = runs.recv(h)  # the other half's learner runs meanwhile
+            states[k], a, m = progs.step(states[k], trans, running_t, next_obs)
+            pending.append((a, m))
+        metrics = []
+        for k, h in enumerate(halves):
+            a, m = jax.device_get(pending[k])
+            acts[k] = np.asarray(a)
+            if i + 1 < iters:
+                runs.send(h, acts[k])  # its envs step while the learner updates the other half
+            metrics.append(m)
+        _add(sums, counts, {key: np.concatenate([np.asarray(metrics[0][key]), np.asarray(metrics[1][key])])
+                            for key in metrics[0]})
+    return _join(*states), np.concatenate(acts), _summary(runs, sums, counts)
 
 
 def run(run_spec: RunSpec, run_dir: str, options: RunOptions = RunOptions(), ckpt=None, state=None,
@@ -224,10 +298,15 @@ class HostSource:
         self.chunk_iters = logs.chunk_iters(cfg, options.chunk_steps)
         devs = sharding.resolve_devices(options.devices, run_spec.num_runs)
         self.progs = Programs(agent, mesh=sharding.run_mesh(devs) if len(devs) > 1 else None)
+        # two halves of the runs take turns with the workers and the learner: on one device, with
+        # worker processes (in this process the envs and the learner share its cores anyway)
+        halves = run_spec.num_runs >= 2 and self.progs.mesh is None and options.workers != 0
         train_envs, self.eval_envs, w = _env_groups(run_spec, self.length, env_factory, eval_env_factory,
-                                                    options.workers, options.eval_episodes)
+                                                    options.workers, options.eval_episodes, halves)
+        self.halves = halves and w > 0
         if w:
-            log(f"host envs: {run_spec.num_runs} run(s) stepped in {w} worker process(es)")
+            log(f"host envs: {run_spec.num_runs} run(s) stepped in {w} worker process(es)"
+                + (", in two halves that take turns with the learner" if self.halves else ""))
         self.runs, self.actions = HostRuns(train_envs), None
 
     def init(self, state):
@@ -245,7 +324,8 @@ class HostSource:
         """``n`` host iterations; (state, summary, None, "host"): one jitted step per iteration
         whatever the chunk's length, so only the first chunk compiles. ``eval_success`` is NaN
         until an evaluation fills it."""
-        state, self.actions, summary = _chunk(self.progs, self.runs, state, self.actions, n)
+        chunk = _chunk_in_halves if self.halves else _chunk
+        state, self.actions, summary = chunk(self.progs, self.runs, state, self.actions, n)
         summary["eval_success"] = np.full(self.run_spec.num_runs, np.nan)
         return state, summary, None, "host"
 

@@ -43,6 +43,7 @@ class LocalEnvs:
     def __init__(self, envs: Sequence[Any]):
         self.envs = list(envs)
         self.num_envs = [int(e.num_envs) for e in self.envs]
+        self._sent: List[Tuple[List[int], list]] = []  # steps sent, not yet received
 
     def reset(self) -> List[np.ndarray]:
         """Reset every env; a list of obs [num_envs_i, obs_dim]."""
@@ -50,10 +51,25 @@ class LocalEnvs:
 
     def step(self, actions: Sequence[np.ndarray]) -> List[Tuple[np.ndarray, dict, np.ndarray]]:
         """Step env i with actions[i]; a list of (next obs, transition dict, t after the step)."""
+        return self.step_some(range(len(self.envs)), actions)
+
+    def step_some(self, which: Sequence[int], actions: Sequence[np.ndarray]) -> List[Tuple[np.ndarray, dict, np.ndarray]]:
+        """Step env ``which[j]`` with ``actions[j]``; their (next obs, transition dict, t), in that order."""
         out = []
-        for e, a in zip(self.envs, actions):
-            obs, tr = e.step(a)
-            out.append((obs, tr, np.asarray(e.t, np.int32)))
+        for i, a in zip(which, actions):
+            obs, tr = self.envs[i].step(a)
+            out.append((obs, tr, np.asarray(self.envs[i].t, np.int32)))
+        return out
+
+    def send(self, which: Sequence[int], actions: Sequence[np.ndarray]) -> None:
+        """Start stepping envs ``which`` (here: step them now); :meth:`recv` returns the results."""
+        self._sent.append((list(which), self.step_some(which, actions)))
+
+    def recv(self, which: Sequence[int]) -> List[Tuple[np.ndarray, dict, np.ndarray]]:
+        """The results of the oldest :meth:`send` (which must have been of envs ``which``)."""
+        sent, out = self._sent.pop(0)
+        if sent != list(which):
+            raise RuntimeError(f"recv of envs {list(which)} before that of envs {sent}, sent first")
         return out
 
     def close(self) -> None:
@@ -80,7 +96,7 @@ def _serve(conn, recipes: Sequence[Recipe]) -> None:
                 group.close()
                 conn.send(("ok", None))
                 return
-            conn.send(("ok", group.reset() if cmd == "reset" else group.step(data)))
+            conn.send(("ok", group.reset() if cmd == "reset" else group.step_some(*data)))
     except EOFError:  # the parent went away
         return
     except Exception as e:  # noqa: BLE001 - sent back to the parent, which raises it
@@ -110,13 +126,16 @@ class WorkerEnvs:
             child.close()
             self.conns.append(parent)
             self.procs.append(p)
-        sizes = self._gather(None)  # waits for every worker to build its envs
+        self._sent: List[Tuple[List[int], List[List[int]]]] = []  # steps sent, not yet received
+        sizes = self._gather(None, self.slots)  # waits for every worker to build its envs
         self.num_envs = [sizes[i] for i in range(self.n)]
 
-    def _gather(self, sent: Optional[str]) -> List[Any]:
-        """Each worker's reply, spread back into env order."""
+    def _gather(self, sent: Optional[str], mine: Sequence[Sequence[int]]) -> List[Any]:
+        """The replies of the workers with envs in ``mine[w]``, by env index (None elsewhere)."""
         out: List[Any] = [None] * self.n
         for w, conn in enumerate(self.conns):
+            if not mine[w]:
+                continue
             try:
                 status, data = conn.recv()
             except EOFError:
@@ -124,7 +143,7 @@ class WorkerEnvs:
                                    f"{' during ' + sent if sent else ' while starting'}") from None
             if status != "ok":
                 raise RuntimeError(f"host worker {w} (envs {self.slots[w]}): {data}")
-            for i, d in zip(self.slots[w], data or [None] * len(self.slots[w])):
+            for i, d in zip(mine[w], data or [None] * len(mine[w])):
                 out[i] = d
         return out
 
@@ -132,13 +151,33 @@ class WorkerEnvs:
         """Reset every env; a list of obs [num_envs_i, obs_dim]."""
         for conn in self.conns:
             conn.send(("reset", None))
-        return self._gather("reset")
+        return self._gather("reset", self.slots)
 
     def step(self, actions: Sequence[np.ndarray]) -> List[Tuple[np.ndarray, dict, np.ndarray]]:
         """Step env i with actions[i] (all workers at once); a list of (next obs, transition, t)."""
+        self.send(range(self.n), actions)
+        return self.recv(range(self.n))
+
+    def send(self, which: Sequence[int], actions: Sequence[np.ndarray]) -> None:
+        """Send envs ``which[j]`` the actions ``actions[j]`` and return at once: their workers step
+        them while the caller works; :meth:`recv` collects the results. Sends queue up in each
+        worker, so the envs of a later send are stepped after those of an earlier one."""
+        which, at = list(which), {i: j for j, i in enumerate(which)}
+        mine = [[i for i in slots if i in at] for slots in self.slots]
         for w, conn in enumerate(self.conns):
-            conn.send(("step", [np.asarray(actions[i]) for i in self.slots[w]]))
-        return self._gather("step")
+            if mine[w]:
+                local = [self.slots[w].index(i) for i in mine[w]]
+                conn.send(("step", (local, [np.asarray(actions[at[i]]) for i in mine[w]])))
+        self._sent.append((which, mine))
+
+    def recv(self, which: Sequence[int]) -> List[Tuple[np.ndarray, dict, np.ndarray]]:
+        """The results of the oldest :meth:`send` (which must have been of envs ``which``): a list
+        of (next obs, transition, t) in the order of ``which``."""
+        sent, mine = self._sent.pop(0)
+        if sent != list(which):
+            raise RuntimeError(f"recv of envs {list(which)} before that of envs {sent}, sent first")
+        out = self._gather("step", mine)
+        return [out[i] for i in sent]
 
     def close(self) -> None:
         """Close the envs and stop the workers (a worker that does not stop in 10 s is killed)."""
@@ -214,9 +253,21 @@ class PiecedEnvs:
 
     def step(self, actions: Sequence[np.ndarray]) -> List[Tuple[np.ndarray, dict, np.ndarray]]:
         """Step group g with actions[g] (its pieces at once); a list of (next obs, transition, t)."""
-        split = [np.split(np.asarray(a), cut) for a, cut in zip(actions, self._cuts)]
-        outs = self.inner.step([piece for parts in split for piece in parts])
-        return [tuple(_concat([outs[j][i] for j in js]) for i in range(3)) for js in self._of]
+        self.send(range(self.G), actions)
+        return self.recv(range(self.G))
+
+    def send(self, groups: Sequence[int], actions: Sequence[np.ndarray]) -> None:
+        """Send groups ``groups[j]`` the actions ``actions[j]`` [num_envs_g, act_dim] (see
+        :meth:`WorkerEnvs.send`)."""
+        pieces = [j for g in groups for j in self._of[g]]
+        split = [part for g, a in zip(groups, actions) for part in np.split(np.asarray(a), self._cuts[g])]
+        self.inner.send(pieces, split)
+
+    def recv(self, groups: Sequence[int]) -> List[Tuple[np.ndarray, dict, np.ndarray]]:
+        """The results of the oldest :meth:`send`, of ``groups``: (next obs, transition, t) per group."""
+        pieces = [j for g in groups for j in self._of[g]]
+        outs = dict(zip(pieces, self.inner.recv(pieces)))
+        return [tuple(_concat([outs[j][i] for j in self._of[g]]) for i in range(3)) for g in groups]
 
     def close(self) -> None:
         """Close the pieces (and their workers)."""
