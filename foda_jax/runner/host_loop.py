@@ -241,6 +241,9 @@ def _chunk_in_halves(progs: Programs, runs: HostRuns, state, actions, iters: int
     the learner's vmap is over half the runs."""
     halves = (slice(0, runs.R // 2), slice(runs.R // 2, runs.R))
     states, acts = list(_split(state, runs.R // 2)), [np.asarray(actions)[h] for h in halves]
+    for x in jax.tree_util.tree_leaves(state):  # as a step's donation would: the buffers are not held twice
+        if isinstance(x, jax.Array):
+            x.delete()
     for h, a in zip(halves, acts):
         runs.send(h, a)
     sums: Dict[str, np.ndarray] = {}
