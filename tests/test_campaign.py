@@ -26,8 +26,18 @@ def test_manifest_lists_every_figure():
     assert [v.method for v in by_fig["A1"][0].variants] == ["sac", "lfiw", "remern", "foda"]
     humanoid = manifest.entry("fig6-humanoid")
     assert [[v.name for v in p] for p in humanoid.program_variants()] == [["sac", "lfiw"], ["remert", "foda"]]
+    assert all(e.programs == manifest.HALVES for e in by_fig["A1"])  # MetaWorld: host CPU bound
+    split = manifest.split_entries()
+    assert len(split) == 2 and split[0].startswith("fig6-humanoid: 2 programs (sac+lfiw | remert+foda), as 20 Brax")
+    assert split[1].startswith("figA1-stick-push, figA1-pick-place") and "(sac+lfiw | remern+foda)" in split[1]
     with pytest.raises(ValueError, match="unknown entry 'fig9-x'"):
         manifest.entry("fig9-x")
+
+
+def test_fits_a_hold():
+    assert status.fits_a_hold(None) == "-" and status.fits_a_hold({"minutes": [20.0, 27.9]}, 2) == "yes"
+    assert status.fits_a_hold({"minutes": [75.0]}) == "no: split it (75 > 28 min)"
+    assert status.fits_a_hold({"minutes": [41.0, 41.0]}, 2) == "no: a program needs 41 > 28 min"
 
 
 def test_program_argv():

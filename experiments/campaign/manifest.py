@@ -47,6 +47,7 @@ class Entry:
     steps: int
     metric: str = "eval_return"
     programs: Tuple[Tuple[int, ...], ...] | None = None
+    split_why: str = ""  # why ``programs`` splits the entry, as the results page says it
 
     @property
     def runs(self) -> int:
@@ -78,20 +79,36 @@ METAWORLD_TASKS = ("stick-push", "pick-place", "basketball", "peg-insert-side", 
 # CPUs (30M env steps on 16 cores at about 1.1k env-steps/s a core is 28 minutes at best,
 # docs/performance.md), which one machine hold cannot also spend on start and compile.
 HALVES = ((0, 1), (2, 3))
+HUMANOID_SPLIT = "20 Brax humanoid replay buffers of 1M slots do not fit one card beside the rest"
+METAWORLD_SPLIT = ("MetaWorld steps on the host's 16 CPUs: one 20-run program cannot fit a machine hold "
+                   "even on perfectly parallel cores")
 
 
 def _entries() -> List[Entry]:
     out = [Entry(f"fig5-{t}", "5", "dmc", t, COMPARISON, 2_000_000) for t in DMC]
-    out += [Entry(f"fig6-{t}", "6", "mujoco", t, COMPARISON, 2_000_000,
-                  programs=HALVES if t == "humanoid" else None) for t in MUJOCO]
+    out += [Entry(f"fig6-{t}", "6", "mujoco", t, COMPARISON, 2_000_000, programs=HALVES if t == "humanoid" else None,
+                  split_why=HUMANOID_SPLIT if t == "humanoid" else "") for t in MUJOCO]
     out += [Entry(f"fig7-{t}", "7", "dmc", t, ETA0_AND_ABLATIONS, 2_000_000) for t in ("cheetah-run", "walker-run")]
     out += [Entry(f"figA1-{t}", "A1", "metaworld", t, METAWORLD, 1_500_000, metric="eval_success",
-                  programs=HALVES) for t in METAWORLD_TASKS]
+                  programs=HALVES, split_why=METAWORLD_SPLIT) for t in METAWORLD_TASKS]
     return out
 
 
 ENTRIES: Dict[str, Entry] = {e.name: e for e in _entries()}
 FIGURES = ("5", "6", "7", "A1")
+
+
+def split_entries() -> List[str]:
+    """One line per reason an entry is split: its entries and their programs' variants."""
+    by_reason: Dict[str, List[Entry]] = {}
+    for e in ENTRIES.values():
+        if e.programs is not None:
+            by_reason.setdefault(e.split_why or "(no reason recorded)", []).append(e)
+    lines = []
+    for why, es in by_reason.items():
+        progs = " | ".join("+".join(v.name for v in vs) for vs in es[0].program_variants())
+        lines.append(f"{', '.join(e.name for e in es)}: {len(es[0].programs)} programs ({progs}), as {why}.")
+    return lines
 
 
 def entry(name: str) -> Entry:

@@ -227,7 +227,9 @@ def render(results: str = store.RESULTS, reps: int = 2000, figures_dir: Optional
     figures_dir = figures_dir or results
     out = ["## The paper's experiment", "", SETTINGS_TEXT, "",
            "Status (`python -m experiments.campaign status`; minutes a program: measured where it ran, "
-           "else projected from a rate job):", "", status.render(status.table(results)), ""]
+           "else projected from a rate job):", "", status.render(status.table(results)), "",
+           "Split entries (the comparison holds: runs are independent):", "",
+           *[f"* {line}" for line in manifest.split_entries()], ""]
     for suite, fig in (("dmc", "5"), ("mujoco", "6"), ("metaworld", "A1")):
         entries = [e for e in manifest.ENTRIES.values() if e.figure == fig]
         rows = [s for s in (entry_summary(results, e, reps) for e in entries) if s]

@@ -153,17 +153,21 @@ def render(rows: List[dict]) -> str:
         c = r["cost"]
         mins = ", ".join(f"{m:.0f}" for m in c["minutes"]) if c else "not timed"
         lines.append(f"| {r['entry']} | {r['figure']} | {r['runs']} | {r['programs']} | {state} | {mins} | "
-                     f"{c['basis'] if c else '-'} | {fits_a_hold(c)} |")
+                     f"{c['basis'] if c else '-'} | {fits_a_hold(c, r['programs'])} |")
     return "\n".join(lines)
 
 
-def fits_a_hold(c: Optional[dict]) -> str:
+def fits_a_hold(c: Optional[dict], programs: int = 1) -> str:
     """Whether every program of a :func:`cost` fits one machine hold (:data:`HOLD_MINUTES`):
-    "yes", "no: split it" (the longest program's minutes over the hold's), or "-" when untimed."""
+    "yes", "no: ..." (the longest program's minutes over the hold's; "split it" for an entry of
+    one program), or "-" when untimed."""
     if not c:
         return "-"
     longest = max(c["minutes"])
-    return "yes" if longest <= HOLD_MINUTES else f"no: split it ({longest:.0f} > {HOLD_MINUTES:.0f} min)"
+    if longest <= HOLD_MINUTES:
+        return "yes"
+    over = f"{longest:.0f} > {HOLD_MINUTES:.0f} min"
+    return f"no: split it ({over})" if programs == 1 else f"no: a program needs {over}"
 
 
 def record_rate(results: str, name: str, program: int, timing: str, device: str, command: str) -> dict:
