@@ -258,18 +258,25 @@ def test_a_worker_error_comes_back_with_its_message():
 
 
 def test_cli_trains_metaworld_with_worker_processes(tmp_path):
-    """``python -m foda_jax.train --env=reach --host-workers=2``: exits 0, says so, writes its logs."""
+    """``python -m foda_jax.train --env=reach --host-workers=2``: exits 0, says so (the runs in two
+    halves), writes its logs; ``--resume --steps`` continues it from its checkpoint in halves."""
     pytest.importorskip("metaworld")
     import subprocess
     import sys
 
     run_dir = tmp_path / "run"
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     proc = subprocess.run([sys.executable, "-m", "foda_jax.train", "--env=reach", "--method=sac", "--num-seeds=2",
                            "--num-envs=2", "--hidden=16,16", "--batch-size=16", "--buffer-size=1000",
                            "--steps=40", "--warmup=20", "--chunk-steps=20", "--eval-episodes=1", "--host-workers=2",
                            "--no-progress", "--run-dir", str(run_dir)],
-                          cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
-                          capture_output=True, text=True, timeout=300)
+                          cwd=root, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
-    assert "2 run(s) stepped in 2 worker process(es)" in proc.stdout
+    assert "2 run(s) stepped in 2 worker process(es), in two halves that take turns with the learner" in proc.stdout
     assert len(pd.read_csv(run_dir / "metrics.csv")) == 4 and (run_dir / "timing.csv").exists()
+    proc = subprocess.run([sys.executable, "-m", "foda_jax.train", "--resume", str(run_dir), "--steps=60"],
+                          cwd=root, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "resuming 2 run(s) at env step 40 of 60" in proc.stdout and "two halves" in proc.stdout, proc.stdout
+    df = pd.read_csv(run_dir / "metrics.csv")
+    assert sorted(df["env_steps"].unique()) == [20, 40, 60] and np.isfinite(df["critic_loss"].iloc[-2:]).all()
