@@ -183,7 +183,8 @@ class BudgetCheckpointer:
 # --- one task ------------------------------------------------------------
 def run_task(args, task: str, methods, sweep_eta0: bool, deadline: Optional[float], stop=None) -> dict:
     """Train every method x seed of ``task`` in one program, holding ``task_dir``'s lock; write its
-    CSVs. May raise Paused, or ``stop``'s (a StopOnSignal) preempt.Stopped after a signal."""
+    CSVs. Returns the loop's summary, or a finished task's done.json with ``"skipped": True``.
+    May raise Paused, or ``stop``'s (a StopOnSignal) preempt.Stopped after a signal."""
     task_dir = rundir.make(os.path.join(args.run_dir, task))
     with rundir.take_lock(task_dir) as held:
         if stop is None:
@@ -220,7 +221,7 @@ def _run_task(args, task: str, task_dir: str, methods, sweep_eta0: bool, deadlin
     status = taskdir.prepare_task_dir(task_dir, identity, args.resume)
     if status == "done":
         print(f"{task}: finished earlier; skipped")
-        return atomic.read_json(os.path.join(task_dir, "done.json"))
+        return {**atomic.read_json(os.path.join(task_dir, "done.json")), "skipped": True}
     restored = taskdir.restore_checkpoint(task_dir, run_spec) if status == "resume" else None
     if restored is None:
         moved = taskdir.set_aside(task_dir)
@@ -329,7 +330,7 @@ def _run_suite(args, tasks, methods, sweep_eta0: bool, stop):
             break
         try:
             results[task] = run_task(args, task, methods, sweep_eta0, deadline, stop)
-            trained = trained or "state" in results[task]  # a finished task skipped returns its done.json
+            trained = trained or not results[task].get("skipped")
         except Paused as p:
             paused = f"{task} at env step {p.args[0]}"
             break

@@ -118,6 +118,7 @@ class WorkerEnvs:
         assign = [i % min(int(workers), self.n) for i in range(self.n)] if assign is None else list(assign)
         self.W = max(assign) + 1
         self.slots = [[i for i in range(self.n) if assign[i] == w] for w in range(self.W)]
+        self._local = {i: j for slots in self.slots for j, i in enumerate(slots)}  # env -> index in its worker
         self.conns, self.procs = [], []
         for w in range(self.W):
             parent, child = ctx.Pipe()
@@ -166,8 +167,7 @@ class WorkerEnvs:
         mine = [[i for i in slots if i in at] for slots in self.slots]
         for w, conn in enumerate(self.conns):
             if mine[w]:
-                local = [self.slots[w].index(i) for i in mine[w]]
-                conn.send(("step", (local, [np.asarray(actions[at[i]]) for i in mine[w]])))
+                conn.send(("step", ([self._local[i] for i in mine[w]], [np.asarray(actions[at[i]]) for i in mine[w]])))
         self._sent.append((which, mine))
 
     def recv(self, which: Sequence[int]) -> List[Tuple[np.ndarray, dict, np.ndarray]]:
