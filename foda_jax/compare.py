@@ -34,7 +34,7 @@ import os
 import signal
 import sys
 import time
-from typing import Dict, List, Optional, Sequence
+from typing import List, Optional, Sequence
 
 import jax
 
@@ -42,7 +42,7 @@ from foda_jax import flag_types, flags
 from foda_jax.agent import build
 from foda_jax.config import Config, ConfigError
 from foda_jax.runner import compile_cache, preempt, sharding
-from foda_jax.runner.report import logs, names
+from foda_jax.runner.report import logs
 from foda_jax.runner.rundir import atomic, failures, lock, lifecycle as rundir, runinfo, taskdir
 from foda_jax.runner.report.logs import NonFiniteError
 from foda_jax.runner.groups import groups_of
@@ -121,11 +121,8 @@ def task_config(args, task: str, methods: Sequence[str]) -> Config:
     return flags.config_from_args(args, task, methods, default_steps=SUITES[args.suite].steps)
 
 
-def run_stem(label: Dict[str, object]) -> str:
-    """Per-run CSV file stem, the run's name: ``<method>_seed<k>`` or ``foda_eta0-5_seed<k>`` in a sweep."""
-    return names.run_name(label)
-
-
+run_stem = taskdir.run_stem
+export_runs = taskdir.export_runs
 def resolve(args, sweep_eta0: bool = False):
     """Fill suite defaults into ``args`` and check them; returns (tasks, methods, sweep_eta0).
 
@@ -183,7 +180,7 @@ class BudgetCheckpointer:
 # --- one task ------------------------------------------------------------
 def run_task(args, task: str, methods, sweep_eta0: bool, deadline: Optional[float], stop=None) -> dict:
     """Train every method x seed of ``task`` in one program, holding ``task_dir``'s lock; write its
-    CSVs. Returns the loop's summary, or a finished task's done.json with ``"skipped": True``.
+    CSVs. Returns the loop's summary, or a finished task's summary.json with ``"skipped": True``.
     May raise Paused, or ``stop``'s (a StopOnSignal) preempt.Stopped after a signal."""
     task_dir = rundir.make(os.path.join(args.run_dir, task))
     with rundir.take_lock(task_dir) as held:
@@ -221,7 +218,8 @@ def _run_task(args, task: str, task_dir: str, methods, sweep_eta0: bool, deadlin
     status = taskdir.prepare_task_dir(task_dir, identity, args.resume)
     if status == "done":
         print(f"{task}: finished earlier; skipped")
-        return {**atomic.read_json(os.path.join(task_dir, "done.json")), "skipped": True}
+        taskdir.export_runs(task_dir, task)  # a foda-train --resume may have extended it since
+        return {**atomic.read_json(os.path.join(task_dir, "summary.json")), "skipped": True}
     restored = taskdir.restore_checkpoint(task_dir, run_spec) if status == "resume" else None
     if restored is None:
         moved = taskdir.set_aside(task_dir)
@@ -248,38 +246,8 @@ def _run_task(args, task: str, task_dir: str, methods, sweep_eta0: bool, deadlin
         raise preempt.Stopped(e.signum, e.env_steps, e.checkpoint, e.saved, e.age_s, where=task) from None
     finally:
         ckpt.close()
-        export_runs(task_dir, task)
-    done = {k: out.get(k) for k in ("final_eval", "diverged_at", "wall_s", "env_steps_per_s", "steady_env_steps_per_s")}
-    atomic.write_json(os.path.join(task_dir, "done.json"), {"labels": run_spec.labels, **done})
+        taskdir.export_runs(task_dir, task)
     return out
-
-
-FIRST_COLUMNS = ("task", "variant", "method", "seed", "eta0", "lfiw_temp", "env_steps", "eval_return",
-                 "eval_success", "train_return", "train_success")
-
-
-def export_runs(task_dir: str, task: str) -> List[str]:
-    """Split ``task_dir/metrics.csv`` into one CSV per run (``<stem>.csv``); returns the paths.
-
-    Rows repeated by a resume (logged after the last checkpoint, then redone)
-    are de-duplicated, keeping the later one.
-    """
-    import pandas as pd
-
-    src = os.path.join(task_dir, "metrics.csv")
-    if not os.path.exists(src):
-        return []
-    df = pd.read_csv(src)
-    df = df.drop_duplicates(subset=["run", "env_steps"], keep="last").sort_values(["run", "env_steps"])
-    df.insert(0, "task", task)
-    cols = [c for c in FIRST_COLUMNS if c in df] + sorted(c for c in df if c not in FIRST_COLUMNS and c != "run")
-    paths = []
-    for _, g in df.groupby("run", sort=True):
-        label = g.iloc[0].to_dict()
-        path = os.path.join(task_dir, run_stem(label) + ".csv")
-        g[cols].to_csv(path, index=False)
-        paths.append(path)
-    return paths
 
 
 # --- the suite -----------------------------------------------------------

@@ -28,7 +28,7 @@ from foda_jax import layout as layouts
 from foda_jax.config import Config, ConfigError, changed_fields, check_limits
 from foda_jax.layout import Layout
 from foda_jax.runner import preempt, sharding
-from foda_jax.runner.rundir import repair, lifecycle as rundir
+from foda_jax.runner.rundir import repair, lifecycle as rundir, taskdir
 from foda_jax.runner import options as run_options
 from foda_jax.runner.options import RunOptions
 from foda_jax.runner.spec import RunSpec
@@ -102,7 +102,7 @@ def start(plan: Plan, args, argv: List[str], held, **info_extra) -> int:
 
 def train(run_spec, agent, run_dir: str, options: RunOptions, args, ckpt, held, state=None) -> int:
     """Train with the flags' tracker and callback (:func:`foda_jax.runner.rundir.train`); print the
-    result; 0. SIGTERM / SIGINT while it runs stop it at the next chunk boundary with a checkpoint
+    result; 0. In a comparison's task folder the per-run CSVs are written again after it. SIGTERM / SIGINT while it runs stop it at the next chunk boundary with a checkpoint
     (:mod:`foda_jax.runner.preempt`); a second one exits at once, releasing ``held`` (the lock)."""
     from foda_jax.runner.report import tracking
     from foda_jax.runner.rundir import runinfo
@@ -118,6 +118,8 @@ def train(run_spec, agent, run_dir: str, options: RunOptions, args, ckpt, held, 
             out = rundir.train(run_spec, agent, run_dir, options, ckpt, tracker=tracker, stop=stop, state=state)
     finally:
         ckpt.close()
+        if taskdir.is_task_dir(run_dir):  # a comparison's task folder: its per-run CSVs follow
+            taskdir.export_runs(run_dir, run_spec.cfg.env)
     steady = out.get("steady_env_steps_per_s")
     after = f" ({steady:,.0f} steady, compiles left out)" if steady else ""
     print(f"done in {out['wall_s']:.1f}s, {out['env_steps_per_s']:,.0f} env-steps/s{after}; "

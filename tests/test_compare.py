@@ -196,6 +196,14 @@ def test_a_task_folder_is_a_run_directory_foda_train_resumes(shared, tmp_path):
     assert f"{task}: resuming 4 run(s) at env step 400 of 600" in log
     df = pd.read_csv(os.path.join(task, "metrics.csv"))
     assert sorted(df["env_steps"].unique())[-2:] == [500, 600] and (df["env_steps"] == 600).sum() == 4
+    assert pd.read_csv(os.path.join(task, "sac_seed0.csv"))["env_steps"].max() == 600  # the CSVs follow
+    with open(os.path.join(task, "summary.json")) as f:
+        final = json.load(f)["final_eval"]
+    # the suite's --resume sees the extended task as finished, with the extension's results
+    code, log = _cli(TINY + ["--method=sac,foda", f"--run-dir={tmp_path}", "--resume", "--no-plots"])
+    assert code == 0 and "pendulum: finished earlier; skipped" in log, log[-3000:]
+    with open(os.path.join(task, "summary.json")) as f:
+        assert json.load(f)["final_eval"] == final
     code, log = _cli(["--resume", task, "--steps=600", "--hidden=8,8"], module="foda_jax.train")
     assert code == 2 and "this checkpoint was not made by the CLI, so --hidden cannot be checked" in log
 
@@ -315,7 +323,7 @@ def test_resume_keeps_the_saved_flat_adam_whatever_the_backend(shared, tmp_path,
 
 def test_resume_sets_aside_policy_exports_newer_than_the_checkpoint(alone, tmp_path):
     """A task killed after its last export but before its last checkpoint (made here by
-    removing the final checkpoint and done.json of a finished copy): --resume restarts at 200,
+    removing the final checkpoint and summary.json of a finished copy): --resume restarts at 200,
     moves the exports at 400 to discarded/, and training exports 400 again."""
     import shutil
 
@@ -325,7 +333,7 @@ def test_resume_sets_aside_policy_exports_newer_than_the_checkpoint(alone, tmp_p
     shutil.copytree(alone["out"], out)
     task = out / "pendulum"
     shutil.rmtree(task / "checkpoints" / "400")
-    (task / "done.json").unlink()
+    (task / "summary.json").unlink()
     names = sorted(n for n in os.listdir(task / "policies") if os.path.isdir(task / "policies" / n))
     assert names and all(400 in policy_export.steps(str(task), n) for n in names)
     code, log = _cli(TINY + ["--method=sac", f"--run-dir={out}", "--resume", "--no-plots"])
@@ -337,8 +345,8 @@ def test_resume_sets_aside_policy_exports_newer_than_the_checkpoint(alone, tmp_p
 
 
 def test_resume_without_a_checkpoint_sets_the_start_aside(alone, tmp_path):
-    """A task with no finished checkpoint (made here by removing every checkpoint and done.json of
-    a finished copy): --resume moves its files to discarded/<time>/, as foda-train's restart does,
+    """A task with no finished checkpoint (made here by removing every checkpoint and summary.json
+    of a finished copy): --resume moves its files to discarded/<time>/, as foda-train's restart does,
     keeps task.json, and trains again from env step 0 to the same numbers."""
     import shutil
 
@@ -346,7 +354,7 @@ def test_resume_without_a_checkpoint_sets_the_start_aside(alone, tmp_path):
     shutil.copytree(alone["out"], out)
     task = out / "pendulum"
     shutil.rmtree(task / "checkpoints")
-    (task / "done.json").unlink()
+    (task / "summary.json").unlink()
     before = pd.read_csv(task / "metrics.csv")
     code, log = _cli(TINY + ["--method=sac", f"--run-dir={out}", "--resume", "--no-plots"])
     assert code == 0 and "pendulum: no finished checkpoint; its files are set aside in discarded/" in log, log[-3000:]

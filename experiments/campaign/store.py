@@ -3,7 +3,7 @@
 An entry's folder ``RESULTS/<entry>/`` holds, per program k, ``p<k>/<task>/``
 with one gzipped CSV per run (``<variant>_seed<s>.csv.gz``, the rows of
 ``foda_jax.compare.export_runs``), ``timing.csv``, and the program's
-``summary.json`` / ``done.json`` / ``task.json`` where it wrote them; beside
+``summary.json`` / ``task.json`` where it wrote them; beside
 them the job's ``log.txt``, ``device.json`` and ``run.json``. Nothing else
 (no checkpoints, TensorBoard events, policy exports or long ``metrics.csv``,
 which the per-run CSVs repeat).
@@ -20,7 +20,7 @@ from typing import List
 from experiments.campaign import manifest
 
 RESULTS = os.path.join("docs", "results", "campaign")
-KEPT = ("timing.csv", "summary.json", "done.json", "task.json")
+KEPT = ("timing.csv", "summary.json", "task.json")
 JOB_FILES = ("log.txt", "device.json", "run.json")
 
 

@@ -7,13 +7,16 @@ the Layout it compiled with;
 compares equal, with the saved layout (:func:`foda_jax.layout.resumed`), and
 restores the newest verified checkpoint (:mod:`foda_jax.runner.rundir.checkpoint`), cutting the
 folder back to it as a run directory's resume does (:func:`foda_jax.runner.rundir.cut_back`).
+A task is finished when its ``summary.json`` exists, which the loop writes at the
+end as in any run directory (a ``foda-train --resume`` that extends the task sets it
+aside and writes it again); its per-run CSVs are :func:`export_runs`'.
 """
 from __future__ import annotations
 
 import dataclasses
 import json
 import os
-from typing import Optional
+from typing import Dict, List, Optional
 
 from foda_jax import layout as layouts
 from foda_jax.config import Config, ConfigError
@@ -21,10 +24,46 @@ from foda_jax.layout import Layout
 from foda_jax.runner.rundir import atomic, checkpoint, lifecycle as rundir, repair
 from foda_jax.runner import options as run_options
 from foda_jax.runner.options import RunOptions
+from foda_jax.runner.report import names
 
 # The run options a comparison's task keeps as its identity: a --resume of the suite that would
 # change them is refused (a task's chunks and evaluations stay those it started with).
 IDENTITY_OPTIONS = ("chunk_steps", "eval_episodes")
+FIRST_COLUMNS = ("task", "variant", "method", "seed", "eta0", "lfiw_temp", "env_steps", "eval_return",
+                 "eval_success", "train_return", "train_success")
+
+
+def run_stem(label: Dict[str, object]) -> str:
+    """Per-run CSV file stem, the run's name: ``<method>_seed<k>`` or ``foda_eta0-5_seed<k>`` in a sweep."""
+    return names.run_name(label)
+
+
+def export_runs(task_dir: str, task: str) -> List[str]:
+    """Split ``task_dir/metrics.csv`` into one CSV per run (``<stem>.csv``); returns the paths.
+
+    Rows repeated by a resume (logged after the last checkpoint, then redone)
+    are de-duplicated, keeping the later one.
+    """
+    import pandas as pd
+
+    src = os.path.join(task_dir, "metrics.csv")
+    if not os.path.exists(src):
+        return []
+    df = pd.read_csv(src)
+    df = df.drop_duplicates(subset=["run", "env_steps"], keep="last").sort_values(["run", "env_steps"])
+    df.insert(0, "task", task)
+    cols = [c for c in FIRST_COLUMNS if c in df] + sorted(c for c in df if c not in FIRST_COLUMNS and c != "run")
+    paths = []
+    for _, g in df.groupby("run", sort=True):
+        path = os.path.join(task_dir, run_stem(g.iloc[0].to_dict()) + ".csv")
+        g[cols].to_csv(path, index=False)
+        paths.append(path)
+    return paths
+
+
+def is_task_dir(run_dir: str) -> bool:
+    """Whether ``run_dir`` is a comparison's task directory (it holds ``task.json``)."""
+    return os.path.exists(os.path.join(run_dir, "task.json"))
 
 
 def restore_checkpoint(task_dir: str, run_spec):
@@ -39,6 +78,9 @@ def restore_checkpoint(task_dir: str, run_spec):
         raise
     if [dict(lab) for lab in restored.run_spec.labels] != run_spec.labels:
         raise ConfigError(f"--resume: the checkpoint in {task_dir} holds other runs; rerun the same command")
+    if restored.step > run_spec.cfg.total_steps:
+        raise ConfigError(f"--resume: {task_dir} was extended to env step {restored.step} (past this suite's "
+                          f"{run_spec.cfg.total_steps}) by foda-train --resume; finish it with foda-train --resume")
     dropped = rundir.cut_back(task_dir, restored)[1]  # and the checkpoints and exports made after it
     print(f"{os.path.basename(task_dir)}: resuming at env step {restored.step} (dropped {dropped} metrics "
           "rows logged after that checkpoint)")
@@ -88,7 +130,7 @@ def prepare_task_dir(task_dir: str, identity: dict, resume: bool) -> str:
                           if old[part].get(k) != new[part].get(k))
             raise ConfigError(f"--resume: {task_dir} was made with other settings "
                               f"(differs in: {', '.join(diff) or 'runs/labels'}); rerun the same command")
-        return "done" if os.path.exists(os.path.join(task_dir, "done.json")) else "resume"
+        return "done" if os.path.exists(os.path.join(task_dir, repair.SUMMARY)) else "resume"
     os.makedirs(task_dir, exist_ok=True)
     atomic.write_json(meta, identity)
     return "fresh"
