@@ -205,30 +205,32 @@ def _release_all(*releases):
 
 
 def _run_task(args, task: str, task_dir: str, methods, sweep_eta0: bool, deadline: Optional[float], stop) -> dict:
-    """:func:`run_task` under the task directory's lock: the task's identity checked against its
-    ``task.json`` (:mod:`foda_jax.runner.rundir.taskdir`), then the run directory's shared steps
-    (:mod:`foda_jax.runner.rundir.lifecycle`): restore or build, checkpoints, train."""
+    """:func:`run_task` under the task directory's lock: the task checked against its newest
+    checkpoint (:func:`foda_jax.runner.rundir.taskdir.open_task`), then the run directory's shared
+    steps (:mod:`foda_jax.runner.rundir.lifecycle`): restore or build, checkpoints, train."""
     from foda_jax.runner.report import tracking
     from foda_jax.runner.rundir import runinfo
 
     cfg = task_config(args, task, methods)
-    options, layout = flags.options_from_args(args, cfg), taskdir.task_layout(task_dir, args.resume, args)
+    options = flags.options_from_args(args, cfg)
     run_spec = flags.grid(args, cfg, methods, variants=True, sweep_eta0=sweep_eta0)
-    identity = taskdir.task_identity(cfg, run_spec.labels, layout, options)
-    status = taskdir.prepare_task_dir(task_dir, identity, args.resume)
-    if status == "done":
-        print(f"{task}: finished earlier; skipped")
+    start = taskdir.open_task(task_dir, cfg, run_spec.labels, options, flags.layout_from_args(args),
+                              {name: getattr(args, name) for name in flags.LAYOUT_FLAGS}, args.resume)
+    layout = start.layout
+    if start.status == "done":
+        past = start.meta["env_steps"] - cfg.total_steps
+        print(f"{task}: finished earlier" + (f", at env step {start.meta['env_steps']}" if past > 0 else "") + "; skipped")
         taskdir.export_runs(task_dir, task)  # a foda-train --resume may have extended it since
         return {**atomic.read_json(os.path.join(task_dir, "summary.json")), "skipped": True}
-    restored = taskdir.restore_checkpoint(task_dir, run_spec) if status == "resume" else None
-    if restored is None:
+    if start.status == "resume":
+        restored = taskdir.restore_checkpoint(task_dir, start)
+        state, agent = restored.state, restored.agent._replace(cfg=cfg, layout=layout)
+    else:
         moved = taskdir.set_aside(task_dir)
         if moved:
             print(f"{task}: no finished checkpoint; its files are set aside in {moved}, starting at env step 0")
         devices = sharding.resolve_devices(options.devices, run_spec.num_runs)
         state, agent = None, rundir.checked_agent(cfg, layout, run_spec.labels, devices)
-    else:
-        state, agent = restored.state, restored.agent._replace(cfg=cfg, layout=layout)
     ckpt = rundir.open_checkpoints(task_dir, run_spec, options, layout)
     variants = ", ".join(dict.fromkeys(lab["variant"] for lab in run_spec.labels))
     print(f"{task}: {run_spec.num_runs} runs ({variants} x {args.num_seeds} seeds) in one program, learners "

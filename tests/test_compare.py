@@ -201,7 +201,7 @@ def test_a_task_folder_is_a_run_directory_foda_train_resumes(shared, tmp_path):
         final = json.load(f)["final_eval"]
     # the suite's --resume sees the extended task as finished, with the extension's results
     code, log = _cli(TINY + ["--method=sac,foda", f"--run-dir={tmp_path}", "--resume", "--no-plots"])
-    assert code == 0 and "pendulum: finished earlier; skipped" in log, log[-3000:]
+    assert code == 0 and "pendulum: finished earlier, at env step 600; skipped" in log, log[-3000:]
     with open(os.path.join(task, "summary.json")) as f:
         assert json.load(f)["final_eval"] == final
     code, log = _cli(["--resume", task, "--steps=600", "--hidden=8,8"], module="foda_jax.train")
@@ -275,9 +275,10 @@ def test_plot_merges_results_dirs(shared, alone, tmp_path):
     assert os.path.getsize(os.path.join(out, "learning_curves.png")) > 0
 
 
-def test_resume_accepts_older_results(shared, tmp_path, capsys):
-    """A results dir saved without a Config field (the field at its default) or with a removed
-    one at the value that runs as now still resumes; a real change is refused."""
+def test_resume_compares_the_checkpoint_not_task_json(shared, tmp_path, capsys):
+    """A task's identity is its checkpoint's metadata, as for foda-train --resume: a task.json
+    as an older foda_jax wrote it (a field missing, removed ones present) does not matter and
+    is written again; a real change is refused in one line naming the field."""
     import json
     import shutil
 
@@ -293,9 +294,29 @@ def test_resume_accepts_older_results(shared, tmp_path, capsys):
     argv = TINY + ["--method=sac,foda", f"--run-dir={out}", "--resume", "--no-plots"]
     assert compare.main(argv) == 0
     assert "finished earlier; skipped" in capsys.readouterr().out
+    with open(meta) as f:
+        config = json.load(f)["config"]
+    assert config["matmul_dtype"] == "float32" and "merge_rows" not in config
     assert compare.main(argv + ["--matmul-dtype=bfloat16"]) == 2
-    cap = capsys.readouterr()
-    assert "differs in: matmul_dtype" in cap.out + cap.err
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "cannot change matmul_dtype (saved 'float32', given 'bfloat16')" in err[0], err
+
+
+def test_a_suite_resume_with_more_steps_extends_its_tasks(alone, tmp_path):
+    """``foda-compare --resume --steps=N`` extends a finished task as foda-train --resume does:
+    from its last checkpoint, the old summary.json set aside; with fewer steps than it ran it is finished."""
+    import shutil
+
+    out = tmp_path / "copy"
+    shutil.copytree(alone["out"], out)
+    argv = TINY + ["--method=sac", f"--run-dir={out}", "--resume", "--no-plots"]
+    code, log = _cli(argv + ["--steps=600"])
+    assert code == 0 and "pendulum: resuming at env step 400" in log and "moved the old summary.json" in log, log[-3000:]
+    assert pd.read_csv(out / "pendulum" / "sac_seed1.csv")["env_steps"].max() == 600
+    with open(out / "pendulum" / "summary.json") as f:
+        assert len(json.load(f)["final_eval"]) == 2
+    code, log = _cli(argv + ["--steps=400"])
+    assert code == 0 and "pendulum: finished earlier, at env step 600; skipped" in log, log[-3000:]
 
 
 def test_resume_keeps_the_saved_flat_adam_whatever_the_backend(shared, tmp_path, capsys, monkeypatch):
@@ -307,11 +328,11 @@ def test_resume_keeps_the_saved_flat_adam_whatever_the_backend(shared, tmp_path,
     shutil.copytree(shared["out"], out)
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
     argv = TINY + ["--method=sac,foda", f"--run-dir={out}", "--resume", "--no-plots"]
-    assert compare.main(argv) == 0  # concurrent_kernels: on for the GPU, off in task.json, not compared
+    assert compare.main(argv) == 0  # concurrent_kernels: on for the GPU, off in the checkpoint, not compared
     assert "finished earlier; skipped" in capsys.readouterr().out
     assert compare.main(argv + ["--no-concurrent-kernels"]) == 0
     capsys.readouterr()
-    assert compare.main(argv + ["--group-runs"]) == 0  # group_runs: off for the GPU, on in task.json
+    assert compare.main(argv + ["--group-runs"]) == 0  # group_runs: off for the GPU, on in the checkpoint
     capsys.readouterr()
     assert compare.main(argv + ["--flat-adam"]) == 2
     cap = capsys.readouterr()

@@ -1,5 +1,6 @@
 """A damaged small state file (truncated JSON) is refused in one line that names it, not a bare
-JSON error: the reader of atomic files, a policy's best.json and a comparison task's task.json."""
+JSON error: the reader of atomic files and a policy's best.json; a comparison task's task.json,
+only a record, is written again."""
 import pytest
 
 from foda_jax import cli, compare, load_policy
@@ -33,14 +34,17 @@ def test_a_truncated_best_json_is_named(tmp_path):
         load_policy(str(d), step="best")
 
 
-def test_a_truncated_task_json_is_named_on_resume(tmp_path, capsys):
+def test_a_truncated_task_json_is_written_again_on_resume(tmp_path, capsys):
+    """task.json only records a task (its checkpoint is its identity): a truncated one loses
+    nothing and a --resume writes it again."""
     d = tmp_path / "cmp"
     argv = ["--suite=builtin", "--tasks=pendulum", "--method=sac", "--num-seeds=1", "--steps=200",
             f"--run-dir={d}", "--no-plots", *TINY]
     assert compare.main(argv) == 0
     task = d / "pendulum" / "task.json"
+    whole = atomic.read_json(str(task))
     task.write_text(task.read_text()[:20])
     capsys.readouterr()
-    assert compare.main(argv + ["--resume"]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "task.json is damaged" in err[0]
+    assert compare.main(argv + ["--resume"]) == 0
+    assert "finished earlier; skipped" in capsys.readouterr().out
+    assert atomic.read_json(str(task)) == whole

@@ -5,23 +5,19 @@
 * the flags a resume (or a restart) may give follow the fields' metadata;
 * a resume takes a saved option from the flag, else the checkpoint, and a process option
   (the NaN hook, devices, ...) from this process's flags only;
-* a comparison's old task.json compares with its options taken out of its config.
 """
 from __future__ import annotations
 
 import dataclasses
-import json
-import os
 
 import pytest
 
 from foda_jax import cli, flags
 from foda_jax.config import Config, ConfigError, config_dict
-from foda_jax.runner.rundir import checkpoint, ownership, taskdir
+from foda_jax.runner.rundir import checkpoint, ownership
 from foda_jax.runner import options as run_options
 from foda_jax.runner.options import RunOptions
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 OLD = {"chunk_steps": 500, "eval_episodes": 7, "debug_nan_at_step": 300, "debug_nan_runs": [1]}
 
 
@@ -80,20 +76,3 @@ def test_fresh_options_default_from_the_run():
     args = cli.parser().parse_args(["--steps", "40000", "--chunk-steps", "4000", "--eval-episodes", "3"])
     assert flags.options_from_args(args, cfg) == RunOptions(chunk_steps=4000, eval_every=4000, eval_episodes=3,
                                                             checkpoint_every=20000)
-
-
-def test_an_old_task_json_compares_with_its_options_taken_out():
-    """An older foda_jax's task.json (the moved fields in its config, no options) compares equal
-    to the identity this one builds with those options, and unequal with another chunk length."""
-    cfg, labels = Config(total_steps=4000), [{"method": "sac", "seed": 0}]
-    new = taskdir.task_identity(cfg, labels, options=RunOptions(chunk_steps=500, eval_episodes=7))
-    old = {"config": {**new["config"], **OLD}, "labels": labels}
-    seen = taskdir.comparable_identity(json.loads(json.dumps(old)))
-    assert seen["options"] == {"chunk_steps": 500, "eval_episodes": 7}
-    assert not set(seen["config"]) & set(run_options.FIELDS)
-    assert taskdir.comparable_identity(json.loads(json.dumps(new))) == seen
-    other = taskdir.task_identity(cfg, labels, options=RunOptions(chunk_steps=250, eval_episodes=7))
-    assert taskdir.comparable_identity(json.loads(json.dumps(other))) != seen
-    with open(os.path.join(ROOT, "docs", "results", "pendulum", "pendulum", "task.json")) as f:
-        kept = taskdir.comparable_identity(json.load(f))  # a results folder of this repository
-    assert kept["options"] == {"chunk_steps": 1000, "eval_episodes": 5} and "debug_nan_at_step" not in kept["config"]

@@ -1,15 +1,16 @@
-"""A comparison's task directory: its identity, what a resume compares, its checkpoints.
+"""A comparison's task directory: an ordinary run directory, with ``task.json`` and per-run CSVs.
 
-Each task of a suite trains in ``RESULTS_DIR/<task>/``. ``task.json`` holds the
-task's identity (its Config, chunk length, evaluation episodes and run labels) and
-the Layout it compiled with;
-``--resume`` continues the task only when the identity it would run under
-compares equal, with the saved layout (:func:`foda_jax.layout.resumed`), and
-restores the newest verified checkpoint (:mod:`foda_jax.runner.rundir.checkpoint`), cutting the
-folder back to it as a run directory's resume does (:func:`foda_jax.runner.rundir.cut_back`).
-A task is finished when its ``summary.json`` exists, which the loop writes at the
-end as in any run directory (a ``foda-train --resume`` that extends the task sets it
-aside and writes it again); its per-run CSVs are :func:`export_runs`'.
+Each task of a suite trains in ``RESULTS_DIR/<task>/``. As for ``foda-train
+--resume``, the metadata of its newest checkpoint is its identity
+(:func:`open_task`): ``--resume`` continues it from that checkpoint when no Config
+field that a resume may not change differs (``--steps`` may grow), with the
+checkpoint's Layout (:func:`foda_jax.layout.resumed`), cutting the folder back to
+it as a run directory's resume does (:func:`foda_jax.runner.rundir.cut_back`); a
+task with no finished checkpoint starts again. ``task.json`` records the task as it
+runs (Config, chunk length, evaluation episodes, run labels, Layout) for a reader.
+A task is finished when its newest checkpoint is at (or past) its last step; the loop writes
+``summary.json`` then, as in any run directory. Its per-run CSVs are
+:func:`export_runs`'.
 """
 from __future__ import annotations
 
@@ -19,9 +20,9 @@ import os
 from typing import Dict, List, Optional
 
 from foda_jax import layout as layouts
-from foda_jax.config import Config, ConfigError
+from foda_jax.config import Config, ConfigError, changed_fields
 from foda_jax.layout import Layout
-from foda_jax.runner.rundir import atomic, checkpoint, lifecycle as rundir, repair
+from foda_jax.runner.rundir import atomic, checkpoint, failures, lifecycle as rundir, repair
 from foda_jax.runner import options as run_options
 from foda_jax.runner.options import RunOptions
 from foda_jax.runner.report import names
@@ -29,6 +30,7 @@ from foda_jax.runner.report import names
 # The run options a comparison's task keeps as its identity: a --resume of the suite that would
 # change them is refused (a task's chunks and evaluations stay those it started with).
 IDENTITY_OPTIONS = ("chunk_steps", "eval_episodes")
+TASK_JSON = "task.json"
 FIRST_COLUMNS = ("task", "variant", "method", "seed", "eta0", "lfiw_temp", "env_steps", "eval_return",
                  "eval_success", "train_return", "train_success")
 
@@ -63,35 +65,92 @@ def export_runs(task_dir: str, task: str) -> List[str]:
 
 def is_task_dir(run_dir: str) -> bool:
     """Whether ``run_dir`` is a comparison's task directory (it holds ``task.json``)."""
-    return os.path.exists(os.path.join(run_dir, "task.json"))
+    return os.path.exists(os.path.join(run_dir, TASK_JSON))
 
 
-def restore_checkpoint(task_dir: str, run_spec):
-    """The newest verified checkpoint of ``task_dir`` (metrics.csv cut back to it), or None if none."""
-    if not os.path.isdir(checkpoint.checkpoint_dir(task_dir)):
-        return None
-    try:
-        restored = checkpoint.load(task_dir)
-    except checkpoint.CheckpointError as e:
-        if "no finished checkpoint" in str(e):
-            return None
-        raise
-    if [dict(lab) for lab in restored.run_spec.labels] != run_spec.labels:
-        raise ConfigError(f"--resume: the checkpoint in {task_dir} holds other runs; rerun the same command")
-    if restored.step > run_spec.cfg.total_steps:
-        raise ConfigError(f"--resume: {task_dir} was extended to env step {restored.step} (past this suite's "
-                          f"{run_spec.cfg.total_steps}) by foda-train --resume; finish it with foda-train --resume")
+@dataclasses.dataclass(frozen=True)
+class Start:
+    """How a comparison's task starts (:func:`open_task`): ``status`` "fresh", "resume" or
+    "done"; the Layout it compiles with; ``meta``, the metadata of the checkpoint it resumes
+    from (None when fresh)."""
+
+    status: str
+    layout: Layout
+    meta: Optional[dict] = None
+
+
+def open_task(task_dir: str, cfg: Config, labels, options: RunOptions, layout: Layout, layout_flags: dict,
+              resume: bool) -> Start:
+    """Check ``task_dir`` for a task of ``cfg`` and ``labels`` and write its ``task.json``.
+
+    A folder holding results needs ``resume``. With a finished checkpoint, its
+    metadata is the task's identity, as for ``foda-train --resume``: a Config
+    field no resume may change (all but ``total_steps``), the runs or the
+    :data:`IDENTITY_OPTIONS` differing are refused in one line naming them, and
+    the task compiles with the checkpoint's Layout changed by ``layout_flags``
+    as each field's rule says (:func:`foda_jax.layout.resumed`); a larger
+    ``total_steps`` extends it, and a checkpoint at or past ``total_steps`` is
+    "done". Without one it starts again ("fresh", with ``layout``: the caller
+    sets the old start's files aside).
+    """
+    held = any(os.path.exists(os.path.join(task_dir, n)) for n in (TASK_JSON, repair.METRICS, "checkpoints"))
+    if held and not resume:
+        raise ConfigError(f"{task_dir} already holds results; pass --resume to continue "
+                          "them, or choose another --run-dir")
+    meta = None
+    if held and failures.has_finished_checkpoint(checkpoint.checkpoint_dir(task_dir)):
+        meta = checkpoint.peek(task_dir)
+        _check_same(task_dir, meta, cfg, labels, options)
+        layout = layouts.resumed(layouts.from_meta(meta), layout_flags)
+    os.makedirs(task_dir, exist_ok=True)
+    atomic.write_json(os.path.join(task_dir, TASK_JSON), task_identity(cfg, labels, layout, options))
+    if meta is None:
+        return Start("fresh", layout)
+    if meta["env_steps"] >= cfg.total_steps:  # past it: a foda-train --resume extended the task
+        if not os.path.exists(os.path.join(task_dir, repair.SUMMARY)):  # killed after its last checkpoint
+            print(rundir.complete(task_dir, meta, cfg.total_steps))
+        return Start("done", layout, meta)
+    return Start("resume", layout, meta)
+
+
+def _check_same(task_dir: str, meta: dict, cfg: Config, labels, options: RunOptions) -> None:
+    """Refuse (ConfigError, one line) a task whose checkpoint metadata ``meta`` holds another
+    value of a Config field no resume may change, other runs, or other :data:`IDENTITY_OPTIONS`."""
+    saved = checkpoint.config_from_dict(meta["config"])
+    bad = changed_fields(saved, cfg)
+    if bad:
+        f = bad[0]
+        raise ConfigError(f"--resume: cannot change {f} (saved {getattr(saved, f)!r}, given {getattr(cfg, f)!r}); "
+                          f"{task_dir} keeps the settings it started with")
+    if json.loads(json.dumps(meta["labels"])) != json.loads(json.dumps(labels)):
+        raise ConfigError(f"--resume: {task_dir} holds other runs ({len(meta['labels'])} against {len(labels)}: "
+                          "--method, --num-seeds, --seed, --eta0); rerun the same command")
+    recorded = run_options.saved_options(meta)
+    for k in IDENTITY_OPTIONS:
+        if k in recorded and recorded[k] != getattr(options, k):
+            raise ConfigError(f"--resume: cannot change {k} (saved {recorded[k]!r}, given {getattr(options, k)!r}); "
+                              f"{task_dir} keeps its chunks and evaluations")
+
+
+def restore_checkpoint(task_dir: str, start: Start):
+    """The checkpoint :func:`open_task` chose (``start.meta``), verified, with the folder cut back
+    to it (newer checkpoints, exports and metrics.csv rows) and the summary of an end it now
+    trains past set aside."""
+    restored = checkpoint.load(task_dir, step=start.meta["env_steps"])
     dropped = rundir.cut_back(task_dir, restored)[1]  # and the checkpoints and exports made after it
+    old_summary = repair.set_summary_aside(task_dir)
     print(f"{os.path.basename(task_dir)}: resuming at env step {restored.step} (dropped {dropped} metrics "
-          "rows logged after that checkpoint)")
+          "rows logged after that checkpoint" + (f"; moved the old summary.json to {old_summary}" if old_summary
+                                                 else "") + ")")
     return restored
 
 
 def task_identity(cfg: Config, run_labels, layout: Optional[Layout] = None,
                   options: Optional[RunOptions] = None) -> dict:
-    """What must not change between a run and its --resume (config, the :data:`IDENTITY_OPTIONS`
-    of ``options`` and run labels), with the ``layout`` it compiles with (not compared: a resume
-    keeps it, :func:`saved_layout`)."""
+    """``task.json``'s record of a task: its config, the :data:`IDENTITY_OPTIONS` of ``options``,
+    its run labels and the ``layout`` it compiles with (a resume compares the checkpoint's
+    metadata, :func:`open_task`; this file names the task for a reader and for
+    :mod:`foda_jax.runner.rundir.ownership`)."""
     c = dataclasses.asdict(cfg)
     c["learners"] = sorted(cfg.active_learners)
     c["hidden"] = list(cfg.hidden)
@@ -100,62 +159,8 @@ def task_identity(cfg: Config, run_labels, layout: Optional[Layout] = None,
             **({"layout": layouts.to_dict(layout)} if layout else {})}
 
 
-def comparable_identity(identity: dict) -> dict:
-    """``identity`` as --resume compares it: fields added to Config since it was saved filled
-    in at their defaults, removed ones dropped where they hold the value that ran as now
-    (older results dirs resume as long as what they ran is unchanged), the Layout's dropped
-    and the run options taken out (an older foda_jax saved both among the Config's; of the
-    options, the :data:`IDENTITY_OPTIONS` are compared, the NaN test hook is the process's)."""
-    defaults = json.loads(json.dumps(task_identity(Config(), None)["config"]))
-    saved = identity["config"]
-    config = {k: v for k, v in {**defaults, **saved}.items()
-              if not checkpoint.removed_as_now(k, v) and k not in layouts.FIELDS
-              and k not in run_options.MOVED_FROM_CONFIG}
-    opts = {**{k: saved[k] for k in IDENTITY_OPTIONS if k in saved}, **(identity.get("options") or {})}
-    return {"config": config, "options": {k: opts.get(k, getattr(RunOptions(), k)) for k in IDENTITY_OPTIONS},
-            "labels": identity.get("labels")}
-
-
-def prepare_task_dir(task_dir: str, identity: dict, resume: bool) -> str:
-    """Check ``task_dir`` against ``identity``: returns "done", "resume" or "fresh"."""
-    meta = os.path.join(task_dir, "task.json")
-    if os.path.exists(meta):
-        if not resume:
-            raise ConfigError(f"{task_dir} already holds results; pass --resume to continue "
-                              "them, or choose another --run-dir")
-        old = comparable_identity(atomic.read_json(meta))
-        new = comparable_identity(identity)
-        if old != new:
-            diff = sorted(k for part in ("config", "options") for k in set(old[part]) | set(new[part])
-                          if old[part].get(k) != new[part].get(k))
-            raise ConfigError(f"--resume: {task_dir} was made with other settings "
-                              f"(differs in: {', '.join(diff) or 'runs/labels'}); rerun the same command")
-        return "done" if os.path.exists(os.path.join(task_dir, repair.SUMMARY)) else "resume"
-    os.makedirs(task_dir, exist_ok=True)
-    atomic.write_json(meta, identity)
-    return "fresh"
-
-
 def set_aside(task_dir: str) -> Optional[str]:
     """Move the files of a start that left no finished checkpoint (logs, exports, unfinished
     checkpoints) to ``discarded/<time>/``, as ``foda-train``'s restart does; ``task.json`` stays.
     Returns that folder relative to ``task_dir`` (None if there was nothing to move)."""
-    return repair.set_aside(task_dir, keep=("task.json",))
-
-
-def task_layout(task_dir: str, resume: bool, args) -> Layout:
-    """The Layout ``task_dir``'s task compiles with: with ``resume``, the one its task.json records
-    changed by the layout flags of ``args`` as each field's rule says (:func:`foda_jax.layout.resumed`);
-    else the flags' (:func:`foda_jax.flags.layout_from_args`)."""
-    from foda_jax import flags
-
-    saved = saved_layout(task_dir) if resume else None
-    if saved is None:
-        return flags.layout_from_args(args)
-    return layouts.resumed(saved, {name: getattr(args, name) for name in flags.LAYOUT_FLAGS})
-
-
-def saved_layout(task_dir: str) -> Optional[Layout]:
-    """The Layout ``task_dir/task.json`` records (:func:`foda_jax.layout.from_meta`), or None without one."""
-    meta = os.path.join(task_dir, "task.json")
-    return layouts.from_meta(atomic.read_json(meta)) if os.path.exists(meta) else None
+    return repair.set_aside(task_dir, keep=(TASK_JSON,))
