@@ -121,8 +121,6 @@ def task_config(args, task: str, methods: Sequence[str]) -> Config:
     return flags.config_from_args(args, task, methods, default_steps=SUITES[args.suite].steps)
 
 
-run_stem = taskdir.run_stem
-export_runs = taskdir.export_runs
 def resolve(args, sweep_eta0: bool = False):
     """Fill suite defaults into ``args`` and check them; returns (tasks, methods, sweep_eta0).
 

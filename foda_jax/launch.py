@@ -102,8 +102,9 @@ def start(plan: Plan, args, argv: List[str], held, **info_extra) -> int:
 
 def train(run_spec, agent, run_dir: str, options: RunOptions, args, ckpt, held, state=None) -> int:
     """Train with the flags' tracker and callback (:func:`foda_jax.runner.rundir.train`); print the
-    result; 0. In a comparison's task folder the per-run CSVs are written again after it. SIGTERM / SIGINT while it runs stop it at the next chunk boundary with a checkpoint
-    (:mod:`foda_jax.runner.preempt`); a second one exits at once, releasing ``held`` (the lock)."""
+    result; 0. SIGTERM / SIGINT while it runs stop it at the next chunk boundary with a checkpoint
+    (:mod:`foda_jax.runner.preempt`); a second one exits at once, releasing ``held`` (the lock).
+    In a comparison's task folder the per-run CSVs are written again after it."""
     from foda_jax.runner.report import tracking
     from foda_jax.runner.rundir import runinfo
 

@@ -25,6 +25,7 @@ import pandas as pd
 import pytest
 
 from foda_jax import compare, flags, sensitivity
+from foda_jax.runner.rundir import taskdir
 from foda_jax.analysis import plot
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -228,7 +229,7 @@ def test_sensitivity_grid():
     cfg = compare.task_config(args, tasks[0], methods)
     spec = flags.grid(args, cfg, methods, variants=True, sweep_eta0=sweep)
     assert [(lab["eta0"], lab["seed"]) for lab in spec.labels] == [(5.0, 0), (5.0, 1), (15.0, 0), (15.0, 1)]
-    assert [compare.run_stem(lab) for lab in spec.labels][:2] == ["foda_eta0-5_seed0", "foda_eta0-5_seed1"]
+    assert [taskdir.run_stem(lab) for lab in spec.labels][:2] == ["foda_eta0-5_seed0", "foda_eta0-5_seed1"]
     np.testing.assert_allclose(spec.hypers.inv_eta0, [0.2, 0.2, 1 / 15, 1 / 15], rtol=1e-6)
     assert cfg.active_learners == frozenset({"disc", "value"})
 
@@ -245,7 +246,7 @@ def test_ablations_take_the_default_eta0_in_a_sweep(tmp_path, norm, default):
     spec = flags.grid(args, cfg, methods, variants=True, sweep_eta0=sweep)
     assert [(lab["method"], lab["eta0"]) for lab in spec.labels] == [
         ("foda", 5.0), ("foda", 15.0), ("foda-c", default), ("foda-v", default), ("sac", 5.0)]
-    assert [compare.run_stem(lab) for lab in spec.labels] == [
+    assert [taskdir.run_stem(lab) for lab in spec.labels] == [
         "foda_eta0-5_seed0", "foda_eta0-15_seed0", "foda-c_seed0", "foda-v_seed0", "sac_seed0"]
     np.testing.assert_allclose(spec.hypers.inv_eta0, [1 / 5, 1 / 15, 1 / default, 1 / default, 0.0], rtol=1e-6)
     np.testing.assert_array_equal(spec.hypers.delta_c, [1, 1, 1, 0, 1])

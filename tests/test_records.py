@@ -7,7 +7,7 @@ import os
 import pytest
 
 import foda_jax
-from foda_jax import compare
+from foda_jax.runner.rundir import taskdir
 from foda_jax.config import Config
 from foda_jax.runner import spec
 from foda_jax.runner.report import names, records, tensorboard, tracking
@@ -63,15 +63,15 @@ def test_comparison_stems_are_the_run_names():
     """A comparison's variant-labelled runs: its CSV stems (kept as they were) are the names
     TensorBoard, the policies and the console use, eta0 named only in a sweep."""
     sweep = spec.labels(["foda", "foda-c", "sac"], [5.0, 15.0], [5.0], [0, 1], variants=True, sweep_eta0=True)
-    stems = [compare.run_stem(x) for x in sweep]
+    stems = [taskdir.run_stem(x) for x in sweep]
     assert stems == ["foda_eta0-5_seed0", "foda_eta0-5_seed1", "foda_eta0-15_seed0", "foda_eta0-15_seed1",
                      "foda-c_seed0", "foda-c_seed1", "sac_seed0", "sac_seed1"]
     assert names.run_names(sweep) == stems
     one = spec.labels(["sac", "foda"], [10.0], [5.0], [0], variants=True)
-    assert [compare.run_stem(x) for x in one] == names.run_names(one) == ["sac_seed0", "foda_seed0"]
+    assert [taskdir.run_stem(x) for x in one] == names.run_names(one) == ["sac_seed0", "foda_seed0"]
     # foda-sensitivity labels one eta0 as a sweep: the variant decides
     single = spec.labels(["foda"], [5.0], [5.0], [0], variants=True, sweep_eta0=True)
-    assert [compare.run_stem(x) for x in single] == names.run_names(single) == ["foda_eta0-5_seed0"]
+    assert [taskdir.run_stem(x) for x in single] == names.run_names(single) == ["foda_eta0-5_seed0"]
     assert names.group_name(single[0], single) == "foda_eta0-5"
 
 

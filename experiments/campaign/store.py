@@ -2,7 +2,7 @@
 
 An entry's folder ``RESULTS/<entry>/`` holds, per program k, ``p<k>/<task>/``
 with one gzipped CSV per run (``<variant>_seed<s>.csv.gz``, the rows of
-``foda_jax.compare.export_runs``), ``timing.csv``, and the program's
+``foda_jax.runner.rundir.taskdir.export_runs``), ``timing.csv``, and the program's
 ``summary.json`` / ``task.json`` where it wrote them; beside
 them the job's ``log.txt``, ``device.json`` and ``run.json``. Nothing else
 (no checkpoints, TensorBoard events, policy exports or long ``metrics.csv``,
@@ -58,7 +58,7 @@ def merge(src: str, name: str, results: str = RESULTS) -> List[str]:
     ``results/<name>``: per-run CSVs cut from each program's ``metrics.csv`` (so a job
     stopped or taken back mid-way still gives the curves so far) and gzipped, plus
     :data:`KEPT` and :data:`JOB_FILES`. Returns the files written."""
-    from foda_jax.compare import export_runs
+    from foda_jax.runner.rundir.taskdir import export_runs
 
     e = manifest.entry(name)
     programs = sorted(glob.glob(os.path.join(src, "p*", e.task)))
