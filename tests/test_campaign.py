@@ -26,10 +26,10 @@ def test_manifest_lists_every_figure():
     assert [v.method for v in by_fig["A1"][0].variants] == ["sac", "lfiw", "remern", "foda"]
     humanoid = manifest.entry("fig6-humanoid")
     assert [[v.name for v in p] for p in humanoid.program_variants()] == [["sac", "lfiw"], ["remert", "foda"]]
-    assert all(e.programs == manifest.HALVES for e in by_fig["A1"])  # MetaWorld: host CPU bound
+    assert all(e.programs == manifest.ONE_EACH for e in by_fig["A1"])  # MetaWorld: host CPU bound
     split = manifest.split_entries()
     assert len(split) == 2 and split[0].startswith("fig6-humanoid: 2 programs (sac+lfiw | remert+foda), as 20 Brax")
-    assert split[1].startswith("figA1-stick-push, figA1-pick-place") and "(sac+lfiw | remern+foda)" in split[1]
+    assert split[1].startswith("figA1-stick-push, figA1-pick-place") and "4 programs (sac | lfiw | remern | foda)" in split[1]
     with pytest.raises(ValueError, match="unknown entry 'fig9-x'"):
         manifest.entry("fig9-x")
 
@@ -132,6 +132,12 @@ def test_costs_measured_and_projected(tmp_path):
     cost = status.cost(manifest.entry("fig6-humanoid"), status.known_rates(results))
     assert cost["basis"] == "measured (H200)" and cost["minutes"][0] == pytest.approx(cost["minutes"][1])
     assert cost["minutes"][0] == pytest.approx((10 * 2_000_000 / 40_000 + 60 + 20 * 4) / 60)
+    # a rate of another split (10 runs where the programs now hold 5) projects nothing
+    ten = {"env_steps_per_s": 8_000.0, "first_chunk_s": 30.0, "eval_s": 2.0, "chunks": 9, "runs": 10}
+    assert status.cost(manifest.entry("figA1-sweep"), {"figA1-sweep": {"0": ten}}) is None
+    five = {**ten, "runs": 5}
+    cost = status.cost(manifest.entry("figA1-sweep"), {"figA1-sweep": {"0": five}})
+    assert cost["minutes"] == [pytest.approx((5 * 1_500_000 / 8_000 + 30 + 15 * 2) / 60)] * 4
 
 
 def test_verdicts():

@@ -75,14 +75,14 @@ DMC = ("walker-run", "fish-swim", "hopper-hop", "hopper-stand", "cheetah-run", "
 MUJOCO = ("humanoid", "ant", "halfcheetah", "hopper", "walker2d")
 METAWORLD_TASKS = ("stick-push", "pick-place", "basketball", "peg-insert-side", "sweep", "hammer")
 # Two programs of two variants each, where one of four does not fit: 20 Brax humanoid replay
-# buffers of 1M slots do not fit one card beside the rest, and MetaWorld steps on the host's
-# CPUs (30M env steps on 16 cores at about 1.1k env-steps/s a core is 28 minutes at best,
-# docs/performance.md), which one machine hold cannot also spend on start and compile.
+# buffers of 1M slots do not fit one card beside the rest.
 HALVES = ((0, 1), (2, 3))
 HUMANOID_SPLIT = "20 Brax humanoid replay buffers of 1M slots do not fit one card beside the rest"
-METAWORLD_SPLIT = ("MetaWorld steps on the host's 16 CPUs: one 20-run program cannot fit a machine hold "
-                   "even on perfectly parallel cores")
-
+# One program a method for MetaWorld, which steps on the host's 16 CPUs: a 10-run program of
+# sac + lfiw needs about 41 minutes (about 33 with the host loop's halves, docs/performance.md).
+ONE_EACH = ((0,), (1,), (2,), (3,))
+METAWORLD_SPLIT = ("MetaWorld steps on the host's 16 CPUs: a 10-run program needs about 33 minutes "
+                   "even with its runs in two halves, over a machine hold")
 
 def _entries() -> List[Entry]:
     out = [Entry(f"fig5-{t}", "5", "dmc", t, COMPARISON, 2_000_000) for t in DMC]
@@ -90,7 +90,7 @@ def _entries() -> List[Entry]:
                   split_why=HUMANOID_SPLIT if t == "humanoid" else "") for t in MUJOCO]
     out += [Entry(f"fig7-{t}", "7", "dmc", t, ETA0_AND_ABLATIONS, 2_000_000) for t in ("cheetah-run", "walker-run")]
     out += [Entry(f"figA1-{t}", "A1", "metaworld", t, METAWORLD, 1_500_000, metric="eval_success",
-                  programs=HALVES, split_why=METAWORLD_SPLIT) for t in METAWORLD_TASKS]
+                  programs=ONE_EACH, split_why=METAWORLD_SPLIT) for t in METAWORLD_TASKS]
     return out
 
 

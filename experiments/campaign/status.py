@@ -71,15 +71,15 @@ def load_rates(results: str) -> dict:
 
 def measured_rates(results: str, e: manifest.Entry) -> Dict[str, dict]:
     """The rates of ``e``'s merged programs, from their ``timing.csv`` (``{"0": rate, ...}``),
-    each with the entry's device (``device.json``) and runs."""
+    each with the entry's device (``device.json``) and runs (the program's per-run CSVs)."""
     out = {}
     device = _device(store.entry_dir(results, e.name))
     for path in sorted(glob.glob(os.path.join(store.entry_dir(results, e.name), "p*", e.task, "timing.csv"))):
         k = os.path.basename(os.path.dirname(os.path.dirname(path)))[1:]
+        runs = len(glob.glob(os.path.join(os.path.dirname(path), "*_seed*.csv*")))
         try:
-            out[k] = {**timing_rate(path), "device": device,
-                      "runs": len(e.program_variants()[int(k)]) * manifest.SEEDS}
-        except (ValueError, IndexError):
+            out[k] = {**timing_rate(path), "device": device, "runs": runs}
+        except ValueError:
             continue
     return out
 
@@ -105,9 +105,11 @@ def known_rates(results: str) -> Dict[str, Dict[str, dict]]:
 def cost(e: manifest.Entry, rates: Dict[str, Dict[str, dict]]) -> Optional[dict]:
     """``{"minutes": [per program], "basis": where the rate comes from}`` or None when nothing of
     ``e`` or its suite has been timed. A program without a rate of its own takes the slowest timed
-    program of ``e``, else the slowest of its suite's with as many runs a program."""
-    own = rates.get(e.name, {})
+    program of ``e``, else the slowest of its suite's with as many runs a program. Only a rate of
+    as many runs as the program counts (a rate job of another split does not)."""
     sizes = [len(vs) * manifest.SEEDS for vs in e.program_variants()]
+    own = {k: r for k, r in rates.get(e.name, {}).items()
+           if k.isdigit() and int(k) < len(sizes) and r.get("runs") == sizes[int(k)]}
     if own:
         fallback, basis = min(own.values(), key=lambda r: r["env_steps_per_s"]), "measured"
     else:
