@@ -116,8 +116,8 @@ def check_episode_memory(spec, episodes: int, act_dim: int) -> int:
     """The bytes ``episodes`` envs of jittable task ``spec`` need at once (their states,
     observations, actions and returns, :data:`EPISODE_COPIES` times); a one-line MachineError
     (exit 5) if the device (on the CPU: the least host limit) cannot hold them."""
-    # shapes only: eval_shape runs no draw, so the key's value cannot matter
-    one = jax.eval_shape(lambda k: wrapper.batch_reset(spec, k, 1), jax.random.PRNGKey(0))
+    # shapes only: an abstract key of PRNGKey's type, no draw is run
+    one = jax.eval_shape(lambda k: wrapper.batch_reset(spec, k, 1), jax.ShapeDtypeStruct((2,), jnp.uint32))
     per_env = sum(x.size * x.dtype.itemsize for x in jax.tree_util.tree_leaves(one)) + 4 * (act_dim + 3)
     need = per_env * episodes * EPISODE_COPIES
     have, where = memory.available(jax.default_backend() == "cpu")

@@ -173,6 +173,9 @@ def test_two_halves_train_like_one_program(tmp_path):
             np.testing.assert_allclose(y, x, rtol=1e-4, atol=1e-6)
         else:
             np.testing.assert_array_equal(y, x)
+    # each run keeps its own seed in halves: the three runs' actors differ
+    kernel = np.asarray(max(jax.tree_util.tree_leaves(b["state"].actor.params), key=lambda x: x.ndim))
+    assert not np.allclose(kernel[0], kernel[1]) and not np.allclose(kernel[1], kernel[2])
 
 
 def test_worker_envs_step_like_local_envs_across_episode_ends():
